@@ -1,0 +1,206 @@
+"""The concrete stages: which files each reads, which parameters it hashes,
+and which library function does the work.  Library modules are imported inside
+the run functions so `kneeprep --help` stays fast."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from .layout import Layout
+from .specimen import Specimen
+from .stages import Stage
+from .structures import CARTILAGES, MENISCI
+
+
+def _soft(spec: Specimen) -> list[str]:
+    return [s for s in spec.data.structures if s in CARTILAGES + MENISCI]
+
+
+def _cases(spec: Specimen) -> list[str]:
+    return [c.get("name", f"case{i}") for i, c in enumerate(spec.data.cases)]
+
+
+def _conditions(spec: Specimen) -> list[str]:
+    from .model.conditions import expand_conditions
+    from .model.params import ConditionParams
+    conds = [ConditionParams.model_validate(c) for c in spec.data.conditions]
+    return [c.name for c in expand_conditions(conds)]
+
+
+# -- images -------------------------------------------------------------------
+def _images_run(spec: Specimen, layout: Layout, out: Path) -> dict:
+    from .imaging.params import ImagingParams
+    from .imaging.stage import run_images
+    im = spec.data.images
+    return run_images(im.ct.path if im.ct else None, im.mr.path if im.mr else None,
+                      ImagingParams.model_validate(spec.data.registration), out)
+
+
+def _images_inputs(spec: Specimen, layout: Layout) -> list[Path]:
+    im = spec.data.images
+    return [r.path for r in (im.ct, im.mr) if r is not None]
+
+
+# -- segment ------------------------------------------------------------------
+def _segment_inputs(spec: Specimen, layout: Layout) -> list[Path]:
+    paths = [lm.path for lm in spec.data.labels]
+    if spec.starts_from == "images":
+        paths += [p for p in (layout.ct, layout.mr)]
+    if spec.data.landmarks:
+        paths.append(spec.data.landmarks.path)
+    return paths
+
+
+def _segment_run(spec: Specimen, layout: Layout, out: Path) -> dict:
+    from .imaging.params import SegmentationParams
+    from .imaging.stage import run_segment
+    user = [(lm.path, dict(lm.mapping), lm.grid) for lm in spec.data.labels]
+    seeds = spec.data.landmarks.path if spec.data.landmarks else None
+    images_dir = layout.images if spec.starts_from == "images" else None
+    return run_segment(images_dir, SegmentationParams.model_validate(spec.data.segmentation), user, seeds, out,
+                       structures=list(spec.data.structures))
+
+
+# -- surfaces -----------------------------------------------------------------
+def _surfaces_inputs(spec: Specimen, layout: Layout) -> list[Path]:
+    if spec.starts_from == "surfaces":
+        return [spec.data.surfaces.files[s] for s in spec.data.structures]
+    return [layout.labels]
+
+
+def _surfaces_run(spec: Specimen, layout: Layout, out: Path) -> dict:
+    from .geometry.params import SurfaceParams
+    from .geometry.surfaces import read_surface, surface_report, write_surface
+    from .io_util import write_json_atomic
+    from .model.model import TriSurface
+    from .structures import DEFAULT_LABELS
+    if spec.starts_from == "surfaces":
+        report = {}
+        for s in spec.data.structures:
+            src = spec.data.surfaces.files[s]
+            surf = read_surface(src)
+            surf = TriSurface(surf.vertices * spec.data.surfaces.scale, surf.faces)
+            write_surface(surf, out / f"{s}.stl")
+            rep = surface_report(surf)
+            rep["source"] = str(src)
+            report[s] = rep
+        write_json_atomic(out / "surface_report.json", report)
+        return {"structures": list(report), "source": "surfaces.files"}
+    from .geometry.surfaces import run_surfaces
+    mapping = {s: DEFAULT_LABELS[s] for s in spec.data.structures}
+    return run_surfaces(layout.labels, mapping, SurfaceParams.model_validate(spec.data.surfaces.params), out)
+
+
+def _surfaces_outputs(spec: Specimen, layout: Layout) -> list[Path]:
+    return [layout.surface(s) for s in spec.data.structures] + [layout.surfaces / "surface_report.json"]
+
+
+# -- mesh ---------------------------------------------------------------------
+def _mesh_run(spec: Specimen, layout: Layout, out: Path) -> dict:
+    from .geometry.mesh_params import MeshParams
+    from .geometry.mesh_stage import run_mesh
+    params = dict(spec.data.mesh)
+    params.setdefault("side", spec.side)
+    if spec.data.quality:
+        params.setdefault("quality", spec.data.quality)
+    return run_mesh(layout.surfaces, _soft(spec), MeshParams.model_validate(params), out)
+
+
+# -- assemble -----------------------------------------------------------------
+def _assemble_inputs(spec: Specimen, layout: Layout) -> list[Path]:
+    p = [layout.surface(s) for s in spec.data.structures]
+    p += [layout.hex_mesh(s) for s in _soft(spec) if s in MENISCI or spec.data.mesh.get("deformable_cartilage")]
+    if spec.data.landmarks:
+        p.append(spec.data.landmarks.path)
+    return p
+
+
+def _assemble_run(spec: Specimen, layout: Layout, out: Path) -> dict:
+    from .model.assemble import run_assemble
+    return run_assemble(spec, layout, out)
+
+
+# -- decks / solve / post / report ---------------------------------------------
+def _decks_run(spec: Specimen, layout: Layout, out: Path) -> dict:
+    from .model.assemble import run_decks
+    return run_decks(spec, layout)
+
+
+def _decks_outputs(spec: Specimen, layout: Layout) -> list[Path]:
+    return [layout.kdeck(c, k) for c in _conditions(spec) for k in _cases(spec)] + \
+           [layout.inp(c, k) for c in _conditions(spec) for k in _cases(spec)]
+
+
+def _solve_run(spec: Specimen, layout: Layout, out: Path) -> dict:
+    from .solver.run import solve_deck
+    done = {}
+    for c in _conditions(spec):
+        for k in _cases(spec):
+            res = solve_deck(layout.kdeck(c, k), layout.case_dir(c, k), **spec.data.solver)
+            done[f"{c}/{k}"] = {"complete": bool(res.complete), "frames": int(len(res.time)), "message": res.message}
+    return done
+
+
+def _post_run(spec: Specimen, layout: Layout, out: Path) -> dict:
+    from .post.stage import run_post
+    done = {}
+    for c in _conditions(spec):
+        for k in _cases(spec):
+            done[f"{c}/{k}"] = run_post(layout.kdeck(c, k), layout.results(c, k), layout.case_dir(c, k), spec.side)
+    return done
+
+
+def _report_run(spec: Specimen, layout: Layout, out: Path) -> dict:
+    from .post.stage import run_report
+    return run_report(layout.root, layout.report)
+
+
+def _always(spec: Specimen) -> bool:
+    return True
+
+
+def _has_cases(spec: Specimen) -> bool:
+    return bool(spec.data.cases)
+
+
+STAGE_DEFS: dict[str, Stage] = {
+    "images": Stage(
+        "images", lambda s: s.starts_from == "images", _images_inputs,
+        lambda s: {"registration": s.data.registration}, _images_run,
+        lambda s, L: [L.ct, L.registration] if s.data.images.mr else [L.ct],
+        "read CT and MR, register MR to CT, resample MR into the CT grid"),
+    "segment": Stage(
+        "segment", lambda s: s.starts_from in ("images", "labels"), _segment_inputs,
+        lambda s: {"segmentation": s.data.segmentation, "labels": [lm.model_dump(mode="json") for lm in s.data.labels],
+                   "structures": s.data.structures},
+        _segment_run, lambda s, L: [L.labels], "CT -> bone labels, MR -> cartilage and menisci"),
+    "surfaces": Stage(
+        "surfaces", _always, _surfaces_inputs,
+        lambda s: {"params": s.data.surfaces.params, "scale": s.data.surfaces.scale, "structures": s.data.structures},
+        _surfaces_run, _surfaces_outputs, "labels -> smoothed, decimated, watertight surfaces"),
+    "mesh": Stage(
+        "mesh", lambda s: bool(_soft(s)), lambda s, L: [L.surface(x) for x in s.data.structures],
+        lambda s: {"mesh": s.data.mesh, "quality": s.data.quality, "side": s.side}, _mesh_run,
+        lambda s, L: [L.hex_mesh(x) for x in _soft(s)] + [L.mesh / "mesh_quality.json"],
+        "morph hex templates onto cartilage and menisci"),
+    "assemble": Stage(
+        "assemble", _always, _assemble_inputs,
+        lambda s: {k: getattr(s.data, k) for k in ("ligaments", "menisci", "contact", "materials")} | {"side": s.side},
+        _assemble_run, lambda s, L: [L.model], "bodies, ligaments, menisci, contact, materials -> model"),
+    "decks": Stage(
+        "decks", _has_cases, lambda s, L: [L.model],
+        lambda s: {"cases": s.data.cases, "conditions": s.data.conditions}, _decks_run, _decks_outputs,
+        "conditions x load cases -> .inp and .kdeck"),
+    "solve": Stage(
+        "solve", _has_cases, lambda s, L: [L.kdeck(c, k) for c in _conditions(s) for k in _cases(s)],
+        lambda s: {"solver": s.data.solver}, _solve_run,
+        lambda s, L: [L.results(c, k) for c in _conditions(s) for k in _cases(s)], "run the bundled explicit solver"),
+    "post": Stage(
+        "post", _has_cases,
+        lambda s, L: [p for c in _conditions(s) for k in _cases(s) for p in (L.kdeck(c, k), L.results(c, k))],
+        lambda s: {"side": s.side}, _post_run,
+        lambda s, L: [L.kinematics(c, k) for c in _conditions(s) for k in _cases(s)],
+        "Grood-Suntay kinematics, forces, contact"),
+    "report": Stage(
+        "report", _always, lambda s, L: [p for p in (L.manifest,) if p.exists()],
+        lambda s: {}, _report_run, lambda s, L: [L.report / "index.html"], "HTML report with figures and tables"),
+}
