@@ -42,6 +42,10 @@ def _parser() -> argparse.ArgumentParser:
         s.add_argument("spec", help="specimen.yaml" + (" or a .kdeck file" if st == "solve" else ""))
         s.add_argument("--out", help="build directory (default: results/<specimen id>)")
         s.add_argument("--quiet", action="store_true")
+        s.add_argument("--stamp", help="write a JSON stamp file when done (used by the Snakemake pipeline)")
+        if st in ("solve", "post"):
+            s.add_argument("--condition", help="only this condition")
+            s.add_argument("--case", help="only this load case")
 
     d = sub.add_parser("deck", help="native deck tools")
     dsub = d.add_subparsers(dest="deck_cmd", required=True)
@@ -94,11 +98,22 @@ def _cmd_stage(args) -> int:
     spec = load_specimen(args.spec)
     out = Path(args.out) if args.out else Path("results") / spec.id
     st = STAGE_DEFS[args.cmd]
+    layout = Layout.of(out)
     if not st.applies(spec):
         print(f"stage {args.cmd} does not apply to {spec.id} (it starts from {spec.starts_from})")
-        return 0
-    run_stage(st, spec, Layout.of(out))
-    print(f"{args.cmd}: ok -> {Layout.of(out).root}")
+        status = "not applicable"
+    elif args.cmd in ("solve", "post") and (args.condition or args.case):
+        from .stage_defs import case_pairs, post_cases, solve_cases
+        pairs = case_pairs(spec, args.condition, args.case)
+        (post_cases if args.cmd == "post" else solve_cases)(spec, layout, pairs)
+        status = "ran"
+    else:
+        run_stage(st, spec, layout)
+        status = "ran"
+        print(f"{args.cmd}: ok -> {layout.root}")
+    if args.stamp:
+        from .io_util import write_json_atomic
+        write_json_atomic(args.stamp, {"stage": args.cmd, "specimen": spec.id, "status": status})
     return 0
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .errors import KneeprepError
 from .layout import Layout
 from .specimen import Specimen
 from .stages import Stage
@@ -130,23 +131,37 @@ def _decks_outputs(spec: Specimen, layout: Layout) -> list[Path]:
            [layout.inp(c, k) for c in _conditions(spec) for k in _cases(spec)]
 
 
-def _solve_run(spec: Specimen, layout: Layout, out: Path) -> dict:
+def solve_cases(spec: Specimen, layout: Layout, pairs: list[tuple[str, str]]) -> dict:
     from .solver.run import solve_deck
     done = {}
-    for c in _conditions(spec):
-        for k in _cases(spec):
-            res = solve_deck(layout.kdeck(c, k), layout.case_dir(c, k), **spec.data.solver)
-            done[f"{c}/{k}"] = {"complete": bool(res.complete), "frames": int(len(res.time)), "message": res.message}
+    for c, k in pairs:
+        res = solve_deck(layout.kdeck(c, k), layout.case_dir(c, k), **spec.data.solver)
+        done[f"{c}/{k}"] = {"complete": bool(res.complete), "frames": int(len(res.time)), "message": res.message}
     return done
+
+
+def _solve_run(spec: Specimen, layout: Layout, out: Path) -> dict:
+    return solve_cases(spec, layout, case_pairs(spec))
+
+
+def case_pairs(spec: Specimen, condition: str | None = None, case: str | None = None) -> list[tuple[str, str]]:
+    """(condition, case) pairs declared by a specimen, optionally filtered to one."""
+    pairs = [(c, k) for c in _conditions(spec) for k in _cases(spec)]
+    if condition is not None and condition not in {c for c, _ in pairs}:
+        raise KneeprepError(f"--condition {condition!r}: not declared in {spec.path}")
+    if case is not None and case not in {k for _, k in pairs}:
+        raise KneeprepError(f"--case {case!r}: not declared in {spec.path}")
+    return [(c, k) for c, k in pairs if (condition in (None, c)) and (case in (None, k))]
+
+
+def post_cases(spec: Specimen, layout: Layout, pairs: list[tuple[str, str]]) -> dict:
+    from .post.stage import run_post
+    return {f"{c}/{k}": run_post(layout.kdeck(c, k), layout.results(c, k), layout.case_dir(c, k), spec.side)
+            for c, k in pairs}
 
 
 def _post_run(spec: Specimen, layout: Layout, out: Path) -> dict:
-    from .post.stage import run_post
-    done = {}
-    for c in _conditions(spec):
-        for k in _cases(spec):
-            done[f"{c}/{k}"] = run_post(layout.kdeck(c, k), layout.results(c, k), layout.case_dir(c, k), spec.side)
-    return done
+    return post_cases(spec, layout, case_pairs(spec))
 
 
 def _report_run(spec: Specimen, layout: Layout, out: Path) -> dict:
