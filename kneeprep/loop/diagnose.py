@@ -1,0 +1,229 @@
+"""Trace a residual to the effect the model lacks.
+
+The engine is independent of how a simulation is made: it gets a
+``simulate(effects) -> {trial name: simulated table}`` function (the real one
+runs the solver and the post stage, see kneeprep.loop.run) and the measured
+trials.  For every candidate effect it
+
+1. measures the sensitivity of the residual to the effect's parameters by
+   finite differences about the null values (all candidates' runs are
+   independent and go through ``map_fn``, e.g. a process pool);
+2. estimates, from that linearisation, the parameters and the fraction of the
+   residual the effect can explain;
+3. refits the strongest candidates nonlinearly (bounded least squares on the
+   fitting trials) and judges them on the held-out trials, with a BIC penalty
+   for every added parameter;
+
+then adds the best effect if it really explains the data (held-out error falls
+and BIC improves), and repeats with what is left until the residual is at the
+noise level or nothing explains it.
+
+Residuals are normalised by the measurement noise of their unit (deg or mm),
+so that angles and translations can be pooled.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from .effects import Effect
+from .residuals import align, dof_unit, residual_table, stats
+
+
+@dataclass
+class Trial:
+    name: str
+    table: dict[str, np.ndarray]
+    role: str = "fit"  # or "holdout"
+    align_by: str = "time_s"
+    dofs: tuple[str, ...] | None = None
+
+
+@dataclass
+class LoopSettings:
+    noise_deg: float = 0.5
+    noise_mm: float = 0.3
+    noise_level: float = 1.3      # stop when normalised RMS of the fit residual is below this
+    top_k: int = 3                # candidates refit nonlinearly per round
+    max_effects: int = 3
+    min_holdout_gain: float = 0.10  # added effect must cut held-out normalised RSS by this fraction
+    max_nfev: int = 40
+
+
+@dataclass
+class Candidate:
+    effect: Effect
+    linear_params: np.ndarray
+    linear_explained: float
+    fitted_params: np.ndarray | None = None
+    fit_explained: float | None = None
+    holdout_explained: float | None = None
+    bic_change: float | None = None
+    evidence: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        e = self.effect
+        d = {"effect": e.name, "target": e.target, "kind": e.kind,
+             "params": {p.name: {"unit": p.unit, "prior": [p.lo, p.hi]} for p in e.params},
+             "linear_estimate": dict(zip([p.name for p in e.params], map(float, self.linear_params))),
+             "explained_fraction": float(self.linear_explained)}
+        if self.fitted_params is not None:
+            d["fitted"] = dict(zip([p.name for p in e.params], map(float, self.fitted_params)))
+            d["fit_explained_fraction"] = float(self.fit_explained)
+            d["holdout_explained_fraction"] = None if self.holdout_explained is None else float(self.holdout_explained)
+            d["bic_change"] = float(self.bic_change)
+        d["evidence"] = self.evidence
+        return d
+
+
+def residual_vector(sim: dict[str, dict], trials: list[Trial], settings: LoopSettings) -> np.ndarray:
+    parts = []
+    for t in trials:
+        _, s_on, m_on = align(sim[t.name], t.table, by=t.align_by, dofs=t.dofs, trial=t.name)
+        for d, r in residual_table(s_on, m_on).items():
+            scale = settings.noise_deg if dof_unit(d) == "deg" else settings.noise_mm
+            parts.append(r / scale)
+    return np.concatenate(parts) if parts else np.zeros(0)
+
+
+def trial_stats(sim: dict[str, dict], trials: list[Trial]) -> dict:
+    out = {}
+    for t in trials:
+        _, s_on, m_on = align(sim[t.name], t.table, by=t.align_by, dofs=t.dofs, trial=t.name)
+        out[t.name] = {"role": t.role, "dofs": {d: stats(r).as_dict() for d, r in residual_table(s_on, m_on).items()}}
+    return out
+
+
+def _bic(rss: float, n: int, p: int) -> float:
+    return n * np.log(max(rss, 1e-300) / n) + p * np.log(n)
+
+
+class _Evaluator:
+    """Caches simulations keyed by the effect set."""
+
+    def __init__(self, simulate: Callable, map_fn: Callable | None):
+        self.simulate = simulate
+        self.map_fn = map_fn or (lambda f, xs: list(map(f, xs)))
+        self.n_runs = 0
+
+    def many(self, effect_sets: list[list[tuple[Effect, np.ndarray]]]) -> list[dict]:
+        self.n_runs += len(effect_sets)
+        return list(self.map_fn(self.simulate, effect_sets))
+
+    def one(self, effects):
+        return self.many([effects])[0]
+
+
+def diagnose(simulate: Callable[[list], dict], trials: list[Trial], candidates: list[Effect],
+             settings: LoopSettings | None = None, map_fn: Callable | None = None,
+             progress: Callable[[str], None] | None = None) -> dict:
+    """Rank the candidates, add the effects the data call for, report before/after.
+
+    Returns a dict with keys ``rounds`` (per round: ranked candidates), ``effects_added``
+    (list of {name, target, params}), ``before`` and ``after`` (trial_stats),
+    ``n_simulations``.
+    """
+    st = settings or LoopSettings()
+    say = progress or (lambda s: None)
+    fit = [t for t in trials if t.role == "fit"]
+    hold = [t for t in trials if t.role == "holdout"]
+    if not fit:
+        raise ValueError("diagnose: at least one trial must have role 'fit'")
+    ev = _Evaluator(simulate, map_fn)
+    added: list[tuple[Effect, np.ndarray]] = []
+    base_sim = ev.one([])
+    before = trial_stats(base_sim, trials)
+    rounds = []
+    remaining = list(candidates)
+    cur_sim = base_sim
+    while remaining and len(added) < st.max_effects:
+        r0 = residual_vector(cur_sim, fit, st)
+        n = r0.size
+        rss0 = float(r0 @ r0)
+        norm_rms = np.sqrt(rss0 / n)
+        h0 = residual_vector(cur_sim, hold, st) if hold else None
+        say(f"round {len(rounds) + 1}: normalised fit RMS {norm_rms:.2f}")
+        if norm_rms <= st.noise_level:
+            rounds.append({"normalised_rms": norm_rms, "stopped": "residual at the noise level", "candidates": []})
+            break
+        # 1. finite-difference sensitivities, all candidates in one parallel batch
+        jobs, index = [], []
+        for ci, eff in enumerate(remaining):
+            x0 = eff.null_values()
+            lo, hi = eff.bounds()
+            for pi, p in enumerate(eff.params):
+                h = p.fd_step()
+                if x0[pi] + h > hi[pi]:
+                    h = -h
+                x = x0.copy()
+                x[pi] += h
+                jobs.append(added + [(eff, x)])
+                index.append((ci, pi, h))
+        sims = ev.many(jobs)
+        J = {ci: np.zeros((n, len(e.params))) for ci, e in enumerate(remaining)}
+        for (ci, pi, h), sim in zip(index, sims):
+            J[ci][:, pi] = (residual_vector(sim, fit, st) - r0) / h
+        cands = []
+        for ci, eff in enumerate(remaining):
+            A = J[ci]
+            lo, hi = eff.bounds()
+            x0 = eff.null_values()
+            if not np.any(A):
+                cands.append(Candidate(eff, x0, 0.0, evidence={"sensitivity_norm": 0.0}))
+                continue
+            dp, *_ = np.linalg.lstsq(A, -r0, rcond=None)
+            xl = np.clip(x0 + dp, lo, hi)
+            rl = r0 + A @ (xl - x0)
+            frac = 1.0 - float(rl @ rl) / rss0
+            cands.append(Candidate(eff, xl, frac, evidence={"sensitivity_norm": float(np.linalg.norm(A)),
+                                                            "dofs": list(eff.acts_on)}))
+        cands.sort(key=lambda c: -c.linear_explained)
+        # 2. nonlinear refit of the strongest
+        for c in cands[: st.top_k]:
+            if c.linear_explained <= 0:
+                continue
+            eff = c.effect
+            lo, hi = eff.bounds()
+            span = hi - lo
+            x_start = np.clip(c.linear_params, lo + 1e-9 * span, hi - 1e-9 * span)
+
+            def fun(x, eff=eff):
+                return residual_vector(ev.one(added + [(eff, x)]), fit, st)
+
+            sol = least_squares(fun, x_start, bounds=(lo, hi), x_scale=span, diff_step=0.02,
+                                max_nfev=st.max_nfev)
+            rss = float(sol.fun @ sol.fun)
+            c.fitted_params = sol.x
+            c.fit_explained = 1.0 - rss / rss0
+            c.bic_change = _bic(rss, n, len(added) + len(eff.params)) - _bic(rss0, n, len(added))
+            if hold:
+                hsim = ev.one(added + [(eff, sol.x)])
+                h1 = residual_vector(hsim, hold, st)
+                c.holdout_explained = 1.0 - float(h1 @ h1) / float(h0 @ h0)
+        refit = [c for c in cands if c.fitted_params is not None]
+        rank_key = (lambda c: -(c.holdout_explained if c.holdout_explained is not None else c.fit_explained))
+        refit.sort(key=rank_key)
+        ranked = refit + [c for c in cands if c.fitted_params is None]
+        rounds.append({"normalised_rms": norm_rms, "candidates": [c.as_dict() for c in ranked]})
+        best = refit[0] if refit else None
+        gain = None if best is None else (best.holdout_explained if hold else best.fit_explained)
+        if best is None or best.bic_change >= 0 or gain is None or gain < st.min_holdout_gain:
+            rounds[-1]["stopped"] = "no candidate explains the residual beyond the parameter penalty"
+            break
+        added.append((best.effect, best.fitted_params))
+        remaining = [e for e in remaining if e.key != best.effect.key]
+        cur_sim = ev.one(added)
+        say(f"added {best.effect.key} {dict(zip([p.name for p in best.effect.params], np.round(best.fitted_params, 4)))}")
+    after = trial_stats(cur_sim, trials)
+    return {
+        "rounds": rounds,
+        "effects_added": [{"name": e.name, "target": e.target, "kind": e.kind,
+                           "params": dict(zip([p.name for p in e.params], map(float, v))),
+                           "units": {p.name: p.unit for p in e.params}} for e, v in added],
+        "before": before, "after": after, "n_simulations": ev.n_runs,
+        "settings": st.__dict__,
+        "_added": added,
+    }

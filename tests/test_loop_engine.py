@@ -1,0 +1,92 @@
+"""The tracing engine on an analytic two-spring joint (closed-form answers).
+
+The 'joint' is a tibia held by two linear ligaments (stiffness kA anterior-resisting,
+kP posterior-resisting) under a known anterior-posterior load P(t):
+    anterior displacement x = P / (kA + kP) with a toe offset per ligament slack,
+    rotation theta = c * P (lever), the measured frame may carry an offset.
+Effects act on the parameter dict the simulator evaluates, exactly as model effects
+act on a Model; the engine must find the effect that generated the data.
+"""
+import numpy as np
+import pytest
+
+from kneeprep.loop.diagnose import LoopSettings, Trial, diagnose
+from kneeprep.loop.effects import Effect, Param
+
+T = np.linspace(0, 2.0, 81)
+
+
+def _load(trial):
+    return 80.0 * np.sin(np.pi * T) if trial == "a" else 60.0 * np.sin(2 * np.pi * T)
+
+
+def _simulate_params(p, trial):
+    P = _load(trial)
+    k = p["kA"] * (P > 0) + p["kP"] * (P <= 0)
+    x = P / k + p["slack"] * np.sign(P)
+    rot = 0.05 * P + p["offset_rot"]
+    return {"time_s": T, "tf_anterior_mm": x + p["offset_x"], "tf_external_deg": rot}
+
+
+BASE = {"kA": 20.0, "kP": 30.0, "slack": 0.0, "offset_x": 0.0, "offset_rot": 0.0}
+
+
+def _eff(name, key, lo, hi, null, mode, acts):
+    def apply(p, v, target):
+        p = dict(p)
+        p[key] = p[key] * v[0] if mode == "scale" else p[key] + v[0]
+        return p
+    return Effect(name, name, (Param(key, "-", lo, hi, null),), kind="model", acts_on=acts, apply=apply)
+
+
+CANDIDATES = [
+    _eff("acl_stiffness", "kA", 0.3, 3.0, 1.0, "scale", ("tf_anterior_mm",)),
+    _eff("pcl_stiffness", "kP", 0.3, 3.0, 1.0, "scale", ("tf_anterior_mm",)),
+    _eff("slack", "slack", -3.0, 3.0, 0.0, "add", ("tf_anterior_mm",)),
+    _eff("frame_offset_x", "offset_x", -5.0, 5.0, 0.0, "add", ("tf_anterior_mm",)),
+    _eff("frame_offset_rot", "offset_rot", -5.0, 5.0, 0.0, "add", ("tf_external_deg",)),
+]
+
+
+def simulate(effects):
+    p = dict(BASE)
+    for eff, v in effects:
+        p = eff.apply(p, v, eff.target)
+    return {tr: _simulate_params(p, tr) for tr in ("a", "b")}
+
+
+def _measured(hidden: dict, seed=1):
+    rng = np.random.default_rng(seed)
+    p = dict(BASE) | hidden
+    out = {}
+    for tr in ("a", "b"):
+        t = _simulate_params(p, tr)
+        t["tf_anterior_mm"] = t["tf_anterior_mm"] + rng.normal(0, 0.3, T.size)
+        t["tf_external_deg"] = t["tf_external_deg"] + rng.normal(0, 0.5, T.size)
+        out[tr] = t
+    return [Trial("a", out["a"], "fit"), Trial("b", out["b"], "holdout")]
+
+
+@pytest.mark.parametrize("hidden, name, key, value, tol", [
+    ({"kA": 10.0}, "acl_stiffness", "kA", 0.5, 0.05),
+    ({"slack": 1.5}, "slack", "slack", 1.5, 0.15),
+    ({"offset_rot": 3.0}, "frame_offset_rot", "offset_rot", 3.0, 0.3),
+])
+def test_engine_names_the_hidden_effect_and_recovers_it(hidden, name, key, value, tol):
+    trials = _measured(hidden)
+    rep = diagnose(simulate, trials, CANDIDATES, LoopSettings())
+    assert rep["effects_added"], rep["rounds"]
+    first = rep["effects_added"][0]
+    assert first["name"] == name
+    assert abs(first["params"][key] - value) <= tol
+    # the held-out RMS in the DOF the effect acts on falls by at least 60 %
+    dof = [c for c in CANDIDATES if c.name == name][0].acts_on[0]
+    b = rep["before"]["b"]["dofs"][dof]["rms"]
+    a = rep["after"]["b"]["dofs"][dof]["rms"]
+    assert a <= 0.4 * b, (b, a)
+
+
+def test_engine_says_no_effect_for_noise_only():
+    rep = diagnose(simulate, _measured({}), CANDIDATES, LoopSettings())
+    assert rep["effects_added"] == []
+    assert "noise level" in rep["rounds"][0]["stopped"]
