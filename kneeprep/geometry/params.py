@@ -1,0 +1,74 @@
+"""specimen.yaml sections of the surfaces stage and of mesh-quality checks.
+
+Light module: imports only pydantic (the integrator composes these models into
+the Specimen schema).  Lengths in mm.
+"""
+from __future__ import annotations
+
+from typing import Literal, Optional
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class SurfaceParams(BaseModel):
+    """How a label map becomes a triangulated surface (``surfaces`` section)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    presmooth_sigma_vox: float = Field(
+        0.5, ge=0.0, le=3.0,
+        description="Standard deviation (in voxels, per axis) of the Gaussian applied to the "
+                    "binary mask before marching cubes; 0 = none. Light smoothing (<= 0.6) "
+                    "removes voxel staircases without thinning 2-3-voxel cartilage.")
+    smoothing: Literal["taubin", "none"] = Field(
+        "taubin", description="Mesh smoothing after marching cubes: 'taubin' (lambda/mu, "
+                              "volume preserving low-pass) or 'none'.")
+    smoothing_iterations: int = Field(
+        10, ge=0, le=500, description="Number of Taubin lambda/mu iteration pairs.")
+    taubin_lambda: float = Field(0.5, gt=0.0, lt=1.0, description="Taubin shrink step lambda.")
+    taubin_mu: float = Field(-0.53, lt=0.0, gt=-1.0,
+                             description="Taubin inflate step mu (|mu| slightly > lambda).")
+    target_edge_mm: Optional[float] = Field(
+        0.8, gt=0.0, description="Target mean edge length after decimation [mm]; null = keep "
+                                 "the marching-cubes resolution. Never refines.")
+    keep_largest_component: bool = Field(
+        True, description="Keep only the largest connected component of the label "
+                          "(drops stray voxels) before meshing.")
+    fill_holes: bool = Field(
+        True, description="Fill enclosed cavities of the label before meshing (a closed "
+                          "structure gets one outer surface).")
+    max_volume_change: float = Field(
+        0.02, gt=0.0, lt=1.0,
+        description="Largest allowed relative change of enclosed volume between the voxel "
+                    "boundary surface and the final surface; exceeding it raises MeshError.")
+
+
+class QualityThresholds(BaseModel):
+    """Acceptance limits for hexahedral mesh quality (``mesh.quality`` section).
+
+    Defaults are the targets of the hex-meshing issue: every element has a
+    positive Jacobian at every corner, minimum scaled Jacobian >= 0.3 and
+    >= 0.5 for 99 % of elements, aspect ratio <= 10.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    min_jacobian: float = Field(
+        0.0, description="Every element's minimum corner Jacobian must be > this [mm^3].")
+    min_scaled_jacobian: float = Field(
+        0.3, ge=-1.0, le=1.0, description="Every element's scaled Jacobian must be >= this.")
+    scaled_jacobian_bulk: float = Field(
+        0.5, ge=-1.0, le=1.0,
+        description="Scaled Jacobian that at least `scaled_jacobian_bulk_fraction` of the "
+                    "elements must reach.")
+    scaled_jacobian_bulk_fraction: float = Field(
+        0.99, gt=0.0, le=1.0, description="Fraction of elements that must reach "
+                                          "`scaled_jacobian_bulk`.")
+    max_aspect_ratio: float = Field(
+        10.0, ge=1.0, description="Every element's aspect ratio (longest / shortest edge) "
+                                  "must be <= this.")
+    max_skew: Optional[float] = Field(None, ge=0.0, le=1.0,
+                                      description="Optional limit on skew (0 = none, 1 = flat).")
+    max_taper: Optional[float] = Field(None, ge=0.0, description="Optional limit on taper.")
+    max_warpage_deg: Optional[float] = Field(
+        None, ge=0.0, le=180.0, description="Optional limit on face warp angle [deg].")
