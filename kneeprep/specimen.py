@@ -19,6 +19,9 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .errors import SpecimenError
+from .geometry.params import QualityThresholds, SurfaceParams
+from .imaging.params import RegistrationParams, SegmentationParams
+from .solver.params import SolverParams
 from .structures import STRUCTURES
 
 SCHEMA_VERSION = 1
@@ -58,7 +61,7 @@ class LabelMap(_Strict):
 class Surfaces(_Strict):
     files: dict[str, Path] = Field(default_factory=dict, description="structure name -> ready surface file (.stl/.vtp/.ply/.obj, mm, specimen frame). A specimen given this way skips images, segment and surfaces.")
     scale: float = Field(1.0, gt=0, description="Factor applied to the coordinates of `files` to get mm (0.001 m files: 1000).")
-    params: dict[str, Any] = Field(default_factory=dict, description="Surface extraction parameters (kneeprep.geometry.params.SurfaceParams).")
+    params: SurfaceParams = Field(default_factory=SurfaceParams, description="Surface extraction from labels (smoothing, decimation, repair).")
 
     @field_validator("files")
     @classmethod
@@ -93,21 +96,22 @@ class SpecimenFile(_Strict):
     schema_version: int = Field(SCHEMA_VERSION, description="Schema version of this file.")
     specimen: SpecimenInfo
     images: Images | None = None
-    registration: dict[str, Any] = Field(default_factory=dict, description="MR->CT rigid registration parameters (kneeprep.imaging.params.ImagingParams).")
+    registration: RegistrationParams = Field(default_factory=RegistrationParams, description="MR->CT rigid registration (Mattes mutual information, multi-resolution).")
+    mr_interpolation: Literal["linear", "bspline"] = Field("linear", description="Interpolator used to resample the MR into the CT grid.")
     labels: list[LabelMap] = Field(default_factory=list, description="User label maps replacing segmentation for the structures they map.")
-    segmentation: dict[str, Any] = Field(default_factory=dict, description="Segmentation parameters (kneeprep.imaging.params.SegmentationParams).")
+    segmentation: SegmentationParams = Field(default_factory=SegmentationParams, description="CT bone and MR cartilage/meniscus segmentation.")
     surfaces: Surfaces = Field(default_factory=Surfaces)
     landmarks: Landmarks | None = None
     structures: list[str] = Field(default_factory=lambda: list(STRUCTURES), description="Structures to build.")
     mesh: dict[str, Any] = Field(default_factory=dict, description="Template morphing parameters (kneeprep.geometry.mesh_params.MeshParams).")
-    quality: dict[str, Any] = Field(default_factory=dict, description="Mesh-quality thresholds (kneeprep.geometry.params.QualityThresholds).")
+    quality: QualityThresholds = Field(default_factory=QualityThresholds, description="Mesh-quality acceptance thresholds.")
     ligaments: dict[str, Any] = Field(default_factory=dict, description="Ligament library overrides and attachments (kneeprep.model.params).")
     menisci: dict[str, Any] = Field(default_factory=dict, description="Meniscus material and horn/periphery springs (kneeprep.model.params).")
     contact: dict[str, Any] = Field(default_factory=dict, description="Contact pairs and pressure-overclosure laws (kneeprep.model.params).")
     materials: dict[str, Any] = Field(default_factory=dict, description="Material overrides (kneeprep.model.params).")
     cases: list[dict[str, Any]] = Field(default_factory=list, description="Load cases (kneeprep.model.params).")
     conditions: list[dict[str, Any]] = Field(default_factory=lambda: [{"name": "intact"}], description="Conditions (kneeprep.model.params).")
-    solver: dict[str, Any] = Field(default_factory=dict, description="Solver options (kneeprep.solver.params).")
+    solver: SolverParams = Field(default_factory=SolverParams, description="Run controls of the bundled explicit solver.")
     measured: list[Measured] = Field(default_factory=list, description="Measured trials for `kneeprep loop`.")
 
     @field_validator("structures")
@@ -187,7 +191,7 @@ def _resolve_paths(data: SpecimenFile, base: Path) -> tuple[SpecimenFile, list[s
     for i, m in enumerate(raw.get("measured", [])):
         m["path"] = fix(m["path"], f"measured[{i}].path")
     # later-stage sections may carry file references under keys ending in "path"/"file"
-    for sec in ("ligaments", "menisci", "contact", "materials", "solver"):
+    for sec in ("ligaments", "menisci", "contact", "materials"):
         _fix_nested(raw.get(sec), sec, fix)
     for sec in ("cases", "conditions"):
         for i, item in enumerate(raw.get(sec) or []):

@@ -32,8 +32,10 @@ def _images_run(spec: Specimen, layout: Layout, out: Path) -> dict:
     from .imaging.params import ImagingParams
     from .imaging.stage import run_images
     im = spec.data.images
-    return run_images(im.ct.path if im.ct else None, im.mr.path if im.mr else None,
-                      ImagingParams.model_validate(spec.data.registration), out)
+    params = ImagingParams(ct_series_uid=im.ct.series_uid if im.ct else None,
+                           mr_series_uid=im.mr.series_uid if im.mr else None,
+                           registration=spec.data.registration, mr_interpolation=spec.data.mr_interpolation)
+    return run_images(im.ct.path if im.ct else None, im.mr.path if im.mr else None, params, out)
 
 
 def _images_inputs(spec: Specimen, layout: Layout) -> list[Path]:
@@ -52,12 +54,11 @@ def _segment_inputs(spec: Specimen, layout: Layout) -> list[Path]:
 
 
 def _segment_run(spec: Specimen, layout: Layout, out: Path) -> dict:
-    from .imaging.params import SegmentationParams
     from .imaging.stage import run_segment
     user = [(lm.path, dict(lm.mapping), lm.grid) for lm in spec.data.labels]
     seeds = spec.data.landmarks.path if spec.data.landmarks else None
     images_dir = layout.images if spec.starts_from == "images" else None
-    return run_segment(images_dir, SegmentationParams.model_validate(spec.data.segmentation), user, seeds, out,
+    return run_segment(images_dir, spec.data.segmentation, user, seeds, out,
                        structures=list(spec.data.structures))
 
 
@@ -69,7 +70,6 @@ def _surfaces_inputs(spec: Specimen, layout: Layout) -> list[Path]:
 
 
 def _surfaces_run(spec: Specimen, layout: Layout, out: Path) -> dict:
-    from .geometry.params import SurfaceParams
     from .geometry.surfaces import read_surface, surface_report, write_surface
     from .io_util import write_json_atomic
     from .model.model import TriSurface
@@ -88,7 +88,7 @@ def _surfaces_run(spec: Specimen, layout: Layout, out: Path) -> dict:
         return {"structures": list(report), "source": "surfaces.files"}
     from .geometry.surfaces import run_surfaces
     mapping = {s: DEFAULT_LABELS[s] for s in spec.data.structures}
-    return run_surfaces(layout.labels, mapping, SurfaceParams.model_validate(spec.data.surfaces.params), out)
+    return run_surfaces(layout.labels, mapping, spec.data.surfaces.params, out)
 
 
 def _surfaces_outputs(spec: Specimen, layout: Layout) -> list[Path]:
@@ -101,8 +101,7 @@ def _mesh_run(spec: Specimen, layout: Layout, out: Path) -> dict:
     from .geometry.mesh_stage import run_mesh
     params = dict(spec.data.mesh)
     params.setdefault("side", spec.side)
-    if spec.data.quality:
-        params.setdefault("quality", spec.data.quality)
+    params.setdefault("quality", spec.data.quality.model_dump())
     return run_mesh(layout.surfaces, _soft(spec), MeshParams.model_validate(params), out)
 
 
@@ -135,7 +134,7 @@ def solve_cases(spec: Specimen, layout: Layout, pairs: list[tuple[str, str]]) ->
     from .solver.run import solve_deck
     done = {}
     for c, k in pairs:
-        res = solve_deck(layout.kdeck(c, k), layout.case_dir(c, k), **spec.data.solver)
+        res = solve_deck(layout.kdeck(c, k), layout.case_dir(c, k), params=spec.data.solver)
         done[f"{c}/{k}"] = {"complete": bool(res.complete), "frames": int(len(res.time)), "message": res.message}
     return done
 
@@ -180,21 +179,22 @@ def _has_cases(spec: Specimen) -> bool:
 STAGE_DEFS: dict[str, Stage] = {
     "images": Stage(
         "images", lambda s: s.starts_from == "images", _images_inputs,
-        lambda s: {"registration": s.data.registration}, _images_run,
+        lambda s: {"registration": s.data.registration.model_dump(), "interp": s.data.mr_interpolation,
+                   "series": s.data.images.model_dump(mode="json")}, _images_run,
         lambda s, L: [L.ct, L.registration] if s.data.images.mr else [L.ct],
         "read CT and MR, register MR to CT, resample MR into the CT grid"),
     "segment": Stage(
         "segment", lambda s: s.starts_from in ("images", "labels"), _segment_inputs,
-        lambda s: {"segmentation": s.data.segmentation, "labels": [lm.model_dump(mode="json") for lm in s.data.labels],
+        lambda s: {"segmentation": s.data.segmentation.model_dump(), "labels": [lm.model_dump(mode="json") for lm in s.data.labels],
                    "structures": s.data.structures},
         _segment_run, lambda s, L: [L.labels], "CT -> bone labels, MR -> cartilage and menisci"),
     "surfaces": Stage(
         "surfaces", _always, _surfaces_inputs,
-        lambda s: {"params": s.data.surfaces.params, "scale": s.data.surfaces.scale, "structures": s.data.structures},
+        lambda s: {"params": s.data.surfaces.params.model_dump(), "scale": s.data.surfaces.scale, "structures": s.data.structures},
         _surfaces_run, _surfaces_outputs, "labels -> smoothed, decimated, watertight surfaces"),
     "mesh": Stage(
         "mesh", lambda s: bool(_soft(s)), lambda s, L: [L.surface(x) for x in s.data.structures],
-        lambda s: {"mesh": s.data.mesh, "quality": s.data.quality, "side": s.side}, _mesh_run,
+        lambda s: {"mesh": s.data.mesh, "quality": s.data.quality.model_dump(), "side": s.side}, _mesh_run,
         lambda s, L: [L.hex_mesh(x) for x in _soft(s)] + [L.mesh / "mesh_quality.json"],
         "morph hex templates onto cartilage and menisci"),
     "assemble": Stage(
@@ -207,7 +207,7 @@ STAGE_DEFS: dict[str, Stage] = {
         "conditions x load cases -> .inp and .kdeck"),
     "solve": Stage(
         "solve", _has_cases, lambda s, L: [L.kdeck(c, k) for c in _conditions(s) for k in _cases(s)],
-        lambda s: {"solver": s.data.solver}, _solve_run,
+        lambda s: {"solver": s.data.solver.model_dump()}, _solve_run,
         lambda s, L: [L.results(c, k) for c in _conditions(s) for k in _cases(s)], "run the bundled explicit solver"),
     "post": Stage(
         "post", _has_cases,
