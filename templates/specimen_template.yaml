@@ -1,0 +1,282 @@
+# kneeprep specimen file — every key, its meaning and its default.
+# Generated from the schema by `python -m kneeprep.specimen_doc`; do not edit by hand.
+# Relative paths resolve against this file's folder. Units: mm, N, s, MPa.
+
+# Schema version of this file.
+schema_version: 1
+
+specimen:
+  # Specimen identifier (used in paths).
+  id: "knee01"
+
+  # Which knee.
+  side: "right"
+
+  description: ""
+
+images:
+  # CT volume (bone). Defines the specimen frame.
+  ct:
+    # DICOM folder, NIfTI (.nii/.nii.gz), NRRD (.nrrd/.nhdr) or MHA/MHD file.
+    path: "ct/"
+
+    # DICOM SeriesInstanceUID to pick when the folder holds several series.
+    series_uid: null
+
+  # MR volume (cartilage, menisci); registered rigidly to the CT.
+  mr:
+    # DICOM folder, NIfTI (.nii/.nii.gz), NRRD (.nrrd/.nhdr) or MHA/MHD file.
+    path: "mr.nii.gz"
+
+    # DICOM SeriesInstanceUID to pick when the folder holds several series.
+    series_uid: null
+
+# MR->CT rigid registration (Mattes mutual information, multi-resolution).
+registration:
+  # Initial alignment: 'geometry' moves the MR image centre onto the CT image centre, 'moments'
+  # matches intensity centres of mass, 'none' trusts the scanner coordinates (rotation centre
+  # still at the CT centre).
+  init: "geometry"
+
+  # Mattes mutual information histogram bins.
+  histogram_bins: 50
+
+  # Fraction of CT voxels sampled per iteration (random, fixed seed) at each pyramid level.
+  sampling_fraction: 0.05
+
+  # Pyramid shrink factors, coarse to fine.
+  shrink_factors: [4, 2, 1]
+
+  # Gaussian smoothing per pyramid level, mm (same length as shrink_factors).
+  smoothing_sigmas_mm: [2.0, 1.0, 0.0]
+
+  # Regular-step gradient descent initial step (in units of the physical shift scales, ~mm).
+  learning_rate: 1.0
+
+  # Stop when the step falls below this (mm-like).
+  min_step: 0.0001
+
+  # Maximum iterations per pyramid level.
+  iterations: 300
+
+  # After initialisation, the MR box mapped into the CT frame must cover at least this fraction of
+  # the smaller of the two boxes, else ImageError.
+  min_overlap_fraction: 0.2
+
+  # CT voxels below this HU are left out of the metric mask (air, table); set very low to use all
+  # voxels.
+  ct_min_hu: -200.0
+
+  # Random seed of the metric sampling (reproducible results).
+  seed: 7
+
+# Interpolator used to resample the MR into the CT grid.
+mr_interpolation: "linear"
+
+# User label maps replacing segmentation for the structures they map.
+labels:
+  - path: "cartilage-labels.nrrd"
+    grid: "mr"
+    mapping: {"femoral_cartilage": 1, "medial_tibial_cartilage": 2}
+
+# CT bone and MR cartilage/meniscus segmentation.
+segmentation:
+  # Bone segmentation from CT.
+  ct:
+    # Lower HU threshold of bone (cancellous and cortical).
+    bone_min_hu: 150.0
+
+    # HU of the bone surface for the boundary-layer trim (half-way between soft tissue and
+    # cortex); None -> estimated from the image (midpoint of soft-tissue and cortical-bone modes).
+    surface_hu: null
+
+    # Radius of the morphological closing that fills thin gaps in the cortex before hole filling,
+    # mm.
+    closing_mm: 1.0
+
+    # Bone components smaller than this with no seed are dropped, mm^3.
+    min_component_mm3: 200.0
+
+  # Cartilage/menisci from MR.
+  mr:
+    # N4 bias-field correction before classification.
+    bias_correction: true
+
+    # Shrink factor of the N4 fit (the field is applied at full resolution).
+    bias_shrink: 4
+
+    # Cartilage is searched within this distance of a bone surface (femur, tibia, patella), mm.
+    band_mm: 4.0
+
+    # Cartilage intensity window relative to the soft-tissue (muscle) mode.
+    cartilage_range: [1.5, 2.7]
+
+    # Meniscus voxels are darker than this, relative to the soft-tissue mode.
+    meniscus_max: 0.6
+
+    # Meniscus voxels lie within this distance of both femur and tibia, mm.
+    meniscus_reach_mm: 12.0
+
+    # Smaller connected pieces of a soft structure are dropped, mm^3.
+    min_component_mm3: 20.0
+
+  # Label value per structure in the output label map; None -> kneeprep.structures.DEFAULT_LABELS.
+  labels: null
+
+surfaces:
+  # structure name -> ready surface file (.stl/.vtp/.ply/.obj, mm, specimen frame). A specimen
+  # given this way skips images, segment and surfaces.
+  files: {}
+
+  # Factor applied to the coordinates of `files` to get mm (0.001 m files: 1000).
+  scale: 1.0
+
+  # Surface extraction from labels (smoothing, decimation, repair).
+  params:
+    # Standard deviation (in voxels, per axis) of the Gaussian applied to the binary mask before
+    # marching cubes; 0 = none. Light smoothing (<= 0.6) removes voxel staircases without thinning
+    # 2-3-voxel cartilage.
+    presmooth_sigma_vox: 0.5
+
+    # Mesh smoothing after marching cubes: 'taubin' (lambda/mu, volume preserving low-pass) or
+    # 'none'.
+    smoothing: "taubin"
+
+    # Number of Taubin lambda/mu iteration pairs.
+    smoothing_iterations: 10
+
+    # Taubin shrink step lambda.
+    taubin_lambda: 0.5
+
+    # Taubin inflate step mu (|mu| slightly > lambda).
+    taubin_mu: -0.53
+
+    # Target mean edge length after decimation [mm]; null = keep the marching-cubes resolution.
+    # Never refines.
+    target_edge_mm: 0.8
+
+    # Keep only the largest connected component of the label (drops stray voxels) before meshing.
+    keep_largest_component: true
+
+    # Fill enclosed cavities of the label before meshing (a closed structure gets one outer
+    # surface).
+    fill_holes: true
+
+    # Largest allowed relative change of enclosed volume between the voxel boundary surface and
+    # the final surface; exceeding it raises MeshError.
+    max_volume_change: 0.02
+
+landmarks:
+  # 3D Slicer markups (.mrk.json), legacy .fcsv or CSV (name,x,y,z) file.
+  path: "landmarks.mrk.json"
+
+  # Coordinate system of the file; auto = what the file says (Slicer markups and .fcsv say it; CSV
+  # defaults to LPS).
+  frame: "auto"
+
+  # Optional 4x4 transform from the landmark frame into the specimen frame.
+  to_specimen: null
+
+# Structures to build.
+structures: ["femur", "tibia", "patella", "fibula", "femoral_cartilage", "medial_tibial_cartilage", "lateral_tibial_cartilage", "patellar_cartilage", "medial_meniscus", "lateral_meniscus"]
+
+# Template morphing parameters (kneeprep.geometry.mesh_params.MeshParams).
+mesh: {}
+
+# Mesh-quality acceptance thresholds.
+quality:
+  # Every element's minimum corner Jacobian must be > this [mm^3].
+  min_jacobian: 0.0
+
+  # Every element's scaled Jacobian must be >= this.
+  min_scaled_jacobian: 0.3
+
+  # Scaled Jacobian that at least `scaled_jacobian_bulk_fraction` of the elements must reach.
+  scaled_jacobian_bulk: 0.5
+
+  # Fraction of elements that must reach `scaled_jacobian_bulk`.
+  scaled_jacobian_bulk_fraction: 0.99
+
+  # Every element's aspect ratio (longest / shortest edge) must be <= this.
+  max_aspect_ratio: 10.0
+
+  # Optional limit on skew (0 = none, 1 = flat).
+  max_skew: null
+
+  # Optional limit on taper.
+  max_taper: null
+
+  # Optional limit on face warp angle [deg].
+  max_warpage_deg: null
+
+# Ligament library overrides and attachments (kneeprep.model.params).
+ligaments: {}
+
+# Meniscus material and horn/periphery springs (kneeprep.model.params).
+menisci: {}
+
+# Contact pairs and pressure-overclosure laws (kneeprep.model.params).
+contact: {}
+
+# Material overrides (kneeprep.model.params).
+materials: {}
+
+# Load cases (kneeprep.model.params).
+cases: []
+
+# Conditions (kneeprep.model.params).
+conditions: [{"name": "intact"}]
+
+# Run controls of the bundled explicit solver.
+solver:
+  # Time step = safety_factor * critical step 2/omega_max of the model.
+  safety_factor: 0.8
+
+  # Fixed time step [s]; 0 = computed from the model. A value above the stable step is refused
+  # (SolverError) unless mass scaling is used.
+  dt: 0.0
+
+  # Refuse runs that would need more increments than this.
+  max_steps: 50000000
+
+  # Signed-distance grid spacing of rigid master surfaces [mm].
+  sdf_spacing: 0.5
+
+  # Narrow band around a master surface where the signed distance is exact [mm]; beyond it the
+  # grid is clamped.
+  sdf_band: 3.0
+
+  # Upper bound on grid cells per master surface; the spacing grows to respect it.
+  sdf_max_cells: 6000000
+
+  # Fraction of a slave surface assumed in contact when the time step is estimated before a run;
+  # the step is re-checked against the measured contact stiffness during the run and reduced when
+  # needed.
+  contact_area_fraction: 0.3
+
+  # Regularisation velocity of Coulomb friction [mm/s]: f_t = -mu p A v_t / sqrt(|v_t|^2 + v_r^2).
+  friction_velocity: 1.0
+
+  # Prescribed motions and actuators are enforced by a critically damped penalty (PD) whose
+  # natural frequency is control_stiffness / dt.
+  control_stiffness: 0.3
+
+  # Runaway check: stop when the energy balance error exceeds this fraction of the largest energy
+  # term (after a small absolute floor).
+  energy_tolerance: 0.05
+
+  # Absolute floor of the energy balance check [N mm].
+  energy_floor: 1.0
+
+  # Increments between NaN / energy / stability checks.
+  check_interval: 200
+
+  # Write a VTU/PVD series next to results.h5.
+  write_vtk: true
+
+# Measured trials for `kneeprep loop`.
+measured:
+  - path: "trials/laxity_ap.csv"
+    case: "laxity_ap"
+    condition: "intact"
+    role: "fit"
