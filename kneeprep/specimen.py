@@ -113,6 +113,7 @@ class SpecimenFile(_Strict):
     conditions: list[dict[str, Any]] = Field(default_factory=lambda: [{"name": "intact"}], description="Conditions (kneeprep.model.params).")
     solver: SolverParams = Field(default_factory=SolverParams, description="Run controls of the bundled explicit solver.")
     measured: list[Measured] = Field(default_factory=list, description="Measured trials for `kneeprep loop`.")
+    overlays: list[Path] = Field(default_factory=list, description="Effect overlays written by `kneeprep loop` (overlay.yaml), applied to the assembled model in order.")
 
     @field_validator("structures")
     @classmethod
@@ -190,6 +191,7 @@ def _resolve_paths(data: SpecimenFile, base: Path) -> tuple[SpecimenFile, list[s
         raw["landmarks"]["path"] = fix(raw["landmarks"]["path"], "landmarks.path")
     for i, m in enumerate(raw.get("measured", [])):
         m["path"] = fix(m["path"], f"measured[{i}].path")
+    raw["overlays"] = [fix(o, f"overlays[{i}]") for i, o in enumerate(raw.get("overlays", []))]
     # later-stage sections may carry file references under keys ending in "path"/"file"
     for sec in ("ligaments", "menisci", "contact", "materials"):
         _fix_nested(raw.get(sec), sec, fix)

@@ -111,12 +111,27 @@ def _assemble_inputs(spec: Specimen, layout: Layout) -> list[Path]:
     p += [layout.hex_mesh(s) for s in _soft(spec) if s in MENISCI or spec.data.mesh.get("deformable_cartilage")]
     if spec.data.landmarks:
         p.append(spec.data.landmarks.path)
-    return p
+    return p + list(spec.data.overlays)
 
 
 def _assemble_run(spec: Specimen, layout: Layout, out: Path) -> dict:
     from .model.assemble import run_assemble
-    return run_assemble(spec, layout, out)
+    summary = run_assemble(spec, layout, out) or {}
+    if spec.data.overlays:
+        from .formats.native import read_kdeck, write_kdeck
+        from .loop.effects import apply_effects
+        from .loop.run import load_overlay_effects
+        model_path = out / layout.model.name
+        model = read_kdeck(model_path)
+        applied = []
+        for ov in spec.data.overlays:
+            effects = load_overlay_effects(ov)
+            model = apply_effects(model, effects)
+            applied += [{"overlay": str(ov), "effect": e.key, "values": v.tolist()} for e, v in effects]
+        model.meta["overlays"] = ";".join(str(o) for o in spec.data.overlays)
+        write_kdeck(model, model_path)
+        summary["overlays_applied"] = applied
+    return summary
 
 
 # -- decks / solve / post / report ---------------------------------------------

@@ -280,3 +280,7 @@ measured:
     case: "laxity_ap"
     condition: "intact"
     role: "fit"
+
+# Effect overlays written by `kneeprep loop` (overlay.yaml), applied to the assembled model in
+# order.
+overlays: []

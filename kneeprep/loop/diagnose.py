@@ -226,4 +226,6 @@ def diagnose(simulate: Callable[[list], dict], trials: list[Trial], candidates: 
         "before": before, "after": after, "n_simulations": ev.n_runs,
         "settings": st.__dict__,
         "_added": added,
+        "_base_sim": base_sim,
+        "_final_sim": cur_sim,
     }

@@ -1,0 +1,216 @@
+"""`kneeprep loop`: compare a specimen's model with measured trials, trace the
+residual to a missing effect, add it as an overlay, report before and after.
+
+Writes into OUT/loop/:
+  loop_report.json   keys: trials, candidates, effects_added, overlay, rounds, timing
+  report.html        tables and plots of model vs measured before/after
+  overlay.yaml       the effects added, with parameters, evidence and provenance
+  specimen.overlay.yaml  a copy of the user's specimen that applies overlay.yaml
+                         (the user's file is never touched)
+"""
+from __future__ import annotations
+
+import copy
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from .. import __version__
+from ..errors import KneeprepError
+from ..io_util import file_hash, write_json_atomic, write_text_atomic
+from ..model.model import Model
+from .checks import check_frames, check_side, check_units
+from .diagnose import LoopSettings, Trial, diagnose
+from .effects import REGISTRY, apply_effects, apply_output_effects, candidates as all_candidates
+
+
+@dataclass
+class CaseSimulator:
+    """Picklable simulate(effects) for the loop: one solver run per load case.
+
+    models: case name -> Model (the deck of that case and condition).
+    trial_cases: trial name -> case name.
+    """
+    models: dict[str, Model]
+    trial_cases: dict[str, str]
+    side: str
+    solver_options: dict | None = None
+
+    def __call__(self, effects) -> dict[str, dict]:
+        from ..post.tables import kinematics_table
+        from ..solver.run import run_model
+        tables = {}
+        for case, model in self.models.items():
+            m = apply_effects(model, effects)
+            res = run_model(m, progress=False, **(self.solver_options or {}))
+            if not res.complete:
+                raise KneeprepError(f"loop: simulation of case {case!r} did not complete: {res.message}")
+            tables[case] = apply_output_effects(kinematics_table(m, res, self.side), effects)
+        return {t: tables[c] for t, c in self.trial_cases.items()}
+
+
+def read_trial(path: str | Path) -> dict:
+    """Read a measured trial: kinematics CSV (results contract) or OpenSim .sto body transforms."""
+    from ..post import tables
+    p = Path(path)
+    if not p.exists():
+        raise KneeprepError(f"measured trial not found: {p}")
+    if p.suffix.lower() == ".sto":
+        return tables.read_sto_kinematics(p)
+    return tables.read_csv(p)
+
+
+def prepare_trials(entries: list[tuple[str, str, str]], sim_tables: dict[str, dict], align_by: str = "time_s") -> list[Trial]:
+    """entries: (path, role, case). Checks NaN frames, units and side against the
+    un-modified model's simulation of that case."""
+    trials = []
+    for path, role, case in entries:
+        name = Path(path).name
+        tab = check_frames(read_trial(path), name)
+        tab.pop("_dropped_frames", None)
+        sim = sim_tables[case]
+        check_units(tab, sim, name)
+        from .residuals import align
+        _, s_on, m_on = align(sim, tab, by=align_by, trial=name)
+        check_side(m_on, s_on, name)
+        trials.append(Trial(name=name, table=tab, role=role, align_by=align_by))
+    return trials
+
+
+def write_overlay(out_dir: Path, spec_path: Path, report: dict) -> tuple[Path, Path]:
+    """Write overlay.yaml and a specimen copy that applies it; never touches the user's file."""
+    stamp = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    overlay = {
+        "kneeprep_overlay": 1,
+        "created": stamp,
+        "kneeprep_version": __version__,
+        "specimen": str(spec_path),
+        "specimen_hash": file_hash(spec_path),
+        "effects": [{"name": e["name"], "target": e["target"], "kind": e["kind"], "params": e["params"],
+                     "units": e["units"]} for e in report["effects_added"]],
+        "evidence": [{"round": i + 1, "normalised_rms": r["normalised_rms"],
+                      "ranking": [(c["effect"], c["target"], round(c["explained_fraction"], 4)) for c in r["candidates"][:5]]}
+                     for i, r in enumerate(report["rounds"])],
+    }
+    ov = out_dir / "overlay.yaml"
+    write_text_atomic(ov, yaml.safe_dump(overlay, sort_keys=False))
+    user = yaml.safe_load(Path(spec_path).read_text())
+    user = copy.deepcopy(user)
+    base = Path(spec_path).parent
+    _absolutise(user, base)
+    user.setdefault("overlays", [])
+    user["overlays"] = list(user["overlays"]) + [str(ov)]
+    sp = out_dir / "specimen.overlay.yaml"
+    write_text_atomic(sp, "# Written by kneeprep loop: the user's specimen plus the overlay of effects found.\n"
+                      + yaml.safe_dump(user, sort_keys=False))
+    return ov, sp
+
+
+def _absolutise(obj, base: Path):
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            if isinstance(v, str) and (k == "path" or k.endswith("_path") or k == "table"):
+                p = Path(v)
+                obj[k] = str(p if p.is_absolute() else (base / p).resolve())
+            elif k == "files" and isinstance(v, dict):
+                obj[k] = {s: str(Path(f) if Path(f).is_absolute() else (base / f).resolve()) for s, f in v.items()}
+            else:
+                _absolutise(v, base)
+    elif isinstance(obj, list):
+        for v in obj:
+            _absolutise(v, base)
+
+
+def load_overlay_effects(path: str | Path) -> list:
+    """(Effect, values) pairs of an overlay file, for the assemble stage."""
+    ov = yaml.safe_load(Path(path).read_text())
+    out = []
+    for e in ov.get("effects", []):
+        if e["name"] not in REGISTRY:
+            raise KneeprepError(f"{path}: unknown effect {e['name']!r}")
+        eff = REGISTRY[e["name"]]
+        if e.get("target"):
+            eff = eff.with_target(e["target"])
+        out.append((eff, np.array([e["params"][p.name] for p in eff.params], float)))
+    return out
+
+
+def run_loop(models: dict[str, Model], entries: list[tuple[str, str, str]], side: str, out_dir: str | Path,
+             spec_path: str | Path | None = None, candidate_names: list[str] | None = None,
+             settings: LoopSettings | None = None, workers: int = 2, align_by: str = "time_s",
+             solver_options: dict | None = None, progress=print) -> dict:
+    """Run the whole loop for measured trials ``entries`` = [(path, role, case)]."""
+    t0 = time.perf_counter()
+    out_dir = Path(out_dir)
+    sim = CaseSimulator(models, {Path(p).name: c for p, _, c in entries}, side, solver_options)
+    base_tables = {}
+    for case, model in models.items():
+        base_tables[case] = CaseSimulator({case: model}, {"_": case}, side, solver_options)([])["_"]
+    trials = prepare_trials(entries, base_tables, align_by)
+    first = next(iter(models.values()))
+    cands = all_candidates(first, candidate_names)
+    if workers > 1:
+        with ProcessPoolExecutor(workers) as pool:
+            rep = diagnose(sim, trials, cands, settings, map_fn=pool.map, progress=progress)
+    else:
+        rep = diagnose(sim, trials, cands, settings, progress=progress)
+    rep.pop("_added", None)
+    curves = {"base": rep.pop("_base_sim"), "final": rep.pop("_final_sim"), "trials": trials}
+    report = {
+        "trials": {name: {"role": rep["before"][name]["role"],
+                          "dofs": {d: {"before": rep["before"][name]["dofs"][d], "after": rep["after"][name]["dofs"][d]}
+                                   for d in rep["before"][name]["dofs"]}}
+                   for name in rep["before"]},
+        "candidates": rep["rounds"][0]["candidates"] if rep["rounds"] else [],
+        "effects_added": rep["effects_added"],
+        "rounds": rep["rounds"],
+        "n_simulations": rep["n_simulations"],
+        "settings": rep["settings"],
+    }
+    if spec_path is not None:
+        ov, sp = write_overlay(out_dir, Path(spec_path), report)
+        report["overlay"] = str(ov)
+        report["overlay_specimen"] = str(sp)
+    else:
+        report["overlay"] = None
+    report["seconds"] = round(time.perf_counter() - t0, 2)
+    write_json_atomic(out_dir / "loop_report.json", report)
+    from .report import write_loop_html
+    write_loop_html(out_dir, report, curves)
+    return report
+
+
+def run_loop_cli(args) -> int:
+    """Entry of `kneeprep loop SPEC --measured F [...] --case C [--condition N] [--holdout F ...] --out DIR`."""
+    from ..formats.native import read_kdeck
+    from ..layout import Layout
+    from ..specimen import load_specimen
+    from ..stages import build
+    spec = load_specimen(args.spec)
+    out = Path(args.out) if args.out else Path("results") / spec.id
+    entries = [(str(Path(p).resolve()), "fit", args.case) for p in args.measured]
+    entries += [(str(Path(p).resolve()), "holdout", args.case) for p in args.holdout]
+    if not entries:
+        entries = [(str(m.path), m.role, m.case) for m in spec.data.measured]
+        conds = {m.condition for m in spec.data.measured}
+        if len(conds) > 1:
+            raise KneeprepError(f"{spec.path}: measured trials span conditions {sorted(conds)}; run the loop per condition with --condition")
+        condition = conds.pop() if conds else args.condition
+    else:
+        condition = args.condition
+        if args.case is None:
+            raise KneeprepError("--case is required with --measured")
+    if not entries:
+        raise KneeprepError(f"no measured trials: give --measured FILE or list them under `measured:` in {spec.path}")
+    build(spec, out, until="decks")
+    L = Layout.of(out)
+    models = {c: read_kdeck(L.kdeck(condition, c)) for c in sorted({e[2] for e in entries})}
+    rep = run_loop(models, entries, spec.side, L.loop, spec_path=spec.path)
+    print(f"effects added: {[e['name'] + (':' + e['target'] if e['target'] else '') for e in rep['effects_added']] or 'none needed'}")
+    print(f"report: {L.loop / 'report.html'}")
+    return 0
