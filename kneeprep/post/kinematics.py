@@ -224,3 +224,9 @@ def compose_grood_suntay(T_fem, flexion_deg, valgus_deg, external_deg, lateral_m
     out[:, :3, :3] = R
     out[:, :3, 3] = F[:, :3, 3] + q1[:, None] * e1 + ap[:, None] * e2 + si[:, None] * e3
     return out
+
+
+def kinematics_table(model, results, side=None, translation: Translation = "floating", names=None):
+    """Kinematics table of a simulation; see :func:`kneeprep.post.tables.kinematics_table`."""
+    from kneeprep.post.tables import kinematics_table as _kt
+    return _kt(model, results, side, translation, names)
