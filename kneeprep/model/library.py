@@ -234,3 +234,146 @@ def register_bone(atlas_vertices, specimen_vertices, *, initial=None, max_iterat
             break
         prev = rms
     return T, rms
+
+
+# ---------------------------------------------------------------------------
+#: anatomical (x anterior, y superior, z right) -> LPS for a supine, extended knee scan
+_ANAT_TO_LPS = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+
+
+def _candidates(A: np.ndarray, B: np.ndarray, mirror: bool) -> list[np.ndarray]:
+    """Initial atlas -> specimen rotations: identity, anatomical->LPS, principal-axis matches."""
+    Mz = np.diag([1.0, 1.0, -1.0]) if mirror else np.eye(3)
+    out = [np.eye(3) @ Mz, _ANAT_TO_LPS @ Mz]
+    ua = np.linalg.svd(A - A.mean(0), full_matrices=False)[2]
+    ub = np.linalg.svd(B - B.mean(0), full_matrices=False)[2]
+    want = -1.0 if mirror else 1.0
+    for sx in (1, -1):
+        for sy in (1, -1):
+            S = np.diag([sx, sy, 1.0])
+            R = ub.T @ S @ ua
+            if np.sign(np.linalg.det(R)) != want:
+                R = ub.T @ np.diag([sx, sy, -1.0]) @ ua
+            out.append(R)
+    return out
+
+
+def register_bone_robust(atlas_vertices, specimen_vertices, mirror: bool = False) -> tuple[np.ndarray, float]:
+    """ICP from several initial orientations (see :func:`_candidates`); the lowest RMS wins.
+    ``mirror``: the specimen is the other side (left vs the right atlas): the result includes
+    the reflection z -> -z of the atlas."""
+    A = np.asarray(atlas_vertices, float)
+    B = np.asarray(specimen_vertices, float)
+    best = (None, np.inf)
+    for R in _candidates(A, B, mirror):
+        T0 = np.eye(4)
+        T0[:3, :3] = R
+        T0[:3, 3] = B.mean(0) - R @ A.mean(0)
+        T, rms = register_bone(A, B, initial=T0)
+        if rms < best[1]:
+            best = (T, rms)
+    return best
+
+
+_LENHART_BONES = {"femur": "femur_subchondral_bone.stl", "tibia": "tibia.stl", "patella": "patella.stl"}
+
+
+def lenhart2015_atlas_bones() -> dict:
+    """Atlas bone surfaces (TriSurface, mm, atlas frame) of the shipped lenhart2015 knee."""
+    from .assemble import LENHART2015_DIR, read_stl
+    return {b: read_stl(LENHART2015_DIR / "surfaces" / f) for b, f in _LENHART_BONES.items()}
+
+
+def ligament_springs(model, lig, landmarks, *, side: str = "right", atlas_surfaces: dict | None = None,
+                     atlas_table=None):
+    """Springs of every selected library structure from digitized landmarks or the atlas.
+
+    Parameters
+    ----------
+    model : Model with rigid bodies whose ``bone`` surfaces are in the model frame.
+    lig : LigamentsParams.  landmarks : Landmarks in the model frame or None.
+    side : specimen side (the atlas is a right knee; left specimens get a mirrored atlas).
+    atlas_surfaces : atlas bones (default lenhart2015); atlas_table : path (default lig.table or
+        the bundled lenhart2015 table).
+
+    Returns
+    -------
+    springs, snaps (spring name -> {snap_a_mm, snap_b_mm, source}), skipped (list of dicts).
+    """
+    from .landmarks import closest_points, snap_to_bone
+    from .ligaments import distribute_fibers, make_bundles
+    bones = {b.name: b.surfaces["bone"] for b in model.bodies if "bone" in b.surfaces}
+    explicit = lig.structures is not None
+    structures = list(lig.structures) if explicit else [s for s in LIBRARY if s not in ("ALS", "QT")] + ["ALS", "QT"]
+    for s in structures:
+        if s not in LIBRARY:
+            raise KneeprepError(f"ligaments.structures: unknown structure {s!r}; known: {', '.join(LIBRARY)}")
+    for s in lig.overrides:
+        if s not in LIBRARY:
+            raise KneeprepError(f"ligaments.overrides: unknown structure {s!r}; known: {', '.join(LIBRARY)}")
+    table = None
+    registrations: dict[str, tuple[np.ndarray, float]] = {}
+    springs, snaps, skipped = [], {}, []
+    for s in structures:
+        ov = lig.overrides.get(s)
+        ovd = ov.model_dump(exclude_none=True) if ov else {}
+        d = library_default(s, **{k: v for k, v in ovd.items() if k in ("stiffness", "n_bundles", "linear_strain",
+                                                                       "reference_strain")})
+        if "linear_strain" not in ovd:
+            d = replace(d, linear_strain=lig.linear_strain)
+        ba, bb = d.bodies
+        if ba not in bones or bb not in bones:
+            skipped.append({"structure": s, "reason": f"body {ba if ba not in bones else bb} not in the model"})
+            continue
+        ra = landmarks.region(f"{s}_{ba}") if landmarks is not None else None
+        rb = landmarks.region(f"{s}_{bb}") if landmarks is not None else None
+        damping = ovd.get("damping", lig.damping)
+        if ra is not None and rb is not None:
+            pa, pb = distribute_fibers(ra, rb, d.n_bundles)
+            moved_a = moved_b = np.zeros(len(pa))
+            if lig.snap:
+                pa, moved_a = snap_to_bone(pa, ba, bones, max_distance=lig.snap_max_distance, names=[f"{s}_{ba}"] * len(pa))
+                pb, moved_b = snap_to_bone(pb, bb, bones, max_distance=lig.snap_max_distance, names=[f"{s}_{bb}"] * len(pb))
+            kw = {"slack_length": ovd["slack_length"]} if "slack_length" in ovd else {"reference_strain": d.reference_strain}
+            new = make_bundles(s, ba, pa, bb, pb, stiffness=d.stiffness, linear_strain=d.linear_strain, damping=damping,
+                               min_length=lig.min_length, **kw)
+            for i, sp in enumerate(new):
+                snaps[sp.name] = {"snap_a_mm": float(moved_a[i]), "snap_b_mm": float(moved_b[i]), "source": "landmarks"}
+            springs += new
+            continue
+        if ra is not None or rb is not None:
+            raise KneeprepError(f"ligament {s}: landmarks give only one attachment "
+                                f"({s}_{ba if ra is not None else bb}); expected both {s}_{ba} and {s}_{bb}")
+        if not lig.atlas or not d.atlas_groups:
+            if explicit:
+                raise KneeprepError(f"ligament {s}: no landmarks named {s}_{ba} / {s}_{bb} and no atlas attachments "
+                                    f"({'atlas disabled' if not lig.atlas else 'not in the atlas'})")
+            skipped.append({"structure": s, "reason": "no landmarks and no atlas attachment"})
+            continue
+        if table is None:
+            table = read_ligament_table(atlas_table or lig.table or LENHART2015_TABLE)
+            atlas_surfaces = atlas_surfaces or lenhart2015_atlas_bones()
+        rows = atlas_bundles_for(s, table)
+        for body in (ba, bb):
+            if body not in registrations:
+                if body not in atlas_surfaces:
+                    raise KneeprepError(f"atlas mapping: atlas has no {body} surface")
+                registrations[body] = register_bone_robust(atlas_surfaces[body].vertices, bones[body].vertices,
+                                                           mirror=(side == "left"))
+        Ta, Tb = registrations[ba][0], registrations[bb][0]
+        pa = np.array([Ta[:3, :3] @ r.point_a + Ta[:3, 3] for r in rows])
+        pb = np.array([Tb[:3, :3] @ r.point_b + Tb[:3, 3] for r in rows])
+        e_ref = [r.reference_strain if r.reference_strain is not None else d.reference_strain for r in rows]
+        if "reference_strain" in ovd:
+            e_ref = ovd["reference_strain"]
+        kw = {"slack_length": ovd["slack_length"]} if "slack_length" in ovd else {"reference_strain": e_ref}
+        new = make_bundles(s, ba, pa, bb, pb, stiffness=d.stiffness, linear_strain=d.linear_strain, damping=damping,
+                           estimated=True, names=[r.bundle for r in rows], min_length=lig.min_length, **kw)
+        _, da = closest_points(bones[ba], pa)
+        _, db = closest_points(bones[bb], pb)
+        for i, sp in enumerate(new):
+            snaps[sp.name] = {"bone_distance_a_mm": float(da[i]), "bone_distance_b_mm": float(db[i]),
+                              "source": "atlas", "icp_rms_a_mm": registrations[ba][1],
+                              "icp_rms_b_mm": registrations[bb][1]}
+        springs += new
+    return springs, snaps, skipped

@@ -1,0 +1,286 @@
+"""Model assembly: rigid bones with cartilage surfaces, ligament springs, menisci, contact and
+materials into a base :class:`~kneeprep.model.model.Model` (no load case), and the deck stage
+(conditions x load cases -> decks).
+
+Entry points
+------------
+build_model(surfaces, ...) -> Model                 in memory, from surfaces (+ landmarks, meshes)
+build_lenhart2015_model(menisci=False) -> Model      the shipped lenhart2015 knee
+run_assemble(spec, layout, out_dir) -> dict          assemble stage (model.kdeck + report)
+run_decks(spec_or_kdeck, layout_or_cases, ...)       deck stage (<condition>/<case>/<case>.kdeck, .inp)
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import KneeprepError
+from . import contact as _contact
+from .library import LIBRARY, read_ligament_table, structure_of_group
+from .ligaments import make_bundles, spring_length
+from .model import Material, Model, RigidBody, Spring, TriSurface
+from .params import ContactParams, LigamentsParams, MaterialsParams, MenisciParams
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+LENHART2015_DIR = REPO_ROOT / "sample_images" / "lenhart2015"
+
+#: Which rigid body owns each structure's surface (the structure name is the surface name;
+#: a bone's own surface is called "bone").
+SURFACE_OWNER = {
+    "femur": "femur", "tibia": "tibia", "patella": "patella", "fibula": "tibia",
+    "femoral_cartilage": "femur", "medial_tibial_cartilage": "tibia",
+    "lateral_tibial_cartilage": "tibia", "patellar_cartilage": "patella",
+}
+BONE_BODIES = ("femur", "tibia", "patella")
+
+
+def read_stl(path: str | Path, scale: float = 1.0) -> TriSurface:
+    """Read a surface file (STL/PLY/OBJ/VTP via trimesh) into a TriSurface [mm] (x ``scale``)."""
+    import trimesh
+    path = Path(path)
+    if not path.exists():
+        raise KneeprepError(f"{path}: surface file not found")
+    m = trimesh.load(path, force="mesh", process=True)
+    if len(m.faces) == 0:
+        raise KneeprepError(f"{path}: surface has no triangles")
+    return TriSurface(np.asarray(m.vertices, float) * scale, np.asarray(m.faces, dtype=np.int64))
+
+
+def _bodies(surfaces: dict[str, TriSurface], mats: MaterialsParams, side: str) -> list[RigidBody]:
+    bodies = []
+    for name in BONE_BODIES:
+        owned = {s: surf for s, surf in surfaces.items() if SURFACE_OWNER.get(s) == name}
+        if name not in owned:
+            if name == "patella" and not owned:
+                continue
+            raise KneeprepError(f"assemble: no surface for bone {name!r} (got {sorted(surfaces)})")
+        surf = {("bone" if s == name else s): v for s, v in owned.items()}
+        bone_parts = [surf["bone"]] + ([surf["fibula"]] if "fibula" in surf else [])
+        mp = _contact.mass_properties(bone_parts, mats.bone_density)
+        bodies.append(RigidBody(name=name, mass=mp["mass"], com=mp["com"], inertia=mp["inertia"], surfaces=surf,
+                                anatomical_frame=np.eye(4), fixed=(name == mats.fixed_body)))
+    return bodies
+
+
+def _check_unique(model: Model) -> None:
+    for kind, items in (("body", model.bodies + model.hex_bodies), ("material", model.materials),
+                        ("spring", model.springs), ("contact pair", model.contacts)):
+        names = [x.name for x in items]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise KneeprepError(f"assemble: duplicate {kind} name(s) {dup}")
+
+
+def springs_from_table(table_path, lig: LigamentsParams, structures: list[str] | None = None) -> tuple[list[Spring], list[dict]]:
+    """One spring per table row (the table is the specimen's own set, model frame, mm).
+
+    Slack length from the table (``slack_from='table'``) or from the reference-strain column.
+    Rows whose group is not a library structure are skipped and reported."""
+    rows = read_ligament_table(table_path)
+    springs, skipped = [], []
+    for r in rows:
+        s = structure_of_group(r.group, r.point_a, r.body_a, r.point_b)
+        if s is None or (structures is not None and s not in structures):
+            skipped.append({"bundle": r.bundle, "group": r.group, "reason": "not a selected library structure"})
+            continue
+        d = LIBRARY[s]
+        ov = lig.overrides.get(s)
+        k = ov.stiffness if ov and ov.stiffness else r.stiffness
+        e_l = (ov.linear_strain if ov and ov.linear_strain else lig.linear_strain)
+        damp = ov.damping if ov and ov.damping is not None else lig.damping
+        kw = {"slack_length": r.slack_length} if lig.slack_from == "table" else {"reference_strain": r.reference_strain}
+        # orient as the library (body a, body b)
+        if (r.body_a, r.body_b) == d.bodies:
+            a, pa, b, pb = r.body_a, r.point_a, r.body_b, r.point_b
+        else:
+            a, pa, b, pb = r.body_b, r.point_b, r.body_a, r.point_a
+        springs += make_bundles(s, a, pa, b, pb, stiffness=k, linear_strain=e_l, damping=damp,
+                                names=[r.bundle], min_length=lig.min_length, **kw)
+    return springs, skipped
+
+
+def build_model(surfaces: dict[str, TriSurface], *, name: str = "knee", side: str = "right",
+                ligaments: LigamentsParams | None = None, contact: ContactParams | None = None,
+                materials: MaterialsParams | None = None, menisci: MenisciParams | None = None,
+                landmarks=None, hex_meshes: dict[str, Path] | None = None,
+                atlas_surfaces: dict[str, TriSurface] | None = None) -> tuple[Model, dict]:
+    """Assemble the base model (no load case).
+
+    Parameters
+    ----------
+    surfaces : structure name -> TriSurface [mm, model frame]; needs femur, tibia (patella and
+        fibula optional); cartilage surfaces named as kneeprep.structures.
+    side : "right" or "left".
+    ligaments, contact, materials, menisci : parameter sections (defaults if None).
+    landmarks : :class:`kneeprep.model.landmarks.Landmarks` in the model frame, or None.
+    hex_meshes : meniscus name -> .vtu path from the mesh stage (needed when menisci.enabled).
+    atlas_surfaces : bone surfaces of the atlas for ICP (default: the shipped lenhart2015 bones).
+
+    Returns
+    -------
+    (Model, report dict): the report lists every spring with its reference length, slack
+    length, reference strain, estimated flag and attachment snap distances.
+    """
+    from .library import ligament_springs
+    lig = ligaments or LigamentsParams()
+    con = contact or ContactParams()
+    mats = materials or MaterialsParams()
+    men = menisci or MenisciParams(enabled=False)
+    if side not in ("right", "left"):
+        raise KneeprepError(f"assemble: side must be 'right' or 'left', got {side!r}")
+    bodies = _bodies(surfaces, mats, side)
+    model = Model(name=name, bodies=bodies)
+    model.materials.append(Material("bone_rigid", "rigid", mats.bone_density))
+    report: dict = {"side": side, "springs": [], "skipped": [], "menisci": {}, "bodies": {}}
+    for b in bodies:
+        report["bodies"][b.name] = {"mass_tonne": b.mass, "com_mm": b.com, "fixed": b.fixed,
+                                    "surfaces": {k: int(len(v.faces)) for k, v in b.surfaces.items()}}
+    if lig.source == "table":
+        if lig.table is None:
+            raise KneeprepError("ligaments.source = table needs ligaments.table")
+        springs, skipped = springs_from_table(lig.table, lig, lig.structures)
+        snaps = {}
+        report["skipped"] = skipped
+    else:
+        springs, snaps, skipped = ligament_springs(model, lig, landmarks, side=side, atlas_surfaces=atlas_surfaces)
+        report["skipped"] = skipped
+    present = {b.name for b in bodies}
+    springs = [s for s in springs if s.a.body in present and s.b.body in present]
+    model.springs.extend(springs)
+    if men.enabled:
+        from .menisci import add_menisci
+        report["menisci"] = add_menisci(model, men, hex_meshes or {}, con)
+    model.contacts.extend(_contact.cartilage_pairs(bodies, con))
+    _check_unique(model)
+    for s in model.springs:
+        L = spring_length(s)
+        row = {"name": s.name, "structure": s.structure, "law": s.law, "a_body": s.a.body, "b_body": s.b.body,
+               "length_ref_mm": L, "slack_length_mm": s.slack_length,
+               "strain_ref": (L / s.slack_length - 1.0) if s.law == "blankevoort" else None,
+               "stiffness": s.stiffness, "linear_strain": s.linear_strain, "estimated": s.estimated}
+        row.update(snaps.get(s.name, {}))
+        report["springs"].append(row)
+    model.meta.update({"side": side, "specimen": name, "frame": "model frame (specimen frame, mm)",
+                       "ligament_source": lig.source})
+    return model, report
+
+
+def lenhart2015_surfaces(root: str | Path = LENHART2015_DIR) -> dict[str, TriSurface]:
+    """The shipped lenhart2015 surfaces keyed by kneeprep structure name (mm, model frame).
+    The femur 'bone' is the subchondral-bone sheet (no closed femur exists for this subject)."""
+    root = Path(root)
+    files = {"femur": "femur_subchondral_bone.stl", "tibia": "tibia.stl", "patella": "patella.stl",
+             "fibula": "fibula.stl", "femoral_cartilage": "femoral_cartilage.stl",
+             "medial_tibial_cartilage": "medial_tibial_cartilage.stl",
+             "lateral_tibial_cartilage": "lateral_tibial_cartilage.stl",
+             "patellar_cartilage": "patellar_cartilage.stl"}
+    return {k: read_stl(root / "surfaces" / f) for k, f in files.items()}
+
+
+def build_lenhart2015_model(menisci: bool = False, patella: bool = True, contact: ContactParams | None = None,
+                            ligaments: LigamentsParams | None = None, hex_meshes: dict[str, Path] | None = None,
+                            root: str | Path = LENHART2015_DIR) -> Model:
+    """The lenhart2015 knee: rigid femur (fixed), tibia (+fibula) and patella with cartilage
+    surfaces, one Blankevoort spring per ligament-table bundle (slack lengths from the table),
+    cartilage contact pairs (TF medial, TF lateral, PF); menisci optional (need hex meshes).
+
+    ``patella=False`` drops the patella and the PF structures (a TF-only model)."""
+    root = Path(root)
+    surfs = lenhart2015_surfaces(root)
+    if not patella:
+        surfs = {k: v for k, v in surfs.items() if SURFACE_OWNER.get(k) != "patella"}
+    lig = ligaments or LigamentsParams(source="table", table=root / "ligaments" / "ligaments_lenhart2015.csv")
+    model, _ = build_model(surfs, name="lenhart2015", side="right", ligaments=lig, contact=contact,
+                           menisci=MenisciParams(enabled=menisci), hex_meshes=hex_meshes)
+    return model
+
+
+# ---------------------------------------------------------------------------
+def _write_kdeck(model: Model, path: Path, provenance: dict | None = None) -> None:
+    try:
+        from ..formats import native
+    except ImportError as e:  # pragma: no cover - formats area not present
+        raise KneeprepError(f"cannot write {path}: kneeprep.formats.native is not available ({e})") from None
+    native.write_kdeck(model, path, provenance=provenance)
+
+
+def _specimen_inputs(spec, layout):
+    """Surfaces, landmarks and hex meshes of a Specimen build (paths from the Layout)."""
+    from ..structures import MENISCI
+    surfaces = {s: read_stl(layout.surface(s)) for s in spec.data.structures if s not in MENISCI}
+    landmarks = None
+    if spec.data.landmarks is not None:
+        from .landmarks import read_landmarks
+        lm = spec.data.landmarks
+        T = np.asarray(lm.to_specimen, float) if lm.to_specimen is not None else None
+        landmarks = read_landmarks(lm.path, frame=None if lm.frame == "auto" else lm.frame, transform=T)
+    hex_meshes = {m: layout.hex_mesh(m) for m in spec.data.structures if m in MENISCI}
+    return surfaces, landmarks, hex_meshes
+
+
+def run_assemble(spec, layout, out_dir) -> dict:
+    """Assemble stage: Specimen + Layout -> out_dir/model.kdeck + out_dir/assemble_report.json.
+
+    Returns a summary dict (spring count, estimated springs, paths)."""
+    from ..io_util import write_json_atomic
+    from ..structures import MENISCI
+    out_dir = Path(out_dir)
+    d = spec.data
+    surfaces, landmarks, hex_meshes = _specimen_inputs(spec, layout)
+    men = MenisciParams.model_validate(d.menisci)
+    if men.enabled and not any(m in d.structures for m in MENISCI):
+        men = men.model_copy(update={"enabled": False})
+    model, report = build_model(
+        surfaces, name=spec.id, side=spec.side, ligaments=LigamentsParams.model_validate(d.ligaments),
+        contact=ContactParams.model_validate(d.contact), materials=MaterialsParams.model_validate(d.materials),
+        menisci=men, landmarks=landmarks, hex_meshes=hex_meshes)
+    _write_kdeck(model, out_dir / "model.kdeck", provenance={"specimen": spec.id, "stage": "assemble"})
+    write_json_atomic(out_dir / "assemble_report.json", report)
+    return {"springs": len(model.springs), "estimated": sum(s.estimated for s in model.springs),
+            "contacts": len(model.contacts), "hex_bodies": len(model.hex_bodies),
+            "model": str(out_dir / "model.kdeck")}
+
+
+def run_decks(spec_or_kdeck, layout_or_cases, conditions=None, out_root=None) -> dict:
+    """Deck stage: for every condition x load case write <out_root>/<condition>/<case>/<case>.kdeck
+    and .inp.
+
+    Two call forms: ``run_decks(spec, layout)`` (the stage runner: model from layout.model,
+    cases and conditions from the specimen) or ``run_decks(model_kdeck, cases, conditions,
+    out_root)`` with lists of case / condition parameter objects or dicts.
+    """
+    from pydantic import TypeAdapter
+
+    from .conditions import apply_condition, expand_conditions
+    from .loads import make_case
+    from .params import ConditionParams, LoadCaseParams
+    if out_root is None:  # (spec, layout)
+        spec, layout = spec_or_kdeck, layout_or_cases
+        kdeck, cases, conds, out_root = layout.model, spec.data.cases, spec.data.conditions, layout.root
+        side = spec.side
+    else:
+        kdeck, cases, conds, side = spec_or_kdeck, layout_or_cases, conditions or [{"name": "intact"}], None
+    from ..formats import native
+    base = native.read_kdeck(kdeck)
+    ta = TypeAdapter(LoadCaseParams)
+    cases = [c if not isinstance(c, dict) else ta.validate_python(c) for c in cases]
+    conds = [c if not isinstance(c, dict) else ConditionParams.model_validate(c) for c in conds]
+    try:
+        from ..formats import abaqus
+    except ImportError:
+        abaqus = None
+    done = {}
+    for cond in expand_conditions(conds):
+        m_c = apply_condition(base, cond)
+        for case in cases:
+            m = make_case(m_c, case, side=side or base.meta.get("side", "right"))
+            d = Path(out_root) / cond.name / case.name
+            native.write_kdeck(m, d / f"{case.name}.kdeck",
+                               provenance={"condition": cond.name, "case": case.name, "base": str(kdeck)})
+            written = [str(d / f"{case.name}.kdeck")]
+            if abaqus is not None:
+                abaqus.write_inp(m, d / f"{case.name}.inp")
+                written.append(str(d / f"{case.name}.inp"))
+            done[f"{cond.name}/{case.name}"] = written
+    return done

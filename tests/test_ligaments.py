@@ -1,0 +1,178 @@
+"""Ligament law, bundle construction, library, atlas mapping; OpenSim and SIMM cross-checks."""
+import numpy as np
+import pytest
+
+from kneeprep.errors import KneeprepError
+from kneeprep.model.ligaments import (blankevoort_damping, blankevoort_force, distribute_fibers, linear_limit_strain,
+                                      make_bundles, spring_strain, transition_strain)
+
+STRAINS = np.concatenate([np.linspace(-0.05, 0.2, 251), [0.0, 1e-6, 0.0599999, 0.06, 0.0600001]])
+
+
+def _opensim_forces(strains, k, e_t, L0=0.05, c=0.0, rates=None):
+    """Tension of OpenSim's Blankevoort1991Ligament between ground and a slider body (metres)."""
+    osim = pytest.importorskip("opensim")
+    m = osim.Model()
+    body = osim.Body("b", 1.0, osim.Vec3(0), osim.Inertia(1))
+    m.addBody(body)
+    j = osim.SliderJoint("j", m.getGround(), body)
+    m.addJoint(j)
+    lig = osim.Blankevoort1991Ligament("lig", m.getGround(), osim.Vec3(0), body, osim.Vec3(0))
+    lig.set_linear_stiffness(k)
+    lig.set_slack_length(L0)
+    lig.set_transition_strain(e_t)
+    lig.set_damping_coefficient(c)
+    m.addForce(lig)
+    s = m.initSystem()
+    q = j.getCoordinate()
+    out_e, out_f = [], []
+    rates = np.zeros(len(strains)) if rates is None else rates
+    for e, r in zip(strains, rates):
+        q.setValue(s, L0 * (1.0 + e))
+        q.setSpeedValue(s, L0 * r)
+        m.realizeVelocity(s)
+        out_e.append(lig.getStrain(s))
+        out_f.append(lig.getTotalForce(s))
+    return np.array(out_e), np.array(out_f)
+
+
+@pytest.mark.parametrize("k,e_l", [(820.0, 0.03), (3000.0, 0.02), (150.0, 0.05)])
+def test_blankevoort_matches_opensim(k, e_l):
+    e_t = transition_strain(e_l)  # OpenSim's transition strain is 2 e_l
+    assert linear_limit_strain(e_t) == e_l
+    eps, f_os = _opensim_forces(STRAINS, k, e_t)
+    f = blankevoort_force(eps, k, e_l)  # evaluated at OpenSim's own strain value
+    scale = np.maximum(np.abs(f_os), 1e-300)
+    rel = np.abs(f - f_os) / scale
+    nz = f_os != 0
+    assert np.all(rel[nz] <= 1e-9), rel[nz].max()
+    assert np.all(f[~nz] == 0.0)
+    assert nz.sum() > 150  # the comparison covers toe and linear regions
+
+
+def test_trap_transition_strain_not_linear_limit():
+    # passing e_l where OpenSim wants e_t gives a different curve: the mapping matters
+    eps, f_os = _opensim_forces(np.array([0.04, 0.1]), 820.0, 0.03)
+    f_wrong = blankevoort_force(eps, 820.0, 0.03)
+    assert np.all(np.abs(f_wrong - f_os) / f_os > 0.1)
+
+
+def test_damping_matches_opensim_above_phase_out():
+    k, e_l, c_d = 820.0, 0.03, 0.003 / 820.0  # OpenSim damping_coefficient c = c_d k
+    strains = np.array([0.02, 0.05, 0.08, 0.15])
+    rates = np.array([0.5, 1.0, 2.0, 0.1])
+    eps, f_os = _opensim_forces(strains, k, 2 * e_l, c=c_d * k, rates=rates)
+    f = blankevoort_force(eps, k, e_l) + blankevoort_damping(eps, rates, k, c_d)
+    np.testing.assert_allclose(f, f_os, rtol=1e-9)
+    # no damping while shortening
+    assert blankevoort_damping(0.05, -1.0, k, c_d) == 0.0
+
+
+def test_blankevoort_analytic_points():
+    assert blankevoort_force(0.06, 1000.0, 0.03) == pytest.approx(30.0)   # k e^2/(4 e_l) = k (e - e_l) at 2 e_l
+    assert blankevoort_force(0.1, 1000.0, 0.03) == pytest.approx(70.0)
+    assert blankevoort_force(-0.01, 1000.0, 0.03) == 0.0
+    with pytest.raises(KneeprepError):
+        blankevoort_force(0.1, 1.0, 0.0)
+
+
+def test_make_bundles_reference_strain_and_errors():
+    pa = np.array([[0, 0, 0], [1, 0, 0]], float)
+    pb = np.array([[0, 30, 0], [1, 33, 0]], float)
+    s = make_bundles("ACLam", "femur", pa, "tibia", pb, stiffness=820.0, reference_strain=0.05)
+    assert [x.name for x in s] == ["ACLam1", "ACLam2"]
+    assert s[0].slack_length == pytest.approx(30 / 1.05)
+    assert spring_strain(s[1]) == pytest.approx(0.05)
+    # zero-length ligament
+    with pytest.raises(KneeprepError, match="length"):
+        make_bundles("LCL", "femur", pa, "tibia", pa, stiffness=600.0, reference_strain=0.0)
+    with pytest.raises(KneeprepError, match="exactly one"):
+        make_bundles("LCL", "femur", pa, "tibia", pb, stiffness=600.0)
+    with pytest.raises(KneeprepError, match="stiffness"):
+        make_bundles("LCL", "femur", pa, "tibia", pb, stiffness=-1.0, slack_length=30.0)
+
+
+def test_reference_pose_changes_slack_length():
+    T = np.eye(4)
+    T[1, 3] = 10.0  # tibia 10 mm higher in the reference pose
+    s = make_bundles("PT", "patella", [0, 0, 0], "tibia", [0, -40, 0], stiffness=3000.0, reference_strain=0.0,
+                     reference_poses={"tibia": T})
+    assert s[0].slack_length == pytest.approx(30.0)
+    assert spring_strain(s[0], {"tibia": T}) == pytest.approx(0.0)
+
+
+def test_distribute_fibers_over_regions():
+    A = np.array([[0, 0, 0], [10, 0, 0]], float)
+    B = np.array([[10, 20, 0], [0, 20, 0]], float)  # given in the opposite order
+    pa, pb = distribute_fibers(A, B, 4)
+    np.testing.assert_allclose(pa[:, 0], [1.25, 3.75, 6.25, 8.75])
+    np.testing.assert_allclose(pb[:, 0], pa[:, 0])  # ordered consistently: fibers parallel
+    pa1, pb1 = distribute_fibers([[1, 2, 3]], B, 3)
+    assert np.all(pa1 == [1, 2, 3])
+
+
+# -- lenhart2015 ----------------------------------------------------------------
+@pytest.fixture(scope="module")
+def lenhart():
+    from kneeprep.model.assemble import LENHART2015_DIR, build_lenhart2015_model
+    from kneeprep.model.library import read_ligament_table
+    model = build_lenhart2015_model()
+    table = {r.bundle: r for r in read_ligament_table(LENHART2015_DIR / "ligaments" / "ligaments_lenhart2015.csv")}
+    return model, table
+
+
+def test_lenhart2015_reference_strains_match_simm(lenhart):
+    model, table = lenhart
+    assert len(model.springs) == len(table) == 75
+    unwrapped, wrapped = {}, {}
+    for s in model.springs:
+        r = table[s.name]
+        diff = spring_strain(s) - r.reference_strain
+        (wrapped if r.wrap_objects else unwrapped)[s.name] = diff
+    assert len(unwrapped) == 45 and len(wrapped) == 30
+    bad = {n: d for n, d in unwrapped.items() if abs(d) > 0.002}
+    # the only exception is lPFL4, whose slack length in lenhart2015.osim is lPFL5's value
+    # (0.0329245 m, a copy in the source data): the SIMM strain -0.12 cannot hold with it.
+    assert set(bad) == {"lPFL4"}, bad
+    assert table["lPFL4"].slack_length == pytest.approx(table["lPFL5"].slack_length, abs=1e-9)
+    # wrapped bundles: straight springs are shorter than the wrapped path (never longer)
+    assert max(wrapped.values()) <= 0.002
+
+
+def test_lenhart2015_structures_and_params(lenhart):
+    model, _ = lenhart
+    by = {}
+    for s in model.springs:
+        by.setdefault(s.structure, []).append(s)
+        assert s.law == "blankevoort" and s.linear_strain == 0.03 and not s.estimated
+    assert len(by["ACLam"]) == 6 and len(by["LPFL"]) == 8 and len(by["PCAPm"]) == 4 and len(by["PCAPl"]) == 4
+    assert all(s.stiffness == 820.0 for s in by["ACLam"])
+    assert all(s.a.body == "patella" and s.b.body == "tibia" for s in by["PT"])
+
+
+def test_atlas_mapping_recovers_attachments():
+    """Atlas attachments transferred onto a moved copy of the atlas bones land where the
+    known rigid motion puts them, and the springs are marked estimated."""
+    from scipy.spatial.transform import Rotation
+
+    from kneeprep.model.assemble import build_model, lenhart2015_surfaces
+    from kneeprep.model.library import atlas_bundles_for, read_ligament_table
+    from kneeprep.model.model import TriSurface
+    from kneeprep.model.params import LigamentsParams
+    surfs = lenhart2015_surfaces()
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", [8, -12, 15], degrees=True).as_matrix()
+    T[:3, 3] = [20.0, -15.0, 7.0]
+    moved = {k: TriSurface(v.vertices @ T[:3, :3].T + T[:3, 3], v.faces) for k, v in surfs.items()}
+    lig = LigamentsParams(structures=["ACLam", "LCL", "PT"])
+    model, report = build_model(moved, ligaments=lig)
+    table = read_ligament_table()
+    for s in model.springs:
+        assert s.estimated
+    rows = {r.bundle: r for st in ("ACLam", "LCL", "PT") for r in atlas_bundles_for(st, table)}
+    err = [np.linalg.norm(s.a.point - (T[:3, :3] @ rows[s.name].point_a + T[:3, 3])) for s in model.springs]
+    assert max(err) < 0.5, max(err)
+    # strains in the reference pose equal the atlas reference strains
+    for s in model.springs:
+        assert spring_strain(s) == pytest.approx(rows[s.name].reference_strain, abs=1e-9)
+    assert all(r["estimated"] for r in report["springs"])
