@@ -1,0 +1,663 @@
+"""Deformable hex8 (C3D8 / C3D8R) elements for the explicit solver.
+
+Formulation: total Lagrangian.  The deformation gradient is
+F = sum_a x_a (x) dN_a/dX with the shape-function gradients taken in the
+reference configuration and expressed in each element's local material axes
+(rows of ``HexBody.element_axes``), so C = F^T F and the Green-Lagrange strain
+come out directly in the fiber frame.  Nodal forces (the force the element
+exerts on its nodes, = -dW/dx):  f_a = -sum_g w_g P_g dN_a/dX(g),  P = F S.
+Rotations of any size are exact (C is invariant under x -> R x + t).
+
+Integration
+-----------
+"reduced": one point with the Flanagan-Belytschko *mean* gradients
+    b_a = (1/V0) int dN_a/dX dV (exact with 2x2x2 Gauss), which passes the
+    patch test on distorted meshes, plus stiffness-based hourglass control:
+    gamma_ia = (h_ia - b_a . sum_c h_ic X_c) / 8 with the four hourglass base
+    vectors h = (xi eta, eta zeta, zeta xi, xi eta zeta) at the nodes;
+    hourglass coordinates q_i = sum_a gamma_ia x_a (3-vectors, zero for any
+    linear field incl. rigid motion), energy W_hg = K_hg/2 sum_i |q_i|^2 and
+    forces f_a = -K_hg sum_i gamma_ia q_i, with
+    K_hg = kappa * M * V0 * sum_a |b_a|^2  (M = p_modulus of the material).
+    For a cube of side h, K_hg = 1.5 kappa M h; kappa ~ 1 is about the
+    stiffness the fully integrated element has in these modes.  Default
+    kappa = 0.05.  W_hg is a true potential (forces are its exact negative
+    gradient) and is frame invariant.
+"full": 2x2x2 Gauss (no hourglass modes; locks for nearly incompressible
+    materials and in bending of coarse meshes).
+
+Bulk viscosity (both integrations, computed with the mean gradients):
+    an extra Cauchy pressure term sigma_bv = q I with
+    q = rho L_e D (b1 c_d + b2^2 L_e |D| [D < 0]),  D = tr(dF/dt F^-1)
+    (volumetric strain rate), c_d = sqrt(M / rho), L_e the element
+    characteristic length (current, L_e = J^(1/3) L_e0).  Defaults
+    b1 = 0.06, b2 = 1.2 (Abaqus/Explicit).  Its power q D J V0 >= 0 is
+    dissipation.
+
+Energies after each ``internal_forces`` call are in ``data.energies``
+(float64 (4,)):  [0] strain energy of the material [N mm], [1] hourglass
+energy [N mm], [2] bulk-viscosity dissipation *rate* [N mm / s] (integrate it
+over time for the dissipated energy), [3] unused (0).  The returned float is
+[0] + [1], whose negative gradient is the non-dissipative part of the force.
+
+Mass: lumped, rho V0 / 8 per element node (``lumped_mass``).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+from numba import njit, prange
+
+from kneeprep.errors import MeshError, SolverError
+from kneeprep.solver.materials import material_constants, pk2_stress, tangent_bound
+
+# Abaqus C3D8 node order: natural coordinates of the 8 nodes
+NAT = np.array([[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1],
+                [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]], dtype=np.float64)
+HG_BASE = np.stack([NAT[:, 0] * NAT[:, 1], NAT[:, 1] * NAT[:, 2],
+                    NAT[:, 2] * NAT[:, 0], NAT[:, 0] * NAT[:, 1] * NAT[:, 2]])  # (4, 8)
+GAUSS = NAT / math.sqrt(3.0)  # 2x2x2 points, weights 1
+PARALLEL_MIN_ELEMENTS = 4000
+
+
+def shape_gradients_nat(pt) -> np.ndarray:
+    """dN_a/d(xi, eta, zeta) at a natural point, (8, 3)."""
+    xi, eta, zeta = pt
+    g = np.empty((8, 3))
+    for a in range(8):
+        xa, ya, za = NAT[a]
+        g[a, 0] = 0.125 * xa * (1 + ya * eta) * (1 + za * zeta)
+        g[a, 1] = 0.125 * ya * (1 + xa * xi) * (1 + za * zeta)
+        g[a, 2] = 0.125 * za * (1 + xa * xi) * (1 + ya * eta)
+    return g
+
+
+@dataclass
+class HexData:
+    """Precomputed arrays of one hex body (reference configuration).
+
+    Shapes: n nodes, m elements.  Local-frame quantities use the element's
+    material axes (rows of ``axes``).
+    """
+    name: str
+    n_nodes: int
+    conn: np.ndarray          # (m, 8) int64 node indices
+    X: np.ndarray             # (n, 3) reference coordinates, mm
+    axes: np.ndarray          # (m, 3, 3) rows = local axes 1, 2, 3 (3 = fiber)
+    kind: int                 # material code (materials.KIND_CODES)
+    mat: np.ndarray           # (NPARAM,) material parameters
+    density: float            # tonne/mm^3
+    d_max: float              # MPa, see materials.MaterialConstants
+    p_modulus: float          # MPa
+    integration: int          # 0 reduced, 1 full
+    vol0: np.ndarray          # (m,) reference volumes, mm^3
+    bmean: np.ndarray         # (m, 8, 3) mean gradients dN/dX_local, 1/mm
+    gamma: np.ndarray         # (m, 4, 8) hourglass vectors (reference), -
+    k_hg: np.ndarray          # (m,) hourglass stiffness, N/mm
+    hg_lam: np.ndarray        # (m,) largest eigenvalue of gamma gamma^T
+    g_lam: np.ndarray         # (m,) bound on |grad u|^2 / |u|^2, 1/mm^2
+    le0: np.ndarray           # (m,) reference characteristic length, mm
+    dng: np.ndarray           # (m, 8, 8, 3) full integration dN/dX_local per Gauss point
+    wg: np.ndarray            # (m, 8) Gauss weights * det J0, mm^3
+    bulk_viscosity: tuple     # (b1, b2)
+    hourglass: float          # kappa
+    parallel: bool
+    fe: np.ndarray            # (m*8, 3) per-element force buffer (parallel path)
+    node_ptr: np.ndarray      # (n+1,) CSR: node -> entries of fe
+    node_idx: np.ndarray      # (8m,)
+    energies: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    flags: np.ndarray = field(default_factory=lambda: np.full(1, -1, dtype=np.int64))
+
+
+def prepare(hexbody, material, *, hourglass: float = 0.05, bulk_viscosity=(0.06, 1.2),
+            parallel: bool | None = None) -> HexData:
+    """Precompute everything the kernel needs for one hex body.
+
+    Parameters
+    ----------
+    hexbody : kneeprep.model.model.HexBody
+        nodes (n, 3) mm, elements (m, 8) Abaqus C3D8 order, element_axes
+        (m, 3, 3) rows = local axes, integration "reduced" | "full".
+    material : kneeprep.model.model.Material
+    hourglass : float
+        kappa, hourglass stiffness scale (reduced integration), >= 0.
+    bulk_viscosity : (b1, b2)
+        linear and quadratic bulk-viscosity coefficients, >= 0.
+    parallel : bool or None
+        use the 2-pass threaded kernel (numba prange); None = automatic
+        (>= PARALLEL_MIN_ELEMENTS elements and more than one numba thread).
+
+    Returns
+    -------
+    HexData
+
+    Raises
+    ------
+    MeshError for bad shapes, node indices, axes, or an element whose
+    Jacobian is not positive at a Gauss point (inverted / wrong node order).
+    kneeprep.solver.materials.MaterialError for bad material parameters.
+    """
+    name = getattr(hexbody, "name", "?")
+    X = np.ascontiguousarray(hexbody.nodes, dtype=np.float64)
+    conn = np.ascontiguousarray(hexbody.elements, dtype=np.int64)
+    if X.ndim != 2 or X.shape[1] != 3:
+        raise MeshError(f"hex body {name!r}: nodes must be (n, 3), got {X.shape}")
+    if conn.ndim != 2 or conn.shape[1] != 8 or len(conn) == 0:
+        raise MeshError(f"hex body {name!r}: elements must be (m, 8) with m > 0, got {conn.shape}")
+    n, m = len(X), len(conn)
+    if conn.min() < 0 or conn.max() >= n:
+        bad = int(np.nonzero((conn < 0).any(1) | (conn >= n).any(1))[0][0])
+        raise MeshError(f"hex body {name!r}: element {bad} has node indices {conn[bad].tolist()} "
+                        f"outside 0..{n - 1}")
+    axes = np.ascontiguousarray(hexbody.element_axes, dtype=np.float64)
+    if axes.shape != (m, 3, 3):
+        raise MeshError(f"hex body {name!r}: element_axes must be ({m}, 3, 3), got {axes.shape}")
+    orth = np.abs(np.einsum("eij,ekj->eik", axes, axes) - np.eye(3)).max(axis=(1, 2))
+    if np.any(~(orth < 1e-6)):
+        bad = int(np.nonzero(~(orth < 1e-6))[0][0])
+        raise MeshError(f"hex body {name!r}: element_axes of element {bad} are not orthonormal")
+    integ = getattr(hexbody, "integration", "reduced")
+    if integ not in ("reduced", "full"):
+        raise MeshError(f"hex body {name!r}: integration {integ!r}, expected 'reduced' or 'full'")
+    if not hourglass >= 0:
+        raise ValueError(f"hourglass kappa must be >= 0, got {hourglass}")
+    b1, b2 = (float(b) for b in bulk_viscosity)
+    if not (b1 >= 0 and b2 >= 0):
+        raise ValueError(f"bulk viscosity coefficients must be >= 0, got {bulk_viscosity}")
+    mc = material_constants(material)
+
+    # local reference coordinates of each element's nodes, (m, 8, 3)
+    XL = np.einsum("eij,eaj->eai", axes, X[conn])
+    dng = np.empty((m, 8, 8, 3))
+    wg = np.empty((m, 8))
+    for g in range(8):
+        gn = shape_gradients_nat(GAUSS[g])                  # (8, 3)
+        Jm = np.einsum("eai,aj->eij", XL, gn)               # dX_i / dxi_j
+        det = np.linalg.det(Jm)
+        if np.any(~(det > 0)):
+            bad = int(np.nonzero(~(det > 0))[0][0])
+            raise MeshError(f"hex body {name!r}: element {bad} (nodes {conn[bad].tolist()}) has a "
+                            f"non-positive Jacobian ({det[bad]:.3g}) at Gauss point {g}; inverted or "
+                            "not in Abaqus C3D8 node order")
+        Jinv = np.linalg.inv(Jm)
+        dng[:, g] = np.einsum("aj,eji->eai", gn, Jinv)
+        wg[:, g] = det
+    vol0 = wg.sum(axis=1)
+    bmean = np.einsum("eg,egai->eai", wg, dng) / vol0[:, None, None]
+    H = np.einsum("ic,eck->eik", HG_BASE, XL)                 # (m, 4, 3)
+    gamma = (HG_BASE[None] - np.einsum("eik,eak->eia", H, bmean)) / 8.0
+    hg_lam = np.linalg.eigvalsh(np.einsum("eia,eja->eij", gamma, gamma))[:, -1]
+    k_hg = hourglass * mc.p_modulus * vol0 * np.einsum("eai,eai->e", bmean, bmean)
+    if integ == "reduced":
+        gram = np.einsum("eai,ebi->eab", bmean, bmean)
+        integration = 0
+    else:
+        gram = np.einsum("eg,egai,egbi->eab", wg, dng, dng) / vol0[:, None, None]
+        integration = 1
+        k_hg = np.zeros(m)
+    g_lam = np.linalg.eigvalsh(gram)[:, -1]
+    le0 = 1.0 / np.sqrt(2.0 * g_lam)
+    if integration == 0:
+        dng = np.zeros((0, 8, 8, 3))
+        wg = np.zeros((0, 8))
+    if parallel is None:
+        parallel = m >= PARALLEL_MIN_ELEMENTS and numba.get_num_threads() > 1
+    # CSR node -> (element*8 + local) for the gather pass
+    flat = conn.ravel()
+    order = np.argsort(flat, kind="stable")
+    counts = np.bincount(flat, minlength=n)
+    node_ptr = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(counts, out=node_ptr[1:])
+    return HexData(name=name, n_nodes=n, conn=conn, X=X, axes=axes, kind=mc.kind, mat=mc.params,
+                   density=mc.density, d_max=mc.d_max, p_modulus=mc.p_modulus,
+                   integration=integration, vol0=vol0, bmean=np.ascontiguousarray(bmean),
+                   gamma=np.ascontiguousarray(gamma), k_hg=k_hg, hg_lam=hg_lam, g_lam=g_lam,
+                   le0=le0, dng=np.ascontiguousarray(dng), wg=np.ascontiguousarray(wg),
+                   bulk_viscosity=(b1, b2), hourglass=float(hourglass), parallel=bool(parallel),
+                   fe=np.zeros((8 * m if parallel else 0, 3)), node_ptr=node_ptr,
+                   node_idx=order.astype(np.int64))
+
+
+# ---------------------------------------------------------------------------
+# element kernels (one element; write into `out` either scattered to nodes or
+# stored per element)
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _element(e, x, v, conn, bmean, gamma, k_hg, vol0, le0, dng, wg, kind, mat, integ,
+             rho, cd, b1, b2, out, scatter, flags):
+    """Forces of element e into `out`; returns (W_strain, W_hg, P_bulk)."""
+    V0 = vol0[e]
+    # mean deformation gradient, its rate and hourglass coordinates
+    f11 = f12 = f13 = f21 = f22 = f23 = f31 = f32 = f33 = 0.0
+    d11 = d12 = d13 = d21 = d22 = d23 = d31 = d32 = d33 = 0.0
+    q0x = q0y = q0z = q1x = q1y = q1z = q2x = q2y = q2z = q3x = q3y = q3z = 0.0
+    for a in range(8):
+        nd = conn[e, a]
+        xa0 = x[nd, 0]
+        xa1 = x[nd, 1]
+        xa2 = x[nd, 2]
+        va0 = v[nd, 0]
+        va1 = v[nd, 1]
+        va2 = v[nd, 2]
+        ba0 = bmean[e, a, 0]
+        ba1 = bmean[e, a, 1]
+        ba2 = bmean[e, a, 2]
+        f11 += xa0 * ba0
+        f12 += xa0 * ba1
+        f13 += xa0 * ba2
+        f21 += xa1 * ba0
+        f22 += xa1 * ba1
+        f23 += xa1 * ba2
+        f31 += xa2 * ba0
+        f32 += xa2 * ba1
+        f33 += xa2 * ba2
+        d11 += va0 * ba0
+        d12 += va0 * ba1
+        d13 += va0 * ba2
+        d21 += va1 * ba0
+        d22 += va1 * ba1
+        d23 += va1 * ba2
+        d31 += va2 * ba0
+        d32 += va2 * ba1
+        d33 += va2 * ba2
+        if integ == 0:
+            g0 = gamma[e, 0, a]
+            g1 = gamma[e, 1, a]
+            g2 = gamma[e, 2, a]
+            g3 = gamma[e, 3, a]
+            q0x += g0 * xa0
+            q0y += g0 * xa1
+            q0z += g0 * xa2
+            q1x += g1 * xa0
+            q1y += g1 * xa1
+            q1z += g1 * xa2
+            q2x += g2 * xa0
+            q2y += g2 * xa1
+            q2z += g2 * xa2
+            q3x += g3 * xa0
+            q3y += g3 * xa1
+            q3z += g3 * xa2
+    # cofactor of F (= J F^-T)
+    k11 = f22 * f33 - f23 * f32
+    k12 = f23 * f31 - f21 * f33
+    k13 = f21 * f32 - f22 * f31
+    k21 = f13 * f32 - f12 * f33
+    k22 = f11 * f33 - f13 * f31
+    k23 = f12 * f31 - f11 * f32
+    k31 = f12 * f23 - f13 * f22
+    k32 = f13 * f21 - f11 * f23
+    k33 = f11 * f22 - f12 * f21
+    J = f11 * k11 + f12 * k12 + f13 * k13
+    if not J > 0.0:
+        flags[0] = e
+        J = 1e-300
+    # bulk viscosity: D = tr(Fdot F^-1) = cof(F):Fdot / J
+    p_bv = 0.0
+    qb = 0.0
+    if b1 > 0.0 or b2 > 0.0:
+        D = (k11 * d11 + k12 * d12 + k13 * d13 + k21 * d21 + k22 * d22 + k23 * d23
+             + k31 * d31 + k32 * d32 + k33 * d33) / J
+        le = le0[e] * J ** (1.0 / 3.0)
+        qb = b1 * cd
+        if D < 0.0:
+            qb -= b2 * b2 * le * D
+        qb *= rho * le * D
+        p_bv = qb * D * J * V0
+    W = 0.0
+    if integ == 0:
+        c11 = f11 * f11 + f21 * f21 + f31 * f31
+        c22 = f12 * f12 + f22 * f22 + f32 * f32
+        c33 = f13 * f13 + f23 * f23 + f33 * f33
+        c12 = f11 * f12 + f21 * f22 + f31 * f32
+        c13 = f11 * f13 + f21 * f23 + f31 * f33
+        c23 = f12 * f13 + f22 * f23 + f32 * f33
+        w, s11, s22, s33, s12, s13, s23 = pk2_stress(kind, mat, c11, c22, c33, c12, c13, c23, J)
+        W = w * V0
+        # P = F S + q cof(F), times V0
+        p11 = (f11 * s11 + f12 * s12 + f13 * s13 + qb * k11) * V0
+        p12 = (f11 * s12 + f12 * s22 + f13 * s23 + qb * k12) * V0
+        p13 = (f11 * s13 + f12 * s23 + f13 * s33 + qb * k13) * V0
+        p21 = (f21 * s11 + f22 * s12 + f23 * s13 + qb * k21) * V0
+        p22 = (f21 * s12 + f22 * s22 + f23 * s23 + qb * k22) * V0
+        p23 = (f21 * s13 + f22 * s23 + f23 * s33 + qb * k23) * V0
+        p31 = (f31 * s11 + f32 * s12 + f33 * s13 + qb * k31) * V0
+        p32 = (f31 * s12 + f32 * s22 + f33 * s23 + qb * k32) * V0
+        p33 = (f31 * s13 + f32 * s23 + f33 * s33 + qb * k33) * V0
+        kh = k_hg[e]
+        whg = 0.5 * kh * (q0x * q0x + q0y * q0y + q0z * q0z + q1x * q1x + q1y * q1y + q1z * q1z
+                          + q2x * q2x + q2y * q2y + q2z * q2z + q3x * q3x + q3y * q3y + q3z * q3z)
+        for a in range(8):
+            ba0 = bmean[e, a, 0]
+            ba1 = bmean[e, a, 1]
+            ba2 = bmean[e, a, 2]
+            g0 = gamma[e, 0, a] * kh
+            g1 = gamma[e, 1, a] * kh
+            g2 = gamma[e, 2, a] * kh
+            g3 = gamma[e, 3, a] * kh
+            fx = -(p11 * ba0 + p12 * ba1 + p13 * ba2 + g0 * q0x + g1 * q1x + g2 * q2x + g3 * q3x)
+            fy = -(p21 * ba0 + p22 * ba1 + p23 * ba2 + g0 * q0y + g1 * q1y + g2 * q2y + g3 * q3y)
+            fz = -(p31 * ba0 + p32 * ba1 + p33 * ba2 + g0 * q0z + g1 * q1z + g2 * q2z + g3 * q3z)
+            if scatter:
+                nd = conn[e, a]
+                out[nd, 0] += fx
+                out[nd, 1] += fy
+                out[nd, 2] += fz
+            else:
+                r = e * 8 + a
+                out[r, 0] = fx
+                out[r, 1] = fy
+                out[r, 2] = fz
+        return W, whg, p_bv
+    # full integration: bulk viscosity through the mean gradients
+    qv = qb * V0
+    for a in range(8):
+        ba0 = bmean[e, a, 0]
+        ba1 = bmean[e, a, 1]
+        ba2 = bmean[e, a, 2]
+        fx = -qv * (k11 * ba0 + k12 * ba1 + k13 * ba2)
+        fy = -qv * (k21 * ba0 + k22 * ba1 + k23 * ba2)
+        fz = -qv * (k31 * ba0 + k32 * ba1 + k33 * ba2)
+        if scatter:
+            nd = conn[e, a]
+            out[nd, 0] += fx
+            out[nd, 1] += fy
+            out[nd, 2] += fz
+        else:
+            r = e * 8 + a
+            out[r, 0] = fx
+            out[r, 1] = fy
+            out[r, 2] = fz
+    for g in range(8):
+        f11 = f12 = f13 = f21 = f22 = f23 = f31 = f32 = f33 = 0.0
+        for a in range(8):
+            nd = conn[e, a]
+            xa0 = x[nd, 0]
+            xa1 = x[nd, 1]
+            xa2 = x[nd, 2]
+            ba0 = dng[e, g, a, 0]
+            ba1 = dng[e, g, a, 1]
+            ba2 = dng[e, g, a, 2]
+            f11 += xa0 * ba0
+            f12 += xa0 * ba1
+            f13 += xa0 * ba2
+            f21 += xa1 * ba0
+            f22 += xa1 * ba1
+            f23 += xa1 * ba2
+            f31 += xa2 * ba0
+            f32 += xa2 * ba1
+            f33 += xa2 * ba2
+        Jg = (f11 * (f22 * f33 - f23 * f32) + f12 * (f23 * f31 - f21 * f33)
+              + f13 * (f21 * f32 - f22 * f31))
+        if not Jg > 0.0:
+            flags[0] = e
+            Jg = 1e-300
+        c11 = f11 * f11 + f21 * f21 + f31 * f31
+        c22 = f12 * f12 + f22 * f22 + f32 * f32
+        c33 = f13 * f13 + f23 * f23 + f33 * f33
+        c12 = f11 * f12 + f21 * f22 + f31 * f32
+        c13 = f11 * f13 + f21 * f23 + f31 * f33
+        c23 = f12 * f13 + f22 * f23 + f32 * f33
+        w, s11, s22, s33, s12, s13, s23 = pk2_stress(kind, mat, c11, c22, c33, c12, c13, c23, Jg)
+        wgt = wg[e, g]
+        W += w * wgt
+        p11 = (f11 * s11 + f12 * s12 + f13 * s13) * wgt
+        p12 = (f11 * s12 + f12 * s22 + f13 * s23) * wgt
+        p13 = (f11 * s13 + f12 * s23 + f13 * s33) * wgt
+        p21 = (f21 * s11 + f22 * s12 + f23 * s13) * wgt
+        p22 = (f21 * s12 + f22 * s22 + f23 * s23) * wgt
+        p23 = (f21 * s13 + f22 * s23 + f23 * s33) * wgt
+        p31 = (f31 * s11 + f32 * s12 + f33 * s13) * wgt
+        p32 = (f31 * s12 + f32 * s22 + f33 * s23) * wgt
+        p33 = (f31 * s13 + f32 * s23 + f33 * s33) * wgt
+        for a in range(8):
+            ba0 = dng[e, g, a, 0]
+            ba1 = dng[e, g, a, 1]
+            ba2 = dng[e, g, a, 2]
+            fx = -(p11 * ba0 + p12 * ba1 + p13 * ba2)
+            fy = -(p21 * ba0 + p22 * ba1 + p23 * ba2)
+            fz = -(p31 * ba0 + p32 * ba1 + p33 * ba2)
+            if scatter:
+                nd = conn[e, a]
+                out[nd, 0] += fx
+                out[nd, 1] += fy
+                out[nd, 2] += fz
+            else:
+                r = e * 8 + a
+                out[r, 0] += fx
+                out[r, 1] += fy
+                out[r, 2] += fz
+    return W, 0.0, p_bv
+
+
+@njit(cache=True, error_model="numpy")
+def _forces_serial(x, v, f, conn, bmean, gamma, k_hg, vol0, le0, dng, wg, kind, mat, integ,
+                   rho, cd, b1, b2, energies, flags):
+    ws = 0.0
+    wh = 0.0
+    pb = 0.0
+    for e in range(conn.shape[0]):
+        w1, w2, w3 = _element(e, x, v, conn, bmean, gamma, k_hg, vol0, le0, dng, wg, kind, mat,
+                              integ, rho, cd, b1, b2, f, True, flags)
+        ws += w1
+        wh += w2
+        pb += w3
+    energies[0] = ws
+    energies[1] = wh
+    energies[2] = pb
+    energies[3] = 0.0
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _forces_parallel(x, v, f, conn, bmean, gamma, k_hg, vol0, le0, dng, wg, kind, mat, integ,
+                     rho, cd, b1, b2, energies, flags, fe, node_ptr, node_idx):
+    ws = 0.0
+    wh = 0.0
+    pb = 0.0
+    for e in prange(conn.shape[0]):
+        w1, w2, w3 = _element(e, x, v, conn, bmean, gamma, k_hg, vol0, le0, dng, wg, kind, mat,
+                              integ, rho, cd, b1, b2, fe, False, flags)
+        ws += w1
+        wh += w2
+        pb += w3
+    for nd in prange(f.shape[0]):
+        sx = 0.0
+        sy = 0.0
+        sz = 0.0
+        for k in range(node_ptr[nd], node_ptr[nd + 1]):
+            r = node_idx[k]
+            sx += fe[r, 0]
+            sy += fe[r, 1]
+            sz += fe[r, 2]
+        f[nd, 0] += sx
+        f[nd, 1] += sy
+        f[nd, 2] += sz
+    energies[0] = ws
+    energies[1] = wh
+    energies[2] = pb
+    energies[3] = 0.0
+
+
+def _check_state(data: HexData, x, v, f_out):
+    n = data.n_nodes
+    for nm, arr in (("x", x), ("v", v), ("f_out", f_out)):
+        if arr.shape != (n, 3) or arr.dtype != np.float64 or not arr.flags.c_contiguous:
+            raise ValueError(f"hex body {data.name!r}: {nm} must be a C-contiguous float64 ({n}, 3) "
+                             f"array, got {arr.dtype} {arr.shape}")
+
+
+def internal_forces(data: HexData, x: np.ndarray, v: np.ndarray, f_out: np.ndarray,
+                    check: bool = True) -> float:
+    """Add the element forces of one hex body to ``f_out``.
+
+    Parameters
+    ----------
+    data : HexData from :func:`prepare`
+    x : (n, 3) float64, current node positions, mm
+    v : (n, 3) float64, node velocities, mm/s (bulk viscosity only)
+    f_out : (n, 3) float64, N; the force each element exerts on its nodes
+        (internal + hourglass + bulk viscosity, = -dW/dx for the elastic
+        parts) is ADDED.
+    check : validate shapes and raise on inverted elements (cheap).
+
+    Returns
+    -------
+    float : strain + hourglass energy [N mm].  ``data.energies`` holds
+        [strain, hourglass, bulk-viscosity power (N mm/s), 0].
+
+    Raises
+    ------
+    SolverError if an element has J <= 0 (names the element).
+    """
+    if check:
+        _check_state(data, x, v, f_out)
+    b1, b2 = data.bulk_viscosity
+    cd = math.sqrt(data.p_modulus / data.density)
+    data.flags[0] = -1
+    args = (x, v, f_out, data.conn, data.bmean, data.gamma, data.k_hg, data.vol0, data.le0,
+            data.dng, data.wg, data.kind, data.mat, data.integration, data.density, cd, b1, b2,
+            data.energies, data.flags)
+    if data.parallel:
+        _forces_parallel(*args, data.fe, data.node_ptr, data.node_idx)
+    else:
+        _forces_serial(*args)
+    if check and data.flags[0] >= 0:
+        e = int(data.flags[0])
+        raise SolverError(f"hex body {data.name!r}: element {e} (nodes {data.conn[e].tolist()}) "
+                          "is inverted (det F <= 0)")
+    return float(data.energies[0] + data.energies[1])
+
+
+def lumped_mass(data: HexData) -> np.ndarray:
+    """Lumped nodal masses, rho V0 / 8 per element node, (n,) tonne."""
+    w = np.repeat(data.density * data.vol0 / 8.0, 8)
+    return np.bincount(data.conn.ravel(), weights=w, minlength=data.n_nodes)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _sym3_max_eig(a11, a22, a33, a12, a13, a23):
+    """Largest eigenvalue of a symmetric 3x3 matrix (closed form)."""
+    p1 = a12 * a12 + a13 * a13 + a23 * a23
+    q = (a11 + a22 + a33) / 3.0
+    if p1 < 1e-300:
+        m = a11
+        if a22 > m:
+            m = a22
+        if a33 > m:
+            m = a33
+        return m
+    p2 = (a11 - q) ** 2 + (a22 - q) ** 2 + (a33 - q) ** 2 + 2.0 * p1
+    p = math.sqrt(p2 / 6.0)
+    b11 = (a11 - q) / p
+    b22 = (a22 - q) / p
+    b33 = (a33 - q) / p
+    b12 = a12 / p
+    b13 = a13 / p
+    b23 = a23 / p
+    r = 0.5 * (b11 * (b22 * b33 - b23 * b23) - b12 * (b12 * b33 - b23 * b13)
+               + b13 * (b12 * b23 - b22 * b13))
+    if r <= -1.0:
+        phi = math.pi / 3.0
+    elif r >= 1.0:
+        phi = 0.0
+    else:
+        phi = math.acos(r) / 3.0
+    return q + 2.0 * p * math.cos(phi)
+
+
+@njit(cache=True, error_model="numpy")
+def _stable_dt(x, conn, bmean, vol0, g_lam, k_hg, hg_lam, kind, mat, d_max, rho, b1):
+    best = 1e300
+    ib = -1
+    fac = math.sqrt(1.0 + b1 * b1) - b1
+    for e in range(conn.shape[0]):
+        f11 = f12 = f13 = f21 = f22 = f23 = f31 = f32 = f33 = 0.0
+        for a in range(8):
+            nd = conn[e, a]
+            xa0 = x[nd, 0]
+            xa1 = x[nd, 1]
+            xa2 = x[nd, 2]
+            ba0 = bmean[e, a, 0]
+            ba1 = bmean[e, a, 1]
+            ba2 = bmean[e, a, 2]
+            f11 += xa0 * ba0
+            f12 += xa0 * ba1
+            f13 += xa0 * ba2
+            f21 += xa1 * ba0
+            f22 += xa1 * ba1
+            f23 += xa1 * ba2
+            f31 += xa2 * ba0
+            f32 += xa2 * ba1
+            f33 += xa2 * ba2
+        J = (f11 * (f22 * f33 - f23 * f32) + f12 * (f23 * f31 - f21 * f33)
+             + f13 * (f21 * f32 - f22 * f31))
+        if not J > 0.0:
+            return 0.0, e
+        c11 = f11 * f11 + f21 * f21 + f31 * f31
+        c22 = f12 * f12 + f22 * f22 + f32 * f32
+        c33 = f13 * f13 + f23 * f23 + f33 * f33
+        c12 = f11 * f12 + f21 * f22 + f31 * f32
+        c13 = f11 * f13 + f21 * f23 + f31 * f33
+        c23 = f12 * f13 + f22 * f23 + f32 * f33
+        w, s11, s22, s33, s12, s13, s23 = pk2_stress(kind, mat, c11, c22, c33, c12, c13, c23, J)
+        snorm = math.sqrt(s11 * s11 + s22 * s22 + s33 * s33 + 2.0 * (s12 * s12 + s13 * s13 + s23 * s23))
+        lc = _sym3_max_eig(c11, c22, c33, c12, c13, c23)
+        amax = tangent_bound(kind, mat, d_max, c11, c22, c33, c12, c13, c23, J) * lc + snorm
+        w2 = 8.0 * (amax * g_lam[e] + k_hg[e] * hg_lam[e] / vol0[e]) / rho
+        dt = 2.0 / math.sqrt(w2) * fac
+        if dt < best:
+            best = dt
+            ib = e
+    return best, ib
+
+
+def stable_dt(data: HexData, x: np.ndarray) -> tuple[float, int]:
+    """Critical central-difference time step of the body at positions x.
+
+    Element bound: omega_e^2 <= 8 / (rho) * (lam_max(A) * lam_max(G) +
+    K_hg lam_max(gamma gamma^T) / V0), with A the material tangent
+    (estimated at the current state, see materials.tangent_bound, times
+    lam_max(C), plus |S|), G the Gram matrix of the element's shape-function
+    gradients and the lumped mass rho V0 / 8; dt_e = 2 / omega_e times the
+    bulk-viscosity factor sqrt(1 + b1^2) - b1 (Abaqus).  For a cube of side
+    h of an isotropic material without hourglass/bulk viscosity this is
+    h / sqrt(d_max / rho), d_max = max(3K, 2 mu): equal to the dilatational
+    estimate h / c (c = sqrt((lam + 2 mu)/rho)) for nu = 0 and smaller for
+    nu > 0, because the lumped-mass hex has a checkerboard dilatation mode
+    faster than the plane wave.  No safety factor is applied.
+
+    Returns
+    -------
+    (dt [s], element index); (0.0, e) if element e is inverted.
+    """
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    dt, e = _stable_dt(x, data.conn, data.bmean, data.vol0, data.g_lam, data.k_hg, data.hg_lam,
+                       data.kind, data.mat, data.d_max, data.density, data.bulk_viscosity[0])
+    return float(dt), int(e)
+
+
+def locality_order(nodes: np.ndarray, elements: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Node and element permutations that improve memory locality.
+
+    Nodes are ordered by reverse Cuthill-McKee of the node graph, elements by
+    their smallest new node index.  Apply as ``nodes[node_perm]`` and
+    ``inv[elements[elem_perm]]`` with ``inv[node_perm] = arange(n)``.
+
+    Returns
+    -------
+    node_perm : (n,) int64; elem_perm : (m,) int64
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+    n = len(nodes)
+    el = np.asarray(elements, dtype=np.int64)
+    rows = np.repeat(el, 8, axis=1).ravel()
+    cols = np.tile(el, (1, 8)).ravel()
+    A = coo_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n, n)).tocsr()
+    node_perm = np.asarray(reverse_cuthill_mckee(A, symmetric_mode=True), dtype=np.int64)
+    inv = np.empty(n, dtype=np.int64)
+    inv[node_perm] = np.arange(n)
+    elem_perm = np.argsort(inv[el].min(axis=1), kind="stable").astype(np.int64)
+    return node_perm, elem_perm
