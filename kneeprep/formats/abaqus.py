@@ -43,13 +43,25 @@ PROCEDURES = ("explicit", "static")
 FACE_LABELS = ("S1", "S2", "S3", "S4", "S5", "S6")
 
 
+#: longest number field; CalculiX reads fields of at most 20 characters
+_FIELD = {"max": None}
+
+
 def _f(x) -> str:
-    """Exact text of a float (shortest repr that round-trips)."""
+    """Text of a float: the shortest repr that round-trips exactly, or, when a field
+    limit is active (CalculiX), the most precise form that fits in it."""
     x = float(x)
     if not np.isfinite(x):
         raise DeckError(f"non-finite number {x} cannot be written to an .inp deck")
     s = repr(x)
-    return s if ("e" in s or "." in s) else s + "."
+    s = s if ("e" in s or "." in s) else s + "."
+    limit = _FIELD["max"]
+    if limit is not None and len(s) > limit:
+        for prec in range(16, 5, -1):
+            s = f"{x:.{prec}e}"
+            if len(s) <= limit:
+                break
+    return s
 
 
 def _line(values) -> str:
@@ -140,14 +152,17 @@ def fung_orthotropic_constants(p: dict) -> dict:
     (isochoric) Green strain.  At small strain U ~ Q c / 2, so b_iijj are the normal
     entries of the orthotropic stiffness and b_ijij = 2 G_ij (tensor shear strains).
     D = 2 / K with K the Reuss bulk modulus of the small-strain compliance.
-    ``c`` [MPa] is the Model's ``c`` multiplied by ``c_scale`` (param, default 1 MPa).
-    The deviatoric/volumetric split makes this mapping approximate for strongly
-    orthotropic constants (see docs/abaqus-deck.md).
+    ``c`` [MPa] is the Model's ``c`` unchanged: kneeprep's solver uses the same form
+    W = c/2 (exp(Q) - 1), Q = E:C0:E / c (kneeprep/solver/materials.py), with the full
+    Green strain, whereas Abaqus applies Q to the isochoric strain and adds its own
+    volumetric term, so the two agree at small strain only up to the
+    deviatoric/volumetric coupling of strongly orthotropic constants
+    (see docs/abaqus-deck.md).
     """
     C = orthotropic_stiffness(p)
     S = np.linalg.inv(C)
     K = 1.0 / S[:3, :3].sum()
-    c = float(p["c"]) * float(p.get("c_scale", 1.0))
+    c = float(p["c"])
     return dict(b1111=C[0, 0], b1122=C[0, 1], b2222=C[1, 1], b1133=C[0, 2], b2233=C[1, 2],
                 b3333=C[2, 2], b1212=2 * p["G12"], b1313=2 * p["G13"], b2323=2 * p["G23"],
                 c=c, D=2.0 / K)
@@ -826,7 +841,11 @@ def write_inp(model: M.Model, path: str | os.PathLike, dialect: str = "abaqus", 
     if problems:
         raise DeckError(f"{path}: model {model.name!r} is invalid:\n  " + "\n  ".join(problems))
     w = _Writer(model, dialect, procedure, spring_node_mass, toe_points, material_form, spring_form)
-    text = w.write(provenance)
+    _FIELD["max"] = 20 if dialect == "calculix" else None
+    try:
+        text = w.write(provenance)
+    finally:
+        _FIELD["max"] = None
     # sets that collect element sets must come after the element definitions: insert before steps
     marker = "\n**\n** ---- step "
     extra = "\n".join(w.finish_sets())

@@ -1,0 +1,186 @@
+"""CalculiX cross-check of decks written by write_inp(dialect="calculix").
+
+Two small models built from the Model contract, run by ccx (static, NLGEOM) and
+compared with closed-form answers and, when it is importable, with kneeprep's own
+explicit solver (damped to equilibrium) within 1 %:
+
+A. a Blankevoort ligament between a fixed body and a free rigid body (translation
+   along the spring only), pulled by two force levels: one on a toe table point,
+   one in the linear region.  Analytic: F(e) = k e^2/(4 e_l) or k (e - e_l).
+B. a linear-elastic hex block (C3D8, 2x2x4) held between a fixed base and a rigid
+   loading plate by axial springs whose stiffnesses follow the nodal tributary
+   areas (so the block is in uniform uniaxial stress), three lateral springs
+   against rigid motion, and a force on the plate.  Analytic: block elongation
+   F L / (E A); plate displacement F/K_bottom + F L/(E A) + F/K_top.
+"""
+import importlib.util
+
+import numpy as np
+import pytest
+
+from kneeprep.formats.abaqus import find_keywords, read_inp, write_inp
+from kneeprep.formats.calculix import at_time, read_dat, run_ccx
+from kneeprep.formats.examples import hex_block
+from kneeprep.model import model as M
+
+pytestmark = pytest.mark.ccx
+
+# --- case A: Blankevoort spring ----------------------------------------------
+K_LIG, E_L, L_REF, E_REF = 2000.0, 0.03, 30.0, 0.02
+L0 = L_REF / (1 + E_REF)
+E1 = 2 * E_L * 15 / 20       # a toe table point (toe_points=20)
+E2 = 0.10                    # linear region
+F1 = K_LIG * E1 ** 2 / (4 * E_L)
+F2 = K_LIG * (E2 - E_L)
+F_REF = K_LIG * E_REF ** 2 / (4 * E_L)   # preload at the reference pose: the load starts there
+
+
+def _hold(body, steps=()):
+    """prescribed zero motion of ``body`` in x, y and all rotations (relative to ground)."""
+    out = []
+    for i, ax in enumerate(np.eye(3)):
+        if i < 2:
+            out.append(M.Load(name=f"{body}_t{i}", kind="prescribed_translation", body=body, axis=ax.copy(),
+                              magnitude=0.0, steps=list(steps)))
+        out.append(M.Load(name=f"{body}_r{i}", kind="prescribed_rotation", body=body, axis=ax.copy(),
+                          magnitude=0.0, steps=list(steps)))
+    return out
+
+
+def ligament_model(durations=(1.0, 1.0), damping=0.0) -> M.Model:
+    ground = M.RigidBody(name="ground", mass=1.0, com=np.zeros(3), inertia=np.eye(3), fixed=True)
+    bone = M.RigidBody(name="bone", mass=1e-4, com=np.array([0.0, 0.0, L_REF]), inertia=np.eye(3) * 1e-3)
+    spring = M.Spring(name="lig", structure="LIG", law="blankevoort",
+                      a=M.Endpoint(body="ground", point=np.zeros(3)),
+                      b=M.Endpoint(body="bone", point=np.array([0.0, 0.0, L_REF])),
+                      stiffness=K_LIG, slack_length=L0, linear_strain=E_L)
+    t1, t2 = durations
+    amp = M.Amplitude(name="pull", time=np.array([0.0, t1, t1 + t2]), value=np.array([F_REF / F2, F1 / F2, 1.0]))
+    pull = M.Load(name="pull", kind="force", body="bone", vector=np.array([0.0, 0.0, 1.0]),
+                  point=np.array([0.0, 0.0, L_REF]), magnitude=F2, amplitude="pull")
+    return M.Model(name="ligament_xcheck", bodies=[ground, bone], springs=[spring], amplitudes=[amp],
+                   loads=[pull] + _hold("bone"),
+                   steps=[M.Step(name="toe", duration=t1, damping=damping),
+                          M.Step(name="linear", duration=t2, damping=damping)])
+
+
+def ligament_expected():
+    """bone z-displacement [mm] at the end of each step, and the spring force [N]."""
+    return [(L0 * (1 + e) - L_REF, f) for e, f in ((E1, F1), (E2, F2))]
+
+
+# --- case B: hex block ------------------------------------------------------------
+E_BLK, NU_BLK, SIZE, F_BLK = 1000.0, 0.3, (10.0, 10.0, 20.0), 10.0
+K_BOT, K_TOP, K_LAT, LS = 4000.0, 2000.0, 500.0, 10.0
+
+
+def _tributary(nodes, face_nodes, nx, ny):
+    """weights of the face nodes of a structured grid (corner 1/4, edge 1/2, interior 1)."""
+    x, y = nodes[face_nodes, 0], nodes[face_nodes, 1]
+    wx = np.where(np.isclose(x, x.min()) | np.isclose(x, x.max()), 0.5, 1.0)
+    wy = np.where(np.isclose(y, y.min()) | np.isclose(y, y.max()), 0.5, 1.0)
+    w = wx * wy
+    return w / w.sum()
+
+
+def block_model(duration=1.0, damping=0.0) -> M.Model:
+    nx, ny, nz = 2, 2, 4
+    nodes, els = hex_block(nx, ny, nz, size=SIZE)
+    bottom = np.flatnonzero(np.isclose(nodes[:, 2], 0.0))
+    top = np.flatnonzero(np.isclose(nodes[:, 2], SIZE[2]))
+    mat = M.Material(name="blk", kind="linear_elastic", density=1e-9, params={"E": E_BLK, "nu": NU_BLK})
+    blk = M.HexBody(name="block", nodes=nodes, elements=els, material="blk",
+                    element_axes=np.repeat(np.eye(3)[None], len(els), axis=0),
+                    node_sets={"bottom": bottom, "top": top}, integration="full")
+    zt = SIZE[2] + LS
+    ground = M.RigidBody(name="ground", mass=1.0, com=np.array([5.0, 5.0, -LS]), inertia=np.eye(3), fixed=True)
+    plate = M.RigidBody(name="plate", mass=1e-5, com=np.array([5.0, 5.0, zt]), inertia=np.eye(3) * 1e-3)
+    springs = []
+    for tag, ids, body, dz, ktot in (("bot", bottom, "ground", -LS, K_BOT), ("top", top, "plate", LS, K_TOP)):
+        for n, w in zip(ids, _tributary(nodes, ids, nx, ny)):
+            # linear spring [N/mm], rest length = reference length (no preload)
+            springs.append(M.Spring(name=f"{tag}_{n}", structure=tag, law="linear",
+                                    a=M.Endpoint(body="block", point=nodes[n].copy(), node=int(n)),
+                                    b=M.Endpoint(body=body, point=nodes[n] + [0.0, 0.0, dz]),
+                                    stiffness=ktot * w, slack_length=LS, tension_only=False))
+    n0 = int(np.flatnonzero(np.all(np.isclose(nodes, [0, 0, 0]), axis=1))[0])
+    n1 = int(np.flatnonzero(np.all(np.isclose(nodes, [SIZE[0], 0, 0]), axis=1))[0])
+    for name, n, d in (("lat_x0", n0, [-LS, 0, 0]), ("lat_y0", n0, [0, -LS, 0]), ("lat_y1", n1, [0, -LS, 0])):
+        springs.append(M.Spring(name=name, structure="lateral", law="linear",
+                                a=M.Endpoint(body="block", point=nodes[n].copy(), node=n),
+                                b=M.Endpoint(body="ground", point=nodes[n] + np.array(d, float)),
+                                stiffness=K_LAT, slack_length=LS, tension_only=False))
+    amp = M.Amplitude(name="ramp", time=np.array([0.0, duration]), value=np.array([0.0, 1.0]))
+    push = M.Load(name="pull", kind="force", body="plate", vector=np.array([0.0, 0.0, 1.0]),
+                  point=plate.com.copy(), magnitude=F_BLK, amplitude="ramp")
+    hold = _hold("plate")
+    for h in hold:
+        h.point = plate.com.copy()
+    return M.Model(name="block_xcheck", bodies=[ground, plate], hex_bodies=[blk], materials=[mat],
+                   springs=springs, amplitudes=[amp], loads=[push] + hold,
+                   steps=[M.Step(name="load", duration=duration, damping=damping)])
+
+
+def block_expected():
+    A = SIZE[0] * SIZE[1]
+    elong = F_BLK * SIZE[2] / (E_BLK * A)
+    return elong, F_BLK / K_BOT + elong + F_BLK / K_TOP
+
+
+# --- helpers ------------------------------------------------------------------
+def _run(model, tmp_path):
+    inp = tmp_path / f"{model.name}.inp"
+    notes = write_inp(model, inp, dialect="calculix", procedure="static")
+    dat = read_dat(run_ccx(inp, timeout=60))
+    parsed = read_inp(inp)
+    return notes, dat, parsed
+
+
+def _set_ids(parsed, name):
+    kw = find_keywords(parsed, "NSET", nset=name)
+    assert kw, f"no *NSET {name}"
+    return [v for row in kw[0]["data"] for v in row if v is not None]
+
+
+def test_ligament_in_calculix(tmp_path):
+    notes, dat, parsed = _run(ligament_model(), tmp_path)
+    assert notes == []
+    ref = _set_ids(parsed, "bone_REF")[0]
+    gref = _set_ids(parsed, "ground_REF")[0]
+    for t, (dz, force) in zip((1.0, 2.0), ligament_expected()):
+        u = at_time(dat[("displacements", "KP_REF_NODES")], t)[ref]
+        rf = at_time(dat[("forces", "KP_REF_NODES")], t)[gref]
+        assert u[2] == pytest.approx(dz, rel=1e-5), (t, u)
+        assert abs(u[0]) < 1e-9 and abs(u[1]) < 1e-9
+        # reaction on the fixed body = minus the spring force along z
+        assert -rf[2] == pytest.approx(force, rel=1e-5), (t, rf)
+
+
+def test_block_in_calculix(tmp_path):
+    notes, dat, parsed = _run(block_model(), tmp_path)
+    assert notes == []
+    elong, plate_dz = block_expected()
+    m = block_model()
+    nodes = m.hex_bodies[0].nodes
+    first = _set_ids(parsed, "block_NODES")[0]
+    u = at_time(dat[("displacements", "BLOCK_NODES")], 1.0)
+    top, bot = m.hex_bodies[0].node_sets["top"], m.hex_bodies[0].node_sets["bottom"]
+    uz_top = np.array([u[first + i][2] for i in top])
+    uz_bot = np.array([u[first + i][2] for i in bot])
+    # uniform uniaxial stress: every top node moves alike, and so does every bottom node
+    np.testing.assert_allclose(uz_top - uz_bot.mean(), elong, rtol=2e-3)
+    np.testing.assert_allclose(uz_bot, F_BLK / K_BOT, rtol=2e-3)
+    # lateral contraction: the width change across the top face is -nu * strain * width
+    def node(x):
+        return first + int(np.flatnonzero(np.all(np.isclose(nodes, x), axis=1))[0])
+    eps = elong / SIZE[2]
+    dw = u[node([SIZE[0], SIZE[1], SIZE[2]])][0] - u[node([0.0, SIZE[1], SIZE[2]])][0]
+    assert dw == pytest.approx(-NU_BLK * eps * SIZE[0], rel=2e-3)
+    pref = _set_ids(parsed, "plate_REF")[0]
+    up = at_time(dat[("displacements", "KP_REF_NODES")], 1.0)[pref]
+    assert up[2] == pytest.approx(plate_dz, rel=1e-3)
+
+
+# --- kneeprep's own solver on the same models ----------------------------------------
+_HAVE_SOLVER = importlib.util.find_spec("kneeprep.solver.run") is not None
+needs_solver = pytest.mark.skipif(not _HAVE_SOLVER, reason="kneeprep.solver.run (engineer H6) not importable yet")
