@@ -150,7 +150,7 @@ def build_model(surfaces: dict[str, TriSurface], *, name: str = "knee", side: st
     model.springs.extend(springs)
     if men.enabled:
         from .menisci import add_menisci
-        report["menisci"] = add_menisci(model, men, hex_meshes or {}, con)
+        report["menisci"] = add_menisci(model, men, hex_meshes or {}, con, landmarks=landmarks)
     model.contacts.extend(_contact.cartilage_pairs(bodies, con))
     _check_unique(model)
     for s in model.springs:
@@ -272,9 +272,9 @@ def run_decks(spec_or_kdeck, layout_or_cases, conditions=None, out_root=None) ->
         abaqus = None
     done = {}
     for cond in expand_conditions(conds):
-        m_c = apply_condition(base, cond)
         for case in cases:
-            m = make_case(m_c, case, side=side or base.meta.get("side", "right"))
+            m = make_case(base, case, side=side or base.meta.get("side", "right"))
+            m = apply_condition(m, cond)  # after the case, so conditions may target case loads
             d = Path(out_root) / cond.name / case.name
             native.write_kdeck(m, d / f"{case.name}.kdeck",
                                provenance={"condition": cond.name, "case": case.name, "base": str(kdeck)})

@@ -81,7 +81,8 @@ class MenisciParams(_Strict):
     periphery_springs_medial: int = Field(16, ge=0, description="Periphery springs, medial meniscus.")
     periphery_springs_lateral: int = Field(8, ge=0, description="Periphery springs, lateral meniscus.")
     periphery_stiffness: float | None = Field(None, gt=0, description="k per periphery spring [N/mm]; None = E A / (N L) with the horn E and A (assumed).")
-    tibial_offset: float = Field(0.0, ge=0, description="Distance [mm] below the closest tibial-bone point of the tibial spring ends (0 = on the bone).")
+    periphery_drop: float = Field(5.0, ge=0, description="Periphery spring tibial end: bone point closest to the rim node moved this far inferiorly [mm].")
+    horn_extension: float = Field(12.0, gt=0, description="Without digitized horn insertions: distance [mm] beyond the horn end cap, along the fibre direction, of the estimated tibial insertion (then snapped to the bone).")
     material: FungMaterialParams = Field(default_factory=FungMaterialParams)
     integration: Literal["reduced", "full"] = Field("reduced", description="Hex integration.")
 
