@@ -13,8 +13,6 @@ B. a linear-elastic hex block (C3D8, 2x2x4) held between a fixed base and a rigi
    against rigid motion, and a force on the plate.  Analytic: block elongation
    F L / (E A); plate displacement F/K_bottom + F L/(E A) + F/K_top.
 """
-import importlib.util
-
 import numpy as np
 import pytest
 
@@ -55,7 +53,9 @@ def ligament_model(durations=(1.0, 1.0), damping=0.0) -> M.Model:
                       b=M.Endpoint(body="bone", point=np.array([0.0, 0.0, L_REF])),
                       stiffness=K_LIG, slack_length=L0, linear_strain=E_L)
     t1, t2 = durations
-    amp = M.Amplitude(name="pull", time=np.array([0.0, t1, t1 + t2]), value=np.array([F_REF / F2, F1 / F2, 1.0]))
+    # ramp over the first half of each step, then hold (lets a damped explicit run settle)
+    amp = M.Amplitude(name="pull", time=np.array([0.0, t1 / 2, t1, t1 + t2 / 2, t1 + t2]),
+                      value=np.array([F_REF, F1, F1, F2, F2]) / F2)
     pull = M.Load(name="pull", kind="force", body="bone", vector=np.array([0.0, 0.0, 1.0]),
                   point=np.array([0.0, 0.0, L_REF]), magnitude=F2, amplitude="pull")
     return M.Model(name="ligament_xcheck", bodies=[ground, bone], springs=[spring], amplitudes=[amp],
@@ -110,7 +110,7 @@ def block_model(duration=1.0, damping=0.0) -> M.Model:
                                 a=M.Endpoint(body="block", point=nodes[n].copy(), node=n),
                                 b=M.Endpoint(body="ground", point=nodes[n] + np.array(d, float)),
                                 stiffness=K_LAT, slack_length=LS, tension_only=False))
-    amp = M.Amplitude(name="ramp", time=np.array([0.0, duration]), value=np.array([0.0, 1.0]))
+    amp = M.Amplitude(name="ramp", time=np.array([0.0, duration / 2, duration]), value=np.array([0.0, 1.0, 1.0]))
     push = M.Load(name="pull", kind="force", body="plate", vector=np.array([0.0, 0.0, 1.0]),
                   point=plate.com.copy(), magnitude=F_BLK, amplitude="ramp")
     hold = _hold("plate")
@@ -143,11 +143,11 @@ def _set_ids(parsed, name):
 
 
 def test_ligament_in_calculix(tmp_path):
-    notes, dat, parsed = _run(ligament_model(), tmp_path)
+    notes, dat, parsed = _run(ligament_model(durations=LIG_DUR), tmp_path)
     assert notes == []
     ref = _set_ids(parsed, "bone_REF")[0]
     gref = _set_ids(parsed, "ground_REF")[0]
-    for t, (dz, force) in zip((1.0, 2.0), ligament_expected()):
+    for t, (dz, force) in zip((LIG_DUR[0], sum(LIG_DUR)), ligament_expected()):
         u = at_time(dat[("displacements", "KP_REF_NODES")], t)[ref]
         rf = at_time(dat[("forces", "KP_REF_NODES")], t)[gref]
         assert u[2] == pytest.approx(dz, rel=1e-5), (t, u)
@@ -157,13 +157,13 @@ def test_ligament_in_calculix(tmp_path):
 
 
 def test_block_in_calculix(tmp_path):
-    notes, dat, parsed = _run(block_model(), tmp_path)
+    notes, dat, parsed = _run(block_model(duration=BLK_DUR), tmp_path)
     assert notes == []
     elong, plate_dz = block_expected()
-    m = block_model()
+    m = block_model(duration=BLK_DUR)
     nodes = m.hex_bodies[0].nodes
     first = _set_ids(parsed, "block_NODES")[0]
-    u = at_time(dat[("displacements", "BLOCK_NODES")], 1.0)
+    u = at_time(dat[("displacements", "BLOCK_NODES")], BLK_DUR)
     top, bot = m.hex_bodies[0].node_sets["top"], m.hex_bodies[0].node_sets["bottom"]
     uz_top = np.array([u[first + i][2] for i in top])
     uz_bot = np.array([u[first + i][2] for i in bot])
@@ -177,10 +177,68 @@ def test_block_in_calculix(tmp_path):
     dw = u[node([SIZE[0], SIZE[1], SIZE[2]])][0] - u[node([0.0, SIZE[1], SIZE[2]])][0]
     assert dw == pytest.approx(-NU_BLK * eps * SIZE[0], rel=2e-3)
     pref = _set_ids(parsed, "plate_REF")[0]
-    up = at_time(dat[("displacements", "KP_REF_NODES")], 1.0)[pref]
+    up = at_time(dat[("displacements", "KP_REF_NODES")], BLK_DUR)[pref]
     assert up[2] == pytest.approx(plate_dz, rel=1e-3)
 
 
 # --- kneeprep's own solver on the same models ----------------------------------------
-_HAVE_SOLVER = importlib.util.find_spec("kneeprep.solver.run") is not None
-needs_solver = pytest.mark.skipif(not _HAVE_SOLVER, reason="kneeprep.solver.run (engineer H6) not importable yet")
+try:
+    import kneeprep.solver.run  # noqa: F401
+    _SOLVER_ERROR = None
+except ImportError as e:  # the solver area may not have landed yet
+    _SOLVER_ERROR = f"kneeprep.solver.run not importable yet ({e})"
+needs_solver = pytest.mark.skipif(_SOLVER_ERROR is not None, reason=str(_SOLVER_ERROR))
+
+
+def _frame(res, t):
+    i = int(np.argmin(np.abs(res.time - t)))
+    assert abs(res.time[i] - t) < 1e-9 + 1e-6 * t, (res.time[i], t)
+    return i
+
+
+LIG_DUR, LIG_DAMP = (0.05, 0.05), 1000.0      # settle time 1/(zeta omega) ~ 2 ms << 25 ms hold
+BLK_DUR, BLK_DAMP = 0.004, 10000.0
+
+
+@needs_solver
+def test_ligament_kneeprep_solver_matches_calculix(tmp_path):
+    from kneeprep.solver.run import run_model
+
+    model = ligament_model(durations=LIG_DUR, damping=LIG_DAMP)
+    notes, dat, parsed = _run(model, tmp_path)
+    ref = _set_ids(parsed, "bone_REF")[0]
+    gref = _set_ids(parsed, "ground_REF")[0]
+    res = run_model(ligament_model(durations=LIG_DUR, damping=LIG_DAMP), progress=False)
+    assert res.complete, res.message
+    b = res.body_names.index("bone")
+    for t in (LIG_DUR[0], sum(LIG_DUR)):
+        i = _frame(res, t)
+        u_ccx = at_time(dat[("displacements", "KP_REF_NODES")], t)[ref][2]
+        f_ccx = -at_time(dat[("forces", "KP_REF_NODES")], t)[gref][2]
+        u_kp = res.body_poses[i, b, 2, 3]
+        f_kp = res.spring_forces[i, res.spring_names.index("lig")]
+        assert u_kp == pytest.approx(u_ccx, rel=0.01), (t, u_kp, u_ccx)
+        assert f_kp == pytest.approx(f_ccx, rel=0.01), (t, f_kp, f_ccx)
+
+
+@needs_solver
+def test_block_kneeprep_solver_matches_calculix(tmp_path):
+    from kneeprep.solver.run import run_model
+
+    model = block_model(duration=BLK_DUR, damping=BLK_DAMP)
+    notes, dat, parsed = _run(model, tmp_path)
+    first = _set_ids(parsed, "block_NODES")[0]
+    u_ccx = at_time(dat[("displacements", "BLOCK_NODES")], BLK_DUR)
+    res = run_model(block_model(duration=BLK_DUR, damping=BLK_DAMP), progress=False)
+    assert res.complete, res.message
+    h = model.hex_bodies[0]
+    u_kp = res.hex_positions["block"][_frame(res, BLK_DUR)] - h.nodes
+    top, bot = h.node_sets["top"], h.node_sets["bottom"]
+    el_ccx = np.array([u_ccx[first + i][2] for i in top]) - np.mean([u_ccx[first + i][2] for i in bot])
+    el_kp = u_kp[top, 2] - u_kp[bot, 2].mean()
+    np.testing.assert_allclose(el_kp, el_ccx, rtol=0.01)
+    np.testing.assert_allclose(u_kp[bot, 2], [u_ccx[first + i][2] for i in bot], rtol=0.01)
+    # spring forces: the top springs carry the applied load in both codes
+    top_idx = [k for k, s in enumerate(model.springs) if s.structure == "top"]
+    f_kp = res.spring_forces[_frame(res, BLK_DUR), top_idx].sum()
+    assert f_kp == pytest.approx(F_BLK, rel=0.01)
