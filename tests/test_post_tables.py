@@ -6,7 +6,7 @@ import pytest
 from scipy.spatial.transform import Rotation as Rot
 
 from kneeprep.errors import KneeprepError
-from kneeprep.model.model import ContactPair, Endpoint, HexBody, Load, Model, RigidBody, Spring
+from kneeprep.model.model import ContactPair, Endpoint, HexBody, Load, Model, RigidBody, Spring, TriSurface
 from kneeprep.model.results import Results
 from kneeprep.post import tables
 from kneeprep.post.kinematics import PF_COLUMNS, TF_COLUMNS, compose_grood_suntay
@@ -20,7 +20,8 @@ def _frame(R, o):
     return T
 
 
-def make_case(side="right", n=31, flex_max=90.0, acl=True, seed=0, anterior_per_deg=-0.02):
+def make_case(side="right", n=31, flex_max=90.0, acl=True, seed=0, anterior_per_deg=-0.02, flex=None, anterior=None,
+              ant_load=None, ie_load=None):
     """A synthetic knee: femur fixed, tibia and patella moved by prescribed Grood-Suntay coordinates.
 
     The model frame is deliberately not aligned with the anatomy (femoral frame rotated), and the tibial
@@ -32,9 +33,11 @@ def make_case(side="right", n=31, flex_max=90.0, acl=True, seed=0, anterior_per_
     # tibial anatomical frame at the reference pose: 2 deg flexion, 1 mm anterior of the femoral frame
     A_tib = compose_grood_suntay(A_fem, 2.0, 1.0, -3.0, 0.5, 1.0, -2.0, side)[0]
     A_pat = compose_grood_suntay(A_fem, 5.0, 0.0, 2.0, 3.0, 35.0, 20.0, side)[0]
-    flex = np.linspace(0.0, flex_max, n)
+    flex = np.linspace(0.0, flex_max, n) if flex is None else np.asarray(flex, float)
+    n = len(flex)
     truth = {"tf_flexion_deg": flex, "tf_valgus_deg": 1.0 + 0.02 * flex, "tf_external_deg": -3.0 + 0.15 * flex,
-             "tf_lateral_mm": 0.5 + 0.01 * flex, "tf_anterior_mm": 1.0 + anterior_per_deg * flex,
+             "tf_lateral_mm": 0.5 + 0.01 * flex,
+             "tf_anterior_mm": 1.0 + anterior_per_deg * flex if anterior is None else np.asarray(anterior, float),
              "tf_superior_mm": -2.0 - 0.01 * flex,
              "pf_flexion_deg": 0.7 * flex + 5.0, "pf_lateral_spin_deg": 0.05 * flex, "pf_lateral_tilt_deg": 2.0 + 0.03 * flex,
              "pf_lateral_mm": 3.0 + 0.02 * flex, "pf_anterior_mm": 35.0 - 0.1 * flex, "pf_superior_mm": 20.0 - 0.3 * flex}
@@ -45,8 +48,16 @@ def make_case(side="right", n=31, flex_max=90.0, acl=True, seed=0, anterior_per_
     lat = A_tib[:3, 2] if side == "right" else -A_tib[:3, 2]
     up, ant = A_tib[:3, 1], A_tib[:3, 0]
     o_t = A_tib[:3, 3]
+    # tibial cartilage plates (ellipses, 40 x 30 mm) 22 mm medial and lateral of the tibial origin
+    ang = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    surfs = {}
+    for nm, sgn in (("medial_tibial_cartilage", -1.0), ("lateral_tibial_cartilage", 1.0)):
+        ring = o_t + np.outer(sgn * 22 + 15 * np.cos(ang), lat) + np.outer(20 * np.sin(ang) - 3, ant)
+        verts = np.vstack([ring.mean(axis=0), ring])
+        faces = np.array([[0, 1 + i, 1 + (i + 1) % 24] for i in range(24)])
+        surfs[nm] = TriSurface(verts, faces)
     bodies = [RigidBody("femur", 1e-3, A_fem[:3, 3], np.eye(3), anatomical_frame=A_fem, fixed=True),
-              RigidBody("tibia", 1e-3, o_t, np.eye(3), anatomical_frame=A_tib),
+              RigidBody("tibia", 1e-3, o_t, np.eye(3), surfaces=surfs, anatomical_frame=A_tib),
               RigidBody("patella", 1e-4, A_pat[:3, 3], np.eye(3), anatomical_frame=A_pat)]
     E = lambda b, p: Endpoint(b, np.asarray(p, float))  # noqa: E731
     springs = []
@@ -67,7 +78,8 @@ def make_case(side="right", n=31, flex_max=90.0, acl=True, seed=0, anterior_per_
              Load("quadriceps", "actuator", "patella", point=A_pat[:3, 3] + 20 * up, relative_to="femur",
                   point_b=A_fem[:3, 3] + 200 * up)]
     model = Model("synthetic", bodies=bodies, hex_bodies=[hexb], springs=springs, contacts=contacts, loads=loads,
-                  meta={"side": side})
+                  meta={"side": side, "condition": "intact" if acl else "acl_deficient",
+                        "case_kind": "laxity" if ant_load is not None else "passive_flexion"})
     t = np.linspace(0, 1.0, n)
     poses = np.tile(np.eye(4), (n, 3, 1, 1))
     poses[:, 1], poses[:, 2] = P_tib, P_pat
@@ -84,13 +96,14 @@ def make_case(side="right", n=31, flex_max=90.0, acl=True, seed=0, anterior_per_
     cf[:, 2] = -fmen[:, None] * up_g
     cf[:, 3] = -fpf[:, None] * G_pat[:, :3, 0]
     cop = np.zeros((n, 4, 3))
-    cop[:, 0] = ot - 20 * lat_g + 2 * ant_g
-    cop[:, 1] = ot + 22 * lat_g - 1 * ant_g
+    cop[:, 0] = ot - 20 * lat_g + (2 - 0.1 * flex)[:, None] * ant_g     # posterior roll-back with flexion
+    cop[:, 1] = ot + 22 * lat_g + (-1 - 0.12 * flex)[:, None] * ant_g
     cop[:, 2] = ot - 30 * lat_g - 5 * ant_g
     cop[:, 3] = G_pat[:, :3, 3] + 4 * np.einsum("nij,j->ni", G_pat[:, :3, :3], [0, 0, 1.0 if side == "right" else -1.0])
     cop[:3, 3] = np.nan                                 # no PF contact in the first frames
     cf[:3, 3] = 0.0
-    load_vals = np.c_[80 * np.sin(2 * np.pi * t), 8000 * np.cos(2 * np.pi * t), np.full(n, np.nan)]
+    load_vals = np.c_[80 * np.sin(2 * np.pi * t) if ant_load is None else ant_load, 8000 * np.cos(2 * np.pi * t) if ie_load is None else ie_load,
+                      np.full(n, np.nan)]
     act = np.c_[np.full(n, np.nan), np.full(n, np.nan), 200 + 10 * flex]
     res = Results(time=t, step=np.zeros(n, int), step_names=["flex"], body_names=["femur", "tibia", "patella"],
                   body_poses=poses, spring_names=[s.name for s in springs], spring_structures=[s.structure for s in springs],
@@ -132,7 +145,8 @@ def test_forces_table_contact_cop_and_ligament_split():
     # medial CoP: force-weighted over the tibial pair (20 mm medial, 2 mm anterior) and the meniscus pair
     w1, w2 = 300 + 2 * truth["tf_flexion_deg"], 50.0
     np.testing.assert_allclose(f["tf_medial_cop_lateral_mm"], (w1 * -20 + w2 * -30) / (w1 + w2), atol=1e-9)
-    np.testing.assert_allclose(f["tf_medial_cop_anterior_mm"], (w1 * 2 + w2 * -5) / (w1 + w2), atol=1e-9)
+    fl = truth["tf_flexion_deg"]
+    np.testing.assert_allclose(f["tf_medial_cop_anterior_mm"], (w1 * (2 - 0.1 * fl) + w2 * -5) / (w1 + w2), atol=1e-9)
     np.testing.assert_allclose(f["tf_lateral_cop_lateral_mm"], 22.0, atol=1e-9)
     np.testing.assert_allclose(f["tf_medial_contact_superior_N"], truth["fmed"], atol=1e-9)
     np.testing.assert_allclose(f["tf_lateral_contact_superior_N"], truth["flat"], atol=1e-9)

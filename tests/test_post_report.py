@@ -1,0 +1,197 @@
+"""post stage + report on a synthetic build: files, envelopes, HTML numbers == CSV, images load in Chromium."""
+import csv
+import html.parser
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kneeprep.post import laxity
+from kneeprep.post.report import write_report
+from kneeprep.post.stage import run_post, run_report
+from kneeprep.post.tables import read_csv
+from test_post_tables import DATA, make_case
+
+FLEX_STEPS = (0.0, 15.0, 30.0, 45.0, 60.0)
+CYCLE = np.array([0, 0.5, 1, 0.5, 0, -0.5, -1, -0.5, 0])
+
+
+def _laxity_inputs(compliance_ant):
+    """AP laxity test: at each flexion a +-80 N cycle; anterior = base + c * load (c in mm/N, posterior 0.03)."""
+    flex = np.repeat(FLEX_STEPS, len(CYCLE))
+    load = np.tile(80.0 * CYCLE, len(FLEX_STEPS))
+    base = 1.0 - 0.02 * flex
+    c = np.where(load > 0, compliance_ant, 0.03)
+    return flex, base + c * load, load
+
+
+def make_build(root: Path, side="right"):
+    """Two conditions x two cases, post-processed by run_post; plus the earlier stages' JSON reports."""
+    for cond, acl, comp in (("intact", True, 0.05), ("acl_deficient", False, 0.12)):
+        m, r, _ = make_case(side, n=46, acl=acl, anterior_per_deg=-0.02 if acl else 0.01)
+        run_post(m, r, root / cond / "passive_flexion", side)
+        flex, ant, load = _laxity_inputs(comp)
+        m, r, _ = make_case(side, acl=acl, flex=flex, anterior=ant, ant_load=load, ie_load=np.zeros_like(load))
+        run_post(m, r, root / cond / "laxity_ap", side)
+    (root / "surfaces").mkdir()
+    (root / "surfaces" / "surface_report.json").write_text(json.dumps({"structures": {
+        "femur": {"area_mm2": 12345.678, "volume_mm3": 99999.1, "watertight": True, "n_faces": 5000},
+        "tibia": {"area_mm2": 11000.0, "volume_mm3": 88888.8, "watertight": True, "n_faces": 4800}}}))
+    (root / "manifest.json").write_text(json.dumps({"specimen": {"id": "synthetic", "side": side},
+                                                    "stages": {"post": {"status": "ok", "seconds": 0.1}}}))
+    return root
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    root = make_build(tmp_path_factory.mktemp("build"))
+    rep = run_report(root, root / "report", measured={"dynamic MRI passive": _measured(root)})
+    return root, rep
+
+
+def _measured(root):
+    from kneeprep.post.tables import sto_kinematics, write_csv
+    return write_csv(root / "measured.csv", sto_kinematics(DATA / "passive_body_transformations.sto"))
+
+
+def test_post_stage_outputs(report):
+    root, _ = report
+    d = root / "intact" / "passive_flexion"
+    kin = read_csv(d / "kinematics.csv")
+    assert list(kin)[:7] == ["time_s", "tf_flexion_deg", "tf_valgus_deg", "tf_external_deg", "tf_lateral_mm",
+                             "tf_anterior_mm", "tf_superior_mm"]
+    f = read_csv(d / "forces.csv", required=("time_s", "lig_tensile_N", "tf_medial_cop_lateral_mm"), allow_nan=True)
+    assert len(f["time_s"]) == 46
+    s = json.loads((d / "post_summary.json").read_text())
+    assert s["frames"] == 46 and s["translation"] == "floating"
+    assert s["ranges"]["tf_flexion_deg"] == pytest.approx([0.0, 90.0], abs=1e-9)
+    assert "ACLam_N" not in read_csv(root / "acl_deficient" / "passive_flexion" / "kinematics.csv")
+
+
+def test_laxity_envelope_analytic(report):
+    root, _ = report
+    for cond, comp in (("intact", 0.05), ("acl_deficient", 0.12)):
+        env = laxity.laxity_envelope(read_csv(root / cond / "laxity_ap" / "kinematics.csv"), "ap")
+        np.testing.assert_allclose(env["flexion_deg"], FLEX_STEPS)
+        np.testing.assert_allclose(env["disp_pos"] - env["disp_zero"], comp * 80, atol=1e-9)
+        np.testing.assert_allclose(env["disp_zero"] - env["disp_neg"], 0.03 * 80, atol=1e-9)
+        np.testing.assert_allclose(env["total"], (comp + 0.03) * 80, atol=1e-9)
+    # the deficient knee's envelope is reported beside the intact one in the report table
+    rows = list(csv.reader(open(root / "report" / "laxity_envelopes.csv")))
+    assert rows[0][:3] == ["condition", "dof", "flexion_deg"]
+    tot = {(r[0], float(r[2])): float(r[-1]) for r in rows[1:] if r[1] == "ap"}
+    assert tot[("intact", 30.0)] == pytest.approx(6.4) and tot[("acl_deficient", 30.0)] == pytest.approx(12.0)
+
+
+def test_literature_table_bundled():
+    rows = laxity.read_literature()
+    kinds = {(r["dof"], r["kind"], r["flexion_deg"]): r["value"] for r in rows}
+    assert kinds[("ap", "total", 20.0)] == 5.5          # Markolf 1978, mean total AP laxity at 20 deg
+    assert kinds[("ie", "internal", 30.0)] == 12.1      # Komzak 2013
+    assert kinds[("vv", "total", 0.0)] == 6.7
+
+
+class _Tables(html.parser.HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.tables, self.imgs, self._t, self._cell = {}, [], None, None
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag == "table":
+            self._t = self.tables.setdefault(a.get("id", f"t{len(self.tables)}"), [])
+        elif tag == "tr" and self._t is not None:
+            self._t.append([])
+        elif tag in ("td", "th") and self._t is not None:
+            self._cell = ""
+        elif tag == "img":
+            self.imgs.append(a["src"])
+
+    def handle_data(self, data):
+        if self._cell is not None:
+            self._cell += data
+
+    def handle_endtag(self, tag):
+        if tag in ("td", "th") and self._cell is not None:
+            self._t[-1].append(self._cell)
+            self._cell = None
+        elif tag == "table":
+            self._t = None
+
+
+def test_html_numbers_equal_csv(report):
+    root, rep = report
+    out = root / "report"
+    p = _Tables()
+    p.feed((out / "index.html").read_text())
+    for tid, fname in (("summary", "summary.csv"), ("laxity", "laxity_envelopes.csv"), ("literature", "literature.csv"),
+                       ("surface_report", "surfaces.csv")):
+        rows = list(csv.reader(open(out / fname)))
+        assert p.tables[tid] == rows, tid
+    # and the summary numbers are those of the case tables (rounded to the report's 2 decimals)
+    kin = read_csv(root / "acl_deficient" / "passive_flexion" / "kinematics.csv")
+    hdr, *rows = p.tables["summary"]
+    row = next(r for r in rows if r[:2] == ["acl_deficient", "passive_flexion"])
+    rec = dict(zip(hdr, row))
+    assert float(rec["anterior_max_mm"]) == pytest.approx(kin["tf_anterior_mm"].max(), abs=0.005)
+    assert float(rec["quadriceps_max_N"]) == pytest.approx(kin["quadriceps_N"].max(), abs=0.005)
+    assert float(dict(zip(p.tables["surface_report"][0], p.tables["surface_report"][1]))["area_mm2"]) == 12345.68
+    # every figure referenced exists and is a PNG
+    assert p.imgs and sorted(p.imgs) == sorted(rep["figures"])
+    for src in p.imgs:
+        assert (out / src).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    expected = {"fig_passive_flexion_tf_kinematics.png", "fig_passive_flexion_pf_kinematics.png",
+                "fig_passive_flexion_ligaments.png", "fig_passive_flexion_contact.png",
+                "fig_passive_flexion_quadriceps.png", "fig_laxity.png", "fig_measured_dynamic_MRI_passive.png"}
+    assert expected <= set(p.imgs)
+
+
+def _chromium():
+    for name in ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable"):
+        if shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+@pytest.mark.slow
+def test_report_images_load_in_headless_chromium(report, tmp_path):
+    exe = _chromium()
+    if exe is None:
+        pytest.skip("no chromium/google-chrome on PATH (apt-get install -y chromium) for the headless check")
+    root, rep = report
+    out = root / "report"
+    # a copy of the page (same folder, so the relative image paths are the report's own) that, once loaded,
+    # lists every image's load state in the DOM for --dump-dom
+    probe = out / "_probe.html"
+    script = ("<script>window.addEventListener('load', function () {var r = [];"
+              "document.querySelectorAll('img').forEach(function (i) {"
+              "r.push(i.getAttribute('src') + '=' + (i.complete && i.naturalWidth > 0 ? 'ok' : 'broken') + ':'"
+              " + i.naturalWidth);});"
+              "var p = document.createElement('pre'); p.id = 'probe'; p.textContent = 'PROBE[' + r.join(';') + ']';"
+              "document.body.appendChild(p);});</script>")
+    probe.write_text((out / "index.html").read_text().replace("</body>", script + "</body>"))
+    try:
+        cmd = [exe, "--headless", "--no-sandbox", "--disable-gpu", "--allow-file-access-from-files",
+               f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=10000", "--dump-dom",
+               probe.as_uri()]
+        dom = subprocess.run(cmd, capture_output=True, text=True, timeout=90).stdout
+    finally:
+        probe.unlink()
+    assert '<pre id="probe">' in dom, "chromium did not run the page's load handler"
+    entries = dom.split('<pre id="probe">', 1)[1].split("PROBE[", 1)[1].split("]", 1)[0].split(";")
+    states = dict(e.split("=", 1) for e in entries)
+    assert sorted(states) == sorted(rep["figures"])
+    broken = [s for s, v in states.items() if not v.startswith("ok")]
+    assert not broken, f"images that did not load: {broken}"
+    assert all(int(v.split(":")[1]) > 300 for v in states.values())
+
+
+def test_write_report_errors(tmp_path):
+    from kneeprep.errors import KneeprepError
+    with pytest.raises(KneeprepError, match="no case results"):
+        write_report(tmp_path, tmp_path / "r")
+    with pytest.raises(KneeprepError, match="build directory not found"):
+        write_report(tmp_path / "nope", tmp_path / "r")
