@@ -75,6 +75,13 @@ class MRSegParams(BaseModel):
                            "bone surface (femur, tibia, patella), mm.")
     cartilage_range: tuple[float, float] = Field((1.5, 2.7), description="Cartilage intensity window "
                                                  "relative to the soft-tissue (muscle) mode.")
+    cartilage_bone_edge_min: float = Field(1.05, description="Voxels next to both bone and "
+                                           "cartilage are cartilage down to this relative intensity "
+                                           "(partial volume with the dark cortex: midpoint of cortex "
+                                           "and cartilage).")
+    meniscus_cartilage_edge_max: float = Field(1.13, description="Voxels next to both meniscus and "
+                                               "cartilage are meniscus up to this relative intensity "
+                                               "(midpoint of meniscus and cartilage).")
     meniscus_max: float = Field(0.6, description="Meniscus voxels are darker than this, relative to "
                                 "the soft-tissue mode.")
     meniscus_reach_mm: float = Field(12.0, gt=0, description="Meniscus voxels lie within this distance "

@@ -261,7 +261,7 @@ SAMPLE = {
     "misalignment_rot_deg_xyz": [3.0, -2.0, 4.0],                # MR -> CT, about the CT box centre
     "misalignment_translation_mm": [4.0, -3.0, 2.5],
     "joint_z_mm": -4.0,
-    "supersampling": 2,
+    "supersampling": 3,   # odd: no exact 50/50 partial-volume ties between two tissues
 }
 
 
