@@ -21,6 +21,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from .errors import SpecimenError
 from .geometry.params import QualityThresholds, SurfaceParams
 from .imaging.params import RegistrationParams, SegmentationParams
+from .model.params import (ConditionParams, ContactParams, LigamentsParams, LoadCaseParams, MaterialsParams,
+                           MenisciParams)
 from .solver.params import SolverParams
 from .structures import STRUCTURES
 
@@ -105,12 +107,12 @@ class SpecimenFile(_Strict):
     structures: list[str] = Field(default_factory=lambda: list(STRUCTURES), description="Structures to build.")
     mesh: dict[str, Any] = Field(default_factory=dict, description="Template morphing parameters (kneeprep.geometry.mesh_params.MeshParams).")
     quality: QualityThresholds = Field(default_factory=QualityThresholds, description="Mesh-quality acceptance thresholds.")
-    ligaments: dict[str, Any] = Field(default_factory=dict, description="Ligament library overrides and attachments (kneeprep.model.params).")
-    menisci: dict[str, Any] = Field(default_factory=dict, description="Meniscus material and horn/periphery springs (kneeprep.model.params).")
-    contact: dict[str, Any] = Field(default_factory=dict, description="Contact pairs and pressure-overclosure laws (kneeprep.model.params).")
-    materials: dict[str, Any] = Field(default_factory=dict, description="Material overrides (kneeprep.model.params).")
-    cases: list[dict[str, Any]] = Field(default_factory=list, description="Load cases (kneeprep.model.params).")
-    conditions: list[dict[str, Any]] = Field(default_factory=lambda: [{"name": "intact"}], description="Conditions (kneeprep.model.params).")
+    ligaments: LigamentsParams = Field(default_factory=LigamentsParams, description="Ligament bundles: attachments (landmarks, table or atlas), Blankevoort parameters, overrides.")
+    menisci: MenisciParams = Field(default_factory=MenisciParams, description="Meniscus material, horn and periphery springs.")
+    contact: ContactParams = Field(default_factory=ContactParams, description="Contact pairs and pressure-overclosure laws.")
+    materials: MaterialsParams = Field(default_factory=MaterialsParams, description="Densities and the body held fixed.")
+    cases: list[LoadCaseParams] = Field(default_factory=list, description="Load cases (laxity, passive_flexion, gait, dynamic_mri, anterior_laxity_peer), each selected by `kind`.")
+    conditions: list[ConditionParams] = Field(default_factory=lambda: [ConditionParams(name="intact", preset="intact")], description="Conditions (intact, acl_deficient, pcl_residual, hamstrings, explicit changes, sweeps).")
     solver: SolverParams = Field(default_factory=SolverParams, description="Run controls of the bundled explicit solver.")
     measured: list[Measured] = Field(default_factory=list, description="Measured trials for `kneeprep loop`.")
     overlays: list[Path] = Field(default_factory=list, description="Effect overlays written by `kneeprep loop` (overlay.yaml), applied to the assembled model in order.")
@@ -201,10 +203,13 @@ def _resolve_paths(data: SpecimenFile, base: Path) -> tuple[SpecimenFile, list[s
     return SpecimenFile.model_validate(raw), problems
 
 
+_PATH_KEYS = {"path", "file", "table", "profile", "protocol"}
+
+
 def _fix_nested(obj, loc: str, fix) -> None:
     if isinstance(obj, dict):
         for k, v in list(obj.items()):
-            if isinstance(v, str) and (k == "path" or k.endswith("_path") or k.endswith("_file") or k == "file"):
+            if isinstance(v, (str, Path)) and (k in _PATH_KEYS or k.endswith("_path") or k.endswith("_file")):
                 obj[k] = str(fix(v, f"{loc}.{k}"))
             else:
                 _fix_nested(v, f"{loc}.{k}", fix)

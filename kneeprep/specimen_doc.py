@@ -25,6 +25,10 @@ _EXAMPLE = {
     "labels": [{"path": "cartilage-labels.nrrd", "grid": "mr",
                 "mapping": {"femoral_cartilage": 1, "medial_tibial_cartilage": 2}}],
     "landmarks": {"path": "landmarks.mrk.json", "frame": "auto", "to_specimen": None},
+    "cases": [{"name": "laxity_ap", "kind": "laxity", "dof": "ap", "magnitude": 80.0, "flexion_deg": [0.0, 30.0, 60.0]},
+              {"name": "passive", "kind": "passive_flexion", "max_flexion_deg": 90.0}],
+    "conditions": [{"name": "intact", "preset": "intact"}, {"name": "acl_deficient", "preset": "acl_deficient"},
+                   {"name": "pcl", "preset": "pcl_residual", "sweep_values": [0.9, 0.5, 0.15]}],
     "measured": [{"path": "trials/laxity_ap.csv", "case": "laxity_ap", "condition": "intact", "role": "fit"}],
 }
 
@@ -48,7 +52,8 @@ def _yaml_scalar(v) -> str:
     if isinstance(v, (int, float)):
         return repr(v)
     if isinstance(v, (list, tuple, dict)):
-        return json.dumps(v)
+        return json.dumps(v, default=lambda o: o.model_dump(mode="json", exclude_defaults=True)
+                          if isinstance(o, BaseModel) else str(o))
     return json.dumps(str(v))
 
 
@@ -61,6 +66,13 @@ def _emit(model: type[BaseModel], indent: int, lines: list[str], example: dict |
                 lines.append(f"{pad}# {ln}")
         sub = _model_of(f.annotation)
         ex = (example or {}).get(name, None)
+        if sub is not None and typing.get_origin(f.annotation) is dict:
+            lines.append(f"{pad}# each entry: <name>: {{{', '.join(sub.model_fields)}}}")
+            for k, sf in sub.model_fields.items():
+                lines.append(f"{pad}#   {k}: {sf.description or ''}")
+            lines.append(f"{pad}{name}: {_yaml_scalar(ex if ex is not None else {})}")
+            lines.append("")
+            continue
         if sub is not None and not (typing.get_origin(f.annotation) in (list,) and ex is None):
             if typing.get_origin(f.annotation) is list:
                 lines.append(f"{pad}{name}:")

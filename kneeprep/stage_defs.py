@@ -17,14 +17,12 @@ def _soft(spec: Specimen) -> list[str]:
 
 
 def _cases(spec: Specimen) -> list[str]:
-    return [c.get("name", f"case{i}") for i, c in enumerate(spec.data.cases)]
+    return [c.name for c in spec.data.cases]
 
 
 def _conditions(spec: Specimen) -> list[str]:
     from .model.conditions import expand_conditions
-    from .model.params import ConditionParams
-    conds = [ConditionParams.model_validate(c) for c in spec.data.conditions]
-    return [c.name for c in expand_conditions(conds)]
+    return [c.name for c in expand_conditions(list(spec.data.conditions))]
 
 
 # -- images -------------------------------------------------------------------
@@ -214,11 +212,13 @@ STAGE_DEFS: dict[str, Stage] = {
         "morph hex templates onto cartilage and menisci"),
     "assemble": Stage(
         "assemble", _always, _assemble_inputs,
-        lambda s: {k: getattr(s.data, k) for k in ("ligaments", "menisci", "contact", "materials")} | {"side": s.side},
+        lambda s: {k: getattr(s.data, k).model_dump(mode="json") for k in ("ligaments", "menisci", "contact", "materials")}
+        | {"side": s.side, "overlays": [str(o) for o in s.data.overlays]},
         _assemble_run, lambda s, L: [L.model], "bodies, ligaments, menisci, contact, materials -> model"),
     "decks": Stage(
         "decks", _has_cases, lambda s, L: [L.model],
-        lambda s: {"cases": s.data.cases, "conditions": s.data.conditions}, _decks_run, _decks_outputs,
+        lambda s: {"cases": [c.model_dump(mode="json") for c in s.data.cases],
+                   "conditions": [c.model_dump(mode="json") for c in s.data.conditions]}, _decks_run, _decks_outputs,
         "conditions x load cases -> .inp and .kdeck"),
     "solve": Stage(
         "solve", _has_cases, lambda s, L: [L.kdeck(c, k) for c in _conditions(s) for k in _cases(s)],

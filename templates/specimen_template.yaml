@@ -111,6 +111,14 @@ segmentation:
     # Cartilage intensity window relative to the soft-tissue (muscle) mode.
     cartilage_range: [1.5, 2.7]
 
+    # Voxels next to both bone and cartilage are cartilage down to this relative intensity
+    # (partial volume with the dark cortex: midpoint of cortex and cartilage).
+    cartilage_bone_edge_min: 1.05
+
+    # Voxels next to both meniscus and cartilage are meniscus up to this relative intensity
+    # (midpoint of meniscus and cartilage).
+    meniscus_cartilage_edge_max: 1.13
+
     # Meniscus voxels are darker than this, relative to the soft-tissue mode.
     meniscus_max: 0.6
 
@@ -143,7 +151,7 @@ surfaces:
     smoothing: "taubin"
 
     # Number of Taubin lambda/mu iteration pairs.
-    smoothing_iterations: 10
+    smoothing_iterations: 20
 
     # Taubin shrink step lambda.
     taubin_lambda: 0.5
@@ -162,8 +170,9 @@ surfaces:
     # surface).
     fill_holes: true
 
-    # Largest allowed relative change of enclosed volume between the voxel boundary surface and
-    # the final surface; exceeding it raises MeshError.
+    # Largest allowed relative change of enclosed volume caused by smoothing and decimation
+    # (measured against the marching-cubes surface of the unsmoothed binary, before the final
+    # volume restoration); exceeding it raises MeshError.
     max_volume_change: 0.02
 
 landmarks:
@@ -209,23 +218,215 @@ quality:
   # Optional limit on face warp angle [deg].
   max_warpage_deg: null
 
-# Ligament library overrides and attachments (kneeprep.model.params).
-ligaments: {}
+# Ligament bundles: attachments (landmarks, table or atlas), Blankevoort parameters, overrides.
+ligaments:
+  # landmarks (+ atlas fallback) or table (the table is this specimen's own set, model frame).
+  source: "landmarks"
 
-# Meniscus material and horn/periphery springs (kneeprep.model.params).
-menisci: {}
+  # Ligament table CSV (lenhart2015 layout, mm). None = the bundled lenhart2015 atlas.
+  table: null
 
-# Contact pairs and pressure-overclosure laws (kneeprep.model.params).
-contact: {}
+  # source=table: slack length from the table's slack_length_mm or from its reference strain
+  # column.
+  slack_from: "table"
 
-# Material overrides (kneeprep.model.params).
-materials: {}
+  # Structures to build; None = every library structure with attachments available (ALS and QT
+  # only if digitized).
+  structures: null
 
-# Load cases (kneeprep.model.params).
-cases: []
+  # Per-structure overrides of library defaults.
+  # each entry: <name>: {stiffness, n_bundles, linear_strain, reference_strain, slack_length, damping}
+  #   stiffness: k per bundle [N per unit strain].
+  #   n_bundles: Number of bundles (fibers) spread over the attachment regions.
+  #   linear_strain: e_l, the linear-limit strain [-] (OpenSim transition_strain = 2 e_l).
+  #   reference_strain: Strain of every bundle in the reference (imaged) pose [-]; L0 = L_ref/(1+e_ref).
+  #   slack_length: Slack length L0 [mm] of every bundle (instead of reference_strain).
+  #   damping: c_d [s]: damping force c_d k de/dt while stretching.
+  overrides: {}
 
-# Conditions (kneeprep.model.params).
-conditions: [{"name": "intact"}]
+  # Default e_l (linear-limit strain) [-]; OpenSim transition_strain = 2 e_l = 0.06.
+  linear_strain: 0.03
+
+  # Default c_d [s] for all bundles.
+  damping: 0.0
+
+  # Map missing attachments from the atlas table (estimated=True).
+  atlas: true
+
+  # Snap attachment points onto their bone surface (closest point).
+  snap: true
+
+  # A landmark farther than this from its bone [mm] is an error.
+  snap_max_distance: 5.0
+
+  # Bundles shorter than this in the reference pose [mm] are an error (zero-length ligament).
+  min_length: 1.0
+
+# Meniscus material, horn and periphery springs.
+menisci:
+  # Build menisci (needs OUT/mesh/<meniscus>.vtu).
+  enabled: true
+
+  # E of the horn attachment [MPa].
+  horn_modulus: 600.0
+
+  # Horn attachment cross-section A [mm^2].
+  horn_area: 30.0
+
+  # N springs per horn; k = E A / (N L).
+  horn_springs: 37
+
+  # Periphery springs, medial meniscus.
+  periphery_springs_medial: 16
+
+  # Periphery springs, lateral meniscus.
+  periphery_springs_lateral: 8
+
+  # k per periphery spring [N/mm]; None = E A / (N L) with the horn E and A (assumed).
+  periphery_stiffness: null
+
+  # Periphery spring tibial end: bone point closest to the rim node moved this far inferiorly
+  # [mm].
+  periphery_drop: 5.0
+
+  # Without digitized horn insertions: distance [mm] beyond the horn end cap, along the fibre
+  # direction, of the estimated tibial insertion (then snapped to the bone).
+  horn_extension: 12.0
+
+  material:
+    # MPa, radial.
+    E1: 27.5
+
+    # MPa, axial.
+    E2: 27.5
+
+    # MPa, circumferential (fiber).
+    E3: 125.0
+
+    # -
+    nu12: 0.33
+
+    # -
+    nu13: 0.1
+
+    # -
+    nu23: 0.1
+
+    # MPa
+    G12: 12.5
+
+    # MPa
+    G13: 2.0
+
+    # MPa
+    G23: 2.0
+
+    # Fung exponent scale [-] (1 = the small-strain constants set the initial stiffness).
+    c: 1.0
+
+    # tonne/mm^3 (assumed, water-like).
+    density: 1e-09
+
+  # Hex integration.
+  integration: "reduced"
+
+# Contact pairs and pressure-overclosure laws.
+contact:
+  cartilage:
+    law: "linear"
+
+    # Linear law slope [MPa/mm]; None = elastic foundation from E, nu, thickness.
+    stiffness: null
+
+    # Cartilage modulus for the elastic-foundation slope [MPa].
+    E: 5.0
+
+    # Cartilage Poisson ratio [-].
+    nu: 0.45
+
+    # Combined cartilage thickness of the pair [mm].
+    thickness: 4.0
+
+    # Exponential: pressure at zero clearance [MPa].
+    p0: 1.0
+
+    # Exponential: clearance at which pressure starts [mm].
+    c0: 0.1
+
+    # Tabular: overclosure values [mm], increasing from 0.
+    overclosure: []
+
+    # Tabular: pressure values [MPa].
+    pressure: []
+
+    # Coulomb friction coefficient.
+    friction: 0.01
+
+  meniscus:
+    law: "linear"
+
+    # Linear law slope [MPa/mm]; None = elastic foundation from E, nu, thickness.
+    stiffness: null
+
+    # Cartilage modulus for the elastic-foundation slope [MPa].
+    E: 5.0
+
+    # Cartilage Poisson ratio [-].
+    nu: 0.45
+
+    # Combined cartilage thickness of the pair [mm].
+    thickness: 4.0
+
+    # Exponential: pressure at zero clearance [MPa].
+    p0: 1.0
+
+    # Exponential: clearance at which pressure starts [mm].
+    c0: 0.1
+
+    # Tabular: overclosure values [mm], increasing from 0.
+    overclosure: []
+
+    # Tabular: pressure values [MPa].
+    pressure: []
+
+    # Coulomb friction coefficient.
+    friction: 0.01
+
+  # Cartilage pairs to build (tf_medial, tf_lateral, pf).
+  pairs: ["tf_medial", "tf_lateral", "pf"]
+
+# Densities and the body held fixed.
+materials:
+  # tonne/mm^3 (about 1.9 g/cm^3, cortical-bone apparent density).
+  bone_density: 1.9e-09
+
+  # tonne/mm^3 (assumed).
+  cartilage_density: 1.1e-09
+
+  # Body held fixed (ground).
+  fixed_body: "femur"
+
+# Load cases (laxity, passive_flexion, gait, dynamic_mri, anterior_laxity_peer), each selected by
+# `kind`.
+cases:
+  - name: "laxity_ap"
+    kind: "laxity"
+    dof: "ap"
+    magnitude: 80.0
+    flexion_deg: [0.0, 30.0, 60.0]
+  - name: "passive"
+    kind: "passive_flexion"
+    max_flexion_deg: 90.0
+
+# Conditions (intact, acl_deficient, pcl_residual, hamstrings, explicit changes, sweeps).
+conditions:
+  - name: "intact"
+    preset: "intact"
+  - name: "acl_deficient"
+    preset: "acl_deficient"
+  - name: "pcl"
+    preset: "pcl_residual"
+    sweep_values: [0.9, 0.5, 0.15]
 
 # Run controls of the bundled explicit solver.
 solver:
@@ -235,6 +436,10 @@ solver:
   # Fixed time step [s]; 0 = computed from the model. A value above the stable step is refused
   # (SolverError) unless mass scaling is used.
   dt: 0.0
+
+  # Refuse a fixed dt above the estimated stable step (False: the user takes responsibility;
+  # instability is then caught by the NaN / energy checks).
+  check_dt: true
 
   # Refuse runs that would need more increments than this.
   max_steps: 50000000
@@ -262,8 +467,10 @@ solver:
   control_stiffness: 0.3
 
   # Runaway check: stop when the energy balance error exceeds this fraction of the largest energy
-  # term (after a small absolute floor).
-  energy_tolerance: 0.05
+  # term (plus energy_floor). Near the stability limit the balance of central differences
+  # oscillates by ~(omega dt)^2/8, so this is a guard against instability, not an accuracy
+  # criterion.
+  energy_tolerance: 0.5
 
   # Absolute floor of the energy balance check [N mm].
   energy_floor: 1.0
@@ -273,6 +480,9 @@ solver:
 
   # Write a VTU/PVD series next to results.h5.
   write_vtk: true
+
+  # At most this many frames (evenly subsampled) in the VTU series.
+  vtk_max_frames: 60
 
 # Measured trials for `kneeprep loop`.
 measured:
