@@ -24,7 +24,7 @@ class SurfaceParams(BaseModel):
         "taubin", description="Mesh smoothing after marching cubes: 'taubin' (lambda/mu, "
                               "volume preserving low-pass) or 'none'.")
     smoothing_iterations: int = Field(
-        10, ge=0, le=500, description="Number of Taubin lambda/mu iteration pairs.")
+        20, ge=0, le=500, description="Number of Taubin lambda/mu iteration pairs.")
     taubin_lambda: float = Field(0.5, gt=0.0, lt=1.0, description="Taubin shrink step lambda.")
     taubin_mu: float = Field(-0.53, lt=0.0, gt=-1.0,
                              description="Taubin inflate step mu (|mu| slightly > lambda).")
@@ -39,8 +39,10 @@ class SurfaceParams(BaseModel):
                           "structure gets one outer surface).")
     max_volume_change: float = Field(
         0.02, gt=0.0, lt=1.0,
-        description="Largest allowed relative change of enclosed volume between the voxel "
-                    "boundary surface and the final surface; exceeding it raises MeshError.")
+        description="Largest allowed relative change of enclosed volume caused by smoothing "
+                    "and decimation (measured against the marching-cubes surface of the "
+                    "unsmoothed binary, before the final volume restoration); exceeding it "
+                    "raises MeshError.")
 
 
 class QualityThresholds(BaseModel):
