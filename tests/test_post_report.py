@@ -195,3 +195,23 @@ def test_write_report_errors(tmp_path):
         write_report(tmp_path, tmp_path / "r")
     with pytest.raises(KneeprepError, match="build directory not found"):
         write_report(tmp_path / "nope", tmp_path / "r")
+
+
+def test_run_post_from_deck_and_results_files(tmp_path):
+    """run_post on real files: the native deck writer (formats) and the solver's results writer."""
+    results_io = pytest.importorskip("kneeprep.solver.results_io", reason="solver results_io not in this tree yet")
+    from kneeprep.formats.native import write_kdeck
+    m, r, truth = make_case("left", n=12)
+    write_kdeck(m, tmp_path / "case.kdeck")
+    results_io.write_results(r, tmp_path / "results.h5")
+    s = run_post(tmp_path / "case.kdeck", tmp_path / "results.h5", tmp_path / "out", "left")
+    kin = read_csv(tmp_path / "out" / "kinematics.csv")
+    for k in ("tf_flexion_deg", "tf_valgus_deg", "tf_external_deg", "tf_lateral_mm", "pf_lateral_tilt_deg"):
+        np.testing.assert_allclose(kin[k], truth[k], atol=1e-9, err_msg=k)
+    assert s["inputs"]["results"][0].endswith("results.h5") and len(s["inputs"]["kdeck"][1]) == 64
+    assert set(s["plateau_outline"]) == {"medial_tibial_cartilage", "lateral_tibial_cartilage"}
+    med = np.asarray(s["plateau_outline"]["medial_tibial_cartilage"])
+    assert med[:, 0].max() < 0 < np.asarray(s["plateau_outline"]["lateral_tibial_cartilage"])[:, 0].min()
+    from kneeprep.errors import KneeprepError
+    with pytest.raises(KneeprepError, match="solver results not found"):
+        run_post(tmp_path / "case.kdeck", tmp_path / "none.h5", tmp_path / "out2", "left")
