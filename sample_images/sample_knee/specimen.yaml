@@ -1,0 +1,34 @@
+# The bundled sample specimen: a real right-knee label map (pyMSKT, MIT; see SOURCE.md) from which
+# CT-like and MR-like grey-level volumes were synthesised (generate.py), the MR with a known rigid
+# misalignment (truth.json). Landmarks (bone seeds, epicondyles, plateau, patella points) were
+# derived geometrically from the label map, not digitized. Ligament attachments are mapped from
+# the lenhart2015 atlas (estimated).
+specimen:
+  id: sample_knee
+  side: right
+  description: pyMSKT knee label map with synthesised CT and MR
+
+images:
+  ct: {path: ct.nii.gz}
+  mr: {path: mr.nii.gz}
+
+landmarks:
+  path: landmarks.mrk.json
+
+ligaments:
+  source: landmarks          # no ligament points in the file: attachments come from the atlas
+  atlas: true
+
+menisci:
+  enabled: false             # rigid-cartilage model; the menisci are still meshed by the mesh stage
+
+cases:
+  - name: laxity_ap
+    kind: laxity
+    dof: ap
+    magnitude: 80.0
+    flexion_deg: [30.0]
+
+conditions:
+  - {name: intact, preset: intact}
+  - {name: acl_deficient, preset: acl_deficient}
