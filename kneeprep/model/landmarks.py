@@ -39,6 +39,14 @@ class Landmarks:
                                 f"known: {', '.join(sorted(self.points)) or '(none)'}")
         return self.points[name]
 
+    def region_names(self, prefix: str) -> list[str]:
+        """Names of the points of :meth:`region` ``prefix`` in the same order."""
+        if prefix in self.points:
+            return [prefix]
+        idx = [(int(n[len(prefix) + 1:]), n) for n in self.points
+               if n.startswith(prefix + "_") and n[len(prefix) + 1:].isdigit()]
+        return [n for _, n in sorted(idx)]
+
     def region(self, prefix: str) -> np.ndarray | None:
         """Points named ``prefix`` or ``prefix_<i>`` (i = 1, 2, ...), as (n, 3) in index order;
         None if there are none."""
@@ -222,7 +230,9 @@ def snap_to_bone(points, bone: str, bones: dict, *, max_distance: float = 5.0,
         if nearest > max_distance:
             raise KneeprepError(f"landmark {names[i]}: {nearest:.2f} mm from the nearest bone surface "
                                 f"(limit {max_distance} mm): far from any bone (wrong frame or units?)")
-        for other, v in d_other.items():
+        if d_other:
+            other = min(d_other, key=lambda o: d_other[o][i])
+            v = d_other[other]
             if v[i] < d[i] and d[i] > 0.5:
                 raise KneeprepError(f"landmark {names[i]}: declared on {bone} but it is closer to {other} "
                                     f"({v[i]:.2f} mm) than to {bone} ({d[i]:.2f} mm): wrong bone?")

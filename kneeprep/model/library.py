@@ -329,11 +329,18 @@ def ligament_springs(model, lig, landmarks, *, side: str = "right", atlas_surfac
         rb = landmarks.region(f"{s}_{bb}") if landmarks is not None else None
         damping = ovd.get("damping", lig.damping)
         if ra is not None and rb is not None:
+            moved_a = moved_b = np.zeros(d.n_bundles)
+            if lig.snap:  # check and snap every digitized point, then the fibers spread between them
+                ra, raw_a = snap_to_bone(ra, ba, bones, max_distance=lig.snap_max_distance,
+                                         names=landmarks.region_names(f"{s}_{ba}"))
+                rb, raw_b = snap_to_bone(rb, bb, bones, max_distance=lig.snap_max_distance,
+                                         names=landmarks.region_names(f"{s}_{bb}"))
             pa, pb = distribute_fibers(ra, rb, d.n_bundles)
-            moved_a = moved_b = np.zeros(len(pa))
             if lig.snap:
-                pa, moved_a = snap_to_bone(pa, ba, bones, max_distance=lig.snap_max_distance, names=[f"{s}_{ba}"] * len(pa))
-                pb, moved_b = snap_to_bone(pb, bb, bones, max_distance=lig.snap_max_distance, names=[f"{s}_{bb}"] * len(pb))
+                pa, fa = snap_to_bone(pa, ba, bones, max_distance=np.inf, check_other=False)
+                pb, fb = snap_to_bone(pb, bb, bones, max_distance=np.inf, check_other=False)
+                moved_a = np.full(len(pa), raw_a.max()) + fa
+                moved_b = np.full(len(pb), raw_b.max()) + fb
             kw = {"slack_length": ovd["slack_length"]} if "slack_length" in ovd else {"reference_strain": d.reference_strain}
             new = make_bundles(s, ba, pa, bb, pb, stiffness=d.stiffness, linear_strain=d.linear_strain, damping=damping,
                                min_length=lig.min_length, **kw)

@@ -59,17 +59,19 @@ def directions(model: Model, side: str) -> dict[str, np.ndarray]:
             "femur_superior": fs, "tibia_origin": T[:3, 3].copy()}
 
 
-def _smooth(t0, t1, v0, v1, n=11):
-    """Samples of a quintic smooth step from (t0, v0) to (t1, v1)."""
+def _smooth(t0, t1, v0, v1, n=11, shape="quintic"):
+    """Samples of a smooth step from (t0, v0) to (t1, v1): quintic 10s^3-15s^4+6s^5 or cubic
+    3s^2-2s^3 (the shape of the peer anterior-laxity flexion input)."""
     s = np.linspace(0.0, 1.0, n)
-    w = s ** 3 * (10 - 15 * s + 6 * s * s)
+    w = s ** 3 * (10 - 15 * s + 6 * s * s) if shape == "quintic" else s * s * (3 - 2 * s)
     return list(t0 + (t1 - t0) * s), list(v0 + (v1 - v0) * w)
 
 
 class _Timeline:
     """Builds steps and piecewise-linear amplitudes together."""
 
-    def __init__(self, channels):
+    def __init__(self, channels, shape="quintic", n=11):
+        self.shape, self.n = shape, n
         self.t = 0.0
         self.steps: list[Step] = []
         self.curves = {c: ([0.0], [0.0]) for c in channels}
@@ -79,7 +81,7 @@ class _Timeline:
         for c, (ts, vs) in self.curves.items():
             v0 = vs[-1]
             if c in targets and targets[c] != v0:
-                tt, vv = _smooth(t0, t1, v0, float(targets[c]))
+                tt, vv = _smooth(t0, t1, v0, float(targets[c]), n=self.n, shape=self.shape)
                 ts += tt[1:]
                 vs += vv[1:]
             else:
@@ -182,13 +184,19 @@ def peer_anterior_laxity_case(model: Model, case, side: str) -> Model:
     flex 0 -> 25 deg, hold, anterior force 0 -> 100 N on the tibia 100 mm below its origin,
     expressed in the tibia frame."""
     d = directions(model, side)
-    tl = _Timeline(["flexion", "force"])
+    tl = _Timeline(["flexion", "force"], shape="cubic", n=41)
     c, o = case.damping, case.output_interval
     tl.step("settle", case.settle, c, o)
     tl.step("flex", case.flex_time, c, o, flexion=np.radians(case.flexion_deg))
     tl.step("hold", case.hold_time, c, o)
     tl.step("pull", case.ramp_time, c, o, force=1.0)
     point = d["tibia_origin"] - case.point_below_origin * d["superior"]
+    if case.load_file is not None:  # the peer's own force history, as a factor of case.force
+        cols = _read_table(case.load_file, ["time_s", "tibia_proximal_r_force_vx_N"])
+        f = cols["tibia_proximal_r_force_vx_N"] / case.force
+        t_end = tl.t
+        tt = np.concatenate([cols["time_s"], [max(t_end, cols["time_s"][-1])]])
+        tl.curves["force"] = (list(tt), list(np.concatenate([f, [f[-1]]])))
     loads = [_flexion_load(d, f"{case.name}_flexion"),
              Load("anterior_force", "force", "tibia", vector=d["anterior"].copy(), point=point, magnitude=case.force,
                   amplitude=f"{case.name}_force", frame="tibia")]

@@ -176,6 +176,7 @@ class PeerAnteriorLaxityCase(_CaseBase):
     ramp_time: float = Field(1.0, gt=0, description="s")
     point_below_origin: float = Field(100.0, description="mm below the tibial frame origin (OpenSim py = -0.1 m)")
     axial_preload: float = Field(0.0, ge=0, description="N (the peer protocol has none; gravity and muscles seat it there)")
+    load_file: Path | None = Field(None, description="Peer external_loads.csv (time_s, tibia_proximal_r_force_vx_N): use its force history exactly instead of a smooth ramp.")
 
 
 LoadCaseParams = Annotated[Union[LaxityCase, PassiveFlexionCase, GaitCase, DynamicMRICase, PeerAnteriorLaxityCase],
