@@ -105,6 +105,48 @@ def _first_line(exc: Exception) -> str:
     return lines[-1] if lines else type(exc).__name__
 
 
+def _nifti_check(path: Path) -> None:
+    """ITK's NIfTI reader does not notice a truncated file (it returns zeros or garbage): check
+    that the data the header promises are all there (gzip streams are decompressed to count)."""
+    import gzip
+    import struct
+
+    opener = gzip.open if path.name.lower().endswith(".gz") else open
+    try:
+        with opener(path, "rb") as fh:
+            hdr = fh.read(540)
+            if len(hdr) < 348:
+                raise ImageError(f"{path}: truncated NIfTI header ({len(hdr)} bytes)")
+            for end in "<>":
+                n = struct.unpack(end + "i", hdr[:4])[0]
+                if n in (348, 540):
+                    break
+            else:
+                raise ImageError(f"{path}: not a NIfTI file (header size field {hdr[:4]!r})")
+            if n == 348:
+                dim = struct.unpack(end + "8h", hdr[40:56])
+                bitpix = struct.unpack(end + "h", hdr[72:74])[0]
+                offset = int(struct.unpack(end + "f", hdr[108:112])[0])
+            else:
+                dim = struct.unpack(end + "8q", hdr[16:80])
+                bitpix = struct.unpack(end + "h", hdr[14:16])[0]
+                offset = int(struct.unpack(end + "q", hdr[168:176])[0])
+            nd = max(1, min(7, dim[0]))
+            need = offset + int(np.prod([max(1, d) for d in dim[1:nd + 1]], dtype=np.int64)) * bitpix // 8
+            have = len(hdr)
+            while True:
+                chunk = fh.read(1 << 22)
+                if not chunk:
+                    break
+                have += len(chunk)
+                if have >= need:
+                    break
+    except (OSError, EOFError, gzip.BadGzipFile) as exc:
+        raise ImageError(f"{path}: cannot read image (unreadable or truncated file): {exc}") from None
+    if have < need:
+        raise ImageError(f"{path}: truncated NIfTI file: header promises {need} bytes, file holds {have}")
+
+
 def read_image(path: str | os.PathLike, series_uid: str | None = None):
     """Read a 3-D image with its physical geometry.
 
@@ -138,6 +180,8 @@ def read_image(path: str | os.PathLike, series_uid: str | None = None):
         if suf not in SUFFIXES + (".dcm",):
             raise ImageError(f"{p}: unknown image format {suf!r} (expected a DICOM folder or one of "
                              f"{', '.join(SUFFIXES)})")
+        if suf in (".nii", ".nii.gz"):
+            _nifti_check(p)
         try:
             img = sitk.ReadImage(str(p))
             # Force the pixel buffer to be fully decoded now (truncated data fails here).
@@ -174,6 +218,22 @@ def write_image(img, path: str | os.PathLike, compress: bool = True) -> Path:
     path = Path(path)
     if _suffix(path) not in SUFFIXES:
         raise ImageError(f"{path}: cannot write format {_suffix(path)!r} (use one of {', '.join(SUFFIXES)})")
+    if _suffix(path) in (".nhdr", ".mhd"):
+        # Detached header + data file: write both under their final names in a temporary
+        # folder, then move the data file(s) first and the header last.
+        import shutil
+        import tempfile
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmpdir = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+        try:
+            sitk.WriteImage(img, str(tmpdir / path.name), compress)
+            for f in sorted(tmpdir.iterdir(), key=lambda q: q.name == path.name):
+                os.chmod(f, 0o644)
+                os.replace(f, path.parent / f.name)
+        finally:
+            shutil.rmtree(tmpdir, ignore_errors=True)
+        return path
     with atomic_path(path) as tmp:
         sitk.WriteImage(img, str(tmp), compress)
         os.chmod(tmp, 0o644)  # mkstemp creates 0600; images are ordinary readable outputs
