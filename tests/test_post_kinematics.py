@@ -198,3 +198,72 @@ def test_nan_frames_pass_through():
     T[1] = np.nan
     out = grood_suntay(np.eye(4), T, "right")
     assert np.isnan(out["tf_flexion_deg"][1]) and out["tf_flexion_deg"][0] == 0.0
+
+
+_OPENSIM_SCRIPT = r'''
+import json, os, sys
+import numpy as np
+import opensim as osim
+rng = np.random.default_rng(int(sys.argv[1]))
+out, alive = [], []   # keep every SWIG object alive until os._exit (their destructors crash in any order)
+for k in range(int(sys.argv[2])):
+    m = osim.Model()
+    fem = osim.Body("femur", 1.0, osim.Vec3(0), osim.Inertia(0.1, 0.1, 0.1))
+    tib = osim.Body("tibia", 1.0, osim.Vec3(0), osim.Inertia(0.1, 0.1, 0.1))
+    m.addBody(fem); m.addBody(tib)
+    o, r = rng.normal(0, 50, 3), rng.uniform(-3, 3, 3)
+    m.addJoint(osim.WeldJoint("weld", m.getGround(), osim.Vec3(*o), osim.Vec3(*r), fem, osim.Vec3(0), osim.Vec3(0)))
+    st, keep = osim.SpatialTransform(), []
+    names = ["flex", "add", "rot", "tx", "ty", "tz"]
+    # the lenhart2015 knee_r CustomJoint: rotations about z, x, y then translations along the parent x, y, z
+    for i, (ax, nm) in enumerate(zip([(0, 0, 1), (1, 0, 0), (0, 1, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1)], names)):
+        ta, arr, f = st.getTransformAxis(i), osim.ArrayStr(), osim.LinearFunction(1.0, 0.0)
+        arr.append(nm); keep.append((arr, f))
+        ta.setCoordinateNames(arr); ta.setAxis(osim.Vec3(*ax)); ta.setFunction(f)
+    cj = osim.CustomJoint("knee", fem, tib, st)
+    m.addJoint(cj)
+    s = m.initSystem()
+    alive.append((m, fem, tib, st, keep, cj, s))
+    q = list(np.r_[np.radians([rng.uniform(-10, 120), rng.uniform(-20, 20), rng.uniform(-40, 40)]), rng.normal(0, 10, 3)])
+    for nm, v in zip(names, q):
+        m.getCoordinateSet().get(nm).setValue(s, float(v), False)
+    m.realizePosition(s)
+    def T(b):
+        X = b.getTransformInGround(s)
+        M = np.eye(4)
+        for i in range(3):
+            for j in range(3):
+                M[i, j] = X.R().get(i, j)
+            M[i, 3] = X.p().get(i)
+        return M.tolist()
+    out.append({"q": q, "femur": T(fem), "tibia": T(tib)})
+sys.stdout.write(json.dumps(out)); sys.stdout.flush()
+os._exit(0)   # skip interpreter teardown: the SWIG objects crash when garbage-collected in this order
+'''
+
+
+def test_against_opensim_customjoint(tmp_path):
+    """Third implementation: OpenSim/Simbody's CustomJoint (as lenhart2015's knee_r: z, x, y rotations, translations
+    along the femoral axes) poses the tibia from six coordinates; our Grood-Suntay angles and 'femoral' translations
+    must return them (right knee: flexion = -q_z, valgus = -q_x, external = -q_y)."""
+    import importlib.util
+    import json
+    import subprocess
+    import sys
+    if importlib.util.find_spec("opensim") is None:
+        pytest.skip("opensim not installed (pip install opensim; test extra)")
+    script = tmp_path / "osim_poses.py"
+    script.write_text(_OPENSIM_SCRIPT)
+    run = subprocess.run([sys.executable, str(script), "4", "25"], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr[-2000:]
+    data = json.loads(run.stdout)
+    Tf = np.array([d["femur"] for d in data])
+    Tt = np.array([d["tibia"] for d in data])
+    q = np.array([d["q"] for d in data])
+    out = grood_suntay(Tf, Tt, "right", translation="femoral")
+    np.testing.assert_allclose(out["tf_flexion_deg"], -np.degrees(q[:, 0]), atol=1e-9)
+    np.testing.assert_allclose(out["tf_valgus_deg"], -np.degrees(q[:, 1]), atol=1e-9)
+    np.testing.assert_allclose(out["tf_external_deg"], -np.degrees(q[:, 2]), atol=1e-9)
+    np.testing.assert_allclose(out["tf_anterior_mm"], q[:, 3], atol=1e-9)
+    np.testing.assert_allclose(out["tf_superior_mm"], q[:, 4], atol=1e-9)
+    np.testing.assert_allclose(out["tf_lateral_mm"], q[:, 5], atol=1e-9)
