@@ -305,6 +305,9 @@ def ligament_springs(model, lig, landmarks, *, side: str = "right", atlas_surfac
     bones = {b.name: b.surfaces["bone"] for b in model.bodies if "bone" in b.surfaces}
     explicit = lig.structures is not None
     structures = list(lig.structures) if explicit else [s for s in LIBRARY if s not in ("ALS", "QT")] + ["ALS", "QT"]
+    dup = sorted({s for s in structures if structures.count(s) > 1})
+    if dup:
+        raise KneeprepError(f"ligaments.structures: duplicate structure name(s) {dup}")
     for s in structures:
         if s not in LIBRARY:
             raise KneeprepError(f"ligaments.structures: unknown structure {s!r}; known: {', '.join(LIBRARY)}")

@@ -159,6 +159,8 @@ def reduce_states(src: Path, dest: Path, comment: str) -> None:
 def convert_trials(src: Path, out: Path) -> None:
     # dynamic MRI measured body transforms: 4x4 in ground, translations m -> mm
     for trial in ("passive", "elastic"):
+        shutil.copyfile(src / "experimental_data/dynamic_mri" / f"{trial}_body_transformations.sto",
+                        out / "measured/dynamic_mri" / f"{trial}_body_transformations.sto")  # verbatim (m)
         names, data, _ = _read_sto(src / "experimental_data/dynamic_mri" / f"{trial}_body_transformations.sto")
         cols, out_names = [data[:, 0]], ["frame"]
         for j, n in enumerate(names[1:], start=1):

@@ -1,22 +1,18 @@
-# The lenhart2015 healthy right knee (OpenSim-JAM, Apache-2.0; see SOURCE.md and LICENSE):
-# a specimen that starts from surfaces (mm, model frame = OpenSim tibia_proximal_r at the
-# reference pose: +x anterior, +y superior, +z lateral) and a ligament table instead of
-# digitized landmarks.
+# lenhart2015 healthy right knee (OpenSim-JAM, Apache-2.0; see SOURCE.md): a specimen that
+# starts from surfaces already in the model frame (OpenSim tibia_proximal_r, mm).
+schema_version: 1
 specimen:
   id: lenhart2015
   side: right
-  description: lenhart2015 knee (Lenhart et al. 2015; menisci Smith et al. 2019), surfaces from OpenSim-JAM
-
-structures: [femur, tibia, patella, fibula, femoral_cartilage, medial_tibial_cartilage,
-             lateral_tibial_cartilage, patellar_cartilage, medial_meniscus, lateral_meniscus]
+  description: "Lenhart et al. 2015 knee (MRI of one healthy female subject), menisci from Smith et al. 2019"
 
 surfaces:
   files:
-    femur: surfaces/femur_subchondral_bone.stl     # no closed femur bone exists for this subject
+    femur: surfaces/femur_subchondral_bone.stl   # no closed femur bone exists for this subject
     tibia: surfaces/tibia.stl
     patella: surfaces/patella.stl
     fibula: surfaces/fibula.stl
-    femoral_cartilage: surfaces/femoral_cartilage.stl   # an open articular sheet
+    femoral_cartilage: surfaces/femoral_cartilage.stl
     medial_tibial_cartilage: surfaces/medial_tibial_cartilage.stl
     lateral_tibial_cartilage: surfaces/lateral_tibial_cartilage.stl
     patellar_cartilage: surfaces/patellar_cartilage.stl
@@ -24,17 +20,29 @@ surfaces:
     lateral_meniscus: surfaces/lateral_meniscus.stl
 
 ligaments:
-  source: table
+  source: table                 # the table is this knee's own ligament set (model frame)
   table: ligaments/ligaments_lenhart2015.csv
-  linear_strain: 0.03        # e_l; OpenSim transition_strain = 2 e_l = 0.06
+  slack_from: table             # slack lengths of lenhart2015.osim (reproduce the SIMM reference strains)
+  linear_strain: 0.03           # e_l; OpenSim transition_strain = 2 e_l = 0.06
 
 menisci:
-  enabled: false             # rigid-cartilage model; set true to add the morphed hex menisci
+  enabled: false                # set true once the mesh stage gives OUT/mesh/<meniscus>.vtu
+
+contact:
+  cartilage: {law: linear, friction: 0.01}   # slope from the elastic foundation (E 5 MPa, nu 0.45, 4 mm)
 
 cases:
-  - name: anterior_laxity_peer   # the peer simulator's protocol: settle, flex to 25 deg, 0 -> 100 N anterior
-    kind: anterior_laxity_peer
+  - {kind: anterior_laxity_peer, name: anterior_laxity_peer,
+     load_file: reference_simulations/anterior_laxity/external_loads.csv}
+  - {kind: passive_flexion, name: passive_flexion, max_flexion_deg: 90}
+  - {kind: dynamic_mri, name: dynamic_mri_inertia, protocol: measured/dynamic_mri/kfec_inertia.csv}
+  - {kind: dynamic_mri, name: dynamic_mri_elastic, protocol: measured/dynamic_mri/kfec_elastic.csv}
 
 conditions:
   - {name: intact, preset: intact}
   - {name: acl_deficient, preset: acl_deficient}
+
+measured:
+  # pairing of the measured "passive" trial with the inertial-load protocol is assumed
+  - {path: measured/dynamic_mri/passive_body_transformations.sto, case: dynamic_mri_inertia, condition: intact, role: fit}
+  - {path: measured/dynamic_mri/elastic_body_transformations.sto, case: dynamic_mri_elastic, condition: intact, role: holdout}

@@ -1,0 +1,121 @@
+"""Assembly: bodies and mass properties, contact laws, bad input, the assemble and deck stages."""
+import shutil
+
+import numpy as np
+import pytest
+
+from kneeprep.errors import KneeprepError
+from kneeprep.model.assemble import LENHART2015_DIR, build_lenhart2015_model, build_model, lenhart2015_surfaces
+from kneeprep.model.contact import elastic_foundation_stiffness, law_from_params, mass_properties, pressure
+from kneeprep.model.model import ContactPair, TriSurface
+from kneeprep.model.params import ContactLawParams, ContactParams, LigamentsParams
+
+
+def _box(lo, hi):
+    import trimesh
+    m = trimesh.creation.box(bounds=[lo, hi])
+    return TriSurface(np.asarray(m.vertices), np.asarray(m.faces))
+
+
+def test_mass_properties_boxes_analytic():
+    rho = 1.9e-9
+    a, b, c = 10.0, 20.0, 30.0
+    mp = mass_properties([_box([0, 0, 0], [a, b, c])], rho)
+    m = a * b * c * rho
+    assert mp["mass"] == pytest.approx(m, rel=1e-12)
+    np.testing.assert_allclose(mp["com"], [a / 2, b / 2, c / 2])
+    np.testing.assert_allclose(np.diag(mp["inertia"]), m / 12 * np.array([b * b + c * c, a * a + c * c, a * a + b * b]),
+                               rtol=1e-10)
+    # two unit-density cubes 10 mm apart along x: parallel-axis theorem about the common com
+    two = mass_properties([_box([0, 0, 0], [1, 1, 1]), _box([10, 0, 0], [11, 1, 1])], 1.0)
+    assert two["mass"] == pytest.approx(2.0)
+    np.testing.assert_allclose(two["com"], [5.5, 0.5, 0.5])
+    assert two["inertia"][1, 1] == pytest.approx(2 * (1 / 6) + 2 * 25.0)
+    assert two["inertia"][0, 0] == pytest.approx(2 * (1 / 6))
+
+
+def test_pressure_laws():
+    k = elastic_foundation_stiffness(5.0, 0.45, 4.0)
+    assert k == pytest.approx(5.0 * 0.55 / (1.45 * 0.1) / 4.0)
+    lin = ContactPair("a", ("f", "s"), ("t", "s"), "linear", {"stiffness": k})
+    np.testing.assert_allclose(pressure(lin, [-0.1, 0.0, 0.2]), [0, 0, 0.2 * k])
+    ex = ContactPair("b", ("f", "s"), ("t", "s"), "exponential", {"p0": 2.0, "c0": 0.1})
+    p = pressure(ex, [-0.2, -0.1, 0.0, 0.05])
+    assert p[0] == 0 and p[1] == pytest.approx(0.0, abs=1e-12) and p[2] == pytest.approx(2.0) and p[3] > 2.0
+    law, par, table, mu = law_from_params(ContactLawParams(law="tabular", overclosure=[0, 0.1, 0.3],
+                                                           pressure=[0, 1.0, 5.0]))
+    tab = ContactPair("c", ("f", "s"), ("t", "s"), law, par, table, mu)
+    np.testing.assert_allclose(pressure(tab, [0.05, 0.2, 0.5]), [0.5, 3.0, 9.0])
+    with pytest.raises(KneeprepError, match="tabular"):
+        law_from_params(ContactLawParams(law="tabular", overclosure=[0, 0.1], pressure=[1, 2]))
+
+
+@pytest.fixture(scope="module")
+def lenhart():
+    return build_lenhart2015_model()
+
+
+def test_lenhart2015_model_structure(lenhart):
+    m = lenhart
+    assert [b.name for b in m.bodies] == ["femur", "tibia", "patella"]
+    assert m.body("femur").fixed and not m.body("tibia").fixed
+    assert set(m.body("tibia").surfaces) == {"bone", "fibula", "medial_tibial_cartilage", "lateral_tibial_cartilage"}
+    assert {c.name for c in m.contacts} == {"tf_medial", "tf_lateral", "pf"}
+    c = {c.name: c for c in m.contacts}["pf"]
+    assert c.master == ("femur", "femoral_cartilage") and c.slave == ("patella", "patellar_cartilage")
+    assert c.friction == 0.01 and c.params["stiffness"] == pytest.approx(elastic_foundation_stiffness(5, 0.45, 4))
+    # patella: volume of the closed bone x 1.9e-9 tonne/mm^3 (about 2 g/cm^3 bone)
+    import trimesh
+    pm = trimesh.Trimesh(m.body("patella").surfaces["bone"].vertices, m.body("patella").surfaces["bone"].faces)
+    assert m.body("patella").mass == pytest.approx(pm.volume * 1.9e-9, rel=1e-9)
+    from kneeprep.formats.check import check_model
+    assert check_model(m) == []
+
+
+def test_bad_input_duplicate_zero_length_unknown(tmp_path):
+    surfs = lenhart2015_surfaces()
+    with pytest.raises(KneeprepError, match="duplicate structure"):
+        build_model(surfs, ligaments=LigamentsParams(structures=["LCL", "LCL"]))
+    with pytest.raises(KneeprepError, match="unknown structure"):
+        build_model(surfs, ligaments=LigamentsParams(structures=["XCL"]))
+    with pytest.raises(KneeprepError, match="unknown pair"):
+        build_model(surfs, ligaments=LigamentsParams(structures=[]), contact=ContactParams(pairs=["tf_middle"]))
+    src = (LENHART2015_DIR / "ligaments" / "ligaments_lenhart2015.csv").read_text().splitlines()
+    head, row = src[0], src[1].split(",")
+    row[7:10] = row[3:6]  # tibial point = femoral point: zero length
+    bad = tmp_path / "zero.csv"
+    bad.write_text(head + "\n" + ",".join(row) + "\n")
+    with pytest.raises(KneeprepError, match="length"):
+        build_model(surfs, ligaments=LigamentsParams(source="table", table=bad))
+    dup = tmp_path / "dup.csv"
+    dup.write_text("\n".join([head, src[1], src[1]]) + "\n")
+    with pytest.raises(KneeprepError, match="duplicate bundle"):
+        build_model(surfs, ligaments=LigamentsParams(source="table", table=dup))
+    with pytest.raises(KneeprepError, match="no surface for bone"):
+        build_model({k: v for k, v in surfs.items() if k != "tibia"})
+
+
+@pytest.mark.slow
+def test_assemble_and_deck_stages(tmp_path):
+    from kneeprep.formats.native import read_kdeck
+    from kneeprep.layout import Layout
+    from kneeprep.model.assemble import run_assemble, run_decks
+    from kneeprep.specimen import load_specimen
+    spec = load_specimen(LENHART2015_DIR / "specimen.yaml")
+    layout = Layout.of(tmp_path / "out")
+    layout.surfaces.mkdir(parents=True)
+    for s, p in spec.data.surfaces.files.items():  # what the surfaces stage does for a surface specimen
+        shutil.copyfile(p, layout.surface(s))
+    summary = run_assemble(spec, layout, layout.assemble)
+    assert summary["springs"] == 75 and summary["estimated"] == 0
+    import json
+    rep = json.loads((layout.assemble / "assemble_report.json").read_text())
+    assert len(rep["springs"]) == 75 and all("strain_ref" in r and "estimated" in r for r in rep["springs"])
+    base = read_kdeck(layout.model)
+    assert len(base.springs) == 75 and not base.steps
+    done = run_decks(layout.model, spec.data.cases[:2], spec.data.conditions, layout.root)
+    assert set(done) == {f"{c}/{k}" for c in ("intact", "acl_deficient") for k in ("anterior_laxity_peer", "passive_flexion")}
+    acld = read_kdeck(layout.kdeck("acl_deficient", "anterior_laxity_peer"))
+    assert not any(s.structure.startswith("ACL") for s in acld.springs) and len(acld.springs) == 63
+    assert acld.meta["condition"] == "acl_deficient" and acld.total_time() == pytest.approx(3.0)
+    assert layout.inp("intact", "passive_flexion").exists()
