@@ -106,7 +106,8 @@ def _mesh_run(spec: Specimen, layout: Layout, out: Path) -> dict:
 # -- assemble -----------------------------------------------------------------
 def _assemble_inputs(spec: Specimen, layout: Layout) -> list[Path]:
     p = [layout.surface(s) for s in spec.data.structures]
-    p += [layout.hex_mesh(s) for s in _soft(spec) if s in MENISCI or spec.data.mesh.get("deformable_cartilage")]
+    if spec.data.menisci.enabled:
+        p += [layout.hex_mesh(s) for s in spec.data.structures if s in MENISCI]
     if spec.data.landmarks:
         p.append(spec.data.landmarks.path)
     return p + list(spec.data.overlays)
