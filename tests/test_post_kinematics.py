@@ -267,3 +267,14 @@ def test_against_opensim_customjoint(tmp_path):
     np.testing.assert_allclose(out["tf_anterior_mm"], q[:, 3], atol=1e-9)
     np.testing.assert_allclose(out["tf_superior_mm"], q[:, 4], atol=1e-9)
     np.testing.assert_allclose(out["tf_lateral_mm"], q[:, 5], atol=1e-9)
+    # the converter of OpenSim-JAM coordinates (lenhart2015 sign: rotation angle = -knee_flex_r) gives the same
+    # table as Grood-Suntay on OpenSim's own poses, in every translation convention
+    from kneeprep.post.trials import opensim_coordinates_table
+    coords = {"time_s": np.arange(len(q), dtype=float), "knee_flex_r_deg": -np.degrees(q[:, 0]),
+              "knee_add_r_deg": np.degrees(q[:, 1]), "knee_rot_r_deg": np.degrees(q[:, 2]),
+              "knee_tx_r_mm": q[:, 3], "knee_ty_r_mm": q[:, 4], "knee_tz_r_mm": q[:, 5]}
+    for conv in ("floating", "projected", "tibial", "femoral"):
+        a = opensim_coordinates_table(coords, "right", translation=conv)
+        b = grood_suntay(Tf, Tt, "right", translation=conv)
+        for k in b:
+            np.testing.assert_allclose(a[k], b[k], atol=1e-9, err_msg=f"{conv} {k}")

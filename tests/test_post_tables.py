@@ -284,3 +284,23 @@ def test_sto_errors(tmp_path):
         ok = "\t".join(["1"] + [str(v) for v in np.eye(4).ravel()])
         (tmp_path / "d.sto").write_text(f"endheader\n{hdr}\n{ok}\n")
         tables.sto_kinematics(tmp_path / "d.sto")
+
+
+def test_transforms_csv_reads_like_sto(tmp_path):
+    """The sample_images CSV layout of the body transforms (mm, '_mm' translation columns) gives the same table."""
+    from kneeprep.post.trials import transforms_kinematics
+    t, T = tables.read_sto_transforms(DATA / "passive_body_transformations.sto")
+    hdr = ["frame"]
+    cols = [t]
+    for b, M in T.items():
+        for r in range(4):
+            for c in range(4):
+                hdr.append(f"{b}_T{r + 1}{c + 1}" + ("_mm" if c == 3 and r < 3 else ""))
+                cols.append(M[:, r, c])
+    body = "\n".join(",".join(repr(float(v)) for v in row) for row in np.array(cols).T)
+    (tmp_path / "p.csv").write_text("# comment line\n" + ",".join(hdr) + "\n" + body + "\n")
+    a = transforms_kinematics(tmp_path / "p.csv")
+    b = transforms_kinematics(DATA / "passive_body_transformations.sto")
+    assert list(a) == list(b)
+    for k in a:
+        np.testing.assert_allclose(a[k], b[k], atol=1e-9, err_msg=k)
