@@ -1,0 +1,324 @@
+"""Penalty contact of slave points on rigid master surfaces (numba kernels).
+
+Each slave point i (a vertex of a rigid slave surface with its area weight
+A_i = 1/3 of the adjacent triangle areas, or a hex surface node with 1/4 of the
+adjacent exterior face areas) is transformed into the master body's reference
+frame and looked up in the master's signed-distance grid (sdf.py).  With
+overclosure h = -d the pressure-overclosure law gives p(h) [MPa]; the normal
+force on the slave is p A_i n (n = master outward normal, grid gradient),
+the master gets the opposite force at the same point (action = reaction,
+moments about each com).  Regularised Coulomb friction:
+f_t = -mu p A_i v_t / sqrt(|v_t|^2 + v_r^2) with v_t the tangential slave
+velocity relative to the master.
+
+Laws (kneeprep.model.model.ContactPair):
+  0 linear       p = k h                       (h > 0)
+  1 exponential  p = p0/(e-1) s (e^s - 1), s = h/c0 + 1   (h > -c0, Abaqus form)
+  2 tabular      piecewise linear in (h, p), p = 0 below the first point,
+                 linear extrapolation beyond the last point.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+LAW_LINEAR = 0
+LAW_EXPONENTIAL = 1
+LAW_TABULAR = 2
+
+# per-pair output columns
+OUT_FX, OUT_FY, OUT_FZ, OUT_AREA, OUT_PA, OUT_PAX, OUT_PAY, OUT_PAZ, OUT_OMEGA2, OUT_NACTIVE, OUT_PMAX = range(11)
+N_OUT = 11
+
+
+@njit(cache=True)
+def law_eval(law, lp, tab, h):
+    """Pressure p [MPa], slope dp/dh [MPa/mm] and energy density integral
+    p dh [N/mm] at overclosure h [mm]."""
+    if law == LAW_LINEAR:
+        if h <= 0.0:
+            return 0.0, 0.0, 0.0
+        k = lp[0]
+        return k * h, k, 0.5 * k * h * h
+    if law == LAW_EXPONENTIAL:
+        p0 = lp[0]
+        c0 = lp[1]
+        s = h / c0 + 1.0
+        if s <= 0.0:
+            return 0.0, 0.0, 0.0
+        P = p0 / (np.e - 1.0)
+        es = np.exp(s)
+        p = P * s * (es - 1.0)
+        dp = P / c0 * (es - 1.0 + s * es)
+        U = c0 * P * ((s - 1.0) * es + 1.0 - 0.5 * s * s)
+        return p, dp, U
+    # tabular: tab (m, 2) rows (h_j, p_j), increasing h
+    m = tab.shape[0]
+    if m == 0 or h < tab[0, 0]:
+        return 0.0, 0.0, 0.0
+    U = 0.0
+    for j in range(m - 1):
+        h0 = tab[j, 0]
+        h1 = tab[j + 1, 0]
+        q0 = tab[j, 1]
+        q1 = tab[j + 1, 1]
+        slope = (q1 - q0) / (h1 - h0)
+        if h <= h1 or j == m - 2:
+            p = q0 + slope * (h - h0)
+            U += 0.5 * (q0 + p) * (h - h0)
+            return p, slope, U
+        U += 0.5 * (q0 + q1) * (h1 - h0)
+    # single-point table: constant pressure
+    return tab[0, 1], 0.0, tab[0, 1] * (h - tab[0, 0])
+
+
+def law_slope_estimate(law: int, lp: np.ndarray, tab: np.ndarray) -> float:
+    """Penalty slope dp/dh [MPa/mm] used for the time-step estimate: k (linear),
+    the slope at h = c0 (exponential), the largest segment slope (tabular)."""
+    if law == LAW_LINEAR:
+        return float(lp[0])
+    if law == LAW_EXPONENTIAL:
+        return float(law_eval(law, lp, tab, float(lp[1]))[1])
+    if len(tab) < 2:
+        return 0.0
+    return float(np.max(np.abs(np.diff(tab[:, 1]) / np.diff(tab[:, 0]))))
+
+
+@njit(cache=True, fastmath=True)
+def _sdf_dist(flat, base, nx, ny, nz, ox, oy, oz, inv_h, x, y, z, need_grad, out):
+    """Trilinear query of a flat (nx*ny*nz*4) grid starting at base. Returns
+    False outside the grid; out[0] = distance, out[1:4] = gradient if need_grad
+    or the distance is <= 0 (the caller passes need_grad for clearance laws)."""
+    fx = (x - ox) * inv_h
+    fy = (y - oy) * inv_h
+    fz = (z - oz) * inv_h
+    if fx < 0.0 or fy < 0.0 or fz < 0.0 or fx >= nx - 1 or fy >= ny - 1 or fz >= nz - 1:
+        return False
+    i = int(fx)
+    j = int(fy)
+    k = int(fz)
+    u = fx - i
+    v = fy - j
+    w = fz - k
+    sx = ny * nz * 4
+    sy = nz * 4
+    b = base + i * sx + j * sy + k * 4
+    u1 = 1.0 - u
+    v1 = 1.0 - v
+    w1 = 1.0 - w
+    a00 = u1 * v1
+    a10 = u * v1
+    a01 = u1 * v
+    a11 = u * v
+    out[0] = (w1 * (a00 * flat[b] + a10 * flat[b + sx] + a01 * flat[b + sy] + a11 * flat[b + sx + sy])
+              + w * (a00 * flat[b + 4] + a10 * flat[b + sx + 4] + a01 * flat[b + sy + 4]
+                     + a11 * flat[b + sx + sy + 4]))
+    if need_grad or out[0] <= 0.0:
+        for c in range(1, 4):
+            out[c] = (w1 * (a00 * flat[b + c] + a10 * flat[b + sx + c] + a01 * flat[b + sy + c]
+                            + a11 * flat[b + sx + sy + c])
+                      + w * (a00 * flat[b + 4 + c] + a10 * flat[b + sx + 4 + c]
+                             + a01 * flat[b + sy + 4 + c] + a11 * flat[b + sx + sy + 4 + c]))
+    return True
+
+
+@njit(cache=True)
+def contact_forces(master, slave_body, v_off, sv_loc, sv_node, sv_area,
+                   g_off, g_shape, g_origin, g_h, sdf, law, lp, tab_off, tab, mu, h_min, v_reg,
+                   c, Rp, v, pi, Ip, Q, com, inv_m, xn, vn, inv_mn, F, T, fn, out, dt):
+    """Add the forces of all contact pairs.
+
+    Writes per-pair statistics into out (npairs, N_OUT): total force on the
+    slave (3), contact area, sum p A, sum p A x (3) (for the centre of
+    pressure), omega^2 bound sum(dp/dh A_i w_i) of the active points (w_i =
+    inverse effective mass of the two bodies for the contact normal), number
+    of active points, peak pressure.
+    Returns (stored penalty energy [N mm], friction dissipation over dt [N mm]).
+    """
+    U = 0.0
+    D = 0.0
+    qv = np.empty(4)
+    p = np.empty(3)
+    A = np.empty((3, 3))
+    bvec = np.empty(3)
+    M = np.empty((3, 3))
+    tvec = np.empty(3)
+    f = np.empty(3)
+    for q in range(master.shape[0]):
+        for col in range(out.shape[1]):
+            out[q, col] = 0.0
+        m = master[q]
+        sb = slave_body[q]
+        # master reference-frame map x_ref = A x_world + bvec, A = R_pose^T = Q Rp^T
+        for i in range(3):
+            for j in range(3):
+                s = 0.0
+                for l in range(3):
+                    s += Q[m, i, l] * Rp[m, j, l]
+                A[i, j] = s
+        # t_pose = c - R_pose com ; bvec = -A t_pose = com - A c
+        for i in range(3):
+            bvec[i] = com[m, i] - (A[i, 0] * c[m, 0] + A[i, 1] * c[m, 1] + A[i, 2] * c[m, 2])
+        if sb >= 0:
+            # slave local (principal) -> master reference: M = A Rp_s, tvec = A c_s + bvec
+            for i in range(3):
+                for j in range(3):
+                    s = 0.0
+                    for l in range(3):
+                        s += A[i, l] * Rp[sb, l, j]
+                    M[i, j] = s
+                tvec[i] = A[i, 0] * c[sb, 0] + A[i, 1] * c[sb, 1] + A[i, 2] * c[sb, 2] + bvec[i]
+        nx = g_shape[q, 0]
+        ny = g_shape[q, 1]
+        nz = g_shape[q, 2]
+        ox = g_origin[q, 0]
+        oy = g_origin[q, 1]
+        oz = g_origin[q, 2]
+        inv_h = 1.0 / g_h[q]
+        base = g_off[q]
+        hmin = h_min[q]
+        lpq = lp[q]
+        tabq = tab[tab_off[q]:tab_off[q + 1]]
+        need_grad = hmin < 0.0
+        # master angular velocity (world)
+        wm = np.empty(3)
+        for r in range(3):
+            wm[r] = (Rp[m, r, 0] * pi[m, 0] / Ip[m, 0] + Rp[m, r, 1] * pi[m, 1] / Ip[m, 1]
+                     + Rp[m, r, 2] * pi[m, 2] / Ip[m, 2])
+        ws = np.zeros(3)
+        if sb >= 0:
+            for r in range(3):
+                ws[r] = (Rp[sb, r, 0] * pi[sb, 0] / Ip[sb, 0] + Rp[sb, r, 1] * pi[sb, 1] / Ip[sb, 1]
+                         + Rp[sb, r, 2] * pi[sb, 2] / Ip[sb, 2])
+        for iv in range(v_off[q], v_off[q + 1]):
+            if sb >= 0:
+                l0 = sv_loc[iv, 0]
+                l1 = sv_loc[iv, 1]
+                l2 = sv_loc[iv, 2]
+                xr0 = M[0, 0] * l0 + M[0, 1] * l1 + M[0, 2] * l2 + tvec[0]
+                xr1 = M[1, 0] * l0 + M[1, 1] * l1 + M[1, 2] * l2 + tvec[1]
+                xr2 = M[2, 0] * l0 + M[2, 1] * l1 + M[2, 2] * l2 + tvec[2]
+            else:
+                nd = sv_node[iv]
+                xr0 = A[0, 0] * xn[nd, 0] + A[0, 1] * xn[nd, 1] + A[0, 2] * xn[nd, 2] + bvec[0]
+                xr1 = A[1, 0] * xn[nd, 0] + A[1, 1] * xn[nd, 1] + A[1, 2] * xn[nd, 2] + bvec[1]
+                xr2 = A[2, 0] * xn[nd, 0] + A[2, 1] * xn[nd, 1] + A[2, 2] * xn[nd, 2] + bvec[2]
+            if not _sdf_dist(sdf, base, nx, ny, nz, ox, oy, oz, inv_h, xr0, xr1, xr2, need_grad, qv):
+                continue
+            h = -qv[0]
+            if h <= hmin:
+                continue
+            pr, dp, Ue = law_eval(law[q], lpq, tabq, h)
+            if pr <= 0.0:
+                continue
+            area = sv_area[iv]
+            U += Ue * area
+            # normal in world: R_pose grad = A^T grad
+            g0 = qv[1]
+            g1 = qv[2]
+            g2 = qv[3]
+            gn = np.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+            if gn == 0.0:
+                continue
+            n0 = (A[0, 0] * g0 + A[1, 0] * g1 + A[2, 0] * g2) / gn
+            n1 = (A[0, 1] * g0 + A[1, 1] * g1 + A[2, 1] * g2) / gn
+            n2 = (A[0, 2] * g0 + A[1, 2] * g1 + A[2, 2] * g2) / gn
+            # world point: x_world = A^T (x_ref - bvec)
+            y0 = xr0 - bvec[0]
+            y1 = xr1 - bvec[1]
+            y2 = xr2 - bvec[2]
+            p[0] = A[0, 0] * y0 + A[1, 0] * y1 + A[2, 0] * y2
+            p[1] = A[0, 1] * y0 + A[1, 1] * y1 + A[2, 1] * y2
+            p[2] = A[0, 2] * y0 + A[1, 2] * y1 + A[2, 2] * y2
+            fnrm = pr * area
+            f[0] = fnrm * n0
+            f[1] = fnrm * n1
+            f[2] = fnrm * n2
+            # relative velocity (slave - master) at p
+            rm0 = p[0] - c[m, 0]
+            rm1 = p[1] - c[m, 1]
+            rm2 = p[2] - c[m, 2]
+            vm0 = v[m, 0] + wm[1] * rm2 - wm[2] * rm1
+            vm1 = v[m, 1] + wm[2] * rm0 - wm[0] * rm2
+            vm2 = v[m, 2] + wm[0] * rm1 - wm[1] * rm0
+            if sb >= 0:
+                rs0 = p[0] - c[sb, 0]
+                rs1 = p[1] - c[sb, 1]
+                rs2 = p[2] - c[sb, 2]
+                vs0 = v[sb, 0] + ws[1] * rs2 - ws[2] * rs1
+                vs1 = v[sb, 1] + ws[2] * rs0 - ws[0] * rs2
+                vs2 = v[sb, 2] + ws[0] * rs1 - ws[1] * rs0
+            else:
+                vs0 = vn[nd, 0]
+                vs1 = vn[nd, 1]
+                vs2 = vn[nd, 2]
+            if mu[q] > 0.0:
+                vr0 = vs0 - vm0
+                vr1 = vs1 - vm1
+                vr2 = vs2 - vm2
+                vnn = vr0 * n0 + vr1 * n1 + vr2 * n2
+                vt0 = vr0 - vnn * n0
+                vt1 = vr1 - vnn * n1
+                vt2 = vr2 - vnn * n2
+                vt2n = vt0 * vt0 + vt1 * vt1 + vt2 * vt2
+                fac = -mu[q] * fnrm / np.sqrt(vt2n + v_reg * v_reg)
+                f[0] += fac * vt0
+                f[1] += fac * vt1
+                f[2] += fac * vt2
+                D += -fac * vt2n * dt
+            # apply: slave +f, master -f
+            if sb >= 0:
+                F[sb, 0] += f[0]
+                F[sb, 1] += f[1]
+                F[sb, 2] += f[2]
+                T[sb, 0] += rs1 * f[2] - rs2 * f[1]
+                T[sb, 1] += rs2 * f[0] - rs0 * f[2]
+                T[sb, 2] += rs0 * f[1] - rs1 * f[0]
+            else:
+                fn[nd, 0] += f[0]
+                fn[nd, 1] += f[1]
+                fn[nd, 2] += f[2]
+            F[m, 0] -= f[0]
+            F[m, 1] -= f[1]
+            F[m, 2] -= f[2]
+            T[m, 0] -= rm1 * f[2] - rm2 * f[1]
+            T[m, 1] -= rm2 * f[0] - rm0 * f[2]
+            T[m, 2] -= rm0 * f[1] - rm1 * f[0]
+            # statistics
+            out[q, OUT_FX] += f[0]
+            out[q, OUT_FY] += f[1]
+            out[q, OUT_FZ] += f[2]
+            out[q, OUT_AREA] += area
+            out[q, OUT_PA] += fnrm
+            out[q, OUT_PAX] += fnrm * p[0]
+            out[q, OUT_PAY] += fnrm * p[1]
+            out[q, OUT_PAZ] += fnrm * p[2]
+            out[q, OUT_NACTIVE] += 1.0
+            if pr > out[q, OUT_PMAX]:
+                out[q, OUT_PMAX] = pr
+            # stability bound: dp/dh * A * (w_master + w_slave)
+            nvec = np.empty(3)
+            nvec[0] = n0
+            nvec[1] = n1
+            nvec[2] = n2
+            w = _compliance(Rp[m], Ip[m], inv_m[m], rm0, rm1, rm2, nvec)
+            if sb >= 0:
+                w += _compliance(Rp[sb], Ip[sb], inv_m[sb], rs0, rs1, rs2, nvec)
+            else:
+                w += inv_mn[nd]
+            out[q, OUT_OMEGA2] += dp * area * w
+    return U, D
+
+
+@njit(cache=True)
+def _compliance(Rpb, Ipb, inv_mb, r0, r1, r2, n):
+    if inv_mb == 0.0:
+        return 0.0
+    u0 = r1 * n[2] - r2 * n[1]
+    u1 = r2 * n[0] - r0 * n[2]
+    u2 = r0 * n[1] - r1 * n[0]
+    s = 0.0
+    for j in range(3):
+        b = Rpb[0, j] * u0 + Rpb[1, j] * u1 + Rpb[2, j] * u2
+        s += b * b / Ipb[j]
+    return inv_mb + s

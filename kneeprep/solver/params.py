@@ -1,0 +1,60 @@
+"""Run controls of the bundled explicit solver (specimen.yaml section ``solver``).
+
+Light module: imports only pydantic.  Units mm, N, s, tonne.
+"""
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class SolverParams(BaseModel):
+    """Run controls of the explicit solver (not part of the Model)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    safety_factor: float = Field(
+        0.8, gt=0.0, le=1.0,
+        description="Time step = safety_factor * critical step 2/omega_max of the model.")
+    dt: float = Field(
+        0.0, ge=0.0,
+        description="Fixed time step [s]; 0 = computed from the model. A value above the "
+                    "stable step is refused (SolverError) unless mass scaling is used.")
+    check_dt: bool = Field(
+        True, description="Refuse a fixed dt above the estimated stable step (False: the "
+                          "user takes responsibility; instability is then caught by the NaN / "
+                          "energy checks).")
+    max_steps: int = Field(
+        50_000_000, gt=0, description="Refuse runs that would need more increments than this.")
+    sdf_spacing: float = Field(
+        0.5, gt=0.0, description="Signed-distance grid spacing of rigid master surfaces [mm].")
+    sdf_band: float = Field(
+        3.0, gt=0.0, description="Narrow band around a master surface where the signed "
+                                 "distance is exact [mm]; beyond it the grid is clamped.")
+    sdf_max_cells: int = Field(
+        6_000_000, gt=1000, description="Upper bound on grid cells per master surface; the "
+                                        "spacing grows to respect it.")
+    contact_area_fraction: float = Field(
+        0.3, gt=0.0, le=1.0,
+        description="Fraction of a slave surface assumed in contact when the time step is "
+                    "estimated before a run; the step is re-checked against the measured "
+                    "contact stiffness during the run and reduced when needed.")
+    friction_velocity: float = Field(
+        1.0, gt=0.0, description="Regularisation velocity of Coulomb friction [mm/s]: "
+                                 "f_t = -mu p A v_t / sqrt(|v_t|^2 + v_r^2).")
+    control_stiffness: float = Field(
+        0.3, gt=0.0, lt=0.8,
+        description="Prescribed motions and actuators are enforced by a critically damped "
+                    "penalty (PD) whose natural frequency is control_stiffness / dt.")
+    energy_tolerance: float = Field(
+        0.5, gt=0.0,
+        description="Runaway check: stop when the energy balance error exceeds this fraction "
+                    "of the largest energy term (plus energy_floor). Near the stability limit "
+                    "the balance of central differences oscillates by ~(omega dt)^2/8, so this "
+                    "is a guard against instability, not an accuracy criterion.")
+    energy_floor: float = Field(
+        1.0, ge=0.0, description="Absolute floor of the energy balance check [N mm].")
+    check_interval: int = Field(
+        200, gt=0, description="Increments between NaN / energy / stability checks.")
+    write_vtk: bool = Field(True, description="Write a VTU/PVD series next to results.h5.")
+    vtk_max_frames: int = Field(
+        60, gt=0, description="At most this many frames (evenly subsampled) in the VTU series.")

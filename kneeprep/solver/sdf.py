@@ -1,0 +1,240 @@
+"""Signed-distance grids of rigid master surfaces (in the body's own frame).
+
+A grid holds, per node, the signed distance to the surface (negative inside)
+and its gradient (outward unit normal direction), 4 float32 channels.  Inside a
+narrow band of half-width ``band`` the distance is exact (closest point on the
+triangles); beyond it the value is clamped to +-band with the inside/outside
+label found by flood fill from the grid boundary (so a closed surface gets a
+correct sign everywhere; an open sheet is "outside" beyond the band).
+Queries interpolate all four channels trilinearly (~15 ns per vertex).
+
+Sign inside the band: the sign of (p - c) . n_f of the closest triangle; when
+several triangles tie at an edge or vertex, the one with the largest
+|(p - c) . n_f| / |p - c| decides (robust for closed, consistently oriented
+meshes).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+
+@dataclass
+class SDFGrid:
+    """origin (3,) mm of node (0,0,0); spacing mm; data (nx, ny, nz, 4) float32
+    = (distance mm, gradient x, y, z); band mm."""
+    origin: np.ndarray
+    spacing: float
+    data: np.ndarray
+    band: float
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(self.data.shape[:3])
+
+
+@njit(cache=True)
+def _closest_on_triangle(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz):
+    """Closest point on triangle abc to p (Ericson, Real-Time Collision
+    Detection, sec. 5.1.5), scalar form; returns (qx, qy, qz)."""
+    abx = bx - ax; aby = by - ay; abz = bz - az
+    acx = cx - ax; acy = cy - ay; acz = cz - az
+    apx = px - ax; apy = py - ay; apz = pz - az
+    d1 = abx * apx + aby * apy + abz * apz
+    d2 = acx * apx + acy * apy + acz * apz
+    if d1 <= 0.0 and d2 <= 0.0:
+        return ax, ay, az
+    bpx = px - bx; bpy = py - by; bpz = pz - bz
+    d3 = abx * bpx + aby * bpy + abz * bpz
+    d4 = acx * bpx + acy * bpy + acz * bpz
+    if d3 >= 0.0 and d4 <= d3:
+        return bx, by, bz
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        v = d1 / (d1 - d3)
+        return ax + v * abx, ay + v * aby, az + v * abz
+    cpx = px - cx; cpy = py - cy; cpz = pz - cz
+    d5 = abx * cpx + aby * cpy + abz * cpz
+    d6 = acx * cpx + acy * cpy + acz * cpz
+    if d6 >= 0.0 and d5 <= d6:
+        return cx, cy, cz
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        w = d2 / (d2 - d6)
+        return ax + w * acx, ay + w * acy, az + w * acz
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        return bx + w * (cx - bx), by + w * (cy - by), bz + w * (cz - bz)
+    denom = 1.0 / (va + vb + vc)
+    v = vb * denom
+    w = vc * denom
+    return ax + abx * v + acx * w, ay + aby * v + acy * w, az + abz * v + acz * w
+
+
+@njit(cache=True)
+def _band_distance(verts, faces, origin, h, nx, ny, nz, band, dist, conf):
+    """Exact unsigned distance + sign confidence within band of each triangle."""
+    eps = 1e-9 * h
+    for f in range(faces.shape[0]):
+        ax, ay, az = verts[faces[f, 0], 0], verts[faces[f, 0], 1], verts[faces[f, 0], 2]
+        bx, by, bz = verts[faces[f, 1], 0], verts[faces[f, 1], 1], verts[faces[f, 1], 2]
+        cx, cy, cz = verts[faces[f, 2], 0], verts[faces[f, 2], 1], verts[faces[f, 2], 2]
+        n0 = (by - ay) * (cz - az) - (bz - az) * (cy - ay)
+        n1 = (bz - az) * (cx - ax) - (bx - ax) * (cz - az)
+        n2 = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+        nn = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+        if nn == 0.0:
+            continue
+        n0 /= nn; n1 /= nn; n2 /= nn
+        lo0 = max(int(np.floor((min(ax, bx, cx) - band - origin[0]) / h)), 0)
+        lo1 = max(int(np.floor((min(ay, by, cy) - band - origin[1]) / h)), 0)
+        lo2 = max(int(np.floor((min(az, bz, cz) - band - origin[2]) / h)), 0)
+        hi0 = min(int(np.ceil((max(ax, bx, cx) + band - origin[0]) / h)), nx - 1)
+        hi1 = min(int(np.ceil((max(ay, by, cy) + band - origin[1]) / h)), ny - 1)
+        hi2 = min(int(np.ceil((max(az, bz, cz) + band - origin[2]) / h)), nz - 1)
+        for i in range(lo0, hi0 + 1):
+            px = origin[0] + i * h
+            for j in range(lo1, hi1 + 1):
+                py = origin[1] + j * h
+                for k in range(lo2, hi2 + 1):
+                    pz = origin[2] + k * h
+                    sp = (px - ax) * n0 + (py - ay) * n1 + (pz - az) * n2
+                    if abs(sp) > band or abs(sp) > dist[i, j, k] + eps:
+                        continue
+                    qx, qy, qz = _closest_on_triangle(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz)
+                    d0 = px - qx
+                    d1 = py - qy
+                    d2 = pz - qz
+                    d = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+                    if d > band:
+                        continue
+                    if d > 0.0:
+                        s = (d0 * n0 + d1 * n1 + d2 * n2) / d
+                    else:
+                        s = 0.0
+                    best = dist[i, j, k]
+                    if d < best - eps or (d <= best + eps and abs(s) > abs(conf[i, j, k])):
+                        dist[i, j, k] = d
+                        conf[i, j, k] = s
+
+
+def build_sdf(vertices: np.ndarray, faces: np.ndarray, spacing: float = 0.5, band: float = 3.0,
+              max_cells: int = 6_000_000, name: str = "surface") -> SDFGrid:
+    """Signed-distance grid of a triangulated surface.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float mm, in the frame the grid is to live in.
+    faces : (m, 3) int, counter-clockwise seen from outside (outward normals).
+    spacing : grid spacing [mm]; increased when the grid would exceed max_cells.
+    band : exact-distance half-width [mm]; the grid extends ``band`` beyond the
+        surface's bounding box.
+    name : used in error messages.
+
+    Returns
+    -------
+    SDFGrid
+    """
+    from scipy import ndimage
+
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or len(v) < 3 or f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+        raise ValueError(f"{name}: expected vertices (n, 3) and faces (m, 3), got {v.shape}, {f.shape}")
+    if f.min() < 0 or f.max() >= len(v):
+        raise ValueError(f"{name}: face index out of range 0..{len(v) - 1}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{name}: non-finite vertex coordinates")
+    lo = v.min(axis=0) - band
+    hi = v.max(axis=0) + band
+    h = float(spacing)
+    while True:
+        shape = np.floor((hi - lo) / h).astype(int) + 2
+        if int(np.prod(shape)) <= max_cells:
+            break
+        h *= 1.1
+    if band < 2.0 * h:
+        band = 2.0 * h
+        lo = v.min(axis=0) - band
+        hi = v.max(axis=0) + band
+        shape = np.floor((hi - lo) / h).astype(int) + 2
+    nx, ny, nz = (int(s) for s in shape)
+    dist = np.full((nx, ny, nz), np.inf)
+    conf = np.zeros((nx, ny, nz))
+    _band_distance(v, f, lo, h, nx, ny, nz, band, dist, conf)
+    known = np.isfinite(dist)
+    sd = np.where(known, np.where(conf < 0.0, -dist, dist), 0.0)
+    # label the far field: connected unknown regions touching the boundary are outside
+    lab, nlab = ndimage.label(~known)
+    border = np.zeros(nlab + 1, bool)
+    for sl in (lab[0], lab[-1], lab[:, 0], lab[:, -1], lab[:, :, 0], lab[:, :, -1]):
+        border[np.unique(sl)] = True
+    border[0] = False
+    far = ~known
+    outside = border[lab]
+    sd[far & outside] = band
+    sd[far & ~outside] = -band
+    gx, gy, gz = np.gradient(sd, h)
+    data = np.empty((nx, ny, nz, 4), np.float32)
+    data[..., 0] = sd
+    gn = np.sqrt(gx * gx + gy * gy + gz * gz)
+    gn[gn == 0.0] = 1.0
+    data[..., 1] = gx / gn
+    data[..., 2] = gy / gn
+    data[..., 3] = gz / gn
+    return SDFGrid(origin=lo.astype(float), spacing=h, data=data, band=float(band))
+
+
+@njit(cache=True)
+def sdf_query(data, origin, h, x, y, z, out):
+    """Trilinear signed distance and gradient at (x, y, z) in the grid frame.
+
+    data (nx, ny, nz, 4) float32; out (4,) receives (d, gx, gy, gz).
+    Returns False (out untouched) when the point is outside the grid."""
+    fx = (x - origin[0]) / h
+    fy = (y - origin[1]) / h
+    fz = (z - origin[2]) / h
+    if fx < 0.0 or fy < 0.0 or fz < 0.0 or fx >= data.shape[0] - 1 or fy >= data.shape[1] - 1 \
+            or fz >= data.shape[2] - 1:
+        return False
+    i = int(fx)
+    j = int(fy)
+    k = int(fz)
+    u = fx - i
+    v = fy - j
+    w = fz - k
+    u1 = 1.0 - u
+    v1 = 1.0 - v
+    w1 = 1.0 - w
+    w000 = u1 * v1 * w1
+    w100 = u * v1 * w1
+    w010 = u1 * v * w1
+    w110 = u * v * w1
+    w001 = u1 * v1 * w
+    w101 = u * v1 * w
+    w011 = u1 * v * w
+    w111 = u * v * w
+    for c in range(4):
+        out[c] = (w000 * data[i, j, k, c] + w100 * data[i + 1, j, k, c]
+                  + w010 * data[i, j + 1, k, c] + w110 * data[i + 1, j + 1, k, c]
+                  + w001 * data[i, j, k + 1, c] + w101 * data[i + 1, j, k + 1, c]
+                  + w011 * data[i, j + 1, k + 1, c] + w111 * data[i + 1, j + 1, k + 1, c])
+    return True
+
+
+@njit(cache=True)
+def sdf_query_many(data, origin, h, pts, out):
+    """Query (n, 3) points; out (n, 4); rows outside the grid get d = +inf."""
+    tmp = np.empty(4)
+    for i in range(pts.shape[0]):
+        if sdf_query(data, origin, h, pts[i, 0], pts[i, 1], pts[i, 2], tmp):
+            for c in range(4):
+                out[i, c] = tmp[c]
+        else:
+            out[i, 0] = np.inf
+            out[i, 1] = 0.0
+            out[i, 2] = 0.0
+            out[i, 3] = 0.0

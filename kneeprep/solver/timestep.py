@@ -1,0 +1,283 @@
+"""Stable time step, mass scaling and control gains.
+
+Critical step of central differences: dt_c = 2 / omega_max.  omega_max^2 is
+bounded per rigid body / hex node by the sum over the stiffness terms that
+touch it of k_e * w_e, with w_e the sum of the inverse effective masses of the
+two ends for a force along the element direction (1/m + (r x n)^T I^-1 (r x n)
+for a body, so translational and rotational modes are both covered):
+
+- springs: k_e = k / L0 (Blankevoort, its largest slope) or k (linear) [N/mm];
+- contact pairs: k_e = dp/dh * A_i per slave point; for a rigid slave the sum
+  over all its points times ``contact_area_fraction`` (the part assumed to be
+  in contact at once), re-checked during the run against the measured sum over
+  the active points;
+- hex bodies: H7's element bound (kneeprep.solver.hex.stable_dt).
+
+dt = safety_factor * min(dt_c).  Mass scaling (Step.target_dt > 0) multiplies
+the mass and inertia of every body or node (hex body: all its nodes) whose own
+bound is below the target by (target / dt_b)^2 until the target is met.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import SolverError
+from .contact import law_slope_estimate
+from .state import Compiled
+
+
+@dataclass
+class StepDt:
+    """Outcome of the time-step estimate of one step."""
+    dt: float                 # increment used [s]
+    dt_stable: float          # safety * critical step with the (scaled) masses [s]
+    controlling: str          # what sets dt_stable
+    omega2_static: float      # largest per-body/node omega^2 without contact [1/s^2]
+    added_mass: float = 0.0   # tonne, total over bodies and nodes
+    scaled: list[str] = field(default_factory=list)
+
+
+def _comp_np(Rp, Ip, inv_m, r, n):
+    """Vectorised inverse effective mass, r, n (k, 3) world; one body."""
+    if inv_m == 0.0:
+        return np.zeros(len(r))
+    u = np.cross(r, n) @ Rp            # principal-frame components of r x n
+    return inv_m + (u * u / Ip).sum(axis=1)
+
+
+def omega2_terms(comp: Compiled, contact_fraction: float | None = None):
+    """Per-body and per-node omega^2 bounds and the largest contributor.
+
+    Returns
+    -------
+    om_b : (nb,) 1/s^2;  om_n : (N,) 1/s^2;
+    who_b, who_n : list of (omega2, name) of the largest term per body / node
+    (dict node -> (omega2, name) for nodes).
+    """
+    prm = comp.params
+    frac = prm.contact_area_fraction if contact_fraction is None else contact_fraction
+    st, bd, sp, cp = comp.state, comp.bodies, comp.springs, comp.contacts
+    nb = len(comp.body_names)
+    om_b = np.zeros(nb)
+    om_n = np.zeros(comp.n_nodes)
+    who_b = [(0.0, "") for _ in range(nb)]
+    who_n: dict[int, tuple[float, str]] = {}
+
+    def add(kind, idx, val, name):
+        if kind == 0:
+            om_b[idx] += val
+            if val > who_b[idx][0]:
+                who_b[idx] = (val, name)
+        else:
+            om_n[idx] += val
+            if val > who_n.get(idx, (0.0, ""))[0]:
+                who_n[idx] = (val, name)
+
+    def end_pos(kind, idx, loc):
+        if kind == 1:
+            return st.xn[idx].copy()
+        return st.c[idx] + st.Rp[idx] @ loc
+
+    def comp1(kind, idx, p, n):
+        if kind == 1:
+            return comp.nodes.inv_m[idx]
+        return _comp_np(st.Rp[idx], bd.Ip[idx], bd.inv_m[idx], (p - st.c[idx])[None], n[None])[0]
+
+    for s, spr in enumerate(comp.model.springs):
+        pa = end_pos(sp.a_kind[s], sp.a_idx[s], sp.a_loc[s])
+        pb = end_pos(sp.b_kind[s], sp.b_idx[s], sp.b_loc[s])
+        d = pb - pa
+        L = np.linalg.norm(d)
+        if L == 0:
+            continue
+        n = d / L
+        ke = sp.k[s] / sp.L0[s] if sp.law[s] == 0 else sp.k[s]
+        w = comp1(sp.a_kind[s], sp.a_idx[s], pa, n) + comp1(sp.b_kind[s], sp.b_idx[s], pb, n)
+        val = ke * w
+        add(sp.a_kind[s], sp.a_idx[s], val, f"spring {spr.name}")
+        add(sp.b_kind[s], sp.b_idx[s], val, f"spring {spr.name}")
+
+    for q, pair in enumerate(comp.model.contacts):
+        m = int(cp.master[q])
+        sb = int(cp.slave_body[q])
+        i0, i1 = cp.v_off[q], cp.v_off[q + 1]
+        if i1 == i0:
+            continue
+        tab = cp.tab[cp.tab_off[q]:cp.tab_off[q + 1]]
+        kp = law_slope_estimate(int(cp.law[q]), cp.lp[q], tab)
+        A = cp.sv_area[i0:i1]
+        nrm_ref = comp.slave_normals[q]
+        if sb >= 0:
+            Rs = st.Rp[sb] @ bd.Q[sb].T
+            p = st.c[sb] + cp.sv_loc[i0:i1] @ st.Rp[sb].T
+            n = nrm_ref @ Rs.T
+            w = _comp_np(st.Rp[sb], bd.Ip[sb], bd.inv_m[sb], p - st.c[sb], n)
+        else:
+            nodes = cp.sv_node[i0:i1]
+            p = st.xn[nodes]
+            n = nrm_ref
+            w = comp.nodes.inv_m[nodes].copy()
+        w_m = _comp_np(st.Rp[m], bd.Ip[m], bd.inv_m[m], p - st.c[m], n)
+        terms = kp * A * (w + w_m)
+        total = frac * float(terms.sum())
+        name = f"contact {pair.name}"
+        add(0, m, total, name)
+        if sb >= 0:
+            add(0, sb, total, name)
+        else:
+            for j, nd in enumerate(cp.sv_node[i0:i1]):
+                add(1, int(nd), float(terms[j]), name)
+    return om_b, om_n, who_b, who_n
+
+
+def hex_dt(comp: Compiled) -> list[tuple[float, int]]:
+    """Critical step (no safety factor) and controlling element per hex body."""
+    out = []
+    if not comp.hex_parts:
+        return out
+    from . import hex as hexmod
+    for part in comp.hex_parts:
+        x = comp.state.xn[part.offset:part.offset + part.n]
+        out.append(hexmod.stable_dt(part.data, x))
+    return out
+
+
+def _scale_body(comp: Compiled, b: int, f: float):
+    comp.bodies.inv_m[b] /= f
+    comp.bodies.Ip[b] *= f
+    # keep the angular velocity: pi scales with the inertia (the kinetic
+    # energy change is booked as mass-scaling energy by the caller)
+    comp.state.pi[b] *= f
+
+
+def _scale_nodes(comp: Compiled, idx, f):
+    comp.nodes.inv_m[idx] /= f
+
+
+def reset_masses(comp: Compiled):
+    """Undo any mass scaling (back to the physical masses)."""
+    bd = comp.bodies
+    for b in range(len(comp.body_names)):
+        if comp.fixed[b]:
+            continue
+        cur = 1.0 / bd.inv_m[b]
+        f = bd.m_phys[b] / cur
+        if abs(f - 1.0) > 1e-15:
+            _scale_body(comp, b, f)
+    mn = comp.nodes.m_phys
+    ok = mn > 0
+    comp.nodes.inv_m[ok] = 1.0 / mn[ok]
+
+
+def added_mass(comp: Compiled) -> float:
+    bd = comp.bodies
+    free = bd.inv_m > 0
+    a = float(np.sum(1.0 / bd.inv_m[free] - bd.m_phys[free]))
+    ok = comp.nodes.inv_m > 0
+    a += float(np.sum(1.0 / comp.nodes.inv_m[ok] - comp.nodes.m_phys[ok]))
+    return a
+
+
+def stable_step(comp: Compiled, target_dt: float = 0.0, fixed_dt: float = 0.0,
+                step_name: str = "", check: bool = True) -> StepDt:
+    """Time step of a step: the stable step (with mass scaling to target_dt when
+    given) or the user's fixed dt, checked against the stable one.
+
+    Raises
+    ------
+    SolverError if fixed_dt exceeds the stable step (and no mass scaling is
+    asked for) or an element is inverted.
+    """
+    sf = comp.params.safety_factor
+    reset_masses(comp)
+    scaled: list[str] = []
+    for _ in range(6):
+        om_b, om_n, who_b, who_n = omega2_terms(comp)
+        hx = hex_dt(comp)
+        cands = []   # (dt, name, kind, index)
+        for b in range(len(om_b)):
+            if om_b[b] > 0 and not comp.fixed[b]:
+                cands.append((sf * 2.0 / np.sqrt(om_b[b]), f"body {comp.body_names[b]} ({who_b[b][1]})", 0, b))
+        if len(om_n):
+            j = int(np.argmax(om_n))
+            if om_n[j] > 0:
+                cands.append((sf * 2.0 / np.sqrt(om_n[j]), f"hex node {j} ({who_n.get(j, (0, ''))[1]})", 1, j))
+        for part, (dte, e) in zip(comp.hex_parts, hx):
+            if dte <= 0.0:
+                raise SolverError(f"step {step_name!r}: hex body {part.name!r} element {e} is inverted")
+            cands.append((sf * dte, f"hex body {part.name} element {e}", 2, comp.hex_parts.index(part)))
+        if not cands:
+            cands.append((np.inf, "no stiffness terms", -1, -1))
+        dt_s, ctrl, _, _ = min(cands, key=lambda c: c[0])
+        if target_dt <= 0 or dt_s >= target_dt * (1 - 1e-9):
+            break
+        # scale everything below the target
+        for dtc, name, kind, idx in cands:
+            if dtc >= target_dt:
+                continue
+            f = (target_dt / dtc) ** 2 * 1.0001
+            if kind == 0:
+                _scale_body(comp, idx, f)
+            elif kind == 1:
+                bad = np.nonzero(sf * 2.0 / np.sqrt(np.maximum(om_n, 1e-300)) < target_dt)[0]
+                ff = (target_dt * np.sqrt(om_n[bad]) / (2 * sf)) ** 2 * 1.0001
+                comp.nodes.inv_m[bad] /= ff
+            elif kind == 2:
+                part = comp.hex_parts[idx]
+                _scale_nodes(comp, slice(part.offset, part.offset + part.n), f)
+            scaled.append(name)
+    om_b, om_n, _, _ = omega2_terms(comp, contact_fraction=0.0)
+    om_static = float(max(om_b.max() if len(om_b) else 0.0, om_n.max() if len(om_n) else 0.0))
+    dt = dt_s if target_dt <= 0 else min(target_dt, dt_s)
+    if fixed_dt > 0:
+        if check and fixed_dt > dt_s * (1 + 1e-9):
+            raise SolverError(f"step {step_name!r}: time step {fixed_dt:g} s exceeds the stable step "
+                              f"{dt_s:g} s set by {ctrl} (use a smaller dt or mass scaling)")
+        dt = fixed_dt
+    if not np.isfinite(dt):
+        raise SolverError(f"step {step_name!r}: no stiffness in the model and no dt given; set SolverParams.dt")
+    return StepDt(dt=float(dt), dt_stable=float(dt_s), controlling=ctrl, omega2_static=om_static,
+                  added_mass=added_mass(comp), scaled=sorted(set(scaled)))
+
+
+def control_gains(comp: Compiled, dt: float) -> None:
+    """Set PD gains of prescribed motions and actuators for increment dt:
+    K = m_eff (beta / dt)^2, C = 2 sqrt(K m_eff) (critical damping)."""
+    beta = comp.params.control_stiffness
+    st, bd, ld = comp.state, comp.bodies, comp.loads
+    wc = beta / dt
+    for l in range(len(ld.kind)):
+        k = int(ld.kind[l])
+        if k < 2:
+            continue
+        b, r = int(ld.body[l]), int(ld.rel[l])
+        if k == 2:
+            Rr = st.Rp[r] @ bd.Q[r].T if r >= 0 else np.eye(3)
+            a = Rr @ ld.axis[l]
+            inv = 0.0
+            for bi in (b, r):
+                if bi >= 0 and bd.inv_m[bi] > 0:
+                    u = st.Rp[bi].T @ a
+                    inv += float((u * u / bd.Ip[bi]).sum())
+        else:
+            pa = st.c[b] + st.Rp[b] @ ld.loc_a[l]
+            if k == 3:
+                Rr = st.Rp[r] @ bd.Q[r].T if r >= 0 else np.eye(3)
+                n = Rr @ ld.axis[l]
+                pb = pa
+            else:
+                pb = st.c[r] + st.Rp[r] @ ld.loc_b[l] if r >= 0 else ld.loc_b[l]
+                d = pb - pa
+                n = d / max(np.linalg.norm(d), 1e-12)
+            inv = 0.0
+            for bi, p in ((b, pa), (r, pb)):
+                if bi >= 0:
+                    inv += float(_comp_np(st.Rp[bi], bd.Ip[bi], bd.inv_m[bi], (p - st.c[bi])[None], n[None])[0])
+        if inv <= 0:
+            raise SolverError(f"load {comp.model.loads[l].name!r}: controlled bodies are both fixed")
+        meff = 1.0 / inv
+        K = meff * wc * wc
+        ld.gain_k[l] = K
+        ld.gain_c[l] = 2.0 * np.sqrt(K * meff)
