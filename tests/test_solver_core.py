@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from solver_models import ball, ground, oscillator  # noqa: E402
+from test_solver_models import ball, ground, oscillator  # noqa: E402
 
 from kneeprep.errors import SolverError  # noqa: E402
 from kneeprep.model.model import Amplitude, Endpoint, Load, Model, Spring, Step  # noqa: E402

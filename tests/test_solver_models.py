@@ -1,4 +1,4 @@
-"""Hand-made test models for the solver tests (no other engineer's code needed)."""
+"""Hand-made test models for the solver tests (helpers, no tests; no other engineer's code needed)."""
 from __future__ import annotations
 
 import numpy as np
