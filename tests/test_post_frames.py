@@ -88,3 +88,20 @@ def test_frames_in_global():
     np.testing.assert_allclose(G[1, :3, 3], [11.0, 2.0, 3.0])
     with pytest.raises(KneeprepError, match="body_poses"):
         frames.frames_in_global(np.ones((2, 4, 4)), A)
+
+
+def test_frames_from_landmarks():
+    lm = {"medial_epicondyle": [0, 0, -40.0], "lateral_epicondyle": [0, 0, 40.0], "hip_centre": [0, 420.0, 0],
+          "medial_plateau": [0, -10, -25.0], "lateral_plateau": [0, -10, 25.0], "ankle_centre": [0, -400, 0.0],
+          "patella_superior": [40, 20, 0], "patella_inferior": [40, -20, 0], "patella_medial": [38, 0, -20],
+          "patella_lateral": [38, 0, 20]}
+    fr = frames.frames_from_landmarks(lm, "right")
+    np.testing.assert_allclose(fr["femur"], np.eye(4), atol=1e-12)
+    np.testing.assert_allclose(fr["tibia"][:3, :3], np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(fr["patella"][:3, 3], [39, 0, 0], atol=1e-12)
+    assert set(frames.frames_from_landmarks({"medial_epicondyle": [0, 0, -1], "lateral_epicondyle": [0, 0, 1],
+                                             "femoral_shaft": [0, 200, 0]}, "left")) == {"femur"}
+    with pytest.raises(KneeprepError, match="need medial_epicondyle"):
+        frames.frames_from_landmarks({"medial_epicondyle": [0, 0, -1]}, "right")
+    with pytest.raises(KneeprepError, match="ankle_centre or medial_malleolus"):
+        frames.frames_from_landmarks({"medial_plateau": [0, 0, -1], "lateral_plateau": [0, 0, 1]}, "right")

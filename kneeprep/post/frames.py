@@ -270,3 +270,72 @@ def frames_in_global(body_poses: np.ndarray, anatomical_frame: np.ndarray) -> np
     P = check_frame(body_poses, "body_poses")
     A = check_frame(anatomical_frame, "anatomical_frame")[0]
     return P @ A
+
+
+#: Landmark names looked up by :func:`frames_from_landmarks` (first found wins for alternatives).
+LANDMARK_NAMES = {
+    "femur": {"medial_epicondyle": ("medial_epicondyle", "femur_medial_epicondyle"),
+              "lateral_epicondyle": ("lateral_epicondyle", "femur_lateral_epicondyle"),
+              "hip_centre": ("hip_centre", "hip_center", "femoral_head_centre", "femoral_head_center"),
+              "shaft_point": ("femoral_shaft", "femur_shaft", "femoral_shaft_point")},
+    "tibia": {"medial_plateau": ("medial_plateau", "tibia_medial_plateau"),
+              "lateral_plateau": ("lateral_plateau", "tibia_lateral_plateau"),
+              "medial_malleolus": ("medial_malleolus",), "lateral_malleolus": ("lateral_malleolus",),
+              "ankle_centre": ("ankle_centre", "ankle_center", "tibial_shaft", "tibia_shaft", "tibial_shaft_point"),
+              "knee_centre": ("knee_centre", "knee_center", "tibial_knee_centre")},
+    "patella": {"superior": ("patella_superior", "patella_superior_pole"),
+                "inferior": ("patella_inferior", "patella_inferior_pole"),
+                "medial": ("patella_medial", "patella_medial_border"),
+                "lateral": ("patella_lateral", "patella_lateral_border")},
+}
+
+
+def frames_from_landmarks(landmarks, side: str, primary: Literal["long", "ml"] = "long") -> dict[str, np.ndarray]:
+    """Anatomical frames of every bone whose landmarks are present.
+
+    Parameters
+    ----------
+    landmarks : mapping name -> (3,) mm, or an object with a ``points`` mapping
+        (kneeprep.model.landmarks.Landmarks), in the model frame.  Names: see
+        :data:`LANDMARK_NAMES` (e.g. medial_epicondyle, lateral_epicondyle,
+        hip_centre or femoral_shaft; medial/lateral_plateau, medial/lateral_
+        malleolus or ankle_centre; patella_superior/inferior/medial/lateral).
+        A "tibial_shaft" point stands in for the ankle centre (a distal point
+        on the tibial long axis).
+    side : "right" or "left"
+
+    Returns
+    -------
+    dict bone -> (4, 4) frame for "femur", "tibia", "patella" (only those with
+    enough landmarks; a bone with some but not enough raises).
+    """
+    side = check_side(side)
+    pts = getattr(landmarks, "points", landmarks)
+
+    def find(bone):
+        got = {}
+        for arg, names in LANDMARK_NAMES[bone].items():
+            for n in names:
+                if n in pts:
+                    got[arg] = pts[n]
+                    break
+        return got
+
+    out = {}
+    f = find("femur")
+    if f:
+        if not {"medial_epicondyle", "lateral_epicondyle"} <= set(f) or not ({"hip_centre", "shaft_point"} & set(f)):
+            raise KneeprepError(f"femur frame: landmarks found {sorted(f)}; need medial_epicondyle, "
+                                f"lateral_epicondyle and hip_centre or femoral_shaft")
+        out["femur"] = femur_frame(f["medial_epicondyle"], f["lateral_epicondyle"], side, hip_centre=f.get("hip_centre"),
+                                   shaft_point=f.get("shaft_point"), primary=primary)
+    t = find("tibia")
+    if t:
+        out["tibia"] = tibia_frame(side, primary=primary, **t)
+    p = find("patella")
+    if p:
+        if len(p) < 4:
+            raise KneeprepError(f"patella frame: landmarks found {sorted(p)}; need patella_superior, "
+                                f"patella_inferior, patella_medial, patella_lateral")
+        out["patella"] = patella_frame(p["superior"], p["inferior"], p["medial"], p["lateral"], side, primary=primary)
+    return out
