@@ -142,6 +142,7 @@ def test_surface_report_sphere():
     rep = S.surface_report(surf, img, 1)
     json.dumps(rep, allow_nan=False)
     assert rep["watertight"] and rep["n_components"] == 1 and rep["euler_characteristic"] == 2
+    assert rep["n_folded_edges"] == 0
     assert rep["n_faces"] == len(surf.faces)
     d = rep["distance_to_voxel_boundary"]["symmetric"]
     assert d["mean"] < 0.1 and d["p95"] < 0.25
@@ -152,6 +153,16 @@ def test_surface_report_sphere():
     assert tq["min_angle_deg"]["median"] > 35 and tq["fraction_min_angle_below_10deg"] < 0.05
     bare = S.surface_report(surf)
     assert "distance_to_voxel_boundary" not in bare and bare["area_mm2"] == rep["area_mm2"]
+
+
+def test_folded_edges():
+    v = np.array([(0, 0, 0), (1, 0, 0), (0, 1, 0), (1, 1, 0)], float)
+    f = np.array([[0, 1, 2], [2, 1, 3]])
+    assert S.folded_edges(v, f) == 0  # flat pair
+    v[3] = (0.2, 0.2, 0.0)  # second triangle folded back over the first
+    assert S.folded_edges(v, f) == 1
+    ball = _icosphere(5.0, 3)
+    assert S.folded_edges(ball.vertices, ball.faces) == 0
 
 
 def test_empty_label_raises():
@@ -231,7 +242,8 @@ def test_real_knee_every_structure(knee_surfaces):
     for name, r in rep.items():
         d = r["distance_to_voxel_boundary"]["symmetric"]
         lines.append(f"{name:26s} faces {r['n_faces']:6d} mean {d['mean']:.3f} p95 {d['p95']:.3f} "
-                     f"max {d['max']:.3f} dV {100 * r['relative_volume_change']:+.2f} %")
+                     f"max {d['max']:.3f} dV {100 * r['relative_volume_change']:+.2f} % "
+                     f"folds {r['n_folded_edges']} chi {r['euler_characteristic']}")
         assert r["watertight"], name
         assert r["n_components"] == 1, name
         assert r["volume_mm3"] > 0, name

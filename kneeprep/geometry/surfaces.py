@@ -30,7 +30,7 @@ from kneeprep.model.model import TriSurface
 
 __all__ = ["label_to_surface", "voxel_boundary_surface", "surface_report", "surface_distance",
            "read_surface", "write_surface", "run_surfaces", "taubin_smooth",
-           "mesh_volume", "mesh_area", "is_watertight"]
+           "mesh_volume", "mesh_area", "is_watertight", "folded_edges"]
 
 SURFACE_SUFFIXES = (".stl", ".vtp", ".ply", ".obj", ".vtk")
 
@@ -81,6 +81,24 @@ def is_watertight(f: np.ndarray) -> bool:
     # the two uses of each edge must run in opposite directions
     s = np.bincount(inv.ravel(), weights=forward, minlength=len(uniq))
     return bool(np.all(s == 1))
+
+
+def folded_edges(v: np.ndarray, f: np.ndarray, max_angle_deg: float = 120.0) -> int:
+    """Number of interior edges whose two faces' normals differ by more than
+    ``max_angle_deg`` (folds, spikes or self-overlap of a consistently oriented
+    surface)."""
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    fn = fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+    e = np.sort(_edges(np.asarray(f, dtype=np.int64)), axis=1)
+    n = int(e.max()) + 1
+    key = e[:, 0] * n + e[:, 1]
+    order = np.argsort(key, kind="stable")
+    k = key[order]
+    pair = np.flatnonzero(k[1:] == k[:-1])  # consecutive equal keys: the two faces of an edge
+    fa = order[pair] % len(f)
+    fb = order[pair + 1] % len(f)
+    cos = np.einsum("ij,ij->i", fn[fa], fn[fb])
+    return int(np.count_nonzero(cos < math.cos(math.radians(max_angle_deg))))
 
 
 def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -316,6 +334,8 @@ def _label_to_surface(label_img, label_value, params, name):
         v = taubin_smooth(v, f, p.smoothing_iterations, p.taubin_lambda, p.taubin_mu)
     v, f = _decimate(v, f, p.target_edge_mm)
     v, f = _repair(v, f)
+    if p.smoothing == "taubin" and p.post_smoothing_iterations > 0:
+        v = taubin_smooth(v, f, p.post_smoothing_iterations, p.taubin_lambda, p.taubin_mu)
     if not is_watertight(f):
         raise MeshError(f"{what}: the surface could not be made watertight ({len(f)} faces)")
     if mesh_volume(v, f) < 0:
@@ -403,7 +423,7 @@ def surface_report(surf: TriSurface, label_img=None, label_value: int | None = N
     -------
     dict: ``area_mm2``, ``volume_mm3`` (signed; > 0 outward), ``watertight``,
     ``n_faces``, ``n_vertices``, ``n_components``, ``euler_characteristic``,
-    ``mean_edge_mm``, ``triangle_quality`` (statistics of :func:`tri_quality`
+    ``mean_edge_mm``, ``n_folded_edges`` (dihedral fold > 120 deg), ``triangle_quality`` (statistics of :func:`tri_quality`
     metrics), and, when ``label_img`` and ``label_value`` are given,
     ``voxel_boundary`` (its area and volume, the label's voxel-count volume) and
     ``distance_to_voxel_boundary`` (:func:`surface_distance` to the marching-cubes
@@ -429,6 +449,7 @@ def surface_report(surf: TriSurface, label_img=None, label_value: int | None = N
            "n_components": int(ncomp),
            "euler_characteristic": int(len(used) - len(e) + len(f)),
            "mean_edge_mm": mean_edge_length(v, f),
+           "n_folded_edges": folded_edges(v, f),
            "triangle_quality": summarize(tq)["metrics"]}
     rep["triangle_quality"]["fraction_min_angle_below_10deg"] = float(
         np.mean(tq["min_angle_deg"] < 10.0))
@@ -473,6 +494,8 @@ def read_surface(path: str | os.PathLike) -> TriSurface:
 
     warn = vtk.vtkObject.GetGlobalWarningDisplay()
     vtk.vtkObject.GlobalWarningDisplayOff()
+    cutoff = vtk.vtkLogger.GetCurrentVerbosityCutoff()
+    vtk.vtkLogger.SetStderrVerbosity(vtk.vtkLogger.VERBOSITY_ERROR)
     try:
         mesh = pv.read(path)
     except Exception as exc:  # VTK readers raise various types
@@ -480,6 +503,7 @@ def read_surface(path: str | os.PathLike) -> TriSurface:
         raise MeshError(f"{path}: cannot read surface: {msg}") from exc
     finally:
         vtk.vtkObject.SetGlobalWarningDisplay(warn)
+        vtk.vtkLogger.SetStderrVerbosity(cutoff)
     if isinstance(mesh, pv.UnstructuredGrid):
         mesh = mesh.extract_surface()
     if not isinstance(mesh, pv.PolyData) or mesh.n_cells == 0 or mesh.n_points == 0:
