@@ -24,7 +24,7 @@ class RegistrationParams(BaseModel):
     learning_rate: float = Field(1.0, gt=0, description="Regular-step gradient descent initial step "
                                  "(in units of the physical shift scales, ~mm).")
     min_step: float = Field(1e-4, gt=0, description="Stop when the step falls below this (mm-like).")
-    iterations: int = Field(300, ge=1, description="Maximum iterations per pyramid level.")
+    iterations: int = Field(100, ge=1, description="Maximum iterations per pyramid level.")
     min_overlap_fraction: float = Field(0.2, ge=0, le=1, description="After initialisation, the MR "
                                         "box mapped into the CT frame must cover at least this "
                                         "fraction of the smaller of the two boxes, else ImageError.")

@@ -148,7 +148,7 @@ def segment_ct(ct, params: CTSegParams | SegmentationParams | None = None, seeds
     if params.closing_mm > 0:
         mask = ndi.binary_closing(mask, _ball(params.closing_mm, _sampling(ct)))
     mask = _fill_holes(mask)
-    shell = mask & ~ndi.binary_erosion(mask)
+    shell = mask & ~ndi.binary_erosion(mask, border_value=1)  # FOV faces are not bone surface
     mask &= ~(shell & (a < surf))
     del shell
     comp, ncomp = ndi.label(mask)

@@ -136,14 +136,44 @@ def label_fractions(label_img, grid, labels, factor: int = 2, grid_to_label=None
     return np.stack(out)
 
 
-def majority_labels(label_img, grid, labels, factor: int = 2, grid_to_label=None) -> np.ndarray:
+def majority_labels(label_img, grid, labels, factor: int = 3, grid_to_label=None,
+                    slab: int = 8) -> np.ndarray:
     """Ground truth on another grid: the label covering the largest fraction of each voxel
-    (0 where background wins). Returns (nk, nj, ni) uint8."""
-    fr = label_fractions(label_img, grid, labels, factor, grid_to_label)
-    bg = 1.0 - fr.sum(0)
-    best = fr.argmax(0)
-    win = fr.max(0) > bg
-    return np.where(win, np.asarray(labels, np.uint8)[best], 0).astype(np.uint8)
+    (``factor**3`` nearest-neighbour sub-samples per voxel; background 0 wins ties and wherever it
+    covers more than any label; labels not in ``labels`` count as background).
+
+    Returns
+    -------
+    ndarray, shape (nk, nj, ni) uint8
+    """
+    import SimpleITK as sitk
+
+    t = sitk.AffineTransform(3)
+    if grid_to_label is not None:
+        m = np.asarray(grid_to_label, float)
+        t.SetMatrix(m[:3, :3].ravel().tolist())
+        t.SetTranslation(m[:3, 3].tolist())
+    lut = np.zeros(256, np.uint8)
+    labels = [int(v) for v in labels]
+    lut[labels] = np.arange(1, len(labels) + 1)
+    src = sitk.Cast(label_img, sitk.sitkUInt8)
+    size = grid.GetSize()
+    out = np.zeros((size[2], size[1], size[0]), np.uint8)
+    vals = np.asarray([0] + labels, np.uint8)
+    for k0 in range(0, size[2], slab):
+        k1 = min(size[2], k0 + slab)
+        sub = make_grid(grid.TransformIndexToPhysicalPoint((0, 0, k0)), grid.GetSpacing(),
+                        (size[0], size[1], k1 - k0), grid.GetDirection())
+        res = sitk.Resample(src, _supersampled(sub, factor), t, sitk.sitkNearestNeighbor, 0,
+                            sitk.sitkUInt8)
+        r = lut[sitk.GetArrayViewFromImage(res)]  # keep ``res`` alive while the view is used
+        nz, ny, nx = (q // factor for q in r.shape)
+        blocks = r.reshape(nz, factor, ny, factor, nx, factor)
+        counts = np.stack([(blocks == q).sum(axis=(1, 3, 5), dtype=np.int16) for q in range(len(vals))])
+        best = counts[1:].argmax(0) + 1
+        win = np.take_along_axis(counts, best[None], 0)[0] > counts[0]
+        out[k0:k1] = np.where(win, vals[best], 0)
+    return out
 
 
 def bone_depth_mm(label_arr: np.ndarray, spacing_xyz) -> np.ndarray:
