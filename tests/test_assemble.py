@@ -73,26 +73,30 @@ def test_lenhart2015_model_structure(lenhart):
 
 
 def test_bad_input_duplicate_zero_length_unknown(tmp_path):
+    from functools import partial
+
+    from kneeprep.model.params import MaterialsParams
     surfs = lenhart2015_surfaces()
+    build = partial(build_model, materials=MaterialsParams(anatomical_frames="identity"))
     with pytest.raises(KneeprepError, match="duplicate structure"):
-        build_model(surfs, ligaments=LigamentsParams(structures=["LCL", "LCL"]))
+        build(surfs, ligaments=LigamentsParams(structures=["LCL", "LCL"]))
     with pytest.raises(KneeprepError, match="unknown structure"):
-        build_model(surfs, ligaments=LigamentsParams(structures=["XCL"]))
+        build(surfs, ligaments=LigamentsParams(structures=["XCL"]))
     with pytest.raises(KneeprepError, match="unknown pair"):
-        build_model(surfs, ligaments=LigamentsParams(structures=[]), contact=ContactParams(pairs=["tf_middle"]))
+        build(surfs, ligaments=LigamentsParams(structures=[]), contact=ContactParams(pairs=["tf_middle"]))
     src = (LENHART2015_DIR / "ligaments" / "ligaments_lenhart2015.csv").read_text().splitlines()
     head, row = src[0], src[1].split(",")
     row[7:10] = row[3:6]  # tibial point = femoral point: zero length
     bad = tmp_path / "zero.csv"
     bad.write_text(head + "\n" + ",".join(row) + "\n")
     with pytest.raises(KneeprepError, match="length"):
-        build_model(surfs, ligaments=LigamentsParams(source="table", table=bad))
+        build(surfs, ligaments=LigamentsParams(source="table", table=bad))
     dup = tmp_path / "dup.csv"
     dup.write_text("\n".join([head, src[1], src[1]]) + "\n")
     with pytest.raises(KneeprepError, match="duplicate bundle"):
-        build_model(surfs, ligaments=LigamentsParams(source="table", table=dup))
+        build(surfs, ligaments=LigamentsParams(source="table", table=dup))
     with pytest.raises(KneeprepError, match="no surface for bone"):
-        build_model({k: v for k, v in surfs.items() if k != "tibia"})
+        build({k: v for k, v in surfs.items() if k != "tibia"})
 
 
 @pytest.mark.slow
@@ -119,3 +123,38 @@ def test_assemble_and_deck_stages(tmp_path):
     assert not any(s.structure.startswith("ACL") for s in acld.springs) and len(acld.springs) == 63
     assert acld.meta["condition"] == "acl_deficient" and acld.total_time() == pytest.approx(3.0)
     assert layout.inp("intact", "passive_flexion").exists()
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_atlas_frames_and_ligaments_for_a_scanner_frame_knee(side):
+    """The lenhart2015 knee moved into a supine-CT LPS pose (and mirrored into a left knee):
+    atlas ICP recovers its anatomical frames and atlas attachments, and the laxity load
+    directions follow (anterior force along the moved anterior axis)."""
+    from kneeprep.model.library import _ANAT_TO_LPS, atlas_bundles_for, read_ligament_table
+    from kneeprep.model.loads import directions, make_case
+    from kneeprep.model.params import MaterialsParams
+    surfs = lenhart2015_surfaces()
+    M = np.diag([1.0, 1.0, -1.0]) if side == "left" else np.eye(3)  # mirror: a left knee
+    R = _ANAT_TO_LPS @ M
+    t = np.array([-80.0, 40.0, 950.0])
+    moved = {}
+    for k, v in surfs.items():
+        f = v.faces[:, ::-1] if side == "left" else v.faces  # keep outward normals after mirroring
+        moved[k] = TriSurface(v.vertices @ R.T + t, f.copy())
+    model, rep = build_model(moved, side=side, ligaments=LigamentsParams(structures=["ACLam", "MCL"]),
+                             materials=MaterialsParams(anatomical_frames="atlas"))
+    for b in ("femur", "tibia", "patella"):
+        F = model.body(b).anatomical_frame
+        np.testing.assert_allclose(F[:3, 0], R[:, 0], atol=1e-6)   # anterior
+        np.testing.assert_allclose(F[:3, 1], R[:, 1], atol=1e-6)   # superior
+        assert np.linalg.det(F[:3, :3]) == pytest.approx(1.0)
+    d = directions(model, side)
+    lateral_true = R @ np.array([0, 0, 1.0])  # atlas +z is lateral (right knee), mirrored with the knee
+    np.testing.assert_allclose(d["lateral"], lateral_true, atol=1e-6)
+    table = read_ligament_table()
+    rows = {r.bundle: r for st in ("ACLam", "MCL") for r in atlas_bundles_for(st, table)}
+    err = max(np.linalg.norm(s.b.point - (R @ rows[s.name].point_b + t)) for s in model.springs)
+    assert err < 0.5 and all(s.estimated for s in model.springs)
+    m = make_case(model, {"kind": "laxity", "name": "ap", "dof": "ap", "flexion_deg": [30]})
+    ld = [x for x in m.loads if x.name == "laxity_anterior_force"][0]
+    np.testing.assert_allclose(ld.vector, R[:, 0], atol=1e-6)

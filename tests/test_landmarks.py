@@ -100,13 +100,14 @@ def test_ligament_from_landmarks_and_errors(bones):
     """Digitized attachments produce springs with snap distances; a wrong-bone landmark fails."""
     from kneeprep.model.assemble import build_model, lenhart2015_surfaces
     from kneeprep.model.library import atlas_bundles_for, read_ligament_table
-    from kneeprep.model.params import LigamentsParams
+    from kneeprep.model.params import LigamentsParams, MaterialsParams
     surfs = lenhart2015_surfaces()
+    ident = MaterialsParams(anatomical_frames="identity")
     rows = atlas_bundles_for("PT", read_ligament_table())
     pts = {f"PT_patella_{i + 1}": r.point_a for i, r in enumerate(rows)}
     pts.update({f"PT_tibia_{i + 1}": r.point_b for i, r in enumerate(rows)})
     lm = Landmarks(pts, "model")
-    model, rep = build_model(surfs, ligaments=LigamentsParams(structures=["PT"], snap_max_distance=10.0), landmarks=lm)
+    model, rep = build_model(surfs, ligaments=LigamentsParams(structures=["PT"], snap_max_distance=10.0), landmarks=lm, materials=ident)
     assert len(model.springs) == 6 and not any(s.estimated for s in model.springs)
     assert all("snap_a_mm" in r and r["snap_a_mm"] < 10.0 for r in rep["springs"])
     # a tibial point labelled as a patellar attachment
@@ -114,9 +115,9 @@ def test_ligament_from_landmarks_and_errors(bones):
     bad["PT_patella_1"] = rows[0].point_b
     with pytest.raises(KneeprepError, match="closer to tibia|wrong bone"):
         build_model(surfs, ligaments=LigamentsParams(structures=["PT"], snap_max_distance=10.0),
-                    landmarks=Landmarks(bad, "model"))
+                    landmarks=Landmarks(bad, "model"), materials=ident)
     with pytest.raises(KneeprepError, match="only one attachment"):
         build_model(surfs, ligaments=LigamentsParams(structures=["PT"]),
-                    landmarks=Landmarks({k: v for k, v in pts.items() if "patella" in k}, "model"))
+                    landmarks=Landmarks({k: v for k, v in pts.items() if "patella" in k}, "model"), materials=ident)
     with pytest.raises(KneeprepError, match="no landmarks named ALS"):
-        build_model(surfs, ligaments=LigamentsParams(structures=["ALS"]))
+        build_model(surfs, ligaments=LigamentsParams(structures=["ALS"]), materials=ident)

@@ -31,7 +31,7 @@ def meniscus_model():
     from kneeprep.geometry.templates import load_template
     from kneeprep.model.assemble import LENHART2015_DIR, build_model, lenhart2015_surfaces
     from kneeprep.model.model import HexBody
-    from kneeprep.model.params import LigamentsParams, MenisciParams
+    from kneeprep.model.params import LigamentsParams, MaterialsParams, MenisciParams
     hm = {}
     for nm in ("medial_meniscus", "lateral_meniscus"):
         t = load_template(nm)
@@ -41,7 +41,8 @@ def meniscus_model():
         hm[nm] = HexBody(nm, t.nodes + off, t.elements, "tmp", t.element_axes, dict(t.node_sets),
                          dict(t.element_sets), dict(t.surfaces))
     lig = LigamentsParams(source="table", table=LENHART2015_DIR / "ligaments" / "ligaments_lenhart2015.csv")
-    model, rep = build_model(lenhart2015_surfaces(), ligaments=lig, menisci=MenisciParams(), hex_meshes=hm)
+    model, rep = build_model(lenhart2015_surfaces(), ligaments=lig, menisci=MenisciParams(), hex_meshes=hm,
+                             materials=MaterialsParams(anatomical_frames="identity"))
     return model, rep
 
 

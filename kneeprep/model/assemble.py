@@ -63,6 +63,65 @@ def _bodies(surfaces: dict[str, TriSurface], mats: MaterialsParams, side: str) -
     return bodies
 
 
+_FRAME_LANDMARKS = {"femur": ("femur_medial_epicondyle", "femur_lateral_epicondyle", "femur_proximal"),
+                    "tibia": ("tibia_medial_plateau", "tibia_lateral_plateau", "tibia_distal")}
+
+
+def _frame_from_points(medial, lateral, proximal_or_distal, side: str, distal: bool) -> np.ndarray:
+    """Anatomical frame (x anterior, y superior, z = x cross y) from a medial/lateral pair and a
+    point on the long axis (proximal for the femur, distal for the tibia); origin = ML midpoint."""
+    o = 0.5 * (np.asarray(medial, float) + np.asarray(lateral, float))
+    ml = np.asarray(lateral, float) - np.asarray(medial, float)
+    z = ml if side == "right" else -ml          # z = right side of the body
+    y = (o - proximal_or_distal) if distal else (proximal_or_distal - o)
+    z = z / np.linalg.norm(z)
+    y = y - np.dot(y, z) * z
+    y /= np.linalg.norm(y)
+    x = np.cross(y, z)
+    F = np.eye(4)
+    F[:3, 0], F[:3, 1], F[:3, 2], F[:3, 3] = x, y, np.cross(x, y), o
+    return F
+
+
+def anatomical_frames(model: Model, side: str, mode: str, landmarks=None, registration=None) -> dict:
+    """Set each bone's ``anatomical_frame`` (and ``frames['femoral_flexion_axis']`` from the
+    epicondyles) in place; returns {body: source}.
+
+    mode: identity | landmarks | atlas | auto (landmarks where all three points are given, else
+    atlas).  From the atlas: the lenhart2015 bone frame (identity in the atlas) carried by the
+    ICP transform (mirrored atlas for a left knee: x, y carried, z = x cross y)."""
+    out = {}
+    for b in model.bodies:
+        names = _FRAME_LANDMARKS.get(b.name)
+        have = names is not None and landmarks is not None and all(n in landmarks for n in names)
+        if mode == "identity":
+            out[b.name] = "identity"
+            continue
+        if mode == "landmarks" and names is not None and not have:
+            raise KneeprepError(f"materials.anatomical_frames = landmarks: need landmarks {', '.join(names)}")
+        if have and mode in ("landmarks", "auto"):
+            p = [landmarks.get(n) for n in names]
+            b.anatomical_frame = _frame_from_points(p[0], p[1], p[2], side, distal=(b.name == "tibia"))
+            out[b.name] = "landmarks"
+            if b.name == "femur":
+                axis = p[1] - p[0]
+                model.frames["femoral_flexion_axis"] = np.vstack([0.5 * (p[0] + p[1]), axis / np.linalg.norm(axis)])
+            continue
+        if mode == "landmarks":
+            out[b.name] = "identity"
+            continue
+        T, rms = registration(b.name)
+        R = T[:3, :3]
+        F = np.eye(4)
+        x, y = R[:, 0] / np.linalg.norm(R[:, 0]), R[:, 1] / np.linalg.norm(R[:, 1])
+        F[:3, 0], F[:3, 1], F[:3, 2], F[:3, 3] = x, y, np.cross(x, y), T[:3, 3]
+        b.anatomical_frame = F
+        out[b.name] = f"atlas (ICP rms {rms:.2f} mm)"
+    for b in model.bodies:
+        model.frames[f"anatomical_{b.name}"] = b.anatomical_frame.copy()
+    return out
+
+
 def _check_unique(model: Model) -> None:
     for kind, items in (("body", model.bodies + model.hex_bodies), ("material", model.materials),
                         ("spring", model.springs), ("contact pair", model.contacts)):
@@ -136,6 +195,9 @@ def build_model(surfaces: dict[str, TriSurface], *, name: str = "knee", side: st
     for b in bodies:
         report["bodies"][b.name] = {"mass_tonne": b.mass, "com_mm": b.com, "fixed": b.fixed,
                                     "surfaces": {k: int(len(v.faces)) for k, v in b.surfaces.items()}}
+    from .library import AtlasRegistration
+    reg = AtlasRegistration({b.name: b.surfaces["bone"] for b in bodies}, side, atlas_surfaces)
+    report["anatomical_frames"] = anatomical_frames(model, side, mats.anatomical_frames, landmarks, reg)
     if lig.source == "table":
         if lig.table is None:
             raise KneeprepError("ligaments.source = table needs ligaments.table")
@@ -143,8 +205,10 @@ def build_model(surfaces: dict[str, TriSurface], *, name: str = "knee", side: st
         snaps = {}
         report["skipped"] = skipped
     else:
-        springs, snaps, skipped = ligament_springs(model, lig, landmarks, side=side, atlas_surfaces=atlas_surfaces)
+        springs, snaps, skipped = ligament_springs(model, lig, landmarks, side=side, atlas_surfaces=atlas_surfaces,
+                                                   registration=reg)
         report["skipped"] = skipped
+    report["atlas_registration"] = {b: {"T": T, "rms_mm": r} for b, (T, r) in reg.done.items()}
     present = {b.name for b in bodies}
     springs = [s for s in springs if s.a.body in present and s.b.body in present]
     model.springs.extend(springs)
@@ -192,6 +256,7 @@ def build_lenhart2015_model(menisci: bool = False, patella: bool = True, contact
         surfs = {k: v for k, v in surfs.items() if SURFACE_OWNER.get(k) != "patella"}
     lig = ligaments or LigamentsParams(source="table", table=root / "ligaments" / "ligaments_lenhart2015.csv")
     model, _ = build_model(surfs, name="lenhart2015", side="right", ligaments=lig, contact=contact,
+                           materials=MaterialsParams(anatomical_frames="identity"),
                            menisci=MenisciParams(enabled=menisci), hex_meshes=hex_meshes)
     return model
 

@@ -230,7 +230,7 @@ def register_bone(atlas_vertices, specimen_vertices, *, initial=None, max_iterat
         step[:3, 3] = qc - R @ pc
         T = step @ T
         rms = float(np.sqrt(np.mean(d[keep] ** 2)))
-        if abs(prev - rms) < 1e-6:
+        if abs(prev - rms) < 1e-5 * max(rms, 1e-3):
             break
         prev = rms
     return T, rms
@@ -265,14 +265,14 @@ def register_bone_robust(atlas_vertices, specimen_vertices, mirror: bool = False
     A = np.asarray(atlas_vertices, float)
     B = np.asarray(specimen_vertices, float)
     best = (None, np.inf)
-    for R in _candidates(A, B, mirror):
+    for R in _candidates(A, B, mirror):  # short coarse runs pick the start
         T0 = np.eye(4)
         T0[:3, :3] = R
         T0[:3, 3] = B.mean(0) - R @ A.mean(0)
-        T, rms = register_bone(A, B, initial=T0)
+        T, rms = register_bone(A, B, initial=T0, max_iterations=15, sample=800)
         if rms < best[1]:
             best = (T, rms)
-    return best
+    return register_bone(A, B, initial=best[0])
 
 
 _LENHART_BONES = {"femur": "femur_subchondral_bone.stl", "tibia": "tibia.stl", "patella": "patella.stl"}
@@ -284,8 +284,29 @@ def lenhart2015_atlas_bones() -> dict:
     return {b: read_stl(LENHART2015_DIR / "surfaces" / f) for b, f in _LENHART_BONES.items()}
 
 
+class AtlasRegistration:
+    """Lazy, cached atlas -> specimen rigid registrations per bone (ICP on the bone surfaces)."""
+
+    def __init__(self, bones: dict, side: str, atlas_surfaces: dict | None = None):
+        self.bones, self.mirror = bones, side == "left"
+        self._atlas = atlas_surfaces
+        self.done: dict[str, tuple[np.ndarray, float]] = {}
+
+    def __call__(self, body: str) -> tuple[np.ndarray, float]:
+        if body not in self.done:
+            if self._atlas is None:
+                self._atlas = lenhart2015_atlas_bones()
+            if body not in self._atlas:
+                raise KneeprepError(f"atlas mapping: atlas has no {body} surface")
+            if body not in self.bones:
+                raise KneeprepError(f"atlas mapping: the specimen has no {body} bone surface")
+            self.done[body] = register_bone_robust(self._atlas[body].vertices, self.bones[body].vertices,
+                                                   mirror=self.mirror)
+        return self.done[body]
+
+
 def ligament_springs(model, lig, landmarks, *, side: str = "right", atlas_surfaces: dict | None = None,
-                     atlas_table=None):
+                     atlas_table=None, registration: AtlasRegistration | None = None):
     """Springs of every selected library structure from digitized landmarks or the atlas.
 
     Parameters
@@ -315,7 +336,7 @@ def ligament_springs(model, lig, landmarks, *, side: str = "right", atlas_surfac
         if s not in LIBRARY:
             raise KneeprepError(f"ligaments.overrides: unknown structure {s!r}; known: {', '.join(LIBRARY)}")
     table = None
-    registrations: dict[str, tuple[np.ndarray, float]] = {}
+    reg = registration or AtlasRegistration(bones, side, atlas_surfaces)
     springs, snaps, skipped = [], {}, []
     for s in structures:
         ov = lig.overrides.get(s)
@@ -362,15 +383,8 @@ def ligament_springs(model, lig, landmarks, *, side: str = "right", atlas_surfac
             continue
         if table is None:
             table = read_ligament_table(atlas_table or lig.table or LENHART2015_TABLE)
-            atlas_surfaces = atlas_surfaces or lenhart2015_atlas_bones()
         rows = atlas_bundles_for(s, table)
-        for body in (ba, bb):
-            if body not in registrations:
-                if body not in atlas_surfaces:
-                    raise KneeprepError(f"atlas mapping: atlas has no {body} surface")
-                registrations[body] = register_bone_robust(atlas_surfaces[body].vertices, bones[body].vertices,
-                                                           mirror=(side == "left"))
-        Ta, Tb = registrations[ba][0], registrations[bb][0]
+        (Ta, rms_a), (Tb, rms_b) = reg(ba), reg(bb)
         pa = np.array([Ta[:3, :3] @ r.point_a + Ta[:3, 3] for r in rows])
         pb = np.array([Tb[:3, :3] @ r.point_b + Tb[:3, 3] for r in rows])
         e_ref = [r.reference_strain if r.reference_strain is not None else d.reference_strain for r in rows]
@@ -383,7 +397,6 @@ def ligament_springs(model, lig, landmarks, *, side: str = "right", atlas_surfac
         _, db = closest_points(bones[bb], pb)
         for i, sp in enumerate(new):
             snaps[sp.name] = {"bone_distance_a_mm": float(da[i]), "bone_distance_b_mm": float(db[i]),
-                              "source": "atlas", "icp_rms_a_mm": registrations[ba][1],
-                              "icp_rms_b_mm": registrations[bb][1]}
+                              "source": "atlas", "icp_rms_a_mm": rms_a, "icp_rms_b_mm": rms_b}
         springs += new
     return springs, snaps, skipped

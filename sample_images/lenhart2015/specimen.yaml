@@ -25,6 +25,9 @@ ligaments:
   slack_from: table             # slack lengths of lenhart2015.osim (reproduce the SIMM reference strains)
   linear_strain: 0.03           # e_l; OpenSim transition_strain = 2 e_l = 0.06
 
+materials:
+  anatomical_frames: identity  # the surfaces are in the OpenSim anatomical body frames
+
 menisci:
   enabled: false                # set true once the mesh stage gives OUT/mesh/<meniscus>.vtu
 
