@@ -129,7 +129,13 @@ def _xaxis(case: str, kin: dict, kind: str | None = None) -> tuple[np.ndarray, s
     if kind == "gait" and len(t) > 1 and t[-1] > t[0]:
         return 100.0 * (t - t[0]) / (t[-1] - t[0]), "Gait cycle (%)"
     if np.isfinite(fl).any() and np.nanmax(fl) - np.nanmin(fl) >= 10.0 and not _is_laxity(kind):
-        return fl, "Tibiofemoral flexion (deg)"
+        # the settle transient (frames before the flexion sweep starts) would draw vertical spikes at the
+        # start flexion: hide it (x = NaN) in plots against flexion; the CSV tables keep every frame
+        x = fl.copy()
+        moved = np.flatnonzero(np.abs(fl - fl[0]) > 0.5)
+        if len(moved) and moved[0] > 1:
+            x[:moved[0] - 1] = np.nan
+        return x, "Tibiofemoral flexion (deg)"
     return t, "Time (s)"
 
 
@@ -217,22 +223,28 @@ def _fig_ligaments(plt, case, entries, path, dpi) -> bool:
     conds = [c for c, e in entries.items() if e["forces"] is not None and _lig_cols(e["forces"])]
     if not conds:
         return False
-    allcols = sorted({c for cond in conds for c in _lig_cols(entries[cond]["forces"])}, key=_natural_key)
-    cmap = plt.get_cmap("tab10" if len(allcols) <= 10 else "tab20")
-    col = {c: cmap(i % cmap.N) for i, c in enumerate(allcols)}
+    every = sorted({c for cond in conds for c in _lig_cols(entries[cond]["forces"])}, key=_natural_key)
+    peak = {c: max(float(np.nanmax(np.r_[0.0, entries[cond]["forces"].get(c, np.zeros(1))])) for cond in conds)
+            for c in every}
+    allcols = [c for c in every if peak[c] >= 0.5]            # structures never above 0.5 N are listed, not drawn
+    idle = [c[:-2] for c in every if c not in allcols]
+    cmap = plt.get_cmap("tab10")
+    styles = ["-", "--", ":", "-."]
+    col = {c: (cmap(i % 10), styles[(i // 10) % 4]) for i, c in enumerate(allcols)}
     fig, axs = plt.subplots(1, len(conds), figsize=(4.2 * len(conds) + 1.5, 3.6), squeeze=False, sharey=True,
                             constrained_layout=True)
     for ax, cond in zip(axs[0], conds):
         f = entries[cond]["forces"]
         x, xlabel = _xaxis(case, entries[cond]["kinematics"], case_kind(case, entries[cond]))
         for c in _lig_cols(f):
-            ax.plot(x, f[c], color=col[c], label=c[:-2])
+            if c in col:
+                ax.plot(x, f[c], color=col[c][0], ls=col[c][1], label=c[:-2])
         ax.set_title(cond)
         ax.set_xlabel(xlabel)
     axs[0][0].set_ylabel("Ligament force (N)")
-    handles = [plt.Line2D([], [], color=col[c], label=c[:-2]) for c in allcols]
+    handles = [plt.Line2D([], [], color=col[c][0], ls=col[c][1], label=c[:-2]) for c in allcols]
     fig.legend(handles=handles, loc="outside right center", frameon=False)
-    fig.suptitle(f"Ligament recruitment: {case}")
+    fig.suptitle(f"Ligament recruitment: {case}" + (f"\n(below 0.5 N throughout: {', '.join(idle)})" if idle else ""))
     _savefig(fig, path, dpi)
     return True
 
@@ -474,7 +486,8 @@ def write_report(source, out_dir, *, measured: dict | None = None, title: str | 
             name = f"fig_{safe}_{kind}_kinematics.png"
             if _fig_kinematics(plt, case, entries, colours, labels, out / name, dpi, ov if kind == "tf" else None):
                 figures.append(name)
-                parts.append(fig_html(name, f"{kind.upper()} kinematics, {case}"))
+                parts.append(fig_html(name, f"{kind.upper()} kinematics, {case} (against flexion the settle frames "
+                                        "before the sweep are not drawn; the CSV has every frame)"))
         name = f"fig_{safe}_ligaments.png"
         if _fig_ligaments(plt, case, entries, out / name, dpi):
             figures.append(name)
