@@ -425,9 +425,11 @@ def surface_report(surf: TriSurface, label_img=None, label_value: int | None = N
     ``n_faces``, ``n_vertices``, ``n_components``, ``euler_characteristic``,
     ``mean_edge_mm``, ``n_folded_edges`` (dihedral fold > 120 deg), ``triangle_quality`` (statistics of :func:`tri_quality`
     metrics), and, when ``label_img`` and ``label_value`` are given,
-    ``voxel_boundary`` (its area and volume, the label's voxel-count volume) and
-    ``distance_to_voxel_boundary`` (:func:`surface_distance` to the marching-cubes
-    surface of the unsmoothed binary at 0.5).
+    ``distance_mean_mm`` / ``distance_p95_mm`` / ``distance_max_mm`` (symmetric) and
+    ``relative_volume_change`` (both against the voxel boundary), ``voxel_boundary``
+    (its area and volume, the label's voxel count and voxel-count volume) and
+    ``distance_to_voxel_boundary`` (the full :func:`surface_distance` dict to the
+    marching-cubes surface of the unsmoothed binary at 0.5).
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -445,24 +447,29 @@ def surface_report(surf: TriSurface, label_img=None, label_value: int | None = N
     ncomp = len(np.unique(lab[used]))
     tq = tri_quality(v, f)
     rep = {"area_mm2": mesh_area(v, f), "volume_mm3": mesh_volume(v, f),
-           "watertight": is_watertight(f), "n_faces": int(len(f)), "n_vertices": int(len(used)),
-           "n_components": int(ncomp),
-           "euler_characteristic": int(len(used) - len(e) + len(f)),
-           "mean_edge_mm": mean_edge_length(v, f),
-           "n_folded_edges": folded_edges(v, f),
-           "triangle_quality": summarize(tq)["metrics"]}
-    rep["triangle_quality"]["fraction_min_angle_below_10deg"] = float(
-        np.mean(tq["min_angle_deg"] < 10.0))
+           "watertight": is_watertight(f), "n_faces": int(len(f))}
+    extra = {}
     if label_img is not None and label_value is not None:
         ref = voxel_boundary_surface(label_img, label_value)
         nvox = int(_label_mask(label_img, label_value).sum())
-        voxvol = float(np.prod(label_img.GetSpacing()) * nvox)
-        rep["voxel_boundary"] = {"area_mm2": mesh_area(ref.vertices, ref.faces),
-                                 "volume_mm3": mesh_volume(ref.vertices, ref.faces),
-                                 "n_voxels": nvox, "voxel_volume_mm3": voxvol}
-        rep["relative_volume_change"] = (rep["volume_mm3"] / rep["voxel_boundary"]["volume_mm3"]
-                                         - 1.0)
-        rep["distance_to_voxel_boundary"] = surface_distance(surf, ref)
+        extra["voxel_boundary"] = {"area_mm2": mesh_area(ref.vertices, ref.faces),
+                                   "volume_mm3": mesh_volume(ref.vertices, ref.faces),
+                                   "n_voxels": nvox,
+                                   "voxel_volume_mm3": float(np.prod(label_img.GetSpacing()) * nvox)}
+        dist = surface_distance(surf, ref)
+        extra["distance_to_voxel_boundary"] = dist
+        # flat headline figures first (report tables show the leading columns)
+        rep["distance_mean_mm"] = dist["symmetric"]["mean"]
+        rep["distance_p95_mm"] = dist["symmetric"]["p95"]
+        rep["distance_max_mm"] = dist["symmetric"]["max"]
+        rep["relative_volume_change"] = rep["volume_mm3"] / extra["voxel_boundary"]["volume_mm3"] - 1
+    rep.update({"n_vertices": int(len(used)), "n_components": int(ncomp),
+                "euler_characteristic": int(len(used) - len(e) + len(f)),
+                "mean_edge_mm": mean_edge_length(v, f), "n_folded_edges": folded_edges(v, f),
+                "triangle_quality": summarize(tq)["metrics"]})
+    rep["triangle_quality"]["fraction_min_angle_below_10deg"] = float(
+        np.mean(tq["min_angle_deg"] < 10.0))
+    rep.update(extra)
     return rep
 
 
@@ -626,12 +633,9 @@ def run_surfaces(labels_path, mapping: Mapping[str, int], params, out_dir) -> di
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
-    summary = {n: {"area_mm2": r["area_mm2"], "volume_mm3": r["volume_mm3"],
-                   "watertight": r["watertight"], "n_faces": r["n_faces"],
-                   "distance_mean_mm": r["distance_to_voxel_boundary"]["symmetric"]["mean"],
-                   "distance_p95_mm": r["distance_to_voxel_boundary"]["symmetric"]["p95"],
-                   "distance_max_mm": r["distance_to_voxel_boundary"]["symmetric"]["max"]}
-               for n, r in report.items()}
+    keys = ("area_mm2", "volume_mm3", "watertight", "n_faces", "distance_mean_mm",
+            "distance_p95_mm", "distance_max_mm")
+    summary = {n: {k: r[k] for k in keys} for n, r in report.items()}
     return {"structures": list(report), "files": {k: str(v) for k, v in files.items()},
             "report": str(out_dir / "surface_report.json"), "summary": summary,
             "seconds": time.perf_counter() - t0}
