@@ -40,6 +40,17 @@ def make_build(root: Path, side="right"):
     (root / "surfaces" / "surface_report.json").write_text(json.dumps({"structures": {
         "femur": {"area_mm2": 12345.678, "volume_mm3": 99999.1, "watertight": True, "n_faces": 5000},
         "tibia": {"area_mm2": 11000.0, "volume_mm3": 88888.8, "watertight": True, "n_faces": 4800}}}))
+    # mesh quality in the mesh stage's format: kneeprep.geometry.quality.summarize per structure
+    from kneeprep.geometry.quality import hex_quality, summarize
+    g = np.stack(np.meshgrid(*[np.arange(3.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    idx = lambda i, j, k: i * 9 + j * 3 + k  # noqa: E731
+    el = np.array([[idx(i, j, k), idx(i + 1, j, k), idx(i + 1, j + 1, k), idx(i, j + 1, k), idx(i, j, k + 1),
+                    idx(i + 1, j, k + 1), idx(i + 1, j + 1, k + 1), idx(i, j + 1, k + 1)]
+                   for i in range(2) for j in range(2) for k in range(2)])
+    g2 = g * [1.0, 1.5, 0.7]
+    (root / "mesh").mkdir()
+    (root / "mesh" / "mesh_quality.json").write_text(json.dumps({"structures": {
+        "medial_meniscus": summarize(hex_quality(g, el)), "lateral_meniscus": summarize(hex_quality(g2, el))}}))
     (root / "manifest.json").write_text(json.dumps({"specimen": {"id": "synthetic", "side": side},
                                                     "stages": {"post": {"status": "ok", "seconds": 0.1}}}))
     return root
@@ -128,7 +139,7 @@ def test_html_numbers_equal_csv(report):
     p = _Tables()
     p.feed((out / "index.html").read_text())
     for tid, fname in (("summary", "summary.csv"), ("laxity", "laxity_envelopes.csv"), ("literature", "literature.csv"),
-                       ("surface_report", "surfaces.csv")):
+                       ("surface_report", "surfaces.csv"), ("mesh_quality", "mesh_quality.csv")):
         rows = list(csv.reader(open(out / fname)))
         assert p.tables[tid] == rows, tid
     # and the summary numbers are those of the case tables (rounded to the report's 2 decimals)

@@ -144,7 +144,9 @@ def _is_laxity(kind: str) -> bool:
 
 
 def _num(v) -> str:
-    """The one number format of the report (CSV cell == HTML cell)."""
+    """The one number format of the report (CSV cell == HTML cell): integers as they are, reals with 2 decimals."""
+    if isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_)):
+        return str(int(v))
     try:
         f = float(v)
     except (TypeError, ValueError):
@@ -402,7 +404,9 @@ def _structures_table(doc, max_cols=12):
         for c in fl:
             if c not in cols and all(c in g for g in flats.values()) and not c.endswith(("params", "label")):
                 cols.append(c)
-    cols = cols[:max_cols]
+    # top-level figures first, then minima/medians of nested statistics (the quality-relevant ones)
+    rank = lambda c: (0 if "." not in c else 1 if c.endswith((".min", ".median")) else 2)  # noqa: E731
+    cols = sorted(cols, key=lambda c: (rank(c), cols.index(c)))[:max_cols]
     rows = [[n] + [_num(fl[c]) if not isinstance(fl[c], (bool, str)) else str(fl[c]) for c in cols]
             for n, fl in flats.items()]
     return ["structure"] + cols, rows
