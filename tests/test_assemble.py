@@ -68,6 +68,8 @@ def test_lenhart2015_model_structure(lenhart):
     import trimesh
     pm = trimesh.Trimesh(m.body("patella").surfaces["bone"].vertices, m.body("patella").surfaces["bone"].faces)
     assert m.body("patella").mass == pytest.approx(pm.volume * 1.9e-9, rel=1e-9)
+    np.testing.assert_allclose(m.body("patella").anatomical_frame[:3, 3], [53.0, 5.0, 4.0])
+    np.testing.assert_allclose(m.body("tibia").anatomical_frame, np.eye(4))
     from kneeprep.formats.check import check_model
     assert check_model(m) == []
 
@@ -95,6 +97,9 @@ def test_bad_input_duplicate_zero_length_unknown(tmp_path):
     dup.write_text("\n".join([head, src[1], src[1]]) + "\n")
     with pytest.raises(KneeprepError, match="duplicate bundle"):
         build(surfs, ligaments=LigamentsParams(source="table", table=dup))
+    with pytest.raises(KneeprepError, match="rigid transform"):
+        build(surfs, ligaments=LigamentsParams(structures=[]),
+              materials=MaterialsParams(anatomical_frames="identity", frames={"tibia": np.diag([2.0, 1, 1, 1]).tolist()}))
     with pytest.raises(KneeprepError, match="no surface for bone"):
         build({k: v for k, v in surfs.items() if k != "tibia"})
 

@@ -24,6 +24,8 @@ from .params import ContactParams, LigamentsParams, MaterialsParams, MenisciPara
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 LENHART2015_DIR = REPO_ROOT / "sample_images" / "lenhart2015"
+#: patella_r origin in the model frame (default pf_tx, pf_ty, pf_tz of lenhart2015.osim) [mm]
+LENHART2015_PATELLA_OFFSET = np.array([53.0, 5.0, 4.0])
 
 #: Which rigid body owns each structure's surface (the structure name is the surface name;
 #: a bone's own surface is called "bone").
@@ -198,6 +200,13 @@ def build_model(surfaces: dict[str, TriSurface], *, name: str = "knee", side: st
     from .library import AtlasRegistration
     reg = AtlasRegistration({b.name: b.surfaces["bone"] for b in bodies}, side, atlas_surfaces)
     report["anatomical_frames"] = anatomical_frames(model, side, mats.anatomical_frames, landmarks, reg)
+    for bname, F in mats.frames.items():
+        F = np.asarray(F, float)
+        if F.shape != (4, 4) or not np.allclose(F[:3, :3].T @ F[:3, :3], np.eye(3), atol=1e-6):
+            raise KneeprepError(f"materials.frames.{bname}: expected a 4x4 rigid transform")
+        model.body(bname).anatomical_frame = F
+        model.frames[f"anatomical_{bname}"] = F.copy()
+        report["anatomical_frames"][bname] = "materials.frames"
     if lig.source == "table":
         if lig.table is None:
             raise KneeprepError("ligaments.source = table needs ligaments.table")
@@ -255,9 +264,14 @@ def build_lenhart2015_model(menisci: bool = False, patella: bool = True, contact
     if not patella:
         surfs = {k: v for k, v in surfs.items() if SURFACE_OWNER.get(k) != "patella"}
     lig = ligaments or LigamentsParams(source="table", table=root / "ligaments" / "ligaments_lenhart2015.csv")
+    F = np.eye(4)
+    F[:3, 3] = LENHART2015_PATELLA_OFFSET  # OpenSim patella_r frame (the patella was moved by it)
+    frames = {"patella": F.tolist()} if patella else {}
     model, _ = build_model(surfs, name="lenhart2015", side="right", ligaments=lig, contact=contact,
-                           materials=MaterialsParams(anatomical_frames="identity"),
+                           materials=MaterialsParams(anatomical_frames="identity", frames=frames),
                            menisci=MenisciParams(enabled=menisci), hex_meshes=hex_meshes)
+    model.meta["frames"] = ("model frame = OpenSim tibia_proximal_r at all-zero knee coordinates (mm); femur "
+                            "anatomical frame = femur_distal_r, tibia = tibia_proximal_r, patella = patella_r")
     return model
 
 

@@ -115,13 +115,13 @@ class ContactParams(_Strict):
 class MaterialsParams(_Strict):
     """Densities of rigid bodies."""
     bone_density: float = Field(1.9e-9, gt=0, description="tonne/mm^3 (about 1.9 g/cm^3, cortical-bone apparent density).")
-    cartilage_density: float = Field(1.1e-9, gt=0, description="tonne/mm^3 (assumed).")
     fixed_body: str = Field("femur", description="Body held fixed (ground).")
     anatomical_frames: Literal["auto", "identity", "landmarks", "atlas"] = Field(
         "auto", description="Bone anatomical frames (x anterior, y superior, z = x cross y): identity (surfaces already in "
                             "an anatomical frame, e.g. lenhart2015), landmarks (femur_medial_epicondyle, "
                             "femur_lateral_epicondyle, femur_proximal; tibia_medial_plateau, tibia_lateral_plateau, "
                             "tibia_distal), atlas (rigid ICP to the lenhart2015 bones), auto = landmarks where given, else atlas.")
+    frames: dict[str, list[list[float]]] = Field(default_factory=dict, description="Explicit 4x4 anatomical frames (model frame, mm) per body, overriding anatomical_frames for those bodies.")
 
 
 # -- load cases ------------------------------------------------------------------

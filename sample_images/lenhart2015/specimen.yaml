@@ -27,6 +27,8 @@ ligaments:
 
 materials:
   anatomical_frames: identity  # the surfaces are in the OpenSim anatomical body frames
+  frames:                      # OpenSim patella_r frame = default pf translation (53, 5, 4) mm
+    patella: [[1, 0, 0, 53.0], [0, 1, 0, 5.0], [0, 0, 1, 4.0], [0, 0, 0, 1]]
 
 menisci:
   enabled: false                # set true once the mesh stage gives OUT/mesh/<meniscus>.vtu
