@@ -28,14 +28,16 @@ def _direction(reflect: bool) -> np.ndarray:
     return d @ np.diag([1, 1, -1]) if reflect else d
 
 
-def _label_image(inside, size=(48, 44, 40), reflect=False, value=1, extra=None):
-    """Label image whose voxel centres p satisfy inside(p); returns (img, centre)."""
+def _label_image(inside, size=(48, 44, 40), reflect=False, value=1, extra=None,
+                 centre_index=None):
+    """Label image whose voxel centres p satisfy inside(p - centre); returns (img, centre)."""
     import SimpleITK as sitk
 
     D, origin = _direction(reflect), np.array([10.0, -20.0, 30.0])
     idx = np.stack(np.meshgrid(*[np.arange(n) for n in size], indexing="ij"), -1).reshape(-1, 3)
     P = origin + (idx * SPACING) @ D.T
-    centre = origin + (np.array(size) / 2 * SPACING) @ D.T
+    ci = np.array(size) / 2 if centre_index is None else np.asarray(centre_index, float)
+    centre = origin + (ci * SPACING) @ D.T
     lab = np.where(inside(P - centre), value, 0).astype(np.uint8)
     if extra is not None:
         lab = np.where(extra(P - centre), 2, lab).astype(np.uint8)
@@ -90,6 +92,37 @@ def test_sphere_on_rotated_grid(reflect):
     fc = v[f].mean(axis=1)
     fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     assert np.all(np.einsum("ij,ij->i", fn, fc - c) > 0)
+
+
+def test_sphere_cut_by_field_of_view():
+    """A sphere whose centre lies 3 voxels inside the image's i = 0 face: the surface is closed
+    by a flat cap on the image boundary (the voxel face plane i = -0.5)."""
+    img, c = _label_image(_sphere, centre_index=(3, 22, 20))
+    surf = S.label_to_surface(img, 1)
+    v, f = surf.vertices, surf.faces
+    assert S.is_watertight(f)
+    d = 3.5 * SPACING[0]  # centre to the cutting plane
+    t = R - d
+    expect = 4 / 3 * math.pi * R ** 3 - math.pi * t * t * (3 * R - t) / 3
+    assert S.mesh_volume(v, f) == pytest.approx(expect, rel=0.01)
+    D = _direction(False)
+    plane = (v - (c - d * D[:, 0])) @ D[:, 0]  # signed distance from the cutting plane
+    # the cap stays on the plane; rim rounding and the volume-restoring normal offset move it
+    # by a few hundredths of a mm (measured -0.049 mm)
+    assert plane.min() > -0.1 and np.percentile(np.abs(plane), 1) < 0.01
+    r = np.linalg.norm(v - c, axis=1)
+    rim = plane > 1.0  # away from the cap rim, vertices lie on the sphere
+    assert np.abs(r[rim] - R).mean() < 0.07
+
+
+def test_area_volume_match_vtk():
+    import pyvista as pv
+
+    img, _ = _label_image(_sphere, reflect=True)
+    surf = S.label_to_surface(img, 1)
+    pd = pv.PolyData(surf.vertices, np.hstack([np.full((len(surf.faces), 1), 3), surf.faces]).ravel())
+    assert S.mesh_area(surf.vertices, surf.faces) == pytest.approx(pd.area, rel=1e-10)
+    assert S.mesh_volume(surf.vertices, surf.faces) == pytest.approx(pd.volume, rel=1e-8)
 
 
 def test_box_on_rotated_grid():
