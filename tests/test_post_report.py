@@ -226,3 +226,17 @@ def test_run_post_from_deck_and_results_files(tmp_path):
     from kneeprep.errors import KneeprepError
     with pytest.raises(KneeprepError, match="solver results not found"):
         run_post(tmp_path / "case.kdeck", tmp_path / "none.h5", tmp_path / "out2", "left")
+
+
+def test_x_axis_choice():
+    from kneeprep.post.report import _xaxis, case_kind
+    t = np.linspace(0.0, 2.0, 21)
+    fl = np.r_[np.zeros(5), np.linspace(0.0, 60.0, 16)]
+    kin = {"time_s": t, "tf_flexion_deg": fl}
+    x, lab = _xaxis("passive_flexion", kin)
+    assert lab.startswith("Tibiofemoral flexion") and np.isnan(x[:4]).all() and x[4] == 0.0 and x[-1] == 60.0
+    x, lab = _xaxis("walk", kin, "gait")
+    assert lab == "Gait cycle (%)" and x[0] == 0.0 and x[-1] == 100.0
+    x, lab = _xaxis("laxity_ap_30deg", kin, case_kind("laxity_ap_30deg"))
+    assert lab == "Time (s)"
+    assert case_kind("x", {"summary": {"case_kind": "dynamic_mri"}}) == "dynamic_mri"
