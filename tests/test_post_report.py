@@ -234,7 +234,7 @@ def test_x_axis_choice():
     fl = np.r_[np.zeros(5), np.linspace(0.0, 60.0, 16)]
     kin = {"time_s": t, "tf_flexion_deg": fl}
     x, lab = _xaxis("passive_flexion", kin)
-    assert lab.startswith("Tibiofemoral flexion") and np.isnan(x[:4]).all() and x[4] == 0.0 and x[-1] == 60.0
+    assert lab.startswith("Tibiofemoral flexion") and np.isnan(x[:5]).all() and x[5] == 0.0 and x[-1] == 60.0
     x, lab = _xaxis("walk", kin, "gait")
     assert lab == "Gait cycle (%)" and x[0] == 0.0 and x[-1] == 100.0
     x, lab = _xaxis("laxity_ap_30deg", kin, case_kind("laxity_ap_30deg"))
