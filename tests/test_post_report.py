@@ -240,3 +240,12 @@ def test_x_axis_choice():
     x, lab = _xaxis("laxity_ap_30deg", kin, case_kind("laxity_ap_30deg"))
     assert lab == "Time (s)"
     assert case_kind("x", {"summary": {"case_kind": "dynamic_mri"}}) == "dynamic_mri"
+
+
+def test_condition_colours_fixed_and_sweeps_sequential():
+    from kneeprep.post.report import condition_colours
+    c = condition_colours(["pcl_residual_0.9", "pcl_residual_0.15", "intact", "pcl_residual_0.2", "acl_deficient"])
+    assert list(c) == ["intact", "acl_deficient", "pcl_residual_0.15", "pcl_residual_0.2", "pcl_residual_0.9"]
+    assert c["intact"] == "#1f3b73" and c["acl_deficient"] == "#c0392b"
+    assert condition_colours(["acl_deficient", "intact"]) == {"intact": "#1f3b73", "acl_deficient": "#c0392b"}
+    assert len(set(c.values())) == 5

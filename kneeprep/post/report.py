@@ -43,7 +43,8 @@ _INTACT = "#1f3b73"
 
 # ------------------------------------------------------------ inputs ----
 def _natural_key(s: str):
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s)]
+    """Sort key treating embedded numbers (also decimals: pcl_0.15 < pcl_0.2) as numbers."""
+    return [(1, float(t), "") if i % 2 else (0, 0.0, t) for i, t in enumerate(re.split(r"(\d+(?:\.\d+)?)", s))]
 
 
 def collect_build(build_dir) -> dict:
@@ -98,16 +99,25 @@ def _source_label(source: str) -> str:
 def condition_colours(conditions) -> dict[str, str]:
     """Fixed colours: intact dark blue, then a palette (or a sequential map for long sweeps)."""
     conds = sorted(set(conditions), key=_cond_key)
+    import matplotlib
     others = [c for c in conds if "intact" not in c.lower()]
     out = {c: _INTACT for c in conds if "intact" in c.lower()}
-    if len(others) > len(_PALETTE):
-        import matplotlib
-        cmap = matplotlib.colormaps["plasma"]
-        for i, c in enumerate(others):
-            out[c] = matplotlib.colors.to_hex(cmap(0.05 + 0.8 * i / max(1, len(others) - 1)))
-    else:
-        out.update({c: _PALETTE[i] for i, c in enumerate(others)})
-    return out
+    # a sweep (>= 3 conditions that differ only by a number, e.g. pcl_residual_0.15 ... 0.9) gets a
+    # sequential colour map, ordered by its value; the remaining conditions take the palette
+    groups: dict[str, list[str]] = {}
+    for c in others:
+        groups.setdefault(re.sub(r"\d+(?:\.\d+)?", "#", c), []).append(c)
+    maps = iter(["plasma", "viridis", "cividis"])
+    rest = []
+    for members in groups.values():
+        if len(members) >= 3 and any(ch.isdigit() for ch in members[0]):
+            cmap = matplotlib.colormaps[next(maps, "plasma")]
+            for i, c in enumerate(members):
+                out[c] = matplotlib.colors.to_hex(cmap(0.05 + 0.8 * i / (len(members) - 1)))
+        else:
+            rest += members
+    out.update({c: _PALETTE[i % len(_PALETTE)] for i, c in enumerate(rest)})
+    return {c: out[c] for c in conds}
 
 
 def case_kind(case: str, entry: dict | None = None) -> str:
