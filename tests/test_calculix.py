@@ -242,3 +242,31 @@ def test_block_kneeprep_solver_matches_calculix(tmp_path):
     top_idx = [k for k, s in enumerate(model.springs) if s.structure == "top"]
     f_kp = res.spring_forces[_frame(res, BLK_DUR), top_idx].sum()
     assert f_kp == pytest.approx(F_BLK, rel=0.01)
+
+
+@needs_solver
+def test_block_explicit_dynamics_kneeprep_vs_calculix(tmp_path):
+    """Undamped explicit run of the block case in both codes (ccx *DYNAMIC, EXPLICIT from
+    write_inp(dialect="calculix", procedure="explicit")): the plate oscillates about its
+    equilibrium after the ramp; the two displacement histories agree within 1 % of the peak."""
+    from kneeprep.solver.run import run_model
+
+    model = block_model(duration=BLK_DUR)
+    model.steps[0].output_interval = BLK_DUR / 10
+    inp = tmp_path / "block_explicit.inp"
+    notes = write_inp(model, inp, dialect="calculix", procedure="explicit", spring_node_mass=0.0)
+    assert notes == []
+    dat = read_dat(run_ccx(inp, timeout=120))
+    pref = _set_ids(read_inp(inp), "plate_REF")[0]
+    blocks = dat[("displacements", "KP_REF_NODES")]
+    t_ccx = np.array([t for t, _ in blocks])
+    u_ccx = np.array([b[pref][2] for _, b in blocks])
+    model2 = block_model(duration=BLK_DUR)
+    model2.steps[0].output_interval = BLK_DUR / 10
+    res = run_model(model2, progress=False)
+    assert res.complete, res.message
+    u_kp = res.body_poses[:, res.body_names.index("plate"), 2, 3]
+    u_ref = np.interp(res.time, t_ccx, u_ccx)
+    peak = np.abs(u_ccx).max()
+    assert peak > block_expected()[1]          # dynamic overshoot: it really oscillates
+    assert np.abs(u_kp - u_ref).max() < 0.01 * peak, np.abs(u_kp - u_ref).max() / peak

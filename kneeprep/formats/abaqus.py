@@ -633,6 +633,8 @@ class _Writer:
     # -- steps
     def steps(self) -> list[str]:
         out = []
+        self.t_start = 0.0
+        self.time_points: list[str] = []
         for i, st in enumerate(self.m.steps):
             out += ["**", f"** ---- step {st.name}"]
             if self.ccx:
@@ -659,9 +661,10 @@ class _Writer:
             if i == 0:
                 out += self.contact_lines
             out += self.step_loads(st)
-            out += self.outputs(st)
+            out += self.outputs(st, i)
             out.append("*END STEP")
-        return out
+            self.t_start += st.duration
+        return self.time_points + out
 
     def _active(self, ld, st):
         return not ld.steps or st.name in ld.steps
@@ -746,12 +749,21 @@ class _Writer:
         node = self.rot[ld.body] if ld.kind == "prescribed_rotation" else self.ref[ld.body]
         return [f"{node}, {d + 1}, {d + 1}, {_f(ld.magnitude * np.sign(ax[d]))}"]
 
-    def outputs(self, st) -> list[str]:
+    def outputs(self, st, i) -> list[str]:
         if self.ccx:
-            out = ["*NODE PRINT, NSET=KP_REF_NODES", "U, RF", "*NODE PRINT, NSET=KP_ROT_NODES", "U, RF"]
+            opt = ""
+            if self.procedure == "explicit":
+                # print at the output interval only (ccx would print every increment)
+                n = max(1, int(round(st.duration / st.output_interval)))
+                times = self.t_start + st.duration * np.arange(1, n + 1) / n
+                name = f"KP_OUT_{i + 1}"
+                self.time_points += [f"*TIME POINTS, NAME={name}, TIME=TOTAL TIME"]
+                self.time_points += [_line(times[k:k + 8]) for k in range(0, len(times), 8)]
+                opt = f", TIME POINTS={name}"
+            out = [f"*NODE PRINT, NSET=KP_REF_NODES{opt}", "U, RF", f"*NODE PRINT, NSET=KP_ROT_NODES{opt}", "U, RF"]
             for h in self.m.hex_bodies:
-                out += [f"*NODE PRINT, NSET={self.N(h.name, 'NODES')}", "U"]
-            return out + ["*NODE FILE", "U"]
+                out += [f"*NODE PRINT, NSET={self.N(h.name, 'NODES')}{opt}", "U"]
+            return out + [f"*NODE FILE{opt}", "U"]
         dt = _f(st.output_interval)
         out = [f"*OUTPUT, HISTORY, TIME INTERVAL={dt}", "*NODE OUTPUT, NSET=KP_REF_NODES", "U, UR, RF, RM"]
         if self.connectors:
