@@ -40,6 +40,14 @@ class Trial:
     role: str = "fit"  # or "holdout"
     align_by: str = "time_s"
     dofs: tuple[str, ...] | None = None
+    window: tuple[float, float] | None = None  # only frames with align_by in [a, b] (phase hold-out)
+
+    def measured(self) -> dict[str, np.ndarray]:
+        if self.window is None:
+            return self.table
+        x = np.asarray(self.table[self.align_by], float)
+        m = (x >= self.window[0]) & (x <= self.window[1])
+        return {k: np.asarray(v)[m] for k, v in self.table.items()}
 
 
 @dataclass
@@ -82,7 +90,7 @@ class Candidate:
 def residual_vector(sim: dict[str, dict], trials: list[Trial], settings: LoopSettings) -> np.ndarray:
     parts = []
     for t in trials:
-        _, s_on, m_on = align(sim[t.name], t.table, by=t.align_by, dofs=t.dofs, trial=t.name)
+        _, s_on, m_on = align(sim[t.name], t.measured(), by=t.align_by, dofs=t.dofs, trial=t.name)
         for d, r in residual_table(s_on, m_on).items():
             scale = settings.noise_deg if dof_unit(d) == "deg" else settings.noise_mm
             parts.append(r / scale)
@@ -92,7 +100,7 @@ def residual_vector(sim: dict[str, dict], trials: list[Trial], settings: LoopSet
 def trial_stats(sim: dict[str, dict], trials: list[Trial]) -> dict:
     out = {}
     for t in trials:
-        _, s_on, m_on = align(sim[t.name], t.table, by=t.align_by, dofs=t.dofs, trial=t.name)
+        _, s_on, m_on = align(sim[t.name], t.measured(), by=t.align_by, dofs=t.dofs, trial=t.name)
         out[t.name] = {"role": t.role, "dofs": {d: stats(r).as_dict() for d, r in residual_table(s_on, m_on).items()}}
     return out
 

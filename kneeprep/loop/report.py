@@ -20,8 +20,8 @@ def _plot(out_dir: Path, name: str, trial, base: dict, final: dict) -> str:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    x, b_on, m_on = align(base, trial.table, by=trial.align_by, dofs=trial.dofs, trial=trial.name)
-    _, f_on, _ = align(final, trial.table, by=trial.align_by, dofs=tuple(b_on), trial=trial.name)
+    x, b_on, m_on = align(base, trial.measured(), by=trial.align_by, dofs=trial.dofs, trial=trial.name)
+    _, f_on, _ = align(final, trial.measured(), by=trial.align_by, dofs=tuple(b_on), trial=trial.name)
     dofs = list(b_on)
     ncol = 3
     nrow = int(np.ceil(len(dofs) / ncol))

@@ -54,24 +54,26 @@ class CaseSimulator:
         return {t: tables[c] for t, c in self.trial_cases.items()}
 
 
-def read_trial(path: str | Path) -> dict:
-    """Read a measured trial: kinematics CSV (results contract) or OpenSim .sto body transforms."""
+def read_trial(path: str | Path, side: str = "right") -> dict:
+    """Read a measured trial: kinematics CSV (results contract) or OpenSim .sto body
+    transforms (metres -> mm, Grood-Suntay with the body frames as anatomical frames)."""
     from ..post import tables
     p = Path(path)
     if not p.exists():
         raise KneeprepError(f"measured trial not found: {p}")
     if p.suffix.lower() == ".sto":
-        return tables.read_sto_kinematics(p)
-    return tables.read_csv(p)
+        return tables.sto_kinematics(p, side=side)
+    return tables.read_csv(p, allow_nan=True)
 
 
-def prepare_trials(entries: list[tuple[str, str, str]], sim_tables: dict[str, dict], align_by: str = "time_s") -> list[Trial]:
+def prepare_trials(entries: list[tuple[str, str, str]], sim_tables: dict[str, dict], align_by: str = "time_s",
+                   side: str = "right") -> list[Trial]:
     """entries: (path, role, case). Checks NaN frames, units and side against the
     un-modified model's simulation of that case."""
     trials = []
     for path, role, case in entries:
         name = Path(path).name
-        tab = check_frames(read_trial(path), name)
+        tab = check_frames(read_trial(path, side), name)
         tab.pop("_dropped_frames", None)
         sim = sim_tables[case]
         check_units(tab, sim, name)
@@ -151,7 +153,7 @@ def run_loop(models: dict[str, Model], entries: list[tuple[str, str, str]], side
     base_tables = {}
     for case, model in models.items():
         base_tables[case] = CaseSimulator({case: model}, {"_": case}, side, solver_options)([])["_"]
-    trials = prepare_trials(entries, base_tables, align_by)
+    trials = prepare_trials(entries, base_tables, align_by, side)
     first = next(iter(models.values()))
     cands = all_candidates(first, candidate_names)
     if workers > 1:
