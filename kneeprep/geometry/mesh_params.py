@@ -1,0 +1,68 @@
+"""Parameters of the mesh stage (specimen.yaml section ``mesh``).  Light module: pydantic only."""
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from kneeprep.structures import CARTILAGES, MENISCI
+
+#: Anatomical axes (rows: anterior, superior, subject's right) in common frames.
+FRAME_AXES = {
+    "LPS": [[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]],
+    "RAS": [[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]],
+    # OpenSim body frames of a right knee: +x anterior, +y superior, +z lateral (= right)
+    "opensim_right": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+    "opensim_left": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]],
+}
+
+
+class MeshParams(BaseModel):
+    """How hex templates are morphed onto the specimen's cartilage and meniscus surfaces."""
+    model_config = ConfigDict(extra="forbid")
+
+    structures: list[str] = Field(default_factory=lambda: list(CARTILAGES + MENISCI),
+                                  description="Structures to mesh (kneeprep.structures names).")
+    side: Literal["right", "left"] = Field("right", description="Knee side; templates are right "
+                                           "knees and are mirrored for a left knee.")
+    frame: Literal["LPS", "RAS", "opensim_right", "opensim_left", "none"] = Field(
+        "LPS", description="Frame of the surfaces, giving the anatomical directions used to orient "
+        "the templates; 'none' = orient by principal axes only (no orientation check).")
+    axes: list[list[float]] | None = Field(None, description="Explicit anatomical axes (3x3 rows: "
+                                           "anterior, superior, subject's right) in the surface "
+                                           "frame; overrides 'frame'.")
+    templates_dir: str | None = Field(None, description="Folder of template .vtu/.json files "
+                                      "(default: the project's templates/).")
+    icp_iterations: int = Field(30, ge=1, description="Rigid + affine ICP iterations.")
+    nonrigid_iterations: int = Field(10, ge=0, description="Iterated Gaussian-RBF registration "
+                                     "steps (kernel width shrinks geometrically).")
+    sigma_start: float = Field(0.25, gt=0, description="First RBF kernel width as a fraction of "
+                               "the template's bounding-box diagonal.")
+    sigma_end: float = Field(2.5, gt=0, description="Last RBF kernel width in element sizes.")
+    rbf_regularization: float = Field(0.05, ge=0, description="Ridge weight of the RBF fit "
+                                      "(relative to the kernel's diagonal).")
+    smooth_iterations: int = Field(40, ge=0, description="Quality-guarded smoothing sweeps with "
+                                   "boundary nodes sliding on the target.")
+    max_rotation_deg: float = Field(45.0, gt=0, description="Largest rotation [deg] the alignment "
+                                    "may make away from the anatomical orientation before the "
+                                    "template is declared unalignable.")
+    max_fit_rms: float = Field(0.12, gt=0, description="Largest RMS alignment residual, as a "
+                               "fraction of the target's size, before the fit is declared bad.")
+    scale_range: tuple[float, float] = Field((0.3, 3.0), description="Allowed template->target "
+                                             "scale factors (singular values of the affine map).")
+    bone_distance: float = Field(0.8, gt=0, description="Target faces closer than this [mm] to "
+                                 "the underlying bone (and facing it) form the deep face.")
+    rim_thickness: float = Field(0.6, ge=0, description="Cartilage/meniscus rim: where the target "
+                                 "is thinner than this [mm] the sliver is left out of the mesh so "
+                                 "rim elements keep a usable height (reported as volume and "
+                                 "target-to-mesh distance).")
+    repair: bool = Field(True, description="Repair small holes / flipped normals of targets (with "
+                         "a warning in the report) instead of raising MeshError.")
+    min_scaled_jacobian: float = Field(0.3, description="Quality target: min scaled Jacobian.")
+    scaled_jacobian_p1: float = Field(0.5, description="Quality target: scaled Jacobian of 99 % "
+                                      "of the elements.")
+    max_aspect_ratio: float = Field(10.0, description="Quality target: max aspect ratio.")
+    max_mean_distance: float = Field(0.1, description="Target [mm]: mean boundary-to-target "
+                                     "distance.")
+    max_max_distance: float = Field(0.5, description="Target [mm]: max boundary-to-target distance.")
+    max_volume_error: float = Field(0.02, description="Target: relative volume error.")

@@ -1,0 +1,1191 @@
+"""Morph a hex template onto a specimen's cartilage or meniscus surface.
+
+Pipeline of :func:`morph_template` (lengths mm, all in the target's frame):
+
+1. target check and repair (holes, flipped or inconsistent normals -> repaired with a warning,
+   or :class:`~kneeprep.errors.MeshError` when ``params.repair`` is False or it cannot be fixed);
+2. rigid then affine alignment of the template to the target: initial orientation from the
+   anatomical axes of the frame (or PCA), centroid and size, then ICP with symmetric closest-point
+   correspondences; the rotation away from the anatomical orientation, the scale factors and the
+   residual are checked (a template that does not fit -> MeshError);
+3. non-rigid registration of the template boundary: iterated Gaussian-RBF fits of symmetric,
+   normal-compatible correspondences with a shrinking kernel, applied to every node;
+4. the target is split into the parts the template faces map to (cartilage: articular / deep /
+   side, from the underlying bone surface when given; menisci: superior, inferior, periphery,
+   inner rim, horn ends), and each boundary node is projected exactly onto its part; interior
+   nodes follow by harmonic (graph-Laplacian) interpolation of the boundary displacement;
+5. quality-guarded smoothing: Laplacian moves of interior nodes, boundary nodes sliding on their
+   part of the target (re-projected after every sweep), moves that would lower an element's
+   scaled Jacobian below the guard are undone.
+
+Open targets: cartilage given as an open articular sheet (e.g. lenhart2015) needs the bone (or
+subchondral-bone) surface: the articular face goes onto the sheet, its rim onto the sheet's
+boundary, the deep face onto the bone.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from kneeprep.errors import MeshError
+from kneeprep.geometry.mesh_params import FRAME_AXES, MeshParams
+from kneeprep.geometry.templates import HEX_FACES, HexTemplate, face_nodes
+from kneeprep.model.model import TriSurface
+
+HEX_EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4],
+                      [0, 4], [1, 5], [2, 6], [3, 7]])
+
+def face_normals(v: np.ndarray, f: np.ndarray, unit: bool = True) -> np.ndarray:
+    """(m, 3) face normals (right-hand rule on the vertex order)."""
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    if unit:
+        n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    return n
+
+
+def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(n, 3) area-weighted unit vertex normals."""
+    fn = face_normals(v, f, unit=False)
+    vn = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(vn, f[:, k], fn)
+    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
+
+
+def closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Closest points on triangles (a, b, c) to points p, all (k, 3) (Ericson 2005, 5.1.5)."""
+    ab = b - a; ac = c - a; ap = p - a
+    d1 = (ab * ap).sum(-1); d2 = (ac * ap).sum(-1)
+    bp = p - b; d3 = (ab * bp).sum(-1); d4 = (ac * bp).sum(-1)
+    cp = p - c; d5 = (ab * cp).sum(-1); d6 = (ac * cp).sum(-1)
+    va = d3 * d6 - d5 * d4; vb = d5 * d2 - d1 * d6; vc = d1 * d4 - d3 * d2
+    den = np.where(np.abs(va + vb + vc) > 1e-300, va + vb + vc, 1e-300)
+    v = vb / den; w = vc / den
+    out = a + ab * v[..., None] + ac * w[..., None]
+    # edge regions
+    m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+    t = d1 / np.where(d1 - d3 != 0, d1 - d3, 1); out = np.where(m[..., None], a + ab * t[..., None], out)
+    m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+    t = d2 / np.where(d2 - d6 != 0, d2 - d6, 1); out = np.where(m[..., None], a + ac * t[..., None], out)
+    m = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
+    t = (d4 - d3) / np.where((d4 - d3) + (d5 - d6) != 0, (d4 - d3) + (d5 - d6), 1)
+    out = np.where(m[..., None], b + (c - b) * t[..., None], out)
+    # vertex regions
+    out = np.where(((d1 <= 0) & (d2 <= 0))[..., None], a, out)
+    out = np.where(((d3 >= 0) & (d4 <= d3))[..., None], b, out)
+    out = np.where(((d6 >= 0) & (d5 <= d6))[..., None], c, out)
+    return out
+
+
+from numba import njit  # noqa: E402
+
+
+@njit(cache=True)
+def _closest_pt_tri(p, a, b, c, out):
+    """Closest point on triangle abc to p (Ericson 2005, 5.1.5), written to out; returns d^2."""
+    ab0 = b[0] - a[0]; ab1 = b[1] - a[1]; ab2 = b[2] - a[2]
+    ac0 = c[0] - a[0]; ac1 = c[1] - a[1]; ac2 = c[2] - a[2]
+    ap0 = p[0] - a[0]; ap1 = p[1] - a[1]; ap2 = p[2] - a[2]
+    d1 = ab0 * ap0 + ab1 * ap1 + ab2 * ap2; d2 = ac0 * ap0 + ac1 * ap1 + ac2 * ap2
+    if d1 <= 0.0 and d2 <= 0.0:
+        out[0] = a[0]; out[1] = a[1]; out[2] = a[2]
+    else:
+        bp0 = p[0] - b[0]; bp1 = p[1] - b[1]; bp2 = p[2] - b[2]
+        d3 = ab0 * bp0 + ab1 * bp1 + ab2 * bp2; d4 = ac0 * bp0 + ac1 * bp1 + ac2 * bp2
+        cp0 = p[0] - c[0]; cp1 = p[1] - c[1]; cp2 = p[2] - c[2]
+        d5 = ab0 * cp0 + ab1 * cp1 + ab2 * cp2; d6 = ac0 * cp0 + ac1 * cp1 + ac2 * cp2
+        vc = d1 * d4 - d3 * d2; vb = d5 * d2 - d1 * d6; va = d3 * d6 - d5 * d4
+        if d3 >= 0.0 and d4 <= d3:
+            out[0] = b[0]; out[1] = b[1]; out[2] = b[2]
+        elif vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+            v = d1 / (d1 - d3) if d1 != d3 else 0.0
+            out[0] = a[0] + v * ab0; out[1] = a[1] + v * ab1; out[2] = a[2] + v * ab2
+        elif d6 >= 0.0 and d5 <= d6:
+            out[0] = c[0]; out[1] = c[1]; out[2] = c[2]
+        elif vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+            w = d2 / (d2 - d6) if d2 != d6 else 0.0
+            out[0] = a[0] + w * ac0; out[1] = a[1] + w * ac1; out[2] = a[2] + w * ac2
+        elif va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+            dd = (d4 - d3) + (d5 - d6)
+            w = (d4 - d3) / dd if dd != 0.0 else 0.0
+            out[0] = b[0] + w * (c[0] - b[0]); out[1] = b[1] + w * (c[1] - b[1])
+            out[2] = b[2] + w * (c[2] - b[2])
+        else:
+            sden = va + vb + vc
+            den = 1.0 / sden if sden != 0.0 else 0.0
+            v = vb * den; w = vc * den
+            out[0] = a[0] + ab0 * v + ac0 * w; out[1] = a[1] + ab1 * v + ac1 * w
+            out[2] = a[2] + ab2 * v + ac2 * w
+    e0 = out[0] - p[0]; e1 = out[1] - p[1]; e2 = out[2] - p[2]
+    return e0 * e0 + e1 * e1 + e2 * e2
+
+
+@njit(cache=True)
+def _closest_candidates(p, v, f, cand, best_p, best_d, best_f):
+    tmp = np.empty(3)
+    for i in range(p.shape[0]):
+        for j in range(cand.shape[1]):
+            t = cand[i, j]
+            d2 = _closest_pt_tri(p[i], v[f[t, 0]], v[f[t, 1]], v[f[t, 2]], tmp)
+            if d2 < best_d[i]:
+                best_d[i] = d2; best_f[i] = t
+                best_p[i, 0] = tmp[0]; best_p[i, 1] = tmp[1]; best_p[i, 2] = tmp[2]
+
+
+class Surface:
+    """A triangle surface with an exact closest-point query (candidate triangles from a k-d
+    tree of centroids, grown until no unvisited triangle can be closer)."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        self.v = np.ascontiguousarray(vertices, dtype=float)
+        self.f = np.ascontiguousarray(faces, dtype=np.int64)
+        tri = self.v[self.f]
+        self.centroid = tri.mean(axis=1)
+        self.radius = np.linalg.norm(tri - self.centroid[:, None], axis=2).max(axis=1)
+        # the few large triangles are always tested, so the search radius stays small
+        rm = float(np.median(self.radius)) if len(self.f) else 0.0
+        big = np.flatnonzero(self.radius > 3.0 * rm)
+        self.big = big[np.argsort(-self.radius[big])][:64]
+        small = np.ones(len(self.f), bool); small[self.big] = False
+        self.rmax = float(self.radius[small].max()) if small.any() else 0.0
+        self.tree = cKDTree(self.centroid)
+        self.normals = face_normals(self.v, self.f)
+
+    def closest(self, p: np.ndarray, k: int = 8, k_max: int = 256, exact: bool = False):
+        """(points (n,3), distances (n,), face index (n,)) of the closest surface points.
+
+        exact=True: provably exact (unless more than ``k_max`` triangles could be closer);
+        exact=False: the best of the 16 triangles with the nearest centroids (used inside the
+        iterations; exact on meshes of even triangle size)."""
+        if not exact:
+            k = k_max = 16
+        p = np.ascontiguousarray(np.atleast_2d(np.asarray(p, float)))
+        n = len(p)
+        best_d = np.full(n, np.inf); best_p = np.zeros_like(p); best_f = np.zeros(n, np.int64)
+        todo = np.arange(n)
+        k = min(k, len(self.f))
+        while len(todo):
+            dc, idx = self.tree.query(p[todo], k=k)
+            idx = np.ascontiguousarray(np.asarray(idx).reshape(len(todo), -1), dtype=np.int64)
+            dc = np.asarray(dc).reshape(len(todo), -1)
+            if len(self.big) and exact:
+                idx = np.ascontiguousarray(np.concatenate(
+                    [idx, np.broadcast_to(self.big, (len(todo), len(self.big)))], axis=1))
+            bp = best_p[todo]; bd = best_d[todo]; bf = best_f[todo]
+            _closest_candidates(p[todo], self.v, self.f, idx, bp, bd, bf)
+            best_p[todo] = bp; best_d[todo] = bd; best_f[todo] = bf
+            ok = (dc[:, -1] - self.rmax >= np.sqrt(bd)) | (k >= min(len(self.f), k_max))
+            todo = todo[~ok]
+            k = min(4 * k, len(self.f), k_max)
+        return best_p, np.sqrt(best_d), best_f
+
+    def subset(self, face_mask: np.ndarray) -> "Surface":
+        f = self.f[face_mask]
+        used, inv = np.unique(f, return_inverse=True)
+        return Surface(self.v[used], inv.reshape(-1, 3))
+
+    def boundary_edges(self) -> np.ndarray:
+        e = np.sort(np.concatenate([self.f[:, [0, 1]], self.f[:, [1, 2]], self.f[:, [2, 0]]]), axis=1)
+        u, c = np.unique(e, axis=0, return_counts=True)
+        return u[c == 1]
+
+    @property
+    def area(self) -> float:
+        return float(0.5 * np.linalg.norm(face_normals(self.v, self.f, unit=False), axis=1).sum())
+
+
+class Polyline:
+    """Closest points on a set of segments (e.g. an open sheet's boundary)."""
+
+    def __init__(self, a: np.ndarray, b: np.ndarray):
+        self.a = a; self.b = b
+        self.mid = 0.5 * (a + b)
+        self.half = 0.5 * float(np.linalg.norm(b - a, axis=1).max())
+        self.tree = cKDTree(self.mid)
+
+    def closest(self, p: np.ndarray, k: int = 8):
+        k = min(k, len(self.a))
+        _, idx = self.tree.query(p, k=k)
+        idx = idx.reshape(len(p), -1)
+        a = self.a[idx]; ab = self.b[idx] - a
+        t = np.clip(((p[:, None] - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-300), 0, 1)
+        q = a + ab * t[..., None]
+        d = np.linalg.norm(q - p[:, None], axis=2)
+        j = d.argmin(1); r = np.arange(len(p))
+        return q[r, j], d[r, j], idx[r, j]
+
+
+def signed_volume(v: np.ndarray, f: np.ndarray) -> float:
+    """Signed volume [mm^3] enclosed by a closed, consistently oriented triangle surface."""
+    return float(np.einsum("ij,ij->i", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum() / 6.0)
+
+
+# =========================================================================== results
+@dataclass
+class MorphResult:
+    """A morphed hex mesh (target frame, mm) and its report.
+
+    nodes (n, 3) mm; elements (m, 8) int (C3D8 order); element_axes (m, 3, 3) rows = axes 1..3;
+    node_sets / element_sets name -> indices; surfaces name -> (k, 2) (element, face);
+    report: alignment, warnings, quality summary, distances, volumes, timings (JSON-able).
+    """
+    nodes: np.ndarray
+    elements: np.ndarray
+    element_axes: np.ndarray
+    node_sets: dict = field(default_factory=dict)
+    element_sets: dict = field(default_factory=dict)
+    surfaces: dict = field(default_factory=dict)
+    report: dict = field(default_factory=dict)
+
+
+def hex_metrics(nodes: np.ndarray, elements: np.ndarray) -> dict:
+    """Per-element quality (kneeprep.geometry.quality.hex_quality): dict of (m,) arrays."""
+    from kneeprep.geometry.quality import hex_quality
+    return hex_quality(nodes, elements)
+
+
+def _scaled_jacobian(nodes, elements):
+    """Fast min-corner scaled Jacobian, (m,)."""
+    from kneeprep.geometry.templates import hex_corner_jacobians
+    return hex_corner_jacobians(nodes, elements).min(axis=1)
+
+
+# =========================================================================== target handling
+def _boundary_loops_length(s: Surface) -> float:
+    e = s.boundary_edges()
+    if len(e) == 0:
+        return 0.0
+    # length of the longest loop (connected components of boundary edges)
+    import scipy.sparse.csgraph as cg
+    n = len(s.v)
+    g = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    _, lab = cg.connected_components(g, directed=False)
+    L = np.linalg.norm(s.v[e[:, 0]] - s.v[e[:, 1]], axis=1)
+    comp = lab[e[:, 0]]
+    return float(np.bincount(comp, L).max())
+
+
+def prepare_target(surface: TriSurface, name: str, allow_open: bool, params: MeshParams,
+                   warnings: list) -> tuple[Surface, bool]:
+    """Check / repair a target surface.  Returns (Surface, is_open_sheet)."""
+    import trimesh
+    v = np.asarray(surface.vertices, float); f = np.asarray(surface.faces, np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3 or len(f) < 20:
+        raise MeshError(f"{name}: target surface must have (n,3) vertices and >= 20 (m,3) faces, "
+                        f"got {v.shape} and {f.shape}")
+    if not np.isfinite(v).all():
+        raise MeshError(f"{name}: target surface has non-finite vertex coordinates")
+    m = trimesh.Trimesh(v, f, process=True)
+    m.update_faces(m.nondegenerate_faces())
+    m.remove_unreferenced_vertices()
+    parts = m.split(only_watertight=False)
+    if len(parts) > 1:
+        big = max(parts, key=lambda p: p.area)
+        dropped = sum(len(p.faces) for p in parts) - len(big.faces)
+        warnings.append(f"{name}: target has {len(parts)} disconnected pieces; kept the largest "
+                        f"({len(big.faces)} faces), dropped {dropped} faces")
+        m = big
+    s = Surface(m.vertices, m.faces)
+    loop = _boundary_loops_length(s)
+    is_sheet = loop > 0 and loop ** 2 > 2.0 * s.area
+    if is_sheet and not allow_open:
+        raise MeshError(f"{name}: target surface is an open sheet (boundary loop {loop:.1f} mm, "
+                        f"area {s.area:.1f} mm^2); a closed surface is needed for this structure")
+    if not is_sheet and loop > 0:
+        if not params.repair:
+            raise MeshError(f"{name}: target surface has holes (boundary edges of total length "
+                            f"{loop:.1f} mm) and repair is off")
+        trimesh.repair.fill_holes(m)
+        if not m.is_watertight:
+            raise MeshError(f"{name}: target surface has holes that could not be filled")
+        warnings.append(f"{name}: filled holes in the target surface (longest boundary loop "
+                        f"{loop:.1f} mm)")
+    before = m.faces.copy()
+    trimesh.repair.fix_winding(m)
+    if not np.array_equal(before, m.faces):
+        if not params.repair:
+            raise MeshError(f"{name}: target surface has inconsistently oriented faces")
+        warnings.append(f"{name}: re-oriented {int((before != m.faces).any(1).sum())} target "
+                        f"faces to a consistent winding")
+    if not is_sheet and m.volume < 0:
+        if not params.repair:
+            raise MeshError(f"{name}: target surface normals point inward (volume {m.volume:.1f})")
+        m.invert()
+        warnings.append(f"{name}: target normals pointed inward; flipped them")
+    return Surface(m.vertices, m.faces), is_sheet
+
+
+def _anatomical_axes(params: MeshParams):
+    if params.axes is not None:
+        A = np.asarray(params.axes, float)
+        if A.shape != (3, 3):
+            raise MeshError(f"mesh.axes: expected 3x3 rows (anterior, superior, right), got {A.shape}")
+    elif params.frame == "none":
+        return None
+    else:
+        A = np.asarray(FRAME_AXES[params.frame], float)
+    A = A / np.linalg.norm(A, axis=1, keepdims=True)
+    if abs(abs(np.linalg.det(A)) - 1) > 1e-3:
+        raise MeshError("mesh.axes: rows must be orthonormal")
+    if np.linalg.det(A) < 0:
+        raise MeshError("mesh.axes: rows (anterior, superior, subject's right) must form a "
+                        "right-handed frame")
+    return A
+
+
+# =========================================================================== alignment
+def _fit_similarity(X, Y, w=None):
+    """Least-squares y = s R x + t (Umeyama, proper rotation)."""
+    w = np.ones(len(X)) if w is None else w
+    w = w / w.sum()
+    mx = w @ X; my = w @ Y
+    Xc = X - mx; Yc = Y - my
+    C = (Yc * w[:, None]).T @ Xc
+    U, S, Vt = np.linalg.svd(C)
+    D = np.eye(3); D[2, 2] = np.sign(np.linalg.det(U @ Vt))
+    R = U @ D @ Vt
+    var = (w * (Xc ** 2).sum(1)).sum()
+    s = np.trace(np.diag(S) @ D) / var
+    L = s * R
+    return L, my - L @ mx
+
+
+def _fit_affine(X, Y):
+    """Least-squares y = L x + t."""
+    Xh = np.column_stack([X, np.ones(len(X))])
+    M, *_ = np.linalg.lstsq(Xh, Y, rcond=None)
+    return M[:3].T, M[3]
+
+
+def _icp(src, tgt: Surface, tgt_pts, L, t, n_iter, affine_from):
+    """Symmetric ICP of points ``src`` onto ``tgt``; returns (L, t, rms)."""
+    rms = np.inf
+    vtree = cKDTree(tgt.v)
+    for it in range(n_iter):
+        Y = src @ L.T + t
+        d1, jv = vtree.query(Y)
+        q = tgt.v[jv]
+        tree = cKDTree(Y)
+        d2, j = tree.query(tgt_pts)
+        X = np.concatenate([src, src[j]])
+        Q = np.concatenate([q, tgt_pts])
+        # trim the worst 5 % (outliers, partial overlap)
+        r = np.concatenate([d1, d2])
+        keep = r <= np.quantile(r, 0.95)
+        if it >= affine_from:
+            L, t = _fit_affine(X[keep], Q[keep])
+        else:
+            L, t = _fit_similarity(X[keep], Q[keep])
+        rms = float(np.sqrt(np.mean(np.concatenate([d1, d2]) ** 2)))
+    return L, t, rms
+
+
+def _rotation_angle_deg(R):
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+def align(template_pts: np.ndarray, tgt: Surface, A, params: MeshParams, name: str,
+          rng=None, affine: bool = True) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Affine (or, with ``affine=False``, similarity) alignment (L, t) of template points
+    (template frame) to the target."""
+    rng = np.random.default_rng(0) if rng is None else rng
+    tgt_pts = tgt.v if len(tgt.v) <= 3000 else tgt.v[rng.choice(len(tgt.v), 3000, replace=False)]
+    src = template_pts if len(template_pts) <= 3000 else \
+        template_pts[rng.choice(len(template_pts), 3000, replace=False)]
+    ct = tgt.v.mean(0); cs = src.mean(0)
+    size_t = np.sqrt(((tgt_pts - tgt_pts.mean(0)) ** 2).sum(1).mean())
+    size_s = np.sqrt(((src - cs) ** 2).sum(1).mean())
+    s0 = size_t / size_s
+    cands = []
+    if A is not None:
+        cands.append(A.T)
+    else:
+        _, _, Vs = np.linalg.svd(src - cs, full_matrices=False)
+        _, _, Vt = np.linalg.svd(tgt_pts - tgt_pts.mean(0), full_matrices=False)
+        for sg in ([1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]):
+            R = Vt.T @ np.diag(sg) @ Vs
+            if np.linalg.det(R) < 0:
+                R = Vt.T @ np.diag(np.array(sg) * [1, 1, -1]) @ Vs
+            cands.append(R)
+    best = None
+    for R0 in cands:
+        L = s0 * R0; t = ct - L @ cs
+        n_rigid = max(1, params.icp_iterations // 2)
+        L, t, rms = _icp(src, tgt, tgt_pts, L, t, n_rigid, affine_from=n_rigid + 1)
+        if best is None or rms < best[2]:
+            best = (L, t, rms, R0)
+    L, t, rms, R0 = best
+    n_aff = params.icp_iterations - params.icp_iterations // 2
+    L, t, rms = _icp(src, tgt, tgt_pts, L, t, n_aff, affine_from=0 if affine else n_aff + 1)
+    U, S, Vt = np.linalg.svd(L)
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        raise MeshError(f"{name}: the best affine fit of the template is a reflection: the template "
+                        f"is for the other knee side (mirror it with mesh.side)")
+    rot = _rotation_angle_deg(R0.T @ R) if A is not None else None
+    size = float(np.linalg.norm(tgt.v.max(0) - tgt.v.min(0)))
+    info = dict(rotation_from_anatomical_deg=rot, scale_factors=S.tolist(), rms_mm=rms,
+                rms_relative=rms / size, target_size_mm=size)
+    lo, hi = params.scale_range
+    if S.min() < lo or S.max() > hi:
+        raise MeshError(
+            f"{name}: target and template differ too much in size: affine scale factors "
+            f"{np.round(S, 3).tolist()} outside mesh.scale_range {list(params.scale_range)} "
+            f"(target size {size:.1f} mm; wrong units (m vs mm) or wrong structure?)")
+    if rot is not None and rot > params.max_rotation_deg:
+        raise MeshError(
+            f"{name}: template cannot be aligned in its anatomical orientation: the best fit "
+            f"rotates it {rot:.0f} deg (> mesh.max_rotation_deg {params.max_rotation_deg}); wrong "
+            f"knee side (template not mirrored), wrong frame/axes, or wrong structure")
+    if rms / size > params.max_fit_rms:
+        raise MeshError(
+            f"{name}: template does not fit the target: alignment RMS {rms:.2f} mm = "
+            f"{rms / size:.3f} of the target size (> mesh.max_fit_rms {params.max_fit_rms}); "
+            f"wrong knee side, wrong structure or a broken surface")
+    return L, t, info
+
+
+# =========================================================================== mesh topology
+class _Topo:
+    """Boundary classification and adjacency of a template mesh."""
+
+    def __init__(self, t: HexTemplate):
+        n = len(t.nodes)
+        self.n = n
+        el = t.elements
+        e = el[:, HEX_EDGES].reshape(-1, 2)
+        e = np.unique(np.sort(e, axis=1), axis=0)
+        self.edges = e
+        A = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
+                          shape=(n, n)).tocsr()
+        A.data[:] = 1.0
+        self.adj = A
+        self.parts = list(t.face_parts)
+        self.faces = {p: face_nodes(el, t.surfaces[p]) for p in self.parts}
+        # node -> part membership matrix (n, P)
+        self.member = np.zeros((n, len(self.parts)), bool)
+        for k, p in enumerate(self.parts):
+            self.member[np.unique(self.faces[p]), k] = True
+        self.is_boundary = self.member.any(1)
+        bq = np.concatenate([self.faces[p] for p in self.parts])
+        self.bquads = bq
+        be = np.concatenate([bq[:, [0, 1]], bq[:, [1, 2]], bq[:, [2, 3]], bq[:, [3, 0]]])
+        be = np.unique(np.sort(be, axis=1), axis=0)
+        self.bedges = be
+        # node -> elements
+        rows = el.ravel(); cols = np.repeat(np.arange(len(el)), 8)
+        self.node_elem = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, len(el)))
+
+
+def _node_normals(nodes, quads, n):
+    a = nodes[quads]
+    fn = np.cross(a[:, 2] - a[:, 0], a[:, 3] - a[:, 1])
+    vn = np.zeros((n, 3))
+    for k in range(4):
+        np.add.at(vn, quads[:, k], fn)
+    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
+
+
+# =========================================================================== non-rigid
+def _compatible_nearest(tree, pts_normals, query, query_normals, k=8, cos_min=0.3):
+    """Nearest point in ``tree`` whose normal is within acos(cos_min) of the query normal."""
+    k = min(k, tree.n)
+    d, idx = tree.query(query, k=k)
+    d = d.reshape(len(query), -1); idx = idx.reshape(len(query), -1)
+    ok = (pts_normals[idx] * query_normals[:, None, :]).sum(-1) > cos_min
+    first = np.where(ok.any(1), ok.argmax(1), 0)
+    r = np.arange(len(query))
+    return idx[r, first], d[r, first], ok.any(1)
+
+
+def _rbf_step(X, ctrl, disp, sigma, reg):
+    """Gaussian RBF interpolation of ``disp`` at ``ctrl`` evaluated at X."""
+    d2 = ((ctrl[:, None, :] - ctrl[None, :, :]) ** 2).sum(-1)
+    K = np.exp(-d2 / (2 * sigma ** 2))
+    W = np.linalg.solve(K + reg * np.eye(len(ctrl)), disp)
+    out = np.empty_like(X)
+    for s in range(0, len(X), 4000):
+        dx = ((X[s:s + 4000, None, :] - ctrl[None, :, :]) ** 2).sum(-1)
+        out[s:s + 4000] = np.exp(-dx / (2 * sigma ** 2)) @ W
+    return out
+
+
+def _subsample(pts, h):
+    """Indices of one point per cube of side h."""
+    key = np.floor((pts - pts.min(0)) / h).astype(np.int64)
+    _, first = np.unique(key, axis=0, return_index=True)
+    return np.sort(first)
+
+
+def nonrigid(X, topo: _Topo, tgt: Surface, tgt_label, node_label_ok, params: MeshParams,
+             h: float, src_mask=None):
+    """Iterated Gaussian-RBF registration of the template boundary to the target.
+
+    X (n, 3) nodes (already aligned); tgt_label (nv,) int part index per target vertex (-1 =
+    any); node_label_ok (n, P) bool; src_mask: boundary nodes that take part (default all).
+    Returns the moved nodes.
+    """
+    X = X.copy()
+    bnd = np.flatnonzero(topo.is_boundary if src_mask is None else src_mask)
+    tv = tgt.v
+    tn = vertex_normals(tgt.v, tgt.f)
+    ttree = cKDTree(tv)
+    diag = float(np.linalg.norm(X.max(0) - X.min(0)))
+    n_it = params.nonrigid_iterations
+    if n_it == 0:
+        return X
+    s0 = params.sigma_start * diag; s1 = max(params.sigma_end * h, 1e-3)
+    s1 = min(s1, s0)
+    sigmas = s0 * (s1 / s0) ** (np.arange(n_it) / max(n_it - 1, 1))
+    for sigma in sigmas:
+        nn = _node_normals(X, topo.bquads, topo.n)
+        Y = X[bnd]; Yn = nn[bnd]
+        # forward: template boundary node -> compatible target vertex, then exact closest point
+        j, _, okf = _compatible_nearest(ttree, tn, Y, Yn)
+        if tgt_label is not None:
+            lab = tgt_label[j]
+            okf &= (lab < 0) | node_label_ok[bnd, np.maximum(lab, 0)]
+        fwd = tv[j] - Y
+        # reverse: each target vertex pulls its compatible nearest template boundary node
+        btree = cKDTree(Y)
+        i, _, okr = _compatible_nearest(btree, Yn, tv, tn)
+        if tgt_label is not None:
+            okr &= (tgt_label < 0) | node_label_ok[bnd[i], np.maximum(tgt_label, 0)]
+        rev = np.zeros_like(Y); cnt = np.zeros(len(Y))
+        np.add.at(rev, i[okr], (tv - Y[i])[okr]); np.add.at(cnt, i[okr], 1)
+        disp = np.where(okf[:, None], fwd, 0.0)
+        wsum = okf.astype(float)
+        has = cnt > 0
+        disp[has] = disp[has] + rev[has] / cnt[has, None]
+        wsum[has] += 1
+        use = wsum > 0
+        disp[use] /= wsum[use, None]
+        ci = _subsample(Y[use], max(sigma / 2.5, h))
+        if len(ci) > 700:
+            ci = ci[np.linspace(0, len(ci) - 1, 700).astype(int)]
+        ctrl = Y[use][ci]
+        X = X + _rbf_step(X, ctrl, disp[use][ci], sigma, params.rbf_regularization)
+    return X
+
+
+# =========================================================================== parts of the target
+def label_target_parts(tgt: Surface, X, topo: _Topo, bone: Surface | None, kind: str,
+                       bone_distance: float) -> np.ndarray:
+    """Part index (into topo.parts) of every target face."""
+    c = tgt.centroid; n = tgt.normals
+    parts = topo.parts
+    if bone is not None and kind in ("plate", "sheet"):
+        q, d, fi = bone.closest(c)
+        nb = bone.normals[fi]
+        # bone normals may point either way: orient them away from the cartilage's bulk
+        if np.mean(((c - q) * nb).sum(1)) < 0:
+            nb = -nb
+        cosb = (n * nb).sum(1)
+        lab = np.full(len(c), parts.index("side"))
+        lab[(cosb > 0.5)] = parts.index("articular")
+        lab[(d < bone_distance) & (cosb < -0.3)] = parts.index("deep")
+        return smooth_labels(tgt.f, lab)
+    # transfer from the registered template: nearest boundary quad centre, compatible normal
+    cen, qn, ql = [], [], []
+    for k, p in enumerate(parts):
+        a = X[topo.faces[p]]
+        cen.append(a.mean(1))
+        fn = np.cross(a[:, 2] - a[:, 0], a[:, 3] - a[:, 1])
+        qn.append(fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300))
+        ql.append(np.full(len(a), k))
+    cen = np.concatenate(cen); qn = np.concatenate(qn); ql = np.concatenate(ql)
+    # quads are outward when the template elements are right-handed and faces are S1..S6
+    tree = cKDTree(cen)
+    j, _, _ = _compatible_nearest(tree, qn, c, n, k=10, cos_min=0.0)
+    return smooth_labels(tgt.f, ql[j])
+
+
+# =========================================================================== projection
+class _Projector:
+    """Projects nodes onto their target part(s)."""
+
+    def __init__(self, topo: _Topo, tgt: Surface, face_lab, bone: Surface | None, open_sheet: bool):
+        self.topo = topo
+        P = len(topo.parts)
+        self.open_sheet = open_sheet
+        self.part_surf = {}
+        for k in range(P):
+            m = face_lab == k
+            if m.any():
+                self.part_surf[k] = tgt.subset(m)
+        parts = topo.parts
+        mem = topo.member
+        self.groups = {}  # key -> (node indices, projector callable)
+        if open_sheet:
+            ia, idp, isd = parts.index("articular"), parts.index("deep"), parts.index("side")
+            be = tgt.boundary_edges()
+            rim = Polyline(tgt.v[be[:, 0]], tgt.v[be[:, 1]])
+            art_only = mem[:, ia] & ~mem[:, isd]
+            art_rim = mem[:, ia] & mem[:, isd]
+            deep = mem[:, idp]
+            self.groups["articular"] = (np.flatnonzero(art_only), tgt.closest)
+            self.groups["articular_rim"] = (np.flatnonzero(art_rim), rim.closest)
+            self.groups["deep"] = (np.flatnonzero(deep), bone.closest)
+        else:
+            keys = {}
+            for i in np.flatnonzero(topo.is_boundary):
+                ks = tuple(k for k in np.flatnonzero(mem[i]) if k in self.part_surf)
+                if not ks:
+                    ks = tuple(self.part_surf)  # no matching part found: whole target
+                keys.setdefault(ks, []).append(i)
+            fe = _face_edges(tgt.f)
+            for ks, idx in keys.items():
+                if len(ks) == 1:
+                    fn = self.part_surf[ks[0]].closest
+                else:
+                    fn = None
+                    if len(ks) == 2:  # a template edge: onto the target's part boundary
+                        e, fa, fb = fe
+                        la, lb = face_lab[fa], face_lab[fb]
+                        m = ((la == ks[0]) & (lb == ks[1])) | ((la == ks[1]) & (lb == ks[0]))
+                        if m.sum() >= 3:
+                            fn = Polyline(tgt.v[e[m, 0]], tgt.v[e[m, 1]]).closest
+                    if fn is None:
+                        fn = tgt.subset(np.isin(face_lab, ks)).closest
+                self.groups["+".join(parts[k] for k in ks)] = (np.array(idx), fn)
+        self.fixed = np.zeros(topo.n, bool)
+        for idx, _ in self.groups.values():
+            self.fixed[idx] = True
+
+    def project(self, X):
+        X = X.copy()
+        for idx, fn in self.groups.values():
+            if len(idx):
+                X[idx] = fn(X[idx])[0]
+        return X
+
+
+def _face_edges(f):
+    """Interior edges of a triangle mesh with their two faces: (edges (k,2), face_a, face_b)."""
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    fid = np.tile(np.arange(len(f)), 3)
+    key = np.sort(e, axis=1)
+    order = np.lexsort((key[:, 1], key[:, 0]))
+    key = key[order]; fid = fid[order]
+    same = np.all(key[1:] == key[:-1], axis=1)
+    i = np.flatnonzero(same)
+    return key[i], fid[i], fid[i + 1]
+
+
+def smooth_labels(f, lab, n_iter=3):
+    """Majority vote of each face's label with its edge neighbours (removes speckle)."""
+    _, fa, fb = _face_edges(f)
+    P = int(lab.max()) + 1
+    for _ in range(n_iter):
+        votes = np.zeros((len(f), P))
+        votes[np.arange(len(f)), lab] += 1.5
+        np.add.at(votes, (fa, lab[fb]), 1.0)
+        np.add.at(votes, (fb, lab[fa]), 1.0)
+        lab = votes.argmax(1)
+    return lab
+
+
+def _harmonic(X_old, X_new_fixed, fixed, adj):
+    """Harmonic interpolation of the displacement of the fixed nodes to the free ones."""
+    u = X_new_fixed - X_old
+    free = np.flatnonzero(~fixed)
+    if len(free) == 0:
+        return X_new_fixed
+    deg = np.asarray(adj.sum(1)).ravel()
+    Lap = sp.diags(deg) - adj
+    Lff = Lap[free][:, free].tocsc()
+    Lfb = Lap[free][:, np.flatnonzero(fixed)]
+    from scipy.sparse.linalg import splu
+    lu = splu(Lff)
+    rhs = -(Lfb @ u[fixed])
+    out = X_new_fixed.copy()
+    out[free] = X_old[free] + lu.solve(rhs)
+    return out
+
+
+# =========================================================================== smoothing
+def _smoothing_operators(topo: _Topo, proj: _Projector):
+    """Row-normalised neighbour-averaging matrices: interior (all edges), boundary nodes (their
+    boundary edges within the same group)."""
+    n = topo.n
+    group_of = -np.ones(n, int)
+    for g, (idx, _) in enumerate(proj.groups.values()):
+        group_of[idx] = g
+    # interior / free nodes: all neighbours
+    rows, cols = [], []
+    e = topo.edges
+    free = group_of < 0
+    for a, b in ((e[:, 0], e[:, 1]), (e[:, 1], e[:, 0])):
+        m = free[a]
+        rows.append(a[m]); cols.append(b[m])
+    # boundary: neighbours along boundary edges in the same group (face nodes of a group whose
+    # key has more parts are edge nodes: they only see nodes of the same group)
+    be = topo.bedges
+    for a, b in ((be[:, 0], be[:, 1]), (be[:, 1], be[:, 0])):
+        m = (group_of[a] >= 0) & (group_of[a] == group_of[b])
+        rows.append(a[m]); cols.append(b[m])
+    rows = np.concatenate(rows); cols = np.concatenate(cols)
+    M = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    cnt = np.asarray(M.sum(1)).ravel()
+    # corner-like boundary nodes (an edge group node with != 2 same-group neighbours) stay put
+    movable = cnt > 0
+    key_parts = {g: k.count("+") + 1 for g, k in enumerate(proj.groups)}
+    for g, (idx, _) in enumerate(proj.groups.values()):
+        if key_parts[g] > 1 or list(proj.groups)[g].endswith("_rim"):
+            movable[idx[cnt[idx] != 2]] = False
+    inv = np.where(cnt > 0, 1.0 / np.maximum(cnt, 1), 0.0)
+    return sp.diags(inv) @ M, movable
+
+
+def smooth(X, elements, topo: _Topo, proj: _Projector, n_iter: int, guard: float = 0.5,
+           omega: float = 0.5):
+    """Quality-guarded Laplacian smoothing with boundary nodes sliding on the target."""
+    M, movable = _smoothing_operators(topo, proj)
+    sj = _scaled_jacobian(X, elements)
+    for _ in range(n_iter):
+        Xn = X.copy()
+        avg = M @ X
+        Xn[movable] = X[movable] + omega * (avg[movable] - X[movable])
+        Xn = proj.project(Xn)
+        for _rev in range(4):
+            sjn = _scaled_jacobian(Xn, elements)
+            bad = (sjn < np.minimum(sj, guard)) & (sjn < sj - 1e-9)
+            if not bad.any():
+                break
+            nodes_bad = np.unique(elements[bad])
+            Xn[nodes_bad] = X[nodes_bad]
+        sj = _scaled_jacobian(Xn, elements)
+        X = Xn
+    return X
+
+
+def untangle(X, elements, topo: _Topo, proj: _Projector, n_iter=200, step=0.05, target=0.2):
+    """Move the free (interior) nodes of elements with low scaled Jacobian up the gradient of
+    the corner Jacobians (numerical, per node) until every element is above ``target``."""
+    free = ~proj.fixed
+    for _ in range(n_iter):
+        sj = _scaled_jacobian(X, elements)
+        bad = sj < target
+        if not bad.any():
+            break
+        cand = np.unique(elements[bad])
+        cand = cand[free[cand]]
+        if len(cand) == 0:
+            break
+        # finite-difference gradient of the sum of min(sj, target) over the node's elements
+        ne = topo.node_elem[cand]
+        base = np.minimum(sj, target)
+        h = 1e-3 * np.median(np.linalg.norm(X[topo.edges[:, 0]] - X[topo.edges[:, 1]], axis=1))
+        g = np.zeros((len(cand), 3))
+        for d in range(3):
+            Xp = X.copy(); Xp[cand, d] += h
+            sp_ = np.minimum(_scaled_jacobian(Xp, elements), target)
+            g[:, d] = ne @ (sp_ - base) / h
+        # nodes share elements: move a third of them at a time is not needed with small steps
+        gl = np.linalg.norm(g, axis=1, keepdims=True)
+        elen = h / 1e-3
+        X = X.copy()
+        X[cand] += step * elen * g / np.maximum(gl, 1e-300)
+    return X
+
+
+# =========================================================================== measures
+def _quad_samples(X, quads, n=3):
+    """Points on bilinear quads at an n x n grid of parameters (incl. corners)."""
+    s = np.linspace(0, 1, n)
+    u, v = np.meshgrid(s, s)
+    u = u.ravel(); v = v.ravel()
+    a = X[quads]
+    w = np.stack([(1 - u) * (1 - v), u * (1 - v), u * v, (1 - u) * v], 1)  # (k, 4)
+    return np.einsum("sk,qkd->qsd", w, a).reshape(-1, 3)
+
+
+def _quads_to_tris(X, quads):
+    """Split quads into 4 triangles through the bilinear centre: (vertices, faces)."""
+    c = X[quads].mean(1)
+    nv = len(X)
+    V = np.concatenate([X, c])
+    ci = nv + np.arange(len(quads))
+    F = np.concatenate([np.column_stack([quads[:, k], quads[:, (k + 1) % 4], ci]) for k in range(4)])
+    return V, F
+
+
+def boundary_distances(X, topo: _Topo, tgt: Surface, bone: Surface | None, open_sheet: bool,
+                       face_lab=None):
+    """Distances [mm] between the mesh boundary and the target.
+
+    mesh_to_target: samples of the boundary quads (3x3 per quad) to the target (open sheet:
+    articular face to the sheet, deep face to the bone; side faces are not measured).
+    target_to_mesh: target vertices to the mesh boundary (open sheet: sheet vertices to the
+    articular face).
+    """
+    parts = topo.parts
+    if open_sheet:
+        art = topo.faces["articular"]; deep = topo.faces["deep"]
+        s_a = _quad_samples(X, art); s_d = _quad_samples(X, deep)
+        d1 = np.concatenate([tgt.closest(s_a, exact=True)[1], bone.closest(s_d, exact=True)[1]])
+        V, F = _quads_to_tris(X, art)
+        d2 = Surface(V, F).closest(tgt.v, exact=True)[1]
+    else:
+        bq = topo.bquads
+        d1 = tgt.closest(_quad_samples(X, bq), exact=True)[1]
+        V, F = _quads_to_tris(X, bq)
+        d2 = Surface(V, F).closest(tgt.v, exact=True)[1]
+    st = lambda d: dict(mean=float(d.mean()), p99=float(np.quantile(d, 0.99)),  # noqa: E731
+                        max=float(d.max()))
+    return dict(mesh_to_target=st(d1), target_to_mesh=st(d2))
+
+
+def sheet_volume(sheet: Surface, bone: Surface) -> float:
+    """Volume [mm^3] between an open articular sheet and the bone: prisms from each sheet
+    triangle to the points where the vertex normals (pointing to the bone) meet the bone
+    (closest bone point where a ray misses)."""
+    import trimesh
+    vn = vertex_normals(sheet.v, sheet.f)
+    q, _, _ = bone.closest(sheet.v)
+    if np.mean(((q - sheet.v) * vn).sum(1)) < 0:
+        vn = -vn
+    bm = trimesh.Trimesh(bone.v, bone.f, process=False)
+    loc, ray, _ = bm.ray.intersects_location(sheet.v, vn, multiple_hits=False)
+    hit = q.copy()
+    dist = np.linalg.norm(loc - sheet.v[ray], axis=1)
+    ok = dist < 3 * np.linalg.norm(q[ray] - sheet.v[ray], axis=1) + 1.0
+    hit[ray[ok]] = loc[ok]
+    a, b, c = (sheet.v[sheet.f[:, k]] for k in range(3))
+    A, B, C = (hit[sheet.f[:, k]] for k in range(3))
+    tet = lambda p, q_, r, s: np.einsum("ij,ij->i", q_ - p, np.cross(r - p, s - p)) / 6.0  # noqa
+    vol = tet(a, b, c, A) + tet(b, c, A, B) + tet(c, A, B, C)
+    return float(abs(vol.sum()))
+
+
+def hex_volume(X, elements) -> float:
+    return float(hex_metrics(X, elements)["volume"].sum())
+
+
+# =========================================================================== main entry
+def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface | None = None,
+                   params: MeshParams | None = None, name: str | None = None) -> MorphResult:
+    """Morph a hex template onto a target surface.
+
+    Parameters
+    ----------
+    template : HexTemplate
+        Right-knee template (template frame, mm); mirrored here when ``params.side`` is "left".
+    target : TriSurface
+        The structure's surface (mm, specimen frame): closed, or for cartilage an open
+        articular sheet (then ``bone`` is required).
+    bone : TriSurface or None
+        The underlying bone (or subchondral bone) surface; gives the cartilage's deep face.
+    params : MeshParams
+        Morphing parameters (orientation frame, iterations, checks).
+    name : str
+        Name used in messages (default: the template's).
+
+    Returns
+    -------
+    MorphResult
+        Mesh in the target frame with sets, local axes and a report; ``report["warnings"]``
+        lists every repair and quality failure (an inverted element is always reported).
+
+    Raises
+    ------
+    MeshError
+        Unusable target, a template that cannot be aligned, sizes that do not match.
+    """
+    p = params or MeshParams()
+    name = name or template.name
+    times = {}
+    t0 = time.perf_counter()
+    warnings: list[str] = []
+    t = template
+    mirrored = False
+    if t.side != p.side:
+        t = t.mirrored(); mirrored = True
+    is_cart = t.kind in ("plate", "sheet")
+    tgt, open_sheet = prepare_target(target, name, allow_open=is_cart, params=p, warnings=warnings)
+    bsurf = None
+    if bone is not None:
+        bv = np.asarray(bone.vertices, float); bf = np.asarray(bone.faces, np.int64)
+        if bv.ndim != 2 or bv.shape[1] != 3 or len(bf) < 20:
+            raise MeshError(f"{name}: bone surface must have (n,3) vertices and >= 20 faces")
+        bsurf = Surface(bv, bf)
+        # only the bone near the target matters
+        _, dnear, _ = Surface(tgt.v, tgt.f).closest(bsurf.centroid) if False else (None, None, None)
+        dn = cKDTree(tgt.v).query(bsurf.centroid)[0]
+        keep = dn < 15.0
+        if keep.sum() < 20:
+            warnings.append(f"{name}: bone surface is farther than 15 mm from the target; ignored")
+            bsurf = None
+        else:
+            bsurf = bsurf.subset(keep)
+    if open_sheet and bsurf is None:
+        raise MeshError(f"{name}: target is an open articular sheet; the underlying bone surface "
+                        f"is needed for the deep face")
+    if open_sheet:
+        q, _, _ = bsurf.closest(tgt.centroid)
+        if np.mean(((tgt.centroid - q) * tgt.normals).sum(1)) < 0:
+            tgt = Surface(tgt.v, tgt.f[:, ::-1])  # articular normals point away from the bone
+    times["prepare_s"] = time.perf_counter() - t0
+    topo = _Topo(t)
+    A = _anatomical_axes(p)
+    # ---- alignment
+    t1 = time.perf_counter()
+    if open_sheet:
+        src_mask = topo.member[:, topo.parts.index("articular")]
+    else:
+        src_mask = topo.is_boundary
+    # an open sheet does not constrain the thickness direction: similarity fit only
+    L, tr, align_info = align(t.nodes[src_mask], tgt, A, p, name, affine=not open_sheet)
+    X = t.nodes @ L.T + tr
+    times["align_s"] = time.perf_counter() - t1
+    h = float(np.median(np.linalg.norm(X[topo.edges[:, 0]] - X[topo.edges[:, 1]], axis=1)))
+    # ---- non-rigid
+    t2 = time.perf_counter()
+    tgt_vlabel = None
+    if not open_sheet and bsurf is not None and is_cart:
+        fl = label_target_parts(tgt, X, topo, bsurf, t.kind, p.bone_distance)
+        tgt_vlabel = np.zeros(len(tgt.v), int)
+        tgt_vlabel[tgt.f[:, 0]] = fl; tgt_vlabel[tgt.f[:, 1]] = fl; tgt_vlabel[tgt.f[:, 2]] = fl
+    X = nonrigid(X, topo, tgt, tgt_vlabel, topo.member, p, h,
+                 src_mask=src_mask if open_sheet else None)
+    times["nonrigid_s"] = time.perf_counter() - t2
+    # ---- parts, projection, harmonic interior
+    t3 = time.perf_counter()
+    if open_sheet:
+        face_lab = np.full(len(tgt.f), topo.parts.index("articular"))
+    else:
+        face_lab = label_target_parts(tgt, X, topo, bsurf if is_cart else None, t.kind,
+                                      p.bone_distance)
+    part_area = {topo.parts[k]: float(tgt.subset(face_lab == k).area) if (face_lab == k).any()
+                 else 0.0 for k in range(len(topo.parts))}
+    cf = _ColumnFit(t, topo, tgt, face_lab, bsurf, open_sheet, p.rim_thickness)
+    X = cf.fit(X, n_smooth=p.smooth_iterations)
+    times["project_s"] = time.perf_counter() - t3
+    # ---- smoothing and untangling
+    t4 = time.perf_counter()
+    proj = cf.projector()
+    X = smooth(X, t.elements, topo, proj, p.smooth_iterations // 2)
+    times["smooth_s"] = time.perf_counter() - t4
+    # ---- report
+    t5 = time.perf_counter()
+    q = hex_metrics(X, t.elements)
+    sjv = q["scaled_jacobian"]
+    dist = boundary_distances(X, topo, tgt, bsurf, open_sheet)
+    vol_mesh = float(q["volume"].sum())
+    vol_tgt = sheet_volume(tgt, bsurf) if open_sheet else signed_volume(tgt.v, tgt.f)
+    n_inv = int((q["jacobian"] <= 0).sum())
+    quality = dict(
+        n_elements=int(len(t.elements)), n_nodes=int(len(X)),
+        n_inverted=n_inv,
+        scaled_jacobian_min=float(sjv.min()), scaled_jacobian_p1=float(np.quantile(sjv, 0.01)),
+        fraction_scaled_jacobian_ge_0_5=float((sjv >= 0.5).mean()),
+        aspect_ratio_max=float(q["aspect_ratio"].max()),
+        aspect_ratio_p99=float(np.quantile(q["aspect_ratio"], 0.99)))
+    checks = dict(
+        positive_jacobian=n_inv == 0,
+        min_scaled_jacobian=quality["scaled_jacobian_min"] >= p.min_scaled_jacobian,
+        scaled_jacobian_99pct=quality["scaled_jacobian_p1"] >= p.scaled_jacobian_p1,
+        aspect_ratio=quality["aspect_ratio_max"] <= p.max_aspect_ratio,
+        mean_distance=dist["mesh_to_target"]["mean"] <= p.max_mean_distance,
+        max_distance=dist["mesh_to_target"]["max"] <= p.max_max_distance,
+        volume=abs(vol_mesh / vol_tgt - 1) <= p.max_volume_error)
+    if n_inv:
+        warnings.append(f"{name}: {n_inv} INVERTED element(s) (non-positive corner Jacobian), "
+                        f"e.g. element {int(np.flatnonzero(q['jacobian'] <= 0)[0])}")
+    for k, ok in checks.items():
+        if not ok and k != "positive_jacobian":
+            warnings.append(f"{name}: quality/fit target '{k}' not met")
+    times["report_s"] = time.perf_counter() - t5
+    times["total_s"] = time.perf_counter() - t0
+    report = dict(structure=name, template=t.name, template_side=template.side,
+                  mirrored=mirrored, kind=t.kind, target_open_sheet=open_sheet,
+                  target_faces=int(len(tgt.f)), bone_used=bsurf is not None,
+                  target_part_area_mm2=part_area, alignment=align_info, quality=quality,
+                  distance_mm=dist, volume_mesh_mm3=vol_mesh, volume_target_mm3=vol_tgt,
+                  volume_error=vol_mesh / vol_tgt - 1, checks=checks,
+                  all_checks_pass=bool(all(checks.values())), warnings=warnings,
+                  timings_s=times)
+    axes = _morphed_axes(t, X)
+    return MorphResult(X, t.elements.copy(), axes, {k: v.copy() for k, v in t.node_sets.items()},
+                       {k: v.copy() for k, v in t.element_sets.items()},
+                       {k: v.copy() for k, v in t.surfaces.items()}, report)
+
+
+def _morphed_axes(t: HexTemplate, X: np.ndarray) -> np.ndarray:
+    """Local axes carried through the morph: each element's template axes mapped by the
+    element-centre Jacobian, re-orthonormalised keeping axis 3 (fibre) first."""
+    x0 = t.nodes[t.elements]; x1 = X[t.elements]
+    # principal-direction vectors of the element in the template and morphed configurations
+    def dirs(x):
+        e1 = (x[:, [1, 2, 5, 6]] - x[:, [0, 3, 4, 7]]).sum(1)
+        e2 = (x[:, [3, 2, 6, 7]] - x[:, [0, 1, 5, 4]]).sum(1)
+        e3 = (x[:, 4:] - x[:, :4]).sum(1)
+        return np.stack([e1, e2, e3], 2)  # columns
+    J0 = dirs(x0); J1 = dirs(x1)
+    F = J1 @ np.linalg.inv(J0)
+    a3 = np.einsum("mij,mj->mi", F, t.element_axes[:, 2])
+    a2 = np.einsum("mij,mj->mi", F, t.element_axes[:, 1])
+    a3 /= np.linalg.norm(a3, axis=1, keepdims=True)
+    a2 = a2 - (a2 * a3).sum(1, keepdims=True) * a3
+    a2 /= np.linalg.norm(a2, axis=1, keepdims=True)
+    a1 = np.cross(a2, a3)
+    return np.stack([a1, a2, a3], axis=1)
+
+
+# =========================================================================== column fit
+TOP_BOTTOM = {"plate": ("articular", "deep"), "sheet": ("articular", "deep"),
+              "meniscus": ("superior", "inferior")}
+
+
+def template_columns(elements: np.ndarray, n_nodes: int) -> np.ndarray:
+    """Node columns (n_col, n_layers + 1) from the bottom face (element nodes 0-3) to the top
+    face (nodes 4-7) of a layered template."""
+    up = -np.ones(n_nodes, np.int64)
+    for i in range(4):
+        up[elements[:, i]] = elements[:, i + 4]
+    has_below = np.zeros(n_nodes, bool); has_below[up[up >= 0]] = True
+    start = np.flatnonzero((up >= 0) & ~has_below)
+    cols = [start]
+    while True:
+        nxt = up[cols[-1]]
+        if (nxt < 0).all():
+            break
+        if (nxt < 0).any():
+            raise MeshError("template is not layered: columns of unequal height")
+        cols.append(nxt)
+    return np.stack(cols, axis=1)
+
+
+class _ColumnFit:
+    """Places a layered template on the target: top face projected and smoothed on the target's
+    top part (its rim on the top part's boundary), bottom nodes at the closest bottom-part point
+    below each top node, inner layers by linear interpolation, side nodes on the side parts."""
+
+    def __init__(self, t: HexTemplate, topo: _Topo, tgt: Surface, face_lab, bone, open_sheet,
+                 rim_thickness: float = 0.0):  # noqa: C901
+        self.t = t; self.topo = topo
+        top, bot = TOP_BOTTOM[t.kind]
+        P = topo.parts
+        it, ib = P.index(top), P.index(bot)
+        side = [k for k in range(len(P)) if k not in (it, ib)]
+        face_lab = face_lab.copy()
+        if rim_thickness > 0 and not open_sheet and side:
+            # the thin sliver at the rim (top and bottom closer than rim_thickness) is given to
+            # the side so every rim column keeps a usable height
+            mt, mb = face_lab == it, face_lab == ib
+            if mt.any() and mb.any():
+                dt = tgt.subset(mb).closest(tgt.centroid[mt])[1]
+                db = tgt.subset(mt).closest(tgt.centroid[mb])[1]
+                ft = np.flatnonzero(mt)[dt < rim_thickness]
+                fb = np.flatnonzero(mb)[db < rim_thickness]
+                face_lab[ft] = side[0]; face_lab[fb] = side[0]
+                face_lab = smooth_labels(tgt.f, face_lab, 2)
+        self.face_lab = face_lab
+        self.project_side = t.kind == "meniscus"
+        self.cols = template_columns(t.elements, len(t.nodes))
+        mem = topo.member
+        T = self.cols[:, -1]
+        self.rim_col = mem[T][:, side].any(1)
+        # top-face adjacency (edges of top quads)
+        tq = topo.faces[top]
+        e = np.concatenate([tq[:, [0, 1]], tq[:, [1, 2]], tq[:, [2, 3]], tq[:, [3, 0]]])
+        e = np.unique(np.sort(e, axis=1), axis=0)
+        pos = -np.ones(topo.n, np.int64); pos[T] = np.arange(len(T))
+        a, b = pos[e[:, 0]], pos[e[:, 1]]
+        rim = self.rim_col
+        # interior top nodes average all top neighbours; rim nodes only rim neighbours
+        rows = np.r_[a, b]; cols_ = np.r_[b, a]
+        keep = ~rim[rows] | (rim[rows] & rim[cols_])
+        M = sp.csr_matrix((np.ones(keep.sum()), (rows[keep], cols_[keep])), shape=(len(T),) * 2)
+        cnt = np.asarray(M.sum(1)).ravel()
+        self.M = sp.diags(1.0 / np.maximum(cnt, 1)) @ M
+        # convex corners of the top face (in one top quad only) stay where they were projected
+        nq = np.bincount(pos[tq.ravel()], minlength=len(T))
+        self.pinned = rim & (nq == 1)
+        self.top_surf = tgt.subset(face_lab == it) if (face_lab == it).any() else tgt
+        if open_sheet:
+            be = tgt.boundary_edges()
+            self.top_rim = Polyline(tgt.v[be[:, 0]], tgt.v[be[:, 1]])
+            self.bot_surf = bone
+            self.bot_rim = None
+            self.side_surf = None
+        else:
+            ee, fa, fb = _face_edges(tgt.f)
+            la, lb = face_lab[fa], face_lab[fb]
+            sideset = np.isin(la, side), np.isin(lb, side)
+            mt = ((la == it) & (sideset[1] | (lb == ib))) | ((lb == it) & (sideset[0] | (la == ib)))
+            mb = ((la == ib) & (sideset[1] | (lb == it))) | ((lb == ib) & (sideset[0] | (la == it)))
+            if mt.sum() < 3 or mb.sum() < 3:
+                raise MeshError(f"{t.name}: could not find the rim of the target's {top}/{bot} "
+                                f"faces (target parts not recognised)")
+            self.top_rim = Polyline(tgt.v[ee[mt, 0]], tgt.v[ee[mt, 1]])
+            self.bot_rim = Polyline(tgt.v[ee[mb, 0]], tgt.v[ee[mb, 1]])
+            self.bot_surf = tgt.subset(face_lab == ib)
+            ms = np.isin(face_lab, side)
+            self.side_surf = tgt.subset(ms) if ms.sum() >= 3 else None
+
+    def _slide(self, P, surf, rim_fn, n_smooth, omega):
+        """Project a face's nodes (rim nodes onto rim_fn) and smooth them on the surface."""
+        rim = self.rim_col
+        P = P.copy()
+        P[~rim] = surf.closest(P[~rim])[0]
+        if rim_fn is None:  # rim nodes stay where they are
+            move = ~rim
+            rim_fn = lambda x: (x,)  # noqa: E731
+        else:
+            P[rim] = rim_fn(P[rim])[0]
+            move = ~self.pinned
+        rm = rim & move
+        for _ in range(4 * n_smooth if rm.any() else 0):  # even out the rim first (a 1D chain: slow diffusion)
+            avg = self.M @ P
+            P[rm] = rim_fn(P[rm] + 0.5 * (avg[rm] - P[rm]))[0]
+        for _ in range(n_smooth):
+            avg = self.M @ P
+            Q = P.copy()
+            Q[move] = P[move] + omega * (avg[move] - P[move])
+            Q[~rim] = surf.closest(Q[~rim])[0]
+            Q[rim & move] = rim_fn(Q[rim & move])[0]
+            P = Q
+        return P
+
+    def fit(self, X, n_smooth=40, omega=0.6):
+        X = X.copy()
+        T = self.cols[:, -1]; rim = self.rim_col
+        P = self._slide(X[T], self.top_surf, self.top_rim.closest, n_smooth, omega)
+        X[T] = P
+        B = self.cols[:, 0]
+        # start each bottom node below its top node, then smooth it on the bottom surface
+        B0 = self.bot_surf.closest(P)[0]
+        rim_fn = self.bot_rim.closest if self.bot_rim is not None else None
+        Bp = self._slide(B0, self.bot_surf, rim_fn, max(5, n_smooth // 2), omega)
+        X[B] = Bp
+        nl = self.cols.shape[1] - 1
+        for k in range(1, nl):
+            X[self.cols[:, k]] = Bp + (k / nl) * (P - Bp)
+        if self.side_surf is not None and nl > 1 and self.project_side:
+            mid = self.cols[rim, 1:-1].ravel()
+            X[mid] = self.side_surf.closest(X[mid])[0]
+        return X
+
+    def projector(self):
+        """A projector for :func:`smooth`: top / bottom faces slide on their parts, rims on
+        their polylines, side and interior nodes are free (side nodes on the side parts for
+        menisci)."""
+        rim = self.rim_col
+        T = self.cols[:, -1]; B = self.cols[:, 0]
+        g = {"top": (T[~rim], self.top_surf.closest), "top_rim": (T[rim], self.top_rim.closest),
+             "bottom": (B[~rim], self.bot_surf.closest)}
+        g["bottom_rim"] = (B[rim], self.bot_rim.closest if self.bot_rim is not None
+                           else self.bot_surf.closest)
+        if self.side_surf is not None and self.project_side and self.cols.shape[1] > 2:
+            g["side"] = (self.cols[rim, 1:-1].ravel(), self.side_surf.closest)
+        pr = _Projector.__new__(_Projector)
+        pr.topo = self.topo; pr.groups = g; pr.open_sheet = self.bot_rim is None
+        pr.fixed = np.zeros(self.topo.n, bool)
+        for idx, _ in g.values():
+            pr.fixed[idx] = True
+        return pr

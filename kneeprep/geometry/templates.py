@@ -1,0 +1,515 @@
+"""Parametric hexahedral templates of knee cartilage and menisci.
+
+A template is a structured hex8 mesh (Abaqus C3D8 node order) in a canonical *template frame*
+(mm) of a RIGHT knee: x anterior, y superior, z lateral (the OpenSim convention).  It carries
+named node sets, element sets and element-face surfaces, per-element local axes (rows = axes
+1, 2, 3; axis 3 = circumferential fibre for menisci) and a ``face_label`` per boundary face that
+the morphing uses to match each template face with the right part of the target surface.
+
+Builders (all lengths mm):
+
+* :func:`plate_template` - elliptical plate with an O-grid (tibial, patellar cartilage).
+* :func:`meniscus_template` - C-shaped wedge swept around the superior axis.
+* :func:`sheet_template` - curved U-shaped sheet for the femoral cartilage (trochlea +
+  two condyles), swept around the flexion (lateral) axis.
+
+Files: :func:`write_template` / :func:`read_template` store a template as VTU (meshio) with the
+sets as int8 masks (point data ``set_<name>``, cell data ``eset_<name>``, face surfaces as cell
+data ``surf_<name>`` = bit mask of the element's faces 0..5) plus the local axes (cell data
+``axis1``, ``axis2``, ``axis3``) and the metadata in the VTU's companion JSON.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from kneeprep.errors import MeshError
+
+#: Faces of a hex8 element (0-based node indices, Abaqus S1..S6 order).
+HEX_FACES = np.array([[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4],
+                      [1, 2, 6, 5], [2, 3, 7, 6], [3, 0, 4, 7]])  # outward normals
+
+#: Anatomical axes of the template frame (rows: anterior, superior, lateral of a right knee).
+TEMPLATE_AXES = np.eye(3)
+
+
+@dataclass
+class HexTemplate:
+    """A hex8 template in the template frame (mm).
+
+    nodes (n, 3) mm; elements (m, 8) int; element_axes (m, 3, 3) rows = axes 1, 2, 3.
+    node_sets / element_sets: name -> index arrays.  surfaces: name -> (k, 2) (element, face).
+    face_parts: the surface names that partition the boundary (used to match the target).
+    kind: "plate", "meniscus" or "sheet".  side: "right" or "left".  thickness_axis: for
+    cartilage, the template-frame direction from the deep face to the articular face at the
+    template centre (unit (3,)); params: the generator parameters.
+    """
+    name: str
+    kind: str
+    nodes: np.ndarray
+    elements: np.ndarray
+    element_axes: np.ndarray
+    node_sets: dict[str, np.ndarray] = field(default_factory=dict)
+    element_sets: dict[str, np.ndarray] = field(default_factory=dict)
+    surfaces: dict[str, np.ndarray] = field(default_factory=dict)
+    face_parts: tuple[str, ...] = ()
+    side: str = "right"
+    params: dict = field(default_factory=dict)
+
+    def mirrored(self) -> "HexTemplate":
+        """The same template for the other knee: z (lateral) -> -z, element node order fixed so
+        every element stays right-handed; axes mirrored as vectors."""
+        nodes = self.nodes * np.array([1.0, 1.0, -1.0])
+        # swapping the bottom and top quads' orientation keeps det J > 0
+        el = self.elements[:, [0, 3, 2, 1, 4, 7, 6, 5]]
+        # faces: 0 (0123) -> (0321)=same face, 1 same, 2 (0451)->(0,4,7,3)=old face 5; 3<->4
+        fmap = np.array([0, 1, 5, 4, 3, 2])
+        axes = self.element_axes * np.array([1.0, 1.0, -1.0])[None, None, :]
+        axes[:, 0] *= -1.0  # keep the axes right-handed (axis1 x axis2 = axis3)
+        surfaces = {k: np.column_stack([v[:, 0], fmap[v[:, 1]]]) for k, v in self.surfaces.items()}
+        return HexTemplate(self.name, self.kind, nodes, el, axes, dict(self.node_sets),
+                           dict(self.element_sets), surfaces, self.face_parts,
+                           "left" if self.side == "right" else "right", dict(self.params))
+
+
+# --------------------------------------------------------------------------- structured blocks
+def _grid_elements(shape: tuple[int, int, int], offset: int = 0) -> np.ndarray:
+    """Hex8 connectivity of a structured (ni, nj, nk)-cell block whose nodes are numbered
+    i + (ni+1) * (j + (nj+1) * k)."""
+    ni, nj, nk = shape
+    idx = np.arange((ni + 1) * (nj + 1) * (nk + 1)).reshape(nk + 1, nj + 1, ni + 1)
+    a = idx[:-1, :-1, :-1]; b = idx[:-1, :-1, 1:]; c = idx[:-1, 1:, 1:]; d = idx[:-1, 1:, :-1]
+    e = idx[1:, :-1, :-1]; f = idx[1:, :-1, 1:]; g = idx[1:, 1:, 1:]; h = idx[1:, 1:, :-1]
+    el = np.stack([a, b, c, d, e, f, g, h], axis=-1).reshape(-1, 8)
+    return el + offset
+
+
+def _merge_nodes(nodes: np.ndarray, elements: np.ndarray, tol: float = 1e-7):
+    """Merge coincident nodes (block interfaces); returns (nodes, elements)."""
+    from scipy.spatial import cKDTree
+    tree = cKDTree(nodes)
+    pairs = tree.query_pairs(tol, output_type="ndarray")
+    parent = np.arange(len(nodes))
+    for a, b in sorted(map(tuple, pairs), key=lambda p: -p[1]):
+        ra, rb = parent[a], parent[b]
+        while parent[ra] != ra:
+            ra = parent[ra]
+        while parent[rb] != rb:
+            rb = parent[rb]
+        if ra != rb:
+            parent[max(ra, rb)] = min(ra, rb)
+    for i in range(len(parent)):
+        r = i
+        while parent[r] != r:
+            r = parent[r]
+        parent[i] = r
+    keep, inv = np.unique(parent, return_inverse=True)
+    return nodes[keep], inv[elements]
+
+
+def hex_corner_jacobians(nodes: np.ndarray, elements: np.ndarray) -> np.ndarray:
+    """Scaled Jacobian at the 8 corners of each hex8 element, (m, 8), dimensionless."""
+    x = nodes[elements]
+    nb = np.array([[1, 3, 4], [2, 0, 5], [3, 1, 6], [0, 2, 7],
+                   [7, 5, 0], [4, 6, 1], [5, 7, 2], [6, 4, 3]])
+    out = np.empty(x.shape[:2])
+    for c in range(8):
+        e = x[:, nb[c]] - x[:, c:c + 1]
+        n = np.linalg.norm(e, axis=2)
+        det = np.einsum("ij,ij->i", e[:, 0], np.cross(e[:, 1], e[:, 2]))
+        out[:, c] = det / np.maximum(n.prod(axis=1), 1e-300)
+    return out
+
+
+def _orient(nodes: np.ndarray, elements: np.ndarray) -> np.ndarray:
+    """Make every element right-handed (positive Jacobian)."""
+    sj = hex_corner_jacobians(nodes, elements).mean(axis=1)
+    el = elements.copy()
+    bad = sj < 0
+    el[bad] = el[bad][:, [0, 3, 2, 1, 4, 7, 6, 5]]
+    return el
+
+
+def boundary_faces(elements: np.ndarray) -> np.ndarray:
+    """(k, 2) (element, face) pairs of faces not shared by two elements."""
+    f = elements[:, HEX_FACES].reshape(-1, 4)
+    key = np.sort(f, axis=1)
+    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    b = np.flatnonzero(cnt[inv.ravel()] == 1)
+    return np.column_stack([b // 6, b % 6])
+
+
+def face_nodes(elements: np.ndarray, surf: np.ndarray) -> np.ndarray:
+    """(k, 4) node indices of (element, face) pairs."""
+    return elements[surf[:, 0]][np.arange(len(surf))[:, None], HEX_FACES[surf[:, 1]]]
+
+
+def _face_centres(nodes, elements, surf):
+    return nodes[face_nodes(elements, surf)].mean(axis=1)
+
+
+def _finish(name, kind, nodes, elements, axes_fn, classify, params, extra_esets=None):
+    """Orient elements, find boundary faces, label them with ``classify(centres, normals)`` ->
+    array of part names, and build sets."""
+    elements = _orient(nodes, elements)
+    bf = boundary_faces(elements)
+    fn = nodes[face_nodes(elements, bf)]
+    centres = fn.mean(axis=1)
+    normals = np.cross(fn[:, 2] - fn[:, 0], fn[:, 3] - fn[:, 1])
+    ec = nodes[elements].mean(axis=1)
+    # outward normal: away from the element centre
+    s = np.sign(np.einsum("ij,ij->i", normals, centres - ec[bf[:, 0]]))
+    normals = normals * s[:, None]
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    labels = classify(centres, normals)
+    parts = tuple(dict.fromkeys(labels.tolist()))
+    surfaces = {p: bf[labels == p] for p in parts}
+    node_sets = {p: np.unique(face_nodes(elements, s)) for p, s in surfaces.items()}
+    element_sets = {p: np.unique(s[:, 0]) for p, s in surfaces.items()}
+    node_sets["all"] = np.arange(len(nodes))
+    element_sets["all"] = np.arange(len(elements))
+    for k, v in (extra_esets or {}).items():
+        element_sets[k] = np.asarray(v)
+        node_sets[k] = np.unique(elements[v])
+    axes = axes_fn(nodes, elements)
+    return HexTemplate(name, kind, nodes, elements, axes, node_sets, element_sets, surfaces,
+                       parts, "right", dict(params))
+
+
+def _frame_axes(a3: np.ndarray, a2_hint: np.ndarray) -> np.ndarray:
+    """Orthonormal rows (axis1, axis2, axis3) with axis3 = a3, axis2 close to a2_hint."""
+    a3 = a3 / np.linalg.norm(a3, axis=1, keepdims=True)
+    a2 = a2_hint - np.einsum("ij,ij->i", a2_hint, a3)[:, None] * a3
+    a2 /= np.linalg.norm(a2, axis=1, keepdims=True)
+    a1 = np.cross(a2, a3)
+    return np.stack([a1, a2, a3], axis=1)
+
+
+# --------------------------------------------------------------------------- plate (O-grid)
+def _ogrid_disk(n_core: int, n_ring: int, core_frac: float = 0.55):
+    """2D O-grid of the unit disk: list of (ni+1, nj+1, 2) point blocks."""
+    s = core_frac / np.sqrt(2.0)
+    u = np.linspace(-1, 1, n_core + 1)
+    blocks = []
+    U, V = np.meshgrid(u, u, indexing="xy")
+    # core: square slightly bulged toward the circle for better angles
+    r = np.maximum(np.abs(U), np.abs(V))
+    cx, cy = U * s, V * s
+    blocks.append(np.stack([cx, cy], -1))
+    t = np.linspace(0, 1, n_ring + 1)
+    for side in range(4):
+        # edge of the core square from corner to corner (counter-clockwise)
+        ang0 = -0.75 * np.pi + side * 0.5 * np.pi
+        edge_u = np.linspace(-1, 1, n_core + 1)
+        rot = np.array([[np.cos(side * np.pi / 2), -np.sin(side * np.pi / 2)],
+                        [np.sin(side * np.pi / 2), np.cos(side * np.pi / 2)]])
+        sq = np.stack([np.ones_like(edge_u) * s, edge_u * s], -1) @ rot.T  # right edge rotated
+        ang = np.arctan2(sq[:, 1], sq[:, 0])
+        circ = np.stack([np.cos(ang), np.sin(ang)], -1)
+        # blend radially (ring block axes: i along edge, j radial)
+        pts = sq[None, :, :] * (1 - t)[:, None, None] + circ[None, :, :] * t[:, None, None]
+        blocks.append(pts)
+        del ang0
+    del r
+    return blocks
+
+
+def plate_template(name: str, semi_ap: float, semi_ml: float, thickness: float, n_core: int,
+                   n_ring: int, n_layers: int, dome: float = 0.0, tilt_normal=(0.0, 1.0, 0.0),
+                   ) -> HexTemplate:
+    """Elliptical cartilage plate (O-grid) with ``n_layers`` elements through the thickness.
+
+    Parameters
+    ----------
+    semi_ap, semi_ml : float
+        Semi-axes [mm] along anterior (x) and lateral (z) of the template frame.
+    thickness : float
+        Plate thickness [mm]; deep face at y = 0, articular face at y = thickness (+ dome).
+    n_core, n_ring : int
+        Cells along each side of the central block and radially in the ring.
+    n_layers : int
+        Elements through the thickness (>= 2).
+    dome : float
+        Height [mm] of a paraboloid added to both faces (negative = concave articular face).
+    tilt_normal : (3,) float
+        Direction of the plate's thickness axis (deep -> articular) in the template frame;
+        (0, 1, 0) for tibial cartilage (superior), (-1, 0, 0) for patellar (posterior).
+    """
+    if n_layers < 2:
+        raise MeshError(f"template {name}: n_layers={n_layers}, expected >= 2")
+    blocks2d = _ogrid_disk(n_core, n_ring)
+    all_nodes, all_el, off = [], [], 0
+    zs = np.linspace(0.0, 1.0, n_layers + 1)
+    for b in blocks2d:
+        nj1, ni1 = b.shape[:2]
+        xy = b.reshape(-1, 2)
+        x = xy[:, 0] * semi_ap
+        z = xy[:, 1] * semi_ml
+        r2 = xy[:, 0] ** 2 + xy[:, 1] ** 2
+        layers = [np.column_stack([x, dome * (1 - r2) + thickness * w, z]) for w in zs]
+        all_nodes.append(np.concatenate(layers))
+        all_el.append(_grid_elements((ni1 - 1, nj1 - 1, n_layers), off))
+        off += len(layers) * len(xy)
+    nodes, elements = _merge_nodes(np.concatenate(all_nodes), np.concatenate(all_el))
+    n_t = np.asarray(tilt_normal, float) / np.linalg.norm(tilt_normal)
+    R = _rotation_between(np.array([0.0, 1.0, 0.0]), n_t)
+    nodes = nodes @ R.T
+
+    def classify(c, n):
+        d = n @ n_t
+        lab = np.where(d > 0.7, "articular", np.where(d < -0.7, "deep", "side"))
+        return lab
+
+    def axes_fn(nd, el):
+        c = nd[el].mean(axis=1)
+        a3 = np.tile(n_t, (len(el), 1))
+        hint = np.tile(R @ np.array([1.0, 0.0, 0.0]), (len(el), 1))
+        ax = _frame_axes(a3, hint)
+        return ax[:, [1, 2, 0]] if False else ax  # axis 3 = thickness (normal) for cartilage
+
+    params = dict(semi_ap=semi_ap, semi_ml=semi_ml, thickness=thickness, n_core=n_core,
+                  n_ring=n_ring, n_layers=n_layers, dome=dome, tilt_normal=list(map(float, n_t)))
+    t = _finish(name, "plate", nodes, elements, axes_fn, classify, params)
+    t.params["thickness_axis"] = list(map(float, n_t))
+    return t
+
+
+def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Rotation matrix taking unit vector a to unit vector b."""
+    a = a / np.linalg.norm(a); b = b / np.linalg.norm(b)
+    v = np.cross(a, b); c = float(a @ b)
+    if np.linalg.norm(v) < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        p = np.array([1.0, 0, 0]) if abs(a[0]) < 0.9 else np.array([0, 0, 1.0])
+        p = p - (p @ a) * a; p /= np.linalg.norm(p)
+        return 2 * np.outer(p, p) - np.eye(3)
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + vx + vx @ vx / (1 + c)
+
+
+# --------------------------------------------------------------------------- meniscus
+def meniscus_template(name: str, radius_outer: float, width: float, height_outer: float,
+                      height_inner: float, arc_deg: float, n_circ: int, n_radial: int,
+                      n_height: int, opening_dir=(0.0, 0.0, 1.0), horn_fraction: float = 0.15,
+                      posterior_widening: float = 0.3) -> HexTemplate:
+    """C-shaped meniscus: a trapezoidal wedge (outer wall ``height_outer``, inner edge
+    ``height_inner``, flat inferior face at y = 0, superior face sloping down inward) swept
+    around the superior (y) axis through ``arc_deg`` degrees.
+
+    The C opens toward ``opening_dir`` (template frame; (0,0,1) lateral for a medial meniscus,
+    (0,0,-1) for a lateral one).  The arc runs from the anterior horn (x > 0) to the posterior
+    horn (x < 0); the posterior part is ``posterior_widening`` times wider (real menisci have a
+    wider posterior horn; it also makes the template chiral so a mirrored one does not fit).
+    Element axes: axis 1 radial (outward), axis 2 superior, axis 3 circumferential (fibre,
+    anterior -> posterior).  Element sets ``anterior_horn`` / ``posterior_horn``: the first /
+    last ``horn_fraction`` of the arc; node sets of the same names plus ``*_end`` (end caps).
+    """
+    if min(n_circ, n_radial, n_height) < 2:
+        raise MeshError(f"template {name}: need >= 2 elements in every direction")
+    op = np.asarray(opening_dir, float); op /= np.linalg.norm(op)
+    # angle phi around y measured from the opening direction; arc covers the far side
+    half = np.deg2rad(arc_deg) / 2.0
+    phis = np.linspace(-half, half, n_circ + 1) + np.pi
+    ai = np.linspace(0, 1, n_radial + 1)   # 0 inner edge -> 1 outer wall
+    hj = np.linspace(0, 1, n_height + 1)
+    base = np.arctan2(op[0], op[2])
+    pts = np.empty((n_height + 1, n_radial + 1, n_circ + 1, 3))
+    for k, phi in enumerate(phis):
+        ang = base + phi
+        e_r = np.array([np.sin(ang), 0.0, np.cos(ang)])
+        # posterior (x < 0) part wider: s in [0,1] along arc; width grows toward the posterior
+        post = max(0.0, -e_r[0])
+        w = width * (1 + posterior_widening * post)
+        r = radius_outer - w * (1 - ai)
+        hmax = height_inner + (height_outer - height_inner) * ai
+        for j, h in enumerate(hj):
+            pts[j, :, k] = r[:, None] * e_r[None, :] + (h * hmax)[:, None] * np.array([0, 1.0, 0])
+    # make sure the arc runs anterior -> posterior
+    if pts[0, -1, 0, 0] < pts[0, -1, -1, 0]:
+        pts = pts[:, :, ::-1]
+    nodes = pts.reshape(-1, 3)
+    # grid index i = circumferential (fastest), j = radial, k = height
+    pts_ijk = np.transpose(pts, (0, 1, 2, 3))
+    nodes = pts_ijk.reshape(-1, 3)
+    elements = _grid_elements((n_circ, n_radial, n_height))
+    eidx = np.arange(len(elements)).reshape(n_height, n_radial, n_circ)
+    nh = max(1, int(round(horn_fraction * n_circ)))
+    ant = eidx[:, :, :nh].ravel(); post = eidx[:, :, -nh:].ravel()
+    centre_xz = np.zeros(3)
+
+    def classify(c, n):
+        rad = c - centre_xz; rad[:, 1] = 0
+        rad /= np.linalg.norm(rad, axis=1, keepdims=True)
+        # circumferential tangent at the face centre
+        tan = np.cross(np.array([0, 1.0, 0])[None, :], rad)
+        lab = np.full(len(c), "superior", dtype=object)
+        lab[n[:, 1] < -0.7] = "inferior"
+        lab[(n * rad).sum(1) > 0.7] = "periphery"
+        lab[(n * rad).sum(1) < -0.7] = "inner_rim"
+        end = np.abs((n * tan).sum(1)) > 0.7
+        # which end: anterior (x>0) or posterior
+        lab[end & (c[:, 0] > 0)] = "anterior_end"
+        lab[end & (c[:, 0] <= 0)] = "posterior_end"
+        return lab.astype(str)
+
+    def axes_fn(nd, el):
+        x = nd[el]
+        a3 = (x[:, [1, 2, 5, 6]].mean(1) - x[:, [0, 3, 4, 7]].mean(1))  # i direction
+        c = x.mean(1); rad = c.copy(); rad[:, 1] = 0
+        ax = _frame_axes(a3, np.tile([0, 1.0, 0], (len(el), 1)))
+        # axis1 = axis2 x axis3 should point radially outward; if not, flip axis 3's sense is
+        # fixed (anterior -> posterior), so flip axis 2 and axis 1 together is not allowed
+        # (axis 2 is superior).  Check and report.
+        return ax
+
+    params = dict(radius_outer=radius_outer, width=width, height_outer=height_outer,
+                  height_inner=height_inner, arc_deg=arc_deg, n_circ=n_circ,
+                  n_radial=n_radial, n_height=n_height, opening_dir=list(map(float, op)),
+                  horn_fraction=horn_fraction, posterior_widening=posterior_widening)
+    t = _finish(name, "meniscus", nodes, elements, axes_fn, classify, params,
+                extra_esets={"anterior_horn": ant, "posterior_horn": post})
+    t.node_sets["anterior_horn_end"] = t.node_sets.pop("anterior_end")
+    t.node_sets["posterior_horn_end"] = t.node_sets.pop("posterior_end")
+    t.surfaces["anterior_horn_end"] = t.surfaces.pop("anterior_end")
+    t.surfaces["posterior_horn_end"] = t.surfaces.pop("posterior_end")
+    t.element_sets.pop("anterior_end"); t.element_sets.pop("posterior_end")
+    t.face_parts = tuple("anterior_horn_end" if p == "anterior_end" else
+                         "posterior_horn_end" if p == "posterior_end" else p for p in t.face_parts)
+    return t
+
+
+# --------------------------------------------------------------------------- femoral sheet
+def sheet_template(name: str, radius: float, width_ml: float, arc_deg: float, thickness: float,
+                   n_arc: int, n_ml: int, n_layers: int, notch_ml: float = 0.0,
+                   notch_arc_deg: float = 0.0, centre=(0.0, 0.0, 0.0)) -> HexTemplate:
+    """Curved cartilage sheet around the lateral (z) axis: articular face at ``radius +
+    thickness``, deep face at ``radius``; the arc starts anteriorly-superiorly (trochlea) and
+    runs over the distal to the posterior side.  ``notch_ml`` > 0 removes the central
+    ``notch_ml`` mm (medial-lateral) over the last ``notch_arc_deg`` degrees of the arc, giving
+    the U shape of femoral cartilage (two condyles).
+    """
+    if n_layers < 2:
+        raise MeshError(f"template {name}: n_layers={n_layers}, expected >= 2")
+    # arc angle measured in the x-y plane from +x (anterior) going to -y (distal) to -x
+    th = np.deg2rad(np.linspace(60.0, 60.0 - arc_deg, n_arc + 1))
+    zz = np.linspace(-width_ml / 2, width_ml / 2, n_ml + 1)
+    ww = np.linspace(0, 1, n_layers + 1)
+    pts = np.empty((n_layers + 1, n_ml + 1, n_arc + 1, 3))
+    for k, w in enumerate(ww):
+        r = radius + thickness * w
+        pts[k, :, :, 0] = r * np.cos(th)[None, :]
+        pts[k, :, :, 1] = r * np.sin(th)[None, :]
+        pts[k, :, :, 2] = zz[:, None]
+    pts += np.asarray(centre, float)
+    nodes = pts.reshape(-1, 3)
+    elements = _grid_elements((n_arc, n_ml, n_layers))
+    if notch_ml > 0 and notch_arc_deg > 0:
+        ec = nodes[elements].mean(axis=1) - np.asarray(centre, float)
+        ang = np.rad2deg(np.arctan2(ec[:, 1], ec[:, 0]))
+        keep = ~((np.abs(ec[:, 2]) < notch_ml / 2) & (ang < 60.0 - arc_deg + notch_arc_deg))
+        elements = elements[keep]
+        used, inv = np.unique(elements, return_inverse=True)
+        nodes = nodes[used]; elements = inv.reshape(-1, 8)
+    ctr = np.asarray(centre, float)
+
+    def classify(c, n):
+        rad = c - ctr; rad[:, 2] = 0; rad /= np.linalg.norm(rad, axis=1, keepdims=True)
+        d = (n * rad).sum(1)
+        return np.where(d > 0.7, "articular", np.where(d < -0.7, "deep", "side"))
+
+    def axes_fn(nd, el):
+        c = nd[el].mean(1) - ctr
+        rad = c.copy(); rad[:, 2] = 0
+        hint = np.tile([0, 0, 1.0], (len(el), 1))
+        return _frame_axes(rad, hint)
+
+    params = dict(radius=radius, width_ml=width_ml, arc_deg=arc_deg, thickness=thickness,
+                  n_arc=n_arc, n_ml=n_ml, n_layers=n_layers, notch_ml=notch_ml,
+                  notch_arc_deg=notch_arc_deg, centre=list(map(float, centre)))
+    return _finish(name, "sheet", nodes, elements, axes_fn, classify, params)
+
+
+# --------------------------------------------------------------------------- file IO
+def sets_to_arrays(n_nodes: int, elements: np.ndarray, node_sets, element_sets, surfaces):
+    """Sets as VTU data arrays: (point_data, cell_data) dicts of int8 masks."""
+    pd, cd = {}, {}
+    for k, v in node_sets.items():
+        m = np.zeros(n_nodes, np.int8); m[v] = 1; pd[f"set_{k}"] = m
+    for k, v in element_sets.items():
+        m = np.zeros(len(elements), np.int8); m[v] = 1; cd[f"eset_{k}"] = m
+    for k, v in surfaces.items():
+        m = np.zeros(len(elements), np.int8)
+        np.bitwise_or.at(m, v[:, 0], (1 << v[:, 1]).astype(np.int8))
+        cd[f"surf_{k}"] = m
+    return pd, cd
+
+
+def arrays_to_sets(point_data, cell_data):
+    """Inverse of :func:`sets_to_arrays`: (node_sets, element_sets, surfaces)."""
+    ns = {k[4:]: np.flatnonzero(np.asarray(v).ravel()) for k, v in point_data.items()
+          if k.startswith("set_")}
+    es = {k[5:]: np.flatnonzero(np.asarray(v).ravel()) for k, v in cell_data.items()
+          if k.startswith("eset_")}
+    sf = {}
+    for k, v in cell_data.items():
+        if k.startswith("surf_"):
+            v = np.asarray(v).ravel().astype(np.int64)
+            rows = [(e, f) for f in range(6) for e in np.flatnonzero(v & (1 << f))]
+            sf[k[5:]] = np.array(sorted(rows), dtype=np.int64).reshape(-1, 2)
+    return ns, es, sf
+
+
+def write_template(t: HexTemplate, path: str | Path) -> None:
+    """Write a template as ``path`` (.vtu) plus ``path.with_suffix('.json')`` (metadata)."""
+    import meshio
+    from kneeprep.io_util import atomic_path, write_json_atomic
+    path = Path(path)
+    pd, cd = sets_to_arrays(len(t.nodes), t.elements, t.node_sets, t.element_sets, t.surfaces)
+    for i in range(3):
+        cd[f"axis{i + 1}"] = t.element_axes[:, i, :]
+    mesh = meshio.Mesh(t.nodes, [("hexahedron", t.elements)], point_data=pd,
+                       cell_data={k: [v] for k, v in cd.items()})
+    with atomic_path(path) as tmp:
+        meshio.write(tmp, mesh, file_format="vtu", binary=True)
+    write_json_atomic(path.with_suffix(".json"), dict(
+        name=t.name, kind=t.kind, side=t.side, face_parts=list(t.face_parts),
+        frame="template frame of a right knee: x anterior, y superior, z lateral; mm",
+        params=t.params, n_nodes=len(t.nodes), n_elements=len(t.elements)))
+
+
+def read_template(path: str | Path) -> HexTemplate:
+    """Read a template written by :func:`write_template`."""
+    import meshio
+    path = Path(path)
+    meta_path = path.with_suffix(".json")
+    if not path.exists() or not meta_path.exists():
+        raise MeshError(f"template {path}: file or its metadata {meta_path.name} is missing")
+    m = meshio.read(path)
+    el = m.get_cells_type("hexahedron")
+    if len(el) == 0:
+        raise MeshError(f"template {path}: no hexahedron cells")
+    meta = json.loads(meta_path.read_text())
+    cd = {k: v[0] for k, v in m.cell_data.items()}
+    ns, es, sf = arrays_to_sets(m.point_data, cd)
+    axes = np.stack([cd[f"axis{i + 1}"] for i in range(3)], axis=1)
+    return HexTemplate(meta["name"], meta["kind"], np.asarray(m.points, float), el.astype(np.int64),
+                       axes, ns, es, sf, tuple(meta["face_parts"]), meta["side"], meta["params"])
+
+
+def templates_dir() -> Path:
+    """The project's templates/ folder (next to the kneeprep package)."""
+    return Path(__file__).resolve().parents[2] / "templates"
+
+
+def load_template(structure: str, directory: str | Path | None = None) -> HexTemplate:
+    """The stored template of ``structure`` (a kneeprep.structures name)."""
+    d = Path(directory) if directory is not None else templates_dir()
+    p = d / f"{structure}.vtu"
+    if not p.exists():
+        raise MeshError(f"no template for structure {structure!r}: {p} does not exist "
+                        f"(run templates/generate_templates.py)")
+    return read_template(p)
