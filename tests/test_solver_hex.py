@@ -493,21 +493,28 @@ def test_bulk_viscosity_pressure_and_dissipation():
 
 # ---------------------------------------------------------------- parallel path and errors
 @pytest.mark.parametrize("integration", ["reduced", "full"])
-def test_parallel_equals_serial(integration):
-    nodes, els = block(4, 3, 3, distort=0.2, seed=10)
+@pytest.mark.parametrize("mname", ["linear", "neo", "fung"])
+def test_blocked_and_threaded_kernels_equal_reference(mname, integration):
+    """The blocked (SIMD) and threaded kernels against the plain one-element
+    kernel, on a mesh whose size is not a multiple of the block size."""
+    nodes, els = block(5, 3, 3, distort=0.2, seed=10)
     hb = body(nodes, els, integration, rotation([1, 1, 1], 0.2))
-    ds = H.prepare(hb, MATS["fung"], parallel=False)
-    dp = H.prepare(hb, MATS["fung"], parallel=True)
+    ds = H.prepare(hb, MATS[mname], parallel=False)
+    dp = H.prepare(hb, MATS[mname], parallel=True)
     rng = np.random.default_rng(11)
     x = nodes + 0.02 * rng.standard_normal(nodes.shape)
     v = rng.standard_normal(nodes.shape)
-    fs = np.ones_like(x)
-    fp = np.ones_like(x)
-    Ws = H.internal_forces(ds, x, v, fs)
-    Wp = H.internal_forces(dp, x, v, fp)
-    np.testing.assert_allclose(fp, fs, rtol=0, atol=1e-12 * np.abs(fs).max())
-    assert Wp == pytest.approx(Ws, rel=1e-12)
-    np.testing.assert_allclose(dp.energies, ds.energies, rtol=1e-12)
+    fr = np.ones_like(x)
+    Wr = H.internal_forces(ds, x, v, fr, reference=True)
+    er = ds.energies.copy()
+    assert er[1] > 0 or integration == "full"
+    assert er[2] > 0
+    for d in (ds, dp):
+        f = np.ones_like(x)
+        W = H.internal_forces(d, x, v, f)
+        np.testing.assert_allclose(f, fr, rtol=0, atol=1e-12 * np.abs(fr).max())
+        assert W == pytest.approx(Wr, rel=1e-12)
+        np.testing.assert_allclose(d.energies, er, rtol=1e-12, atol=1e-300)
 
 
 def test_bad_input_errors():

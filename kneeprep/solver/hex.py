@@ -105,9 +105,9 @@ class HexData:
     bulk_viscosity: tuple     # (b1, b2)
     hourglass: float          # kappa
     parallel: bool
-    fe: np.ndarray            # (m*8, 3) per-element force buffer (parallel path)
-    node_ptr: np.ndarray      # (n+1,) CSR: node -> entries of fe
-    node_idx: np.ndarray      # (8m,)
+    fbuf: np.ndarray          # (threads, n, 3) per-thread force buffers (parallel path)
+    cb: np.ndarray            # (nblk, 8*BLK) int32 block connectivity (reduced)
+    eb: np.ndarray            # (nblk, NEB*BLK) block element data (reduced)
     energies: np.ndarray = field(default_factory=lambda: np.zeros(4))
     flags: np.ndarray = field(default_factory=lambda: np.full(1, -1, dtype=np.int64))
 
@@ -205,20 +205,18 @@ def prepare(hexbody, material, *, hourglass: float = 0.05, bulk_viscosity=(0.06,
         wg = np.zeros((0, 8))
     if parallel is None:
         parallel = m >= PARALLEL_MIN_ELEMENTS and numba.get_num_threads() > 1
-    # CSR node -> (element*8 + local) for the gather pass
-    flat = conn.ravel()
-    order = np.argsort(flat, kind="stable")
-    counts = np.bincount(flat, minlength=n)
-    node_ptr = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(counts, out=node_ptr[1:])
+    if integration == 0:
+        cb, eb = _block_layout(conn, bmean, H, vol0, k_hg, le0)
+    else:
+        cb, eb = np.zeros((0, 8 * BLK), np.int32), np.zeros((0, NEB * BLK))
+    nthreads = numba.get_num_threads() if parallel else 0
     return HexData(name=name, n_nodes=n, conn=conn, X=X, axes=axes, kind=mc.kind, mat=mc.params,
                    density=mc.density, d_max=mc.d_max, p_modulus=mc.p_modulus,
                    integration=integration, vol0=vol0, bmean=np.ascontiguousarray(bmean),
                    gamma=np.ascontiguousarray(gamma), k_hg=k_hg, hg_lam=hg_lam, g_lam=g_lam,
                    le0=le0, dng=np.ascontiguousarray(dng), wg=np.ascontiguousarray(wg),
                    bulk_viscosity=(b1, b2), hourglass=float(hourglass), parallel=bool(parallel),
-                   fe=np.zeros((8 * m if parallel else 0, 3)), node_ptr=node_ptr,
-                   node_idx=order.astype(np.int64))
+                   fbuf=np.zeros((nthreads, n if parallel else 0, 3)), cb=cb, eb=eb)
 
 
 # ---------------------------------------------------------------------------
@@ -452,31 +450,535 @@ def _forces_serial(x, v, f, conn, bmean, gamma, k_hg, vol0, le0, dng, wg, kind, 
 
 @njit(cache=True, parallel=True, error_model="numpy")
 def _forces_parallel(x, v, f, conn, bmean, gamma, k_hg, vol0, le0, dng, wg, kind, mat, integ,
-                     rho, cd, b1, b2, energies, flags, fe, node_ptr, node_idx):
-    ws = 0.0
+                     rho, cd, b1, b2, energies, flags, fbuf):
+    """Scalar element kernel on threads; each thread scatters into its own
+    buffer fbuf[t] (n, 3), summed into f afterwards."""
+    nt = fbuf.shape[0]
+    m = conn.shape[0]
+    en = np.zeros((nt, 3))
+    for t in prange(nt):
+        ft = fbuf[t]
+        ft[:] = 0.0
+        for e in range(t * m // nt, (t + 1) * m // nt):
+            w1, w2, w3 = _element(e, x, v, conn, bmean, gamma, k_hg, vol0, le0, dng, wg, kind,
+                                  mat, integ, rho, cd, b1, b2, ft, True, flags)
+            en[t, 0] += w1
+            en[t, 1] += w2
+            en[t, 2] += w3
+    _reduce_buffers(f, fbuf)
+    for k in range(3):
+        energies[k] = en[:, k].sum()
+    energies[3] = 0.0
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _reduce_buffers(f, fbuf):
+    nt = fbuf.shape[0]
+    for nd in prange(f.shape[0]):
+        for t in range(nt):
+            f[nd, 0] += fbuf[t, nd, 0]
+            f[nd, 1] += fbuf[t, nd, 1]
+            f[nd, 2] += fbuf[t, nd, 2]
+
+# ---------------------------------------------------------------------------
+# blocked SIMD-friendly kernel for reduced integration.
+# Elements are processed in blocks of BLK; per block all intermediate values
+# live in one 1-D scratch array at compile-time-constant offsets (row * BLK
+# + j), so LLVM can vectorise the arithmetic passes over j without alias
+# checks.  Gather/scatter of node data and the transcendental functions stay
+# scalar.  Results equal the scalar reference kernel (_element) to rounding.
+
+BLK = 16
+FASTMATH = {"contract", "reassoc", "nsz", "arcp"}  # no nnan/ninf: NaN still propagates
+# element data rows (per block, array eb[blk, row * BLK + j])
+EB_B, EB_H, EB_V0, EB_KHG, EB_LE0, NEB = 0, 24, 36, 37, 38, 39
+# scratch rows
+R_X, R_V, R_F, R_K, R_J, R_C, R_Q, R_D, R_A1, R_A2, R_CB, R_S, R_W, R_FB, R_WH, R_PB = (
+    0, 24, 48, 57, 66, 67, 73, 85, 86, 87, 88, 89, 95, 96, 120, 121)
+R_E = 122  # element data rows (NEB of them)
+NSCR = R_E + NEB
+
+
+def _block_layout(conn, bmean, gamma_h, vol0, k_hg, le0):
+    """Pack element data into the block layout (padded with inert copies of
+    element 0: zero volume and hourglass stiffness)."""
+    m = len(conn)
+    nblk = (m + BLK - 1) // BLK
+    M = nblk * BLK
+    pad = np.zeros(M, dtype=np.int64)
+    pad[:m] = np.arange(m)
+    cb = conn[pad].astype(np.int32)                       # (M, 8)
+    cb = cb.reshape(nblk, BLK, 8).transpose(0, 2, 1).reshape(nblk, 8 * BLK)
+    rows = np.empty((M, NEB))
+    rows[:, EB_B:EB_B + 24] = bmean[pad].reshape(M, 24)
+    rows[:, EB_H:EB_H + 12] = gamma_h[pad].reshape(M, 12)
+    v0 = vol0[pad].copy()
+    kh = k_hg[pad].copy()
+    v0[m:] = 0.0
+    kh[m:] = 0.0
+    rows[:, EB_V0] = v0
+    rows[:, EB_KHG] = kh
+    rows[:, EB_LE0] = le0[pad]
+    eb = rows.reshape(nblk, BLK, NEB).transpose(0, 2, 1).reshape(nblk, NEB * BLK)
+    return np.ascontiguousarray(cb), np.ascontiguousarray(eb)
+
+
+@njit(cache=True, error_model="numpy", fastmath=FASTMATH)
+def _block(blk, nb, x, v, f, cb, eb, kind, mat, rho, cd, b1, b2, S, flags, en):
+    """Forces of elements blk*BLK .. blk*BLK+nb-1 added to f; energies to en."""
+    # element data of the block into the scratch (one base array for LLVM)
+    for r in range(NEB * BLK):
+        S[R_E * BLK + r] = eb[blk, r]
+    # gather node positions and velocities (scalar)
+    for a in range(8):
+        for j in range(BLK):
+            nd = cb[blk, a * BLK + j]
+            S[(R_X + 3 * a) * BLK + j] = x[nd, 0]
+            S[(R_X + 3 * a + 1) * BLK + j] = x[nd, 1]
+            S[(R_X + 3 * a + 2) * BLK + j] = x[nd, 2]
+            S[(R_V + 3 * a) * BLK + j] = v[nd, 0]
+            S[(R_V + 3 * a + 1) * BLK + j] = v[nd, 1]
+            S[(R_V + 3 * a + 2) * BLK + j] = v[nd, 2]
+    # pass A: F, dF/dt, hourglass coordinates, cofactor, J, C, D
+    for j in range(BLK):
+        f11 = f12 = f13 = f21 = f22 = f23 = f31 = f32 = f33 = 0.0
+        d11 = d12 = d13 = d21 = d22 = d23 = d31 = d32 = d33 = 0.0
+        for a in range(8):
+            xa0 = S[(R_X + 3 * a) * BLK + j]
+            xa1 = S[(R_X + 3 * a + 1) * BLK + j]
+            xa2 = S[(R_X + 3 * a + 2) * BLK + j]
+            va0 = S[(R_V + 3 * a) * BLK + j]
+            va1 = S[(R_V + 3 * a + 1) * BLK + j]
+            va2 = S[(R_V + 3 * a + 2) * BLK + j]
+            ba0 = S[(R_E + EB_B + 3 * a) * BLK + j]
+            ba1 = S[(R_E + EB_B + 3 * a + 1) * BLK + j]
+            ba2 = S[(R_E + EB_B + 3 * a + 2) * BLK + j]
+            f11 += xa0 * ba0
+            f12 += xa0 * ba1
+            f13 += xa0 * ba2
+            f21 += xa1 * ba0
+            f22 += xa1 * ba1
+            f23 += xa1 * ba2
+            f31 += xa2 * ba0
+            f32 += xa2 * ba1
+            f33 += xa2 * ba2
+            d11 += va0 * ba0
+            d12 += va0 * ba1
+            d13 += va0 * ba2
+            d21 += va1 * ba0
+            d22 += va1 * ba1
+            d23 += va1 * ba2
+            d31 += va2 * ba0
+            d32 += va2 * ba1
+            d33 += va2 * ba2
+        # hourglass sums s_i = sum_a h_ia x_a, signs written out (a table lookup here
+        # stops LLVM from vectorising the loop); rows R_X + 3 a + k
+        s0x = (S[(R_X + 0) * BLK + j] - S[(R_X + 3) * BLK + j] + S[(R_X + 6) * BLK + j] - S[(R_X + 9) * BLK + j]
+               + S[(R_X + 12) * BLK + j] - S[(R_X + 15) * BLK + j] + S[(R_X + 18) * BLK + j] - S[(R_X + 21) * BLK + j])
+        s0y = (S[(R_X + 1) * BLK + j] - S[(R_X + 4) * BLK + j] + S[(R_X + 7) * BLK + j] - S[(R_X + 10) * BLK + j]
+               + S[(R_X + 13) * BLK + j] - S[(R_X + 16) * BLK + j] + S[(R_X + 19) * BLK + j] - S[(R_X + 22) * BLK + j])
+        s0z = (S[(R_X + 2) * BLK + j] - S[(R_X + 5) * BLK + j] + S[(R_X + 8) * BLK + j] - S[(R_X + 11) * BLK + j]
+               + S[(R_X + 14) * BLK + j] - S[(R_X + 17) * BLK + j] + S[(R_X + 20) * BLK + j] - S[(R_X + 23) * BLK + j])
+        s1x = (S[(R_X + 0) * BLK + j] + S[(R_X + 3) * BLK + j] - S[(R_X + 6) * BLK + j] - S[(R_X + 9) * BLK + j]
+               - S[(R_X + 12) * BLK + j] - S[(R_X + 15) * BLK + j] + S[(R_X + 18) * BLK + j] + S[(R_X + 21) * BLK + j])
+        s1y = (S[(R_X + 1) * BLK + j] + S[(R_X + 4) * BLK + j] - S[(R_X + 7) * BLK + j] - S[(R_X + 10) * BLK + j]
+               - S[(R_X + 13) * BLK + j] - S[(R_X + 16) * BLK + j] + S[(R_X + 19) * BLK + j] + S[(R_X + 22) * BLK + j])
+        s1z = (S[(R_X + 2) * BLK + j] + S[(R_X + 5) * BLK + j] - S[(R_X + 8) * BLK + j] - S[(R_X + 11) * BLK + j]
+               - S[(R_X + 14) * BLK + j] - S[(R_X + 17) * BLK + j] + S[(R_X + 20) * BLK + j] + S[(R_X + 23) * BLK + j])
+        s2x = (S[(R_X + 0) * BLK + j] - S[(R_X + 3) * BLK + j] - S[(R_X + 6) * BLK + j] + S[(R_X + 9) * BLK + j]
+               - S[(R_X + 12) * BLK + j] + S[(R_X + 15) * BLK + j] + S[(R_X + 18) * BLK + j] - S[(R_X + 21) * BLK + j])
+        s2y = (S[(R_X + 1) * BLK + j] - S[(R_X + 4) * BLK + j] - S[(R_X + 7) * BLK + j] + S[(R_X + 10) * BLK + j]
+               - S[(R_X + 13) * BLK + j] + S[(R_X + 16) * BLK + j] + S[(R_X + 19) * BLK + j] - S[(R_X + 22) * BLK + j])
+        s2z = (S[(R_X + 2) * BLK + j] - S[(R_X + 5) * BLK + j] - S[(R_X + 8) * BLK + j] + S[(R_X + 11) * BLK + j]
+               - S[(R_X + 14) * BLK + j] + S[(R_X + 17) * BLK + j] + S[(R_X + 20) * BLK + j] - S[(R_X + 23) * BLK + j])
+        s3x = (-S[(R_X + 0) * BLK + j] + S[(R_X + 3) * BLK + j] - S[(R_X + 6) * BLK + j] + S[(R_X + 9) * BLK + j]
+               + S[(R_X + 12) * BLK + j] - S[(R_X + 15) * BLK + j] + S[(R_X + 18) * BLK + j] - S[(R_X + 21) * BLK + j])
+        s3y = (-S[(R_X + 1) * BLK + j] + S[(R_X + 4) * BLK + j] - S[(R_X + 7) * BLK + j] + S[(R_X + 10) * BLK + j]
+               + S[(R_X + 13) * BLK + j] - S[(R_X + 16) * BLK + j] + S[(R_X + 19) * BLK + j] - S[(R_X + 22) * BLK + j])
+        s3z = (-S[(R_X + 2) * BLK + j] + S[(R_X + 5) * BLK + j] - S[(R_X + 8) * BLK + j] + S[(R_X + 11) * BLK + j]
+               + S[(R_X + 14) * BLK + j] - S[(R_X + 17) * BLK + j] + S[(R_X + 20) * BLK + j] - S[(R_X + 23) * BLK + j])
+        # q_i = (s_i - F H_i) / 8
+        H0 = S[(R_E + EB_H + 0) * BLK + j]
+        H1 = S[(R_E + EB_H + 1) * BLK + j]
+        H2 = S[(R_E + EB_H + 2) * BLK + j]
+        S[(R_Q + 0) * BLK + j] = 0.125 * (s0x - (f11 * H0 + f12 * H1 + f13 * H2))
+        S[(R_Q + 1) * BLK + j] = 0.125 * (s0y - (f21 * H0 + f22 * H1 + f23 * H2))
+        S[(R_Q + 2) * BLK + j] = 0.125 * (s0z - (f31 * H0 + f32 * H1 + f33 * H2))
+        H0 = S[(R_E + EB_H + 3) * BLK + j]
+        H1 = S[(R_E + EB_H + 4) * BLK + j]
+        H2 = S[(R_E + EB_H + 5) * BLK + j]
+        S[(R_Q + 3) * BLK + j] = 0.125 * (s1x - (f11 * H0 + f12 * H1 + f13 * H2))
+        S[(R_Q + 4) * BLK + j] = 0.125 * (s1y - (f21 * H0 + f22 * H1 + f23 * H2))
+        S[(R_Q + 5) * BLK + j] = 0.125 * (s1z - (f31 * H0 + f32 * H1 + f33 * H2))
+        H0 = S[(R_E + EB_H + 6) * BLK + j]
+        H1 = S[(R_E + EB_H + 7) * BLK + j]
+        H2 = S[(R_E + EB_H + 8) * BLK + j]
+        S[(R_Q + 6) * BLK + j] = 0.125 * (s2x - (f11 * H0 + f12 * H1 + f13 * H2))
+        S[(R_Q + 7) * BLK + j] = 0.125 * (s2y - (f21 * H0 + f22 * H1 + f23 * H2))
+        S[(R_Q + 8) * BLK + j] = 0.125 * (s2z - (f31 * H0 + f32 * H1 + f33 * H2))
+        H0 = S[(R_E + EB_H + 9) * BLK + j]
+        H1 = S[(R_E + EB_H + 10) * BLK + j]
+        H2 = S[(R_E + EB_H + 11) * BLK + j]
+        S[(R_Q + 9) * BLK + j] = 0.125 * (s3x - (f11 * H0 + f12 * H1 + f13 * H2))
+        S[(R_Q + 10) * BLK + j] = 0.125 * (s3y - (f21 * H0 + f22 * H1 + f23 * H2))
+        S[(R_Q + 11) * BLK + j] = 0.125 * (s3z - (f31 * H0 + f32 * H1 + f33 * H2))
+        k11 = f22 * f33 - f23 * f32
+        k12 = f23 * f31 - f21 * f33
+        k13 = f21 * f32 - f22 * f31
+        k21 = f13 * f32 - f12 * f33
+        k22 = f11 * f33 - f13 * f31
+        k23 = f12 * f31 - f11 * f32
+        k31 = f12 * f23 - f13 * f22
+        k32 = f13 * f21 - f11 * f23
+        k33 = f11 * f22 - f12 * f21
+        J = f11 * k11 + f12 * k12 + f13 * k13
+        S[R_F * BLK + j] = f11
+        S[(R_F + 1) * BLK + j] = f12
+        S[(R_F + 2) * BLK + j] = f13
+        S[(R_F + 3) * BLK + j] = f21
+        S[(R_F + 4) * BLK + j] = f22
+        S[(R_F + 5) * BLK + j] = f23
+        S[(R_F + 6) * BLK + j] = f31
+        S[(R_F + 7) * BLK + j] = f32
+        S[(R_F + 8) * BLK + j] = f33
+        S[R_K * BLK + j] = k11
+        S[(R_K + 1) * BLK + j] = k12
+        S[(R_K + 2) * BLK + j] = k13
+        S[(R_K + 3) * BLK + j] = k21
+        S[(R_K + 4) * BLK + j] = k22
+        S[(R_K + 5) * BLK + j] = k23
+        S[(R_K + 6) * BLK + j] = k31
+        S[(R_K + 7) * BLK + j] = k32
+        S[(R_K + 8) * BLK + j] = k33
+        S[R_J * BLK + j] = J
+        S[R_C * BLK + j] = f11 * f11 + f21 * f21 + f31 * f31
+        S[(R_C + 1) * BLK + j] = f12 * f12 + f22 * f22 + f32 * f32
+        S[(R_C + 2) * BLK + j] = f13 * f13 + f23 * f23 + f33 * f33
+        S[(R_C + 3) * BLK + j] = f11 * f12 + f21 * f22 + f31 * f32
+        S[(R_C + 4) * BLK + j] = f11 * f13 + f21 * f23 + f31 * f33
+        S[(R_C + 5) * BLK + j] = f12 * f13 + f22 * f23 + f32 * f33
+        # volumetric rate D = cof(F) : dF/dt / J (divided later)
+        S[R_D * BLK + j] = (k11 * d11 + k12 * d12 + k13 * d13 + k21 * d21 + k22 * d22
+                            + k23 * d23 + k31 * d31 + k32 * d32 + k33 * d33)
+        # cube root of J by Newton from (2 + J) / 3 (checked / redone below)
+        y = (2.0 + J) / 3.0
+        for _ in range(5):
+            y = (2.0 * y + J / (y * y)) / 3.0
+        S[R_CB * BLK + j] = y
+    # scalar checks: inversion, cube root outside the Newton range
+    for j in range(BLK):
+        J = S[R_J * BLK + j]
+        if not J > 0.0:
+            if j < nb:
+                flags[0] = blk * BLK + j
+            S[R_J * BLK + j] = 1.0
+            S[R_CB * BLK + j] = 1.0
+        elif J < 0.3 or J > 3.0:
+            S[R_CB * BLK + j] = J ** (1.0 / 3.0)
+    # material
+    if kind == 0:
+        lam = mat[0]
+        mu = mat[1]
+        for j in range(BLK):
+            e11 = 0.5 * (S[R_C * BLK + j] - 1.0)
+            e22 = 0.5 * (S[(R_C + 1) * BLK + j] - 1.0)
+            e33 = 0.5 * (S[(R_C + 2) * BLK + j] - 1.0)
+            e12 = 0.5 * S[(R_C + 3) * BLK + j]
+            e13 = 0.5 * S[(R_C + 4) * BLK + j]
+            e23 = 0.5 * S[(R_C + 5) * BLK + j]
+            tr = e11 + e22 + e33
+            S[R_W * BLK + j] = 0.5 * lam * tr * tr + mu * (e11 * e11 + e22 * e22 + e33 * e33
+                                                           + 2.0 * (e12 * e12 + e13 * e13 + e23 * e23))
+            S[R_S * BLK + j] = lam * tr + 2.0 * mu * e11
+            S[(R_S + 1) * BLK + j] = lam * tr + 2.0 * mu * e22
+            S[(R_S + 2) * BLK + j] = lam * tr + 2.0 * mu * e33
+            S[(R_S + 3) * BLK + j] = 2.0 * mu * e12
+            S[(R_S + 4) * BLK + j] = 2.0 * mu * e13
+            S[(R_S + 5) * BLK + j] = 2.0 * mu * e23
+    elif kind == 1:
+        C10 = mat[0]
+        Kb = mat[1]
+        for j in range(BLK):
+            c11 = S[R_C * BLK + j]
+            c22 = S[(R_C + 1) * BLK + j]
+            c33 = S[(R_C + 2) * BLK + j]
+            c12 = S[(R_C + 3) * BLK + j]
+            c13 = S[(R_C + 4) * BLK + j]
+            c23 = S[(R_C + 5) * BLK + j]
+            J = S[R_J * BLK + j]
+            cbj = S[R_CB * BLK + j]
+            jm23 = 1.0 / (cbj * cbj)
+            i1 = c11 + c22 + c33
+            idet = 1.0 / (J * J)
+            S[R_W * BLK + j] = C10 * (jm23 * i1 - 3.0) + 0.5 * Kb * (J - 1.0) * (J - 1.0)
+            g = 2.0 * C10 * jm23
+            h = Kb * J * (J - 1.0) * idet - g * i1 / 3.0 * idet
+            S[R_S * BLK + j] = g + h * (c22 * c33 - c23 * c23)
+            S[(R_S + 1) * BLK + j] = g + h * (c11 * c33 - c13 * c13)
+            S[(R_S + 2) * BLK + j] = g + h * (c11 * c22 - c12 * c12)
+            S[(R_S + 3) * BLK + j] = h * (c13 * c23 - c12 * c33)
+            S[(R_S + 4) * BLK + j] = h * (c12 * c23 - c13 * c22)
+            S[(R_S + 5) * BLK + j] = h * (c12 * c13 - c11 * c23)
+    else:
+        p0 = mat[0]
+        p1 = mat[1]
+        p2 = mat[2]
+        p3 = mat[3]
+        p4 = mat[4]
+        p5 = mat[5]
+        g12 = 2.0 * mat[6]
+        g13 = 2.0 * mat[7]
+        g23 = 2.0 * mat[8]
+        ic = 1.0 / mat[9]
+        for j in range(BLK):
+            e11 = 0.5 * (S[R_C * BLK + j] - 1.0)
+            e22 = 0.5 * (S[(R_C + 1) * BLK + j] - 1.0)
+            e33 = 0.5 * (S[(R_C + 2) * BLK + j] - 1.0)
+            e12 = 0.5 * S[(R_C + 3) * BLK + j]
+            e13 = 0.5 * S[(R_C + 4) * BLK + j]
+            e23 = 0.5 * S[(R_C + 5) * BLK + j]
+            s11 = p0 * e11 + p3 * e22 + p4 * e33
+            s22 = p3 * e11 + p1 * e22 + p5 * e33
+            s33 = p4 * e11 + p5 * e22 + p2 * e33
+            s12 = g12 * e12
+            s13 = g13 * e13
+            s23 = g23 * e23
+            S[R_S * BLK + j] = s11
+            S[(R_S + 1) * BLK + j] = s22
+            S[(R_S + 2) * BLK + j] = s33
+            S[(R_S + 3) * BLK + j] = s12
+            S[(R_S + 4) * BLK + j] = s13
+            S[(R_S + 5) * BLK + j] = s23
+            S[R_A1 * BLK + j] = (e11 * s11 + e22 * s22 + e33 * s33
+                                 + 2.0 * (e12 * s12 + e13 * s13 + e23 * s23)) * ic
+        kv = mat[10]
+        for j in range(BLK):  # scalar transcendentals
+            S[R_A1 * BLK + j] = math.exp(S[R_A1 * BLK + j])
+        if kv != 0.0:
+            for j in range(BLK):
+                S[R_A2 * BLK + j] = math.log(S[R_J * BLK + j])
+        else:
+            for j in range(BLK):
+                S[R_A2 * BLK + j] = 0.0
+        c = mat[9]
+        for j in range(BLK):
+            eq = S[R_A1 * BLK + j]
+            J = S[R_J * BLK + j]
+            gj = J - 1.0 - S[R_A2 * BLK + j]
+            h = kv * gj * (J - 1.0) / (J * J)
+            S[R_W * BLK + j] = 0.5 * c * (eq - 1.0) + 0.5 * kv * gj * gj
+            c11 = S[R_C * BLK + j]
+            c22 = S[(R_C + 1) * BLK + j]
+            c33 = S[(R_C + 2) * BLK + j]
+            c12 = S[(R_C + 3) * BLK + j]
+            c13 = S[(R_C + 4) * BLK + j]
+            c23 = S[(R_C + 5) * BLK + j]
+            S[R_S * BLK + j] = eq * S[R_S * BLK + j] + h * (c22 * c33 - c23 * c23)
+            S[(R_S + 1) * BLK + j] = eq * S[(R_S + 1) * BLK + j] + h * (c11 * c33 - c13 * c13)
+            S[(R_S + 2) * BLK + j] = eq * S[(R_S + 2) * BLK + j] + h * (c11 * c22 - c12 * c12)
+            S[(R_S + 3) * BLK + j] = eq * S[(R_S + 3) * BLK + j] + h * (c13 * c23 - c12 * c33)
+            S[(R_S + 4) * BLK + j] = eq * S[(R_S + 4) * BLK + j] + h * (c12 * c23 - c13 * c22)
+            S[(R_S + 5) * BLK + j] = eq * S[(R_S + 5) * BLK + j] + h * (c12 * c13 - c11 * c23)
+    # pass C: bulk viscosity, P, hourglass, nodal forces
+    b2s = b2 * b2
+    for j in range(BLK):
+        V0 = S[(R_E + EB_V0) * BLK + j]
+        kh = S[(R_E + EB_KHG) * BLK + j]
+        J = S[R_J * BLK + j]
+        D = S[R_D * BLK + j] / J
+        le = S[(R_E + EB_LE0) * BLK + j] * S[R_CB * BLK + j]
+        Dm = D if D < 0.0 else 0.0
+        qb = rho * le * D * (b1 * cd - b2s * le * Dm)
+        S[R_PB * BLK + j] = qb * D * J * V0
+        f11 = S[R_F * BLK + j]
+        f12 = S[(R_F + 1) * BLK + j]
+        f13 = S[(R_F + 2) * BLK + j]
+        f21 = S[(R_F + 3) * BLK + j]
+        f22 = S[(R_F + 4) * BLK + j]
+        f23 = S[(R_F + 5) * BLK + j]
+        f31 = S[(R_F + 6) * BLK + j]
+        f32 = S[(R_F + 7) * BLK + j]
+        f33 = S[(R_F + 8) * BLK + j]
+        s11 = S[R_S * BLK + j]
+        s22 = S[(R_S + 1) * BLK + j]
+        s33 = S[(R_S + 2) * BLK + j]
+        s12 = S[(R_S + 3) * BLK + j]
+        s13 = S[(R_S + 4) * BLK + j]
+        s23 = S[(R_S + 5) * BLK + j]
+        S[R_W * BLK + j] *= V0
+        k8 = 0.125 * kh
+        # hourglass coordinates and Qh = sum_i q_i (x) H_i
+        q0x = S[(R_Q + 0) * BLK + j]
+        q0y = S[(R_Q + 1) * BLK + j]
+        q0z = S[(R_Q + 2) * BLK + j]
+        q1x = S[(R_Q + 3) * BLK + j]
+        q1y = S[(R_Q + 4) * BLK + j]
+        q1z = S[(R_Q + 5) * BLK + j]
+        q2x = S[(R_Q + 6) * BLK + j]
+        q2y = S[(R_Q + 7) * BLK + j]
+        q2z = S[(R_Q + 8) * BLK + j]
+        q3x = S[(R_Q + 9) * BLK + j]
+        q3y = S[(R_Q + 10) * BLK + j]
+        q3z = S[(R_Q + 11) * BLK + j]
+        S[R_WH * BLK + j] = 0.5 * kh * (q0x * q0x + q0y * q0y + q0z * q0z + q1x * q1x + q1y * q1y
+                                        + q1z * q1z + q2x * q2x + q2y * q2y + q2z * q2z
+                                        + q3x * q3x + q3y * q3y + q3z * q3z)
+        h00 = S[(R_E + EB_H + 0) * BLK + j]
+        h01 = S[(R_E + EB_H + 1) * BLK + j]
+        h02 = S[(R_E + EB_H + 2) * BLK + j]
+        h10 = S[(R_E + EB_H + 3) * BLK + j]
+        h11 = S[(R_E + EB_H + 4) * BLK + j]
+        h12 = S[(R_E + EB_H + 5) * BLK + j]
+        h20 = S[(R_E + EB_H + 6) * BLK + j]
+        h21 = S[(R_E + EB_H + 7) * BLK + j]
+        h22 = S[(R_E + EB_H + 8) * BLK + j]
+        h30 = S[(R_E + EB_H + 9) * BLK + j]
+        h31 = S[(R_E + EB_H + 10) * BLK + j]
+        h32 = S[(R_E + EB_H + 11) * BLK + j]
+        qv = qb
+        p11 = (f11 * s11 + f12 * s12 + f13 * s13 + qv * S[R_K * BLK + j]) * V0 \
+            - k8 * (q0x * h00 + q1x * h10 + q2x * h20 + q3x * h30)
+        p12 = (f11 * s12 + f12 * s22 + f13 * s23 + qv * S[(R_K + 1) * BLK + j]) * V0 \
+            - k8 * (q0x * h01 + q1x * h11 + q2x * h21 + q3x * h31)
+        p13 = (f11 * s13 + f12 * s23 + f13 * s33 + qv * S[(R_K + 2) * BLK + j]) * V0 \
+            - k8 * (q0x * h02 + q1x * h12 + q2x * h22 + q3x * h32)
+        p21 = (f21 * s11 + f22 * s12 + f23 * s13 + qv * S[(R_K + 3) * BLK + j]) * V0 \
+            - k8 * (q0y * h00 + q1y * h10 + q2y * h20 + q3y * h30)
+        p22 = (f21 * s12 + f22 * s22 + f23 * s23 + qv * S[(R_K + 4) * BLK + j]) * V0 \
+            - k8 * (q0y * h01 + q1y * h11 + q2y * h21 + q3y * h31)
+        p23 = (f21 * s13 + f22 * s23 + f23 * s33 + qv * S[(R_K + 5) * BLK + j]) * V0 \
+            - k8 * (q0y * h02 + q1y * h12 + q2y * h22 + q3y * h32)
+        p31 = (f31 * s11 + f32 * s12 + f33 * s13 + qv * S[(R_K + 6) * BLK + j]) * V0 \
+            - k8 * (q0z * h00 + q1z * h10 + q2z * h20 + q3z * h30)
+        p32 = (f31 * s12 + f32 * s22 + f33 * s23 + qv * S[(R_K + 7) * BLK + j]) * V0 \
+            - k8 * (q0z * h01 + q1z * h11 + q2z * h21 + q3z * h31)
+        p33 = (f31 * s13 + f32 * s23 + f33 * s33 + qv * S[(R_K + 8) * BLK + j]) * V0 \
+            - k8 * (q0z * h02 + q1z * h12 + q2z * h22 + q3z * h32)
+        ba0 = S[(R_E + 0) * BLK + j]
+        ba1 = S[(R_E + 1) * BLK + j]
+        ba2 = S[(R_E + 2) * BLK + j]
+        S[(R_FB + 0) * BLK + j] = -(p11 * ba0 + p12 * ba1 + p13 * ba2
+                                     + k8 * (q0x + q1x + q2x - q3x))
+        S[(R_FB + 1) * BLK + j] = -(p21 * ba0 + p22 * ba1 + p23 * ba2
+                                     + k8 * (q0y + q1y + q2y - q3y))
+        S[(R_FB + 2) * BLK + j] = -(p31 * ba0 + p32 * ba1 + p33 * ba2
+                                     + k8 * (q0z + q1z + q2z - q3z))
+        ba0 = S[(R_E + 3) * BLK + j]
+        ba1 = S[(R_E + 4) * BLK + j]
+        ba2 = S[(R_E + 5) * BLK + j]
+        S[(R_FB + 3) * BLK + j] = -(p11 * ba0 + p12 * ba1 + p13 * ba2
+                                     + k8 * (- q0x + q1x - q2x + q3x))
+        S[(R_FB + 4) * BLK + j] = -(p21 * ba0 + p22 * ba1 + p23 * ba2
+                                     + k8 * (- q0y + q1y - q2y + q3y))
+        S[(R_FB + 5) * BLK + j] = -(p31 * ba0 + p32 * ba1 + p33 * ba2
+                                     + k8 * (- q0z + q1z - q2z + q3z))
+        ba0 = S[(R_E + 6) * BLK + j]
+        ba1 = S[(R_E + 7) * BLK + j]
+        ba2 = S[(R_E + 8) * BLK + j]
+        S[(R_FB + 6) * BLK + j] = -(p11 * ba0 + p12 * ba1 + p13 * ba2
+                                     + k8 * (q0x - q1x - q2x - q3x))
+        S[(R_FB + 7) * BLK + j] = -(p21 * ba0 + p22 * ba1 + p23 * ba2
+                                     + k8 * (q0y - q1y - q2y - q3y))
+        S[(R_FB + 8) * BLK + j] = -(p31 * ba0 + p32 * ba1 + p33 * ba2
+                                     + k8 * (q0z - q1z - q2z - q3z))
+        ba0 = S[(R_E + 9) * BLK + j]
+        ba1 = S[(R_E + 10) * BLK + j]
+        ba2 = S[(R_E + 11) * BLK + j]
+        S[(R_FB + 9) * BLK + j] = -(p11 * ba0 + p12 * ba1 + p13 * ba2
+                                     + k8 * (- q0x - q1x + q2x + q3x))
+        S[(R_FB + 10) * BLK + j] = -(p21 * ba0 + p22 * ba1 + p23 * ba2
+                                     + k8 * (- q0y - q1y + q2y + q3y))
+        S[(R_FB + 11) * BLK + j] = -(p31 * ba0 + p32 * ba1 + p33 * ba2
+                                     + k8 * (- q0z - q1z + q2z + q3z))
+        ba0 = S[(R_E + 12) * BLK + j]
+        ba1 = S[(R_E + 13) * BLK + j]
+        ba2 = S[(R_E + 14) * BLK + j]
+        S[(R_FB + 12) * BLK + j] = -(p11 * ba0 + p12 * ba1 + p13 * ba2
+                                     + k8 * (q0x - q1x - q2x + q3x))
+        S[(R_FB + 13) * BLK + j] = -(p21 * ba0 + p22 * ba1 + p23 * ba2
+                                     + k8 * (q0y - q1y - q2y + q3y))
+        S[(R_FB + 14) * BLK + j] = -(p31 * ba0 + p32 * ba1 + p33 * ba2
+                                     + k8 * (q0z - q1z - q2z + q3z))
+        ba0 = S[(R_E + 15) * BLK + j]
+        ba1 = S[(R_E + 16) * BLK + j]
+        ba2 = S[(R_E + 17) * BLK + j]
+        S[(R_FB + 15) * BLK + j] = -(p11 * ba0 + p12 * ba1 + p13 * ba2
+                                     + k8 * (- q0x - q1x + q2x - q3x))
+        S[(R_FB + 16) * BLK + j] = -(p21 * ba0 + p22 * ba1 + p23 * ba2
+                                     + k8 * (- q0y - q1y + q2y - q3y))
+        S[(R_FB + 17) * BLK + j] = -(p31 * ba0 + p32 * ba1 + p33 * ba2
+                                     + k8 * (- q0z - q1z + q2z - q3z))
+        ba0 = S[(R_E + 18) * BLK + j]
+        ba1 = S[(R_E + 19) * BLK + j]
+        ba2 = S[(R_E + 20) * BLK + j]
+        S[(R_FB + 18) * BLK + j] = -(p11 * ba0 + p12 * ba1 + p13 * ba2
+                                     + k8 * (q0x + q1x + q2x + q3x))
+        S[(R_FB + 19) * BLK + j] = -(p21 * ba0 + p22 * ba1 + p23 * ba2
+                                     + k8 * (q0y + q1y + q2y + q3y))
+        S[(R_FB + 20) * BLK + j] = -(p31 * ba0 + p32 * ba1 + p33 * ba2
+                                     + k8 * (q0z + q1z + q2z + q3z))
+        ba0 = S[(R_E + 21) * BLK + j]
+        ba1 = S[(R_E + 22) * BLK + j]
+        ba2 = S[(R_E + 23) * BLK + j]
+        S[(R_FB + 21) * BLK + j] = -(p11 * ba0 + p12 * ba1 + p13 * ba2
+                                     + k8 * (- q0x + q1x - q2x - q3x))
+        S[(R_FB + 22) * BLK + j] = -(p21 * ba0 + p22 * ba1 + p23 * ba2
+                                     + k8 * (- q0y + q1y - q2y - q3y))
+        S[(R_FB + 23) * BLK + j] = -(p31 * ba0 + p32 * ba1 + p33 * ba2
+                                     + k8 * (- q0z + q1z - q2z - q3z))
+    # scatter (scalar) and energies
+    for a in range(8):
+        for j in range(nb):
+            nd = cb[blk, a * BLK + j]
+            f[nd, 0] += S[(R_FB + 3 * a) * BLK + j]
+            f[nd, 1] += S[(R_FB + 3 * a + 1) * BLK + j]
+            f[nd, 2] += S[(R_FB + 3 * a + 2) * BLK + j]
+    w = 0.0
     wh = 0.0
     pb = 0.0
-    for e in prange(conn.shape[0]):
-        w1, w2, w3 = _element(e, x, v, conn, bmean, gamma, k_hg, vol0, le0, dng, wg, kind, mat,
-                              integ, rho, cd, b1, b2, fe, False, flags)
-        ws += w1
-        wh += w2
-        pb += w3
-    for nd in prange(f.shape[0]):
-        sx = 0.0
-        sy = 0.0
-        sz = 0.0
-        for k in range(node_ptr[nd], node_ptr[nd + 1]):
-            r = node_idx[k]
-            sx += fe[r, 0]
-            sy += fe[r, 1]
-            sz += fe[r, 2]
-        f[nd, 0] += sx
-        f[nd, 1] += sy
-        f[nd, 2] += sz
-    energies[0] = ws
-    energies[1] = wh
-    energies[2] = pb
+    for j in range(nb):
+        w += S[R_W * BLK + j]
+        wh += S[R_WH * BLK + j]
+        pb += S[R_PB * BLK + j]
+    en[0] += w
+    en[1] += wh
+    en[2] += pb
+
+
+@njit(cache=True, error_model="numpy")
+def _blocked_serial(x, v, f, cb, eb, m, kind, mat, rho, cd, b1, b2, flags, energies):
+    S = np.zeros(NSCR * BLK)
+    en = np.zeros(3)
+    nblk = cb.shape[0]
+    for blk in range(nblk):
+        nb = m - blk * BLK
+        if nb > BLK:
+            nb = BLK
+        _block(blk, nb, x, v, f, cb, eb, kind, mat, rho, cd, b1, b2, S, flags, en)
+    energies[0] = en[0]
+    energies[1] = en[1]
+    energies[2] = en[2]
+    energies[3] = 0.0
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _blocked_parallel(x, v, f, cb, eb, m, kind, mat, rho, cd, b1, b2, flags, energies, fbuf):
+    nt = fbuf.shape[0]
+    nblk = cb.shape[0]
+    en = np.zeros((nt, 3))
+    for t in prange(nt):
+        S = np.zeros(NSCR * BLK)
+        ft = fbuf[t]
+        ft[:] = 0.0
+        et = en[t]
+        for blk in range(t * nblk // nt, (t + 1) * nblk // nt):
+            nb = m - blk * BLK
+            if nb > BLK:
+                nb = BLK
+            _block(blk, nb, x, v, ft, cb, eb, kind, mat, rho, cd, b1, b2, S, flags, et)
+    _reduce_buffers(f, fbuf)
+    for k in range(3):
+        energies[k] = en[:, k].sum()
     energies[3] = 0.0
 
 
@@ -489,7 +991,7 @@ def _check_state(data: HexData, x, v, f_out):
 
 
 def internal_forces(data: HexData, x: np.ndarray, v: np.ndarray, f_out: np.ndarray,
-                    check: bool = True) -> float:
+                    check: bool = True, reference: bool = False) -> float:
     """Add the element forces of one hex body to ``f_out``.
 
     Parameters
@@ -501,6 +1003,8 @@ def internal_forces(data: HexData, x: np.ndarray, v: np.ndarray, f_out: np.ndarr
         (internal + hourglass + bulk viscosity, = -dW/dx for the elastic
         parts) is ADDED.
     check : validate shapes and raise on inverted elements (cheap).
+    reference : use the plain one-element-at-a-time kernel (serial) instead
+        of the blocked/threaded one; same results to rounding (for tests).
 
     Returns
     -------
@@ -516,13 +1020,21 @@ def internal_forces(data: HexData, x: np.ndarray, v: np.ndarray, f_out: np.ndarr
     b1, b2 = data.bulk_viscosity
     cd = math.sqrt(data.p_modulus / data.density)
     data.flags[0] = -1
-    args = (x, v, f_out, data.conn, data.bmean, data.gamma, data.k_hg, data.vol0, data.le0,
-            data.dng, data.wg, data.kind, data.mat, data.integration, data.density, cd, b1, b2,
-            data.energies, data.flags)
-    if data.parallel:
-        _forces_parallel(*args, data.fe, data.node_ptr, data.node_idx)
+    if data.integration == 0 and not reference:
+        if data.parallel:
+            _blocked_parallel(x, v, f_out, data.cb, data.eb, len(data.conn), data.kind, data.mat,
+                              data.density, cd, b1, b2, data.flags, data.energies, data.fbuf)
+        else:
+            _blocked_serial(x, v, f_out, data.cb, data.eb, len(data.conn), data.kind, data.mat,
+                            data.density, cd, b1, b2, data.flags, data.energies)
     else:
-        _forces_serial(*args)
+        args = (x, v, f_out, data.conn, data.bmean, data.gamma, data.k_hg, data.vol0, data.le0,
+                data.dng, data.wg, data.kind, data.mat, data.integration, data.density, cd, b1, b2,
+                data.energies, data.flags)
+        if data.parallel and not reference:
+            _forces_parallel(*args, data.fbuf)
+        else:
+            _forces_serial(*args)
     if check and data.flags[0] >= 0:
         e = int(data.flags[0])
         raise SolverError(f"hex body {data.name!r}: element {e} (nodes {data.conn[e].tolist()}) "
