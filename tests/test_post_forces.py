@@ -96,3 +96,12 @@ def test_column_name_and_errors():
     res = _results(2, contact_names=["x"], cf=np.zeros((2, 1, 3)), cop=np.zeros((2, 1, 3)))
     with pytest.raises(KneeprepError, match="contact 'x' in the results is not in the model"):
         forces.contact_summary(model, res, np.tile(np.eye(4), (2, 1, 1)), "right")
+
+
+def test_applied_load_zero_outside_its_steps():
+    model = _two_body_model([Load("f", "force", "tibia", vector=np.array([1.0, 0, 0]), steps=["load"])])
+    res = _results(4, ["f"], np.full((4, 1), 30.0))
+    res.step_names = ["settle", "load"]
+    res.step = np.array([0, 0, 1, 1])
+    out = forces.applied_loads(model, res, np.tile(np.eye(4), (4, 1, 1)), np.tile(np.eye(4), (4, 1, 1)), "right")
+    np.testing.assert_allclose(out["applied_anterior_N"], [0, 0, 30, 30])

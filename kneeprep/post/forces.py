@@ -27,7 +27,8 @@ Sign conventions
   axes with the kinematic signs: applied_flexion_Nm about the femoral
   medial-lateral axis, applied_valgus_Nm about the floating axis,
   applied_external_Nm about the tibial long axis (N m = N mm / 1000).
-  Loads on other bodies (e.g. the patella) are not reported here.
+  Loads on other bodies (e.g. the patella) are not reported here.  A load
+  restricted to some steps (``Load.steps``) counts as zero in the other steps.
 """
 from __future__ import annotations
 
@@ -290,7 +291,11 @@ def applied_loads(model: Model, results: Results, T_fem: np.ndarray, T_tib: np.n
         else:
             P = results.body_poses[:, _body_index(results, ld.frame)]
             vg = np.einsum("nij,j->ni", P[:, :3, :3], v)
-        vec = sgn * vg * np.asarray(results.load_values[:, j], float)[:, None]
+        val = np.asarray(results.load_values[:, j], float).copy()
+        if ld.steps:                  # the solver reports the amplitude value also while a load is inactive
+            names = np.asarray(results.step_names, dtype=object)[np.asarray(results.step, int)]
+            val[~np.isin(names, list(ld.steps))] = 0.0
+        vec = sgn * vg * val[:, None]
         if ld.kind == "force":
             Fsum += vec
             has_f = True
