@@ -176,3 +176,32 @@ def test_atlas_mapping_recovers_attachments():
     for s in model.springs:
         assert spring_strain(s) == pytest.approx(rows[s.name].reference_strain, abs=1e-9)
     assert all(r["estimated"] for r in report["springs"])
+
+
+def test_atlas_slack_lengths_use_the_atlas_reference_pose():
+    """A specimen imaged at 20 deg flexion: the estimated bundles keep the atlas slack lengths
+    (their reference strains hold in the atlas's extended reference pose), so their strain at the
+    imaged pose differs from the reference strain, as it should."""
+    from scipy.spatial.transform import Rotation
+
+    from kneeprep.model.assemble import build_model, lenhart2015_surfaces
+    from kneeprep.model.library import atlas_bundles_for, read_ligament_table
+    from kneeprep.model.model import TriSurface
+    from kneeprep.model.params import LigamentsParams
+    surfs = lenhart2015_surfaces()
+    R = Rotation.from_rotvec(np.radians(20.0) * np.array([0, 0, -1.0])).as_matrix()  # flex the tibia 20 deg
+    moved = {k: (TriSurface(v.vertices @ R.T, v.faces) if k in ("tibia", "fibula", "medial_tibial_cartilage",
+                                                               "lateral_tibial_cartilage") else v)
+             for k, v in surfs.items()}
+    structures = ["ACLam", "PCLal", "LCL"]
+    model, _ = build_model(moved, ligaments=LigamentsParams(structures=structures))
+    table = read_ligament_table()
+    rows = {r.bundle: r for st in structures for r in atlas_bundles_for(st, table)}
+    for s in model.springs:
+        L_atlas = np.linalg.norm(rows[s.name].point_b - rows[s.name].point_a)
+        assert s.slack_length == pytest.approx(L_atlas / (1 + rows[s.name].reference_strain), rel=1e-6)
+    flexed = [spring_strain(s) - rows[s.name].reference_strain for s in model.springs]
+    assert max(np.abs(flexed)) > 0.02  # at the imaged (flexed) pose the strains have changed
+    model2, _ = build_model(moved, ligaments=LigamentsParams(structures=structures, atlas_reference_pose=False))
+    for s in model2.springs:  # the naive alternative: reference strains imposed at the imaged pose
+        assert spring_strain(s) == pytest.approx(rows[s.name].reference_strain, abs=1e-9)

@@ -65,8 +65,21 @@ def _bodies(surfaces: dict[str, TriSurface], mats: MaterialsParams, side: str) -
     return bodies
 
 
-_FRAME_LANDMARKS = {"femur": ("femur_medial_epicondyle", "femur_lateral_epicondyle", "femur_proximal"),
-                    "tibia": ("tibia_medial_plateau", "tibia_lateral_plateau", "tibia_distal")}
+#: landmark names (with accepted aliases) of the femoral and tibial anatomical frames
+_FRAME_LANDMARKS = {"femur": (("femur_medial_epicondyle",), ("femur_lateral_epicondyle",),
+                              ("femur_proximal", "femur_shaft")),
+                    "tibia": (("tibia_medial_plateau", "tibia_plateau_medial"),
+                              ("tibia_lateral_plateau", "tibia_plateau_lateral"),
+                              ("tibia_distal", "tibia_shaft"))}
+
+
+def _pick(landmarks, aliases):
+    if landmarks is None:
+        return None
+    for n in aliases:
+        if n in landmarks:
+            return n
+    return None
 
 
 def _frame_from_points(medial, lateral, proximal_or_distal, side: str, distal: bool) -> np.ndarray:
@@ -94,13 +107,15 @@ def anatomical_frames(model: Model, side: str, mode: str, landmarks=None, regist
     ICP transform (mirrored atlas for a left knee: x, y carried, z = x cross y)."""
     out = {}
     for b in model.bodies:
-        names = _FRAME_LANDMARKS.get(b.name)
-        have = names is not None and landmarks is not None and all(n in landmarks for n in names)
+        aliases = _FRAME_LANDMARKS.get(b.name)
+        names = [_pick(landmarks, a) for a in aliases] if aliases else None
+        have = names is not None and all(n is not None for n in names)
         if mode == "identity":
             out[b.name] = "identity"
             continue
-        if mode == "landmarks" and names is not None and not have:
-            raise KneeprepError(f"materials.anatomical_frames = landmarks: need landmarks {', '.join(names)}")
+        if mode == "landmarks" and aliases is not None and not have:
+            raise KneeprepError(f"materials.anatomical_frames = landmarks: need landmarks "
+                                f"{', '.join(' or '.join(a) for a in aliases)}")
         if have and mode in ("landmarks", "auto"):
             p = [landmarks.get(n) for n in names]
             b.anatomical_frame = _frame_from_points(p[0], p[1], p[2], side, distal=(b.name == "tibia"))

@@ -391,8 +391,15 @@ def ligament_springs(model, lig, landmarks, *, side: str = "right", atlas_surfac
         if "reference_strain" in ovd:
             e_ref = ovd["reference_strain"]
         kw = {"slack_length": ovd["slack_length"]} if "slack_length" in ovd else {"reference_strain": e_ref}
+        poses = None
+        if lig.atlas_reference_pose:
+            # the atlas strains hold in the atlas's reference joint pose: put every bone where the
+            # femur's registration carries the atlas (pose_b = T_femur inv(T_b); femur unmoved)
+            Tf = reg("femur")[0]
+            poses = {b: Tf @ np.linalg.inv(reg(b)[0]) for b in (ba, bb) if b != "femur"}
         new = make_bundles(s, ba, pa, bb, pb, stiffness=d.stiffness, linear_strain=d.linear_strain, damping=damping,
-                           estimated=True, names=[r.bundle for r in rows], min_length=lig.min_length, **kw)
+                           estimated=True, names=[r.bundle for r in rows], min_length=lig.min_length,
+                           reference_poses=poses, **kw)
         _, da = closest_points(bones[ba], pa)
         _, db = closest_points(bones[bb], pb)
         for i, sp in enumerate(new):

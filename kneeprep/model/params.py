@@ -51,6 +51,7 @@ class LigamentsParams(_Strict):
     linear_strain: float = Field(0.03, gt=0, description="Default e_l (linear-limit strain) [-]; OpenSim transition_strain = 2 e_l = 0.06.")
     damping: float = Field(0.0, ge=0, description="Default c_d [s] for all bundles.")
     atlas: bool = Field(True, description="Map missing attachments from the atlas table (estimated=True).")
+    atlas_reference_pose: bool = Field(True, description="Atlas bundles: slack lengths from the atlas reference strains in the atlas's reference joint pose (bones placed relative to the femur as in the atlas), not in the imaged pose (which may be flexed).")
     snap: bool = Field(True, description="Snap attachment points onto their bone surface (closest point).")
     snap_max_distance: float = Field(5.0, gt=0, description="A landmark farther than this from its bone [mm] is an error.")
     min_length: float = Field(1.0, gt=0, description="Bundles shorter than this in the reference pose [mm] are an error (zero-length ligament).")
