@@ -587,7 +587,11 @@ def write_report(source, out_dir, *, measured: dict | None = None, title: str | 
     _write_rows_csv(out / "provenance.csv", ["item", "value"], prow)
     tables.append("provenance.csv")
     sections.append("<h2>Provenance</h2>" + _html_table(["item", "value"], prow, cls="prov", table_id="provenance"))
-    spec = (inp.get("manifest") or {}).get("specimen", {})
+    spec = dict((inp.get("manifest") or {}).get("specimen", {}))
+    if "side" not in spec:
+        sides = {(e.get("summary") or {}).get("side") for e in cases.values()} - {None}
+        if len(sides) == 1:
+            spec["side"] = sides.pop()
     title = title or f"kneeprep report: {spec.get('id', Path(str(inp.get('build_dir', out))).name)}"
     legend = " ".join(f'<span class="sw" style="background:{c}"></span>{html.escape(k)}' for k, c in colours.items())
     page = f"""<!DOCTYPE html>
