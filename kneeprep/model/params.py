@@ -129,7 +129,7 @@ class MaterialsParams(_Strict):
 class _CaseBase(_Strict):
     name: str = Field(description="Case name (folder and deck name).")
     settle: float = Field(0.2, gt=0, description="Settle step duration [s].")
-    damping: float = Field(50.0, ge=0, description="Mass-proportional damping in quasi-static steps [1/s].")
+    damping: float = Field(500.0, ge=0, description="Mass-proportional damping in quasi-static steps [1/s] (a 0.3 kg tibia on ~500 N/mm of ligaments has omega ~ 1300 rad/s: 500 /s gives ~0.2 of critical there, and drag c m v < 1 N at the mm/s rates of a laxity ramp).")
     output_interval: float = Field(0.01, gt=0, description="Output interval [s].")
     axial_preload: float = Field(20.0, ge=0, description="Compressive tibial axial load held during the case [N] (assumed seating load).")
 
