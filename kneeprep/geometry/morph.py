@@ -664,6 +664,17 @@ class _Projector:
         return X
 
 
+def _largest_piece(s: Surface) -> Surface:
+    """The connected piece of a surface with the most faces."""
+    import scipy.sparse.csgraph as cg
+    _, fa, fb = _face_edges(s.f)
+    n = len(s.f)
+    g = sp.coo_matrix((np.ones(len(fa)), (fa, fb)), shape=(n, n))
+    _, lab = cg.connected_components(g, directed=False)
+    big = np.bincount(lab).argmax()
+    return s.subset(lab == big)
+
+
 def _face_edges(f):
     """Interior edges of a triangle mesh with their two faces: (edges (k,2), face_a, face_b)."""
     e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
@@ -1108,8 +1119,16 @@ class _ColumnFit:
         self.pinned = rim & (nq == 1)
         self.top_surf = tgt.subset(face_lab == it) if (face_lab == it).any() else tgt
         if open_sheet:
-            be = tgt.boundary_edges()
-            self.top_rim = Polyline(tgt.v[be[:, 0]], tgt.v[be[:, 1]])
+            top_s = tgt
+            if rim_thickness > 0:
+                # leave out the rim sliver thinner than rim_thickness (sheet-to-bone distance)
+                th = bone.closest(tgt.centroid)[1]
+                keep = th >= rim_thickness
+                if keep.sum() > 0.5 * len(keep):
+                    top_s = _largest_piece(tgt.subset(keep))
+            self.top_surf = top_s
+            be = top_s.boundary_edges()
+            self.top_rim = Polyline(top_s.v[be[:, 0]], top_s.v[be[:, 1]])
             self.bot_surf = bone
             self.bot_rim = None
             self.side_surf = None
