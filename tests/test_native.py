@@ -130,3 +130,56 @@ def test_doc_hand_edit_example(tmp_path):
     np.testing.assert_array_equal(new.a.point, [3.0, 4.0, 30.0])
     np.testing.assert_array_equal(new.b.point, [-1.0, 7.0, 0.0])
     assert new.a.body == "femur" and new.b.body == "tibia"
+
+
+def _pull_model(k=2000.0, e_l=0.03, L=30.0, force=140.0):
+    """A ligament from a fixed body to a body free along z only, pulled into the linear region."""
+    from kneeprep.model import model as M
+
+    ground = M.RigidBody(name="ground", mass=1.0, com=np.zeros(3), inertia=np.eye(3), fixed=True)
+    bone = M.RigidBody(name="bone", mass=1e-4, com=np.array([0.0, 0.0, L]), inertia=np.eye(3) * 1e-3)
+    spring = M.Spring(name="LIG_1", structure="LIG", law="blankevoort",
+                      a=M.Endpoint(body="ground", point=np.zeros(3)),
+                      b=M.Endpoint(body="bone", point=np.array([0.0, 0.0, L])),
+                      stiffness=k, slack_length=L, linear_strain=e_l)
+    hold = [M.Load(name=f"hold_{kind[11:]}_{i}", kind=kind, body="bone", axis=ax.copy(), magnitude=0.0,
+                   point=np.array([0.0, 0.0, L]))
+            for kind in ("prescribed_translation", "prescribed_rotation") for i, ax in enumerate(np.eye(3))
+            if not (kind == "prescribed_translation" and i == 2)]
+    amp = M.Amplitude(name="ramp", time=np.array([0.0, 0.025, 0.05]), value=np.array([0.0, 1.0, 1.0]))
+    pull = M.Load(name="pull", kind="force", body="bone", vector=np.array([0.0, 0.0, 1.0]),
+                  point=np.array([0.0, 0.0, L]), magnitude=force, amplitude="ramp")
+    return M.Model(name="pull", bodies=[ground, bone], springs=[spring], amplitudes=[amp], loads=[pull] + hold,
+                   steps=[M.Step(name="pull", duration=0.05, damping=1000.0)])
+
+
+def test_hand_edited_deck_runs_in_the_solver(tmp_path):
+    """Change a stiffness with h5py alone, then solve the deck: the result follows the new k."""
+    run = pytest.importorskip("kneeprep.solver.run", reason="kneeprep.solver.run not importable yet")
+    path = tmp_path / "pull.kdeck"
+    write_kdeck(_pull_model(), path)
+    with h5py.File(path, "r+") as f:
+        f["springs/LIG_1"].attrs["stiffness"] = 4000.0
+    assert check_deck(path) == []
+    res = run.solve_deck(path, tmp_path / "out", progress=False)
+    # linear region: F = k (e - e_l) -> e = F / k + e_l
+    e = 140.0 / 4000.0 + 0.03
+    dz = res.body_poses[-1, res.body_names.index("bone"), 2, 3]
+    assert dz == pytest.approx(30.0 * e, rel=0.01)
+    assert res.spring_forces[-1, 0] == pytest.approx(140.0, rel=0.01)
+
+
+def test_registry_by_suffix_and_name(tmp_path):
+    from kneeprep import formats
+
+    assert formats.format_for("a/b/case.kdeck") == "kdeck"
+    assert formats.format_for("case.INP") == "abaqus"
+    with pytest.raises(DeckError, match="no deck format for suffix '.feb'"):
+        formats.format_for("case.feb")
+    with pytest.raises(DeckError, match="unknown deck format"):
+        formats.format_for("case.kdeck", "nastran")
+    m = tiny_model()
+    formats.write(m, tmp_path / "t.kdeck")
+    assert model_diff(m, formats.read(tmp_path / "t.kdeck")) == []
+    formats.write(m, tmp_path / "t.inp", dialect="calculix")
+    assert formats.read(tmp_path / "t.inp")["keywords"][0]["keyword"] == "HEADING"

@@ -395,7 +395,11 @@ class _Writer:
                 parts.append(f"ELSET={B}_SURF")
             if att:
                 parts.append(f"TIE NSET={B}_ATTACH")
-            self.model_lines.append(", ".join(parts))
+            if len(parts) > 1:
+                self.model_lines.append(", ".join(parts))
+            else:
+                self.model_lines.append(f"** {b.name}: no surface or attachment; the reference node alone "
+                                        "carries the mass and inertia")
         if b.fixed:
             self.model_lines += ["*BOUNDARY"] + self._fixed_bc(b)
 
@@ -867,7 +871,7 @@ def write_inp(model: M.Model, path: str | os.PathLike, dialect: str = "abaqus", 
     from kneeprep.io_util import write_text_atomic
 
     write_text_atomic(path, text)
-    return w.notes
+    return list(dict.fromkeys(w.notes))
 
 
 # ---------------------------------------------------------------------------
