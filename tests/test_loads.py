@@ -119,5 +119,10 @@ def test_gait_case_default_profile(base):
     exc = _amp(m, "gait_quad_excursion")
     # excursion = -40 mm x flexion change (rad): at the swing peak (~60 deg) the quadriceps has lengthened ~38 mm
     assert exc(m.total_time() * 0 + 0.2 + 0.72) == pytest.approx(-40 * np.radians(59.49 - 5.0), rel=0.02)
+    d = directions(base, "right")
+    ie = [x for x in m.loads if x.name == "ankle_ie_torque"][0]
+    assert np.dot(ie.vector * ie.magnitude, -d["external"]) == pytest.approx(1000.0)  # + = internal, N m -> N mm
+    hip = [x for x in m.loads if x.name == "hip_vertical"][0]
+    assert np.dot(hip.vector, d["superior"]) > 0.99  # pushes the tibia toward the femur
     with pytest.raises(KneeprepError, match="already has steps"):
         make_case(m, {"kind": "passive_flexion", "name": "again"})

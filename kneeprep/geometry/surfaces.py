@@ -210,10 +210,13 @@ def taubin_smooth(v: np.ndarray, f: np.ndarray, iterations: int = 10, lam: float
 
 
 def _decimate(v, f, target_edge: float | None):
-    """Quadric decimation (fast-simplification) towards a mean edge length
-    ``target_edge`` [mm].  Quadric collapses occasionally glue two nearby sheets
-    along an edge (a non-manifold edge); then the reduction is retried a little
-    milder, and the undecimated mesh is kept if every try fails."""
+    """Quadric decimation towards a mean edge length ``target_edge`` [mm].
+
+    fast-simplification first (fast); its collapses occasionally glue two close
+    sheets along an edge (a non-manifold edge).  Then VTK's vtkQuadricDecimation
+    (volume preserving, slower) is tried, then a milder fast-simplification
+    reduction; if every try fails the undecimated mesh is kept (RuntimeWarning).
+    """
     if target_edge is None:
         return v, f
     cur = mean_edge_length(v, f)
@@ -226,13 +229,21 @@ def _decimate(v, f, target_edge: float | None):
         return v, f
     import warnings
 
-    import fast_simplification
+    def fast(k):
+        import fast_simplification
 
-    for k in (keep, keep * 1.1, keep * 1.25, keep * 1.5):
-        if k >= 0.98:
-            break
-        v2, f2 = fast_simplification.simplify(v.astype(np.float64), f.astype(np.int64),
-                                              target_reduction=1.0 - k)
+        return fast_simplification.simplify(v.astype(np.float64), f.astype(np.int64),
+                                            target_reduction=1.0 - k)
+
+    def vtk_quadric(k):
+        import pyvista as pv
+
+        pd = pv.PolyData(v, np.hstack([np.full((len(f), 1), 3), f]).ravel())
+        out = pd.decimate(1.0 - k, volume_preservation=True)
+        return np.asarray(out.points), np.asarray(out.faces).reshape(-1, 4)[:, 1:]
+
+    for method, k in ((fast, keep), (vtk_quadric, keep), (fast, min(0.97, keep * 1.25))):
+        v2, f2 = method(k)
         v2, f2 = _repair(np.asarray(v2, dtype=float), np.asarray(f2, dtype=np.int64))
         if is_watertight(f2):
             return v2, f2

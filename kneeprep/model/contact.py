@@ -88,10 +88,12 @@ def meniscus_pairs(meniscus: str, side: str, params) -> list[ContactPair]:
     tibial cartilage of its compartment (slave = hex node sets set_superior / set_inferior)."""
     law, lp, table, mu = law_from_params(params.meniscus)
     tib = f"{side}_tibial_cartilage"
+    def tab():
+        return None if table is None else table.copy()
     return [
         ContactPair(f"{meniscus}_femoral", ("femur", "femoral_cartilage"), (meniscus, "set_superior"), law, dict(lp),
-                    table, mu),
-        ContactPair(f"{meniscus}_tibial", ("tibia", tib), (meniscus, "set_inferior"), law, dict(lp), table, mu),
+                    tab(), mu),
+        ContactPair(f"{meniscus}_tibial", ("tibia", tib), (meniscus, "set_inferior"), law, dict(lp), tab(), mu),
     ]
 
 

@@ -246,7 +246,9 @@ def gait_case(model: Model, case, side: str) -> Model:
     compressive force on the tibia at the ankle point along the femoral superior axis; the
     quadriceps is an actuator (patella superior pole -> a femoral point ``hip_distance`` above the
     joint line) whose excursion follows the profile (or moment arm x flexion); ankle flexion and
-    internal-external torques and the ankle medial-lateral load act on the tibia.  Loads named
+    internal-external torques and the ankle medial-lateral load act on the tibia (signs:
+    ankle_flexion_Nm flexes the knee, ankle_ie_Nm is internal-positive, ankle_ml_N lateral-positive;
+    hip_vertical_N compresses the joint).  Loads named
     ``hamstrings*`` are scaled by ``meta['scale_hamstrings']`` if a condition set it."""
     d = directions(model, side)
     path = case.profile or DEFAULT_GAIT_PROFILE

@@ -3,19 +3,21 @@
 One increment n -> n+1, kick-drift-kick form of central differences
 (identical to the leapfrog with half-step velocities)::
 
-    kick   v(n+1/2) = [(1 - a dt/4) v(n) + dt/2 F(n)/m] / (1 + a dt/4)
-           (a = mass-proportional damping of the step [1/s]; same for the body
-           angular momentum with torque T(n) in the body frame)
+    kick   v(n+1/2) = v(n) + dt/2 F(n)/m (body angular momentum: + dt/2 T(n)
+           in the body frame)
+    controls  impulses so prescribed motions / actuators hit their targets at
+           t(n+1) (loads.project_controls)
     drift  x(n+1) = x(n) + dt v(n+1/2); orientation by the exact free-rotation
            splitting (rigid.rotate_free) and re-orthonormalisation
     forces F(n+1) = sum of force terms at x(n+1), v(n+1/2), t(n+1):
-           gravity, loads and controls, springs, contact (+ hex elements,
-           added by the caller)
+           gravity, loads, springs, contact, mass-proportional damping
+           -a m v(n+1/2) of the step (a [1/s]) (+ hex elements, added by the
+           caller)
     kick   v(n+1) from v(n+1/2) with F(n+1) (second half)
 
 Energy bookkeeping (array E, N mm): external work by the trapezoid rule on
-the displacement increments, dissipation by mass damping (exact for the
-semi-implicit kick), spring damping and friction, stored spring and penalty
+the displacement increments (+ the work of the control constraints),
+dissipation by mass damping, spring damping and friction, stored spring and penalty
 energy, kinetic energy at integer steps as 1/2 m v(n-1/2).v(n+1/2).
 """
 from __future__ import annotations
@@ -24,7 +26,7 @@ import numpy as np
 from numba import njit
 
 from .contact import OUT_OMEGA2, contact_forces
-from .loads import load_forces
+from .loads import load_forces, project_controls
 from .rigid import orthonormalize, rotate_free
 from .springs import spring_forces
 
@@ -49,51 +51,73 @@ def _kinetic(inv_m, Ip, v, pi, inv_mn, vn):
 
 
 @njit(cache=True)
-def kick(h, alpha, inv_m, Ip, Rp, v, pi, F, T, inv_mn, vn, fn, E):
-    """Velocity update over h [s] with forces F, T (world) and fn and
-    semi-implicit mass-proportional damping alpha [1/s] (in place); adds the
-    damping dissipation to E[E_DAMP]."""
-    ah = 0.5 * alpha * h
-    d1 = 1.0 / (1.0 + ah)
-    d0 = (1.0 - ah) * d1
-    Dd = 0.0
-    tb = np.empty(3)
+def kick(h, inv_m, Ip, Rp, v, pi, F, T, inv_mn, vn, fn):
+    """Velocity update over h [s] with forces F, T (world) and fn (in place)."""
     for b in range(v.shape[0]):
         im = inv_m[b]
         if im == 0.0:
             continue
         for r in range(3):
-            vo = v[b, r]
-            vnw = d0 * vo + h * F[b, r] * im * d1
-            va = 0.5 * (vo + vnw)
-            Dd += alpha * h * va * va / im
-            v[b, r] = vnw
+            v[b, r] += h * F[b, r] * im
         for j in range(3):
-            tb[j] = Rp[b, 0, j] * T[b, 0] + Rp[b, 1, j] * T[b, 1] + Rp[b, 2, j] * T[b, 2]
-        for j in range(3):
-            po = pi[b, j]
-            pn = d0 * po + h * tb[j] * d1
-            pa = 0.5 * (po + pn)
-            Dd += alpha * h * pa * pa / Ip[b, j]
-            pi[b, j] = pn
+            pi[b, j] += h * (Rp[b, 0, j] * T[b, 0] + Rp[b, 1, j] * T[b, 1] + Rp[b, 2, j] * T[b, 2])
     for i in range(vn.shape[0]):
         im = inv_mn[i]
         if im == 0.0:
             continue
         for r in range(3):
-            vo = vn[i, r]
-            vnw = d0 * vo + h * fn[i, r] * im * d1
-            va = 0.5 * (vo + vnw)
-            Dd += alpha * h * va * va / im
-            vn[i, r] = vnw
-    E[E_DAMP] += Dd
+            vn[i, r] += h * fn[i, r] * im
 
 
 @njit(cache=True)
-def advance(dt, alpha, inv_m, Ip, c, Rp, v, pi, F, T, inv_mn, xn, vn, fn, E):
-    """First half of an increment: half kick with the current forces, then
-    drift of positions and orientations over dt (in place)."""
-    kick(0.5 * dt, alpha, inv_m, Ip, Rp, v, pi, F, T, inv_mn, vn, fn, E)
+def mass_damping(alpha, dt, inv_m, Ip, Rp, v, pi, F, T, inv_mn, vn, fn):
+    """Mass-proportional damping forces -alpha m v (and -alpha I omega) from the
+    drift velocities v(n+1/2); returns the dissipation over dt [N mm]."""
+    D = 0.0
+    for b in range(v.shape[0]):
+        im = inv_m[b]
+        if im == 0.0:
+            continue
+        for r in range(3):
+            f = -alpha * v[b, r] / im
+            F[b, r] += f
+            D -= f * v[b, r] * dt
+        for r in range(3):
+            # world torque -alpha * Rp pi (the angular momentum in world axes)
+            tw = -alpha * (Rp[b, r, 0] * pi[b, 0] + Rp[b, r, 1] * pi[b, 1] + Rp[b, r, 2] * pi[b, 2])
+            T[b, r] += tw
+        for j in range(3):
+            D += alpha * pi[b, j] * pi[b, j] / Ip[b, j] * dt
+    for i in range(vn.shape[0]):
+        im = inv_mn[i]
+        if im == 0.0:
+            continue
+        for r in range(3):
+            f = -alpha * vn[i, r] / im
+            fn[i, r] += f
+            D -= f * vn[i, r] * dt
+    return D
+
+
+@njit(cache=True)
+def advance(dt, t_next, bd, st, nd, ld, sweeps):
+    """First half of an increment: half kick with the current forces, control
+    impulses (loads.project_controls; the work of the constraint forces over
+    the drift is booked as external work),
+    then drift of positions and orientations over dt (in place)."""
+    inv_m, Ip = bd.inv_m, bd.Ip
+    c, Rp, v, pi = st.c, st.Rp, st.v, st.pi
+    kick(0.5 * dt, inv_m, Ip, Rp, v, pi, st.F, st.T, nd.inv_m, st.vn, st.fn)
+    if sweeps > 0:
+        st.E[E_WEXT] += project_controls(t_next, dt, ld.kind, ld.body, ld.rel, ld.loc_a, ld.loc_b, ld.axis,
+                                         ld.magnitude, ld.amp, ld.active, ld.ref_len, ld.amp_off, ld.amp_t,
+                                         ld.amp_v, c, Rp, v, pi, inv_m, Ip, bd.Q, ld.force, ld.lam_prev,
+                                         ld.rate_prev, sweeps)
+    # energy snapshot at the integer step n: kinetic 1/2 m v(n-1/2).v(n+1/2)
+    Es = st.Es
+    for k in range(Es.shape[0]):
+        Es[k] = st.E[k]
+    Es[E_KIN] = _kinetic_dot(inv_m, Ip, st.vh, v, st.pih, pi, nd.inv_m, st.vnh, st.vn)
     for b in range(c.shape[0]):
         if inv_m[b] == 0.0:
             continue
@@ -101,30 +125,45 @@ def advance(dt, alpha, inv_m, Ip, c, Rp, v, pi, F, T, inv_mn, xn, vn, fn, E):
             c[b, r] += dt * v[b, r]
         rotate_free(Rp[b], pi[b], Ip[b], dt)
         orthonormalize(Rp[b])
+    xn, vn = st.xn, st.vn
     for i in range(xn.shape[0]):
-        if inv_mn[i] == 0.0:
+        if nd.inv_m[i] == 0.0:
             continue
         for r in range(3):
             xn[i, r] += dt * vn[i, r]
 
 
 @njit(cache=True)
-def finish(dt, alpha, bd, st, nd):
-    """Second half of an increment: half kick with the new forces; sets the
-    kinetic energy at the integer step."""
-    kick(0.5 * dt, alpha, bd.inv_m, bd.Ip, st.Rp, st.v, st.pi, st.F, st.T, nd.inv_m, st.vn, st.fn, st.E)
-    st.E[E_KIN] = _kinetic(bd.inv_m, bd.Ip, st.v, st.pi, nd.inv_m, st.vn) - _kick_energy(
-        0.5 * dt, bd.inv_m, bd.Ip, st.Rp, st.F, st.T, nd.inv_m, st.fn)
+def finish(dt, bd, st, nd):
+    """Second half of an increment: keep v(n+1/2) (for the kinetic energy of
+    the next snapshot), then half kick with the new forces."""
+    st.vh[:] = st.v
+    st.pih[:] = st.pi
+    st.vnh[:] = st.vn
+    kick(0.5 * dt, bd.inv_m, bd.Ip, st.Rp, st.v, st.pi, st.F, st.T, nd.inv_m, st.vn, st.fn)
+
+
+@njit(cache=True)
+def _kinetic_dot(inv_m, Ip, va, vb, pa, pb, inv_mn, vna, vnb):
+    """1/2 m va . vb summed (+ rotation 1/2 pa . pb / I, + nodes)."""
+    K = 0.0
+    for b in range(va.shape[0]):
+        if inv_m[b] == 0.0:
+            continue
+        K += 0.5 * (va[b, 0] * vb[b, 0] + va[b, 1] * vb[b, 1] + va[b, 2] * vb[b, 2]) / inv_m[b]
+        K += 0.5 * (pa[b, 0] * pb[b, 0] / Ip[b, 0] + pa[b, 1] * pb[b, 1] / Ip[b, 1] + pa[b, 2] * pb[b, 2] / Ip[b, 2])
+    for i in range(vna.shape[0]):
+        if inv_mn[i] == 0.0:
+            continue
+        K += 0.5 * (vna[i, 0] * vnb[i, 0] + vna[i, 1] * vnb[i, 1] + vna[i, 2] * vnb[i, 2]) / inv_mn[i]
+    return K
 
 
 @njit(cache=True)
 def _kick_energy(h, inv_m, Ip, Rp, F, T, inv_mn, fn):
-    """sum 1/2 m |h F/m|^2 (+ rotation): the kinetic energy of a half kick.
-
-    The kinetic energy reported at an integer step is the leapfrog-consistent
-    1/2 m v(n-1/2) . v(n+1/2) = 1/2 m |v(n)|^2 - 1/2 m |h F/m|^2 (h = dt/2),
-    which makes the energy balance of a linear system exact (no O((w dt)^2)
-    oscillation near the stability limit)."""
+    """sum 1/2 m |h F/m|^2 (+ rotation, nodes): with h = dt/2,
+    1/2 m |v(n)|^2 minus this is the leapfrog-consistent kinetic energy
+    1/2 m v(n-1/2).v(n+1/2) (used at t = 0)."""
     K = 0.0
     for b in range(F.shape[0]):
         im = inv_m[b]
@@ -143,7 +182,23 @@ def _kick_energy(h, inv_m, Ip, Rp, F, T, inv_mn, fn):
 
 
 @njit(cache=True)
-def compute_forces(t, dt, bd, st, sp, cp, ld, nd, gravity, v_reg):
+def init_half(dt, bd, st, nd):
+    """v(-1/2) for the first snapshot: v(0) - dt/2 F(0) / m (and rotation)."""
+    h = 0.5 * dt
+    for b in range(st.v.shape[0]):
+        im = bd.inv_m[b]
+        for r in range(3):
+            st.vh[b, r] = st.v[b, r] - h * st.F[b, r] * im
+        for j in range(3):
+            tb = st.Rp[b, 0, j] * st.T[b, 0] + st.Rp[b, 1, j] * st.T[b, 1] + st.Rp[b, 2, j] * st.T[b, 2]
+            st.pih[b, j] = st.pi[b, j] - (h * tb if im != 0.0 else 0.0)
+    for i in range(st.vn.shape[0]):
+        for r in range(3):
+            st.vnh[i, r] = st.vn[i, r] - h * st.fn[i, r] * nd.inv_m[i]
+
+
+@njit(cache=True)
+def compute_forces(t, dt, alpha, bd, st, sp, cp, ld, nd, gravity, v_reg):
     """Sum all force terms (except hex elements) at the current state into
     st.F, st.T (world, about the com) and st.fn; update work and energies."""
     inv_m, Ip, Q, com, m_phys = bd.inv_m, bd.Ip, bd.Q, bd.com, bd.m_phys
@@ -162,7 +217,7 @@ def compute_forces(t, dt, bd, st, sp, cp, ld, nd, gravity, v_reg):
             for r in range(3):
                 fn[i, r] += nd.m_phys[i] * gravity[r]
     load_forces(t, ld.kind, ld.body, ld.rel, ld.frame, ld.vec, ld.loc_a, ld.loc_b, ld.axis,
-                ld.magnitude, ld.amp, ld.active, ld.gain_k, ld.gain_c, ld.ref_len,
+                ld.magnitude, ld.amp, ld.active, ld.ref_len,
                 ld.amp_off, ld.amp_t, ld.amp_v, c, Rp, v, pi, Ip, Q, F, T, ld.value, ld.force)
     # external work (trapezoid on the increment just taken, velocities v(n+1/2))
     W = 0.0
@@ -195,6 +250,8 @@ def compute_forces(t, dt, bd, st, sp, cp, ld, nd, gravity, v_reg):
     E[E_UCON] = Uc
     E[E_DAMP] += Ds
     E[E_FRIC] += Dc
+    if alpha > 0.0:
+        E[E_DAMP] += mass_damping(alpha, dt, inv_m, Ip, Rp, v, pi, F, T, nd.inv_m, st.vn, fn)
 
 
 @njit(cache=True)
@@ -237,7 +294,7 @@ def energy_scale(E):
 
 @njit(cache=True)
 def run_chunk(nsteps, t0, dt, alpha, bd, st, sp, cp, ld, nd, gravity, v_reg,
-              check_every, bal0, e0, tol, lim_factor, floor, omega2_max):
+              check_every, bal0, e0, tol, lim_factor, floor, omega2_max, sweeps):
     """Advance a rigid-only model nsteps increments (one compiled loop).
 
     Returns (steps done, status, peak contact omega^2): status 0 ok, 1 NaN,
@@ -246,11 +303,10 @@ def run_chunk(nsteps, t0, dt, alpha, bd, st, sp, cp, ld, nd, gravity, v_reg,
     t = t0
     peak = 0.0
     for n in range(nsteps):
-        advance(dt, alpha, bd.inv_m, bd.Ip, st.c, st.Rp, st.v, st.pi, st.F, st.T,
-                nd.inv_m, st.xn, st.vn, st.fn, st.E)
         t = t0 + (n + 1) * dt
-        compute_forces(t, dt, bd, st, sp, cp, ld, nd, gravity, v_reg)
-        finish(dt, alpha, bd, st, nd)
+        advance(dt, t, bd, st, nd, ld, sweeps)
+        compute_forces(t, dt, alpha, bd, st, sp, cp, ld, nd, gravity, v_reg)
+        finish(dt, bd, st, nd)
         for q in range(cp.out.shape[0]):
             o2 = cp.out[q, OUT_OMEGA2]
             if o2 > peak:
@@ -258,9 +314,9 @@ def run_chunk(nsteps, t0, dt, alpha, bd, st, sp, cp, ld, nd, gravity, v_reg,
         if peak > omega2_max:
             return n + 1, 3, peak
         if (n + 1) % check_every == 0 or n == nsteps - 1:
-            b = balance(st.E)
+            b = balance(st.Es)
             if not np.isfinite(b) or not np.isfinite(st.c).all():
                 return n + 1, 1, peak
-            if runaway(st.E, bal0, e0, tol, lim_factor, floor):
+            if runaway(st.Es, bal0, e0, tol, lim_factor, floor):
                 return n + 1, 2, peak
     return nsteps, 0, peak

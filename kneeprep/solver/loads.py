@@ -10,13 +10,17 @@ kinds (kneeprep.model.model.Load):
   4 actuator  length of the connector point (body) - point_b (relative_to)
               follows L_ref - magnitude * amp(t) (shortening positive) [mm]
 
-Controls (2-4) are enforced by a stiff critically damped penalty (PD):
-``K (target - current) - C rate`` with K = m_eff (beta/dt)^2 and
-C = 2 sqrt(K m_eff) (m_eff the effective mass or inertia of the controlled
-DOF, beta = SolverParams.control_stiffness), a couple (rotation) or a pair of
-opposite forces (translation, actuator) on the two bodies.  The remaining
-five DOFs stay free.  The actuator force (tension positive) is an output.
-Vectors given in a body frame rotate with that body.
+Controls (2-4) are kinematic constraints enforced exactly on the velocities
+(project_controls): after the first half kick of an increment the two bodies
+get equal and opposite impulses along the constraint (couple about the axis,
+force along the axis or the connector line) so that the drift lands the
+controlled coordinate on its target at the end of the increment (first order
+in the constraint, no accumulated error: the correction is recomputed from the
+actual coordinate every increment).  The other five DOFs stay free.  The
+constraint force (impulse / dt) is an output; for actuators it is the
+connector tension (positive pulling the two points together).  Several
+controls are satisfied together by a few Gauss-Seidel sweeps.  Vectors given
+in a body frame rotate with that body.
 """
 from __future__ import annotations
 
@@ -55,6 +59,24 @@ def amp_eval(amp_off, amp_t, amp_v, a, t):
 
 
 @njit(cache=True)
+def amp_slope(amp_off, amp_t, amp_v, a, t):
+    """Time derivative [1/s] of amplitude a at t (0 outside its range; a < 0 -> 0)."""
+    if a < 0:
+        return 0.0
+    i0 = amp_off[a]
+    i1 = amp_off[a + 1]
+    if t < amp_t[i0] or t >= amp_t[i1 - 1]:
+        return 0.0
+    for i in range(i0, i1 - 1):
+        if amp_t[i] <= t < amp_t[i + 1]:
+            dtv = amp_t[i + 1] - amp_t[i]
+            if dtv <= 0.0:
+                return 0.0
+            return (amp_v[i + 1] - amp_v[i]) / dtv
+    return 0.0
+
+
+@njit(cache=True)
 def _rot_world(Rp, Q, b, vec):
     """R_pose(b) @ vec with R_pose = Rp Q^T; b < 0 -> identity."""
     out = np.empty(3)
@@ -72,16 +94,17 @@ def _rot_world(Rp, Q, b, vec):
 
 @njit(cache=True)
 def load_forces(t, kind, body, rel, frame, vec, loc_a, loc_b, axis, magnitude, amp, active,
-                gain_k, gain_c, ref_len, amp_off, amp_t, amp_v,
-                c, Rp, v, pi, Ip, Q, F, T, out_value, out_force):
-    """Add all active loads to F, T (world, about the com).  Writes the applied
-    value and the actuator/control force per load."""
+                ref_len, amp_off, amp_t, amp_v, c, Rp, v, pi, Ip, Q, F, T, out_value, out_force):
+    """Add all active force and torque loads to F, T (world, about the com).
+    Writes the applied value of every load (controls: their target)."""
     xn = np.zeros((0, 3))
     ft = np.empty(3)
     Rrel = np.empty((3, 3))
     for l in range(kind.shape[0]):
         val = magnitude[l] * amp_eval(amp_off, amp_t, amp_v, amp[l], t)
         out_value[l] = val
+        if kind[l] >= 2:
+            continue
         out_force[l] = np.nan
         if not active[l]:
             continue
@@ -98,100 +121,6 @@ def load_forces(t, kind, body, rel, frame, vec, loc_a, loc_b, axis, magnitude, a
             else:
                 for i in range(3):
                     T[b, i] += ft[i]
-        elif k == 2:
-            # relative rotation R_rel = R_r^T R_b in rel's reference axes
-            aw = _rot_world(Rp, Q, r_, axis[l])
-            Rb = np.empty((3, 3))
-            Rr = np.eye(3)
-            for i in range(3):
-                for j in range(3):
-                    s = 0.0
-                    for m in range(3):
-                        s += Rp[b, i, m] * Q[b, j, m]
-                    Rb[i, j] = s
-            if r_ >= 0:
-                for i in range(3):
-                    for j in range(3):
-                        s = 0.0
-                        for m in range(3):
-                            s += Rp[r_, i, m] * Q[r_, j, m]
-                        Rr[i, j] = s
-            for i in range(3):
-                for j in range(3):
-                    s = 0.0
-                    for m in range(3):
-                        s += Rr[m, i] * Rb[m, j]
-                    Rrel[i, j] = s
-            th = _twist_angle(Rrel, axis[l])
-            err = val - th
-            if err > np.pi:
-                err -= 2.0 * np.pi
-            elif err < -np.pi:
-                err += 2.0 * np.pi
-            wb = np.empty(3)
-            wr = np.zeros(3)
-            for i in range(3):
-                wb[i] = (Rp[b, i, 0] * pi[b, 0] / Ip[b, 0] + Rp[b, i, 1] * pi[b, 1] / Ip[b, 1]
-                         + Rp[b, i, 2] * pi[b, 2] / Ip[b, 2])
-                if r_ >= 0:
-                    wr[i] = (Rp[r_, i, 0] * pi[r_, 0] / Ip[r_, 0] + Rp[r_, i, 1] * pi[r_, 1] / Ip[r_, 1]
-                             + Rp[r_, i, 2] * pi[r_, 2] / Ip[r_, 2])
-            rate = (wb[0] - wr[0]) * aw[0] + (wb[1] - wr[1]) * aw[1] + (wb[2] - wr[2]) * aw[2]
-            tau = gain_k[l] * err - gain_c[l] * rate
-            out_force[l] = tau
-            for i in range(3):
-                T[b, i] += tau * aw[i]
-                if r_ >= 0:
-                    T[r_, i] -= tau * aw[i]
-        elif k == 3:
-            aw = _rot_world(Rp, Q, r_, axis[l])
-            pa, va = endpoint_state(0, b, loc_a[l], c, Rp, v, pi, Ip, xn, xn)
-            if r_ >= 0:
-                pr, vr = endpoint_state(0, r_, loc_b[l], c, Rp, v, pi, Ip, xn, xn)
-            else:
-                pr = loc_b[l].copy()
-                vr = np.zeros(3)
-            s = 0.0
-            rate = 0.0
-            for i in range(3):
-                s += (pa[i] - pr[i]) * aw[i]
-            # velocity of the rel-frame material point currently at pa
-            if r_ >= 0:
-                pa2, vr = endpoint_state(0, r_, _local_of(c, Rp, r_, pa), c, Rp, v, pi, Ip, xn, xn)
-            for i in range(3):
-                rate += (va[i] - vr[i]) * aw[i]
-            fs = gain_k[l] * (val - s) - gain_c[l] * rate
-            out_force[l] = fs
-            for i in range(3):
-                ft[i] = fs * aw[i]
-            apply_point_force(0, b, pa, ft, c, F, T, xn)
-            if r_ >= 0:
-                for i in range(3):
-                    ft[i] = -ft[i]
-                apply_point_force(0, r_, pa, ft, c, F, T, xn)
-        else:
-            pa, va = endpoint_state(0, b, loc_a[l], c, Rp, v, pi, Ip, xn, xn)
-            if r_ >= 0:
-                pb, vb = endpoint_state(0, r_, loc_b[l], c, Rp, v, pi, Ip, xn, xn)
-            else:
-                pb = loc_b[l].copy()
-                vb = np.zeros(3)
-            d = pb - pa
-            L = np.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
-            if L <= 1e-12:
-                continue
-            n = d / L
-            rate = (vb[0] - va[0]) * n[0] + (vb[1] - va[1]) * n[1] + (vb[2] - va[2]) * n[2]
-            target = ref_len[l] - val
-            ten = gain_k[l] * (L - target) + gain_c[l] * rate
-            out_force[l] = ten
-            for i in range(3):
-                ft[i] = ten * n[i]
-            apply_point_force(0, b, pa, ft, c, F, T, xn)
-            if r_ >= 0:
-                for i in range(3):
-                    ft[i] = -ft[i]
-                apply_point_force(0, r_, pb, ft, c, F, T, xn)
 
 
 @njit(cache=True)
@@ -202,3 +131,206 @@ def _local_of(c, Rp, b, p):
         out[j] = (Rp[b, 0, j] * (p[0] - c[b, 0]) + Rp[b, 1, j] * (p[1] - c[b, 1])
                   + Rp[b, 2, j] * (p[2] - c[b, 2]))
     return out
+
+
+@njit(cache=True)
+def control_value(k, b, r_, loc_a, loc_b, axis, ref_len, c, Rp, Q):
+    """Current value of a control coordinate: twist angle [rad] (k=2),
+    displacement along the axis [mm] (k=3), connector shortening L_ref - L [mm] (k=4)."""
+    if k == 2:
+        Rb = np.empty((3, 3))
+        Rr = np.eye(3)
+        for i in range(3):
+            for j in range(3):
+                s = 0.0
+                for m in range(3):
+                    s += Rp[b, i, m] * Q[b, j, m]
+                Rb[i, j] = s
+        if r_ >= 0:
+            for i in range(3):
+                for j in range(3):
+                    s = 0.0
+                    for m in range(3):
+                        s += Rp[r_, i, m] * Q[r_, j, m]
+                    Rr[i, j] = s
+        Rrel = np.empty((3, 3))
+        for i in range(3):
+            for j in range(3):
+                s = 0.0
+                for m in range(3):
+                    s += Rr[m, i] * Rb[m, j]
+                Rrel[i, j] = s
+        return _twist_angle(Rrel, axis)
+    pa = np.empty(3)
+    for i in range(3):
+        pa[i] = c[b, i] + Rp[b, i, 0] * loc_a[0] + Rp[b, i, 1] * loc_a[1] + Rp[b, i, 2] * loc_a[2]
+    pr = np.empty(3)
+    if r_ >= 0:
+        for i in range(3):
+            pr[i] = c[r_, i] + Rp[r_, i, 0] * loc_b[0] + Rp[r_, i, 1] * loc_b[1] + Rp[r_, i, 2] * loc_b[2]
+    else:
+        for i in range(3):
+            pr[i] = loc_b[i]
+    if k == 3:
+        aw = _rot_world(Rp, Q, r_, axis)
+        return (pa[0] - pr[0]) * aw[0] + (pa[1] - pr[1]) * aw[1] + (pa[2] - pr[2]) * aw[2]
+    d0 = pr[0] - pa[0]
+    d1 = pr[1] - pa[1]
+    d2 = pr[2] - pa[2]
+    return ref_len - np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+
+
+@njit(cache=True)
+def _apply_impulse(b, lin, ang, inv_m, Rp, v, pi):
+    """Add a linear impulse lin (3,) and an angular impulse ang (3,) (world,
+    about the com) to body b."""
+    if inv_m[b] == 0.0:
+        return
+    for i in range(3):
+        v[b, i] += lin[i] * inv_m[b]
+    for j in range(3):
+        pi[b, j] += Rp[b, 0, j] * ang[0] + Rp[b, 1, j] * ang[1] + Rp[b, 2, j] * ang[2]
+
+
+@njit(cache=True)
+def _jac(b, p, n, c, rot_only):
+    """Constraint Jacobian of body b for direction n at world point p:
+    (lin (3,), ang (3,)) with J v = lin . v + ang . omega."""
+    lin = np.zeros(3)
+    ang = np.empty(3)
+    if rot_only:
+        for i in range(3):
+            ang[i] = n[i]
+        return lin, ang
+    for i in range(3):
+        lin[i] = n[i]
+    r0 = p[0] - c[b, 0]
+    r1 = p[1] - c[b, 1]
+    r2 = p[2] - c[b, 2]
+    ang[0] = r1 * n[2] - r2 * n[1]
+    ang[1] = r2 * n[0] - r0 * n[2]
+    ang[2] = r0 * n[1] - r1 * n[0]
+    return lin, ang
+
+
+@njit(cache=True)
+def _jv(b, lin, ang, v, Rp, pi, Ip):
+    """J v of body b (0 for ground / fixed handled by the caller)."""
+    s = lin[0] * v[b, 0] + lin[1] * v[b, 1] + lin[2] * v[b, 2]
+    for j in range(3):
+        wb = pi[b, j] / Ip[b, j]
+        a = Rp[b, 0, j] * ang[0] + Rp[b, 1, j] * ang[1] + Rp[b, 2, j] * ang[2]
+        s += a * wb
+    return s
+
+
+@njit(cache=True)
+def _jmj(b, lin, ang, inv_m, Rp, Ip):
+    """J M^-1 J^T of body b."""
+    if inv_m[b] == 0.0:
+        return 0.0
+    s = inv_m[b] * (lin[0] ** 2 + lin[1] ** 2 + lin[2] ** 2)
+    for j in range(3):
+        a = Rp[b, 0, j] * ang[0] + Rp[b, 1, j] * ang[1] + Rp[b, 2, j] * ang[2]
+        s += a * a / Ip[b, j]
+    return s
+
+
+@njit(cache=True)
+def project_controls(t_next, dt, kind, body, rel, loc_a, loc_b, axis, magnitude, amp, active, ref_len,
+                     amp_off, amp_t, amp_v, c, Rp, v, pi, inv_m, Ip, Q, out_force, lam_prev, rate_prev, sweeps):
+    """Impulses that make every active control reach its target at t_next
+    after a drift of dt with the current velocities (in place).  Writes the
+    constraint force impulse / dt per control into out_force (N, or N mm for
+    rotations; actuators: tension).  Returns the work of the constraint forces
+    over the increment that just ended, by the trapezoid rule (the impulse of
+    increment n acts like a force lam_n / dt at time n, consistent with the
+    leapfrog kinetic energy): sum 1/2 (lam_(n-1) + lam_n) rate_(n-1/2) [N mm];
+    lam_prev / rate_prev are updated."""
+    nl = kind.shape[0]
+    last_want = np.zeros(nl)
+    for l in range(nl):
+        if kind[l] >= 2:
+            out_force[l] = 0.0 if active[l] else np.nan
+    for sw in range(sweeps):
+        for l in range(nl):
+            k = kind[l]
+            if k < 2 or not active[l]:
+                continue
+            b = body[l]
+            r_ = rel[l]
+            target = magnitude[l] * amp_eval(amp_off, amp_t, amp_v, amp[l], t_next)
+            cur = control_value(k, b, r_, loc_a[l], loc_b[l], axis[l], ref_len[l], c, Rp, Q)
+            err = target - cur
+            if k == 2:
+                if err > np.pi:
+                    err -= 2.0 * np.pi
+                elif err < -np.pi:
+                    err += 2.0 * np.pi
+            want = err / dt
+            # world direction and points
+            if k == 2:
+                n = _rot_world(Rp, Q, r_, axis[l])
+                pa = np.zeros(3)
+                pb = np.zeros(3)
+                sign = 1.0
+            elif k == 3:
+                n = _rot_world(Rp, Q, r_, axis[l])
+                pa = np.empty(3)
+                for i in range(3):
+                    pa[i] = c[b, i] + Rp[b, i, 0] * loc_a[l, 0] + Rp[b, i, 1] * loc_a[l, 1] + Rp[b, i, 2] * loc_a[l, 2]
+                pb = pa
+                sign = 1.0
+            else:
+                pa = np.empty(3)
+                pb = np.empty(3)
+                for i in range(3):
+                    pa[i] = c[b, i] + Rp[b, i, 0] * loc_a[l, 0] + Rp[b, i, 1] * loc_a[l, 1] + Rp[b, i, 2] * loc_a[l, 2]
+                    if r_ >= 0:
+                        pb[i] = (c[r_, i] + Rp[r_, i, 0] * loc_b[l, 0] + Rp[r_, i, 1] * loc_b[l, 1]
+                                 + Rp[r_, i, 2] * loc_b[l, 2])
+                    else:
+                        pb[i] = loc_b[l, i]
+                d = pb - pa
+                L = np.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
+                if L <= 1e-12:
+                    continue
+                n = d / L
+                # shortening rate = n . (v_a - v_b): body b's point moving along +n shortens
+                sign = 1.0
+            rot_only = k == 2
+            la, aa = _jac(b, pa, n, c, rot_only)
+            rate = 0.0
+            w = 0.0
+            if inv_m[b] != 0.0:
+                rate += _jv(b, la, aa, v, Rp, pi, Ip)
+                w += _jmj(b, la, aa, inv_m, Rp, Ip)
+            if r_ >= 0:
+                lr, ar = _jac(r_, pb, n, c, rot_only)
+                if inv_m[r_] != 0.0:
+                    rate -= _jv(r_, lr, ar, v, Rp, pi, Ip)
+                    w += _jmj(r_, lr, ar, inv_m, Rp, Ip)
+            if w <= 0.0:
+                continue
+            lam = sign * (want - rate) / w
+            for i in range(3):
+                la[i] *= lam
+                aa[i] *= lam
+            _apply_impulse(b, la, aa, inv_m, Rp, v, pi)
+            if r_ >= 0:
+                lr, ar = _jac(r_, pb, n, c, rot_only)
+                for i in range(3):
+                    lr[i] *= -lam
+                    ar[i] *= -lam
+                _apply_impulse(r_, lr, ar, inv_m, Rp, v, pi)
+            out_force[l] += lam / dt
+            last_want[l] = want * sign
+    W = 0.0
+    for l in range(nl):
+        if kind[l] < 2:
+            continue
+        lam = out_force[l] * dt if active[l] else 0.0
+        W += 0.5 * (lam_prev[l] + lam) * rate_prev[l]
+        lam_prev[l] = lam
+        rate_prev[l] = last_want[l] if active[l] else 0.0
+    return W

@@ -19,6 +19,10 @@ class SolverParams(BaseModel):
         0.0, ge=0.0,
         description="Fixed time step [s]; 0 = computed from the model. A value above the "
                     "stable step is refused (SolverError) unless mass scaling is used.")
+    max_dt: float = Field(
+        1e-3, gt=0.0,
+        description="Upper bound on the increment [s] (keeps soft models and their output "
+                    "smooth). A Step.target_dt above it wins (mass scaling).")
     check_dt: bool = Field(
         True, description="Refuse a fixed dt above the estimated stable step (False: the "
                           "user takes responsibility; instability is then caught by the NaN / "
@@ -41,10 +45,9 @@ class SolverParams(BaseModel):
     friction_velocity: float = Field(
         1.0, gt=0.0, description="Regularisation velocity of Coulomb friction [mm/s]: "
                                  "f_t = -mu p A v_t / sqrt(|v_t|^2 + v_r^2).")
-    control_stiffness: float = Field(
-        0.3, gt=0.0, lt=0.8,
-        description="Prescribed motions and actuators are enforced by a critically damped "
-                    "penalty (PD) whose natural frequency is control_stiffness / dt.")
+    control_sweeps: int = Field(
+        4, ge=1, le=50, description="Gauss-Seidel sweeps when several prescribed motions / "
+                                    "actuators are active at once.")
     energy_tolerance: float = Field(
         0.5, gt=0.0,
         description="Runaway check: stop when the energy balance error exceeds this fraction "

@@ -26,10 +26,10 @@ from ..model.model import Model
 from ..model.results import Results
 from .contact import OUT_AREA, OUT_FX, OUT_FZ, OUT_OMEGA2, OUT_PA, OUT_PAX, OUT_PAZ
 from .integrate import (E_DAMP, E_FRIC, E_KIN, E_MASS, E_UCON, E_UHEX, E_USPR, E_WEXT, advance, balance,
-                        compute_forces, energy_scale, finish, run_chunk, runaway, _kick_energy, _kinetic)
+                        compute_forces, energy_scale, finish, init_half, run_chunk, runaway, _kick_energy, _kinetic)
 from .params import SolverParams
 from .state import Compiled, body_poses, compile_model
-from .timestep import control_gains, stable_step
+from .timestep import stable_step
 
 
 class _Recorder:
@@ -66,7 +66,7 @@ class _Recorder:
         self.af.append(af)
         for p in c.hex_parts:
             self.hex[p.name].append(st.xn[p.offset:p.offset + p.n].copy())
-        E = st.E
+        E = st.Es
         self.energy["kinetic"].append(E[E_KIN])
         self.energy["internal"].append(E[E_USPR] + E[E_UHEX])
         self.energy["external_work"].append(E[E_WEXT])
@@ -212,7 +212,7 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
 
     try:
         # forces at t = 0 (reference pose, at rest)
-        compute_forces(0.0, 0.0, comp.bodies, st, comp.springs, cp, comp.loads, comp.nodes, gravity, v_reg)
+        compute_forces(0.0, 0.0, 0.0, comp.bodies, st, comp.springs, cp, comp.loads, comp.nodes, gravity, v_reg)
         if has_hex:
             _hex_forces(comp, 0.0)
         for si, step in enumerate(model.steps):
@@ -224,7 +224,6 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
             st.E[E_MASS] += K1 - K0
             added = sdt.added_mass
             dt = sdt.dt
-            control_gains(comp, dt)
             meta[f"step.{step.name}.dt"] = f"{dt:.6g}"
             meta[f"step.{step.name}.dt_stable"] = f"{sdt.dt_stable:.6g}"
             meta[f"step.{step.name}.controlling"] = sdt.controlling
@@ -233,6 +232,7 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
                 meta[f"step.{step.name}.mass_scaled"] = "; ".join(sdt.scaled)
             if si == 0:
                 st.E[E_KIN] = _kinetic(comp.bodies.inv_m, comp.bodies.Ip, st.v, st.pi, comp.nodes.inv_m, st.vn)
+                st.Es[:] = st.E
                 rec.record(0.0, 0)
                 if on_frame is not None:
                     on_frame(comp, 0.0)
@@ -255,6 +255,8 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
                         # leapfrog-consistent kinetic energy at t = 0 for the first increment
                         st.E[E_KIN] -= _kick_energy(0.5 * dtc, comp.bodies.inv_m, comp.bodies.Ip, st.Rp,
                                                     st.F, st.T, comp.nodes.inv_m, st.fn)
+                        init_half(dtc, comp.bodies, st, comp.nodes)
+                        st.Es[:] = st.E
                         bal0 = balance(st.E)
                         rec.energy["kinetic"][0] = st.E[E_KIN]
                         rec.energy["balance"][0] = bal0
@@ -265,7 +267,8 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
                         done, status, peak = run_chunk(nst, t, dtc, step.damping, comp.bodies, st, comp.springs,
                                                        cp, comp.loads, comp.nodes, gravity, v_reg,
                                                        params.check_interval, bal0, e0, params.energy_tolerance,
-                                                       lim_factor, params.energy_floor, max(om2_lim, 0.0) if len(cp.master) else np.inf)
+                                                       lim_factor, params.energy_floor,
+                                                       max(om2_lim, 0.0) if len(cp.master) else np.inf, _sweeps(comp))
                     n_inc += done
                     t = t + done * dtc if done < nst else t_chunk_end
                     if len(cp.master):
@@ -274,10 +277,10 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
                         raise fail(f"step {step.name!r}, t = {t:.6g} s (increment {n_inc}): NaN in the state, "
                                    f"at {_blame(comp)}")
                     if status == 2:
-                        b = balance(st.E)
+                        b = balance(st.Es)
                         raise fail(f"step {step.name!r}, t = {t:.6g} s (increment {n_inc}): runaway energy "
                                    f"(balance error {b - bal0:.4g} N mm, largest energy term "
-                                   f"{energy_scale(st.E):.4g} N mm, work in {abs(bal0) + abs(st.E[E_WEXT]):.4g} N mm), "
+                                   f"{energy_scale(st.Es):.4g} N mm, work in {abs(bal0) + abs(st.E[E_WEXT]):.4g} N mm), "
                                    f"at {_blame(comp)}")
                     if status == 3:
                         # measured contact stiffness above what dt allows: reduce dt
@@ -288,13 +291,12 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
                                 f"(contact {model.contacts[q].name!r} stiffer than estimated)")
                         warnings.append(note)
                         dt = new_dt
-                        control_gains(comp, dt)
                         meta[f"step.{step.name}.dt"] = f"{dt:.6g}"
                         if step.target_dt > 0:
                             meta[f"step.{step.name}.note"] = "contact reduced dt below target_dt"
                 if prog is not None:
                     prog.update(task, completed=min(t, total), step=step.name, dt=f"{dt:.2e}",
-                                info=f"KE={st.E[E_KIN]:.3g} W={st.E[E_WEXT]:.3g}")
+                                info=f"KE={st.Es[E_KIN]:.3g} W={st.Es[E_WEXT]:.3g}")
                 rec.record(t, si)
                 if on_frame is not None:
                     on_frame(comp, t)
@@ -304,7 +306,7 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
                 warnings.append(f"contact pair {pair.name!r}: surfaces never met")
         meta["increments"] = n_inc
         meta["wall_s"] = f"{_time.perf_counter() - wall0:.3f}"
-        meta["energy_balance_error"] = f"{balance(st.E) - bal0:.6g}"
+        meta["energy_balance_error"] = f"{balance(st.Es) - bal0:.6g}"
         if warnings:
             meta["warnings"] = " | ".join(warnings)
         res = rec.results(True, "; ".join(warnings), meta, added)
@@ -320,30 +322,38 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
             prog.stop()
 
 
+def _sweeps(comp: Compiled) -> int:
+    """Gauss-Seidel sweeps of the control projection: 0 without active
+    controls, 1 for one, params.control_sweeps for several."""
+    ld = comp.loads
+    n = int(np.sum((ld.kind >= 2) & ld.active))
+    return 0 if n == 0 else (1 if n == 1 else comp.params.control_sweeps)
+
+
 def _python_chunk(comp: Compiled, nsteps, t0, dt, alpha, gravity, v_reg, params, bal0, e0, lim_factor,
                   om2_lim):
     """Python-level loop for models with hex bodies (same scheme as run_chunk)."""
     st, bd, cp = comp.state, comp.bodies, comp.contacts
     peak = 0.0
+    sweeps = _sweeps(comp)
     for n in range(nsteps):
-        advance(dt, alpha, bd.inv_m, bd.Ip, st.c, st.Rp, st.v, st.pi, st.F, st.T,
-                comp.nodes.inv_m, st.xn, st.vn, st.fn, st.E)
         t = t0 + (n + 1) * dt
-        compute_forces(t, dt, bd, st, comp.springs, cp, comp.loads, comp.nodes, gravity, v_reg)
+        advance(dt, t, bd, st, comp.nodes, comp.loads, sweeps)
+        compute_forces(t, dt, alpha, bd, st, comp.springs, cp, comp.loads, comp.nodes, gravity, v_reg)
         try:
             _hex_forces(comp, dt)
         except SolverError as e:
             raise SolverError(f"t = {t:.6g} s: {e}") from None
-        finish(dt, alpha, bd, st, comp.nodes)
+        finish(dt, bd, st, comp.nodes)
         if len(cp.master):
             peak = max(peak, float(cp.out[:, OUT_OMEGA2].max()))
             if peak > om2_lim:
                 return n + 1, 3, peak
         if (n + 1) % params.check_interval == 0 or n == nsteps - 1:
-            b = balance(st.E)
+            b = balance(st.Es)
             if not np.isfinite(b) or not np.isfinite(st.xn).all() or not np.isfinite(st.c).all():
                 return n + 1, 1, peak
-            if runaway(st.E, bal0, e0, params.energy_tolerance, lim_factor, params.energy_floor):
+            if runaway(st.Es, bal0, e0, params.energy_tolerance, lim_factor, params.energy_floor):
                 return n + 1, 2, peak
     return nsteps, 0, peak
 

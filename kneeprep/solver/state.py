@@ -9,7 +9,9 @@ arrays grouped in namedtuples (what the numba kernels take):
 - ``Nodes``    m_phys, inv_m (N,) of all hex nodes (global numbering: hex
   bodies in Model order)
 - ``State``    c, Rp, v, pi (bodies), xn, vn (nodes), force accumulators
-  F, T, fn, previous external loads Fext, Text, fext, energies E
+  F, T, fn, previous external loads Fext, Text, fext, running energies E,
+  the half-step velocities vh, pih, vnh of the previous increment and the
+  energy snapshot Es at the last integer step (integrate.py)
 - ``Springs``, ``Contacts``, ``Loads`` (see springs.py, contact.py, loads.py)
 
 Frames: every array is in the model frame; rigid-body points are stored as
@@ -34,13 +36,13 @@ from .springs import LAW_BLANKEVOORT, LAW_LINEAR as SPR_LINEAR
 
 Bodies = namedtuple("Bodies", "m_phys inv_m Ip Q com")
 Nodes = namedtuple("Nodes", "m_phys inv_m")
-State = namedtuple("State", "c Rp v pi xn vn F T fn Fext Text fext E")
+State = namedtuple("State", "c Rp v pi xn vn F T fn Fext Text fext E vh pih vnh Es")
 Springs = namedtuple("Springs", "law k L0 e_l c_d tension_only a_kind a_idx a_loc b_kind b_idx b_loc "
                                 "force length")
 Contacts = namedtuple("Contacts", "master slave_body v_off sv_loc sv_node sv_area g_off g_shape "
                                   "g_origin g_h sdf law lp tab_off tab mu h_min out")
-Loads = namedtuple("Loads", "kind body rel frame vec loc_a loc_b axis magnitude amp active gain_k "
-                            "gain_c ref_len amp_off amp_t amp_v value force")
+Loads = namedtuple("Loads", "kind body rel frame vec loc_a loc_b axis magnitude amp active "
+                            "ref_len amp_off amp_t amp_v value force lam_prev rate_prev")
 
 
 @dataclass
@@ -387,8 +389,7 @@ def compile_model(model: Model, params: SolverParams | None = None, sdf_cache: d
     ld = dict(kind=np.zeros(nl, np.int64), body=np.zeros(nl, np.int64), rel=np.full(nl, -1, np.int64),
               frame=np.full(nl, -1, np.int64), vec=np.zeros((nl, 3)), loc_a=np.zeros((nl, 3)),
               loc_b=np.zeros((nl, 3)), axis=np.zeros((nl, 3)), magnitude=np.zeros(nl),
-              amp=np.full(nl, -1, np.int64), active=np.zeros(nl, np.bool_), gain_k=np.zeros(nl),
-              gain_c=np.zeros(nl), ref_len=np.zeros(nl))
+              amp=np.full(nl, -1, np.int64), active=np.zeros(nl, np.bool_), ref_len=np.zeros(nl))
     for i, L in enumerate(model.loads):
         where = f"load {L.name!r}"
         if L.kind not in KIND:
@@ -443,14 +444,15 @@ def compile_model(model: Model, params: SolverParams | None = None, sdf_cache: d
                   amp_off=np.asarray(amp_off, np.int64),
                   amp_t=np.concatenate(amp_t) if amp_t else np.zeros(0),
                   amp_v=np.concatenate(amp_v) if amp_v else np.zeros(0),
-                  value=np.zeros(nl), force=np.full(nl, np.nan))
+                  value=np.zeros(nl), force=np.full(nl, np.nan), lam_prev=np.zeros(nl), rate_prev=np.zeros(nl))
 
     # initial state: reference pose at rest
     Rp0 = Q.copy()
     state = State(c=com.copy(), Rp=np.ascontiguousarray(Rp0), v=np.zeros((nb, 3)), pi=np.zeros((nb, 3)),
                   xn=np.ascontiguousarray(xn.copy()), vn=np.zeros((N, 3)), F=np.zeros((nb, 3)),
                   T=np.zeros((nb, 3)), fn=np.zeros((N, 3)), Fext=np.zeros((nb, 3)), Text=np.zeros((nb, 3)),
-                  fext=np.zeros((N, 3)), E=np.zeros(N_E))
+                  fext=np.zeros((N, 3)), E=np.zeros(N_E), vh=np.zeros((nb, 3)), pih=np.zeros((nb, 3)),
+                  vnh=np.zeros((N, 3)), Es=np.zeros(N_E))
     g = np.asarray(model.gravity, float).reshape(3)
     return Compiled(model=model, params=params, bodies=bodies, nodes=nodes_t, springs=springs,
                     contacts=contacts, loads=loads, state=state, gravity=g, body_names=names,

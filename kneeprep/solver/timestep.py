@@ -230,7 +230,7 @@ def stable_step(comp: Compiled, target_dt: float = 0.0, fixed_dt: float = 0.0,
             scaled.append(name)
     om_b, om_n, _, _ = omega2_terms(comp, contact_fraction=0.0)
     om_static = float(max(om_b.max() if len(om_b) else 0.0, om_n.max() if len(om_n) else 0.0))
-    dt = dt_s if target_dt <= 0 else min(target_dt, dt_s)
+    dt = min(dt_s, comp.params.max_dt) if target_dt <= 0 else min(target_dt, dt_s)
     if fixed_dt > 0:
         if check and fixed_dt > dt_s * (1 + 1e-9):
             raise SolverError(f"step {step_name!r}: time step {fixed_dt:g} s exceeds the stable step "
@@ -240,44 +240,3 @@ def stable_step(comp: Compiled, target_dt: float = 0.0, fixed_dt: float = 0.0,
         raise SolverError(f"step {step_name!r}: no stiffness in the model and no dt given; set SolverParams.dt")
     return StepDt(dt=float(dt), dt_stable=float(dt_s), controlling=ctrl, omega2_static=om_static,
                   added_mass=added_mass(comp), scaled=sorted(set(scaled)))
-
-
-def control_gains(comp: Compiled, dt: float) -> None:
-    """Set PD gains of prescribed motions and actuators for increment dt:
-    K = m_eff (beta / dt)^2, C = 2 sqrt(K m_eff) (critical damping)."""
-    beta = comp.params.control_stiffness
-    st, bd, ld = comp.state, comp.bodies, comp.loads
-    wc = beta / dt
-    for l in range(len(ld.kind)):
-        k = int(ld.kind[l])
-        if k < 2:
-            continue
-        b, r = int(ld.body[l]), int(ld.rel[l])
-        if k == 2:
-            Rr = st.Rp[r] @ bd.Q[r].T if r >= 0 else np.eye(3)
-            a = Rr @ ld.axis[l]
-            inv = 0.0
-            for bi in (b, r):
-                if bi >= 0 and bd.inv_m[bi] > 0:
-                    u = st.Rp[bi].T @ a
-                    inv += float((u * u / bd.Ip[bi]).sum())
-        else:
-            pa = st.c[b] + st.Rp[b] @ ld.loc_a[l]
-            if k == 3:
-                Rr = st.Rp[r] @ bd.Q[r].T if r >= 0 else np.eye(3)
-                n = Rr @ ld.axis[l]
-                pb = pa
-            else:
-                pb = st.c[r] + st.Rp[r] @ ld.loc_b[l] if r >= 0 else ld.loc_b[l]
-                d = pb - pa
-                n = d / max(np.linalg.norm(d), 1e-12)
-            inv = 0.0
-            for bi, p in ((b, pa), (r, pb)):
-                if bi >= 0:
-                    inv += float(_comp_np(st.Rp[bi], bd.Ip[bi], bd.inv_m[bi], (p - st.c[bi])[None], n[None])[0])
-        if inv <= 0:
-            raise SolverError(f"load {comp.model.loads[l].name!r}: controlled bodies are both fixed")
-        meff = 1.0 / inv
-        K = meff * wc * wc
-        ld.gain_k[l] = K
-        ld.gain_c[l] = 2.0 * np.sqrt(K * meff)
