@@ -266,3 +266,66 @@ def test_parser_on_hand_written_fragment():
     assert parsed["comments"] == ["a comment line"]
     with pytest.raises(DeckError, match="cannot read"):
         read_inp(DATA / "missing.inp")
+
+
+def _defined_and_referenced(parsed):
+    """Names and node ids a deck defines, and the ones it refers to (by keyword semantics)."""
+    defined = {"elset": set(), "nset": set(), "other": set()}
+    refs = []   # (kind, name, where)
+    nodes, elements = inp_mesh(parsed)
+    elem_ids = {e[1] for rows in elements.values() for e in rows}
+    for k in parsed["keywords"]:
+        kw, p = k["keyword"], k["params"]
+        where = f"line {k['line']} *{kw}"
+        if kw == "ELEMENT" and "ELSET" in p:
+            defined["elset"].add(p["ELSET"].upper())
+        if kw == "ELSET":
+            defined["elset"].add(p["ELSET"].upper())
+            refs += [("elset", v, where) for row in k["data"] for v in row if isinstance(v, str)]
+        if kw == "NSET":
+            defined["nset"].add(p["NSET"].upper())
+            refs += [("node", v, where) for row in k["data"] for v in row if isinstance(v, int)]
+        if "NAME" in p and kw != "STEP":
+            defined["other"].add(p["NAME"].upper())
+        for key, kind in (("ELSET", "elset"), ("NSET", "nset"), ("TIE NSET", "nset"), ("MATERIAL", "other"),
+                          ("ORIENTATION", "other"), ("BEHAVIOR", "other"), ("AMPLITUDE", "other"),
+                          ("INTERACTION", "other"), ("TABLE", "other"), ("TIME POINTS", "other")):
+            if key in p and kw not in ("ELEMENT", "ELSET", "NSET"):
+                refs.append((kind, p[key], where))
+        for key in ("REF NODE", "ROT NODE"):
+            if key in p:
+                refs.append(("node", int(p[key]), where))
+        if kw in ("CLOAD", "BOUNDARY"):
+            refs += [("node", row[0], where) for row in k["data"]]
+        if kw == "CONTACT PAIR":
+            refs += [("other", v, where) for v in k["data"][0]]
+        if kw == "SURFACE":
+            for row in k["data"]:
+                if p.get("TYPE", "ELEMENT").upper() == "NODE":
+                    refs.append(("nset", row[0], where))
+                elif isinstance(row[0], str):
+                    refs.append(("elset", row[0], where))
+                else:
+                    assert row[0] in elem_ids, (where, row)
+        if kw in ("CONNECTOR MOTION", "DLOAD"):
+            refs += [("elset", row[0], where) for row in k["data"]]
+        if kw == "ORIENTATION" and "DEFINITION" in p:
+            refs.append(("other", k["data"][0][0], where))
+        if kw == "CONNECTOR SECTION" and len(k["data"]) > 1:
+            refs.append(("other", k["data"][1][0], where))
+    for rows in elements.values():
+        refs += [("node", n, f"element {e}") for _, e, conn in rows for n in conn]
+    return defined, refs, nodes
+
+
+@pytest.mark.parametrize("dialect", ["abaqus", "calculix"])
+def test_every_reference_in_the_deck_resolves(tmp_path, dialect):
+    p = tmp_path / "tiny.inp"
+    write_inp(tiny_model(), p, dialect=dialect)
+    defined, refs, nodes = _defined_and_referenced(read_inp(p))
+    assert len(refs) > 100
+    for kind, name, where in refs:
+        if kind == "node":
+            assert name in nodes, f"{where}: node {name} not defined"
+        else:
+            assert str(name).upper() in defined[kind], f"{where}: {kind} {name!r} not defined"
