@@ -93,7 +93,7 @@ def test_sphere_on_plane_force_overclosure_curve(sphere, plane):
     for delta in (0.2, 0.5, 1.0, 2.0):
         comp = compile_model(_pair_model(sphere, plane, delta), SolverParams(sdf_spacing=0.5), sdf_cache=cache)
         st = comp.state
-        compute_forces(0.0, 0.0, comp.bodies, st, comp.springs, comp.contacts, comp.loads, comp.nodes,
+        compute_forces(0.0, 0.0, 0.0, comp.bodies, st, comp.springs, comp.contacts, comp.loads, comp.nodes,
                        comp.gravity, 1.0)
         out = comp.contacts.out[0]
         Fz = out[2]
@@ -143,7 +143,7 @@ def test_action_reaction_two_free_bodies_with_friction(sphere, plane):
     st.v[1] = [30.0, -10.0, -2.0]      # sphere slides and sinks
     st.pi[1] = comp.bodies.Ip[1] * (comp.bodies.Q[1].T @ np.array([0.5, 1.0, -0.3]))
     st.v[0] = [-1.0, 2.0, 0.0]
-    compute_forces(0.0, 1e-5, comp.bodies, st, comp.springs, comp.contacts, comp.loads, comp.nodes,
+    compute_forces(0.0, 1e-5, 0.0, comp.bodies, st, comp.springs, comp.contacts, comp.loads, comp.nodes,
                    comp.gravity, 1.0)
     Ft = st.F[0] + st.F[1]
     assert np.abs(Ft).max() < 1e-10 * np.abs(st.F[1]).max()
@@ -163,7 +163,7 @@ def test_exponential_and_tabular_pairs_run(sphere, plane):
     for law, prm, tab in (("exponential", {"p0": 0.5, "c0": 0.2}, None),
                           ("tabular", {}, np.array([[0.0, 0.0], [0.2, 1.0], [1.0, 20.0]]))):
         comp = compile_model(_pair_model(sphere, plane, 0.4, law=law, params=prm, table=tab))
-        compute_forces(0.0, 0.0, comp.bodies, comp.state, comp.springs, comp.contacts, comp.loads,
+        compute_forces(0.0, 0.0, 0.0, comp.bodies, comp.state, comp.springs, comp.contacts, comp.loads,
                        comp.nodes, comp.gravity, 1.0)
         Fz = comp.contacts.out[0, 2]
         # independent quadrature of the law over the cap (cap-surface measure):
