@@ -191,8 +191,11 @@ class _Names:
 
 
 class _Writer:
-    def __init__(self, model, dialect, procedure, spring_node_mass, toe_points, material_form, spring_form):
+    def __init__(self, model, dialect, procedure, spring_node_mass, toe_points, material_form, spring_form,
+                 rigid_shell_modulus=None):
         self.m = model
+        self.shell_E = rigid_shell_modulus if rigid_shell_modulus is not None else (
+            1e5 if procedure == "static" else 1e-3)
         self.ccx = dialect == "calculix"
         self.dialect, self.procedure = dialect, procedure
         self.spring_node_mass = spring_node_mass
@@ -351,7 +354,9 @@ class _Writer:
             self.model_lines.append(f"*ELSET, ELSET={B}_SURF")
             self.model_lines += [", ".join(f"{self.N(b.name, s)}" for s in b.surfaces)]
             if self.ccx:
-                self.model_lines += [f"*SHELL SECTION, ELSET={B}_SURF, MATERIAL=KP_RIGID_DUMMY", _f(0.1)]
+                # OFFSET=0.5: the SPOS face of the expanded shell lies in the triangle plane
+                self.model_lines += [f"*SHELL SECTION, ELSET={B}_SURF, MATERIAL=KP_RIGID_DUMMY, OFFSET=0.5",
+                                     _f(0.1)]
         # mass and inertia
         if b.fixed or b.mass <= 0:
             return
@@ -411,8 +416,11 @@ class _Writer:
     def materials(self):
         used = {h.material for h in self.m.hex_bodies}
         if self.ccx and any(b.surfaces for b in self.m.bodies):
-            self.model_lines += ["** soft, light dummy material of the rigid S3 shells (sets no real stiffness)",
-                                 "*MATERIAL, NAME=KP_RIGID_DUMMY", "*ELASTIC", "0.001, 0.", "*DENSITY", "1e-12"]
+            self.model_lines += ["** light dummy material of the rigid S3 shells: CalculiX expands shells and the",
+                                 "** expanded nodes follow the body through this material (stiff for static",
+                                 "** contact; soft in explicit, where it would otherwise set the time step)",
+                                 "*MATERIAL, NAME=KP_RIGID_DUMMY", "*ELASTIC", _line([self.shell_E, 0.0]),
+                                 "*DENSITY", "1e-12"]
         for mat in self.m.materials:
             name = self.N.claim(self.N(mat.name), f"material {mat.name}")
             p = mat.params
@@ -814,7 +822,8 @@ def inertia_points(mass: float, com, inertia):
 
 def write_inp(model: M.Model, path: str | os.PathLike, dialect: str = "abaqus", procedure: str = "explicit",
               provenance: dict | None = None, spring_node_mass: float = 1e-7, toe_points: int = 20,
-              material_form: str | None = None, spring_form: str | None = None) -> list[str]:
+              material_form: str | None = None, spring_form: str | None = None,
+              rigid_shell_modulus: float | None = None) -> list[str]:
     """Write ``model`` as an Abaqus/CalculiX input deck, atomically.
 
     Parameters
@@ -835,6 +844,9 @@ def write_inp(model: M.Model, path: str | os.PathLike, dialect: str = "abaqus", 
     spring_form : "connector" | "springa", optional
         CONN3D2 + connector behaviour (Abaqus default) or SPRINGA + ``*SPRING,
         NONLINEAR`` (CalculiX default).
+    rigid_shell_modulus : float, MPa, optional
+        CalculiX only: modulus of the dummy material of the rigid S3 shells (default 1e5 for
+        ``procedure="static"``, 1e-3 for explicit, see docs/abaqus-deck.md).
 
     Returns
     -------
@@ -856,7 +868,8 @@ def write_inp(model: M.Model, path: str | os.PathLike, dialect: str = "abaqus", 
     problems = check_model(model)
     if problems:
         raise DeckError(f"{path}: model {model.name!r} is invalid:\n  " + "\n  ".join(problems))
-    w = _Writer(model, dialect, procedure, spring_node_mass, toe_points, material_form, spring_form)
+    w = _Writer(model, dialect, procedure, spring_node_mass, toe_points, material_form, spring_form,
+                rigid_shell_modulus)
     _FIELD["max"] = 20 if dialect == "calculix" else None
     try:
         text = w.write(provenance)
