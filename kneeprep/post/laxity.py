@@ -35,8 +35,9 @@ def laxity_envelope(table: dict[str, np.ndarray], dof: str, bin_deg: float = 5.0
     table : kinematics table (tf_flexion_deg, the dof's load and displacement columns)
     dof : "ap" (mm under N), "vv" or "ie" (deg under N m)
     bin_deg : frames are grouped by flexion rounded to this step (deg)
-    peak_fraction : a frame is at the positive (negative) peak when its load
-        is at least this fraction of the table's largest (smallest) load
+    peak_fraction : a bin has a positive (negative) peak when its largest
+        (smallest) load reaches this fraction of the table's; its peak frames
+        are those within 0.5 % of the bin's extreme load
     zero_fraction : a frame is unloaded when |load| <= this fraction of the peak
 
     Returns
@@ -63,11 +64,20 @@ def laxity_envelope(table: dict[str, np.ndarray], dof: str, bin_deg: float = 5.0
     rows = {k: [] for k in ENVELOPE_COLUMNS}
     for b in np.unique(bins):
         m = bins == b
-        pos = m & (L >= peak_fraction * lmax) & (lmax > 0)
-        neg = m & (L <= peak_fraction * lmin) & (lmin < 0)
-        zer = m & (np.abs(L) <= zero_fraction * peak)
+        # the peak frames of this bin: within 0.5 % of its largest (smallest) load, which must reach
+        # peak_fraction of the table's
+        bmax, bmin = L[m].max(), L[m].min()
+        pos = m & (L >= 0.995 * bmax) & (bmax > 0) & (bmax >= peak_fraction * lmax)
+        neg = m & (L <= 0.995 * bmin) & (bmin < 0) & (bmin <= peak_fraction * lmin)
         if not (pos.any() or neg.any()):
             continue
+        # the unloaded reference: the last unloaded frame before the load first rises in this bin
+        idx = np.flatnonzero(m)
+        loaded = idx[np.abs(L[idx]) > zero_fraction * peak]
+        before = idx[(idx < loaded[0]) & (np.abs(L[idx]) <= zero_fraction * peak)] if len(loaded) else idx[:0]
+        zer = np.zeros_like(m)
+        if len(before):
+            zer[before[-1]] = True
         mean = lambda s: float(np.mean(D[s])) if s.any() else np.nan  # noqa: E731
         rows["flexion_deg"].append(float(b))
         rows["load_pos"].append(float(np.mean(L[pos])) if pos.any() else np.nan)

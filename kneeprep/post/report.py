@@ -332,7 +332,7 @@ def _fig_laxity(plt, envelopes, colours, literature, path, dpi) -> bool:
     dofs = [d for d in ("ap", "vv", "ie") if any(d in e for e in envelopes.values())]
     if not dofs:
         return False
-    fig, axs = plt.subplots(2, len(dofs), figsize=(4.6 * len(dofs) + 0.8, 7.0), squeeze=False, sharex="col",
+    fig, axs = plt.subplots(2, len(dofs), figsize=(4.6 * len(dofs) + 0.8, 7.0), squeeze=False,
                             constrained_layout=True)
     names = {"ap": ("Anterior (+) / posterior (-) from unloaded (mm)", "Total AP laxity (mm)"),
              "vv": ("Valgus (+) / varus (-) from unloaded (deg)", "Total VV laxity (deg)"),
@@ -359,6 +359,10 @@ def _fig_laxity(plt, envelopes, colours, literature, path, dpi) -> bool:
             ax = bot if r["kind"] == "total" else top
             y = -r["value"] if r["kind"] == "internal" else r["value"]
             ax.plot(r["flexion_deg"], y, mk, color="0.3", mfc="none", ms=7, mew=1.2)
+        lo = min(a.get_xlim()[0] for a in (top, bot))
+        hi = max(a.get_xlim()[1] for a in (top, bot))
+        top.set_xlim(lo, hi)
+        bot.set_xlim(lo, hi)
         top.set_ylabel(names[d][0])
         bot.set_ylabel(names[d][1])
         bot.set_xlabel("Tibiofemoral flexion (deg)")
@@ -565,7 +569,8 @@ def write_report(source, out_dir, *, measured: dict | None = None, title: str | 
         parts = ""
         if _fig_laxity(plt, envelopes, colours, lit, out / "fig_laxity.png", dpi):
             figures.append("fig_laxity.png")
-            parts = fig_html("fig_laxity.png", "Laxity envelopes with literature reference values")
+            parts = fig_html("fig_laxity.png", "Laxity envelopes with literature reference values (top: displacement "
+                             "from the unloaded position before loading, which is disp_zero in the table below)")
         sections.append("<h2>Laxity envelopes</h2>" + parts +
                         "<p>Displacements at the positive and negative load peaks and at zero load, per flexion bin "
                         "(AP in mm, VV and IE in deg; <a href=\"laxity_envelopes.csv\">laxity_envelopes.csv</a>).</p>"
