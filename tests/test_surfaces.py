@@ -188,6 +188,34 @@ def test_surface_report_sphere():
     assert "distance_to_voxel_boundary" not in bare and bare["area_mm2"] == rep["area_mm2"]
 
 
+def _glue(points, faces):
+    """Add a face that makes edge (f0[0], f0[1]) non-manifold (three faces)."""
+    faces = np.asarray(faces)
+    return np.asarray(points), np.vstack([faces, [[faces[0, 0], faces[0, 1], faces[5, 2]]]])
+
+
+def test_decimation_falls_back_when_non_manifold(monkeypatch):
+    import fast_simplification
+    import pyvista as pv
+
+    s = _icosphere(10.0, 5)  # mean edge ~0.3 mm
+    monkeypatch.setattr(fast_simplification, "simplify",
+                        lambda p, f, target_reduction: _glue(p, f))
+    v, f = S._decimate(s.vertices, s.faces, 0.8)  # VTK quadric decimation takes over
+    assert S.is_watertight(f) and len(f) < 0.3 * len(s.faces)
+    orig = pv.PolyData.decimate
+    monkeypatch.setattr(pv.PolyData, "decimate", lambda self, *a, **k: pv.PolyData(
+        *_glue_pd(orig(self, *a, **k))))
+    with pytest.warns(RuntimeWarning, match="full-resolution"):
+        v, f = S._decimate(s.vertices, s.faces, 0.8)
+    assert len(f) == len(s.faces)
+
+
+def _glue_pd(pd):
+    p, f = _glue(pd.points, np.asarray(pd.faces).reshape(-1, 4)[:, 1:])
+    return p, np.hstack([np.full((len(f), 1), 3), f]).ravel()
+
+
 def test_folded_edges():
     v = np.array([(0, 0, 0), (1, 0, 0), (0, 1, 0), (1, 1, 0)], float)
     f = np.array([[0, 1, 2], [2, 1, 3]])

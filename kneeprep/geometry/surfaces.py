@@ -214,8 +214,8 @@ def _decimate(v, f, target_edge: float | None):
 
     fast-simplification first (fast); its collapses occasionally glue two close
     sheets along an edge (a non-manifold edge).  Then VTK's vtkQuadricDecimation
-    (volume preserving, slower) is tried, then a milder fast-simplification
-    reduction; if every try fails the undecimated mesh is kept (RuntimeWarning).
+    (volume preserving, slower) is tried, then milder reductions (1.1, 1.25, 1.5 x
+    the faces); if every try fails the undecimated mesh is kept (RuntimeWarning).
     """
     if target_edge is None:
         return v, f
@@ -242,7 +242,11 @@ def _decimate(v, f, target_edge: float | None):
         out = pd.decimate(1.0 - k, volume_preservation=True)
         return np.asarray(out.points), np.asarray(out.faces).reshape(-1, 4)[:, 1:]
 
-    for method, k in ((fast, keep), (vtk_quadric, keep), (fast, min(0.97, keep * 1.25))):
+    for method, factor in ((fast, 1.0), (vtk_quadric, 1.0), (fast, 1.1), (fast, 1.25),
+                           (vtk_quadric, 1.25), (fast, 1.5)):
+        k = keep * factor
+        if k >= 0.98:
+            break
         v2, f2 = method(k)
         v2, f2 = _repair(np.asarray(v2, dtype=float), np.asarray(f2, dtype=np.int64))
         if is_watertight(f2):
