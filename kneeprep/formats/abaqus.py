@@ -500,7 +500,8 @@ class _Writer:
         tab = spring_table(s, L, self.toe_points)
         name = self.N.claim(self.N("SPR", s.name), f"spring {s.name}")
         desc = (f"** spring {s.name} ({s.structure}, {s.law}): k={_f(s.stiffness)}, L0={_f(s.slack_length)}, "
-                f"e_l={_f(s.linear_strain)}, L_ref={_f(L)}, reference strain={_f(L / s.slack_length - 1) if s.slack_length else 'n/a'}")
+                f"e_l={_f(s.linear_strain)}, L_ref={_f(L)}, reference strain={_f(L / s.slack_length - 1) if s.slack_length else 'n/a'}"
+                + (", attachments estimated from an atlas" if s.estimated else ""))
         self.model_lines.append(desc)
         if self.spring_form == "springa":
             self.elements("SPRINGA", name, [[na, nb]])

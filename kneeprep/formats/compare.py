@@ -24,7 +24,8 @@ def model_diff(a, b, path: str = "model") -> list[str]:
     list of str
         One line per difference, e.g. ``"model.springs[2].stiffness: 10.0 != 11.0"``;
         empty when the two are identical (arrays: same dtype, shape and bit-equal
-        values, NaN equal to NaN).
+        values, NaN equal to NaN; Python int and float scalars compare by value,
+        since the deck stores float fields as float64).
     """
     out: list[str] = []
     _diff(a, b, path, out)
@@ -66,6 +67,12 @@ def _diff(a, b, path, out):
             return
         for i, (x, y) in enumerate(zip(a, b)):
             _diff(x, y, f"{path}[{i}]", out)
+        return
+    num = (int, float)
+    if (isinstance(a, num) and isinstance(b, num) and not isinstance(a, bool) and not isinstance(b, bool)):
+        # a scalar field annotated float may hold an int; compare by value
+        if not (a == b or (np.isnan(a) and np.isnan(b))):
+            out.append(f"{path}: {a!r} != {b!r}")
         return
     if type(a) is not type(b):
         out.append(f"{path}: type {type(a).__name__} != {type(b).__name__} ({a!r} vs {b!r})")
