@@ -163,7 +163,7 @@ def _num(v) -> str:
         return str(v)
     if not np.isfinite(f):
         return ""
-    return f"{f:.2f}"
+    return "0.00" if abs(f) < 0.005 else f"{f:.2f}"
 
 
 def _rng(a):
@@ -184,7 +184,8 @@ def _html_table(header, rows, cls="data", table_id=None) -> str:
     idattr = f' id="{html.escape(table_id)}"' if table_id else ""
     h = "".join(f"<th>{html.escape(str(c))}</th>" for c in header)
     body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in r) + "</tr>" for r in rows)
-    return f'<table class="{cls}"{idattr}><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>'
+    return (f'<div class="scroll"><table class="{cls}"{idattr}><thead><tr>{h}</tr></thead>'
+            f"<tbody>{body}</tbody></table></div>")
 
 
 def _savefig(fig, path: Path, dpi: int) -> None:
@@ -380,7 +381,7 @@ def _fig_laxity(plt, envelopes, colours, literature, path, dpi) -> bool:
 # ------------------------------------------------------------ tables ----
 def _summary_rows(cases) -> list[list[str]]:
     rows = []
-    for (cond, case), e in cases.items():
+    for (cond, case), e in sorted(cases.items(), key=lambda kv: (_natural_key(kv[0][1]), _cond_key(kv[0][0]))):
         k, f = e["kinematics"], e["forces"] or {}
         get = lambda t, c: t.get(c, np.array([np.nan]))  # noqa: E731
         fl, ap = _rng(get(k, "tf_flexion_deg")), _rng(get(k, "tf_anterior_mm"))
@@ -504,8 +505,8 @@ def write_report(source, out_dir, *, measured: dict | None = None, title: str | 
             name = f"fig_{safe}_{kind}_kinematics.png"
             if _fig_kinematics(plt, case, entries, colours, labels, out / name, dpi, ov if kind == "tf" else None):
                 figures.append(name)
-                parts.append(fig_html(name, f"{kind.upper()} kinematics, {case} (against flexion the settle frames "
-                                        "before the sweep are not drawn; the CSV has every frame)"))
+                parts.append(fig_html(name, f"{kind.upper()} kinematics, {case} (in plots against flexion the settle "
+                                        "frames before the sweep are not drawn; the CSV has every frame)"))
         name = f"fig_{safe}_ligaments.png"
         if _fig_ligaments(plt, case, entries, out / name, dpi):
             figures.append(name)
@@ -608,7 +609,7 @@ table {{ border-collapse: collapse; font-size: 0.8em; margin: 0.5em 0; }}
 td, th {{ border: 1px solid #ccc; padding: 2px 6px; text-align: right; }}
 th {{ background: #f2f2f2; }} table.prov td {{ text-align: left; font-family: monospace; }}
 figure {{ margin: 1em 0; }} img {{ max-width: 100%; }} figcaption {{ font-size: 0.85em; color: #555; }}
-.sw {{ display: inline-block; width: 1.2em; height: 0.7em; margin: 0 0.3em 0 1em; }} .warn {{ color: #b00; }}
+.scroll {{ overflow-x: auto; }} .sw {{ display: inline-block; width: 1.2em; height: 0.7em; margin: 0 0.3em 0 1em; }} .warn {{ color: #b00; }}
 </style></head><body>
 <h1>{html.escape(title)}</h1>
 <p>Side: {html.escape(str(spec.get('side', 'see tables')))}. Conditions: {legend}.
