@@ -1,6 +1,7 @@
 """Regenerate the figures and numbers quoted in docs/model.md.
 
-    /work/venv/bin/python docs/model_figures.py
+    /work/venv/bin/python docs/model_figures.py          # figure + SIMM numbers (seconds)
+    /work/venv/bin/python docs/model_figures.py --peer   # + the peer anterior-laxity run (minutes)
 
 Writes docs/model_blankevoort_opensim.png (kneeprep Blankevoort law vs OpenSim's
 Blankevoort1991Ligament, strain -0.05..0.2) and prints the SIMM reference-strain comparison of the
@@ -81,5 +82,33 @@ def main():
         print(f"  {n:7s} {w:10s} straight {a:+.4f}  SIMM {b:+.4f}  diff {a - b:+.4f}")
 
 
+def peer_anterior_laxity():
+    """Run the lenhart2015 peer anterior-laxity protocol (intact and ACL-deficient) with the bundled
+    solver and print the tibial origin in the femur frame next to COMAK's knee_tx/ty/tz."""
+    import csv
+
+    from kneeprep.model.assemble import LENHART2015_DIR, build_lenhart2015_model
+    from kneeprep.model.conditions import apply_condition
+    from kneeprep.model.loads import make_case
+    from kneeprep.model.params import ConditionParams
+    from kneeprep.solver.run import run_model
+    ref = LENHART2015_DIR / "reference_simulations" / "anterior_laxity"
+    base = build_lenhart2015_model()
+    for cond, fname in (("intact", "healthy_states.csv"), ("acl_deficient", "acld_states.csv")):
+        m = make_case(base, {"kind": "anterior_laxity_peer", "name": "peer", "load_file": str(ref / "external_loads.csv")})
+        m = apply_condition(m, ConditionParams(name=cond, preset=cond))
+        res = run_model(m, progress=False, write_vtk=False)
+        T = res.body_poses[:, res.body_names.index("tibia")]
+        rows = [r for r in csv.reader(open(ref / fname)) if not r[0].startswith("#")]
+        a = np.array(rows[1:], float)
+        print(cond)
+        for t in (1.5, 2.0, 2.5, 3.0):
+            i, j = np.argmin(abs(res.time - t)), np.argmin(abs(a[:, 0] - t))
+            print(f"  t={t}: kneeprep tibial origin {np.round(T[i, :3, 3], 2)} mm | COMAK knee_t[xyz] {np.round(a[j, 4:7], 2)} mm")
+
+
 if __name__ == "__main__":
+    import sys
     main()
+    if "--peer" in sys.argv:
+        peer_anterior_laxity()
