@@ -105,3 +105,17 @@ def test_frames_from_landmarks():
         frames.frames_from_landmarks({"medial_epicondyle": [0, 0, -1]}, "right")
     with pytest.raises(KneeprepError, match="ankle_centre or medial_malleolus"):
         frames.frames_from_landmarks({"medial_plateau": [0, 0, -1], "lateral_plateau": [0, 0, 1]}, "right")
+
+
+def test_frames_in_global_tolerates_integrator_drift_only():
+    from scipy.spatial.transform import Rotation as Rot
+    P = np.tile(np.eye(4), (2, 1, 1))
+    P[:, :3, :3] = Rot.from_rotvec([[0.1, 0.2, 0.3], [0.0, 0.5, 0.0]]).as_matrix()
+    drift = P.copy()
+    drift[:, :3, :3] *= 1 + 2e-6                      # round-off size: projected back onto a rotation
+    G = frames.frames_in_global(drift, np.eye(4))
+    np.testing.assert_allclose(G, P, atol=1e-9)
+    bad = P.copy()
+    bad[1, :3, :3] *= 1.01
+    with pytest.raises(KneeprepError, match="body_poses: frame 1 is not a rigid"):
+        frames.frames_in_global(bad, np.eye(4))

@@ -267,7 +267,19 @@ def frames_in_global(body_poses: np.ndarray, anatomical_frame: np.ndarray) -> np
     -------
     (n, 4, 4) anatomical frame in the model frame at each output frame.
     """
-    P = check_frame(body_poses, "body_poses")
+    P = np.array(body_poses, dtype=float, copy=True)
+    if P.ndim == 3 and P.shape[1:] == (4, 4):
+        # integrators accumulate round-off in the rotation blocks: project onto the nearest rotation when
+        # the drift is small (<= 1e-4), let check_frame reject anything worse
+        R = P[:, :3, :3]
+        ok = np.all(np.isfinite(R), axis=(1, 2))
+        if ok.any():
+            err = np.linalg.norm(np.einsum("nji,njk->nik", R[ok], R[ok]) - np.eye(3), axis=(1, 2))
+            fix = np.flatnonzero(ok)[(err > 0) & (err <= 1e-4)]
+            if len(fix):
+                U, _, Vt = np.linalg.svd(R[fix])
+                P[fix, :3, :3] = U @ Vt
+    P = check_frame(P, "body_poses")
     A = check_frame(anatomical_frame, "anatomical_frame")[0]
     return P @ A
 
