@@ -304,3 +304,15 @@ def test_transforms_csv_reads_like_sto(tmp_path):
     assert list(a) == list(b)
     for k in a:
         np.testing.assert_allclose(a[k], b[k], atol=1e-9, err_msg=k)
+
+
+def test_anatomical_frame_override_moves_only_translations():
+    model, res, truth = make_case("right", n=9)
+    A = model.body("patella").anatomical_frame.copy()
+    A2 = A.copy()
+    A2[:3, 3] = A[:3, 3] + A[:3, 0] * 10.0             # origin 10 mm further anterior on the patella
+    a = tables.kinematics_table(model, res)
+    b = tables.kinematics_table(model, res, anatomical={"patella": A2})
+    for k in ("pf_flexion_deg", "pf_lateral_spin_deg", "pf_lateral_tilt_deg", "tf_anterior_mm"):
+        np.testing.assert_allclose(b[k], a[k], atol=1e-9)
+    assert np.abs(b["pf_anterior_mm"] - a["pf_anterior_mm"]).max() > 1.0

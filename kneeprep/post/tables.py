@@ -251,11 +251,14 @@ def sto_kinematics(path, side: str = "right", femur: str = "femur_distal_r", tib
 
 
 # ------------------------------------------------- from Model + Results ----
-def anatomical_frames(model, results, names: dict[str, str] | None = None) -> dict[str, np.ndarray]:
+def anatomical_frames(model, results, names: dict[str, str] | None = None,
+                      anatomical: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """Anatomical frames (n, 4, 4) in the model frame of femur, tibia and (if present) patella.
 
     ``names`` maps the roles "femur", "tibia", "patella" to body names
-    (default: the same names).
+    (default: the same names).  ``anatomical`` optionally replaces a role's
+    ``RigidBody.anatomical_frame`` with a (4, 4) frame (model frame,
+    reference pose), e.g. to put the patellar origin at the patella.
     """
     names = {"femur": "femur", "tibia": "tibia", "patella": "patella", **(names or {})}
     out = {}
@@ -267,7 +270,8 @@ def anatomical_frames(model, results, names: dict[str, str] | None = None) -> di
                 continue
             raise KneeprepError(f"{role} body {bname!r} missing from the {'model' if not have_model else 'results'}")
         i = results.body_names.index(bname)
-        out[role] = frames_in_global(results.body_poses[:, i], model.body(bname).anatomical_frame)
+        A = (anatomical or {}).get(role, model.body(bname).anatomical_frame)
+        out[role] = frames_in_global(results.body_poses[:, i], A)
     return out
 
 
@@ -280,7 +284,8 @@ def _side(model, side):
 
 
 def kinematics_table(model, results, side: str | None = None, translation: str = "floating",
-                     names: dict[str, str] | None = None) -> dict[str, np.ndarray]:
+                     names: dict[str, str] | None = None,
+                     anatomical: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """Kinematics table of a simulation (results contract columns, then extras).
 
     Parameters
@@ -290,6 +295,7 @@ def kinematics_table(model, results, side: str | None = None, translation: str =
     side : "right"/"left"; default ``model.meta["side"]``
     translation : Grood-Suntay translation convention (see kinematics)
     names : role -> body name overrides (femur, tibia, patella)
+    anatomical : role -> (4, 4) anatomical frame overrides (see anatomical_frames)
 
     Returns
     -------
@@ -300,7 +306,7 @@ def kinematics_table(model, results, side: str | None = None, translation: str =
     on the tibia or femur exist).  Each (n,).
     """
     side = _side(model, side)
-    fr = anatomical_frames(model, results, names)
+    fr = anatomical_frames(model, results, names, anatomical)
     n = len(results.time)
     table = {"time_s": np.asarray(results.time, float)}
     table.update(grood_suntay(fr["femur"], fr["tibia"], side, translation))
@@ -325,12 +331,13 @@ def kinematics_table(model, results, side: str | None = None, translation: str =
     return table
 
 
-def forces_table(model, results, side: str | None = None, names: dict[str, str] | None = None) -> dict[str, np.ndarray]:
+def forces_table(model, results, side: str | None = None, names: dict[str, str] | None = None,
+                 anatomical: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """Forces table: time_s, tf_flexion_deg (for plotting), quadriceps_N, <structure>_N, the
     total-ligament-force split (lig_*), and all contact outputs with centres of pressure
     (see kneeprep.post.forces).  Each (n,)."""
     side = _side(model, side)
-    fr = anatomical_frames(model, results, names)
+    fr = anatomical_frames(model, results, names, anatomical)
     nm = {"femur": "femur", "tibia": "tibia", "patella": "patella", **(names or {})}
     table = {"time_s": np.asarray(results.time, float),
              "tf_flexion_deg": grood_suntay(fr["femur"], fr["tibia"], side)["tf_flexion_deg"]}
