@@ -267,6 +267,12 @@ def test_against_opensim_customjoint(tmp_path):
     np.testing.assert_allclose(out["tf_anterior_mm"], q[:, 3], atol=1e-9)
     np.testing.assert_allclose(out["tf_superior_mm"], q[:, 4], atol=1e-9)
     np.testing.assert_allclose(out["tf_lateral_mm"], q[:, 5], atol=1e-9)
+    # a left knee posed by the same joint (OpenSim keeps z to the right for both legs): mirrored signs
+    left = grood_suntay(Tf, Tt, "left", translation="femoral")
+    np.testing.assert_allclose(left["tf_flexion_deg"], -np.degrees(q[:, 0]), atol=1e-9)
+    np.testing.assert_allclose(left["tf_valgus_deg"], np.degrees(q[:, 1]), atol=1e-9)
+    np.testing.assert_allclose(left["tf_external_deg"], np.degrees(q[:, 2]), atol=1e-9)
+    np.testing.assert_allclose(left["tf_lateral_mm"], -q[:, 5], atol=1e-9)
     # the converter of OpenSim-JAM coordinates (lenhart2015 sign: rotation angle = -knee_flex_r) gives the same
     # table as Grood-Suntay on OpenSim's own poses, in every translation convention
     from kneeprep.post.trials import opensim_coordinates_table
