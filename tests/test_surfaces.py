@@ -232,6 +232,30 @@ def test_empty_label_raises():
         S.label_to_surface(img, 7)
 
 
+def test_one_voxel_wire():
+    """Smoothing cannot keep a one-voxel wire: a clear error naming the structure; without
+    smoothing it meshes."""
+    import SimpleITK as sitk
+
+    a = np.zeros((12, 12, 30), np.uint8)
+    a[6, 6, 5:25] = 1
+    img = sitk.GetImageFromArray(a)
+    with pytest.raises(MeshError, match="'wire' \\(label 1\\).*volume"):
+        S.label_to_surface(img, 1, SurfaceParams(), name="wire")
+    surf = S.label_to_surface(img, 1, SurfaceParams(presmooth_sigma_vox=0.0, smoothing="none"))
+    assert S.is_watertight(surf.faces)
+    assert S.mesh_volume(surf.vertices, surf.faces) == pytest.approx(
+        S.mesh_volume(*(lambda r: (r.vertices, r.faces))(S.voxel_boundary_surface(img, 1))))
+
+
+def test_run_surfaces_missing_labels(tmp_path):
+    from kneeprep.errors import KneeprepError
+
+    with pytest.raises(KneeprepError, match="nope.nii.gz"):
+        S.run_surfaces(tmp_path / "nope.nii.gz", {"femur": 5}, SurfaceParams(), tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
 @pytest.mark.parametrize("suffix", S.SURFACE_SUFFIXES)
 def test_surface_io_roundtrip(tmp_path, suffix):
     s = _icosphere(5.0, 3)
