@@ -154,6 +154,9 @@ def springs_from_table(table_path, lig: LigamentsParams, structures: list[str] |
     Slack length from the table (``slack_from='table'``) or from the reference-strain column.
     Rows whose group is not a library structure are skipped and reported."""
     rows = read_ligament_table(table_path)
+    for name in list(structures or []) + list(lig.overrides):
+        if name not in LIBRARY:
+            raise KneeprepError(f"ligaments: unknown structure {name!r}; known: {', '.join(LIBRARY)}")
     springs, skipped = [], []
     for r in rows:
         s = structure_of_group(r.group, r.point_a, r.body_a, r.point_b)
