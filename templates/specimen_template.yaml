@@ -57,7 +57,7 @@ registration:
   min_step: 0.0001
 
   # Maximum iterations per pyramid level.
-  iterations: 300
+  iterations: 100
 
   # After initialisation, the MR box mapped into the CT frame must cover at least this fraction of
   # the smaller of the two boxes, else ImageError.
@@ -163,6 +163,11 @@ surfaces:
     # Never refines.
     target_edge_mm: 0.8
 
+    # Taubin iteration pairs after decimation; they relax the sliver triangles quadric decimation
+    # leaves (triangles with a corner below 10 deg: about 2 % -> 0.5 %) at a cost of < 0.01 mm in
+    # distance.
+    post_smoothing_iterations: 3
+
     # Keep only the largest connected component of the label (drops stray voxels) before meshing.
     keep_largest_component: true
 
@@ -252,6 +257,11 @@ ligaments:
 
   # Map missing attachments from the atlas table (estimated=True).
   atlas: true
+
+  # Atlas bundles: slack lengths from the atlas reference strains in the atlas's reference joint
+  # pose (bones placed relative to the femur as in the atlas), not in the imaged pose (which may
+  # be flexed).
+  atlas_reference_pose: true
 
   # Snap attachment points onto their bone surface (closest point).
   snap: true
@@ -400,11 +410,19 @@ materials:
   # tonne/mm^3 (about 1.9 g/cm^3, cortical-bone apparent density).
   bone_density: 1.9e-09
 
-  # tonne/mm^3 (assumed).
-  cartilage_density: 1.1e-09
-
   # Body held fixed (ground).
   fixed_body: "femur"
+
+  # Bone anatomical frames (x anterior, y superior, z = x cross y): identity (surfaces already in
+  # an anatomical frame, e.g. lenhart2015), landmarks (femur_medial_epicondyle,
+  # femur_lateral_epicondyle, femur_proximal; tibia_medial_plateau, tibia_lateral_plateau,
+  # tibia_distal), atlas (rigid ICP to the lenhart2015 bones), auto = landmarks where given, else
+  # atlas.
+  anatomical_frames: "auto"
+
+  # Explicit 4x4 anatomical frames (model frame, mm) per body, overriding anatomical_frames for
+  # those bodies.
+  frames: {}
 
 # Load cases (laxity, passive_flexion, gait, dynamic_mri, anterior_laxity_peer), each selected by
 # `kind`.
@@ -437,6 +455,10 @@ solver:
   # (SolverError) unless mass scaling is used.
   dt: 0.0
 
+  # Upper bound on the increment [s] (keeps soft models and their output smooth). A Step.target_dt
+  # above it wins (mass scaling).
+  max_dt: 0.001
+
   # Refuse a fixed dt above the estimated stable step (False: the user takes responsibility;
   # instability is then caught by the NaN / energy checks).
   check_dt: true
@@ -462,9 +484,8 @@ solver:
   # Regularisation velocity of Coulomb friction [mm/s]: f_t = -mu p A v_t / sqrt(|v_t|^2 + v_r^2).
   friction_velocity: 1.0
 
-  # Prescribed motions and actuators are enforced by a critically damped penalty (PD) whose
-  # natural frequency is control_stiffness / dt.
-  control_stiffness: 0.3
+  # Gauss-Seidel sweeps when several prescribed motions / actuators are active at once.
+  control_sweeps: 4
 
   # Runaway check: stop when the energy balance error exceeds this fraction of the largest energy
   # term (plus energy_floor). Near the stability limit the balance of central differences
