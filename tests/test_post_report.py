@@ -249,3 +249,20 @@ def test_condition_colours_fixed_and_sweeps_sequential():
     assert c["intact"] == "#1f3b73" and c["acl_deficient"] == "#c0392b"
     assert condition_colours(["acl_deficient", "intact"]) == {"intact": "#1f3b73", "acl_deficient": "#c0392b"}
     assert len(set(c.values())) == 5
+
+
+def test_report_on_real_solver_outputs(tmp_path):
+    """The report on real kneeprep outputs (tests/data/post/lenhart_build): all figures, tables == CSV."""
+    src = DATA / "lenhart_build"
+    build = tmp_path / "build"
+    shutil.copytree(src, build)
+    rep = write_report(build, build / "report")
+    expected = {f"fig_{c}_{k}.png" for c in ("passive_flexion", "laxity_ap")
+                for k in ("tf_kinematics", "pf_kinematics", "ligaments", "contact")} | {"fig_laxity.png"}
+    assert expected <= set(rep["figures"])
+    p = _Tables()
+    p.feed((build / "report" / "index.html").read_text())
+    for tid, fname in (("summary", "summary.csv"), ("laxity", "laxity_envelopes.csv")):
+        assert p.tables[tid] == list(csv.reader(open(build / "report" / fname))), tid
+    env = {r[0]: r for r in p.tables["laxity"][1:]}
+    assert set(env) == {"intact", "acl_deficient"} and all(r[1] == "ap" and r[2] == "30.00" for r in env.values())
