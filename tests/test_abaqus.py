@@ -329,3 +329,32 @@ def test_every_reference_in_the_deck_resolves(tmp_path, dialect):
             assert name in nodes, f"{where}: node {name} not defined"
         else:
             assert str(name).upper() in defined[kind], f"{where}: {kind} {name!r} not defined"
+
+
+def test_plain_prescribed_motion_is_a_boundary_condition(tmp_path):
+    from kneeprep.model import model as M
+
+    m = tiny_model()
+    tib = m.bodies[1]
+    m.loads += [M.Load(name="slide", kind="prescribed_translation", body="tibia", axis=np.array([0.0, -1.0, 0.0]),
+                       magnitude=2.0, amplitude="ramp", steps=["load"]),
+                M.Load(name="spin", kind="prescribed_rotation", body="tibia", axis=np.array([0.0, 0.0, 1.0]),
+                       point=tib.com.copy(), magnitude=0.1, relative_to="femur")]
+    p = tmp_path / "t.inp"
+    assert write_inp(m, p) == []
+    parsed = read_inp(p)
+    ref = find_keywords(parsed, "NSET", nset="tibia_REF")[0]["data"][0][0]
+    ref_f = find_keywords(parsed, "NSET", nset="femur_REF")[0]["data"][0][0]
+    steps = [k["line"] for k in find_keywords(parsed, "STEP")] + [10 ** 9]
+    per_step = []
+    for a, b in zip(steps[:-1], steps[1:]):
+        rows = [(k["params"].get("AMPLITUDE"), r) for k in find_keywords(parsed, "BOUNDARY")
+                if a < k["line"] < b for r in k["data"]]
+        per_step.append(rows)
+    # settle: the femur stays encastred, the spin acts (no step restriction), the slide does not
+    assert (None, [ref_f, "ENCASTRE"]) in per_step[0]
+    assert ("KP_CONSTANT", [ref, 6, 6, 0.1]) in per_step[0]
+    assert not any(r[1][:2] == [ref, 2] for r in per_step[0])
+    # load step: the slide along -y is dof 2 with a negative value
+    assert ("ramp", [ref, 2, 2, -2.0]) in per_step[1] and ("KP_CONSTANT", [ref, 6, 6, 0.1]) in per_step[1]
+    assert not find_keywords(parsed, "CONNECTOR SECTION", elset="LOAD_slide")

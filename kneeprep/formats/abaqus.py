@@ -222,6 +222,7 @@ class _Writer:
         self.surf_elems: dict[str, list[int]] = {}
         self.first_elem: dict[str, int] = {}
         self.base_elsets: list[str] = []
+        self.ground_nodes: list[int] = []
 
     # -- helpers
     def note(self, msg):
@@ -536,8 +537,28 @@ class _Writer:
                 raise DeckError(f"{w}: unknown rigid body {ld.body!r}")
             if ld.kind == "force" and ld.frame == "global":
                 self.load_nodes[ld.name] = ("node", self.attach_node(ld.body, ld.point, w))
+            elif ld.kind in ("prescribed_rotation", "prescribed_translation") and not self.ccx \
+                    and self._global_dof(ld) is not None:
+                self.load_nodes[ld.name] = ("boundary", self._global_dof(ld))
             elif ld.kind in ("prescribed_rotation", "prescribed_translation", "actuator") and not self.ccx:
                 self._connector_load(ld)
+
+    def _global_dof(self, ld):
+        """(node, dof, sign) when a prescribed motion is a plain boundary condition on the
+        reference node: relative to ground or a fixed body, along/about a global axis, and
+        (rotation) about an axis through the reference node."""
+        if ld.relative_to is not None and not (ld.relative_to in self.rigid and self.rigid[ld.relative_to].fixed):
+            return None
+        ax = np.asarray(ld.axis, float)
+        d = int(np.argmax(np.abs(ax)))
+        if abs(abs(ax[d]) - 1) > 1e-12:
+            return None
+        ref = self.ref[ld.body]
+        if ld.kind == "prescribed_rotation":
+            if not np.allclose(np.asarray(ld.point, float), self.node_pos(ref), rtol=0, atol=1e-9):
+                return None
+            return (ref, d + 4, float(np.sign(ax[d])))
+        return (ref, d + 1, float(np.sign(ax[d])))
 
     def _connector_load(self, ld):
         w = f"loads/{ld.name}"
@@ -552,6 +573,7 @@ class _Writer:
         else:
             if ld.relative_to is None:
                 na = self.add_node(ld.point)
+                self.ground_nodes.append(na)
                 self.model_lines += ["*BOUNDARY", f"{na}, ENCASTRE"]
             elif ld.relative_to in self.rigid:
                 na = self.attach_node(ld.relative_to, ld.point, w)
@@ -717,6 +739,9 @@ class _Writer:
                     bc = self._ccx_prescribed(ld, st)
                     if bc:
                         bound.append((amp, bc))
+                elif self.load_nodes[ld.name][0] == "boundary":
+                    node, dof, sign = self.load_nodes[ld.name][1]
+                    bound.append((amp, [f"{node}, {dof}, {dof}, {_f(ld.magnitude * sign)}"]))
                 else:
                     comp = 4 if ld.kind == "prescribed_rotation" else 1
                     motion.append((amp, f"{self.load_nodes[ld.name][1]}, {comp}, {_f(ld.magnitude)}"))
@@ -729,15 +754,17 @@ class _Writer:
         for amp, follower, rows in cload:
             out.append(f"*CLOAD, AMPLITUDE={amp}" + (", FOLLOWER" if follower else ""))
             out += [f"{n}, {d}, {_f(v)}" for n, d, v in rows]
-        if self.ccx:
-            out.append("*BOUNDARY, OP=NEW")
-            for b in self.m.bodies:
-                if b.fixed:
-                    out += self._fixed_bc(b)
-            for amp, rows in bound:
-                out.append(f"*BOUNDARY, AMPLITUDE={amp}")
-                out += rows
-        else:
+        # boundary conditions of the step replace those of the previous one: restate the
+        # permanent ones (fixed bodies, connector ground nodes), then this step's motions
+        out.append("*BOUNDARY, OP=NEW")
+        for b in self.m.bodies:
+            if b.fixed:
+                out += self._fixed_bc(b)
+        out += [f"{n}, ENCASTRE" for n in self.ground_nodes]
+        for amp, rows in bound:
+            out.append(f"*BOUNDARY, AMPLITUDE={amp}")
+            out += rows
+        if not self.ccx:
             out.append("*CONNECTOR MOTION, OP=NEW")
             for amp, row in motion:
                 out += [f"*CONNECTOR MOTION, AMPLITUDE={amp}", row]
