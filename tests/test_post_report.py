@@ -266,3 +266,12 @@ def test_report_on_real_solver_outputs(tmp_path):
         assert p.tables[tid] == list(csv.reader(open(build / "report" / fname))), tid
     env = {r[0]: r for r in p.tables["laxity"][1:]}
     assert set(env) == {"intact", "acl_deficient"} and all(r[1] == "ap" and r[2] == "30.00" for r in env.values())
+
+
+def test_measured_trial_overlaid_on_its_case(tmp_path):
+    root = make_build(tmp_path / "b")
+    from kneeprep.post.tables import sto_kinematics
+    meas = sto_kinematics(DATA / "passive_body_transformations.sto")
+    rep = write_report(root, tmp_path / "r", measured={"passive_flexion": meas, "other trial": meas})
+    assert "fig_measured_passive_flexion.png" not in rep["figures"]      # overlaid on the case's figure
+    assert "fig_measured_other_trial.png" in rep["figures"]
