@@ -358,3 +358,15 @@ def test_plain_prescribed_motion_is_a_boundary_condition(tmp_path):
     # load step: the slide along -y is dof 2 with a negative value
     assert ("ramp", [ref, 2, 2, -2.0]) in per_step[1] and ("KP_CONSTANT", [ref, 6, 6, 0.1]) in per_step[1]
     assert not find_keywords(parsed, "CONNECTOR SECTION", elset="LOAD_slide")
+
+
+def test_hex_face_surfaces_are_written(deck):
+    p, _, parsed = deck
+    h = tiny_model().hex_bodies[0]
+    first = min(e[1] for e in inp_mesh(parsed)[1]["C3D8R"])
+    surf = find_keywords(parsed, "SURFACE", name="medial_meniscus_S_top_face")[0]
+    assert surf["data"] == [[first + int(e), f"S{int(f) + 1}"] for e, f in h.surfaces["top_face"]]
+    # S2 of a C3D8 element is the face of nodes 5-8: the top of the block
+    nodes, elements = inp_mesh(parsed)
+    conn = dict((e[1], e[2]) for e in elements["C3D8R"])[surf["data"][0][0]]
+    assert all(nodes[n][2] == h.nodes[:, 2].max() for n in conn[4:])

@@ -467,6 +467,10 @@ class _Writer:
             name = self.N.claim(self.N(h.name, "E", k), f"element set {h.name}/{k}")
             self.model_lines.append(f"*ELSET, ELSET={name}")
             self.model_lines += _id_lines([first + int(i) for i in v])
+        for k, faces in h.surfaces.items():
+            sname = self.N.claim(self.N(h.name, "S", k), f"surface {h.name}/{k}")
+            self.model_lines.append(f"*SURFACE, NAME={sname}, TYPE=ELEMENT")
+            self.model_lines += [f"{first + int(e)}, {FACE_LABELS[int(f)]}" for e, f in np.asarray(faces)]
         axes = np.asarray(h.element_axes, float)
         if self.ccx:
             # one orientation per distinct axis set (rounded), one section per group
@@ -608,7 +612,7 @@ class _Writer:
             lines = [f"*SURFACE INTERACTION, NAME={inter}", f"*SURFACE BEHAVIOR, PRESSURE-OVERCLOSURE={law}"]
             if c.law == "linear":
                 k = c.params["stiffness"]
-                lines.append(_line([k, 1e-3 * k]) if self.ccx else _f(k))
+                lines.append(_line([k, 1e-6 * k]) if self.ccx else _f(k))
             elif c.law == "exponential":
                 lines.append(_line([c.params["c0"], c.params["p0"]]))
             else:
@@ -641,13 +645,9 @@ class _Writer:
             if name.upper() in self.N.used:
                 return name
             self.N.claim(name, f"surface {body}/{sname}")
-            if sname in h.node_sets:
-                self.model_lines += [f"*SURFACE, NAME={name}, TYPE=NODE", self.N(body, "N", sname)]
-            elif sname in h.surfaces:
-                self.model_lines.append(f"*SURFACE, NAME={name}, TYPE=ELEMENT")
-                self.model_lines += [f"{self.first_elem[body] + int(e)}, {FACE_LABELS[int(f)]}" for e, f in h.surfaces[sname]]
-            else:
-                raise DeckError(f"{w}: hex body {body!r} has no node set or surface {sname!r}")
+            if sname not in h.node_sets:
+                raise DeckError(f"{w}: hex body {body!r} has no node set {sname!r}")
+            self.model_lines += [f"*SURFACE, NAME={name}, TYPE=NODE", self.N(body, "N", sname)]
             if master:
                 self.note(f"{w}: master surface on deformable body {body!r}")
             return name

@@ -472,8 +472,10 @@ def _check_contact(c, rigid, hexes, out):
         if ss not in rigid[sb].surfaces:
             out.append(f"{w}: rigid body {sb!r} has no surface {ss!r}")
     elif sb in hexes:
-        if ss not in hexes[sb].node_sets and ss not in hexes[sb].surfaces:
-            out.append(f"{w}: hex body {sb!r} has no node set or surface {ss!r}")
+        if ss not in hexes[sb].node_sets:   # the contract: a hex slave is a node set
+            out.append(f"{w}: hex body {sb!r} has no node set {ss!r}"
+                       + (" (it is a face surface; contact slaves on hex bodies are node sets)"
+                          if ss in hexes[sb].surfaces else ""))
     else:
         out.append(f"{w}: unknown slave body {sb!r}")
     if c.law not in CONTACT_PARAMS:
