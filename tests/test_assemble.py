@@ -163,3 +163,44 @@ def test_atlas_frames_and_ligaments_for_a_scanner_frame_knee(side):
     m = make_case(model, {"kind": "laxity", "name": "ap", "dof": "ap", "flexion_deg": [30]})
     ld = [x for x in m.loads if x.name == "laxity_anterior_force"][0]
     np.testing.assert_allclose(ld.vector, R[:, 0], atol=1e-6)
+
+
+def test_run_assemble_with_landmarks_and_atlas(tmp_path):
+    """A specimen.yaml with a landmark CSV: PT from digitized regions, ACLam from the atlas."""
+    import json
+
+    import yaml
+
+    from kneeprep.layout import Layout
+    from kneeprep.model.assemble import run_assemble
+    from kneeprep.model.library import atlas_bundles_for, read_ligament_table
+    from kneeprep.specimen import load_specimen
+    rows = atlas_bundles_for("PT", read_ligament_table())
+    lines = ["name,x,y,z,frame"]
+    for i, r in enumerate(rows[:3]):
+        lines.append(f"PT_patella_{i + 1},{r.point_a[0]},{r.point_a[1]},{r.point_a[2]},LPS")
+        lines.append(f"PT_tibia_{i + 1},{r.point_b[0]},{r.point_b[1]},{r.point_b[2]},LPS")
+    (tmp_path / "landmarks.csv").write_text("\n".join(lines) + "\n")
+    files = {"femur": "femur_subchondral_bone.stl", "tibia": "tibia.stl", "patella": "patella.stl",
+             "femoral_cartilage": "femoral_cartilage.stl", "medial_tibial_cartilage": "medial_tibial_cartilage.stl",
+             "lateral_tibial_cartilage": "lateral_tibial_cartilage.stl", "patellar_cartilage": "patellar_cartilage.stl"}
+    doc = {"specimen": {"id": "lm_test", "side": "right"},
+           "surfaces": {"files": {k: str(LENHART2015_DIR / "surfaces" / v) for k, v in files.items()}},
+           "structures": list(files), "landmarks": {"path": "landmarks.csv"},
+           "ligaments": {"structures": ["PT", "ACLam"], "overrides": {"PT": {"n_bundles": 4}}},
+           "materials": {"anatomical_frames": "identity"}, "menisci": {"enabled": False}}
+    (tmp_path / "specimen.yaml").write_text(yaml.safe_dump(doc))
+    spec = load_specimen(tmp_path / "specimen.yaml")
+    layout = Layout.of(tmp_path / "out")
+    layout.surfaces.mkdir(parents=True)
+    for s, p in spec.data.surfaces.files.items():
+        shutil.copyfile(p, layout.surface(s))
+    summary = run_assemble(spec, layout, layout.assemble)
+    assert summary["springs"] == 4 + 6 and summary["estimated"] == 6
+    rep = json.loads((layout.assemble / "assemble_report.json").read_text())
+    pt = [r for r in rep["springs"] if r["structure"] == "PT"]
+    acl = [r for r in rep["springs"] if r["structure"] == "ACLam"]
+    assert len(pt) == 4 and all(not r["estimated"] and r["source"] == "landmarks" for r in pt)
+    assert all(r["estimated"] and r["source"] == "atlas" for r in acl)
+    # PT reference strain: the library default (mean of the lenhart2015 SIMM values)
+    assert all(r["strain_ref"] == pytest.approx(0.0117, abs=1e-9) for r in pt)
