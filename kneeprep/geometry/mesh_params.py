@@ -11,9 +11,8 @@ from kneeprep.structures import CARTILAGES, MENISCI
 FRAME_AXES = {
     "LPS": [[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]],
     "RAS": [[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]],
-    # OpenSim body frames of a right knee: +x anterior, +y superior, +z lateral (= right)
-    "opensim_right": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
-    "opensim_left": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]],
+    # OpenSim: +x anterior, +y superior, +z to the subject's right (lateral of a right knee)
+    "opensim": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
 }
 
 
@@ -25,7 +24,7 @@ class MeshParams(BaseModel):
                                   description="Structures to mesh (kneeprep.structures names).")
     side: Literal["right", "left"] = Field("right", description="Knee side; templates are right "
                                            "knees and are mirrored for a left knee.")
-    frame: Literal["LPS", "RAS", "opensim_right", "opensim_left", "none"] = Field(
+    frame: Literal["LPS", "RAS", "opensim", "none"] = Field(
         "LPS", description="Frame of the surfaces, giving the anatomical directions used to orient "
         "the templates; 'none' = orient by principal axes only (no orientation check).")
     axes: list[list[float]] | None = Field(None, description="Explicit anatomical axes (3x3 rows: "
@@ -46,6 +45,8 @@ class MeshParams(BaseModel):
     max_rotation_deg: float = Field(45.0, gt=0, description="Largest rotation [deg] the alignment "
                                     "may make away from the anatomical orientation before the "
                                     "template is declared unalignable.")
+    check_side: bool = Field(True, description="Also fit the mirrored template and refuse the "
+                             "morph when the mirror fits much better (wrong knee side).")
     max_fit_rms: float = Field(0.12, gt=0, description="Largest RMS alignment residual, as a "
                                "fraction of the target's size, before the fit is declared bad.")
     scale_range: tuple[float, float] = Field((0.3, 3.0), description="Allowed template->target "

@@ -400,17 +400,20 @@ def align(template_pts: np.ndarray, tgt: Surface, A, params: MeshParams, name: s
     size_t = np.sqrt(((tgt_pts - tgt_pts.mean(0)) ** 2).sum(1).mean())
     size_s = np.sqrt(((src - cs) ** 2).sum(1).mean())
     s0 = size_t / size_s
-    cands = []
+    pca = []
+    _, _, Vs = np.linalg.svd(src - cs, full_matrices=False)
+    _, _, Vt = np.linalg.svd(tgt_pts - tgt_pts.mean(0), full_matrices=False)
+    for sg in ([1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]):
+        R = Vt.T @ np.diag(sg) @ Vs
+        if np.linalg.det(R) < 0:
+            R = Vt.T @ np.diag(np.array(sg) * [1, 1, -1]) @ Vs
+        pca.append(R)
     if A is not None:
-        cands.append(A.T)
+        # the anatomical orientation, plus the principal-axis orientations close to it
+        cands = [A.T] + [R for R in pca
+                         if _rotation_angle_deg(A @ R) < 0.5 * params.max_rotation_deg]
     else:
-        _, _, Vs = np.linalg.svd(src - cs, full_matrices=False)
-        _, _, Vt = np.linalg.svd(tgt_pts - tgt_pts.mean(0), full_matrices=False)
-        for sg in ([1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]):
-            R = Vt.T @ np.diag(sg) @ Vs
-            if np.linalg.det(R) < 0:
-                R = Vt.T @ np.diag(np.array(sg) * [1, 1, -1]) @ Vs
-            cands.append(R)
+        cands = pca
     best = None
     for R0 in cands:
         L = s0 * R0; t = ct - L @ cs
@@ -418,7 +421,11 @@ def align(template_pts: np.ndarray, tgt: Surface, A, params: MeshParams, name: s
         L, t, rms = _icp(src, tgt, tgt_pts, L, t, n_rigid, affine_from=n_rigid + 1)
         if best is None or rms < best[2]:
             best = (L, t, rms, R0)
-    L, t, rms, R0 = best
+    L, t, rms, _ = best
+    R0 = A.T if A is not None else best[3]
+    s_sim = float(np.cbrt(np.linalg.det(L)))
+    R_sim = L / s_sim
+    rot = _rotation_angle_deg(R0.T @ R_sim) if A is not None else None
     n_aff = params.icp_iterations - params.icp_iterations // 2
     L, t, rms = _icp(src, tgt, tgt_pts, L, t, n_aff, affine_from=0 if affine else n_aff + 1)
     U, S, Vt = np.linalg.svd(L)
@@ -426,10 +433,10 @@ def align(template_pts: np.ndarray, tgt: Surface, A, params: MeshParams, name: s
     if np.linalg.det(R) < 0:
         raise MeshError(f"{name}: the best affine fit of the template is a reflection: the template "
                         f"is for the other knee side (mirror it with mesh.side)")
-    rot = _rotation_angle_deg(R0.T @ R) if A is not None else None
     size = float(np.linalg.norm(tgt.v.max(0) - tgt.v.min(0)))
-    info = dict(rotation_from_anatomical_deg=rot, scale_factors=S.tolist(), rms_mm=rms,
-                rms_relative=rms / size, target_size_mm=size)
+    info = dict(rotation_from_anatomical_deg=rot, similarity_scale=s_sim,
+                scale_factors=S.tolist(), rms_mm=rms, rms_relative=rms / size,
+                target_size_mm=size, linear_map=L.tolist(), translation=t.tolist())
     lo, hi = params.scale_range
     if S.min() < lo or S.max() > hi:
         raise MeshError(
@@ -656,11 +663,15 @@ class _Projector:
         for idx, _ in self.groups.values():
             self.fixed[idx] = True
 
+    post = None  # optional hook X -> X run after the projections (e.g. re-layering columns)
+
     def project(self, X):
         X = X.copy()
         for idx, fn in self.groups.values():
             if len(idx):
                 X[idx] = fn(X[idx])[0]
+        if self.post is not None:
+            X = self.post(X)
         return X
 
 
@@ -951,6 +962,20 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         src_mask = topo.is_boundary
     # an open sheet does not constrain the thickness direction: similarity fit only
     L, tr, align_info = align(t.nodes[src_mask], tgt, A, p, name, affine=not open_sheet)
+    if p.check_side:
+        # a chiral template must fit better than its mirror image, else the side is wrong
+        tm = t.mirrored()
+        try:
+            _, _, info_m = align(tm.nodes[src_mask], tgt, A, p, name, affine=not open_sheet)
+            rms_m = info_m["rms_mm"]
+        except MeshError:
+            rms_m = np.inf
+        align_info["rms_mirrored_mm"] = float(rms_m)
+        if rms_m < 0.7 * align_info["rms_mm"]:
+            raise MeshError(
+                f"{name}: the template fits the target much better mirrored (alignment RMS "
+                f"{rms_m:.2f} mm against {align_info['rms_mm']:.2f} mm): the template is for "
+                f"the other knee side, or mesh.side ({p.side}) is wrong")
     X = t.nodes @ L.T + tr
     times["align_s"] = time.perf_counter() - t1
     h = float(np.median(np.linalg.norm(X[topo.edges[:, 0]] - X[topo.edges[:, 1]], axis=1)))
@@ -1048,6 +1073,7 @@ def _morphed_axes(t: HexTemplate, X: np.ndarray) -> np.ndarray:
 
 
 # =========================================================================== column fit
+PIN_CORNERS = True
 TOP_BOTTOM = {"plate": ("articular", "deep"), "sheet": ("articular", "deep"),
               "meniscus": ("superior", "inferior")}
 
@@ -1116,7 +1142,7 @@ class _ColumnFit:
         self.M = sp.diags(1.0 / np.maximum(cnt, 1)) @ M
         # convex corners of the top face (in one top quad only) stay where they were projected
         nq = np.bincount(pos[tq.ravel()], minlength=len(T))
-        self.pinned = rim & (nq == 1)
+        self.pinned = rim & (nq == 1) & PIN_CORNERS
         self.top_surf = tgt.subset(face_lab == it) if (face_lab == it).any() else tgt
         if open_sheet:
             top_s = tgt
@@ -1204,7 +1230,21 @@ class _ColumnFit:
             g["side"] = (self.cols[rim, 1:-1].ravel(), self.side_surf.closest)
         pr = _Projector.__new__(_Projector)
         pr.topo = self.topo; pr.groups = g; pr.open_sheet = self.bot_rim is None
-        pr.fixed = np.zeros(self.topo.n, bool)
+        if "side" not in g and self.cols.shape[1] > 2:
+            # side nodes stay on the straight line between their rim column's ends
+            rc = self.cols[rim]
+            nl = rc.shape[1] - 1
+            fr = (np.arange(1, nl) / nl)[None, :, None]
+
+            def relayer(X, rc=rc, fr=fr):
+                X[rc[:, 1:-1]] = X[rc[:, :1]] + fr * (X[rc[:, -1:]] - X[rc[:, :1]])
+                return X
+            pr.post = relayer
+            for k in range(1, nl):
+                g[f"side_layer{k}"] = (np.zeros(0, np.int64), None)
+            pr.fixed = np.zeros(self.topo.n, bool); pr.fixed[rc.ravel()] = True
+        if not hasattr(pr, "fixed"):
+            pr.fixed = np.zeros(self.topo.n, bool)
         for idx, _ in g.values():
             pr.fixed[idx] = True
         return pr

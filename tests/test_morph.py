@@ -1,0 +1,140 @@
+"""Tests of kneeprep.geometry.morph: analytic fits and bad-input handling."""
+import numpy as np
+import pytest
+
+from kneeprep.errors import MeshError
+from kneeprep.geometry import morph as M
+from kneeprep.geometry.mesh_params import MeshParams
+from kneeprep.geometry.templates import face_nodes, load_template
+from kneeprep.model.model import TriSurface
+
+
+def _boundary_surface(t):
+    """The template's closed boundary as outward triangles (2 per quad)."""
+    q = np.concatenate([face_nodes(t.elements, t.surfaces[p]) for p in t.face_parts])
+    f = np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+    used, inv = np.unique(f, return_inverse=True)
+    return t.nodes[used], inv.reshape(-1, 3)
+
+
+def _rot_y(deg):
+    a = np.radians(deg)
+    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+
+@pytest.fixture(scope="module")
+def plate():
+    return load_template("medial_tibial_cartilage")
+
+
+@pytest.fixture(scope="module")
+def known_fit(plate):
+    """Template boundary moved by a known similarity (10 deg about superior, x1.1, shift)."""
+    v, f = _boundary_surface(plate)
+    R = _rot_y(10.0); s = 1.1; c = np.array([5.0, -3.0, 12.0])
+    tgt = TriSurface(s * v @ R.T + c, f)
+    res = M.morph_template(plate, tgt, None, MeshParams(frame="opensim"))
+    return res, s
+
+
+def test_known_similarity_is_recovered(known_fit, plate):
+    res, s = known_fit
+    rep = res.report
+    # the alignment finds the 10 deg rotation and the 1.1 scale
+    assert rep["alignment"]["rotation_from_anatomical_deg"] == pytest.approx(10.0, abs=1.0)
+    assert rep["alignment"]["similarity_scale"] == pytest.approx(s, abs=0.03)
+    # boundary on the target, volume = s^3 x template volume (analytic)
+    v0 = M.hex_volume(plate.nodes, plate.elements)
+    assert rep["volume_mesh_mm3"] == pytest.approx(s ** 3 * v0, rel=0.01)
+    assert rep["distance_mm"]["mesh_to_target"]["mean"] < 0.02
+    assert rep["distance_mm"]["target_to_mesh"]["max"] < 0.3
+    assert rep["quality"]["n_inverted"] == 0
+    assert rep["quality"]["scaled_jacobian_min"] > 0.4
+
+
+def test_result_sets_and_axes(known_fit, plate):
+    res, _ = known_fit
+    assert res.elements.shape == plate.elements.shape
+    for k in ("articular", "deep", "side"):
+        assert np.array_equal(res.node_sets[k], plate.node_sets[k])
+    ax = res.element_axes
+    assert np.allclose(np.einsum("mij,mkj->mik", ax, ax), np.eye(3), atol=1e-8)
+    assert np.allclose(np.linalg.det(ax), 1.0)
+
+
+def test_target_in_metres_is_rejected(plate):
+    v, f = _boundary_surface(plate)
+    with pytest.raises(MeshError, match="differ too much in size"):
+        M.morph_template(plate, TriSurface(v * 1e-3, f), None, MeshParams(frame="opensim"))
+
+
+def test_mirrored_template_cannot_be_aligned():
+    """A left-knee meniscus template (mirrored, posterior horn wider) labelled as right."""
+    t = load_template("medial_meniscus")
+    v, f = _boundary_surface(t)
+    bad = t.mirrored(); bad.side = "right"
+    # the right-knee target is the template itself, rotated 180 deg: a mirrored C can only fit
+    # it by turning round, which the anatomical orientation check refuses
+    with pytest.raises(MeshError, match="other knee side"):
+        M.morph_template(bad, TriSurface(v, f), None, MeshParams(frame="opensim"))
+
+
+def test_left_knee_mirrors_the_template():
+    t = load_template("lateral_tibial_cartilage")
+    left = t.mirrored()
+    v, f = _boundary_surface(left)
+    res = M.morph_template(t, TriSurface(v, f), None,
+                           MeshParams(frame="opensim", side="left"))
+    assert res.report["mirrored"]
+    assert res.report["quality"]["n_inverted"] == 0
+    assert res.report["distance_mm"]["mesh_to_target"]["mean"] < 0.02
+
+
+def test_hole_is_repaired_with_warning(plate):
+    v, f = _boundary_surface(plate)
+    f_hole = f[np.r_[0:100, 106:len(f)]]  # drop a few triangles of the articular face
+    res = M.morph_template(plate, TriSurface(v, f_hole), None, MeshParams(frame="opensim"))
+    assert any("filled holes" in w for w in res.report["warnings"])
+    with pytest.raises(MeshError, match="holes"):
+        M.morph_template(plate, TriSurface(v, f_hole), None,
+                         MeshParams(frame="opensim", repair=False))
+
+
+def test_flipped_normals_are_repaired_with_warning(plate):
+    v, f = _boundary_surface(plate)
+    res = M.morph_template(plate, TriSurface(v, f[:, ::-1]), None,
+                           MeshParams(frame="opensim"))
+    assert any("flipped" in w for w in res.report["warnings"])
+    assert res.report["quality"]["n_inverted"] == 0
+    with pytest.raises(MeshError, match="inward"):
+        M.morph_template(plate, TriSurface(v, f[:, ::-1]), None,
+                         MeshParams(frame="opensim", repair=False))
+
+
+def test_open_sheet_needs_bone(plate):
+    t = plate
+    q = face_nodes(t.elements, t.surfaces["articular"])
+    f = np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+    with pytest.raises(MeshError, match="bone"):
+        M.morph_template(t, TriSurface(t.nodes, f), None, MeshParams(frame="opensim"))
+
+
+def test_open_meniscus_is_rejected():
+    t = load_template("medial_meniscus")
+    q = face_nodes(t.elements, t.surfaces["superior"])
+    f = np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+    with pytest.raises(MeshError, match="open sheet"):
+        M.morph_template(t, TriSurface(t.nodes, f), None, MeshParams(frame="opensim"))
+
+
+def test_closest_point_matches_brute_force():
+    rng = np.random.default_rng(1)
+    t = load_template("medial_meniscus")
+    v, f = _boundary_surface(t)
+    s = M.Surface(v, f)
+    p = v[rng.choice(len(v), 200)] + rng.normal(0, 1.0, (200, 3))
+    q, d, _ = s.closest(p, exact=True)
+    tri = v[f]
+    allq = M.closest_on_triangles(p[:, None], tri[None, :, 0], tri[None, :, 1], tri[None, :, 2])
+    dd = np.linalg.norm(allq - p[:, None], axis=2).min(1)
+    assert np.allclose(d, dd, atol=1e-9)
