@@ -83,14 +83,14 @@ def _tributary(nodes, face_nodes, nx, ny):
     return w / w.sum()
 
 
-def block_model(duration=1.0, damping=0.0) -> M.Model:
+def block_model(duration=1.0, damping=0.0, material=None, axes=None, force=F_BLK) -> M.Model:
     nx, ny, nz = 2, 2, 4
     nodes, els = hex_block(nx, ny, nz, size=SIZE)
     bottom = np.flatnonzero(np.isclose(nodes[:, 2], 0.0))
     top = np.flatnonzero(np.isclose(nodes[:, 2], SIZE[2]))
-    mat = M.Material(name="blk", kind="linear_elastic", density=1e-9, params={"E": E_BLK, "nu": NU_BLK})
-    blk = M.HexBody(name="block", nodes=nodes, elements=els, material="blk",
-                    element_axes=np.repeat(np.eye(3)[None], len(els), axis=0),
+    mat = material or M.Material(name="blk", kind="linear_elastic", density=1e-9, params={"E": E_BLK, "nu": NU_BLK})
+    blk = M.HexBody(name="block", nodes=nodes, elements=els, material=mat.name,
+                    element_axes=np.repeat((np.eye(3) if axes is None else axes)[None], len(els), axis=0),
                     node_sets={"bottom": bottom, "top": top}, integration="full")
     zt = SIZE[2] + LS
     ground = M.RigidBody(name="ground", mass=1.0, com=np.array([5.0, 5.0, -LS]), inertia=np.eye(3), fixed=True)
@@ -112,7 +112,7 @@ def block_model(duration=1.0, damping=0.0) -> M.Model:
                                 stiffness=K_LAT, slack_length=LS, tension_only=False))
     amp = M.Amplitude(name="ramp", time=np.array([0.0, duration / 2, duration]), value=np.array([0.0, 1.0, 1.0]))
     push = M.Load(name="pull", kind="force", body="plate", vector=np.array([0.0, 0.0, 1.0]),
-                  point=plate.com.copy(), magnitude=F_BLK, amplitude="ramp")
+                  point=plate.com.copy(), magnitude=force, amplitude="ramp")
     hold = _hold("plate")
     for h in hold:
         h.point = plate.com.copy()
@@ -270,3 +270,56 @@ def test_block_explicit_dynamics_kneeprep_vs_calculix(tmp_path):
     peak = np.abs(u_ccx).max()
     assert peak > block_expected()[1]          # dynamic overshoot: it really oscillates
     assert np.abs(u_kp - u_ref).max() < 0.01 * peak, np.abs(u_kp - u_ref).max() / peak
+
+
+# --- case C: the same block, orthotropic (meniscus constants), rotated material axes -------------
+def _axes_about_x(theta):
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])   # rows: axes 1, 2, 3 (3 = fiber)
+
+
+def _ez(theta, p):
+    """Young's modulus along global z for axes rotated by theta about x (closed form)."""
+    n2, n3 = np.sin(theta), np.cos(theta)     # z in local axes: (0, sin, cos)
+    return 1.0 / (n2 ** 4 / p["E2"] + n3 ** 4 / p["E3"] + n2 ** 2 * n3 ** 2 * (1 / p["G23"] - 2 * p["nu23"] / p["E2"]))
+
+
+F_ORTHO = 0.05   # N: keeps the geometric stiffness of the tilting support springs (~F) negligible
+ORTHO_DUR, ORTHO_DAMP = 0.01, 4000.0
+
+
+@pytest.mark.parametrize("theta_deg", [0.0, 30.0, 90.0])
+def test_orthotropic_block_calculix_and_solver(tmp_path, theta_deg):
+    """Meniscus constants (REFERENCE.md) with the fiber axis tilted by theta from the load axis:
+    the deck's engineering constants and per-element orientation give the closed-form axial
+    modulus in CalculiX, and kneeprep's Fung law (small strain) gives the same elongation."""
+    from kneeprep.formats.examples import MENISCUS_CONSTANTS
+
+    theta = np.radians(theta_deg)
+    mat = M.Material(name="men", kind="orthotropic_fung", density=1e-9, params=dict(MENISCUS_CONSTANTS))
+
+    def model(damping=0.0):
+        return block_model(duration=ORTHO_DUR, damping=damping, material=mat, axes=_axes_about_x(theta),
+                           force=F_ORTHO)
+
+    inp = tmp_path / "ortho.inp"
+    assert write_inp(model(), inp, dialect="calculix", procedure="static") == []
+    parsed = read_inp(inp)
+    assert find_keywords(parsed, "ELASTIC", type="ENGINEERING CONSTANTS")
+    dat = read_dat(run_ccx(inp, timeout=60))
+    first = _set_ids(parsed, "block_NODES")[0]
+    h = model().hex_bodies[0]
+    top, bot = h.node_sets["top"], h.node_sets["bottom"]
+    u = at_time(dat[("displacements", "BLOCK_NODES")], ORTHO_DUR)
+    el_ccx = np.mean([u[first + i][2] for i in top]) - np.mean([u[first + i][2] for i in bot])
+    expected = F_ORTHO * SIZE[2] / (_ez(theta, MENISCUS_CONSTANTS) * SIZE[0] * SIZE[1])
+    assert el_ccx == pytest.approx(expected, rel=1e-3), (el_ccx, expected)
+    if _SOLVER_ERROR is not None:
+        pytest.skip(_SOLVER_ERROR)
+    from kneeprep.solver.run import run_model
+
+    res = run_model(model(damping=ORTHO_DAMP), progress=False)
+    assert res.complete, res.message
+    uk = res.hex_positions["block"][_frame(res, ORTHO_DUR)] - h.nodes
+    el_kp = uk[top, 2].mean() - uk[bot, 2].mean()
+    assert el_kp == pytest.approx(el_ccx, rel=0.01), (el_kp, el_ccx)
