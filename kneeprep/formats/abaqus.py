@@ -778,7 +778,7 @@ class _Writer:
 
     def _ccx_prescribed(self, ld, st):
         w = f"loads/{ld.name}"
-        if ld.relative_to is not None and not self.rigid.get(ld.relative_to, M.RigidBody("", 0, 0, 0)).fixed:
+        if ld.relative_to is not None and not (ld.relative_to in self.rigid and self.rigid[ld.relative_to].fixed):
             self._step_note(st, f"{w}: motion relative to a moving body is not expressible in CalculiX")
             return None
         ax = np.asarray(ld.axis, float)
