@@ -267,8 +267,7 @@ def plate_template(name: str, semi_ap: float, semi_ml: float, thickness: float, 
         c = nd[el].mean(axis=1)
         a3 = np.tile(n_t, (len(el), 1))
         hint = np.tile(R @ np.array([1.0, 0.0, 0.0]), (len(el), 1))
-        ax = _frame_axes(a3, hint)
-        return ax[:, [1, 2, 0]] if False else ax  # axis 3 = thickness (normal) for cartilage
+        return _frame_axes(a3, hint)  # axis 3 = thickness direction for cartilage
 
     params = dict(semi_ap=semi_ap, semi_ml=semi_ml, thickness=thickness, n_core=n_core,
                   n_ring=n_ring, n_layers=n_layers, dome=dome, tilt_normal=list(map(float, n_t)))
@@ -357,14 +356,11 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
         return lab.astype(str)
 
     def axes_fn(nd, el):
-        x = nd[el]
-        a3 = (x[:, [1, 2, 5, 6]].mean(1) - x[:, [0, 3, 4, 7]].mean(1))  # i direction
-        c = x.mean(1); rad = c.copy(); rad[:, 1] = 0
-        ax = _frame_axes(a3, np.tile([0, 1.0, 0], (len(el), 1)))
-        # axis1 = axis2 x axis3 should point radially outward; if not, flip axis 3's sense is
-        # fixed (anterior -> posterior), so flip axis 2 and axis 1 together is not allowed
-        # (axis 2 is superior).  Check and report.
-        return ax
+        # axis 3 = circumferential (tangent of the arc, horizontal), axis 2 = superior,
+        # axis 1 = axis 2 x axis 3 (radial)
+        c = nd[el].mean(1); rad = c - centre_xz; rad[:, 1] = 0
+        a3 = np.cross(np.array([0, 1.0, 0])[None, :], rad)
+        return _frame_axes(a3, np.tile([0, 1.0, 0], (len(el), 1)))
 
     params = dict(radius_outer=radius_outer, width=width, height_outer=height_outer,
                   height_inner=height_inner, arc_deg=arc_deg, n_circ=n_circ,

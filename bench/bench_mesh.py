@@ -1,0 +1,47 @@
+"""Benchmark: median wall time to mesh all six cartilage/meniscus structures of the pyMSKT
+sample surfaces (tests/data/meshing/pymskt, or --surfaces DIR), over several runs.
+
+    python bench/bench_mesh.py [--runs 3] [--surfaces DIR] [--frame LPS]
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--surfaces", default=str(ROOT / "tests" / "data" / "meshing" / "pymskt"))
+    ap.add_argument("--frame", default="LPS")
+    a = ap.parse_args(argv)
+    from kneeprep.geometry.mesh_params import MeshParams
+    from kneeprep.geometry.mesh_stage import run_mesh
+    p = MeshParams(frame=a.frame)
+    times, per = [], {}
+    for i in range(a.runs):
+        with tempfile.TemporaryDirectory() as d, warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            t0 = time.perf_counter()
+            res = run_mesh(a.surfaces, None, p, Path(d) / "mesh")
+            times.append(time.perf_counter() - t0)
+            import json
+            rep = json.loads(Path(res["quality"]).read_text())["structures"]
+            for s, r in rep.items():
+                per.setdefault(s, []).append(r["timings_s"]["total_s"])
+        print(f"run {i + 1}: {times[-1]:.2f} s")
+    print(f"mesh all {len(per)} structures ({a.surfaces}): median {statistics.median(times):.2f} s "
+          f"over {a.runs} runs (target < 30 s on 2 cores)")
+    for s, v in per.items():
+        print(f"  {s:26s} median {statistics.median(v):6.2f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

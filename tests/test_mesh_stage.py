@@ -1,0 +1,93 @@
+"""Tests of the mesh stage on real knee surfaces (tests/data/meshing: pyMSKT label-map surfaces
+and the lenhart2015 surfaces) against the targets of issue 3.
+
+Targets (issue 3): positive Jacobian at every corner, min scaled Jacobian >= 0.3 and >= 0.5 for
+99 % of the elements, aspect ratio <= 10, boundary within mean 0.1 mm / max 0.5 mm of the target
+surface, volume within 2 %.  Structures that do not reach a target yet are marked xfail(strict)
+with the figure measured, so the check itself is never weakened.
+"""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kneeprep.errors import MeshError
+from kneeprep.geometry.mesh_params import MeshParams
+from kneeprep.geometry.mesh_stage import read_hex_body, run_mesh
+
+DATA = Path(__file__).resolve().parent / "data" / "meshing"
+STRUCTS = ["medial_tibial_cartilage", "lateral_tibial_cartilage", "patellar_cartilage",
+           "medial_meniscus", "lateral_meniscus", "femoral_cartilage"]
+FRAMES = {"pymskt": "LPS", "lenhart2015": "opensim"}
+CHECKS = ["positive_jacobian", "min_scaled_jacobian", "scaled_jacobian_99pct", "aspect_ratio",
+          "mean_distance", "max_distance", "volume"]
+
+# (dataset, structure) -> checks not met yet (measured on this machine, see docs/meshing.md)
+KNOWN_FAILING: dict = {}
+
+
+@pytest.fixture(scope="module", params=list(FRAMES))
+def built(request, tmp_path_factory):
+    ds = request.param
+    out = tmp_path_factory.mktemp(ds) / "mesh"
+    with pytest.warns(UserWarning) if KNOWN_FAILING else _nullcontext():
+        res = run_mesh(DATA / ds, STRUCTS, MeshParams(frame=FRAMES[ds]), out)
+    return ds, out, res
+
+
+class _nullcontext:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        return False
+
+
+def test_outputs_and_hex_body(built):
+    ds, out, res = built
+    q = json.loads((out / "mesh_quality.json").read_text())
+    assert set(q["structures"]) == set(STRUCTS)
+    import meshio
+    for s in STRUCTS:
+        m = meshio.read(out / f"{s}.vtu")
+        cd = {k: v[0] for k, v in m.cell_data.items()}
+        n_el = len(m.get_cells_type("hexahedron"))
+        assert cd["element_axes"].shape == (n_el, 9) and cd["fiber"].shape == (n_el, 3)
+        assert "scaled_jacobian" in cd and "aspect_ratio" in cd and "volume" in cd
+        hb = read_hex_body(out / f"{s}.vtu", s, "mat")
+        assert hb.elements.shape == (n_el, 8)
+        assert np.allclose(np.linalg.det(hb.element_axes), 1.0, atol=1e-6)
+        need = (["superior", "inferior", "periphery", "anterior_horn", "posterior_horn"]
+                if "meniscus" in s else ["articular", "deep", "side"])
+        for k in need:
+            assert len(hb.node_sets[k]) > 0
+        # set masks agree with the report's element count
+        assert q["structures"][s]["quality"]["n_elements"] == n_el
+    if ds == "pymskt":  # meniscus fibres are circumferential: horizontal, across the radius
+        hb = read_hex_body(out / "medial_meniscus.vtu", "mm", "m")
+        c = hb.nodes[hb.elements].mean(1); c0 = c.mean(0)
+        rad = c - c0; rad[:, 2] = 0; rad /= np.linalg.norm(rad, axis=1, keepdims=True)
+        assert np.median(np.abs((hb.element_axes[:, 2] * rad).sum(1))) < 0.3
+
+
+@pytest.mark.parametrize("structure", STRUCTS)
+@pytest.mark.parametrize("check", CHECKS)
+def test_issue_targets(built, structure, check, request):
+    ds, out, res = built
+    failing = KNOWN_FAILING.get((ds, structure), {})
+    if check in failing:
+        request.applymarker(pytest.mark.xfail(strict=True, reason=f"measured {failing[check]}"))
+    rep = json.loads((out / "mesh_quality.json").read_text())["structures"][structure]
+    assert rep["checks"][check], (rep["quality"], rep["distance_mm"], rep["volume_error"])
+
+
+def test_missing_surface(tmp_path):
+    with pytest.raises(MeshError, match="missing surface"):
+        run_mesh(tmp_path, ["medial_meniscus"], MeshParams(), tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
+def test_unknown_structure(tmp_path):
+    with pytest.raises(MeshError, match="unknown structure"):
+        run_mesh(DATA / "pymskt", ["tibia"], MeshParams(), tmp_path / "out")

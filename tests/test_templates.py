@@ -1,0 +1,119 @@
+"""Tests of the hex templates (kneeprep.geometry.templates, templates/)."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kneeprep.geometry import templates as T
+from kneeprep.geometry.quality import hex_quality
+from kneeprep.structures import CARTILAGES, MENISCI
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module", params=CARTILAGES + MENISCI)
+def tpl(request):
+    return T.load_template(request.param)
+
+
+def test_template_elements_are_valid(tpl):
+    q = hex_quality(tpl.nodes, tpl.elements)
+    assert (q["jacobian"] > 0).all()
+    assert q["scaled_jacobian"].min() > 0.5
+    assert q["aspect_ratio"].max() < 6
+    # closed, consistently oriented boundary: the divergence theorem on the outward boundary
+    # quads (split in triangles) gives the element volume sum
+    q4 = np.concatenate([T.face_nodes(tpl.elements, tpl.surfaces[p]) for p in tpl.face_parts])
+    x = tpl.nodes
+    vol = sum(np.einsum("ij,ij->i", x[q4[:, 0]], np.cross(x[q4[:, a]], x[q4[:, b]])).sum() / 6
+              for a, b in ((1, 2), (2, 3)))
+    assert vol == pytest.approx(q["volume"].sum(), rel=1e-3)
+    assert len(np.concatenate([tpl.surfaces[p] for p in tpl.face_parts])) == \
+        len(T.boundary_faces(tpl.elements))
+
+
+def test_template_sets(tpl):
+    if tpl.kind == "meniscus":
+        need = ["superior", "inferior", "periphery", "anterior_horn", "posterior_horn"]
+        for k in need:
+            assert len(tpl.node_sets[k]) > 0
+        for k in ["superior", "inferior", "periphery", "anterior_horn", "posterior_horn"]:
+            assert len(tpl.element_sets[k]) > 0
+        assert set(tpl.surfaces) >= {"superior", "inferior", "periphery"}
+    else:
+        for k in ("articular", "deep", "side"):
+            assert len(tpl.node_sets[k]) > 0 and len(tpl.element_sets[k]) > 0
+            assert len(tpl.surfaces[k]) > 0
+        # at least 2 elements through the thickness: columns of >= 3 nodes
+        from kneeprep.geometry.morph import template_columns
+        cols = template_columns(tpl.elements, len(tpl.nodes))
+        assert cols.shape[1] - 1 >= 2
+        assert set(cols[:, 0]) <= set(tpl.node_sets["deep"])
+        assert set(cols[:, -1]) <= set(tpl.node_sets["articular"])
+
+
+def test_element_axes(tpl):
+    ax = tpl.element_axes
+    assert np.allclose(np.einsum("mij,mkj->mik", ax, ax), np.eye(3), atol=1e-9)
+    assert np.allclose(np.linalg.det(ax), 1.0)
+    if tpl.kind == "meniscus":
+        c = tpl.nodes[tpl.elements].mean(1)
+        radial = c * np.array([1, 0, 1.0]); radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+        a3 = ax[:, 2]
+        assert np.abs((a3 * radial).sum(1)).max() < 0.15      # circumferential: not radial
+        assert np.abs(a3[:, 1]).max() < 1e-9                  # and horizontal
+        assert np.allclose(ax[:, 1], [0, 1, 0])                # axis 2 superior
+
+
+def test_meniscus_horns_at_the_ends():
+    t = T.load_template("medial_meniscus")
+    ca = t.nodes[t.elements[t.element_sets["anterior_horn"]]].mean((0, 1))
+    cp = t.nodes[t.elements[t.element_sets["posterior_horn"]]].mean((0, 1))
+    assert ca[0] > 0 > cp[0]  # template frame: +x anterior
+    # medial meniscus opens laterally (+z for a right knee), lateral meniscus medially
+    assert t.nodes[:, 2].mean() < 0
+    assert T.load_template("lateral_meniscus").nodes[:, 2].mean() > 0
+
+
+def test_mirrored_is_valid_and_mirror_image(tpl):
+    m = tpl.mirrored()
+    assert m.side == "left"
+    assert np.allclose(m.nodes, tpl.nodes * [1, 1, -1])
+    assert (hex_quality(m.nodes, m.elements)["jacobian"] > 0).all()
+    for k in tpl.surfaces:
+        a = np.sort(T.face_nodes(tpl.elements, tpl.surfaces[k]), axis=1)
+        b = np.sort(T.face_nodes(m.elements, m.surfaces[k]), axis=1)
+        assert np.array_equal(a, b)
+    assert np.allclose(np.linalg.det(m.element_axes), 1.0)
+
+
+def test_stored_templates_match_the_generator():
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("gen", ROOT / "templates" / "generate_templates.py")
+    gen = importlib.util.module_from_spec(spec); spec.loader.exec_module(gen)
+    params = json.loads((ROOT / "templates" / "template_params.json").read_text())["templates"]
+    built = gen.build_all(params)
+    for name, t in built.items():
+        s = T.load_template(name)
+        assert np.allclose(s.nodes, t.nodes, atol=1e-5)
+        assert np.array_equal(s.elements, t.elements)
+        assert s.params["n_layers" if "n_layers" in s.params else "n_height"] >= 2
+
+
+def test_write_read_round_trip(tmp_path):
+    t = T.load_template("lateral_meniscus")
+    T.write_template(t, tmp_path / "x.vtu")
+    r = T.read_template(tmp_path / "x.vtu")
+    assert np.allclose(r.nodes, t.nodes) and np.array_equal(r.elements, t.elements)
+    assert np.allclose(r.element_axes, t.element_axes)
+    for k in t.node_sets:
+        assert np.array_equal(r.node_sets[k], t.node_sets[k])
+    for k in t.surfaces:
+        assert np.array_equal(r.surfaces[k], t.surfaces[k][np.lexsort(t.surfaces[k].T[::-1])])
+
+
+def test_missing_template_is_a_clear_error(tmp_path):
+    from kneeprep.errors import MeshError
+    with pytest.raises(MeshError, match="no template"):
+        T.load_template("medial_meniscus", tmp_path)
