@@ -31,7 +31,7 @@ OUT_FX, OUT_FY, OUT_FZ, OUT_AREA, OUT_PA, OUT_PAX, OUT_PAY, OUT_PAZ, OUT_OMEGA2,
 N_OUT = 11
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def law_eval(law, lp, tab, h):
     """Pressure p [MPa], slope dp/dh [MPa/mm] and energy density integral
     p dh [N/mm] at overclosure h [mm]."""
@@ -84,8 +84,8 @@ def law_slope_estimate(law: int, lp: np.ndarray, tab: np.ndarray) -> float:
     return float(np.max(np.abs(np.diff(tab[:, 1]) / np.diff(tab[:, 0]))))
 
 
-@njit(cache=True, fastmath=True)
-def _sdf_dist(flat, base, nx, ny, nz, ox, oy, oz, inv_h, x, y, z, need_grad, out):
+@njit(cache=True, inline="always")
+def _sdf_dist(flat, base, nx, ny, nz, ox, oy, oz, inv_h, x, y, z, need_grad, skip, coarse, cbase, cy, cz, out):
     """Trilinear query of a flat (nx*ny*nz*4) grid starting at base. Returns
     False outside the grid; out[0] = distance, out[1:4] = gradient if need_grad
     or the distance is <= 0 (the caller passes need_grad for clearance laws)."""
@@ -97,12 +97,29 @@ def _sdf_dist(flat, base, nx, ny, nz, ox, oy, oz, inv_h, x, y, z, need_grad, out
     i = int(fx)
     j = int(fy)
     k = int(fz)
+    # cheap reject on the small coarse grid (lower bound of the block)
+    lb = coarse[cbase + ((i >> 2) * cy + (j >> 2)) * cz + (k >> 2)]
+    if lb > skip:
+        out[0] = lb
+        return True
     u = fx - i
     v = fy - j
     w = fz - k
     sx = ny * nz * 4
     sy = nz * 4
     b = base + i * sx + j * sy + k * 4
+    # second reject on the nearest fine node (within sqrt(3)/2 h; 1-Lipschitz)
+    bn = b
+    if u > 0.5:
+        bn += sx
+    if v > 0.5:
+        bn += sy
+    if w > 0.5:
+        bn += 4
+    dn = flat[bn] - 0.8661 / inv_h
+    if dn > skip:
+        out[0] = dn
+        return True
     u1 = 1.0 - u
     v1 = 1.0 - v
     w1 = 1.0 - w
@@ -124,7 +141,7 @@ def _sdf_dist(flat, base, nx, ny, nz, ox, oy, oz, inv_h, x, y, z, need_grad, out
 
 @njit(cache=True)
 def contact_forces(master, slave_body, v_off, sv_loc, sv_node, sv_area,
-                   g_off, g_shape, g_origin, g_h, sdf, law, lp, tab_off, tab, mu, h_min, v_reg,
+                   g_off, g_shape, g_origin, g_h, sdf, c_off, c_shape, coarse, law, lp, tab_off, tab, mu, h_min, v_reg,
                    c, Rp, v, pi, Ip, Q, com, inv_m, xn, vn, inv_mn, F, T, fn, out, dt):
     """Add the forces of all contact pairs.
 
@@ -180,6 +197,10 @@ def contact_forces(master, slave_body, v_off, sv_loc, sv_node, sv_area,
         lpq = lp[q]
         tabq = tab[tab_off[q]:tab_off[q + 1]]
         need_grad = hmin < 0.0
+        skip = -hmin
+        cbase = c_off[q]
+        ccy = c_shape[q, 1]
+        ccz = c_shape[q, 2]
         # master angular velocity (world)
         wm = np.empty(3)
         for r in range(3):
@@ -203,7 +224,8 @@ def contact_forces(master, slave_body, v_off, sv_loc, sv_node, sv_area,
                 xr0 = A[0, 0] * xn[nd, 0] + A[0, 1] * xn[nd, 1] + A[0, 2] * xn[nd, 2] + bvec[0]
                 xr1 = A[1, 0] * xn[nd, 0] + A[1, 1] * xn[nd, 1] + A[1, 2] * xn[nd, 2] + bvec[1]
                 xr2 = A[2, 0] * xn[nd, 0] + A[2, 1] * xn[nd, 1] + A[2, 2] * xn[nd, 2] + bvec[2]
-            if not _sdf_dist(sdf, base, nx, ny, nz, ox, oy, oz, inv_h, xr0, xr1, xr2, need_grad, qv):
+            if not _sdf_dist(sdf, base, nx, ny, nz, ox, oy, oz, inv_h, xr0, xr1, xr2, need_grad, skip,
+                             coarse, cbase, ccy, ccz, qv):
                 continue
             h = -qv[0]
             if h <= hmin:
@@ -297,28 +319,24 @@ def contact_forces(master, slave_body, v_off, sv_loc, sv_node, sv_area,
             if pr > out[q, OUT_PMAX]:
                 out[q, OUT_PMAX] = pr
             # stability bound: dp/dh * A * (w_master + w_slave)
-            nvec = np.empty(3)
-            nvec[0] = n0
-            nvec[1] = n1
-            nvec[2] = n2
-            w = _compliance(Rp[m], Ip[m], inv_m[m], rm0, rm1, rm2, nvec)
+            w = _compliance(Rp, Ip, inv_m, m, rm0, rm1, rm2, n0, n1, n2)
             if sb >= 0:
-                w += _compliance(Rp[sb], Ip[sb], inv_m[sb], rs0, rs1, rs2, nvec)
+                w += _compliance(Rp, Ip, inv_m, sb, rs0, rs1, rs2, n0, n1, n2)
             else:
                 w += inv_mn[nd]
             out[q, OUT_OMEGA2] += dp * area * w
     return U, D
 
 
-@njit(cache=True)
-def _compliance(Rpb, Ipb, inv_mb, r0, r1, r2, n):
-    if inv_mb == 0.0:
+@njit(cache=True, inline="always")
+def _compliance(Rp, Ip, inv_m, bi, r0, r1, r2, n0, n1, n2):
+    if inv_m[bi] == 0.0:
         return 0.0
-    u0 = r1 * n[2] - r2 * n[1]
-    u1 = r2 * n[0] - r0 * n[2]
-    u2 = r0 * n[1] - r1 * n[0]
+    u0 = r1 * n2 - r2 * n1
+    u1 = r2 * n0 - r0 * n2
+    u2 = r0 * n1 - r1 * n0
     s = 0.0
     for j in range(3):
-        b = Rpb[0, j] * u0 + Rpb[1, j] * u1 + Rpb[2, j] * u2
-        s += b * b / Ipb[j]
-    return inv_mb + s
+        b = Rp[bi, 0, j] * u0 + Rp[bi, 1, j] * u1 + Rp[bi, 2, j] * u2
+        s += b * b / Ip[bi, j]
+    return inv_m[bi] + s

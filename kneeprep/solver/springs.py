@@ -93,6 +93,44 @@ def apply_point_force(kind, idx, p, f, c, F, T, fn):
     T[idx, 2] += rx * f[1] - ry * f[0]
 
 
+@njit(cache=True, inline="always")
+def _end(kind, idx, loc, c, Rp, v, pi, Ip, xn, vn):
+    """Scalar form of endpoint_state: (px, py, pz, ux, uy, uz, rx, ry, rz) with
+    r the offset from the body com (0 for nodes)."""
+    if kind == 1:
+        return xn[idx, 0], xn[idx, 1], xn[idx, 2], vn[idx, 0], vn[idx, 1], vn[idx, 2], 0.0, 0.0, 0.0
+    l0 = loc[0]
+    l1 = loc[1]
+    l2 = loc[2]
+    rx = Rp[idx, 0, 0] * l0 + Rp[idx, 0, 1] * l1 + Rp[idx, 0, 2] * l2
+    ry = Rp[idx, 1, 0] * l0 + Rp[idx, 1, 1] * l1 + Rp[idx, 1, 2] * l2
+    rz = Rp[idx, 2, 0] * l0 + Rp[idx, 2, 1] * l1 + Rp[idx, 2, 2] * l2
+    w0 = pi[idx, 0] / Ip[idx, 0]
+    w1 = pi[idx, 1] / Ip[idx, 1]
+    w2 = pi[idx, 2] / Ip[idx, 2]
+    ox = Rp[idx, 0, 0] * w0 + Rp[idx, 0, 1] * w1 + Rp[idx, 0, 2] * w2
+    oy = Rp[idx, 1, 0] * w0 + Rp[idx, 1, 1] * w1 + Rp[idx, 1, 2] * w2
+    oz = Rp[idx, 2, 0] * w0 + Rp[idx, 2, 1] * w1 + Rp[idx, 2, 2] * w2
+    return (c[idx, 0] + rx, c[idx, 1] + ry, c[idx, 2] + rz,
+            v[idx, 0] + oy * rz - oz * ry, v[idx, 1] + oz * rx - ox * rz, v[idx, 2] + ox * ry - oy * rx,
+            rx, ry, rz)
+
+
+@njit(cache=True, inline="always")
+def _push(kind, idx, fx, fy, fz, rx, ry, rz, F, T, fn):
+    if kind == 1:
+        fn[idx, 0] += fx
+        fn[idx, 1] += fy
+        fn[idx, 2] += fz
+        return
+    F[idx, 0] += fx
+    F[idx, 1] += fy
+    F[idx, 2] += fz
+    T[idx, 0] += ry * fz - rz * fy
+    T[idx, 1] += rz * fx - rx * fz
+    T[idx, 2] += rx * fy - ry * fx
+
+
 @njit(cache=True)
 def spring_forces(law, k, L0, e_l, c_d, tension_only, a_kind, a_idx, a_loc, b_kind, b_idx, b_loc,
                   c, Rp, v, pi, Ip, xn, vn, F, T, fn, out_force, out_length, dt):
@@ -100,13 +138,12 @@ def spring_forces(law, k, L0, e_l, c_d, tension_only, a_kind, a_idx, a_loc, b_ki
     spring.  Returns (stored energy [N mm], damping dissipation over dt [N mm])."""
     U = 0.0
     D = 0.0
-    f = np.empty(3)
     for s in range(law.shape[0]):
-        pa, va = endpoint_state(a_kind[s], a_idx[s], a_loc[s], c, Rp, v, pi, Ip, xn, vn)
-        pb, vb = endpoint_state(b_kind[s], b_idx[s], b_loc[s], c, Rp, v, pi, Ip, xn, vn)
-        d0 = pb[0] - pa[0]
-        d1 = pb[1] - pa[1]
-        d2 = pb[2] - pa[2]
+        pax, pay, paz, vax, vay, vaz, rax, ray, raz = _end(a_kind[s], a_idx[s], a_loc[s], c, Rp, v, pi, Ip, xn, vn)
+        pbx, pby, pbz, vbx, vby, vbz, rbx, rby, rbz = _end(b_kind[s], b_idx[s], b_loc[s], c, Rp, v, pi, Ip, xn, vn)
+        d0 = pbx - pax
+        d1 = pby - pay
+        d2 = pbz - paz
         L = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
         out_length[s] = L
         if L <= 1e-12:
@@ -115,7 +152,7 @@ def spring_forces(law, k, L0, e_l, c_d, tension_only, a_kind, a_idx, a_loc, b_ki
         n0 = d0 / L
         n1 = d1 / L
         n2 = d2 / L
-        rate = (vb[0] - va[0]) * n0 + (vb[1] - va[1]) * n1 + (vb[2] - va[2]) * n2
+        rate = (vbx - vax) * n0 + (vby - vay) * n1 + (vbz - vaz) * n2
         if law[s] == LAW_BLANKEVOORT:
             e = L / L0[s] - 1.0
             Fs = blankevoort_force(e, k[s], e_l[s])
@@ -135,12 +172,6 @@ def spring_forces(law, k, L0, e_l, c_d, tension_only, a_kind, a_idx, a_loc, b_ki
         out_force[s] = Fs
         if Fs == 0.0:
             continue
-        f[0] = Fs * n0
-        f[1] = Fs * n1
-        f[2] = Fs * n2
-        apply_point_force(a_kind[s], a_idx[s], pa, f, c, F, T, fn)
-        f[0] = -f[0]
-        f[1] = -f[1]
-        f[2] = -f[2]
-        apply_point_force(b_kind[s], b_idx[s], pb, f, c, F, T, fn)
+        _push(a_kind[s], a_idx[s], Fs * n0, Fs * n1, Fs * n2, rax, ray, raz, F, T, fn)
+        _push(b_kind[s], b_idx[s], -Fs * n0, -Fs * n1, -Fs * n2, rbx, rby, rbz, F, T, fn)
     return U, D

@@ -40,7 +40,43 @@ State = namedtuple("State", "c Rp v pi xn vn F T fn Fext Text fext E vh pih vnh 
 Springs = namedtuple("Springs", "law k L0 e_l c_d tension_only a_kind a_idx a_loc b_kind b_idx b_loc "
                                 "force length")
 Contacts = namedtuple("Contacts", "master slave_body v_off sv_loc sv_node sv_area g_off g_shape "
-                                  "g_origin g_h sdf law lp tab_off tab mu h_min out")
+                                  "g_origin g_h sdf c_off c_shape coarse law lp tab_off tab mu h_min out")
+
+#: coarse block size (fine cells per coarse cell and axis) of the contact reject grid
+COARSE = 4
+
+
+def coarse_bound(dist: np.ndarray, b: int = COARSE) -> np.ndarray:
+    """Lower bound of the trilinear interpolant of ``dist`` (nx, ny, nz) over
+    each block of b x b x b fine cells: the minimum over the block's
+    (b+1)^3 grid nodes (a trilinear cell is bounded below by its corners).
+    Small enough to stay in cache; lets the contact kernel skip far points
+    with one look-up.  Returns (ceil((nx-1)/b), ...) float32."""
+    nx, ny, nz = dist.shape
+    cs = [int(np.ceil((n - 1) / b)) for n in (nx, ny, nz)]
+    pad = np.full([c * b + 1 for c in cs], np.inf, dtype=np.float32)
+    pad[:nx, :ny, :nz] = dist
+    out = np.full(cs, np.inf, dtype=np.float32)
+    for di in range(b + 1):
+        for dj in range(b + 1):
+            for dk in range(b + 1):
+                sl = pad[di:di + cs[0] * b:b, dj:dj + cs[1] * b:b, dk:dk + cs[2] * b:b]
+                np.minimum(out, sl[:cs[0], :cs[1], :cs[2]], out=out)
+    return out
+
+
+def locality_order(points: np.ndarray, cell: float) -> np.ndarray:
+    """Order (n,) of points along a Morton (Z-order) curve of cells of size
+    ``cell`` [mm], so consecutive contact queries touch nearby grid memory."""
+    if len(points) == 0:
+        return np.zeros(0, np.int64)
+    q = np.floor((points - points.min(axis=0)) / cell).astype(np.int64)
+    q = np.clip(q, 0, (1 << 10) - 1)
+    code = np.zeros(len(points), np.int64)
+    for bit in range(10):
+        for ax in range(3):
+            code |= ((q[:, ax] >> bit) & 1) << (3 * bit + ax)
+    return np.argsort(code, kind="stable")
 Loads = namedtuple("Loads", "kind body rel frame vec loc_a loc_b axis magnitude amp active "
                             "ref_len amp_off amp_t amp_v value force lam_prev rate_prev")
 
@@ -267,6 +303,9 @@ def compile_model(model: Model, params: SolverParams | None = None, sdf_cache: d
     grids = []
     node_surfaces = {}
     goff = 0
+    coff = 0
+    grid_slot: dict[int, tuple] = {}
+    coarse_parts, c_off, c_shape = [], [], []
     sdf_cache = {} if sdf_cache is None else sdf_cache
     for q, cpair in enumerate(model.contacts):
         where = f"contact pair {cpair.name!r}"
@@ -283,13 +322,20 @@ def compile_model(model: Model, params: SolverParams | None = None, sdf_cache: d
                                        params.sdf_max_cells, name=f"{mb}/{ms}")
         g = sdf_cache[key]
         grids.append(g)
-        g_off.append(goff)
+        if id(g) not in grid_slot:      # pairs with the same master share one grid copy
+            coarse = coarse_bound(g.data[..., 0], COARSE)
+            grid_slot[id(g)] = (goff, coff, coarse.shape)
+            sdf_parts.append(g.data.reshape(-1))
+            coarse_parts.append(coarse.reshape(-1))
+            goff += g.data.size
+            coff += coarse.size
+        o_, co_, csh = grid_slot[id(g)]
+        g_off.append(o_)
+        c_off.append(co_)
+        c_shape.append(csh)
         g_shape.append(g.shape)
         g_origin.append(g.origin)
         g_h.append(g.spacing)
-        flat = g.data.reshape(-1)
-        sdf_parts.append(flat)
-        goff += flat.size
         sbn, ssn = cpair.slave
         if sbn in bidx:
             ssurf = model.body(sbn).surfaces.get(ssn)
@@ -300,7 +346,8 @@ def compile_model(model: Model, params: SolverParams | None = None, sdf_cache: d
             si = bidx[sbn]
             slave_body[q] = si
             area, nrm = vertex_areas(ssurf.vertices, ssurf.faces)
-            keep = area > 0
+            keep = np.nonzero(area > 0)[0]
+            keep = keep[locality_order(np.asarray(ssurf.vertices, float)[keep], g.spacing * COARSE)]
             vloc = (np.asarray(ssurf.vertices, float)[keep] - com[si]) @ Q[si]
             sv_loc.append(vloc)
             sv_node.append(np.full(len(vloc), -1, np.int64))
@@ -317,6 +364,7 @@ def compile_model(model: Model, params: SolverParams | None = None, sdf_cache: d
                 node_surfaces[sbn] = hex_node_areas(h.nodes, h.elements)
             area, nrm = node_surfaces[sbn]
             keep = ids[area[ids] > 0]
+            keep = keep[locality_order(np.asarray(h.nodes, float)[keep], g.spacing * COARSE)]
             slave_body[q] = -1
             sv_loc.append(np.zeros((len(keep), 3)))
             sv_node.append(o + keep)
@@ -366,6 +414,8 @@ def compile_model(model: Model, params: SolverParams | None = None, sdf_cache: d
         g_off=np.asarray(g_off, np.int64), g_shape=np.asarray(g_shape, np.int64).reshape(npair, 3),
         g_origin=np.asarray(g_origin, float).reshape(npair, 3), g_h=np.asarray(g_h, float),
         sdf=np.concatenate(sdf_parts) if sdf_parts else np.zeros(0, np.float32),
+        c_off=np.asarray(c_off, np.int64), c_shape=np.asarray(c_shape, np.int64).reshape(npair, 3),
+        coarse=np.concatenate(coarse_parts) if coarse_parts else np.zeros(0, np.float32),
         law=law, lp=lp, tab_off=np.asarray(tab_off, np.int64),
         tab=np.concatenate(tabs) if tabs else np.zeros((0, 2)), mu=mu, h_min=h_min,
         out=np.zeros((npair, N_OUT)))

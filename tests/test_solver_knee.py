@@ -1,0 +1,66 @@
+"""lenhart2015 anterior laxity (settle, flex to 25 deg, 0 -> 100 N anterior tibial force),
+healthy and ACL-deficient, against the peer simulator (COMAK/forsim) in
+sample_images/lenhart2015/reference_simulations/anterior_laxity.
+
+Anterior translation = knee_tx_r of the peer: the tibia_proximal_r origin (the model-frame
+origin at the reference pose) along the femoral x (anterior) axis; the femur is fixed at the
+identity, so it is the x translation of the tibia pose."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PEER = ROOT / "sample_images" / "lenhart2015" / "reference_simulations" / "anterior_laxity"
+
+
+def _peer(name):
+    lines = [ln for ln in (PEER / f"{name}_states.csv").read_text().splitlines() if ln and not ln.startswith("#")]
+    hdr = lines[0].split(",")
+    d = np.array([[float(x) for x in ln.split(",")] for ln in lines[1:]])
+    return {h: d[:, i] for i, h in enumerate(hdr)}
+
+
+def _at(t, x, when):
+    return float(np.interp(when, t, x))
+
+
+@pytest.mark.slow
+def test_anterior_laxity_healthy_and_acl_deficient_vs_peer():
+    pytest.importorskip("kneeprep.model.assemble")
+    from kneeprep.model.assemble import build_lenhart2015_model
+    from kneeprep.model.conditions import apply_condition
+    from kneeprep.model.loads import make_case
+    from kneeprep.model.params import ConditionParams, PeerAnteriorLaxityCase
+    from kneeprep.solver.run import run_model
+
+    base = build_lenhart2015_model()
+    case = make_case(base, PeerAnteriorLaxityCase(name="anterior_laxity"))
+    t_unloaded = sum(s.duration for s in case.steps[:3])      # end of hold, 25 deg, 0 N
+    t_loaded = case.total_time()                              # 100 N
+    out = {}
+    for cond in ("healthy", "acld"):
+        m = case if cond == "healthy" else apply_condition(case, ConditionParams(name="acld", preset="acl_deficient"))
+        for s in m.steps:
+            s.target_dt = 2.5e-4        # quasi-static: mild mass scaling (added mass is reported)
+        res = run_model(m, progress=False)
+        assert res.complete
+        ib = res.body_names.index("tibia")
+        tx = res.body_poses[:, ib, 0, 3]
+        fl = res.load_values[:, [ld.name for ld in m.loads].index("knee_flexion")]
+        assert np.degrees(fl[-1]) == pytest.approx(25.0)
+        peer = _peer(cond)
+        mine_gain = _at(res.time, tx, t_loaded) - _at(res.time, tx, t_unloaded)
+        peer_gain = _at(peer["time_s"], peer["knee_tx_r_mm"], t_loaded) - _at(peer["time_s"], peer["knee_tx_r_mm"],
+                                                                             t_unloaded)
+        out[cond] = (mine_gain, peer_gain, _at(res.time, tx, t_loaded), _at(peer["time_s"], peer["knee_tx_r_mm"],
+                                                                              t_loaded))
+        if cond == "acld":
+            assert not any(s.structure in ("ACLam", "ACLpl") for s in m.springs)
+    h_mine, h_peer, h_abs, h_peer_abs = out["healthy"]
+    a_mine, a_peer, a_abs, a_peer_abs = out["acld"]
+    print(f"\nanterior gain 0->100 N: healthy {h_mine:.2f} mm (peer {h_peer:.2f}, diff {h_mine - h_peer:+.2f}); "
+          f"ACL-deficient {a_mine:.2f} mm (peer {a_peer:.2f}, diff {a_mine - a_peer:+.2f}); "
+          f"translation at 100 N: healthy {h_abs:.2f} (peer {h_peer_abs:.2f}), ACLd {a_abs:.2f} (peer {a_peer_abs:.2f})")
+    assert abs(h_mine - h_peer) <= 1.5, (h_mine, h_peer)
+    assert a_mine >= 2.0 * h_mine, (a_mine, h_mine)
