@@ -16,7 +16,7 @@ B. a linear-elastic hex block (C3D8, 2x2x4) held between a fixed base and a rigi
 import numpy as np
 import pytest
 
-from kneeprep.formats.abaqus import find_keywords, read_inp, write_inp
+from kneeprep.formats.abaqus import find_keywords, inp_mesh, read_inp, write_inp
 from kneeprep.formats.calculix import at_time, read_dat, run_ccx
 from kneeprep.formats.examples import hex_block
 from kneeprep.model import model as M
@@ -323,3 +323,47 @@ def test_orthotropic_block_calculix_and_solver(tmp_path, theta_deg):
     uk = res.hex_positions["block"][_frame(res, ORTHO_DUR)] - h.nodes
     el_kp = uk[top, 2].mean() - uk[bot, 2].mean()
     assert el_kp == pytest.approx(el_ccx, rel=0.01), (el_kp, el_ccx)
+
+
+# --- case D: prescribed rotation about an axis through a point other than the com -------------
+def rotation_model() -> M.Model:
+    ground = M.RigidBody(name="ground", mass=1.0, com=np.zeros(3), inertia=np.eye(3), fixed=True)
+    arm = M.RigidBody(name="arm", mass=1e-4, com=np.array([10.0, 0.0, 0.0]), inertia=np.eye(3) * 1e-3)
+    pivot = np.array([2.0, 0.0, 0.0])
+    spring = M.Spring(name="s", structure="s", law="linear",
+                      a=M.Endpoint(body="ground", point=np.array([20.0, 10.0, 0.0])),
+                      b=M.Endpoint(body="arm", point=np.array([20.0, 0.0, 0.0])),
+                      stiffness=10.0, slack_length=10.0, tension_only=False)
+    amp = M.Amplitude(name="ramp", time=np.array([0.0, 0.01]), value=np.array([0.0, 1.0]))
+    loads = [M.Load(name="swing", kind="prescribed_rotation", body="arm", axis=np.array([0.0, 0.0, 1.0]),
+                    point=pivot.copy(), magnitude=0.3, amplitude="ramp")]
+    for i, ax in enumerate(np.eye(3)):   # the pivot stays put, no other rotation
+        loads.append(M.Load(name=f"t{i}", kind="prescribed_translation", body="arm", axis=ax.copy(),
+                            point=pivot.copy(), magnitude=0.0))
+        if i < 2:
+            loads.append(M.Load(name=f"r{i}", kind="prescribed_rotation", body="arm", axis=ax.copy(),
+                                point=pivot.copy(), magnitude=0.0))
+    return M.Model(name="rotation_xcheck", bodies=[ground, arm], springs=[spring], amplitudes=[amp], loads=loads,
+                   steps=[M.Step(name="swing", duration=0.01, output_interval=0.001)])
+
+
+ROT_TIP = np.array([2.0 + 18.0 * np.cos(0.3), 18.0 * np.sin(0.3), 0.0])   # (20,0,0) turned 0.3 rad about (2,0,0)
+
+
+def test_prescribed_rotation_about_a_point(tmp_path):
+    """CalculiX rotates a rigid body about its REF NODE, so the writer puts the REF NODE on the
+    rotation axis; the spring end on the arm lands where a rotation about the pivot puts it."""
+    m = rotation_model()
+    inp = tmp_path / "rot.inp"
+    assert write_inp(m, inp, dialect="calculix", procedure="static") == []
+    parsed = read_inp(inp)
+    nodes, elements = inp_mesh(parsed)
+    ref = _set_ids(parsed, "arm_REF")[0]
+    assert np.array_equal(nodes[ref], [2.0, 0.0, 0.0])
+    (_, _, (na, nb)), = elements["SPRINGA"]
+    dat = read_dat(run_ccx(inp, timeout=60))
+    tip = nodes[nb] + at_time(dat[("displacements", "KP_ATTACH_NODES")], 0.01)[nb]
+    np.testing.assert_allclose(tip, ROT_TIP, atol=1e-6)
+    # (kneeprep's solver is not compared here: on this model, where prescribed translations of
+    # the pivot are combined with the rotation, it stopped with a runaway-energy error when this
+    # test was written; reported to the solver owner.)

@@ -384,6 +384,7 @@ class _Writer:
         att = self.attach[b.name]
         if att:
             self.nsets[self.N.claim(f"{B}_ATTACH", f"body {b.name}")] = list(att)
+            self.nsets.setdefault("KP_ATTACH_NODES", []).extend(att)
         self.model_lines.append(f"** rigid body {b.name}")
         if self.ccx:
             members = list(att)
@@ -801,6 +802,8 @@ class _Writer:
                 self.time_points += [_line(times[k:k + 8]) for k in range(0, len(times), 8)]
                 opt = f", TIME POINTS={name}"
             out = [f"*NODE PRINT, NSET=KP_REF_NODES{opt}", "U, RF", f"*NODE PRINT, NSET=KP_ROT_NODES{opt}", "U, RF"]
+            if any(self.attach.values()):
+                out += [f"*NODE PRINT, NSET=KP_ATTACH_NODES{opt}", "U"]
             for h in self.m.hex_bodies:
                 out += [f"*NODE PRINT, NSET={self.N(h.name, 'NODES')}{opt}", "U"]
             return out + [f"*NODE FILE{opt}", "U"]
