@@ -53,11 +53,10 @@ def _segment_inputs(spec: Specimen, layout: Layout) -> list[Path]:
 
 def _segment_run(spec: Specimen, layout: Layout, out: Path) -> dict:
     from .imaging.stage import run_segment
-    user = [(lm.path, dict(lm.mapping), lm.grid) for lm in spec.data.labels]
+    user = [{"path": lm.path, "mapping": dict(lm.mapping), "frame": lm.grid} for lm in spec.data.labels]
     seeds = spec.data.landmarks.path if spec.data.landmarks else None
     images_dir = layout.images if spec.starts_from == "images" else None
-    return run_segment(images_dir, spec.data.segmentation, user, seeds, out,
-                       structures=list(spec.data.structures))
+    return run_segment(images_dir, spec.data.segmentation, user, seeds, out)
 
 
 # -- surfaces -----------------------------------------------------------------
