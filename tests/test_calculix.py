@@ -367,3 +367,21 @@ def test_prescribed_rotation_about_a_point(tmp_path):
     # (kneeprep's solver is not compared here: on this model, where prescribed translations of
     # the pivot are combined with the rotation, it stopped with a runaway-energy error when this
     # test was written; reported to the solver owner.)
+
+
+def test_gravity_on_body_masses(tmp_path):
+    """Model.gravity becomes *DLOAD GRAV on the mass-carrying element sets: the six point masses
+    of a rigid body in CalculiX weigh m g, which the ligament balances (linear region)."""
+    m = ligament_model(durations=LIG_DUR)
+    m.loads = [ld for ld in m.loads if ld.name != "pull"]
+    g = 9810.0                                   # mm/s^2
+    m.bodies[1].mass = F2 / g
+    m.gravity = np.array([0.0, 0.0, g])
+    inp = tmp_path / "gravity.inp"
+    assert write_inp(m, inp, dialect="calculix", procedure="static", spring_node_mass=0.0) == []
+    parsed = read_inp(inp)
+    assert find_keywords(parsed, "DLOAD")[0]["data"][0][:3] == ["KP_ALL", "GRAV", g]
+    dat = read_dat(run_ccx(inp, timeout=60))
+    ref = _set_ids(parsed, "bone_REF")[0]
+    u = at_time(dat[("displacements", "KP_REF_NODES")], sum(LIG_DUR))[ref]
+    assert u[2] == pytest.approx(ligament_expected()[1][0], rel=1e-5)

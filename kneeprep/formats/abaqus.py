@@ -245,7 +245,8 @@ class _Writer:
             out.append(_line([self.eid] + [int(x) for x in c]))
         self.model_lines += out
         self.elsets.setdefault(elset, []).extend(ids)
-        self.base_elsets.append(elset)
+        if etype in ("C3D8", "C3D8R", "MASS"):   # elements that carry mass (for GRAV)
+            self.base_elsets.append(elset)
         return ids
 
     def attach_node(self, body, point, role) -> int:
