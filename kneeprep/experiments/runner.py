@@ -1,0 +1,206 @@
+"""Shared machinery of the experiments: where the base model comes from, one condition x load
+case run (model -> solver -> kinematics/forces tables on disk), and a parallel map over runs.
+
+A run writes ``OUT/<condition>/<case>/kinematics.csv`` and ``forces.csv`` (the results contract of
+DESIGN.md, written by :mod:`kneeprep.post.tables`) and ``run.json`` (solver status, wall time), so
+an experiment's folder has the same per-condition layout as a build.
+"""
+from __future__ import annotations
+
+import copy
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import KneeprepError
+from ..io_util import write_json_atomic
+from ..model.model import Model
+from ..model.params import ConditionParams
+
+#: shortened laxity/passive timings (s) for quick looks and tests; the defaults of the load-case
+#: classes are the "full" timing
+FAST_TIMING = {"settle": 0.1, "flex_time": 0.3, "hold_time": 0.1, "ramp_time": 0.25}
+
+
+def drop_patella(model: Model) -> Model:
+    """A copy of a base model without the patella body, its springs and its contact pairs (a
+    tibiofemoral-only model, for laxity tests that load no quadriceps)."""
+    m = copy.deepcopy(model)
+    if not any(b.name == "patella" for b in m.bodies):
+        return m
+    m.bodies = [b for b in m.bodies if b.name != "patella"]
+    m.springs = [s for s in m.springs if "patella" not in (s.a.body, s.b.body)]
+    m.contacts = [c for c in m.contacts if "patella" not in (c.master[0], c.slave[0])]
+    return m
+
+
+def load_base_model(source, *, patella: bool = True, menisci: bool = False, build_dir=None) -> Model:
+    """The base model (no load case) an experiment starts from.
+
+    Parameters
+    ----------
+    source : a :class:`~kneeprep.model.model.Model`; ``"lenhart2015"`` (the shipped knee,
+        :func:`kneeprep.model.assemble.build_lenhart2015_model`); a base ``.kdeck`` file (e.g.
+        ``OUT/assemble/model.kdeck``); a build directory holding ``assemble/model.kdeck``; or a
+        specimen ``.yaml`` (built up to the assemble stage into ``build_dir``, default
+        ``results/<specimen id>``, cached like ``kneeprep build``).
+    patella : keep the patella (needed for cases with a quadriceps actuator); False drops it.
+    menisci : lenhart2015 only: build the menisci (needs hex meshes; default off).
+
+    Returns
+    -------
+    Model with ``meta['side']`` set.
+    """
+    if isinstance(source, Model):
+        m = copy.deepcopy(source)
+    elif str(source) == "lenhart2015":
+        from ..model.assemble import build_lenhart2015_model
+        m = build_lenhart2015_model(menisci=menisci, patella=patella)
+        m.meta.setdefault("side", "right")
+    else:
+        p = Path(source)
+        if p.is_dir():
+            p = p / "assemble" / "model.kdeck"
+        if p.suffix in (".yaml", ".yml"):
+            from ..layout import Layout
+            from ..specimen import load_specimen
+            from ..stages import build
+            spec = load_specimen(p)
+            out = Path(build_dir) if build_dir else Path("results") / spec.id
+            build(spec, out, until="assemble", progress=False)
+            p = Layout.of(out).model
+            from ..formats.native import read_kdeck
+            m = read_kdeck(p)
+            m.meta.setdefault("side", spec.side)
+        elif p.suffix == ".kdeck":
+            if not p.is_file():
+                raise KneeprepError(f"{p}: base model deck not found")
+            from ..formats.native import read_kdeck
+            m = read_kdeck(p)
+        else:
+            raise KneeprepError(f"experiment source {source!r}: expected 'lenhart2015', a .kdeck, a build "
+                                f"directory or a specimen .yaml")
+    if m.steps or m.loads:
+        raise KneeprepError(f"experiment source {source!r}: the model already has a load case (need a base model)")
+    if not patella:
+        m = drop_patella(m)
+    m.meta.setdefault("side", "right")
+    return m
+
+
+def run_one(base: Model, condition: ConditionParams, case, out_dir, solver_options: dict | None = None) -> dict:
+    """Apply ``condition`` and ``case`` to ``base``, solve, write the tables.
+
+    Parameters
+    ----------
+    base : base Model (no load case)
+    condition : an expanded ConditionParams (no sweep_values)
+    case : a LoadCaseParams variant (LaxityCase, GaitCase, ...), or an experiment case with
+        ``name``, ``kind`` and ``build(model, side) -> Model`` (e.g. sweeps.SwingPhaseCase)
+    out_dir : experiment folder; files go to ``out_dir/<condition>/<case>/``
+    solver_options : SolverParams overrides passed to :func:`kneeprep.solver.run.run_model`
+
+    Returns
+    -------
+    dict: condition, case, dir, complete, message, wall_s, frames, kinematics (path), forces (path).
+    A run that stops early still writes its tables (``complete`` False).
+    """
+    from ..errors import SolverError
+    from ..model.conditions import apply_condition
+    from ..model.loads import make_case
+    from ..post.tables import forces_table, kinematics_table, write_csv
+    from ..solver.run import run_model
+
+    side = base.meta.get("side", "right")
+    d = Path(out_dir) / condition.name / case.name
+    d.mkdir(parents=True, exist_ok=True)
+    cm = apply_condition(base, condition)
+    m = case.build(cm, side) if hasattr(case, "build") else make_case(cm, case, side)
+    t0 = time.perf_counter()
+    try:
+        res = run_model(m, progress=False, **(solver_options or {}))
+    except SolverError as e:
+        res = getattr(e, "results", None)
+        if res is None or len(res.time) == 0:
+            raise
+    wall = time.perf_counter() - t0
+    kin = kinematics_table(m, res, side)
+    frc = forces_table(m, res, side)
+    meta = {"kneeprep": "kinematics table", "side": side, "condition": condition.name, "case": case.name,
+            "case_kind": case.kind, "complete": str(bool(res.complete))}
+    kp = write_csv(d / "kinematics.csv", kin, meta)
+    fp = write_csv(d / "forces.csv", frc, {**meta, "kneeprep": "forces table"})
+    info = {"condition": condition.name, "case": case.name, "dir": str(d), "complete": bool(res.complete),
+            "message": res.message, "wall_s": round(wall, 2), "frames": int(len(res.time)),
+            "kinematics": str(kp), "forces": str(fp)}
+    write_json_atomic(d / "run.json", info)
+    return info
+
+
+def _run_star(args):
+    return run_one(*args)
+
+
+def run_many(base: Model, jobs_list: list[tuple], out_dir, solver_options: dict | None = None,
+             jobs: int = 1) -> list[dict]:
+    """Run several (condition, case) pairs, in ``jobs`` worker processes (1 = in this process).
+
+    Returns the :func:`run_one` dicts in the order of ``jobs_list``."""
+    work = [(base, c, k, out_dir, solver_options) for c, k in jobs_list]
+    if jobs <= 1 or len(work) <= 1:
+        return [run_one(*w) for w in work]
+    # numba threads per worker: do not oversubscribe the cores
+    env_old = os.environ.get("NUMBA_NUM_THREADS")
+    os.environ["NUMBA_NUM_THREADS"] = "1"
+    try:
+        with ProcessPoolExecutor(max_workers=min(jobs, len(work))) as ex:
+            return list(ex.map(_run_star, work))
+    finally:
+        if env_old is None:
+            os.environ.pop("NUMBA_NUM_THREADS", None)
+        else:
+            os.environ["NUMBA_NUM_THREADS"] = env_old
+
+
+def read_table(info: dict) -> dict[str, np.ndarray]:
+    """The kinematics table of a :func:`run_one` result."""
+    from ..post.tables import read_csv
+    return read_csv(info["kinematics"], required=None, allow_nan=True)
+
+
+def savefig(fig, path) -> Path:
+    """Save a matplotlib figure atomically as PNG (150 dpi) and close it."""
+    from ..io_util import atomic_path
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=150, bbox_inches="tight", format="png")
+    import matplotlib.pyplot as plt
+    plt.close(fig)
+    return path
+
+
+def pyplot():
+    """matplotlib.pyplot with the non-interactive Agg backend."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def write_rows(path, header: list[str], rows: list[list]) -> Path:
+    """Write a plain CSV (header + rows; floats in full precision, None -> empty) atomically."""
+    import csv
+    import io
+    from ..io_util import atomic_path
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for r in rows:
+        w.writerow(["" if v is None else (repr(float(v)) if isinstance(v, (float, np.floating)) else v) for v in r])
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_text(buf.getvalue())
+    return path

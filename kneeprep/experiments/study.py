@@ -1,0 +1,77 @@
+"""The studies' figures on one knee, computed and written beside the published numbers.
+
+:func:`run_study` runs (1) the laxity envelopes (AP/VV/IE at 0/30/60/90 deg, intact and
+ACL-deficient) with the literature comparison and (2) the PCL and hamstring sweeps in the
+hamstring-loaded phase of gait, then writes ``study_comparison.csv`` / ``study_summary.json``:
+one row per figure (what, condition, kneeprep value, study value, unit, note).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..io_util import write_json_atomic
+from .laxity import run_laxity
+from .runner import write_rows
+from .sweeps import run_gait_sweeps
+
+COMPARISON_HEADER = ["figure", "condition", "kneeprep", "study", "unit", "note"]
+
+
+def acl_rows(lax: dict, angle: float = 30.0) -> list[list]:
+    """ACL resection vs intact under the anterior load at ``angle`` (the study: 25-30 deg)."""
+    env = {(e["condition"], e["dof"]): e for e in lax["envelopes"]}
+    rows = []
+    it, ad = env.get(("intact", "ap")), env.get(("acl_deficient", "ap"))
+    if it is None or ad is None:
+        return rows
+    f = np.asarray(it["flexion_deg"])
+    i = int(np.argmin(np.abs(f - angle)))
+    j = int(np.argmin(np.abs(np.asarray(ad["flexion_deg"]) - f[i])))
+    load = lax["loads"]["ap"]
+    for key, what in (("disp_pos", "anterior tibial translation at +{L:g} N (Grood-Suntay, from the reference pose)"),
+                      ("rel_pos", "anterior drawer at +{L:g} N from the unloaded pose at that angle"),
+                      ("disp_zero", "unloaded anterior position at that angle")):
+        rows.append([what.format(L=load) + f", {f[i]:g} deg", "intact", it[key][i], None, "mm", ""])
+        rows.append([what.format(L=load) + f", {f[i]:g} deg", "acl_deficient", ad[key][j], None, "mm",
+                     "the first study reports an increase (kinematics RMS only; no laxity number in REFERENCE.md)"])
+    rows.append([f"increase of anterior translation at +{load:g} N, {f[i]:g} deg (ACL-deficient - intact)",
+                 "acl_deficient - intact", ad["disp_pos"][j] - it["disp_pos"][i], None, "mm", ""])
+    return rows
+
+
+def run_study(base, out_dir, *, timing: str | dict = "full", laxity_flexion=(0.0, 30.0, 60.0, 90.0),
+              solver_options=None, jobs: int = 1, sweeps: bool = True, laxity: bool = True) -> dict:
+    """Run the laxity and sweep experiments into ``out_dir/laxity`` and ``out_dir/gait_sweeps`` and
+    write the side-by-side comparison (``study_comparison.csv``, ``study_summary.json``).
+
+    ``base``: a tibiofemoral (or full) base Model."""
+    out = Path(out_dir)
+    rows, summary = [], {"experiment": "study"}
+    if laxity:
+        lax = run_laxity(base, out / "laxity", flexion_deg=laxity_flexion, timing=timing,
+                         solver_options=solver_options, jobs=jobs)
+        rows += acl_rows(lax)
+        for r in lax["literature"]:
+            rows.append([f"literature {r['kind']} {r['dof']} ({r['source']}, lit {r['lit_flexion_deg']:g} deg, model "
+                         f"{r['model_flexion_deg']} deg)", "intact" if r["kind"] != "acl_increase" else
+                         "acl_deficient - intact", r["model_value"], r["lit_value"], r["unit"], r["load"]])
+        summary["laxity"] = str(out / "laxity" / "laxity_summary.json")
+    if sweeps:
+        sw = run_gait_sweeps(base, out / "gait_sweeps", solver_options=solver_options, jobs=jobs)
+        for r in sw["pcl"]:
+            rows.append([f"posterior tibial displacement increase, gait {sw['window_percent'][0]:g}-"
+                         f"{sw['window_percent'][1]:g} % mean", r["condition"], r["posterior_change_mm"],
+                         r["study_posterior_change_mm"], "mm", "vs PCL 100 %"])
+            rows.append(["TF contact force change, same window", r["condition"], r["contact_change_N"],
+                         r["study_contact_change_N"], "N", "vs PCL 100 %"])
+        for r in sw["hamstrings"]:
+            rows.append(["reduction of posterior tibial displacement by lower hamstring force, same window",
+                         r["condition"], r["posterior_reduction_mm"], r["study_posterior_reduction_mm"], "mm",
+                         "vs hamstrings 100 % at PCL 15 %"])
+        summary["gait_sweeps"] = str(out / "gait_sweeps" / "gait_sweeps_summary.json")
+    write_rows(out / "study_comparison.csv", COMPARISON_HEADER, rows)
+    summary["comparison"] = [dict(zip(COMPARISON_HEADER, r)) for r in rows]
+    write_json_atomic(out / "study_summary.json", summary)
+    return summary

@@ -1,0 +1,259 @@
+"""Condition sweeps: intact vs ACL-deficient, PCL residual stiffness 100 % -> 15 %, hamstring force
+100 % -> 60 % at PCL 15 %, and the hamstring-loaded phase of gait in which the second study
+(REFERENCE.md) measured their effect.
+
+The second study's quantities, computed here per condition over a window of the gait cycle
+(default 76-100 %, the second half of swing):
+
+* posterior tibial displacement change: ``-(mean tf_anterior_mm - mean of the reference
+  condition)`` [mm] (positive = the tibia sits more posteriorly);
+* TF contact force change: mean ``tf_medial_contact_N + tf_lateral_contact_N`` minus the
+  reference's [N].
+
+Reference condition: the PCL sweep's 100 % (= intact) for PCL residuals; the 100 % hamstring
+condition at PCL 15 % for the hamstring sweep.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import KneeprepError
+from ..io_util import write_json_atomic
+from ..model.conditions import expand_conditions
+from ..model.params import ConditionParams
+from .runner import pyplot, read_table, run_many, savefig, write_rows
+
+PCL_VALUES = (1.0, 0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2, 0.15)
+HAMSTRING_VALUES = (1.0, 0.9, 0.8, 0.7, 0.6)
+#: the second study's figures (REFERENCE.md): residual PCL fraction -> late-swing mean posterior
+#: tibial displacement increase [mm] and TF contact force increase [N]; hamstring fraction at
+#: PCL 15 % -> reduction of that displacement [mm]
+STUDY_PCL_POSTERIOR_MM = {0.5: 1.3, 0.4: 1.5, 0.3: 3.6, 0.2: 8.0, 0.15: 10.0}
+STUDY_PCL_CONTACT_N = {0.5: 70.0, 0.4: 90.0, 0.3: 190.0, 0.2: 500.0, 0.15: 500.0}
+STUDY_HAMSTRING_REDUCTION_MM = {0.9: 2.5, 0.8: 3.5, 0.7: 7.3, 0.6: 7.6}
+STUDY_WINDOW_PCT = (76.0, 100.0)
+
+
+def sweep_conditions(kind: str, values=None, pcl_residual: float = 0.15) -> list[ConditionParams]:
+    """The (unexpanded) condition list of a named sweep, as it goes into a specimen.yaml.
+
+    kind: ``acl`` (intact, acl_deficient); ``pcl`` (preset pcl_residual swept over ``values``,
+    default :data:`PCL_VALUES`, names ``pcl_residual_<value>``); ``hamstrings`` (PCL at
+    ``pcl_residual`` with the hamstring load scaled by each of ``values``, default
+    :data:`HAMSTRING_VALUES`, names ``pcl15_hamstrings_<value>``)."""
+    if kind == "acl":
+        return [ConditionParams(name="intact", preset="intact"),
+                ConditionParams(name="acl_deficient", preset="acl_deficient")]
+    if kind == "pcl":
+        vals = [float(v) for v in (values or PCL_VALUES)]
+        return [ConditionParams(name="pcl_residual", preset="pcl_residual", sweep_values=vals)]
+    if kind == "hamstrings":
+        vals = [float(v) for v in (values or HAMSTRING_VALUES)]
+        tag = f"pcl{round(pcl_residual * 100):d}_hamstrings"
+        return [ConditionParams(name=tag, preset="pcl_residual", value=float(pcl_residual),
+                                sweep_target="hamstrings", sweep_values=vals)]
+    raise KneeprepError(f"sweep kind {kind!r}: expected acl, pcl or hamstrings")
+
+
+def sweep_value(cond: ConditionParams) -> float:
+    """The swept value of an expanded sweep condition (PCL residual, or the hamstring factor)."""
+    for ch in cond.changes:
+        if ch.target == "hamstrings":
+            return float(ch.factor)
+    if cond.preset == "hamstrings" or cond.preset == "pcl_residual":
+        return float(cond.value)
+    if cond.preset == "acl_deficient":
+        return 0.0
+    return 1.0
+
+
+# -- the hamstring-loaded phase of gait on the TF joint ---------------------------------------------
+@dataclass
+class SwingPhaseCase:
+    """The end of the gait cycle on a tibiofemoral model (no quadriceps, no patella needed): after
+    a settle step at the flexion of ``start_percent``, knee flexion follows the gait profile from
+    ``start_percent`` to 100 % in real time, with the profile's hip vertical load (compressive,
+    at the ankle along the femoral axis) and hamstring force (loads named ``hamstrings`` scaled
+    by ``meta['scale_hamstrings']``, as in :func:`kneeprep.model.loads.gait_case`: on the tibia
+    30 mm below and 20 mm behind the joint line centre, towards femoral-superior - 0.3 anterior).
+    """
+    name: str = "swing"
+    profile: Path | None = None
+    start_percent: float = 60.0
+    cycle_time: float = 1.0
+    settle: float = 0.3
+    settle_damping: float = 500.0
+    damping: float = 0.0
+    output_interval: float = 0.01
+    ankle_distance: float = 400.0
+    kind: str = "swing_phase"
+
+    def build(self, model, side: str):
+        """A copy of the base model with this case's loads, amplitudes and steps."""
+        import copy
+
+        from ..model.loads import _flexion_load, _read_table, _smooth, _unit, directions
+        from ..model.model import Amplitude, Load, Step
+        from .motions import HAMSTRING_PROFILE
+        path = Path(self.profile or HAMSTRING_PROFILE)
+        cols = _read_table(path, ["percent", "flexion_deg", "hip_vertical_N", "hamstrings_N"])
+        keep = cols["percent"] >= self.start_percent
+        if keep.sum() < 2:
+            raise KneeprepError(f"{path}: fewer than 2 profile rows at or after {self.start_percent} %")
+        pct = cols["percent"][keep]
+        t = self.settle + (pct - pct[0]) / 100.0 * self.cycle_time
+        d = directions(model, side)
+        amps = []
+
+        def amp(name, values):
+            ts, vs = _smooth(0.0, self.settle, 0.0, float(values[0]))
+            amps.append(Amplitude(f"{self.name}_{name}", np.array(ts[:-1] + list(t)), np.array(vs[:-1] + list(values))))
+            return f"{self.name}_{name}"
+
+        scale = float(model.meta.get("scale_hamstrings", 1.0))
+        ankle = d["joint_line"] - self.ankle_distance * d["superior"]
+        post = d["joint_line"] - 30.0 * d["superior"] - 20.0 * d["anterior"]
+        loads = [_flexion_load(d, amp("flexion", np.radians(cols["flexion_deg"][keep]))),
+                 Load("hip_vertical", "force", "tibia", vector=d["femur_superior"].copy(), point=ankle, magnitude=1.0,
+                      amplitude=amp("hip_vertical", cols["hip_vertical_N"][keep]), frame="global"),
+                 Load("hamstrings", "force", "tibia", vector=_unit(d["femur_superior"] - 0.3 * d["anterior"]),
+                      point=post, magnitude=scale, amplitude=amp("hamstrings", cols["hamstrings_N"][keep]),
+                      frame="global")]
+        m = copy.deepcopy(model)
+        m.amplitudes += amps
+        m.loads += loads
+        m.steps += [Step("settle", self.settle, damping=self.settle_damping, output_interval=self.output_interval),
+                    Step("swing", float(t[-1] - self.settle), damping=self.damping, output_interval=self.output_interval)]
+        m.meta.update({"case": self.name, "case_kind": self.kind, "profile": str(path),
+                       "gait_start_percent": repr(float(pct[0]))})
+        m.name = f"{model.name}_{self.name}"
+        return m
+
+    def percent(self, time_s) -> np.ndarray:
+        """Gait-cycle percent of output times (below start_percent during the settle step)."""
+        return self.start_percent + (np.asarray(time_s, float) - self.settle) / self.cycle_time * 100.0
+
+
+def window_means(table: dict[str, np.ndarray], percent: np.ndarray, window=STUDY_WINDOW_PCT) -> dict[str, float]:
+    """Means over the gait-cycle window [%] of tf_anterior_mm, the TF contact force (medial +
+    lateral) and the PCL force (PCLal_N + PCLpm_N where present)."""
+    w = (percent >= window[0]) & (percent <= window[1])
+    if w.sum() < 2:
+        raise KneeprepError(f"gait window {window} %: fewer than 2 output frames inside (run too short?)")
+    out = {"tf_anterior_mm": float(np.mean(table["tf_anterior_mm"][w]))}
+    c = [table[k] for k in ("tf_medial_contact_N", "tf_lateral_contact_N") if k in table]
+    out["tf_contact_N"] = float(np.mean(np.sum(c, axis=0)[w])) if c else float("nan")
+    p = [table[k] for k in ("PCLal_N", "PCLpm_N") if k in table]
+    out["pcl_N"] = float(np.mean(np.sum(p, axis=0)[w])) if p else 0.0
+    out["frames"] = int(w.sum())
+    return out
+
+
+def sweep_effects(means: dict[str, dict], values: dict[str, float], reference: str) -> list[dict]:
+    """Per condition: the window means and their change from ``reference`` (posterior
+    displacement increase = -(anterior - anterior_ref) [mm], contact force change [N])."""
+    if reference not in means:
+        raise KneeprepError(f"sweep reference condition {reference!r} was not run")
+    ref = means[reference]
+    rows = []
+    for name, m in means.items():
+        rows.append({"condition": name, "value": values[name], **m,
+                     "posterior_change_mm": -(m["tf_anterior_mm"] - ref["tf_anterior_mm"]),
+                     "contact_change_N": m["tf_contact_N"] - ref["tf_contact_N"]})
+    return rows
+
+
+def _figure(rows_pcl, rows_ham, path: Path) -> Path:
+    plt = pyplot()
+    panels = [(rows_pcl, "PCL residual stiffness [%]", STUDY_PCL_POSTERIOR_MM, STUDY_PCL_CONTACT_N),
+              (rows_ham, "hamstring force at PCL 15 % [%]", None, None)]
+    panels = [p for p in panels if p[0]]
+    fig, axes = plt.subplots(len(panels), 2, figsize=(10, 3.6 * len(panels)), squeeze=False)
+    for (rows, xlabel, s_post, s_con), ax2 in zip(panels, axes):
+        x = np.array([r["value"] for r in rows]) * 100
+        o = np.argsort(x)
+        post = np.array([r["posterior_change_mm"] for r in rows])
+        con = np.array([r["contact_change_N"] for r in rows])
+        if s_post is None:
+            post = -post           # hamstring sweep: the reduction of posterior displacement
+            sy = STUDY_HAMSTRING_REDUCTION_MM
+            ax2[0].set_ylabel("reduction of posterior tibial\ndisplacement vs 100 % [mm]")
+        else:
+            sy = s_post
+            ax2[0].set_ylabel("posterior tibial displacement\nincrease vs intact [mm]")
+        ax2[0].plot(x[o], post[o], "o-", label="kneeprep (lenhart2015)")
+        ax2[0].plot(np.array(list(sy)) * 100, list(sy.values()), "s--", color="0.4", label="second study")
+        ax2[1].plot(x[o], con[o], "o-", label="kneeprep (lenhart2015)")
+        if s_con:
+            ax2[1].plot(np.array(list(s_con)) * 100, list(s_con.values()), "s--", color="0.4", label="second study")
+        ax2[1].set_ylabel("TF contact force change [N]")
+        for a in ax2:
+            a.set_xlabel(xlabel)
+            a.grid(alpha=0.3)
+            a.invert_xaxis()
+        ax2[0].legend(fontsize=8)
+    fig.suptitle(f"Hamstring-loaded phase (gait {STUDY_WINDOW_PCT[0]:g}-{STUDY_WINDOW_PCT[1]:g} %), window means")
+    fig.tight_layout()
+    return savefig(fig, path)
+
+
+def run_gait_sweeps(base, out_dir, *, pcl_values=PCL_VALUES, hamstring_values=HAMSTRING_VALUES,
+                    pcl_residual: float = 0.15, case: SwingPhaseCase | None = None, window=STUDY_WINDOW_PCT,
+                    solver_options=None, jobs: int = 1) -> dict:
+    """PCL residual-stiffness sweep and hamstring-force sweep (at ``pcl_residual``) in the
+    hamstring-loaded phase of gait, with the second study's numbers beside.
+
+    Parameters
+    ----------
+    base : base Model (tibiofemoral is enough for the default :class:`SwingPhaseCase`)
+    out_dir : output folder
+    pcl_values : PCL residual fractions (1.0 = intact is the reference and is added if missing)
+    hamstring_values : hamstring factors at ``pcl_residual`` (1.0 added if missing; empty = skip)
+    case : the load case (default SwingPhaseCase()); any object with ``name``, ``build(model,
+        side)`` and ``percent(time_s)``
+    window : gait-cycle window [%] of the means
+
+    Returns
+    -------
+    dict summary (``gait_sweeps_summary.json``); files ``pcl_sweep.csv``,
+    ``hamstring_sweep.csv``, ``gait_sweeps.png``, per run ``<condition>/<case>/kinematics.csv``.
+    """
+    out = Path(out_dir)
+    case = case or SwingPhaseCase()
+    pv = sorted({1.0, *map(float, pcl_values)}, reverse=True)
+    hv = sorted({1.0, *map(float, hamstring_values)}, reverse=True) if hamstring_values else []
+    pcl = expand_conditions(sweep_conditions("pcl", pv))
+    ham = expand_conditions(sweep_conditions("hamstrings", hv, pcl_residual)) if hv else []
+    conds = pcl + ham
+    runs = run_many(base, [(c, case) for c in conds], out, solver_options, jobs)
+    means, values = {}, {}
+    for c, r in zip(conds, runs):
+        t = read_table(r)
+        means[c.name] = window_means(t, case.percent(t["time_s"]), window)
+        values[c.name] = sweep_value(c)
+    ref_p = pcl[0].name
+    rows_p = sweep_effects({c.name: means[c.name] for c in pcl}, values, ref_p)
+    for r in rows_p:
+        r["study_posterior_change_mm"] = STUDY_PCL_POSTERIOR_MM.get(round(r["value"], 2))
+        r["study_contact_change_N"] = STUDY_PCL_CONTACT_N.get(round(r["value"], 2))
+    rows_h = []
+    if ham:
+        rows_h = sweep_effects({c.name: means[c.name] for c in ham}, values, ham[0].name)
+        for r in rows_h:
+            r["posterior_reduction_mm"] = -r["posterior_change_mm"]
+            r["study_posterior_reduction_mm"] = STUDY_HAMSTRING_REDUCTION_MM.get(round(r["value"], 2))
+    files = []
+    for name, rows in (("pcl_sweep.csv", rows_p), ("hamstring_sweep.csv", rows_h)):
+        if rows:
+            hdr = list(rows[0])
+            files.append(str(write_rows(out / name, hdr, [[r[k] for k in hdr] for r in rows])))
+    files.append(str(_figure(rows_p, rows_h, out / "gait_sweeps.png")))
+    complete = all(r["complete"] for r in runs)
+    summary = {"experiment": "gait_sweeps", "case": {k: str(v) for k, v in vars(case).items()},
+               "window_percent": list(window), "pcl": rows_p, "hamstrings": rows_h, "runs": runs,
+               "complete": complete, "files": files}
+    write_json_atomic(out / "gait_sweeps_summary.json", summary)
+    return summary

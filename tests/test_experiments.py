@@ -1,0 +1,172 @@
+"""Experiments: sweep condition lists, envelope arithmetic, the literature pairing, and short real
+runs of the lenhart2015 tibiofemoral model (laxity ordering, PCL-sweep monotonicity)."""
+import argparse
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from kneeprep.errors import KneeprepError
+from kneeprep.experiments import cli as ecli
+from kneeprep.experiments.laxity import compare_literature, envelope, run_laxity
+from kneeprep.experiments.runner import drop_patella, load_base_model
+from kneeprep.experiments.sweeps import (HAMSTRING_VALUES, PCL_VALUES, SwingPhaseCase, run_gait_sweeps,
+                                         sweep_conditions, sweep_value, window_means)
+from kneeprep.model.conditions import apply_condition, expand_conditions
+from kneeprep.model.params import ConditionParams
+
+
+@pytest.fixture(scope="module")
+def tf_model():
+    return load_base_model("lenhart2015", patella=False)
+
+
+def test_pcl_sweep_expansion_scales_pcl_only(tf_model):
+    conds = expand_conditions(sweep_conditions("pcl"))
+    assert [c.name for c in conds] == ["pcl_residual_1", "pcl_residual_0.9", "pcl_residual_0.8", "pcl_residual_0.7",
+                                       "pcl_residual_0.6", "pcl_residual_0.5", "pcl_residual_0.4", "pcl_residual_0.3",
+                                       "pcl_residual_0.2", "pcl_residual_0.15"]
+    assert [sweep_value(c) for c in conds] == list(PCL_VALUES)
+    k0 = {s.name: (s.structure, s.stiffness) for s in tf_model.springs}
+    for c in (conds[0], conds[5], conds[-1]):
+        m = apply_condition(tf_model, c)
+        v = sweep_value(c)
+        for s in m.springs:
+            want = k0[s.name][1] * (v if s.structure in ("PCLal", "PCLpm") else 1.0)
+            assert s.stiffness == pytest.approx(want, rel=1e-12), (c.name, s.name)
+    assert any(s.structure == "PCLpm" for s in tf_model.springs)
+
+
+def test_hamstring_sweep_expansion_and_load(tf_model):
+    conds = expand_conditions(sweep_conditions("hamstrings"))
+    assert [c.name for c in conds] == [f"pcl15_hamstrings_{v:g}" for v in HAMSTRING_VALUES]
+    pcl0 = sum(s.stiffness for s in tf_model.springs if s.structure.startswith("PCL"))
+    case = SwingPhaseCase()
+    for c, v in zip(conds, HAMSTRING_VALUES):
+        m = apply_condition(tf_model, c)
+        assert sum(s.stiffness for s in m.springs if s.structure.startswith("PCL")) == pytest.approx(0.15 * pcl0)
+        mc = case.build(m, "right")
+        ham = [ld for ld in mc.loads if ld.name == "hamstrings"]
+        assert len(ham) == 1 and ham[0].magnitude == pytest.approx(v)
+        # the window of the study (76-100 %) lies inside the simulated part of the cycle
+        t_end = mc.total_time()
+        assert case.percent(t_end) == pytest.approx(100.0)
+    acl = expand_conditions(sweep_conditions("acl"))
+    assert [c.name for c in acl] == ["intact", "acl_deficient"]
+    assert not any(s.structure.startswith("ACL") for s in apply_condition(tf_model, acl[1]).springs)
+    with pytest.raises(KneeprepError):
+        sweep_conditions("mcl")
+
+
+def test_cli_conditions_and_parsing(capsys):
+    p = argparse.ArgumentParser()
+    sub = p.add_subparsers(dest="cmd")
+    ecli.add_parsers(sub)
+    args = p.parse_args(["experiment", "conditions", "pcl"])
+    assert ecli.run(args) == 0
+    out = capsys.readouterr().out
+    assert "pcl_residual_0.15" in out and "pcl_residual_0.9" in out and "sweep_values" in out
+    cs = ecli.parse_conditions("intact,acl_deficient,pcl_residual=0.3,hamstrings=0.8")
+    assert [c.name for c in cs] == ["intact", "acl_deficient", "pcl_residual_0.3", "hamstrings_0.8"]
+    for bad in ("acl", "pcl_residual=x", "intact=0.5", ""):
+        with pytest.raises(KneeprepError):
+            ecli.parse_conditions(bad)
+
+
+def _synthetic_laxity(compliance, offset, angles=(0.0, 30.0), peak=80.0):
+    """Flexion held at each angle; load 0 -> +peak -> -peak -> 0; displacement = offset + c * load."""
+    t, f, load = [], [], []
+    s = np.linspace(0, 1, 11)   # first loaded frame at 10 % of the peak (above the 5 % unloaded limit)
+    for a in angles:
+        seg = np.concatenate([np.zeros(5), peak * s, peak * (1 - 2 * s), -peak * (1 - s)])
+        load += list(seg)
+        f += [a] * len(seg)
+    load = np.array(load)
+    f = np.array(f)
+    disp = np.array([offset[a] for a in f]) + compliance * load
+    return {"time_s": np.arange(len(f)) * 0.01, "tf_flexion_deg": f, "applied_anterior_N": load, "tf_anterior_mm": disp}
+
+
+def test_envelope_relative_columns_analytic():
+    off = {0.0: 1.5, 30.0: 4.0}
+    env = envelope(_synthetic_laxity(0.05, off), "ap", flexion_deg=[0, 30])
+    np.testing.assert_allclose(env["flexion_deg"], [0, 30])
+    np.testing.assert_allclose(env["disp_zero"], [1.5, 4.0])
+    np.testing.assert_allclose(env["rel_pos"], [4.0, 4.0], atol=1e-9)     # 0.05 mm/N x 80 N
+    np.testing.assert_allclose(env["rel_neg"], [-4.0, -4.0], atol=1e-9)
+    np.testing.assert_allclose(env["total"], [8.0, 8.0], atol=1e-9)
+    with pytest.raises(KneeprepError, match="60"):
+        envelope(_synthetic_laxity(0.05, off), "ap", flexion_deg=[0, 60])
+
+
+def test_literature_pairing():
+    e_int = {"condition": "intact", "dof": "ap", "flexion_deg": np.array([0.0, 30.0, 90.0]),
+             "total": np.array([5.0, 7.0, 6.0]), "rel_pos": np.array([2.0, 3.0, 2.5]),
+             "rel_neg": np.array([-3.0, -4.0, -3.5])}
+    e_acl = dict(e_int, condition="acl_deficient", total=np.array([9.0, 15.0, 8.0]))
+    rows = compare_literature([e_int, e_acl])
+    by = {(r["kind"], r["lit_flexion_deg"]): r for r in rows if r["dof"] == "ap"}
+    assert by[("total", 0.0)]["model_value"] == 5.0 and by[("total", 0.0)]["lit_value"] == 3.7
+    assert by[("total", 20.0)]["model_flexion_deg"] == 30.0 and by[("total", 20.0)]["model_value"] == 7.0
+    assert by[("anterior", 30.0)]["model_value"] == 3.0            # KT-1000 drawer vs rel_pos
+    assert by[("acl_increase", 90.0)]["model_value"] == pytest.approx(2.0)
+    assert by[("acl_increase", 20.0)]["model_value"] == pytest.approx(8.0)
+    vv = [r for r in rows if r["dof"] == "vv"]
+    assert vv and all(r["model_value"] is None for r in vv)        # no vv envelope given
+
+
+def test_drop_patella():
+    full = load_base_model("lenhart2015", patella=True)
+    tf = drop_patella(full)
+    assert "patella" in [b.name for b in full.bodies] and "patella" not in [b.name for b in tf.bodies]
+    assert all("patella" not in (s.a.body, s.b.body) for s in tf.springs)
+    assert all("patella" not in (c.master[0], c.slave[0]) for c in tf.contacts)
+    assert len(tf.springs) < len(full.springs)
+    with pytest.raises(KneeprepError):
+        load_base_model("no_such_source.txt")
+
+
+@pytest.mark.slow
+def test_ap_laxity_acl_ordering_real_run(tf_model, tmp_path):
+    """Anterior drawer at 30 deg, shortened timing: the ACL-deficient tibia goes further anterior
+    under +80 N than the intact one, and +load / -load move the tibia to opposite sides of its
+    unloaded pose."""
+    timing = {"settle": 0.1, "flex_time": 0.2, "hold_time": 0.05, "ramp_time": 0.2}
+    s = run_laxity(tf_model, tmp_path, dofs=("ap",), flexion_deg=(30.0,), timing=timing)
+    env = {e["condition"]: e for e in s["envelopes"]}
+    for name, e in env.items():
+        assert e["complete"], name
+        assert e["rel_pos"][0] > 0 > e["rel_neg"][0], (name, e["rel_pos"], e["rel_neg"])
+        assert e["load_pos"][0] == pytest.approx(80.0, rel=0.02) and e["load_neg"][0] == pytest.approx(-80.0, rel=0.02)
+    assert env["acl_deficient"]["disp_pos"][0] > env["intact"]["disp_pos"][0]
+    # the CSV holds the summary's numbers
+    with open(tmp_path / "laxity_envelopes.csv") as fh:
+        rows = {r["condition"]: r for r in csv.DictReader(fh)}
+    for name, e in env.items():
+        assert float(rows[name]["disp_pos"]) == e["disp_pos"][0]
+    assert (tmp_path / "laxity_envelopes.png").stat().st_size > 10_000
+    assert json.loads((tmp_path / "laxity_summary.json").read_text())["loads"]["ap"] == 80.0
+
+
+@pytest.mark.slow
+def test_pcl_sweep_monotone_and_hamstrings_reduce(tf_model, tmp_path):
+    """Hamstring-loaded end of swing: less PCL stiffness -> the tibia sits more posteriorly;
+    less hamstring force at PCL 15 % -> less posterior."""
+    s = run_gait_sweeps(tf_model, tmp_path, pcl_values=(1.0, 0.5, 0.15), hamstring_values=(1.0, 0.6))
+    assert s["complete"]
+    post = {r["value"]: r["posterior_change_mm"] for r in s["pcl"]}
+    assert post[1.0] == 0.0
+    assert post[0.15] > post[0.5] > post[1.0]
+    red = {r["value"]: r["posterior_reduction_mm"] for r in s["hamstrings"]}
+    assert red[0.6] > 0.0
+    # PCL force falls with its stiffness
+    pcl_n = {r["value"]: r["pcl_N"] for r in s["pcl"]}
+    assert pcl_n[0.15] < pcl_n[1.0]
+    assert (tmp_path / "gait_sweeps.png").is_file() and (tmp_path / "pcl_sweep.csv").is_file()
+
+
+def test_window_means_needs_frames():
+    t = {"tf_anterior_mm": np.zeros(5), "time_s": np.arange(5.0)}
+    with pytest.raises(KneeprepError, match="window"):
+        window_means(t, np.array([0.0, 10, 20, 30, 40]))
