@@ -40,6 +40,10 @@ class MeshParams(BaseModel):
     sigma_end: float = Field(2.5, gt=0, description="Last RBF kernel width in element sizes.")
     rbf_regularization: float = Field(0.05, ge=0, description="Ridge weight of the RBF fit "
                                       "(relative to the kernel's diagonal).")
+    method: Literal["auto", "columns", "project"] = Field(
+        "auto", description="Fit onto the target: 'columns' (top face slid on the target, "
+        "columns dropped to the bottom face; cartilage), 'project' (boundary nodes moved onto "
+        "their target parts in guarded steps; menisci); 'auto' picks by template kind.")
     smooth_iterations: int = Field(40, ge=0, description="Quality-guarded smoothing sweeps with "
                                    "boundary nodes sliding on the target.")
     max_rotation_deg: float = Field(45.0, gt=0, description="Largest rotation [deg] the alignment "

@@ -785,6 +785,30 @@ def smooth(X, elements, topo: _Topo, proj: _Projector, n_iter: int, guard: float
     return X
 
 
+def project_guarded(X, elements, topo: _Topo, proj, n_steps: int = 6, guard: float = 0.5):
+    """Move the boundary nodes onto their target parts in ``n_steps`` increments, the interior
+    following harmonically; increments that would push an element's scaled Jacobian below
+    min(its current value, ``guard``) are undone for that element's nodes (so a valid mesh stays
+    valid; nodes held back are reported by the distance figures)."""
+    sj = _scaled_jacobian(X, elements)
+    for s in range(n_steps):
+        full = proj.project(X)
+        frac = 1.0 / (n_steps - s)
+        Xb = X.copy()
+        Xb[proj.fixed] = X[proj.fixed] + frac * (full[proj.fixed] - X[proj.fixed])
+        Xn = _harmonic(X, Xb, proj.fixed, topo.adj)
+        for _ in range(6):
+            sjn = _scaled_jacobian(Xn, elements)
+            bad = (sjn < np.minimum(sj, guard)) & (sjn < sj - 1e-9)
+            if not bad.any():
+                break
+            nb = np.unique(elements[bad])
+            Xn[nb] = X[nb]
+        X = Xn
+        sj = _scaled_jacobian(X, elements)
+    return X
+
+
 def untangle(X, elements, topo: _Topo, proj: _Projector, n_iter=200, step=0.05, target=0.2):
     """Move the free (interior) nodes of elements with low scaled Jacobian up the gradient of
     the corner Jacobians (numerical, per node) until every element is above ``target``."""
@@ -998,13 +1022,20 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                                       p.bone_distance)
     part_area = {topo.parts[k]: float(tgt.subset(face_lab == k).area) if (face_lab == k).any()
                  else 0.0 for k in range(len(topo.parts))}
-    cf = _ColumnFit(t, topo, tgt, face_lab, bsurf, open_sheet, p.rim_thickness)
-    X = cf.fit(X, n_smooth=p.smooth_iterations)
+    method = p.method if p.method != "auto" else ("project" if t.kind == "meniscus" else "columns")
+    if method == "columns":
+        cf = _ColumnFit(t, topo, tgt, face_lab, bsurf, open_sheet, p.rim_thickness)
+        X = cf.fit(X, n_smooth=p.smooth_iterations)
+        proj = cf.projector()
+    else:
+        proj = _Projector(topo, tgt, face_lab, bsurf, open_sheet)
+        X = project_guarded(X, t.elements, topo, proj)
     times["project_s"] = time.perf_counter() - t3
-    # ---- smoothing and untangling
+    # ---- smoothing
     t4 = time.perf_counter()
-    proj = cf.projector()
     X = smooth(X, t.elements, topo, proj, p.smooth_iterations // 2)
+    if method == "project":  # a last guarded pass brings held-back nodes onto the target
+        X = project_guarded(X, t.elements, topo, proj, n_steps=2)
     times["smooth_s"] = time.perf_counter() - t4
     # ---- report
     t5 = time.perf_counter()
@@ -1037,7 +1068,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
             warnings.append(f"{name}: quality/fit target '{k}' not met")
     times["report_s"] = time.perf_counter() - t5
     times["total_s"] = time.perf_counter() - t0
-    report = dict(structure=name, template=t.name, template_side=template.side,
+    report = dict(structure=name, template=t.name, method=method, template_side=template.side,
                   mirrored=mirrored, kind=t.kind, target_open_sheet=open_sheet,
                   target_faces=int(len(tgt.f)), bone_used=bsurf is not None,
                   target_part_area_mm2=part_area, alignment=align_info, quality=quality,
