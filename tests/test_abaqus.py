@@ -370,3 +370,11 @@ def test_hex_face_surfaces_are_written(deck):
     nodes, elements = inp_mesh(parsed)
     conn = dict((e[1], e[2]) for e in elements["C3D8R"])[surf["data"][0][0]]
     assert all(nodes[n][2] == h.nodes[:, 2].max() for n in conn[4:])
+
+
+def test_parser_follows_include():
+    parsed = read_inp(DATA / "with_include.inp")
+    kws = [k["keyword"] for k in parsed["keywords"]]
+    assert kws == ["HEADING", "HEADING", "NODE", "ELEMENT", "MATERIAL", "ELASTIC", "DYNAMIC", "AMPLITUDE",
+                   "STEP", "STATIC", "END STEP"]
+    assert len(inp_mesh(parsed)[0]) == 8

@@ -937,7 +937,7 @@ def _value(tok: str):
         return t
 
 
-def read_inp(path: str | os.PathLike) -> dict:
+def read_inp(path: str | os.PathLike, _seen: frozenset = frozenset()) -> dict:
     """Parse an Abaqus-style input file into keywords with parameters and data lines.
 
     Parameters
@@ -953,7 +953,9 @@ def read_inp(path: str | os.PathLike) -> dict:
       float, str or None for an empty field; ``*HEADING`` data kept as text lines);
       ``comments``: the ``**`` comment lines (without ``**``).
 
-    Element data lines ending with a comma continue on the next line.
+    Element data lines ending with a comma continue on the next line; ``*INCLUDE,
+    INPUT=file`` is read in place (path relative to the including file; its keywords keep
+    their own line numbers).
     """
     path = Path(path)
     try:
@@ -988,6 +990,15 @@ def read_inp(path: str | os.PathLike) -> dict:
                     params[" ".join(k.upper().split())] = v.strip()
                 else:
                     params[" ".join(p.upper().split())] = True
+            if kw == "INCLUDE" and "INPUT" in params:
+                inc = (path.parent / params["INPUT"]).resolve()
+                if inc in _seen:
+                    raise DeckError(f"{path}:{lineno}: *INCLUDE loop through {inc}")
+                sub = read_inp(inc, _seen=_seen | {path.resolve()})
+                keywords += sub["keywords"]
+                comments += sub["comments"]
+                cur = None
+                continue
             cur = {"keyword": kw, "params": params, "data": [], "line": lineno}
             keywords.append(cur)
             continue
