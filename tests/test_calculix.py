@@ -385,3 +385,75 @@ def test_gravity_on_body_masses(tmp_path):
     ref = _set_ids(parsed, "bone_REF")[0]
     u = at_time(dat[("displacements", "KP_REF_NODES")], sum(LIG_DUR))[ref]
     assert u[2] == pytest.approx(ligament_expected()[1][0], rel=1e-5)
+
+
+# --- case E: a subset of the real lenhart2015 knee deck: femur, tibia and their 55 ligament bundles --
+KNEE_F, KNEE_DUR, KNEE_DAMP = 30.0, 0.2, 1000.0
+
+
+def knee_subset(damping=0.0) -> M.Model:
+    """lenhart2015 femur (fixed) and tibia with every femur-tibia ligament bundle of the assembled
+    model (shipped sample data), no surfaces or contact; the tibia is free along x (anterior)
+    only and pulled by 30 N at its centre of mass."""
+    from kneeprep.model.assemble import build_lenhart2015_model
+
+    base = build_lenhart2015_model()
+    fem, tib = base.body("femur"), base.body("tibia")
+    bodies = [M.RigidBody(name="femur", mass=fem.mass, com=fem.com.copy(), inertia=fem.inertia.copy(), fixed=True),
+              M.RigidBody(name="tibia", mass=tib.mass, com=tib.com.copy(), inertia=tib.inertia.copy())]
+    springs = [s for s in base.springs if {s.a.body, s.b.body} == {"femur", "tibia"}]
+    c = tib.com.copy()
+    amp = M.Amplitude(name="ramp", time=np.array([0.0, KNEE_DUR / 2, KNEE_DUR]), value=np.array([0.0, 1.0, 1.0]))
+    loads = [M.Load(name="anterior", kind="force", body="tibia", vector=np.array([1.0, 0.0, 0.0]), point=c,
+                    magnitude=KNEE_F, amplitude="ramp")]
+    for i, ax in enumerate(np.eye(3)):
+        if i > 0:
+            loads.append(M.Load(name=f"hold_t{i}", kind="prescribed_translation", body="tibia", axis=ax.copy(),
+                                point=c.copy(), magnitude=0.0))
+        loads.append(M.Load(name=f"hold_r{i}", kind="prescribed_rotation", body="tibia", axis=ax.copy(),
+                            point=c.copy(), magnitude=0.0))
+    return M.Model(name="knee_subset", bodies=bodies, springs=springs, amplitudes=[amp], loads=loads,
+                   steps=[M.Step(name="pull", duration=KNEE_DUR, damping=damping, output_interval=KNEE_DUR / 10)])
+
+
+def test_lenhart_knee_subset_calculix_vs_solver(tmp_path):
+    m = knee_subset()
+    assert len(m.springs) > 40 and all(s.law == "blankevoort" for s in m.springs)
+    inp = tmp_path / "knee.inp"
+    assert write_inp(m, inp, dialect="calculix", procedure="static") == []
+    parsed = read_inp(inp)
+    dat = read_dat(run_ccx(inp, timeout=120))
+    nodes, elements = inp_mesh(parsed)
+    ref = _set_ids(parsed, "tibia_REF")[0]
+    fref = _set_ids(parsed, "femur_REF")[0]
+    u_ccx = at_time(dat[("displacements", "KP_REF_NODES")], KNEE_DUR)[ref]
+    rf = at_time(dat[("forces", "KP_REF_NODES")], KNEE_DUR)[fref]
+    assert u_ccx[0] > 0.1 and abs(u_ccx[1]) < 1e-12 and abs(u_ccx[2]) < 1e-12
+    # ccx spring lengths from its attachment-node positions
+    att = at_time(dat[("displacements", "KP_ATTACH_NODES")], KNEE_DUR)
+    conn = {e[0]: e[2] for e in elements["SPRINGA"]}
+    L_ccx = np.array([np.linalg.norm(nodes[b] + att[b] - nodes[a] - att[a])
+                      for a, b in (conn[f"SPR_{s.name}"] for s in m.springs)])
+    if _SOLVER_ERROR is not None:
+        pytest.skip(_SOLVER_ERROR)
+    from kneeprep.solver.run import run_model
+
+    res = run_model(knee_subset(damping=KNEE_DAMP), progress=False)
+    assert res.complete, res.message
+    t = res.body_names.index("tibia")
+    assert res.body_poses[-1, t, 0, 3] == pytest.approx(u_ccx[0], rel=0.01)
+    idx = [res.spring_names.index(s.name) for s in m.springs]
+    np.testing.assert_allclose(res.spring_lengths[-1, idx], L_ccx, rtol=1e-3)
+    # the same ligament forces: kneeprep's against the law at CalculiX's lengths
+    f_law = np.array([_blankevoort_scalar(L / s.slack_length - 1, s.stiffness, s.linear_strain)
+                      for L, s in zip(L_ccx, m.springs)])
+    assert f_law.max() > 5.0 and (f_law == 0).any()      # some bundles taut, some slack
+    np.testing.assert_allclose(res.spring_forces[-1, idx], f_law, rtol=0.01, atol=0.01)
+    # the femur carries the anterior load: sum of ligament forces in x = applied force
+    assert -rf[0] == pytest.approx(KNEE_F, rel=1e-4)
+
+
+def _blankevoort_scalar(e, k, e_l):
+    if e <= 0:
+        return 0.0
+    return k * e * e / (4 * e_l) if e <= 2 * e_l else k * (e - e_l)
