@@ -57,8 +57,8 @@ class CTSegParams(BaseModel):
     surface_hu: float | None = Field(None, description="HU of the bone surface for the boundary-layer "
                                      "trim (half-way between soft tissue and cortex); None -> estimated "
                                      "from the image (midpoint of soft-tissue and cortical-bone modes).")
-    closing_mm: float = Field(1.0, ge=0, description="Radius of the morphological closing that fills "
-                              "thin gaps in the cortex before hole filling, mm.")
+    closing_mm: float = Field(0.0, ge=0, description="Radius of the morphological closing that fills "
+                              "thin gaps in the cortex before hole filling, mm (0 = none; slow on big volumes and can bridge bones a few voxels apart).")
     min_component_mm3: float = Field(200.0, ge=0, description="Bone components smaller than this "
                                      "with no seed are dropped, mm^3.")
 

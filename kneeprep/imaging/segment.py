@@ -66,6 +66,45 @@ def _fill_holes(mask: np.ndarray) -> np.ndarray:
     return mask | ~keep_bg[lab] & (lab > 0)
 
 
+def _eroded6(mask: np.ndarray) -> np.ndarray:
+    """6-neighbour binary erosion by array shifts (much faster than scipy's on large volumes);
+    the array border counts as inside (a field-of-view face is not a bone surface)."""
+    e = mask.copy()
+    for ax in range(3):
+        n = mask.shape[ax]
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[ax], hi[ax] = slice(0, n - 1), slice(1, n)
+        e[tuple(lo)] &= mask[tuple(hi)]
+        e[tuple(hi)] &= mask[tuple(lo)]
+    return e
+
+
+def _split_touching(sub: np.ndarray, markers: np.ndarray, spacing_kji, target_mm: float = 0.6) -> np.ndarray:
+    """Seeded watershed on the negative distance map of ``sub`` (bool), computed on a grid
+    coarsened to about ``target_mm`` (block "any"), then mapped back to full resolution.
+    ``markers``: int32 seed labels (0 elsewhere). Returns int32 labels on ``sub``'s grid."""
+    from scipy import ndimage as ndi
+    from skimage.segmentation import watershed
+
+    f = [max(1, int(round(target_mm / s))) for s in spacing_kji]
+    if f == [1, 1, 1]:
+        dist = ndi.distance_transform_edt(sub, sampling=spacing_kji)
+        return watershed(-dist, markers, mask=sub)
+    pad = [(0, (-n) % q) for n, q in zip(sub.shape, f)]
+    sp = np.pad(sub, pad)
+    shp = [n // q for n, q in zip(sp.shape, f)]
+    coarse = sp.reshape(shp[0], f[0], shp[1], f[1], shp[2], f[2]).any(axis=(1, 3, 5))
+    cm = np.zeros(shp, np.int32)
+    for q in np.argwhere(markers):
+        cm[tuple(q // f)] = markers[tuple(q)]
+    dist = ndi.distance_transform_edt(coarse, sampling=[s * q for s, q in zip(spacing_kji, f)])
+    ws = watershed(-dist, cm, mask=coarse)
+    full = np.repeat(np.repeat(np.repeat(ws, f[0], 0), f[1], 1), f[2], 2)
+    full = full[:sub.shape[0], :sub.shape[1], :sub.shape[2]]
+    return np.where(sub, full, 0)
+
+
 def estimate_surface_hu(ct_arr: np.ndarray, bone_min_hu: float) -> tuple[float, float, float]:
     """(soft-tissue HU, cortical HU, surface HU): median of voxels in (-200, bone_min_hu), 95th
     percentile of voxels above bone_min_hu, and their midpoint."""
@@ -148,7 +187,7 @@ def segment_ct(ct, params: CTSegParams | SegmentationParams | None = None, seeds
     if params.closing_mm > 0:
         mask = ndi.binary_closing(mask, _ball(params.closing_mm, _sampling(ct)))
     mask = _fill_holes(mask)
-    shell = mask & ~ndi.binary_erosion(mask, border_value=1)  # FOV faces are not bone surface
+    shell = mask & ~_eroded6(mask)
     mask &= ~(shell & (a < surf))
     del shell
     comp, ncomp = ndi.label(mask)
@@ -168,15 +207,12 @@ def segment_ct(ct, params: CTSegParams | SegmentationParams | None = None, seeds
         if len(bones) == 1:
             out[sl][sub] = L[bones[0]]
             continue
-        from skimage.segmentation import watershed
-
-        dist = ndi.distance_transform_edt(sub, sampling=_sampling(ct))
         markers = np.zeros(sub.shape, np.int32)
         for n, b in enumerate(bones, 1):
             for p in idx[b]:
                 q = tuple(p[d] - sl[d].start for d in range(3))
                 markers[q] = n
-        ws = watershed(-dist, markers, mask=sub)
+        ws = _split_touching(sub, markers, _sampling(ct))
         for n, b in enumerate(bones, 1):
             out[sl][ws == n] = L[b]
         report.setdefault("watershed_split", []).append(bones)
