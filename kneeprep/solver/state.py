@@ -143,18 +143,37 @@ def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, n
 HEX_FACES = np.array([[0, 1, 2, 3], [4, 7, 6, 5], [0, 4, 5, 1], [1, 5, 6, 2], [2, 6, 7, 3], [3, 7, 4, 0]])
 
 
-def hex_exterior_faces(elements: np.ndarray) -> np.ndarray:
-    """(k, 4) node quads of the faces that belong to one element only."""
+def hex_exterior_faces(elements: np.ndarray, nodes: np.ndarray | None = None) -> np.ndarray:
+    """(k, 4) node quads of the faces that belong to one element only; with
+    ``nodes`` each quad is ordered so its right-hand normal points out of its
+    element (checked against the element centroid)."""
+    elements = np.asarray(elements)
     quads = elements[:, HEX_FACES].reshape(-1, 4)
     key = np.sort(quads, axis=1)
     _, idx, cnt = np.unique(key, axis=0, return_index=True, return_counts=True)
-    return quads[idx[cnt == 1]]
+    sel = idx[cnt == 1]
+    out = quads[sel].copy()
+    if nodes is not None:
+        x = np.asarray(nodes, float)
+        cen = x[elements[sel // 6]].mean(axis=1)
+        fc = x[out].mean(axis=1)
+        nrm = np.cross(x[out[:, 2]] - x[out[:, 0]], x[out[:, 3]] - x[out[:, 1]])
+        flip = np.einsum("ij,ij->i", nrm, fc - cen) < 0
+        out[flip] = out[flip][:, ::-1]
+    return out
 
 
-def hex_node_areas(nodes: np.ndarray, elements: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def hex_node_areas(nodes: np.ndarray, elements: np.ndarray, subset: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """Area weight (1/4 of adjacent exterior face areas) [mm^2] and outward
-    unit normal (n, 3) per node (0 for interior nodes)."""
-    quads = hex_exterior_faces(np.asarray(elements))
+    unit normal (n, 3) per node (0 for interior nodes).  With ``subset`` (node
+    indices) only exterior faces whose four nodes all belong to it count, so a
+    node set on one side of a block gets the area of that side only."""
+    quads = hex_exterior_faces(np.asarray(elements), nodes)
+    if subset is not None:
+        inset = np.zeros(len(nodes), bool)
+        inset[np.asarray(subset, np.int64)] = True
+        quads = quads[inset[quads].all(axis=1)]
     x = np.asarray(nodes, float)
     cr = np.cross(x[quads[:, 2]] - x[quads[:, 0]], x[quads[:, 3]] - x[quads[:, 1]])
     a = 0.5 * np.linalg.norm(cr, axis=1)
@@ -360,9 +379,8 @@ def compile_model(model: Model, params: SolverParams | None = None, sdf_cache: d
             ids = np.asarray(h.node_sets[ssn], np.int64)
             if ids.size and (ids.min() < 0 or ids.max() >= n):
                 raise _err(model, f"{where}: node set {ssn!r} index out of range")
-            if sbn not in node_surfaces:
-                node_surfaces[sbn] = hex_node_areas(h.nodes, h.elements)
-            area, nrm = node_surfaces[sbn]
+            area, nrm = hex_node_areas(h.nodes, h.elements, subset=ids)
+            node_surfaces[f"{sbn}/{ssn}"] = (area, nrm)
             keep = ids[area[ids] > 0]
             keep = keep[locality_order(np.asarray(h.nodes, float)[keep], g.spacing * COARSE)]
             slave_body[q] = -1

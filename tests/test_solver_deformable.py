@@ -1,0 +1,80 @@
+"""Deformable hex bodies (H7's kernel, kneeprep.solver.hex) inside the stepper:
+a block squeezed between a fixed rigid base and a loaded rigid platen by
+node-on-rigid-surface contact."""
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_solver_models import slab  # noqa: E402
+
+from kneeprep.model.model import ContactPair, HexBody, Load, Material, Model, RigidBody, Step, Amplitude  # noqa: E402
+from kneeprep.solver.run import run_model  # noqa: E402
+from kneeprep.solver.state import hex_node_areas  # noqa: E402
+
+
+def _block(nx=3, ny=3, nz=2, lx=10.0, ly=10.0, lz=5.0):
+    xs, ys, zs = np.linspace(0, lx, nx + 1) - lx / 2, np.linspace(0, ly, ny + 1) - ly / 2, np.linspace(0, lz, nz + 1)
+    nodes = np.array([[x, y, z] for z in zs for y in ys for x in xs])
+
+    def nid(i, j, k):
+        return (k * (ny + 1) + j) * (nx + 1) + i
+
+    el = []
+    for k in range(nz):
+        for j in range(ny):
+            for i in range(nx):
+                el.append([nid(i, j, k), nid(i + 1, j, k), nid(i + 1, j + 1, k), nid(i, j + 1, k),
+                           nid(i, j, k + 1), nid(i + 1, j, k + 1), nid(i + 1, j + 1, k + 1), nid(i, j + 1, k + 1)])
+    el = np.array(el)
+    top = np.nonzero(np.isclose(nodes[:, 2], lz))[0]
+    bot = np.nonzero(np.isclose(nodes[:, 2], 0.0))[0]
+    return HexBody("block", nodes, el, "soft", np.tile(np.eye(3), (len(el), 1, 1)),
+                   node_sets={"top": top, "bottom": bot})
+
+
+def test_node_set_area_weights_cover_only_that_side():
+    h = _block()
+    area, nrm = hex_node_areas(h.nodes, h.elements, subset=h.node_sets["top"])
+    assert area.sum() == pytest.approx(100.0)
+    np.testing.assert_allclose(nrm[h.node_sets["top"]], [[0, 0, 1]] * len(h.node_sets["top"]), atol=1e-12)
+
+
+def test_block_between_rigid_plates_compresses_by_hookes_law():
+    pytest.importorskip("kneeprep.solver.hex")
+    E, nu, F, lz = 10.0, 0.3, 2.0, 5.0     # small strain (0.2 %): the kernel is finite-strain
+    block = _block(lz=lz)
+    base = RigidBody("base", 0.0, np.zeros(3), np.zeros((3, 3)), surfaces={"top": slab(40, 40, 10, top=0.0)},
+                     fixed=True)
+    plate_surf = slab(40, 40, 10, top=0.0)
+    plate_surf.vertices[:, 2] = -plate_surf.vertices[:, 2] + lz       # flipped slab, bottom face at z = lz
+    plate_surf.faces = plate_surf.faces[:, ::-1].copy()
+    platen = RigidBody("platen", 1e-5, np.array([0.0, 0.0, lz + 5.0]), np.eye(3) * 1e-2, surfaces={"bottom": plate_surf})
+    k = 2000.0
+    contacts = [ContactPair("base_block", ("base", "top"), ("block", "bottom"), params={"stiffness": k}),
+                ContactPair("platen_block", ("platen", "bottom"), ("block", "top"), params={"stiffness": k})]
+    loads = [Load("press", "force", "platen", vector=np.array([0, 0, -1.0]), point=np.array([0, 0, lz + 5.0]),
+                  magnitude=F, amplitude="ramp"),
+             Load("no_tilt_x", "prescribed_rotation", "platen", axis=np.array([1.0, 0, 0]), magnitude=0.0),
+             Load("no_tilt_y", "prescribed_rotation", "platen", axis=np.array([0, 1.0, 0]), magnitude=0.0)]
+    model = Model("squeeze", bodies=[base, platen], hex_bodies=[block],
+                  materials=[Material("soft", "linear_elastic", 1e-9, {"E": E, "nu": nu})],
+                  contacts=contacts, loads=loads,
+                  amplitudes=[Amplitude("ramp", np.array([0.0, 0.01]), np.array([0.0, 1.0]))],
+                  steps=[Step("press", 0.03, damping=3000.0, output_interval=0.005)])
+    res = run_model(model, progress=False)
+    assert res.complete
+    # equilibrium through the block: base reaction = applied force
+    assert res.contact_force[-1, 0, 2] == pytest.approx(F, rel=2e-3)   # force on the slave (block) from the base: +z
+    assert res.contact_force[-1, 1, 2] == pytest.approx(-F, rel=2e-3)
+    # uniform uniaxial stress (frictionless plates): shortening F lz / (E A)
+    x = res.hex_positions["block"][-1]
+    top = x[block.node_sets["top"], 2].mean()
+    bot = x[block.node_sets["bottom"], 2].mean()
+    A = 100.0
+    assert (lz - (top - bot)) == pytest.approx(F * lz / (E * A), rel=0.01)
+    # lateral expansion nu * strain
+    width = x[:, 0].max() - x[:, 0].min()
+    assert (width - 10.0) / 10.0 == pytest.approx(nu * F / (E * A), rel=0.05)
