@@ -52,7 +52,7 @@ def test_block_between_rigid_plates_compresses_by_hookes_law():
     plate_surf.vertices[:, 2] = -plate_surf.vertices[:, 2] + lz       # flipped slab, bottom face at z = lz
     plate_surf.faces = plate_surf.faces[:, ::-1].copy()
     platen = RigidBody("platen", 1e-5, np.array([0.0, 0.0, lz + 5.0]), np.eye(3) * 1e-2, surfaces={"bottom": plate_surf})
-    k = 2000.0
+    k = 200.0
     contacts = [ContactPair("base_block", ("base", "top"), ("block", "bottom"), params={"stiffness": k}),
                 ContactPair("platen_block", ("platen", "bottom"), ("block", "top"), params={"stiffness": k})]
     loads = [Load("press", "force", "platen", vector=np.array([0, 0, -1.0]), point=np.array([0, 0, lz + 5.0]),
