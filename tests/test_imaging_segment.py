@@ -128,3 +128,36 @@ def test_run_segment_failure_keeps_previous_results(tmp_path):
 def test_params_reject_unknown_keys():
     with pytest.raises(Exception, match="extra"):
         SegmentationParams.model_validate({"ct": {"bone_min_hu": 150, "bogus": 1}})
+
+
+def test_labels_only_specimen(tmp_path):
+    """No images: every structure from one user label map, written as it is (own label values)."""
+    from kneeprep.structures import STRUCTURES
+    arr = np.zeros((20, 20, 30), np.uint8)
+    mapping = {}
+    for n, s in enumerate(STRUCTURES):
+        arr[2:6, 2:6, 1 + 3 * n:3 + 3 * n] = 20 + n
+        mapping[s] = 20 + n
+    p = write_image(_grid(arr), tmp_path / "all.nii.gz")
+    rep = run_segment(None, SegmentationParams(), [{"path": p, "mapping": mapping}], None, tmp_path / "seg")
+    lab = sitk.GetArrayFromImage(sitk.ReadImage(str(tmp_path / "seg" / "labels.nii.gz")))
+    for n, s in enumerate(STRUCTURES):
+        np.testing.assert_array_equal(lab == L[s], arr == 20 + n)
+        assert rep["structures"][s]["voxels"] == 32
+        assert rep["structures"][s]["volume_mm3"] == pytest.approx(32 * SP ** 3)
+    with pytest.raises(ImageError, match="lack femur"):
+        del mapping["femur"]
+        run_segment(None, SegmentationParams(), [{"path": p, "mapping": mapping}], None, tmp_path / "seg2")
+    assert not (tmp_path / "seg2").exists()
+
+
+def test_run_images_ct_only(tmp_path):
+    from kneeprep.imaging.stage import run_images
+    ct, _ = _phantom_ct(np.random.default_rng(8))
+    p = write_image(ct, tmp_path / "ct.nrrd")
+    rep = run_images(p, None, None, tmp_path / "images")
+    assert (tmp_path / "images" / "ct.nii.gz").exists() and not (tmp_path / "images" / "mr.nii.gz").exists()
+    assert json.loads((tmp_path / "images" / "registration.json").read_text())["mr_to_ct"] is None
+    with pytest.raises(ImageError, match="missing.nii.gz: file not found"):
+        run_images(p, tmp_path / "missing.nii.gz", None, tmp_path / "images")
+    assert (tmp_path / "images" / "ct.nii.gz").exists()

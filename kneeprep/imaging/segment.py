@@ -495,19 +495,28 @@ def load_user_labels(entry, ct, mr_to_ct: np.ndarray | None = None) -> dict[str,
 
 
 def read_seeds(seeds) -> dict:
-    """Seeds as ``{bone: (n, 3) LPS mm}`` from a dict or a Slicer markups file (labels
-    ``<bone>_seed``, ``<bone>_seed_2``, ...)."""
+    """Seeds as ``{bone: (n, 3) LPS mm}`` from a dict or a landmarks file whose points are
+    labelled ``<bone>_seed``, ``<bone>_seed_2``, ... (3D Slicer ``.mrk.json`` read here; other
+    formats (.fcsv, CSV) through kneeprep.model.landmarks.read_landmarks)."""
     if seeds is None:
         return {}
     if isinstance(seeds, (str, Path)):
-        from kneeprep.imaging.synth import read_markups
+        path = Path(seeds)
+        if not path.exists():
+            raise ImageError(f"{path}: landmarks file not found")
+        if path.name.lower().endswith(".mrk.json"):
+            from kneeprep.imaging.synth import read_markups
 
-        pts = read_markups(seeds)
+            pts = read_markups(path)
+        else:
+            from kneeprep.model.landmarks import read_landmarks
+
+            pts = read_landmarks(path).points
         out: dict[str, list] = {}
         for label, p in pts.items():
             for bone in BONES:
                 if label == f"{bone}_seed" or label.startswith(f"{bone}_seed_"):
-                    out.setdefault(bone, []).append(p)
+                    out.setdefault(bone, []).append(np.asarray(p, float))
         return {k: np.asarray(v) for k, v in out.items()}
     return {k: np.atleast_2d(np.asarray(v, float)) for k, v in dict(seeds).items()}
 
@@ -519,12 +528,22 @@ def segment_all(images_dir: Path, params: SegmentationParams, user_labels=None, 
     from kneeprep.imaging.io import read_image
 
     t0 = time.perf_counter()
-    images_dir = Path(images_dir)
-    ct = read_image(images_dir / "ct.nii.gz")
-    reg_path = images_dir / "registration.json"
-    mr_to_ct = None
-    if reg_path.exists():
-        mr_to_ct = np.asarray(json.loads(reg_path.read_text())["mr_to_ct"]["matrix"])
+    if images_dir is None:
+        # labels-only specimen: every structure must come from user maps; the first map's grid
+        # is the reference grid (its physical space is the specimen frame).
+        if not user_labels:
+            raise ImageError("segment: no images and no user label maps")
+        ct = read_image(_get(user_labels[0], "path"))
+        mr_to_ct = None
+    else:
+        images_dir = Path(images_dir)
+        ct = read_image(images_dir / "ct.nii.gz")
+        reg_path = images_dir / "registration.json"
+        mr_to_ct = None
+        if reg_path.exists():
+            reg = json.loads(reg_path.read_text())
+            if reg.get("mr_to_ct"):
+                mr_to_ct = np.asarray(reg["mr_to_ct"]["matrix"])
     user: dict[str, tuple[np.ndarray, str]] = {}
     for entry in user_labels or []:
         for s, msk in load_user_labels(entry, ct, mr_to_ct).items():
@@ -533,6 +552,9 @@ def segment_all(images_dir: Path, params: SegmentationParams, user_labels=None, 
     method = {}
     if all(b in user for b in BONES):
         lab = np.zeros(_arr(ct).shape, np.uint8)
+    elif images_dir is None:
+        missing = [b for b in BONES if b not in user]
+        raise ImageError(f"segment: no CT image, and the user label maps lack {', '.join(missing)}")
     else:
         lab = _arr(segment_ct(ct, params.ct, read_seeds(seeds), report["ct"]))
         for b in BONES:
@@ -544,6 +566,9 @@ def segment_all(images_dir: Path, params: SegmentationParams, user_labels=None, 
             method[b] = user[b][1]
     soft = CARTILAGES + MENISCI
     if not all(s in user for s in soft):
+        missing = [s for s in soft if s not in user]
+        if images_dir is None or not (images_dir / "mr.nii.gz").exists():
+            raise ImageError(f"segment: no MR image, and the user label maps lack {', '.join(missing)}")
         mr = read_image(images_dir / "mr.nii.gz")
         lab = _arr(segment_mr(mr, _like(lab, ct), params.mr, report["mr"]))
         for s in soft:

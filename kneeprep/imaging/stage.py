@@ -64,23 +64,33 @@ def run_images(ct_path, mr_path, params: ImagingParams | None, out_dir) -> dict:
     from kneeprep.imaging.register import register_rigid, resample_into
     from kneeprep.io_util import write_json_atomic
 
+    from kneeprep.errors import ImageError
+
     params = params or ImagingParams()
     t0 = time.perf_counter()
+    if ct_path is None:
+        raise ImageError("images: a CT image is required (it defines the specimen frame)")
     ct = read_image(ct_path, params.ct_series_uid)
-    mr = read_image(mr_path, params.mr_series_uid)
-    res = register_rigid(ct, mr, params.registration)
-    mr_ct = resample_into(ct, mr, res.fixed_to_moving, params.mr_interpolation)
-    report = res.to_json()
+    if mr_path is not None:
+        mr = read_image(mr_path, params.mr_series_uid)
+        res = register_rigid(ct, mr, params.registration)
+        mr_ct = resample_into(ct, mr, res.fixed_to_moving, params.mr_interpolation)
+        report = res.to_json()
+        report["mr"] = {"path": str(mr_path), **geometry(mr)}
+        report["mr_resampled"] = {"interpolation": params.mr_interpolation, "grid": "ct"}
+    else:  # CT only: no registration (cartilage/menisci must then come from user label maps)
+        mr_ct = None
+        report = {"mr_to_ct": None, "ct_to_mr": None, "note": "no MR image given"}
     report["ct"] = {"path": str(ct_path), **geometry(ct)}
-    report["mr"] = {"path": str(mr_path), **geometry(mr)}
-    report["mr_resampled"] = {"interpolation": params.mr_interpolation, "grid": "ct"}
     with staging_dir(out_dir) as tmp:
         write_image(ct, tmp / "ct.nii.gz")
-        write_image(mr_ct, tmp / "mr.nii.gz")
+        if mr_ct is not None:
+            write_image(mr_ct, tmp / "mr.nii.gz")
         report["elapsed_total_s"] = time.perf_counter() - t0
         write_json_atomic(tmp / "registration.json", report)
     out = Path(out_dir)
-    report["outputs"] = {k: str(out / k) for k in ("ct.nii.gz", "mr.nii.gz", "registration.json")}
+    report["outputs"] = {k: str(out / k) for k in ("ct.nii.gz", "mr.nii.gz", "registration.json")
+                         if (out / k).exists()}
     return report
 
 
@@ -90,8 +100,9 @@ def run_segment(images_dir, params: SegmentationParams | None, user_labels=None,
 
     Parameters
     ----------
-    images_dir : path
+    images_dir : path or None
         Output folder of :func:`run_images` (``ct.nii.gz``, ``mr.nii.gz``, ``registration.json``).
+        None: every structure comes from ``user_labels``; the first map's grid is the output grid.
     params : SegmentationParams, optional
     user_labels : list, optional
         User label maps, each a dict (or object with attributes) ``path``, ``mapping``
@@ -116,7 +127,8 @@ def run_segment(images_dir, params: SegmentationParams | None, user_labels=None,
     params = params or SegmentationParams()
     if out_dir is None:
         raise ValueError("run_segment: out_dir is required")
-    labels, report = segment_all(Path(images_dir), params, user_labels, seeds)
+    labels, report = segment_all(None if images_dir is None else Path(images_dir), params,
+                                 user_labels, seeds)
     with staging_dir(out_dir) as tmp:
         write_image(labels, tmp / "labels.nii.gz")
         write_json_atomic(tmp / "segment_report.json", report)
