@@ -509,16 +509,56 @@ def _compatible_nearest(tree, pts_normals, query, query_normals, k=8, cos_min=0.
     return idx[r, first], d[r, first], ok.any(1)
 
 
-def _rbf_step(X, ctrl, disp, sigma, reg):
-    """Gaussian RBF interpolation of ``disp`` at ``ctrl`` evaluated at X."""
-    d2 = ((ctrl[:, None, :] - ctrl[None, :, :]) ** 2).sum(-1)
-    K = np.exp(-d2 / (2 * sigma ** 2))
-    W = np.linalg.solve(K + reg * np.eye(len(ctrl)), disp)
-    out = np.empty_like(X)
-    for s in range(0, len(X), 4000):
-        dx = ((X[s:s + 4000, None, :] - ctrl[None, :, :]) ** 2).sum(-1)
-        out[s:s + 4000] = np.exp(-dx / (2 * sigma ** 2)) @ W
+@njit(cache=True)
+def _chol_solve(A, B):
+    """Solve A X = B for symmetric positive definite A (n, n), B (n, k) (Cholesky, no BLAS:
+    BLAS threads fight over the cores on a loaded machine)."""
+    n = A.shape[0]
+    L = np.zeros((n, n))
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        L[j, j] = np.sqrt(s)
+        for i in range(j + 1, n):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / L[j, j]
+    X = B.copy()
+    for c in range(X.shape[1]):
+        for i in range(n):
+            s = X[i, c]
+            for k in range(i):
+                s -= L[i, k] * X[k, c]
+            X[i, c] = s / L[i, i]
+        for i in range(n - 1, -1, -1):
+            s = X[i, c]
+            for k in range(i + 1, n):
+                s -= L[k, i] * X[k, c]
+            X[i, c] = s / L[i, i]
+    return X
+
+
+@njit(cache=True)
+def _gauss_apply(X, ctrl, W, sigma):
+    out = np.zeros((X.shape[0], 3))
+    f = 1.0 / (2.0 * sigma * sigma)
+    for i in range(X.shape[0]):
+        for j in range(ctrl.shape[0]):
+            d0 = X[i, 0] - ctrl[j, 0]; d1 = X[i, 1] - ctrl[j, 1]; d2 = X[i, 2] - ctrl[j, 2]
+            w = np.exp(-(d0 * d0 + d1 * d1 + d2 * d2) * f)
+            out[i, 0] += w * W[j, 0]; out[i, 1] += w * W[j, 1]; out[i, 2] += w * W[j, 2]
     return out
+
+
+def _rbf_step(X, ctrl, disp, sigma, reg):
+    """Gaussian RBF interpolation (ridge ``reg``) of ``disp`` (k, 3) at ``ctrl`` (k, 3),
+    evaluated at X (n, 3)."""
+    d2 = ((ctrl[:, None, :] - ctrl[None, :, :]) ** 2).sum(-1)
+    K = np.exp(-d2 / (2 * sigma ** 2)) + reg * np.eye(len(ctrl))
+    W = _chol_solve(K, np.ascontiguousarray(disp, dtype=float))
+    return _gauss_apply(np.ascontiguousarray(X, dtype=float), np.ascontiguousarray(ctrl), W, sigma)
 
 
 def _subsample(pts, h):
@@ -572,8 +612,8 @@ def nonrigid(X, topo: _Topo, tgt: Surface, tgt_label, node_label_ok, params: Mes
         use = wsum > 0
         disp[use] /= wsum[use, None]
         ci = _subsample(Y[use], max(sigma / 2.5, h))
-        if len(ci) > 700:
-            ci = ci[np.linspace(0, len(ci) - 1, 700).astype(int)]
+        if len(ci) > 400:
+            ci = ci[np.linspace(0, len(ci) - 1, 400).astype(int)]
         ctrl = Y[use][ci]
         X = X + _rbf_step(X, ctrl, disp[use][ci], sigma, params.rbf_regularization)
     return X
@@ -1236,8 +1276,10 @@ class _ColumnFit:
         B = self.cols[:, 0]
         # start each bottom node below its top node, then smooth it on the bottom surface
         B0 = self.bot_surf.closest(P)[0]
-        rim_fn = self.bot_rim.closest if self.bot_rim is not None else None
-        Bp = self._slide(B0, self.bot_surf, rim_fn, max(5, n_smooth // 2), omega)
+        if self.bot_rim is not None:
+            Bp = self._slide(B0, self.bot_surf, self.bot_rim.closest, max(5, n_smooth // 2), omega)
+        else:  # bone under an open sheet: every column drops straight onto the bone
+            Bp = B0
         X[B] = Bp
         nl = self.cols.shape[1] - 1
         for k in range(1, nl):
