@@ -97,6 +97,9 @@ def add_parsers(subparsers) -> None:
     st = esub.add_parser("study", help="laxity + sweeps, written beside the studies' numbers")
     common(st, None)
     st.add_argument("--timing", choices=("full", "fast"), default="full")
+    st.add_argument("--reuse", action="store_true", help="reuse finished experiments' summaries in --out")
+    st.add_argument("--no-laxity", action="store_true")
+    st.add_argument("--no-sweeps", action="store_true")
 
     c = esub.add_parser("conditions", help="print a sweep's expanded condition names (and its YAML)")
     c.add_argument("kind", choices=("acl", "pcl", "hamstrings"))
@@ -146,7 +149,8 @@ def run(args) -> int:
                   f"{r['posterior_change_mm']:+6.2f} mm  contact change {r['contact_change_N']:+7.1f} N")
     elif args.exp_cmd == "study":
         from .study import run_study
-        s = run_study(base, args.out, timing=args.timing, solver_options=opts, jobs=args.jobs)
+        s = run_study(base, args.out, timing=args.timing, solver_options=opts, jobs=args.jobs, reuse=args.reuse,
+                      laxity=not args.no_laxity, sweeps=not args.no_sweeps)
         for r in s["comparison"]:
             k = "" if r["kneeprep"] is None else f"{r['kneeprep']:.2f}"
             st = "" if r["study"] is None else f"{r['study']:g}"

@@ -23,7 +23,8 @@ DEFAULT_FLEXION = (0.0, 30.0, 60.0, 90.0)
 DEFAULT_CONDITIONS = (ConditionParams(name="intact", preset="intact"),
                       ConditionParams(name="acl_deficient", preset="acl_deficient"))
 ENVELOPE_HEADER = ["condition", "dof", "flexion_deg", "load_pos", "disp_pos", "load_neg", "disp_neg", "disp_zero",
-                   "rel_pos", "rel_neg", "total", "load_unit", "disp_unit", "complete"]
+                   "rel_pos", "rel_neg", "total", "load_unit", "disp_unit", "complete", "subluxed",
+                   "max_separation_mm"]
 DOF_LABEL = {"ap": "anterior (+) / posterior (-) tibial translation",
              "vv": "valgus (+) / varus (-) rotation", "ie": "external (+) / internal (-) rotation"}
 
@@ -43,7 +44,8 @@ def laxity_cases(dofs=("ap", "vv", "ie"), flexion_deg=DEFAULT_FLEXION, magnitude
                        magnitude=(magnitude or {}).get(d), **t) for d in dofs]
 
 
-def envelope(table: dict[str, np.ndarray], dof: str, flexion_deg=None, bin_deg: float = 5.0) -> dict[str, np.ndarray]:
+def envelope(table: dict[str, np.ndarray], dof: str, flexion_deg=None, bin_deg: float = 5.0,
+             strict: bool = True) -> dict[str, np.ndarray]:
     """Envelope of one laxity run's kinematics table.
 
     Parameters
@@ -52,6 +54,8 @@ def envelope(table: dict[str, np.ndarray], dof: str, flexion_deg=None, bin_deg: 
     dof : "ap" | "vv" | "ie"
     flexion_deg : the test angles; when given, every one must have a +load and a -load peak
     bin_deg : flexion bin width for grouping frames (deg)
+    strict : with ``flexion_deg``, a test angle without loaded frames near it (the knee did not
+        hold the angle, e.g. it subluxed) raises; False gives NaN for that angle instead
 
     Returns
     -------
@@ -67,11 +71,16 @@ def envelope(table: dict[str, np.ndarray], dof: str, flexion_deg=None, bin_deg: 
     if flexion_deg is not None:
         want = np.round(np.asarray(flexion_deg, float) / bin_deg) * bin_deg
         missing = [float(a) for a, w in zip(flexion_deg, want) if not np.any(np.isclose(env["flexion_deg"], w))]
-        if missing:
+        if missing and strict:
             raise KneeprepError(f"laxity {dof}: no loaded frames near flexion {missing} deg (the knee did not "
                                 f"hold its angle, or the run stopped early)")
-        keep = np.array([np.any(np.isclose(want, f)) for f in env["flexion_deg"]])
-        env = {k: v[keep] for k, v in env.items()}
+        rows = {k: np.full(len(want), np.nan) for k in env}
+        for i, w in enumerate(want):
+            j = np.flatnonzero(np.isclose(env["flexion_deg"], w))
+            for k in env:
+                rows[k][i] = env[k][j[0]] if len(j) else np.nan
+        rows["flexion_deg"] = want.astype(float)
+        env = rows
     return env
 
 
@@ -154,9 +163,16 @@ def _figure(envs: list[dict], lit_rows: list[dict], path: Path) -> Path:
     return savefig(fig, path)
 
 
+def joint_separation(table: dict[str, np.ndarray]) -> float:
+    """Largest |tf_superior_mm| of a run [mm]: the distraction of the tibia from its reference
+    pose; tens of mm means the joint came apart (subluxation), not a laxity."""
+    return float(np.nanmax(np.abs(table["tf_superior_mm"])))
+
+
 def run_laxity(base, out_dir, *, dofs=("ap", "vv", "ie"), flexion_deg=DEFAULT_FLEXION,
                conditions=DEFAULT_CONDITIONS, timing: str | dict = "full", magnitude: dict | None = None,
-               solver_options: dict | None = None, jobs: int = 1, literature=None) -> dict:
+               solver_options: dict | None = None, jobs: int = 1, literature=None, reuse: bool = False,
+               max_separation_mm: float = 10.0) -> dict:
     """Laxity envelopes for each condition x dof, with the literature comparison.
 
     Parameters
@@ -165,7 +181,9 @@ def run_laxity(base, out_dir, *, dofs=("ap", "vv", "ie"), flexion_deg=DEFAULT_FL
     out_dir : output folder
     dofs, flexion_deg, timing, magnitude : see :func:`laxity_cases`
     conditions : ConditionParams (expanded)
-    solver_options : SolverParams overrides; jobs : worker processes
+    solver_options : SolverParams overrides; jobs : worker processes; reuse : keep finished runs
+    max_separation_mm : a run whose tibia moves more than this along the superior axis is
+        flagged ``subluxed`` (its envelope is still reported; angles it did not hold are NaN)
 
     Returns
     -------
@@ -176,15 +194,19 @@ def run_laxity(base, out_dir, *, dofs=("ap", "vv", "ie"), flexion_deg=DEFAULT_FL
     out = Path(out_dir)
     cases = laxity_cases(dofs, flexion_deg, magnitude, timing)
     pairs = [(c, k) for c in conditions for k in cases]
-    runs = run_many(base, pairs, out, solver_options, jobs)
+    runs = run_many(base, pairs, out, solver_options, jobs, reuse=reuse)
     envs, rows = [], []
     for (cond, case), info in zip(pairs, runs):
-        e = envelope(read_table(info), case.dof, flexion_deg)
-        e.update(condition=cond.name, dof=case.dof, complete=info["complete"])
+        t = read_table(info)
+        e = envelope(t, case.dof, flexion_deg, strict=False)
+        sep = joint_separation(t)
+        e.update(condition=cond.name, dof=case.dof, complete=info["complete"], max_separation_mm=sep,
+                 subluxed=bool(sep > max_separation_mm))
         envs.append(e)
         lu, du = DOFS[case.dof][2:]
         for i in range(len(e["flexion_deg"])):
-            rows.append([cond.name, case.dof] + [float(e[k][i]) for k in ENVELOPE_HEADER[2:11]] + [lu, du, info["complete"]])
+            rows.append([cond.name, case.dof] + [float(e[k][i]) for k in ENVELOPE_HEADER[2:11]]
+                        + [lu, du, info["complete"], e["subluxed"], sep])
     write_rows(out / "laxity_envelopes.csv", ENVELOPE_HEADER, rows)
     lit = compare_literature(envs, literature)
     lh = list(lit[0]) if lit else ["source"]

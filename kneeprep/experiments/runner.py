@@ -144,11 +144,27 @@ def _run_star(args):
     return run_one(*args)
 
 
+def _done(out_dir, condition, case) -> dict | None:
+    import json
+    p = Path(out_dir) / condition.name / case.name / "run.json"
+    if not p.is_file():
+        return None
+    info = json.loads(p.read_text())
+    return info if Path(info.get("kinematics", "")).is_file() else None
+
+
 def run_many(base: Model, jobs_list: list[tuple], out_dir, solver_options: dict | None = None,
-             jobs: int = 1) -> list[dict]:
+             jobs: int = 1, reuse: bool = False) -> list[dict]:
     """Run several (condition, case) pairs, in ``jobs`` worker processes (1 = in this process).
 
-    Returns the :func:`run_one` dicts in the order of ``jobs_list``."""
+    ``reuse``: a pair whose ``run.json`` and kinematics table already exist in ``out_dir`` is not
+    run again (its recorded result is returned).  Returns the :func:`run_one` dicts in the order
+    of ``jobs_list``."""
+    if reuse:
+        have = [_done(out_dir, c, k) for c, k in jobs_list]
+        todo = [p for p, h in zip(jobs_list, have) if h is None]
+        new = iter(run_many(base, todo, out_dir, solver_options, jobs) if todo else [])
+        return [h if h is not None else next(new) for h in have]
     work = [(base, c, k, out_dir, solver_options) for c, k in jobs_list]
     if jobs <= 1 or len(work) <= 1:
         return [run_one(*w) for w in work]

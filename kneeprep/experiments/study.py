@@ -7,6 +7,7 @@ one row per figure (what, condition, kneeprep value, study value, unit, note).
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -42,16 +43,22 @@ def acl_rows(lax: dict, angle: float = 30.0) -> list[list]:
 
 
 def run_study(base, out_dir, *, timing: str | dict = "full", laxity_flexion=(0.0, 30.0, 60.0, 90.0),
-              solver_options=None, jobs: int = 1, sweeps: bool = True, laxity: bool = True) -> dict:
+              solver_options=None, jobs: int = 1, sweeps: bool = True, laxity: bool = True,
+              reuse: bool = False) -> dict:
     """Run the laxity and sweep experiments into ``out_dir/laxity`` and ``out_dir/gait_sweeps`` and
     write the side-by-side comparison (``study_comparison.csv``, ``study_summary.json``).
 
-    ``base``: a tibiofemoral (or full) base Model."""
+    ``base``: a tibiofemoral (or full) base Model.  ``reuse``: take an experiment's existing
+    summary JSON in ``out_dir`` instead of running it again."""
     out = Path(out_dir)
     rows, summary = [], {"experiment": "study"}
     if laxity:
-        lax = run_laxity(base, out / "laxity", flexion_deg=laxity_flexion, timing=timing,
-                         solver_options=solver_options, jobs=jobs)
+        lp = out / "laxity" / "laxity_summary.json"
+        if reuse and lp.is_file():
+            lax = json.loads(lp.read_text())
+        else:
+            lax = run_laxity(base, out / "laxity", flexion_deg=laxity_flexion, timing=timing,
+                             solver_options=solver_options, jobs=jobs, reuse=reuse)
         rows += acl_rows(lax)
         for r in lax["literature"]:
             rows.append([f"literature {r['kind']} {r['dof']} ({r['source']}, lit {r['lit_flexion_deg']:g} deg, model "
@@ -59,7 +66,11 @@ def run_study(base, out_dir, *, timing: str | dict = "full", laxity_flexion=(0.0
                          "acl_deficient - intact", r["model_value"], r["lit_value"], r["unit"], r["load"]])
         summary["laxity"] = str(out / "laxity" / "laxity_summary.json")
     if sweeps:
-        sw = run_gait_sweeps(base, out / "gait_sweeps", solver_options=solver_options, jobs=jobs)
+        sp = out / "gait_sweeps" / "gait_sweeps_summary.json"
+        if reuse and sp.is_file():
+            sw = json.loads(sp.read_text())
+        else:
+            sw = run_gait_sweeps(base, out / "gait_sweeps", solver_options=solver_options, jobs=jobs, reuse=reuse)
         for r in sw["pcl"]:
             rows.append([f"posterior tibial displacement increase, gait {sw['window_percent'][0]:g}-"
                          f"{sw['window_percent'][1]:g} % mean", r["condition"], r["posterior_change_mm"],

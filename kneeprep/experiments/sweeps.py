@@ -79,6 +79,12 @@ class SwingPhaseCase:
     at the ankle along the femoral axis) and hamstring force (loads named ``hamstrings`` scaled
     by ``meta['scale_hamstrings']``, as in :func:`kneeprep.model.loads.gait_case`: on the tibia
     30 mm below and 20 mm behind the joint line centre, towards femoral-superior - 0.3 anterior).
+
+    ``damping`` (mass-proportional, 1/s) in the swing step: the 0.27 kg lenhart2015 tibia on
+    ligaments and penalty contact rings at ~1000 rad/s with no physical damping in the model;
+    alpha = 100 /s makes the ringing decay with time constant 2/alpha = 20 ms while the drag on
+    the tibia, alpha m v, stays below ~5 N at the ~190 mm/s of its centre of mass in late swing
+    (the inertial forces of this bone are below 1 N, so the run is close to quasi-static).
     """
     name: str = "swing"
     profile: Path | None = None
@@ -86,7 +92,7 @@ class SwingPhaseCase:
     cycle_time: float = 1.0
     settle: float = 0.3
     settle_damping: float = 500.0
-    damping: float = 0.0
+    damping: float = 100.0
     output_interval: float = 0.01
     ankle_distance: float = 400.0
     kind: str = "swing_phase"
@@ -202,7 +208,7 @@ def _figure(rows_pcl, rows_ham, path: Path) -> Path:
 
 def run_gait_sweeps(base, out_dir, *, pcl_values=PCL_VALUES, hamstring_values=HAMSTRING_VALUES,
                     pcl_residual: float = 0.15, case: SwingPhaseCase | None = None, window=STUDY_WINDOW_PCT,
-                    solver_options=None, jobs: int = 1) -> dict:
+                    solver_options=None, jobs: int = 1, reuse: bool = False) -> dict:
     """PCL residual-stiffness sweep and hamstring-force sweep (at ``pcl_residual``) in the
     hamstring-loaded phase of gait, with the second study's numbers beside.
 
@@ -228,7 +234,7 @@ def run_gait_sweeps(base, out_dir, *, pcl_values=PCL_VALUES, hamstring_values=HA
     pcl = expand_conditions(sweep_conditions("pcl", pv))
     ham = expand_conditions(sweep_conditions("hamstrings", hv, pcl_residual)) if hv else []
     conds = pcl + ham
-    runs = run_many(base, [(c, case) for c in conds], out, solver_options, jobs)
+    runs = run_many(base, [(c, case) for c in conds], out, solver_options, jobs, reuse=reuse)
     means, values = {}, {}
     for c, r in zip(conds, runs):
         t = read_table(r)
