@@ -1,6 +1,6 @@
 """Benchmark: CT bone segmentation + surface extraction on a full-size CT (512 x 512 x 200).
 
-    python bench/bench_segment.py [--runs 3] [--threads N]
+    python bench/bench_segment.py [--runs 3] [--surfaces kneeprep|mc] [--threads N]
 
 The full-size CT is the sample specimen's CT (0.6 mm, 155 x 161 x 168) resampled onto a
 512 x 512 x 200 grid over the same box (0.18 x 0.19 x 0.50 mm, linear interpolation) with fresh
@@ -45,19 +45,25 @@ def full_size_ct(shape_xyz=(512, 512, 200), seed=0):
     return out
 
 
-def _surface_fn():
+def _surface_fn(which="kneeprep"):
     try:
+        if which != "kneeprep":
+            raise ImportError
         from kneeprep.geometry.surfaces import label_to_surface
         return "kneeprep.geometry.surfaces.label_to_surface", lambda img, v: label_to_surface(img, v)
-    except ImportError:  # fallback: marching cubes + decimation
+    except ImportError:  # plain marching cubes (cropped to the label) + 90 % decimation
         import fast_simplification
         import SimpleITK as sitk
         from skimage.measure import marching_cubes
 
+        from scipy import ndimage as ndi
+
         def f(img, v):
             m = sitk.GetArrayViewFromImage(img) == v
-            verts, faces, _, _ = marching_cubes(m.astype(np.float32), 0.5, spacing=img.GetSpacing()[::-1])
-            return fast_simplification.simplify(verts, faces, 0.9)
+            sl = tuple(slice(max(0, s.start - 1), s.stop + 1) for s in ndi.find_objects(m.astype(np.uint8))[0])
+            verts, faces, _, _ = marching_cubes(np.pad(m[sl], 1).astype(np.float32), 0.5,
+                                                spacing=img.GetSpacing()[::-1])
+            return fast_simplification.simplify(verts.astype(np.float32), faces, 0.9)
         return "skimage marching_cubes + fast_simplification", f
 
 
@@ -73,7 +79,7 @@ def one_run(ct, seeds, surf):
     ntri = 0
     for b in BONES:
         s = surf(lab, DEFAULT_LABELS[b])
-        ntri += len(getattr(s, "faces", s[1] if isinstance(s, tuple) else []))
+        ntri += len(s.faces) if hasattr(s, "faces") else len(s[1])
     t2 = time.perf_counter()
     c2 = time.process_time()
     one_run.cpu = (c1 - c0, c2 - c1)
@@ -83,6 +89,9 @@ def one_run(ct, seeds, surf):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--surfaces", choices=["kneeprep", "mc"], default="kneeprep",
+                    help="kneeprep.geometry.surfaces.label_to_surface (smoothing, decimation, repair) "
+                         "or plain marching cubes + fast-simplification")
     ap.add_argument("--threads", type=int, default=0, help="SimpleITK threads (0 = default)")
     args = ap.parse_args(argv)
     import SimpleITK as sitk
@@ -93,7 +102,7 @@ def main(argv=None):
         sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(args.threads)
     ct = full_size_ct()
     seeds = read_seeds(SAMPLE / "landmarks.mrk.json")
-    name, surf = _surface_fn()
+    name, surf = _surface_fn(args.surfaces)
     print(f"CT {ct.GetSize()} voxels, spacing {np.round(ct.GetSpacing(), 3).tolist()} mm; surfaces: {name}")
     rows = []
     for r in range(args.runs):

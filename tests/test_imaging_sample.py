@@ -26,6 +26,14 @@ def built(tmp_path_factory):
     return out, reg, seg
 
 
+@pytest.fixture(scope="module")
+def truth_ct(built):
+    """Truth on the CT grid: the label covering the largest part of each CT voxel (27 sub-samples)."""
+    out = built[0]
+    return majority_labels(read_image(TRUTH), read_image(out / "images" / "ct.nii.gz"),
+                           list(range(1, 11)), factor=3)
+
+
 def _dice(a, b):
     return float(2 * (a & b).sum() / (a.sum() + b.sum()))
 
@@ -53,13 +61,13 @@ def test_registration_recovers_known_misalignment(built):
     assert ct.GetSize() == mr.GetSize() and np.allclose(ct.GetOrigin(), mr.GetOrigin())
 
 
-def test_segmentation_dice_against_label_map(built):
+def test_segmentation_dice_against_label_map(built, truth_ct):
     out, _, seg = built
     lab_img = read_image(out / "segment" / "labels.nii.gz")
     lab = sitk.GetArrayFromImage(lab_img)
     truth_img = read_image(TRUTH)
     # (a) on the CT grid: truth = label covering the largest part of each CT voxel
-    tr = majority_labels(truth_img, lab_img, list(range(1, 11)), factor=3)
+    tr = truth_ct
     # (b) on the original label grid (nearest-neighbour resampling of our labels), inside the CT FOV
     t0 = sitk.GetArrayFromImage(truth_img)
     back = sitk.GetArrayFromImage(sitk.Resample(lab_img, truth_img, sitk.Transform(), sitk.sitkNearestNeighbor, 0))
@@ -79,11 +87,11 @@ def test_segmentation_dice_against_label_map(built):
         assert d_orig >= need, (s, d_orig)
 
 
-def test_user_label_map_replaces_structure_as_is(built, tmp_path):
+def test_user_label_map_replaces_structure_as_is(built, truth_ct, tmp_path):
     out, _, _ = built
     ct = read_image(out / "images" / "ct.nii.gz")
     # the truth patella on the CT grid, given as a user label map (label 3 in the user's map)
-    tr = majority_labels(read_image(TRUTH), ct, [L["patella"]], factor=3)
+    tr = np.where(truth_ct == L["patella"], 1, 0)
     user = sitk.GetImageFromArray(np.where(tr > 0, 3, 0).astype(np.uint8))
     user.CopyInformation(ct)
     path = tmp_path / "patella_user.nrrd"
