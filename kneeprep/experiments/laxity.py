@@ -129,36 +129,44 @@ def compare_literature(envelopes: list[dict], literature=None, max_angle_gap: fl
 
 
 def _figure(envs: list[dict], lit_rows: list[dict], path: Path) -> Path:
+    """Envelopes as displacements at +load / -load (Grood-Suntay, from the reference pose), the
+    intact unloaded pose dotted; literature total laxities as bars centred on the intact unloaded
+    pose, one-direction values as triangles from it."""
     plt = pyplot()
     dofs = [d for d in ("ap", "vv", "ie") if any(e["dof"] == d for e in envs)]
-    fig, axes = plt.subplots(1, len(dofs), figsize=(4.6 * len(dofs), 4.0), squeeze=False)
+    fig, axes = plt.subplots(1, len(dofs), figsize=(4.8 * len(dofs), 4.2), squeeze=False)
     colours = {"intact": "#1f77b4", "acl_deficient": "#d62728"}
     for ax, dof in zip(axes[0], dofs):
+        zero = None
         for e in [e for e in envs if e["dof"] == dof]:
             c = colours.get(e["condition"])
-            f = e["flexion_deg"]
-            ax.plot(f, e["rel_pos"], "o-", color=c, label=f"{e['condition']} +load")
-            ax.plot(f, e["rel_neg"], "s--", color=c, label=f"{e['condition']} -load")
-            ax.fill_between(f, e["rel_neg"], e["rel_pos"], color=c, alpha=0.08)
+            f = np.asarray(e["flexion_deg"], float)
+            tag = e["condition"] + (" (subluxed)" if e.get("subluxed") else "")
+            ax.plot(f, e["disp_pos"], "o-", color=c, label=f"{tag} +load")
+            ax.plot(f, e["disp_neg"], "s--", color=c, label=f"{tag} -load")
+            ax.fill_between(f, e["disp_neg"], e["disp_pos"], color=c, alpha=0.08)
+            if e["condition"] == "intact":
+                zero = (f, np.asarray(e["disp_zero"], float))
+                ax.plot(f, zero[1], ":", color=c, lw=1, label="intact unloaded")
         for r in lit_rows:
-            if r["dof"] != dof:
+            if r["dof"] != dof or zero is None or r["kind"] == "acl_increase":
                 continue
             v, a = r["lit_value"], r["lit_flexion_deg"]
+            z0 = float(np.interp(a, zero[0], zero[1]))
             if r["kind"] == "total":
-                ax.errorbar([a], [0.0], yerr=[[v / 2], [v / 2]], fmt="none", ecolor="0.4", capsize=4, lw=1.2)
+                ax.errorbar([a], [z0], yerr=[[v / 2], [v / 2]], fmt="none", ecolor="0.35", capsize=4, lw=1.4)
             elif r["kind"] in ("anterior", "external"):
-                ax.plot([a], [v], marker="^", color="0.3", ls="none")
+                ax.plot([a], [z0 + v], marker="^", color="0.35", ls="none")
             elif r["kind"] == "internal":
-                ax.plot([a], [-v], marker="v", color="0.3", ls="none")
-        ax.axhline(0.0, color="0.7", lw=0.8)
+                ax.plot([a], [z0 - v], marker="v", color="0.35", ls="none")
         unit = DOFS[dof][3]
         ax.set_xlabel("flexion [deg]")
         ax.set_ylabel(f"{DOF_LABEL[dof]} [{unit}]")
-        ax.set_title(f"{dof.upper()} laxity (from the unloaded pose)")
+        ax.set_title(f"{dof.upper()} laxity envelope")
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=7, loc="best")
-    fig.text(0.01, -0.02, "grey: literature (bars = total laxity centred on 0; triangles = one-direction values); "
-             "loads differ from the literature's", fontsize=7)
+    fig.text(0.01, -0.03, "grey: literature population means (bars: total laxity centred on the intact unloaded pose; "
+             "triangles: one-direction values); their loads and devices differ from this test", fontsize=7)
     fig.tight_layout()
     return savefig(fig, path)
 

@@ -42,9 +42,44 @@ def acl_rows(lax: dict, angle: float = 30.0) -> list[list]:
     return rows
 
 
+def read_peer_states(path) -> dict[str, np.ndarray]:
+    """A COMAK/forsim states CSV of sample_images/lenhart2015/reference_simulations (``#`` lines,
+    header, numbers): column -> (n,) array."""
+    import csv
+    with open(path, newline="") as fh:
+        rows = [r for r in csv.reader(fh) if r and not r[0].startswith("#")]
+    data = np.array([[float(x) for x in r] for r in rows[1:]])
+    return {h: data[:, i] for i, h in enumerate(rows[0])}
+
+
+def peer_anterior_rows(base, out_dir, root=None, solver_options=None, jobs: int = 1, reuse: bool = False) -> list[list]:
+    """The lenhart2015 peer anterior-laxity protocol (25 deg, anterior force 0 -> 100 N from t = 2 s
+    to 3 s, the peer's own force history) through kneeprep, intact and ACL-deficient, beside the
+    peer simulator's knee_tx (COMAK/forsim, reference_simulations/anterior_laxity)."""
+    from ..model.assemble import LENHART2015_DIR
+    from ..model.params import PeerAnteriorLaxityCase
+    from .laxity import DEFAULT_CONDITIONS
+    from .runner import read_table, run_many
+    ref = Path(root or LENHART2015_DIR) / "reference_simulations" / "anterior_laxity"
+    case = PeerAnteriorLaxityCase(name="anterior_laxity_peer", load_file=ref / "external_loads.csv")
+    t_on = case.settle + case.flex_time + case.hold_time
+    t_end = t_on + case.ramp_time
+    runs = run_many(base, [(c, case) for c in DEFAULT_CONDITIONS], Path(out_dir), solver_options, jobs, reuse=reuse)
+    rows = []
+    for cond, r, fn in zip(DEFAULT_CONDITIONS, runs, ("healthy_states.csv", "acld_states.csv")):
+        t = read_table(r)
+        peer = read_peer_states(ref / fn)
+        for when, tt in (("at load onset (0 N, 25 deg)", t_on), ("at 100 N", t_end)):
+            k = float(np.interp(tt, t["time_s"], t["tf_anterior_mm"]))
+            p = float(np.interp(tt, peer["time_s"], peer["knee_tx_r_mm"]))
+            rows.append([f"peer anterior-laxity protocol: anterior tibial translation {when}", cond.name, k, p, "mm",
+                         "study column = COMAK/forsim knee_tx_r on the same knee (reference_simulations)"])
+    return rows
+
+
 def run_study(base, out_dir, *, timing: str | dict = "full", laxity_flexion=(0.0, 30.0, 60.0, 90.0),
               solver_options=None, jobs: int = 1, sweeps: bool = True, laxity: bool = True,
-              reuse: bool = False) -> dict:
+              reuse: bool = False, peer: bool = True) -> dict:
     """Run the laxity and sweep experiments into ``out_dir/laxity`` and ``out_dir/gait_sweeps`` and
     write the side-by-side comparison (``study_comparison.csv``, ``study_summary.json``).
 
@@ -65,6 +100,9 @@ def run_study(base, out_dir, *, timing: str | dict = "full", laxity_flexion=(0.0
                          f"{r['model_flexion_deg']} deg)", "intact" if r["kind"] != "acl_increase" else
                          "acl_deficient - intact", r["model_value"], r["lit_value"], r["unit"], r["load"]])
         summary["laxity"] = str(out / "laxity" / "laxity_summary.json")
+    if peer:
+        rows += peer_anterior_rows(base, out / "peer_anterior_laxity", solver_options=solver_options, jobs=jobs,
+                                   reuse=reuse)
     if sweeps:
         sp = out / "gait_sweeps" / "gait_sweeps_summary.json"
         if reuse and sp.is_file():
