@@ -43,8 +43,14 @@ class _Recorder:
         self.energy = {k: [] for k in ("kinetic", "internal", "external_work", "contact", "damping",
                                        "friction", "mass_scaling", "balance")}
         self.contact_peak = np.zeros(len(comp.model.contacts))
+        self.wall = 0.0
 
     def record(self, t: float, step: int):
+        t0 = _time.perf_counter()
+        self._record(t, step)
+        self.wall += _time.perf_counter() - t0
+
+    def _record(self, t: float, step: int):
         c = self.comp
         st = c.state
         self.time.append(t)
@@ -188,6 +194,7 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
     has_hex = bool(comp.hex_parts)
     n_inc = 0
     added = 0.0
+    wall_loop = 0.0
 
     prog = None
     if progress:
@@ -260,6 +267,7 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
                         bal0 = balance(st.E)
                         rec.energy["kinetic"][0] = st.E[E_KIN]
                         rec.energy["balance"][0] = bal0
+                    tl0 = _time.perf_counter()
                     if has_hex:
                         done, status, peak = _python_chunk(comp, nst, t, dtc, step.damping, gravity, v_reg,
                                                            params, bal0, e0, lim_factor, om2_lim)
@@ -269,6 +277,7 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
                                                        params.check_interval, bal0, e0, params.energy_tolerance,
                                                        lim_factor, params.energy_floor,
                                                        max(om2_lim, 0.0) if len(cp.master) else np.inf, _sweeps(comp))
+                    wall_loop += _time.perf_counter() - tl0
                     n_inc += done
                     t = t + done * dtc if done < nst else t_chunk_end
                     if len(cp.master):
@@ -305,6 +314,8 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
             if rec.contact_peak[q] <= 0.0:
                 warnings.append(f"contact pair {pair.name!r}: surfaces never met")
         meta["increments"] = n_inc
+        meta["wall_loop_s"] = f"{wall_loop:.3f}"
+        meta["wall_output_s"] = f"{rec.wall:.3f}"
         meta["wall_s"] = f"{_time.perf_counter() - wall0:.3f}"
         meta["energy_balance_error"] = f"{balance(st.Es) - bal0:.6g}"
         if warnings:

@@ -42,6 +42,20 @@ Springs = namedtuple("Springs", "law k L0 e_l c_d tension_only a_kind a_idx a_lo
 Contacts = namedtuple("Contacts", "master slave_body v_off sv_loc sv_node sv_area g_off g_shape "
                                   "g_origin g_h sdf c_off c_shape coarse law lp tab_off tab mu h_min out")
 
+#: signed-distance grids by content hash of the master surface (+ grid parameters), so
+#: repeated runs of one model (load cases, conditions) build each grid once per process
+_SDF_CACHE: dict = {}
+_SDF_CACHE_MAX = 8
+
+
+def _surface_hash(surf) -> str:
+    import hashlib
+    h = hashlib.sha1()
+    h.update(np.ascontiguousarray(surf.vertices, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(surf.faces, dtype=np.int64).tobytes())
+    return h.hexdigest()
+
+
 #: coarse block size (fine cells per coarse cell and axis) of the contact reject grid
 COARSE = 4
 
@@ -335,10 +349,14 @@ def compile_model(model: Model, params: SolverParams | None = None, sdf_cache: d
         if surf is None:
             raise _err(model, f"{where}: rigid body {mb!r} has no surface {ms!r}")
         master[q] = bidx[mb]
-        key = (mb, ms, params.sdf_spacing, params.sdf_band, id(surf.vertices), len(surf.faces))
+        key = (_surface_hash(surf), params.sdf_spacing, params.sdf_band, params.sdf_max_cells)
         if key not in sdf_cache:
-            sdf_cache[key] = build_sdf(surf.vertices, surf.faces, params.sdf_spacing, params.sdf_band,
-                                       params.sdf_max_cells, name=f"{mb}/{ms}")
+            if key not in _SDF_CACHE:
+                _SDF_CACHE[key] = build_sdf(surf.vertices, surf.faces, params.sdf_spacing, params.sdf_band,
+                                            params.sdf_max_cells, name=f"{mb}/{ms}")
+                while len(_SDF_CACHE) > _SDF_CACHE_MAX:
+                    _SDF_CACHE.pop(next(iter(_SDF_CACHE)))
+            sdf_cache[key] = _SDF_CACHE[key]
         g = sdf_cache[key]
         grids.append(g)
         if id(g) not in grid_slot:      # pairs with the same master share one grid copy

@@ -1,0 +1,93 @@
+"""Solver benchmark: one quasi-static laxity test of the lenhart2015 knee with rigid contact
+(the peer anterior-laxity protocol: settle 0.5 s, flex to 25 deg in 1 s, hold 0.5 s, 0 -> 100 N
+anterior force in 1 s; 75 Blankevoort springs, TF medial/lateral + PF contact), healthy.
+
+Prints medians of several runs (after one warm-up run that compiles the kernels): wall time,
+increments, time per increment, and the time split (contact, springs, hex elements = none here,
+output, rest = integration, loads, controls, checks), for the case as built (no mass scaling)
+and with mass scaling to target_dt = 2.5e-4 s and 5e-4 s (added mass reported).
+Usage: python bench/bench_solver.py [--runs 3]
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import time
+
+import numpy as np
+
+
+def _kernel_times(model, reps=200):
+    """Median per-call cost of the contact and spring kernels at the loaded pose."""
+    from kneeprep.solver.contact import contact_forces
+    from kneeprep.solver.springs import spring_forces
+    from kneeprep.solver.state import compile_model
+    comp = compile_model(model)
+    st, bd, cp, sp, nd = comp.state, comp.bodies, comp.contacts, comp.springs, comp.nodes
+    st.c[comp.body_index["tibia"], 1] += 0.3     # into contact
+
+    def c():
+        contact_forces(cp.master, cp.slave_body, cp.v_off, cp.sv_loc, cp.sv_node, cp.sv_area, cp.g_off,
+                       cp.g_shape, cp.g_origin, cp.g_h, cp.sdf, cp.c_off, cp.c_shape, cp.coarse, cp.law, cp.lp,
+                       cp.tab_off, cp.tab, cp.mu, cp.h_min, 1.0, st.c, st.Rp, st.v, st.pi, bd.Ip, bd.Q, bd.com,
+                       bd.inv_m, st.xn, st.vn, nd.inv_m, st.F, st.T, st.fn, cp.out, 1e-4)
+
+    def s():
+        spring_forces(sp.law, sp.k, sp.L0, sp.e_l, sp.c_d, sp.tension_only, sp.a_kind, sp.a_idx, sp.a_loc,
+                      sp.b_kind, sp.b_idx, sp.b_loc, st.c, st.Rp, st.v, st.pi, bd.Ip, st.xn, st.vn, st.F, st.T,
+                      st.fn, sp.force, sp.length, 1e-4)
+
+    out = []
+    for fn in (c, s):
+        fn()
+        ts = []
+        for _ in range(5):
+            t = time.perf_counter()
+            for _ in range(reps):
+                fn()
+            ts.append((time.perf_counter() - t) / reps)
+        out.append(float(np.median(ts)))
+    return out, int(cp.v_off[-1]), len(model.springs)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--runs", type=int, default=3)
+    a = ap.parse_args()
+    from kneeprep.model.assemble import build_lenhart2015_model
+    from kneeprep.model.loads import make_case
+    from kneeprep.model.params import PeerAnteriorLaxityCase
+    from kneeprep.solver.run import run_model
+
+    case = make_case(build_lenhart2015_model(), PeerAnteriorLaxityCase(name="anterior_laxity"))
+    (t_con, t_spr), nv, ns = _kernel_times(case)
+    print(f"kernels: contact {t_con * 1e6:.1f} us/call ({nv} slave points, {t_con / nv * 1e9:.1f} ns/point), "
+          f"springs {t_spr * 1e6:.2f} us/call ({ns} springs)")
+    for target in (0.0, 2.5e-4, 5e-4):
+        m = copy.deepcopy(case)
+        for s in m.steps:
+            s.target_dt = target
+        run_model(m, progress=False)          # warm-up (compile, SDF)
+        walls, res = [], None
+        for _ in range(a.runs):
+            t = time.perf_counter()
+            res = run_model(m, progress=False)
+            walls.append(time.perf_counter() - t)
+        w = float(np.median(walls))
+        n = int(res.meta["increments"])
+        loop = float(res.meta["wall_loop_s"])
+        outp = float(res.meta["wall_output_s"])
+        con, spr = n * t_con, n * t_spr
+        setup = w - loop - outp
+        ib = res.body_names.index("tibia")
+        tx = res.body_poses[:, ib, 0, 3]
+        gain = np.interp(3.0, res.time, tx) - np.interp(2.0, res.time, tx)
+        print(f"target_dt={target:g}: wall {w:.2f} s (median of {a.runs}), {n} increments, "
+              f"{loop / n * 1e6:.1f} us/increment, added mass {res.energy['mass_scaling_added_mass'][-1] * 1e3:.3f} kg, "
+              f"anterior gain {gain:.2f} mm")
+        print(f"   split: contact ~{con:.2f} s, springs ~{spr:.2f} s, hex elements 0 s, output {outp:.2f} s, "
+              f"integration/loads/checks ~{max(loop - con - spr, 0):.2f} s, setup (compile model, SDF) {setup:.2f} s")
+
+
+if __name__ == "__main__":
+    main()
