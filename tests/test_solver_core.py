@@ -272,3 +272,15 @@ def test_pose_matrix_reference_is_identity():
     w, Q = principal_frame(b.inertia)
     np.testing.assert_allclose(Q @ np.diag(w) @ Q.T, b.inertia, atol=1e-12)
     np.testing.assert_allclose(pose_matrix(b.com, Q, Q, b.com), np.eye(4), atol=1e-12)
+
+
+def test_solve_deck_runs_a_native_deck(tmp_path):
+    native = pytest.importorskip("kneeprep.formats.native")
+    from kneeprep.solver.run import solve_deck
+    model = oscillator(duration=0.05, interval=0.01)
+    deck = tmp_path / "osc.kdeck"
+    native.write_kdeck(model, deck)
+    res = solve_deck(deck, tmp_path / "out", progress=False)
+    direct = run_model(model, progress=False)
+    np.testing.assert_allclose(res.body_poses, direct.body_poses, atol=1e-12)
+    assert read_results(tmp_path / "out" / "results.h5").complete
