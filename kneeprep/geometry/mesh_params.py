@@ -46,6 +46,10 @@ class MeshParams(BaseModel):
         "their target parts in guarded steps; menisci); 'auto' picks by template kind.")
     smooth_iterations: int = Field(40, ge=0, description="Quality-guarded smoothing sweeps with "
                                    "boundary nodes sliding on the target.")
+    optimize_iterations: int = Field(12, ge=0, description="Sweeps of local quality optimisation "
+                                     "(trial moves of the nodes of poor elements).")
+    optimize_target: float = Field(0.55, description="Elements below this scaled Jacobian get "
+                                   "their nodes optimised.")
     max_rotation_deg: float = Field(45.0, gt=0, description="Largest rotation [deg] the alignment "
                                     "may make away from the anatomical orientation before the "
                                     "template is declared unalignable.")

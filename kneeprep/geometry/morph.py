@@ -849,6 +849,80 @@ def project_guarded(X, elements, topo: _Topo, proj, n_steps: int = 6, guard: flo
     return X
 
 
+def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_iter: int = 12):
+    """Local quality optimisation (untangling included): nodes of elements whose scaled Jacobian
+    is below ``target`` try trial moves (14 directions x 2 step sizes, plus the Laplacian
+    position); a boundary node's trial is re-projected onto its target part first.  Each node
+    keeps the trial that maximises the minimum scaled Jacobian of its elements.  Nodes are moved
+    in independent sets (no two in one element), so the evaluation is exact."""
+    n = len(X)
+    gid = -np.ones(n, int)
+    fns = []
+    for key, (idx, fn) in proj.groups.items():
+        if fn is not None and len(idx):
+            gid[idx] = len(fns); fns.append(fn)
+    post = getattr(proj, "post", None)
+    dirs = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
+                     if abs(a) + abs(b) + abs(c) in (1, 3)], float)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    ne = topo.node_elem.tocsr()
+    cnt = np.diff(ne.indptr)
+    nel = -np.ones((n, max(8, int(cnt.max()))), int)
+    for i in range(n):
+        e = ne.indices[ne.indptr[i]:ne.indptr[i + 1]]
+        nel[i, :len(e)] = e
+    deg = np.maximum(np.asarray(topo.adj.sum(1)).ravel(), 1)
+    for _ in range(n_iter):
+        sj = _scaled_jacobian(X, elements)
+        bad = np.flatnonzero(sj < target)
+        if len(bad) == 0:
+            break
+        rest = np.unique(elements[bad])
+        sets = []
+        taken = np.zeros(len(elements), bool)
+        while len(rest):
+            taken[:] = False
+            cur = np.zeros(len(rest), bool)
+            for r, i in enumerate(rest):
+                e = nel[i][nel[i] >= 0]
+                if not taken[e].any():
+                    taken[e] = True; cur[r] = True
+            sets.append(rest[cur]); rest = rest[~cur]
+        h = np.median(np.linalg.norm(X[topo.edges[:, 0]] - X[topo.edges[:, 1]], axis=1))
+        for nodes in sets:
+            lap = (topo.adj[nodes] @ X) / deg[nodes, None]
+            inc = nel[nodes]
+            allel = np.unique(inc[inc >= 0])
+            pos = -np.ones(len(elements), int); pos[allel] = np.arange(len(allel))
+            li = np.where(inc >= 0, pos[np.maximum(inc, 0)], -1)
+            sub = elements[allel]
+
+            def score(Xt):
+                v = _scaled_jacobian(Xt, sub)
+                return np.where(li >= 0, v[np.maximum(li, 0)], np.inf).min(1)
+            best_val = score(X)
+            best_pos = X[nodes].copy()
+            trials = [lap - X[nodes]] + [np.broadcast_to(d * st, (len(nodes), 3))
+                                         for st in (0.3 * h, 0.1 * h) for d in dirs]
+            g = gid[nodes]
+            for tr in trials:
+                Xt = X.copy()
+                Y = X[nodes] + tr
+                for k in np.unique(g[g >= 0]):
+                    m = g == k
+                    Y[m] = fns[k](Y[m])[0]
+                Xt[nodes] = Y
+                if post is not None:
+                    Xt = post(Xt)
+                val = score(Xt)
+                better = val > best_val + 1e-6
+                best_val[better] = val[better]; best_pos[better] = Y[better]
+            X = X.copy(); X[nodes] = best_pos
+            if post is not None:
+                X = post(X)
+    return X
+
+
 def untangle(X, elements, topo: _Topo, proj: _Projector, n_iter=200, step=0.05, target=0.2):
     """Move the free (interior) nodes of elements with low scaled Jacobian up the gradient of
     the corner Jacobians (numerical, per node) until every element is above ``target``."""
@@ -1076,6 +1150,8 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     X = smooth(X, t.elements, topo, proj, p.smooth_iterations // 2)
     if method == "project":  # a last guarded pass brings held-back nodes onto the target
         X = project_guarded(X, t.elements, topo, proj, n_steps=2)
+    X = optimize_quality(X, t.elements, topo, proj, target=p.optimize_target,
+                         n_iter=p.optimize_iterations)
     times["smooth_s"] = time.perf_counter() - t4
     # ---- report
     t5 = time.perf_counter()
