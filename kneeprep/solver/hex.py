@@ -208,7 +208,7 @@ def prepare(hexbody, material, *, hourglass: float = 0.05, bulk_viscosity=(0.06,
     if integration == 0:
         cb, eb = _block_layout(conn, bmean, H, vol0, k_hg, le0)
     else:
-        cb, eb = np.zeros((0, 8 * BLK), np.int32), np.zeros((0, NEB * BLK))
+        cb, eb = _block_layout_full(conn, dng, wg, bmean, vol0, le0)
     nthreads = numba.get_num_threads() if parallel else 0
     return HexData(name=name, n_nodes=n, conn=conn, X=X, axes=axes, kind=mc.kind, mat=mc.params,
                    density=mc.density, d_max=mc.d_max, p_modulus=mc.p_modulus,
@@ -449,29 +449,6 @@ def _forces_serial(x, v, f, conn, bmean, gamma, k_hg, vol0, le0, dng, wg, kind, 
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def _forces_parallel(x, v, f, conn, bmean, gamma, k_hg, vol0, le0, dng, wg, kind, mat, integ,
-                     rho, cd, b1, b2, energies, flags, fbuf):
-    """Scalar element kernel on threads; each thread scatters into its own
-    buffer fbuf[t] (n, 3), summed into f afterwards."""
-    nt = fbuf.shape[0]
-    m = conn.shape[0]
-    en = np.zeros((nt, 3))
-    for t in prange(nt):
-        ft = fbuf[t]
-        ft[:] = 0.0
-        for e in range(t * m // nt, (t + 1) * m // nt):
-            w1, w2, w3 = _element(e, x, v, conn, bmean, gamma, k_hg, vol0, le0, dng, wg, kind,
-                                  mat, integ, rho, cd, b1, b2, ft, True, flags)
-            en[t, 0] += w1
-            en[t, 1] += w2
-            en[t, 2] += w3
-    _reduce_buffers(f, fbuf)
-    for k in range(3):
-        energies[k] = en[:, k].sum()
-    energies[3] = 0.0
-
-
-@njit(cache=True, parallel=True, error_model="numpy")
 def _reduce_buffers(f, fbuf):
     nt = fbuf.shape[0]
     for nd in prange(f.shape[0]):
@@ -521,6 +498,115 @@ def _block_layout(conn, bmean, gamma_h, vol0, k_hg, le0):
     rows[:, EB_LE0] = le0[pad]
     eb = rows.reshape(nblk, BLK, NEB).transpose(0, 2, 1).reshape(nblk, NEB * BLK)
     return np.ascontiguousarray(cb), np.ascontiguousarray(eb)
+
+
+@njit(cache=True, error_model="numpy", fastmath=FASTMATH)
+def _block_material(kind, mat, S):
+    """PK2 stress rows R_S.. and energy density R_W of a block from the rows
+    R_C (C), R_J (J) and R_CB (J^(1/3)); same laws as materials.pk2_stress."""
+    if kind == 0:
+        lam = mat[0]
+        mu = mat[1]
+        for j in range(BLK):
+            e11 = 0.5 * (S[R_C * BLK + j] - 1.0)
+            e22 = 0.5 * (S[(R_C + 1) * BLK + j] - 1.0)
+            e33 = 0.5 * (S[(R_C + 2) * BLK + j] - 1.0)
+            e12 = 0.5 * S[(R_C + 3) * BLK + j]
+            e13 = 0.5 * S[(R_C + 4) * BLK + j]
+            e23 = 0.5 * S[(R_C + 5) * BLK + j]
+            tr = e11 + e22 + e33
+            S[R_W * BLK + j] = 0.5 * lam * tr * tr + mu * (e11 * e11 + e22 * e22 + e33 * e33
+                                                           + 2.0 * (e12 * e12 + e13 * e13 + e23 * e23))
+            S[R_S * BLK + j] = lam * tr + 2.0 * mu * e11
+            S[(R_S + 1) * BLK + j] = lam * tr + 2.0 * mu * e22
+            S[(R_S + 2) * BLK + j] = lam * tr + 2.0 * mu * e33
+            S[(R_S + 3) * BLK + j] = 2.0 * mu * e12
+            S[(R_S + 4) * BLK + j] = 2.0 * mu * e13
+            S[(R_S + 5) * BLK + j] = 2.0 * mu * e23
+    elif kind == 1:
+        C10 = mat[0]
+        Kb = mat[1]
+        for j in range(BLK):
+            c11 = S[R_C * BLK + j]
+            c22 = S[(R_C + 1) * BLK + j]
+            c33 = S[(R_C + 2) * BLK + j]
+            c12 = S[(R_C + 3) * BLK + j]
+            c13 = S[(R_C + 4) * BLK + j]
+            c23 = S[(R_C + 5) * BLK + j]
+            J = S[R_J * BLK + j]
+            cbj = S[R_CB * BLK + j]
+            jm23 = 1.0 / (cbj * cbj)
+            i1 = c11 + c22 + c33
+            idet = 1.0 / (J * J)
+            S[R_W * BLK + j] = C10 * (jm23 * i1 - 3.0) + 0.5 * Kb * (J - 1.0) * (J - 1.0)
+            g = 2.0 * C10 * jm23
+            h = Kb * J * (J - 1.0) * idet - g * i1 / 3.0 * idet
+            S[R_S * BLK + j] = g + h * (c22 * c33 - c23 * c23)
+            S[(R_S + 1) * BLK + j] = g + h * (c11 * c33 - c13 * c13)
+            S[(R_S + 2) * BLK + j] = g + h * (c11 * c22 - c12 * c12)
+            S[(R_S + 3) * BLK + j] = h * (c13 * c23 - c12 * c33)
+            S[(R_S + 4) * BLK + j] = h * (c12 * c23 - c13 * c22)
+            S[(R_S + 5) * BLK + j] = h * (c12 * c13 - c11 * c23)
+    else:
+        p0 = mat[0]
+        p1 = mat[1]
+        p2 = mat[2]
+        p3 = mat[3]
+        p4 = mat[4]
+        p5 = mat[5]
+        g12 = 2.0 * mat[6]
+        g13 = 2.0 * mat[7]
+        g23 = 2.0 * mat[8]
+        ic = 1.0 / mat[9]
+        for j in range(BLK):
+            e11 = 0.5 * (S[R_C * BLK + j] - 1.0)
+            e22 = 0.5 * (S[(R_C + 1) * BLK + j] - 1.0)
+            e33 = 0.5 * (S[(R_C + 2) * BLK + j] - 1.0)
+            e12 = 0.5 * S[(R_C + 3) * BLK + j]
+            e13 = 0.5 * S[(R_C + 4) * BLK + j]
+            e23 = 0.5 * S[(R_C + 5) * BLK + j]
+            s11 = p0 * e11 + p3 * e22 + p4 * e33
+            s22 = p3 * e11 + p1 * e22 + p5 * e33
+            s33 = p4 * e11 + p5 * e22 + p2 * e33
+            s12 = g12 * e12
+            s13 = g13 * e13
+            s23 = g23 * e23
+            S[R_S * BLK + j] = s11
+            S[(R_S + 1) * BLK + j] = s22
+            S[(R_S + 2) * BLK + j] = s33
+            S[(R_S + 3) * BLK + j] = s12
+            S[(R_S + 4) * BLK + j] = s13
+            S[(R_S + 5) * BLK + j] = s23
+            S[R_A1 * BLK + j] = (e11 * s11 + e22 * s22 + e33 * s33
+                                 + 2.0 * (e12 * s12 + e13 * s13 + e23 * s23)) * ic
+        kv = mat[10]
+        for j in range(BLK):  # scalar transcendentals
+            S[R_A1 * BLK + j] = math.exp(S[R_A1 * BLK + j])
+        if kv != 0.0:
+            for j in range(BLK):
+                S[R_A2 * BLK + j] = math.log(S[R_J * BLK + j])
+        else:
+            for j in range(BLK):
+                S[R_A2 * BLK + j] = 0.0
+        c = mat[9]
+        for j in range(BLK):
+            eq = S[R_A1 * BLK + j]
+            J = S[R_J * BLK + j]
+            gj = J - 1.0 - S[R_A2 * BLK + j]
+            h = kv * gj * (J - 1.0) / (J * J)
+            S[R_W * BLK + j] = 0.5 * c * (eq - 1.0) + 0.5 * kv * gj * gj
+            c11 = S[R_C * BLK + j]
+            c22 = S[(R_C + 1) * BLK + j]
+            c33 = S[(R_C + 2) * BLK + j]
+            c12 = S[(R_C + 3) * BLK + j]
+            c13 = S[(R_C + 4) * BLK + j]
+            c23 = S[(R_C + 5) * BLK + j]
+            S[R_S * BLK + j] = eq * S[R_S * BLK + j] + h * (c22 * c33 - c23 * c23)
+            S[(R_S + 1) * BLK + j] = eq * S[(R_S + 1) * BLK + j] + h * (c11 * c33 - c13 * c13)
+            S[(R_S + 2) * BLK + j] = eq * S[(R_S + 2) * BLK + j] + h * (c11 * c22 - c12 * c12)
+            S[(R_S + 3) * BLK + j] = eq * S[(R_S + 3) * BLK + j] + h * (c13 * c23 - c12 * c33)
+            S[(R_S + 4) * BLK + j] = eq * S[(R_S + 4) * BLK + j] + h * (c12 * c23 - c13 * c22)
+            S[(R_S + 5) * BLK + j] = eq * S[(R_S + 5) * BLK + j] + h * (c12 * c13 - c11 * c23)
 
 
 @njit(cache=True, error_model="numpy", fastmath=FASTMATH)
@@ -665,120 +751,8 @@ def _block(blk, nb, x, v, f, cb, eb, kind, mat, rho, cd, b1, b2, S, flags, en):
         for _ in range(5):
             y = (2.0 * y + J / (y * y)) / 3.0
         S[R_CB * BLK + j] = y
-    # scalar checks: inversion, cube root outside the Newton range
-    for j in range(BLK):
-        J = S[R_J * BLK + j]
-        if not J > 0.0:
-            if j < nb:
-                flags[0] = blk * BLK + j
-            S[R_J * BLK + j] = 1.0
-            S[R_CB * BLK + j] = 1.0
-        elif J < 0.3 or J > 3.0:
-            S[R_CB * BLK + j] = J ** (1.0 / 3.0)
-    # material
-    if kind == 0:
-        lam = mat[0]
-        mu = mat[1]
-        for j in range(BLK):
-            e11 = 0.5 * (S[R_C * BLK + j] - 1.0)
-            e22 = 0.5 * (S[(R_C + 1) * BLK + j] - 1.0)
-            e33 = 0.5 * (S[(R_C + 2) * BLK + j] - 1.0)
-            e12 = 0.5 * S[(R_C + 3) * BLK + j]
-            e13 = 0.5 * S[(R_C + 4) * BLK + j]
-            e23 = 0.5 * S[(R_C + 5) * BLK + j]
-            tr = e11 + e22 + e33
-            S[R_W * BLK + j] = 0.5 * lam * tr * tr + mu * (e11 * e11 + e22 * e22 + e33 * e33
-                                                           + 2.0 * (e12 * e12 + e13 * e13 + e23 * e23))
-            S[R_S * BLK + j] = lam * tr + 2.0 * mu * e11
-            S[(R_S + 1) * BLK + j] = lam * tr + 2.0 * mu * e22
-            S[(R_S + 2) * BLK + j] = lam * tr + 2.0 * mu * e33
-            S[(R_S + 3) * BLK + j] = 2.0 * mu * e12
-            S[(R_S + 4) * BLK + j] = 2.0 * mu * e13
-            S[(R_S + 5) * BLK + j] = 2.0 * mu * e23
-    elif kind == 1:
-        C10 = mat[0]
-        Kb = mat[1]
-        for j in range(BLK):
-            c11 = S[R_C * BLK + j]
-            c22 = S[(R_C + 1) * BLK + j]
-            c33 = S[(R_C + 2) * BLK + j]
-            c12 = S[(R_C + 3) * BLK + j]
-            c13 = S[(R_C + 4) * BLK + j]
-            c23 = S[(R_C + 5) * BLK + j]
-            J = S[R_J * BLK + j]
-            cbj = S[R_CB * BLK + j]
-            jm23 = 1.0 / (cbj * cbj)
-            i1 = c11 + c22 + c33
-            idet = 1.0 / (J * J)
-            S[R_W * BLK + j] = C10 * (jm23 * i1 - 3.0) + 0.5 * Kb * (J - 1.0) * (J - 1.0)
-            g = 2.0 * C10 * jm23
-            h = Kb * J * (J - 1.0) * idet - g * i1 / 3.0 * idet
-            S[R_S * BLK + j] = g + h * (c22 * c33 - c23 * c23)
-            S[(R_S + 1) * BLK + j] = g + h * (c11 * c33 - c13 * c13)
-            S[(R_S + 2) * BLK + j] = g + h * (c11 * c22 - c12 * c12)
-            S[(R_S + 3) * BLK + j] = h * (c13 * c23 - c12 * c33)
-            S[(R_S + 4) * BLK + j] = h * (c12 * c23 - c13 * c22)
-            S[(R_S + 5) * BLK + j] = h * (c12 * c13 - c11 * c23)
-    else:
-        p0 = mat[0]
-        p1 = mat[1]
-        p2 = mat[2]
-        p3 = mat[3]
-        p4 = mat[4]
-        p5 = mat[5]
-        g12 = 2.0 * mat[6]
-        g13 = 2.0 * mat[7]
-        g23 = 2.0 * mat[8]
-        ic = 1.0 / mat[9]
-        for j in range(BLK):
-            e11 = 0.5 * (S[R_C * BLK + j] - 1.0)
-            e22 = 0.5 * (S[(R_C + 1) * BLK + j] - 1.0)
-            e33 = 0.5 * (S[(R_C + 2) * BLK + j] - 1.0)
-            e12 = 0.5 * S[(R_C + 3) * BLK + j]
-            e13 = 0.5 * S[(R_C + 4) * BLK + j]
-            e23 = 0.5 * S[(R_C + 5) * BLK + j]
-            s11 = p0 * e11 + p3 * e22 + p4 * e33
-            s22 = p3 * e11 + p1 * e22 + p5 * e33
-            s33 = p4 * e11 + p5 * e22 + p2 * e33
-            s12 = g12 * e12
-            s13 = g13 * e13
-            s23 = g23 * e23
-            S[R_S * BLK + j] = s11
-            S[(R_S + 1) * BLK + j] = s22
-            S[(R_S + 2) * BLK + j] = s33
-            S[(R_S + 3) * BLK + j] = s12
-            S[(R_S + 4) * BLK + j] = s13
-            S[(R_S + 5) * BLK + j] = s23
-            S[R_A1 * BLK + j] = (e11 * s11 + e22 * s22 + e33 * s33
-                                 + 2.0 * (e12 * s12 + e13 * s13 + e23 * s23)) * ic
-        kv = mat[10]
-        for j in range(BLK):  # scalar transcendentals
-            S[R_A1 * BLK + j] = math.exp(S[R_A1 * BLK + j])
-        if kv != 0.0:
-            for j in range(BLK):
-                S[R_A2 * BLK + j] = math.log(S[R_J * BLK + j])
-        else:
-            for j in range(BLK):
-                S[R_A2 * BLK + j] = 0.0
-        c = mat[9]
-        for j in range(BLK):
-            eq = S[R_A1 * BLK + j]
-            J = S[R_J * BLK + j]
-            gj = J - 1.0 - S[R_A2 * BLK + j]
-            h = kv * gj * (J - 1.0) / (J * J)
-            S[R_W * BLK + j] = 0.5 * c * (eq - 1.0) + 0.5 * kv * gj * gj
-            c11 = S[R_C * BLK + j]
-            c22 = S[(R_C + 1) * BLK + j]
-            c33 = S[(R_C + 2) * BLK + j]
-            c12 = S[(R_C + 3) * BLK + j]
-            c13 = S[(R_C + 4) * BLK + j]
-            c23 = S[(R_C + 5) * BLK + j]
-            S[R_S * BLK + j] = eq * S[R_S * BLK + j] + h * (c22 * c33 - c23 * c23)
-            S[(R_S + 1) * BLK + j] = eq * S[(R_S + 1) * BLK + j] + h * (c11 * c33 - c13 * c13)
-            S[(R_S + 2) * BLK + j] = eq * S[(R_S + 2) * BLK + j] + h * (c11 * c22 - c12 * c12)
-            S[(R_S + 3) * BLK + j] = eq * S[(R_S + 3) * BLK + j] + h * (c13 * c23 - c12 * c33)
-            S[(R_S + 4) * BLK + j] = eq * S[(R_S + 4) * BLK + j] + h * (c12 * c23 - c13 * c22)
-            S[(R_S + 5) * BLK + j] = eq * S[(R_S + 5) * BLK + j] + h * (c12 * c13 - c11 * c23)
+    _fix_jacobians(blk, nb, S, flags)
+    _block_material(kind, mat, S)
     # pass C: bulk viscosity, P, hourglass, nodal forces
     b2s = b2 * b2
     for j in range(BLK):
@@ -945,8 +919,248 @@ def _block(blk, nb, x, v, f, cb, eb, kind, mat, rho, cd, b1, b2, S, flags, en):
     en[2] += pb
 
 
+# full integration, same block scheme: element data per block = 8 Gauss points x
+# (24 gradient rows + weight row), then 24 mean-gradient rows, V0, L_e0
+EF_MEAN, EF_V0, EF_LE0, NEF = 200, 224, 225, 226
+
+
+def _block_layout_full(conn, dng, wg, bmean, vol0, le0):
+    m = len(conn)
+    nblk = (m + BLK - 1) // BLK
+    M = nblk * BLK
+    pad = np.zeros(M, dtype=np.int64)
+    pad[:m] = np.arange(m)
+    cb = conn[pad].astype(np.int32).reshape(nblk, BLK, 8).transpose(0, 2, 1).reshape(nblk, 8 * BLK)
+    rows = np.empty((M, NEF))
+    for g in range(8):
+        rows[:, 25 * g:25 * g + 24] = dng[pad, g].reshape(M, 24)
+        w = wg[pad, g].copy()
+        w[m:] = 0.0
+        rows[:, 25 * g + 24] = w
+    rows[:, EF_MEAN:EF_MEAN + 24] = bmean[pad].reshape(M, 24)
+    v0 = vol0[pad].copy()
+    v0[m:] = 0.0
+    rows[:, EF_V0] = v0
+    rows[:, EF_LE0] = le0[pad]
+    ef = rows.reshape(nblk, BLK, NEF).transpose(0, 2, 1).reshape(nblk, NEF * BLK)
+    return np.ascontiguousarray(cb), np.ascontiguousarray(ef)
+
+
+@njit(cache=True, error_model="numpy", fastmath=FASTMATH)
+def _block_full(blk, nb, x, v, f, cb, ef, kind, mat, rho, cd, b1, b2, S, flags, en):
+    """Full-integration forces of one block (see _block)."""
+    for a in range(8):
+        for j in range(BLK):
+            nd = cb[blk, a * BLK + j]
+            S[(R_X + 3 * a) * BLK + j] = x[nd, 0]
+            S[(R_X + 3 * a + 1) * BLK + j] = x[nd, 1]
+            S[(R_X + 3 * a + 2) * BLK + j] = x[nd, 2]
+            S[(R_V + 3 * a) * BLK + j] = v[nd, 0]
+            S[(R_V + 3 * a + 1) * BLK + j] = v[nd, 1]
+            S[(R_V + 3 * a + 2) * BLK + j] = v[nd, 2]
+    # mean gradients, V0, L_e0 into the element-data rows
+    for r in range(24 * BLK):
+        S[R_E * BLK + r] = ef[blk, EF_MEAN * BLK + r]
+    for j in range(BLK):
+        S[(R_E + 24) * BLK + j] = ef[blk, EF_V0 * BLK + j]
+        S[(R_E + 25) * BLK + j] = ef[blk, EF_LE0 * BLK + j]
+    # bulk viscosity from the mean gradients: cofactor, J, D
+    for j in range(BLK):
+        f11 = f12 = f13 = f21 = f22 = f23 = f31 = f32 = f33 = 0.0
+        d11 = d12 = d13 = d21 = d22 = d23 = d31 = d32 = d33 = 0.0
+        for a in range(8):
+            xa0 = S[(R_X + 3 * a) * BLK + j]
+            xa1 = S[(R_X + 3 * a + 1) * BLK + j]
+            xa2 = S[(R_X + 3 * a + 2) * BLK + j]
+            va0 = S[(R_V + 3 * a) * BLK + j]
+            va1 = S[(R_V + 3 * a + 1) * BLK + j]
+            va2 = S[(R_V + 3 * a + 2) * BLK + j]
+            ba0 = S[(R_E + 3 * a) * BLK + j]
+            ba1 = S[(R_E + 3 * a + 1) * BLK + j]
+            ba2 = S[(R_E + 3 * a + 2) * BLK + j]
+            f11 += xa0 * ba0
+            f12 += xa0 * ba1
+            f13 += xa0 * ba2
+            f21 += xa1 * ba0
+            f22 += xa1 * ba1
+            f23 += xa1 * ba2
+            f31 += xa2 * ba0
+            f32 += xa2 * ba1
+            f33 += xa2 * ba2
+            d11 += va0 * ba0
+            d12 += va0 * ba1
+            d13 += va0 * ba2
+            d21 += va1 * ba0
+            d22 += va1 * ba1
+            d23 += va1 * ba2
+            d31 += va2 * ba0
+            d32 += va2 * ba1
+            d33 += va2 * ba2
+        k11 = f22 * f33 - f23 * f32
+        k12 = f23 * f31 - f21 * f33
+        k13 = f21 * f32 - f22 * f31
+        k21 = f13 * f32 - f12 * f33
+        k22 = f11 * f33 - f13 * f31
+        k23 = f12 * f31 - f11 * f32
+        k31 = f12 * f23 - f13 * f22
+        k32 = f13 * f21 - f11 * f23
+        k33 = f11 * f22 - f12 * f21
+        J = f11 * k11 + f12 * k12 + f13 * k13
+        S[R_K * BLK + j] = k11
+        S[(R_K + 1) * BLK + j] = k12
+        S[(R_K + 2) * BLK + j] = k13
+        S[(R_K + 3) * BLK + j] = k21
+        S[(R_K + 4) * BLK + j] = k22
+        S[(R_K + 5) * BLK + j] = k23
+        S[(R_K + 6) * BLK + j] = k31
+        S[(R_K + 7) * BLK + j] = k32
+        S[(R_K + 8) * BLK + j] = k33
+        S[R_J * BLK + j] = J
+        S[R_D * BLK + j] = (k11 * d11 + k12 * d12 + k13 * d13 + k21 * d21 + k22 * d22
+                            + k23 * d23 + k31 * d31 + k32 * d32 + k33 * d33)
+        y = (2.0 + J) / 3.0
+        for _ in range(5):
+            y = (2.0 * y + J / (y * y)) / 3.0
+        S[R_CB * BLK + j] = y
+    _fix_jacobians(blk, nb, S, flags)
+    b2s = b2 * b2
+    for j in range(BLK):
+        V0 = S[(R_E + 24) * BLK + j]
+        J = S[R_J * BLK + j]
+        D = S[R_D * BLK + j] / J
+        le = S[(R_E + 25) * BLK + j] * S[R_CB * BLK + j]
+        Dm = D if D < 0.0 else 0.0
+        qv = rho * le * D * (b1 * cd - b2s * le * Dm)
+        S[R_PB * BLK + j] = qv * D * J * V0
+        qv *= V0
+        k11 = S[R_K * BLK + j]
+        k12 = S[(R_K + 1) * BLK + j]
+        k13 = S[(R_K + 2) * BLK + j]
+        k21 = S[(R_K + 3) * BLK + j]
+        k22 = S[(R_K + 4) * BLK + j]
+        k23 = S[(R_K + 5) * BLK + j]
+        k31 = S[(R_K + 6) * BLK + j]
+        k32 = S[(R_K + 7) * BLK + j]
+        k33 = S[(R_K + 8) * BLK + j]
+        for a in range(8):
+            ba0 = S[(R_E + 3 * a) * BLK + j]
+            ba1 = S[(R_E + 3 * a + 1) * BLK + j]
+            ba2 = S[(R_E + 3 * a + 2) * BLK + j]
+            S[(R_FB + 3 * a) * BLK + j] = -qv * (k11 * ba0 + k12 * ba1 + k13 * ba2)
+            S[(R_FB + 3 * a + 1) * BLK + j] = -qv * (k21 * ba0 + k22 * ba1 + k23 * ba2)
+            S[(R_FB + 3 * a + 2) * BLK + j] = -qv * (k31 * ba0 + k32 * ba1 + k33 * ba2)
+        S[R_WH * BLK + j] = 0.0
+    for g in range(8):
+        for r in range(25 * BLK):
+            S[R_E * BLK + r] = ef[blk, 25 * g * BLK + r]
+        for j in range(BLK):
+            f11 = f12 = f13 = f21 = f22 = f23 = f31 = f32 = f33 = 0.0
+            for a in range(8):
+                xa0 = S[(R_X + 3 * a) * BLK + j]
+                xa1 = S[(R_X + 3 * a + 1) * BLK + j]
+                xa2 = S[(R_X + 3 * a + 2) * BLK + j]
+                ba0 = S[(R_E + 3 * a) * BLK + j]
+                ba1 = S[(R_E + 3 * a + 1) * BLK + j]
+                ba2 = S[(R_E + 3 * a + 2) * BLK + j]
+                f11 += xa0 * ba0
+                f12 += xa0 * ba1
+                f13 += xa0 * ba2
+                f21 += xa1 * ba0
+                f22 += xa1 * ba1
+                f23 += xa1 * ba2
+                f31 += xa2 * ba0
+                f32 += xa2 * ba1
+                f33 += xa2 * ba2
+            J = (f11 * (f22 * f33 - f23 * f32) + f12 * (f23 * f31 - f21 * f33)
+                 + f13 * (f21 * f32 - f22 * f31))
+            S[R_F * BLK + j] = f11
+            S[(R_F + 1) * BLK + j] = f12
+            S[(R_F + 2) * BLK + j] = f13
+            S[(R_F + 3) * BLK + j] = f21
+            S[(R_F + 4) * BLK + j] = f22
+            S[(R_F + 5) * BLK + j] = f23
+            S[(R_F + 6) * BLK + j] = f31
+            S[(R_F + 7) * BLK + j] = f32
+            S[(R_F + 8) * BLK + j] = f33
+            S[R_J * BLK + j] = J
+            S[R_C * BLK + j] = f11 * f11 + f21 * f21 + f31 * f31
+            S[(R_C + 1) * BLK + j] = f12 * f12 + f22 * f22 + f32 * f32
+            S[(R_C + 2) * BLK + j] = f13 * f13 + f23 * f23 + f33 * f33
+            S[(R_C + 3) * BLK + j] = f11 * f12 + f21 * f22 + f31 * f32
+            S[(R_C + 4) * BLK + j] = f11 * f13 + f21 * f23 + f31 * f33
+            S[(R_C + 5) * BLK + j] = f12 * f13 + f22 * f23 + f32 * f33
+            y = (2.0 + J) / 3.0
+            for _ in range(5):
+                y = (2.0 * y + J / (y * y)) / 3.0
+            S[R_CB * BLK + j] = y
+        _fix_jacobians(blk, nb, S, flags)
+        _block_material(kind, mat, S)
+        for j in range(BLK):
+            w = S[(R_E + 24) * BLK + j]
+            S[R_WH * BLK + j] += w * S[R_W * BLK + j]
+            f11 = S[R_F * BLK + j]
+            f12 = S[(R_F + 1) * BLK + j]
+            f13 = S[(R_F + 2) * BLK + j]
+            f21 = S[(R_F + 3) * BLK + j]
+            f22 = S[(R_F + 4) * BLK + j]
+            f23 = S[(R_F + 5) * BLK + j]
+            f31 = S[(R_F + 6) * BLK + j]
+            f32 = S[(R_F + 7) * BLK + j]
+            f33 = S[(R_F + 8) * BLK + j]
+            s11 = S[R_S * BLK + j]
+            s22 = S[(R_S + 1) * BLK + j]
+            s33 = S[(R_S + 2) * BLK + j]
+            s12 = S[(R_S + 3) * BLK + j]
+            s13 = S[(R_S + 4) * BLK + j]
+            s23 = S[(R_S + 5) * BLK + j]
+            p11 = (f11 * s11 + f12 * s12 + f13 * s13) * w
+            p12 = (f11 * s12 + f12 * s22 + f13 * s23) * w
+            p13 = (f11 * s13 + f12 * s23 + f13 * s33) * w
+            p21 = (f21 * s11 + f22 * s12 + f23 * s13) * w
+            p22 = (f21 * s12 + f22 * s22 + f23 * s23) * w
+            p23 = (f21 * s13 + f22 * s23 + f23 * s33) * w
+            p31 = (f31 * s11 + f32 * s12 + f33 * s13) * w
+            p32 = (f31 * s12 + f32 * s22 + f33 * s23) * w
+            p33 = (f31 * s13 + f32 * s23 + f33 * s33) * w
+            for a in range(8):
+                ba0 = S[(R_E + 3 * a) * BLK + j]
+                ba1 = S[(R_E + 3 * a + 1) * BLK + j]
+                ba2 = S[(R_E + 3 * a + 2) * BLK + j]
+                S[(R_FB + 3 * a) * BLK + j] -= p11 * ba0 + p12 * ba1 + p13 * ba2
+                S[(R_FB + 3 * a + 1) * BLK + j] -= p21 * ba0 + p22 * ba1 + p23 * ba2
+                S[(R_FB + 3 * a + 2) * BLK + j] -= p31 * ba0 + p32 * ba1 + p33 * ba2
+    for a in range(8):
+        for j in range(nb):
+            nd = cb[blk, a * BLK + j]
+            f[nd, 0] += S[(R_FB + 3 * a) * BLK + j]
+            f[nd, 1] += S[(R_FB + 3 * a + 1) * BLK + j]
+            f[nd, 2] += S[(R_FB + 3 * a + 2) * BLK + j]
+    w = 0.0
+    pb = 0.0
+    for j in range(nb):
+        w += S[R_WH * BLK + j]
+        pb += S[R_PB * BLK + j]
+    en[0] += w
+    en[2] += pb
+
+
 @njit(cache=True, error_model="numpy")
-def _blocked_serial(x, v, f, cb, eb, m, kind, mat, rho, cd, b1, b2, flags, energies):
+def _fix_jacobians(blk, nb, S, flags):
+    """Flag inverted elements (J <= 0, then set J = 1 to keep the block finite)
+    and redo the cube root outside the Newton range."""
+    for j in range(BLK):
+        J = S[R_J * BLK + j]
+        if not J > 0.0:
+            if j < nb:
+                flags[0] = blk * BLK + j
+            S[R_J * BLK + j] = 1.0
+            S[R_CB * BLK + j] = 1.0
+        elif J < 0.3 or J > 3.0:
+            S[R_CB * BLK + j] = J ** (1.0 / 3.0)
+
+
+@njit(cache=True, error_model="numpy")
+def _blocked_serial(x, v, f, cb, eb, m, integ, kind, mat, rho, cd, b1, b2, flags, energies):
     S = np.zeros(NSCR * BLK)
     en = np.zeros(3)
     nblk = cb.shape[0]
@@ -954,7 +1168,10 @@ def _blocked_serial(x, v, f, cb, eb, m, kind, mat, rho, cd, b1, b2, flags, energ
         nb = m - blk * BLK
         if nb > BLK:
             nb = BLK
-        _block(blk, nb, x, v, f, cb, eb, kind, mat, rho, cd, b1, b2, S, flags, en)
+        if integ == 0:
+            _block(blk, nb, x, v, f, cb, eb, kind, mat, rho, cd, b1, b2, S, flags, en)
+        else:
+            _block_full(blk, nb, x, v, f, cb, eb, kind, mat, rho, cd, b1, b2, S, flags, en)
     energies[0] = en[0]
     energies[1] = en[1]
     energies[2] = en[2]
@@ -962,7 +1179,7 @@ def _blocked_serial(x, v, f, cb, eb, m, kind, mat, rho, cd, b1, b2, flags, energ
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def _blocked_parallel(x, v, f, cb, eb, m, kind, mat, rho, cd, b1, b2, flags, energies, fbuf):
+def _blocked_parallel(x, v, f, cb, eb, m, integ, kind, mat, rho, cd, b1, b2, flags, energies, fbuf):
     nt = fbuf.shape[0]
     nblk = cb.shape[0]
     en = np.zeros((nt, 3))
@@ -975,7 +1192,10 @@ def _blocked_parallel(x, v, f, cb, eb, m, kind, mat, rho, cd, b1, b2, flags, ene
             nb = m - blk * BLK
             if nb > BLK:
                 nb = BLK
-            _block(blk, nb, x, v, ft, cb, eb, kind, mat, rho, cd, b1, b2, S, flags, et)
+            if integ == 0:
+                _block(blk, nb, x, v, ft, cb, eb, kind, mat, rho, cd, b1, b2, S, flags, et)
+            else:
+                _block_full(blk, nb, x, v, ft, cb, eb, kind, mat, rho, cd, b1, b2, S, flags, et)
     _reduce_buffers(f, fbuf)
     for k in range(3):
         energies[k] = en[:, k].sum()
@@ -1020,21 +1240,20 @@ def internal_forces(data: HexData, x: np.ndarray, v: np.ndarray, f_out: np.ndarr
     b1, b2 = data.bulk_viscosity
     cd = math.sqrt(data.p_modulus / data.density)
     data.flags[0] = -1
-    if data.integration == 0 and not reference:
+    if not reference:
         if data.parallel:
-            _blocked_parallel(x, v, f_out, data.cb, data.eb, len(data.conn), data.kind, data.mat,
-                              data.density, cd, b1, b2, data.flags, data.energies, data.fbuf)
+            _blocked_parallel(x, v, f_out, data.cb, data.eb, len(data.conn), data.integration,
+                              data.kind, data.mat, data.density, cd, b1, b2, data.flags,
+                              data.energies, data.fbuf)
         else:
-            _blocked_serial(x, v, f_out, data.cb, data.eb, len(data.conn), data.kind, data.mat,
-                            data.density, cd, b1, b2, data.flags, data.energies)
+            _blocked_serial(x, v, f_out, data.cb, data.eb, len(data.conn), data.integration,
+                            data.kind, data.mat, data.density, cd, b1, b2, data.flags,
+                            data.energies)
     else:
         args = (x, v, f_out, data.conn, data.bmean, data.gamma, data.k_hg, data.vol0, data.le0,
                 data.dng, data.wg, data.kind, data.mat, data.integration, data.density, cd, b1, b2,
                 data.energies, data.flags)
-        if data.parallel and not reference:
-            _forces_parallel(*args, data.fbuf)
-        else:
-            _forces_serial(*args)
+        _forces_serial(*args)
     if check and data.flags[0] >= 0:
         e = int(data.flags[0])
         raise SolverError(f"hex body {data.name!r}: element {e} (nodes {data.conn[e].tolist()}) "
