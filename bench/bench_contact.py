@@ -1,7 +1,7 @@
 """Rigid-rigid contact force evaluation: kneeprep SDF kernel vs OpenSim ElasticFoundationForce
 on the lenhart2015 femoral and tibial cartilage meshes (sample_images/lenhart2015/surfaces).
 
-Prints medians of several runs (ms per force evaluation) and the ratio.  The kneeprep figure
+Prints medians of several runs (CPU ms per force evaluation) and the ratio.  The kneeprep figure
 is one call of the contact kernel (both tibial compartments against the femoral cartilage
 SDF, tibia pushed 0.3 mm into the femur so ~600 points are in contact); the OpenSim figure is
 one realizeDynamics of a model holding the same two meshes in contact, with the state
@@ -21,13 +21,14 @@ SURF = ROOT / "sample_images" / "lenhart2015" / "surfaces"
 
 
 def _median_time(fn, reps, runs):
+    """Median process CPU time per call [s] (the box is shared; CPU time is what the code costs)."""
     fn()
     out = []
     for _ in range(runs):
-        t = time.perf_counter()
+        t = time.process_time()
         for _ in range(reps):
             fn()
-        out.append((time.perf_counter() - t) / reps)
+        out.append((time.process_time() - t) / reps)
     return float(np.median(out))
 
 

@@ -2,7 +2,8 @@
 (the peer anterior-laxity protocol: settle 0.5 s, flex to 25 deg in 1 s, hold 0.5 s, 0 -> 100 N
 anterior force in 1 s; 75 Blankevoort springs, TF medial/lateral + PF contact), healthy.
 
-Prints medians of several runs (after one warm-up run that compiles the kernels): wall time,
+Prints medians of several runs (after one warm-up run that compiles the kernels): wall and
+process CPU time (the box is shared: CPU time is what the code costs, wall what you wait),
 increments, time per increment, and the time split (contact, springs, hex elements = none here,
 output, rest = integration, loads, controls, checks), for the case as built (no mass scaling)
 and with mass scaling to target_dt = 2.5e-4 s and 5e-4 s (added mass reported).
@@ -18,7 +19,7 @@ import numpy as np
 
 
 def _kernel_times(model, reps=200):
-    """Median per-call cost of the contact and spring kernels at the loaded pose."""
+    """Median per-call CPU cost of the contact and spring kernels at the loaded pose."""
     from kneeprep.solver.contact import contact_forces
     from kneeprep.solver.springs import spring_forces
     from kneeprep.solver.state import compile_model
@@ -42,10 +43,10 @@ def _kernel_times(model, reps=200):
         fn()
         ts = []
         for _ in range(5):
-            t = time.perf_counter()
+            t = time.process_time()
             for _ in range(reps):
                 fn()
-            ts.append((time.perf_counter() - t) / reps)
+            ts.append((time.process_time() - t) / reps)
         out.append(float(np.median(ts)))
     return out, int(cp.v_off[-1]), len(model.springs)
 
@@ -68,12 +69,15 @@ def main():
         for s in m.steps:
             s.target_dt = target
         run_model(m, progress=False)          # warm-up (compile, SDF)
-        walls, res = [], None
+        walls, cpus, res = [], [], None
         for _ in range(a.runs):
             t = time.perf_counter()
+            c0 = time.process_time()
             res = run_model(m, progress=False)
             walls.append(time.perf_counter() - t)
+            cpus.append(time.process_time() - c0)
         w = float(np.median(walls))
+        cpu = float(np.median(cpus))
         n = int(res.meta["increments"])
         loop = float(res.meta["wall_loop_s"])
         outp = float(res.meta["wall_output_s"])
@@ -82,7 +86,8 @@ def main():
         ib = res.body_names.index("tibia")
         tx = res.body_poses[:, ib, 0, 3]
         gain = np.interp(3.0, res.time, tx) - np.interp(2.0, res.time, tx)
-        print(f"target_dt={target:g}: wall {w:.2f} s (median of {a.runs}), {n} increments, "
+        print(f"target_dt={target:g}: wall {w:.2f} s, CPU {cpu:.2f} s (medians of {a.runs}), {n} increments "
+              f"(dt {res.meta.get('step.pull.dt_range', res.meta.get('step.pull.dt'))} s in the pull step), "
               f"{loop / n * 1e6:.1f} us/increment, added mass {res.energy['mass_scaling_added_mass'][-1] * 1e3:.3f} kg, "
               f"anterior gain {gain:.2f} mm")
         print(f"   split: contact ~{con:.2f} s, springs ~{spr:.2f} s, hex elements 0 s, output {outp:.2f} s, "

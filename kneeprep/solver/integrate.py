@@ -298,7 +298,8 @@ def run_chunk(nsteps, t0, dt, alpha, bd, st, sp, cp, ld, nd, gravity, v_reg,
               check_every, bal0, e0, tol, lim_factor, floor, omega2_max, sweeps):
     """Advance a rigid-only model nsteps increments (one compiled loop).
 
-    Returns (steps done, status, peak contact omega^2): status 0 ok, 1 NaN,
+    Returns (steps done, status, peak over the increments of the measured
+    contact omega^2 bound summed over pairs): status 0 ok, 1 NaN,
     2 runaway energy (see runaway), 3 measured contact
     stiffness above the stability bound omega2_max (the caller reduces dt)."""
     t = t0
@@ -308,10 +309,11 @@ def run_chunk(nsteps, t0, dt, alpha, bd, st, sp, cp, ld, nd, gravity, v_reg,
         advance(dt, t, bd, st, nd, ld, sweeps)
         compute_forces(t, dt, alpha, bd, st, sp, cp, ld, nd, gravity, v_reg)
         finish(dt, bd, st, nd)
+        o2 = 0.0
         for q in range(cp.out.shape[0]):
-            o2 = cp.out[q, OUT_OMEGA2]
-            if o2 > peak:
-                peak = o2
+            o2 += cp.out[q, OUT_OMEGA2]
+        if o2 > peak:
+            peak = o2
         if peak > omega2_max:
             return n + 1, 3, peak
         if (n + 1) % check_every == 0 or n == nsteps - 1:

@@ -23,6 +23,10 @@ class SolverParams(BaseModel):
         1e-3, gt=0.0,
         description="Upper bound on the increment [s] (keeps soft models and their output "
                     "smooth). A Step.target_dt above it wins (mass scaling).")
+    adaptive_dt: bool = Field(
+        True, description="After each output chunk, set dt from the measured contact stiffness "
+                          "(x2 margin) within the contact-free stable step; every increment is "
+                          "still checked and dt reduced if contact stiffens beyond it.")
     check_dt: bool = Field(
         True, description="Refuse a fixed dt above the estimated stable step (False: the "
                           "user takes responsibility; instability is then caught by the NaN / "

@@ -244,6 +244,7 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
                 if on_frame is not None:
                     on_frame(comp, 0.0)
                 bal0 = balance(st.E)
+            dts_used = [dt]
             t_end = t + step.duration
             nsteps_est = step.duration / dt
             if n_inc + nsteps_est > params.max_steps:
@@ -291,6 +292,16 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
                                    f"(balance error {b - bal0:.4g} N mm, largest energy term "
                                    f"{energy_scale(st.Es):.4g} N mm, work in {abs(bal0) + abs(st.E[E_WEXT]):.4g} N mm), "
                                    f"at {_blame(comp)}")
+                    if status == 0 and params.adaptive_dt and len(cp.master) and done >= 20:
+                        # step from the measured contact stiffness (x2 margin), within the
+                        # contact-free stable step, max_dt and the mass-scaling target
+                        dt_meas = params.safety_factor * 2.0 / math.sqrt(sdt.omega2_static + 2.0 * peak + 1e-300)
+                        dt = min(sdt.dt_free, dt_meas)
+                        if step.target_dt > 0:
+                            dt = min(dt, max(step.target_dt, sdt.dt))
+                        if params.dt > 0:
+                            dt = params.dt
+                        dts_used.append(dt)
                     if status == 3:
                         # measured contact stiffness above what dt allows: reduce dt
                         om2 = sdt.omega2_static + 1.5 * peak
@@ -303,6 +314,8 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
                         meta[f"step.{step.name}.dt"] = f"{dt:.6g}"
                         if step.target_dt > 0:
                             meta[f"step.{step.name}.note"] = "contact reduced dt below target_dt"
+                if dts_used:
+                    meta[f"step.{step.name}.dt_range"] = f"{min(dts_used):.4g}..{max(dts_used):.4g}"
                 if prog is not None:
                     prog.update(task, completed=min(t, total), step=step.name, dt=f"{dt:.2e}",
                                 info=f"KE={st.Es[E_KIN]:.3g} W={st.Es[E_WEXT]:.3g}")
@@ -357,7 +370,7 @@ def _python_chunk(comp: Compiled, nsteps, t0, dt, alpha, gravity, v_reg, params,
             raise SolverError(f"t = {t:.6g} s: {e}") from None
         finish(dt, bd, st, comp.nodes)
         if len(cp.master):
-            peak = max(peak, float(cp.out[:, OUT_OMEGA2].max()))
+            peak = max(peak, float(cp.out[:, OUT_OMEGA2].sum()))
             if peak > om2_lim:
                 return n + 1, 3, peak
         if (n + 1) % params.check_interval == 0 or n == nsteps - 1:

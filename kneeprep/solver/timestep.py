@@ -36,6 +36,7 @@ class StepDt:
     controlling: str          # what sets dt_stable
     omega2_static: float      # largest per-body/node omega^2 without contact [1/s^2]
     added_mass: float = 0.0   # tonne, total over bodies and nodes
+    dt_free: float = np.inf   # stable step without contact (springs, hex), capped by max_dt [s]
     scaled: list[str] = field(default_factory=list)
 
 
@@ -238,5 +239,11 @@ def stable_step(comp: Compiled, target_dt: float = 0.0, fixed_dt: float = 0.0,
         dt = fixed_dt
     if not np.isfinite(dt):
         raise SolverError(f"step {step_name!r}: no stiffness in the model and no dt given; set SolverParams.dt")
+    dt_free = comp.params.max_dt
+    if om_static > 0:
+        dt_free = min(dt_free, sf * 2.0 / np.sqrt(om_static))
+    for dte, _ in hex_dt(comp):
+        dt_free = min(dt_free, sf * dte)
     return StepDt(dt=float(dt), dt_stable=float(dt_s), controlling=ctrl, omega2_static=om_static,
+                  dt_free=float(dt_free),
                   added_mass=added_mass(comp), scaled=sorted(set(scaled)))
