@@ -14,7 +14,6 @@ from kneeprep.experiments.runner import drop_patella, load_base_model
 from kneeprep.experiments.sweeps import (HAMSTRING_VALUES, PCL_VALUES, SwingPhaseCase, run_gait_sweeps,
                                          sweep_conditions, sweep_value, window_means)
 from kneeprep.model.conditions import apply_condition, expand_conditions
-from kneeprep.model.params import ConditionParams
 
 
 @pytest.fixture(scope="module")

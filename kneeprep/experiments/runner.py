@@ -8,7 +8,6 @@ an experiment's folder has the same per-condition layout as a build.
 from __future__ import annotations
 
 import copy
-import os
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -168,17 +167,17 @@ def run_many(base: Model, jobs_list: list[tuple], out_dir, solver_options: dict 
     work = [(base, c, k, out_dir, solver_options) for c, k in jobs_list]
     if jobs <= 1 or len(work) <= 1:
         return [run_one(*w) for w in work]
-    # numba threads per worker: do not oversubscribe the cores
-    env_old = os.environ.get("NUMBA_NUM_THREADS")
-    os.environ["NUMBA_NUM_THREADS"] = "1"
+    with ProcessPoolExecutor(max_workers=min(jobs, len(work)), initializer=_one_thread) as ex:
+        return list(ex.map(_run_star, work))
+
+
+def _one_thread():
+    """Worker initializer: one numba thread per worker process (the workers share the cores)."""
     try:
-        with ProcessPoolExecutor(max_workers=min(jobs, len(work))) as ex:
-            return list(ex.map(_run_star, work))
-    finally:
-        if env_old is None:
-            os.environ.pop("NUMBA_NUM_THREADS", None)
-        else:
-            os.environ["NUMBA_NUM_THREADS"] = env_old
+        import numba
+        numba.set_num_threads(1)
+    except Exception:  # noqa: BLE001 - no numba threading layer: nothing to limit
+        pass
 
 
 def read_table(info: dict) -> dict[str, np.ndarray]:
