@@ -30,7 +30,8 @@ CT_HU = {"soft_tissue": 40.0, "cartilage": 100.0, "meniscus": 90.0, "cortex": 14
 #: at 60 mm from it.
 CT_CORTEX_MM = {"joint": 1.0, "shaft": 2.5}
 
-#: MR relative intensities (muscle-like soft tissue = 1 is 0.30 here) and counts scaling.
+#: MR signal in relative units (muscle-like soft tissue 0.30, so intensity ratios are what matter)
+#: and the counts per unit written to the uint8 file.
 MR_SIGNAL = {"soft_tissue": 0.30, "cartilage": 0.60, "meniscus": 0.08, "marrow": 0.12,
              "cortex": 0.02, "noise_sd": 0.02, "bias_amplitude": 0.2, "counts_per_unit": 250.0}
 MR_CORTEX_MM = 1.0
