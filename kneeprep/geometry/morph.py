@@ -849,6 +849,15 @@ def project_guarded(X, elements, topo: _Topo, proj, n_steps: int = 6, guard: flo
     return X
 
 
+def _element_score(X, elements, ar_scale: float = 5.0):
+    """min(scaled Jacobian, ar_scale / aspect ratio) per element: one number that punishes
+    inverted, skewed and (beyond aspect ratio 2 x ar_scale ...) stretched elements."""
+    x = X[elements]
+    L = np.linalg.norm(x[:, HEX_EDGES[:, 1]] - x[:, HEX_EDGES[:, 0]], axis=2)
+    ar = L.max(1) / np.maximum(L.min(1), 1e-12)
+    return np.minimum(_scaled_jacobian(X, elements), ar_scale / ar)
+
+
 def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_iter: int = 12):
     """Local quality optimisation (untangling included): nodes of elements whose scaled Jacobian
     is below ``target`` try trial moves (14 directions x 2 step sizes, plus the Laplacian
@@ -873,7 +882,7 @@ def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_ite
         nel[i, :len(e)] = e
     deg = np.maximum(np.asarray(topo.adj.sum(1)).ravel(), 1)
     for _ in range(n_iter):
-        sj = _scaled_jacobian(X, elements)
+        sj = _element_score(X, elements)
         bad = np.flatnonzero(sj < target)
         if len(bad) == 0:
             break
@@ -898,7 +907,7 @@ def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_ite
             sub = elements[allel]
 
             def score(Xt):
-                v = _scaled_jacobian(Xt, sub)
+                v = _element_score(Xt, sub)
                 return np.where(li >= 0, v[np.maximum(li, 0)], np.inf).min(1)
             best_val = score(X)
             best_pos = X[nodes].copy()
@@ -1266,8 +1275,8 @@ class _ColumnFit:
                 db = tgt.subset(mt).closest(tgt.centroid[mb])[1]
                 ft = np.flatnonzero(mt)[dt < rim_thickness]
                 fb = np.flatnonzero(mb)[db < rim_thickness]
-                face_lab[ft] = side[0]; face_lab[fb] = side[0]
                 face_lab = smooth_labels(tgt.f, face_lab, 2)
+                face_lab[ft] = side[0]; face_lab[fb] = side[0]
         self.face_lab = face_lab
         self.project_side = t.kind == "meniscus"
         self.cols = template_columns(t.elements, len(t.nodes))
