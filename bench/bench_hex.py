@@ -138,7 +138,7 @@ def kernel_table(sizes, repeats):
     return rows
 
 
-def write_ccx_block(path, nodes, els, period, R):
+def write_ccx_block(path, nodes, els, period, R, orthotropic=True):
     top = np.nonzero(nodes[:, 2] > nodes[:, 2].max() - 1e-9)[0]
     bot = np.nonzero(nodes[:, 2] < 1e-9)[0]
     L = ["*HEADING", "kneeprep bench_hex block", "*NODE, NSET=NALL"]
@@ -149,11 +149,15 @@ def write_ccx_block(path, nodes, els, period, R):
         L.append(f"*NSET, NSET={name}")
         L += [", ".join(str(i + 1) for i in ids[k:k + 16]) for k in range(0, len(ids), 16)]
     a, b = R[0], R[1]
-    L += ["*ORIENTATION, NAME=OR1, SYSTEM=RECTANGULAR", ", ".join(f"{q:.15g}" for q in (*a, *b)),
-          "*SOLID SECTION, ELSET=EALL, MATERIAL=M1, ORIENTATION=OR1", "*MATERIAL, NAME=M1",
-          "*ELASTIC, TYPE=ENGINEERING CONSTANTS",
-          ", ".join(str(MEN[k]) for k in ("E1", "E2", "E3", "nu12", "nu13", "nu23", "G12", "G13")),
-          str(MEN["G23"]), "*DENSITY", str(RHO),
+    if orthotropic:
+        L += ["*ORIENTATION, NAME=OR1, SYSTEM=RECTANGULAR", ", ".join(f"{q:.15g}" for q in (*a, *b)),
+              "*SOLID SECTION, ELSET=EALL, MATERIAL=M1, ORIENTATION=OR1", "*MATERIAL, NAME=M1",
+              "*ELASTIC, TYPE=ENGINEERING CONSTANTS",
+              ", ".join(str(MEN[k]) for k in ("E1", "E2", "E3", "nu12", "nu13", "nu23", "G12", "G13")),
+              str(MEN["G23"])]
+    else:
+        L += ["*SOLID SECTION, ELSET=EALL, MATERIAL=M1", "*MATERIAL, NAME=M1", "*ELASTIC", "125.0, 0.3"]
+    L += ["*DENSITY", str(RHO),
           "*AMPLITUDE, NAME=RAMP", f"0., 0., {period:.6g}, 1.",
           "*STEP, INC=10000000", "*DYNAMIC, EXPLICIT", f"1e-7, {period:.6g}",
           "*BOUNDARY", "NBOT, 1, 3, 0.0", "*BOUNDARY, AMPLITUDE=RAMP", "NTOP, 3, 3, -0.001",
@@ -161,8 +165,8 @@ def write_ccx_block(path, nodes, els, period, R):
     path.write_text("\n".join(L) + "\n")
 
 
-def run_ccx(workdir, nodes, els, period, R):
-    write_ccx_block(workdir / "blk.inp", nodes, els, period, R)
+def run_ccx(workdir, nodes, els, period, R, orthotropic=True):
+    write_ccx_block(workdir / "blk.inp", nodes, els, period, R, orthotropic)
     env = dict(os.environ, OMP_NUM_THREADS="1", CCX_NPROC_STIFFNESS="1", CCX_NPROC_RESULTS="1",
                CCX_NPROC_EQUATION_SOLVER="1")
     t = time.perf_counter()
@@ -178,18 +182,18 @@ def run_ccx(workdir, nodes, els, period, R):
     return wall, cpu, dt
 
 
-def ccx_bench(shape, repeats):
+def ccx_bench(shape, repeats, orthotropic=True):
     nodes, els = block(*shape)
     m = len(els)
     R = axes()
     with tempfile.TemporaryDirectory() as td:
         wd = Path(td)
-        _, _, dt = run_ccx(wd, nodes, els, 5e-6, R)
+        _, _, dt = run_ccx(wd, nodes, els, 5e-6, R, orthotropic)
         n1, n2 = 50, 250
         per, per_cpu = [], []
         for _ in range(repeats):
-            w1, c1, _ = run_ccx(wd, nodes, els, n1 * dt, R)
-            w2, c2, _ = run_ccx(wd, nodes, els, n2 * dt, R)
+            w1, c1, _ = run_ccx(wd, nodes, els, n1 * dt, R, orthotropic)
+            w2, c2, _ = run_ccx(wd, nodes, els, n2 * dt, R, orthotropic)
             per.append((w2 - w1) / (n2 - n1) / m * 1e9)
             per_cpu.append((c2 - c1) / (n2 - n1) / m * 1e9)
     return m, dt, float(np.median(per)), per, float(np.median(per_cpu))
@@ -228,6 +232,9 @@ def main(argv=None):
     print(f"CalculiX 2.20 *DYNAMIC, EXPLICIT, C3D8R orthotropic, {m} el, 1 thread, dt = {dt:.3g} s: "
           f"wall {ccx_ns:.0f} ns/el/increment (runs: {', '.join(f'{p:.0f}' for p in per)}), "
           f"CPU {ccx_cpu:.0f}")
+    _, dti, iso_ns, iso_per, iso_cpu = ccx_bench((25, 20, 20), max(3, a.repeats // 2), False)
+    print(f"CalculiX 2.20 same block, isotropic *ELASTIC (no orientation), dt = {dti:.3g} s: wall "
+          f"{iso_ns:.0f} ns/el/increment (runs: {', '.join(f'{p:.0f}' for p in iso_per)}), CPU {iso_cpu:.0f}")
     sel = [r for r in rows if r[0] == m and r[1] == "structured" and r[2] == "reduced"]
     k1 = [r for r in sel if r[3] == 1][0]
     kt = [r for r in sel if r[3] > 1][0]

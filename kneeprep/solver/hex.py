@@ -220,13 +220,12 @@ def prepare(hexbody, material, *, hourglass: float = 0.05, bulk_viscosity=(0.06,
 
 
 # ---------------------------------------------------------------------------
-# element kernels (one element; write into `out` either scattered to nodes or
-# stored per element)
+# reference kernel: one element at a time (plain scalar code)
 
 @njit(cache=True, inline="always", error_model="numpy")
 def _element(e, x, v, conn, bmean, gamma, k_hg, vol0, le0, dng, wg, kind, mat, integ,
-             rho, cd, b1, b2, out, scatter, flags):
-    """Forces of element e into `out`; returns (W_strain, W_hg, P_bulk)."""
+             rho, cd, b1, b2, out, flags):
+    """Forces of element e added to `out` (n, 3); returns (W_strain, W_hg, P_bulk)."""
     V0 = vol0[e]
     # mean deformation gradient, its rate and hourglass coordinates
     f11 = f12 = f13 = f21 = f22 = f23 = f31 = f32 = f33 = 0.0
@@ -338,16 +337,10 @@ def _element(e, x, v, conn, bmean, gamma, k_hg, vol0, le0, dng, wg, kind, mat, i
             fx = -(p11 * ba0 + p12 * ba1 + p13 * ba2 + g0 * q0x + g1 * q1x + g2 * q2x + g3 * q3x)
             fy = -(p21 * ba0 + p22 * ba1 + p23 * ba2 + g0 * q0y + g1 * q1y + g2 * q2y + g3 * q3y)
             fz = -(p31 * ba0 + p32 * ba1 + p33 * ba2 + g0 * q0z + g1 * q1z + g2 * q2z + g3 * q3z)
-            if scatter:
-                nd = conn[e, a]
-                out[nd, 0] += fx
-                out[nd, 1] += fy
-                out[nd, 2] += fz
-            else:
-                r = e * 8 + a
-                out[r, 0] = fx
-                out[r, 1] = fy
-                out[r, 2] = fz
+            nd = conn[e, a]
+            out[nd, 0] += fx
+            out[nd, 1] += fy
+            out[nd, 2] += fz
         return W, whg, p_bv
     # full integration: bulk viscosity through the mean gradients
     qv = qb * V0
@@ -358,16 +351,10 @@ def _element(e, x, v, conn, bmean, gamma, k_hg, vol0, le0, dng, wg, kind, mat, i
         fx = -qv * (k11 * ba0 + k12 * ba1 + k13 * ba2)
         fy = -qv * (k21 * ba0 + k22 * ba1 + k23 * ba2)
         fz = -qv * (k31 * ba0 + k32 * ba1 + k33 * ba2)
-        if scatter:
-            nd = conn[e, a]
-            out[nd, 0] += fx
-            out[nd, 1] += fy
-            out[nd, 2] += fz
-        else:
-            r = e * 8 + a
-            out[r, 0] = fx
-            out[r, 1] = fy
-            out[r, 2] = fz
+        nd = conn[e, a]
+        out[nd, 0] += fx
+        out[nd, 1] += fy
+        out[nd, 2] += fz
     for g in range(8):
         f11 = f12 = f13 = f21 = f22 = f23 = f31 = f32 = f33 = 0.0
         for a in range(8):
@@ -417,16 +404,10 @@ def _element(e, x, v, conn, bmean, gamma, k_hg, vol0, le0, dng, wg, kind, mat, i
             fx = -(p11 * ba0 + p12 * ba1 + p13 * ba2)
             fy = -(p21 * ba0 + p22 * ba1 + p23 * ba2)
             fz = -(p31 * ba0 + p32 * ba1 + p33 * ba2)
-            if scatter:
-                nd = conn[e, a]
-                out[nd, 0] += fx
-                out[nd, 1] += fy
-                out[nd, 2] += fz
-            else:
-                r = e * 8 + a
-                out[r, 0] += fx
-                out[r, 1] += fy
-                out[r, 2] += fz
+            nd = conn[e, a]
+            out[nd, 0] += fx
+            out[nd, 1] += fy
+            out[nd, 2] += fz
     return W, 0.0, p_bv
 
 
@@ -438,7 +419,7 @@ def _forces_serial(x, v, f, conn, bmean, gamma, k_hg, vol0, le0, dng, wg, kind, 
     pb = 0.0
     for e in range(conn.shape[0]):
         w1, w2, w3 = _element(e, x, v, conn, bmean, gamma, k_hg, vol0, le0, dng, wg, kind, mat,
-                              integ, rho, cd, b1, b2, f, True, flags)
+                              integ, rho, cd, b1, b2, f, flags)
         ws += w1
         wh += w2
         pb += w3
