@@ -33,7 +33,7 @@ def _kin_figure(tables: dict[str, dict], x_of, xlabel: str, title: str, path: Pa
     for j, (name, t) in enumerate(tables.items()):
         x = x_of(t)
         keep = x >= 0 if xlabel.startswith("gait") else np.ones(len(x), bool)
-        colour = {"intact": "#1f77b4", "acl_deficient": "#d62728"}.get(name, cmap(j / max(1, len(names) - 1)))
+        colour = {"intact": "#1f77b4", "acl_deficient": "#d62728", "measured": "k"}.get(name, cmap(j / max(1, len(names) - 1)))
         for ax, c in zip(axes.flat, cols):
             if c in t:
                 ax.plot(x[keep], t[c][keep], color=colour, lw=1.3, label=name)
