@@ -14,10 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import KneeprepError
-from ..io_util import write_json_atomic
 from ..model.params import ConditionParams, LaxityCase
 from ..post.laxity import DOFS, laxity_envelope, read_literature
-from .runner import FAST_TIMING, pyplot, read_table, run_many, savefig, write_rows
+from .runner import FAST_TIMING, pyplot, read_table, run_many, savefig, write_rows, write_summary
 
 DEFAULT_FLEXION = (0.0, 30.0, 60.0, 90.0)
 DEFAULT_CONDITIONS = (ConditionParams(name="intact", preset="intact"),
@@ -227,5 +226,5 @@ def run_laxity(base, out_dir, *, dofs=("ap", "vv", "ie"), flexion_deg=DEFAULT_FL
                "envelopes": [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in e.items()} for e in envs],
                "literature": lit, "runs": runs,
                "files": [str(out / "laxity_envelopes.csv"), str(out / "laxity_literature.csv"), str(fig)]}
-    write_json_atomic(out / "laxity_summary.json", summary)
+    write_summary(out / "laxity_summary.json", summary)
     return summary

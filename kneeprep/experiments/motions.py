@@ -6,9 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io_util import write_json_atomic
 from ..model.params import ConditionParams, DynamicMRICase, GaitCase, PassiveFlexionCase
-from .runner import pyplot, read_table, run_many, savefig
+from .runner import pyplot, read_table, run_many, savefig, write_summary
 
 INTACT = (ConditionParams(name="intact", preset="intact"),)
 #: gait profile with a hamstring force (assumed shape and size, see its header)
@@ -53,7 +52,7 @@ def _summ(out: Path, name: str, runs, tables, extra: dict) -> dict:
     ranges = {r["condition"]: {c: [float(np.nanmin(t[c])), float(np.nanmax(t[c]))] for c in TF_PLOT if c in t}
               for r, t in zip(runs, tables.values())}
     s = {"experiment": name, "runs": runs, "ranges": ranges, **extra}
-    write_json_atomic(out / f"{name}_summary.json", s)
+    write_summary(out / f"{name}_summary.json", s)
     return s
 
 

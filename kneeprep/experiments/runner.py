@@ -180,6 +180,27 @@ def _one_thread():
         pass
 
 
+def write_summary(path, obj) -> Path:
+    """Write a JSON summary atomically with NaN/inf as null (strict JSON) and numpy values as
+    plain numbers."""
+    import math
+
+    def clean(o):
+        if isinstance(o, dict):
+            return {k: clean(v) for k, v in o.items()}
+        if isinstance(o, (list, tuple)):
+            return [clean(v) for v in o]
+        if isinstance(o, np.ndarray):
+            return clean(o.tolist())
+        if isinstance(o, (float, np.floating)):
+            return float(o) if math.isfinite(o) else None
+        if isinstance(o, (np.integer, np.bool_)):
+            return o.item()
+        return o
+    write_json_atomic(path, clean(obj))
+    return Path(path)
+
+
 def read_table(info: dict) -> dict[str, np.ndarray]:
     """The kinematics table of a :func:`run_one` result."""
     from ..post.tables import read_csv

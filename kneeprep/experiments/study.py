@@ -12,9 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io_util import write_json_atomic
 from .laxity import run_laxity
-from .runner import write_rows
+from .runner import write_rows, write_summary
 from .sweeps import run_gait_sweeps
 
 COMPARISON_HEADER = ["figure", "condition", "kneeprep", "study", "unit", "note"]
@@ -22,7 +21,9 @@ COMPARISON_HEADER = ["figure", "condition", "kneeprep", "study", "unit", "note"]
 
 def acl_rows(lax: dict, angle: float = 30.0) -> list[list]:
     """ACL resection vs intact under the anterior load at ``angle`` (the study: 25-30 deg)."""
-    env = {(e["condition"], e["dof"]): e for e in lax["envelopes"]}
+    # (lists from a reused JSON summary may hold None for NaN)
+    env = {(e["condition"], e["dof"]): {k: (np.asarray(v, float) if isinstance(v, (list, np.ndarray)) else v)
+                                        for k, v in e.items()} for e in lax["envelopes"]}
     rows = []
     it, ad = env.get(("intact", "ap")), env.get(("acl_deficient", "ap"))
     if it is None or ad is None:
@@ -34,11 +35,11 @@ def acl_rows(lax: dict, angle: float = 30.0) -> list[list]:
     for key, what in (("disp_pos", "anterior tibial translation at +{L:g} N (Grood-Suntay, from the reference pose)"),
                       ("rel_pos", "anterior drawer at +{L:g} N from the unloaded pose at that angle"),
                       ("disp_zero", "unloaded anterior position at that angle")):
-        rows.append([what.format(L=load) + f", {f[i]:g} deg", "intact", it[key][i], None, "mm", ""])
-        rows.append([what.format(L=load) + f", {f[i]:g} deg", "acl_deficient", ad[key][j], None, "mm",
+        rows.append([what.format(L=load) + f", {f[i]:g} deg", "intact", float(it[key][i]), None, "mm", ""])
+        rows.append([what.format(L=load) + f", {f[i]:g} deg", "acl_deficient", float(ad[key][j]), None, "mm",
                      "the first study reports an increase (kinematics RMS only; no laxity number in REFERENCE.md)"])
     rows.append([f"increase of anterior translation at +{load:g} N, {f[i]:g} deg (ACL-deficient - intact)",
-                 "acl_deficient - intact", ad["disp_pos"][j] - it["disp_pos"][i], None, "mm", ""])
+                 "acl_deficient - intact", float(ad["disp_pos"][j] - it["disp_pos"][i]), None, "mm", ""])
     return rows
 
 
@@ -122,5 +123,5 @@ def run_study(base, out_dir, *, timing: str | dict = "full", laxity_flexion=(0.0
         summary["gait_sweeps"] = str(out / "gait_sweeps" / "gait_sweeps_summary.json")
     write_rows(out / "study_comparison.csv", COMPARISON_HEADER, rows)
     summary["comparison"] = [dict(zip(COMPARISON_HEADER, r)) for r in rows]
-    write_json_atomic(out / "study_summary.json", summary)
+    write_summary(out / "study_summary.json", summary)
     return summary

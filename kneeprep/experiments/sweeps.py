@@ -21,10 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import KneeprepError
-from ..io_util import write_json_atomic
 from ..model.conditions import expand_conditions
 from ..model.params import ConditionParams
-from .runner import pyplot, read_table, run_many, savefig, write_rows
+from .runner import pyplot, read_table, run_many, savefig, write_rows, write_summary
 
 PCL_VALUES = (1.0, 0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2, 0.15)
 HAMSTRING_VALUES = (1.0, 0.9, 0.8, 0.7, 0.6)
@@ -261,5 +260,5 @@ def run_gait_sweeps(base, out_dir, *, pcl_values=PCL_VALUES, hamstring_values=HA
     summary = {"experiment": "gait_sweeps", "case": {k: str(v) for k, v in vars(case).items()},
                "window_percent": list(window), "pcl": rows_p, "hamstrings": rows_h, "runs": runs,
                "complete": complete, "files": files}
-    write_json_atomic(out / "gait_sweeps_summary.json", summary)
+    write_summary(out / "gait_sweeps_summary.json", summary)
     return summary
