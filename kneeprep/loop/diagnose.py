@@ -23,13 +23,15 @@ so that angles and translations can be pooled.
 """
 from __future__ import annotations
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 from scipy.optimize import least_squares
 
-from .effects import Effect
+from .effects import Effect, apply_output_effects
 from .residuals import align, dof_unit, residual_table, stats
 
 
@@ -110,16 +112,39 @@ def _bic(rss: float, n: int, p: int) -> float:
 
 
 class _Evaluator:
-    """Caches simulations keyed by the effect set."""
+    """Runs simulations through ``map_fn`` and caches them by the set of *model*
+    effects; output effects (measurement artefacts) are applied to the cached
+    tables, so fitting them costs no simulation."""
 
     def __init__(self, simulate: Callable, map_fn: Callable | None):
         self.simulate = simulate
         self.map_fn = map_fn or (lambda f, xs: list(map(f, xs)))
         self.n_runs = 0
+        self._cache: dict = {}
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def _key(model_effects) -> tuple:
+        return tuple((e.key, tuple(np.round(np.asarray(v, float), 12))) for e, v in model_effects)
 
     def many(self, effect_sets: list[list[tuple[Effect, np.ndarray]]]) -> list[dict]:
-        self.n_runs += len(effect_sets)
-        return list(self.map_fn(self.simulate, effect_sets))
+        split = [([(e, v) for e, v in es if e.kind == "model"], [(e, v) for e, v in es if e.kind != "model"])
+                 for es in effect_sets]
+        todo: dict[tuple, list] = {}
+        for model_eff, _ in split:
+            k = self._key(model_eff)
+            if k not in self._cache and k not in todo:
+                todo[k] = model_eff
+        if todo:
+            results = list(self.map_fn(self.simulate, list(todo.values())))
+            with self._lock:
+                self.n_runs += len(todo)
+                self._cache.update(zip(todo.keys(), results))
+        out = []
+        for model_eff, out_eff in split:
+            sim = self._cache[self._key(model_eff)]
+            out.append({t: apply_output_effects(tab, out_eff) for t, tab in sim.items()} if out_eff else sim)
+        return out
 
     def one(self, effects):
         return self.many([effects])[0]
@@ -189,16 +214,15 @@ def diagnose(simulate: Callable[[list], dict], trials: list[Trial], candidates: 
             cands.append(Candidate(eff, xl, frac, evidence={"sensitivity_norm": float(np.linalg.norm(A)),
                                                             "dofs": list(eff.acts_on)}))
         cands.sort(key=lambda c: -c.linear_explained)
-        # 2. nonlinear refit of the strongest
-        for c in cands[: st.top_k]:
-            if c.linear_explained <= 0:
-                continue
+        # 2. nonlinear refit of the strongest (each refit in its own thread; their
+        #    simulations share the evaluator's pool and cache)
+        def refit(c: Candidate) -> None:
             eff = c.effect
             lo, hi = eff.bounds()
             span = hi - lo
             x_start = np.clip(c.linear_params, lo + 1e-9 * span, hi - 1e-9 * span)
 
-            def fun(x, eff=eff):
+            def fun(x):
                 return residual_vector(ev.one(added + [(eff, x)]), fit, st)
 
             sol = least_squares(fun, x_start, bounds=(lo, hi), x_scale=span, diff_step=0.02,
@@ -208,9 +232,13 @@ def diagnose(simulate: Callable[[list], dict], trials: list[Trial], candidates: 
             c.fit_explained = 1.0 - rss / rss0
             c.bic_change = _bic(rss, n, len(added) + len(eff.params)) - _bic(rss0, n, len(added))
             if hold:
-                hsim = ev.one(added + [(eff, sol.x)])
-                h1 = residual_vector(hsim, hold, st)
+                h1 = residual_vector(ev.one(added + [(eff, sol.x)]), hold, st)
                 c.holdout_explained = 1.0 - float(h1 @ h1) / float(h0 @ h0)
+
+        strongest = [c for c in cands[: st.top_k] if c.linear_explained > 0]
+        if strongest:
+            with ThreadPoolExecutor(len(strongest)) as tp:
+                list(tp.map(refit, strongest))
         refit = [c for c in cands if c.fitted_params is not None]
         rank_key = (lambda c: -(c.holdout_explained if c.holdout_explained is not None else c.fit_explained))
         refit.sort(key=rank_key)
