@@ -205,6 +205,33 @@ def _figure(rows_pcl, rows_ham, path: Path) -> Path:
     return savefig(fig, path)
 
 
+def _traces_figure(groups: list[tuple[str, list, dict]], case, window, path: Path) -> Path:
+    """tf_anterior_mm and TF contact force vs gait % per condition, the window shaded."""
+    plt = pyplot()
+    fig, axes = plt.subplots(2, len(groups), figsize=(5.2 * len(groups), 6.4), squeeze=False, sharex=True)
+    cmap = plt.get_cmap("viridis")
+    for col, (title, conds, tables) in enumerate(groups):
+        for j, c in enumerate(conds):
+            t = tables[c.name]
+            pc = case.percent(t["time_s"])
+            keep = pc >= case.start_percent
+            colour = cmap(j / max(1, len(conds) - 1))
+            lab = f"{sweep_value(c) * 100:g} %"
+            axes[0][col].plot(pc[keep], t["tf_anterior_mm"][keep], color=colour, lw=1.2, label=lab)
+            con = sum(t[k] for k in ("tf_medial_contact_N", "tf_lateral_contact_N") if k in t)
+            axes[1][col].plot(pc[keep], np.asarray(con)[keep], color=colour, lw=1.0)
+        for a in axes[:, col]:
+            a.axvspan(window[0], window[1], color="0.9", zorder=0)
+            a.grid(alpha=0.3)
+        axes[0][col].set_title(title)
+        axes[0][col].set_ylabel("tibial anterior (+) translation [mm]")
+        axes[1][col].set_ylabel("TF contact force [N]")
+        axes[1][col].set_xlabel("gait cycle [%]")
+        axes[0][col].legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    return savefig(fig, path)
+
+
 def run_gait_sweeps(base, out_dir, *, pcl_values=PCL_VALUES, hamstring_values=HAMSTRING_VALUES,
                     pcl_residual: float = 0.15, case: SwingPhaseCase | None = None, window=STUDY_WINDOW_PCT,
                     solver_options=None, jobs: int = 1, reuse: bool = False) -> dict:
@@ -224,7 +251,8 @@ def run_gait_sweeps(base, out_dir, *, pcl_values=PCL_VALUES, hamstring_values=HA
     Returns
     -------
     dict summary (``gait_sweeps_summary.json``); files ``pcl_sweep.csv``,
-    ``hamstring_sweep.csv``, ``gait_sweeps.png``, per run ``<condition>/<case>/kinematics.csv``.
+    ``hamstring_sweep.csv``, ``gait_sweeps.png`` (window means vs the study),
+    ``gait_sweeps_traces.png`` (anterior translation and contact force vs gait %), per run ``<condition>/<case>/kinematics.csv``.
     """
     out = Path(out_dir)
     case = case or SwingPhaseCase()
@@ -234,9 +262,10 @@ def run_gait_sweeps(base, out_dir, *, pcl_values=PCL_VALUES, hamstring_values=HA
     ham = expand_conditions(sweep_conditions("hamstrings", hv, pcl_residual)) if hv else []
     conds = pcl + ham
     runs = run_many(base, [(c, case) for c in conds], out, solver_options, jobs, reuse=reuse)
-    means, values = {}, {}
+    means, values, tables = {}, {}, {}
     for c, r in zip(conds, runs):
         t = read_table(r)
+        tables[c.name] = t
         means[c.name] = window_means(t, case.percent(t["time_s"]), window)
         values[c.name] = sweep_value(c)
     ref_p = pcl[0].name
@@ -256,6 +285,9 @@ def run_gait_sweeps(base, out_dir, *, pcl_values=PCL_VALUES, hamstring_values=HA
             hdr = list(rows[0])
             files.append(str(write_rows(out / name, hdr, [[r[k] for k in hdr] for r in rows])))
     files.append(str(_figure(rows_p, rows_h, out / "gait_sweeps.png")))
+    groups = [("PCL residual stiffness", pcl, tables)] + ([(f"hamstring force at PCL {pcl_residual * 100:g} %", ham, tables)]
+                                                         if ham else [])
+    files.append(str(_traces_figure(groups, case, window, out / "gait_sweeps_traces.png")))
     complete = all(r["complete"] for r in runs)
     summary = {"experiment": "gait_sweeps", "case": {k: str(v) for k, v in vars(case).items()},
                "window_percent": list(window), "pcl": rows_p, "hamstrings": rows_h, "runs": runs,
