@@ -18,36 +18,46 @@ import time
 import numpy as np
 
 
-def _kernel_times(model, reps=200):
-    """Median per-call CPU cost of the contact and spring kernels at the loaded pose."""
+def _kernel_times(model, poses, reps=200):
+    """Median per-call CPU cost of the contact and spring kernels (called from a compiled
+    loop), averaged over the given body poses (nb, 4, 4) of a run."""
     from kneeprep.solver.contact import contact_forces
     from kneeprep.solver.springs import spring_forces
     from kneeprep.solver.state import compile_model
     comp = compile_model(model)
     st, bd, cp, sp, nd = comp.state, comp.bodies, comp.contacts, comp.springs, comp.nodes
-    st.c[comp.body_index["tibia"], 1] += 0.3     # into contact
 
-    def c():
-        contact_forces(cp.master, cp.slave_body, cp.v_off, cp.sv_loc, cp.sv_node, cp.sv_area, cp.g_off,
-                       cp.g_shape, cp.g_origin, cp.g_h, cp.sdf, cp.c_off, cp.c_shape, cp.coarse, cp.law, cp.lp,
-                       cp.tab_off, cp.tab, cp.mu, cp.h_min, 1.0, st.c, st.Rp, st.v, st.pi, bd.Ip, bd.Q, bd.com,
-                       bd.inv_m, st.xn, st.vn, nd.inv_m, st.F, st.T, st.fn, cp.out, 1e-4)
+    from numba import njit
 
-    def s():
-        spring_forces(sp.law, sp.k, sp.L0, sp.e_l, sp.c_d, sp.tension_only, sp.a_kind, sp.a_idx, sp.a_loc,
-                      sp.b_kind, sp.b_idx, sp.b_loc, st.c, st.Rp, st.v, st.pi, bd.Ip, st.xn, st.vn, st.F, st.T,
-                      st.fn, sp.force, sp.length, 1e-4)
+    @njit
+    def c(n, cp, st, bd, nd):
+        for _ in range(n):
+            contact_forces(cp.master, cp.slave_body, cp.v_off, cp.sv_loc, cp.sv_node, cp.sv_area, cp.g_off,
+                           cp.g_shape, cp.g_origin, cp.g_h, cp.sdf, cp.c_off, cp.c_shape, cp.coarse, cp.law, cp.lp,
+                           cp.tab_off, cp.tab, cp.mu, cp.h_min, 1.0, st.c, st.Rp, st.v, st.pi, bd.Ip, bd.Q, bd.com,
+                           bd.inv_m, st.xn, st.vn, nd.inv_m, st.F, st.T, st.fn, cp.out, 1e-4)
 
-    out = []
-    for fn in (c, s):
-        fn()
-        ts = []
-        for _ in range(5):
-            t = time.process_time()
-            for _ in range(reps):
-                fn()
-            ts.append((time.process_time() - t) / reps)
-        out.append(float(np.median(ts)))
+    @njit
+    def s(n, sp, st, bd):
+        for _ in range(n):
+            spring_forces(sp.law, sp.k, sp.L0, sp.e_l, sp.c_d, sp.tension_only, sp.a_kind, sp.a_idx, sp.a_loc,
+                          sp.b_kind, sp.b_idx, sp.b_loc, st.c, st.Rp, st.v, st.pi, bd.Ip, st.xn, st.vn, st.F, st.T,
+                          st.fn, sp.force, sp.length, 1e-4)
+
+    out = np.zeros(2)
+    for T in poses:
+        for b in range(len(comp.body_names)):
+            R = T[b, :3, :3]
+            st.Rp[b] = R @ bd.Q[b]
+            st.c[b] = R @ bd.com[b] + T[b, :3, 3]
+        for j, (fn, args) in enumerate(((c, (cp, st, bd, nd)), (s, (sp, st, bd)))):
+            fn(1, *args)
+            ts = []
+            for _ in range(5):
+                t = time.process_time()
+                fn(reps, *args)
+                ts.append((time.process_time() - t) / reps)
+            out[j] += float(np.median(ts)) / len(poses)
     return out, int(cp.v_off[-1]), len(model.springs)
 
 
@@ -61,9 +71,7 @@ def main():
     from kneeprep.solver.run import run_model
 
     case = make_case(build_lenhart2015_model(), PeerAnteriorLaxityCase(name="anterior_laxity"))
-    (t_con, t_spr), nv, ns = _kernel_times(case)
-    print(f"kernels: contact {t_con * 1e6:.1f} us/call ({nv} slave points, {t_con / nv * 1e9:.1f} ns/point), "
-          f"springs {t_spr * 1e6:.2f} us/call ({ns} springs)")
+    first = True
     for target in (0.0, 2.5e-4, 5e-4):
         m = copy.deepcopy(case)
         for s in m.steps:
@@ -78,20 +86,28 @@ def main():
             cpus.append(time.process_time() - c0)
         w = float(np.median(walls))
         cpu = float(np.median(cpus))
+        if first:
+            sel = [np.argmin(np.abs(res.time - tt)) for tt in np.linspace(0.0, res.time[-1], 7)]
+            (t_con, t_spr), nv, ns = _kernel_times(case, res.body_poses[sel])
+            print(f"kernels (CPU, mean over 7 poses of the run): contact {t_con * 1e6:.1f} us/call ({nv} slave "
+                  f"points, {t_con / nv * 1e9:.1f} ns/point), springs {t_spr * 1e6:.2f} us/call ({ns} springs)")
+            first = False
         n = int(res.meta["increments"])
         loop = float(res.meta["wall_loop_s"])
+        cpu_loop = float(res.meta["cpu_loop_s"])
         outp = float(res.meta["wall_output_s"])
         con, spr = n * t_con, n * t_spr
-        setup = w - loop - outp
+        setup = float(res.meta["wall_s"]) - loop - outp
         ib = res.body_names.index("tibia")
         tx = res.body_poses[:, ib, 0, 3]
         gain = np.interp(3.0, res.time, tx) - np.interp(2.0, res.time, tx)
         print(f"target_dt={target:g}: wall {w:.2f} s, CPU {cpu:.2f} s (medians of {a.runs}), {n} increments "
               f"(dt {res.meta.get('step.pull.dt_range', res.meta.get('step.pull.dt'))} s in the pull step), "
-              f"{loop / n * 1e6:.1f} us/increment, added mass {res.energy['mass_scaling_added_mass'][-1] * 1e3:.3f} kg, "
+              f"{cpu_loop / n * 1e6:.1f} us CPU/increment, added mass {res.energy['mass_scaling_added_mass'][-1] * 1e3:.3f} kg, "
               f"anterior gain {gain:.2f} mm")
-        print(f"   split: contact ~{con:.2f} s, springs ~{spr:.2f} s, hex elements 0 s, output {outp:.2f} s, "
-              f"integration/loads/checks ~{max(loop - con - spr, 0):.2f} s, setup (compile model, SDF) {setup:.2f} s")
+        print(f"   CPU split: contact ~{con:.2f} s, springs ~{spr:.2f} s, hex elements 0 s, "
+              f"integration/loads/controls/checks ~{max(cpu_loop - con - spr, 0):.2f} s (loop {cpu_loop:.2f} s); "
+              f"wall: output {outp:.2f} s, setup (compile model, SDF from cache) {setup:.2f} s")
 
 
 if __name__ == "__main__":

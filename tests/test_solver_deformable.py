@@ -78,3 +78,26 @@ def test_block_between_rigid_plates_compresses_by_hookes_law():
     # lateral expansion nu * strain
     width = x[:, 0].max() - x[:, 0].min()
     assert (width - 10.0) / 10.0 == pytest.approx(nu * F / (E * A), rel=0.05)
+
+
+def test_block_hanging_on_node_springs_under_gravity():
+    """Springs attached to hex nodes: the block hangs from four corner springs;
+    in equilibrium their tension carries the weight (rho V g)."""
+    pytest.importorskip("kneeprep.solver.hex")
+    from kneeprep.model.model import Endpoint, Spring
+    rho, g = 1e-6, 9810.0
+    block = _block(nx=2, ny=2, nz=1, lz=5.0)
+    top = block.node_sets["top"]
+    xy = block.nodes[top, :2]
+    corners = top[(np.abs(np.abs(xy) - 5.0) < 1e-9).all(axis=1)]
+    ground = RigidBody("ground", 0.0, np.zeros(3), np.zeros((3, 3)), fixed=True)
+    springs = [Spring(f"s{i}", "hanger", "linear", Endpoint("ground", block.nodes[n] + [0, 0, 20.0]),
+                      Endpoint("block", block.nodes[n].copy(), node=int(n)), stiffness=10.0, slack_length=20.0)
+               for i, n in enumerate(corners)]
+    model = Model("hang", bodies=[ground], hex_bodies=[block], springs=springs,
+                  materials=[Material("soft", "linear_elastic", rho, {"E": 50.0, "nu": 0.3})],
+                  gravity=np.array([0.0, 0.0, -g]), steps=[Step("hang", 0.2, damping=400.0, output_interval=0.02)])
+    res = run_model(model, progress=False)
+    W = rho * 10.0 * 10.0 * 5.0 * g
+    assert res.spring_forces[-1].sum() == pytest.approx(W, rel=1e-3)
+    np.testing.assert_allclose(res.spring_forces[-1], W / 4, rtol=1e-3)

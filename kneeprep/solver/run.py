@@ -195,6 +195,7 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
     n_inc = 0
     added = 0.0
     wall_loop = 0.0
+    cpu_loop = 0.0
 
     prog = None
     if progress:
@@ -269,6 +270,7 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
                         rec.energy["kinetic"][0] = st.E[E_KIN]
                         rec.energy["balance"][0] = bal0
                     tl0 = _time.perf_counter()
+                    tc0 = _time.process_time()
                     if has_hex:
                         done, status, peak = _python_chunk(comp, nst, t, dtc, step.damping, gravity, v_reg,
                                                            params, bal0, e0, lim_factor, om2_lim)
@@ -279,6 +281,7 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
                                                        lim_factor, params.energy_floor,
                                                        max(om2_lim, 0.0) if len(cp.master) else np.inf, _sweeps(comp))
                     wall_loop += _time.perf_counter() - tl0
+                    cpu_loop += _time.process_time() - tc0
                     n_inc += done
                     t = t + done * dtc if done < nst else t_chunk_end
                     if len(cp.master):
@@ -328,6 +331,7 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
                 warnings.append(f"contact pair {pair.name!r}: surfaces never met")
         meta["increments"] = n_inc
         meta["wall_loop_s"] = f"{wall_loop:.3f}"
+        meta["cpu_loop_s"] = f"{cpu_loop:.3f}"
         meta["wall_output_s"] = f"{rec.wall:.3f}"
         meta["wall_s"] = f"{_time.perf_counter() - wall0:.3f}"
         meta["energy_balance_error"] = f"{balance(st.Es) - bal0:.6g}"
