@@ -90,3 +90,16 @@ def test_engine_says_no_effect_for_noise_only():
     rep = diagnose(simulate, _measured({}), CANDIDATES, LoopSettings())
     assert rep["effects_added"] == []
     assert "noise level" in rep["rounds"][0]["stopped"]
+
+
+def test_engine_survives_a_candidate_whose_simulation_fails():
+    def bad_apply(p, v, target):
+        if v[0] != 0.0:
+            raise RuntimeError("unstable time step")
+        return p
+    bad = Effect("unstable", "unstable", (Param("c", "-", 0.0, 1.0, 0.0),), kind="model", apply=bad_apply)
+    rep = diagnose(simulate, _measured({"kA": 10.0}), CANDIDATES + [bad], LoopSettings())
+    assert rep["effects_added"][0]["name"] == "acl_stiffness"
+    cand = [c for c in rep["rounds"][0]["candidates"] if c["effect"] == "unstable"][0]
+    assert "unstable time step" in cand["evidence"]["simulation_failed"]
+    assert cand["explained_fraction"] == 0.0

@@ -89,7 +89,12 @@ class Candidate:
         return d
 
 
-def residual_vector(sim: dict[str, dict], trials: list[Trial], settings: LoopSettings) -> np.ndarray:
+def residual_vector(sim: dict[str, dict], trials: list[Trial], settings: LoopSettings,
+                    n_expected: int | None = None) -> np.ndarray:
+    if isinstance(sim, SimulationFailed):
+        if n_expected is None:
+            raise RuntimeError(f"the base simulation failed: {sim.message}")
+        return np.full(n_expected, 1e3)
     parts = []
     for t in trials:
         _, s_on, m_on = align(sim[t.name], t.measured(), by=t.align_by, dofs=t.dofs, trial=t.name)
@@ -109,6 +114,26 @@ def trial_stats(sim: dict[str, dict], trials: list[Trial]) -> dict:
 
 def _bic(rss: float, n: int, p: int) -> float:
     return n * np.log(max(rss, 1e-300) / n) + p * np.log(n)
+
+
+class SimulationFailed(dict):
+    """Stands in for a simulation that raised; residual_vector turns it into a
+    large penalty so that fits move away from parameters the model cannot run."""
+
+    def __init__(self, message: str):
+        super().__init__()
+        self.message = message
+
+
+@dataclass
+class _Safe:
+    simulate: Callable
+
+    def __call__(self, effects):
+        try:
+            return self.simulate(effects)
+        except Exception as e:  # noqa: BLE001 - reported as evidence, never hidden
+            return SimulationFailed(f"{type(e).__name__}: {e}")
 
 
 class _Evaluator:
@@ -136,14 +161,16 @@ class _Evaluator:
             if k not in self._cache and k not in todo:
                 todo[k] = model_eff
         if todo:
-            results = list(self.map_fn(self.simulate, list(todo.values())))
+            results = list(self.map_fn(_Safe(self.simulate), list(todo.values())))
             with self._lock:
                 self.n_runs += len(todo)
                 self._cache.update(zip(todo.keys(), results))
         out = []
         for model_eff, out_eff in split:
             sim = self._cache[self._key(model_eff)]
-            out.append({t: apply_output_effects(tab, out_eff) for t, tab in sim.items()} if out_eff else sim)
+            if out_eff and not isinstance(sim, SimulationFailed):
+                sim = {t: apply_output_effects(tab, out_eff) for t, tab in sim.items()}
+            out.append(sim)
         return out
 
     def one(self, effects):
@@ -197,13 +224,20 @@ def diagnose(simulate: Callable[[list], dict], trials: list[Trial], candidates: 
                 index.append((ci, pi, h))
         sims = ev.many(jobs)
         J = {ci: np.zeros((n, len(e.params))) for ci, e in enumerate(remaining)}
+        failed: dict[int, str] = {}
         for (ci, pi, h), sim in zip(index, sims):
+            if isinstance(sim, SimulationFailed):
+                failed[ci] = sim.message
+                continue
             J[ci][:, pi] = (residual_vector(sim, fit, st) - r0) / h
         cands = []
         for ci, eff in enumerate(remaining):
             A = J[ci]
             lo, hi = eff.bounds()
             x0 = eff.null_values()
+            if ci in failed:
+                cands.append(Candidate(eff, x0, 0.0, evidence={"simulation_failed": failed[ci]}))
+                continue
             if not np.any(A):
                 cands.append(Candidate(eff, x0, 0.0, evidence={"sensitivity_norm": 0.0}))
                 continue
@@ -223,7 +257,7 @@ def diagnose(simulate: Callable[[list], dict], trials: list[Trial], candidates: 
             x_start = np.clip(c.linear_params, lo + 1e-9 * span, hi - 1e-9 * span)
 
             def fun(x):
-                return residual_vector(ev.one(added + [(eff, x)]), fit, st)
+                return residual_vector(ev.one(added + [(eff, x)]), fit, st, n_expected=n)
 
             sol = least_squares(fun, x_start, bounds=(lo, hi), x_scale=span, diff_step=0.02,
                                 max_nfev=st.max_nfev)
@@ -232,7 +266,7 @@ def diagnose(simulate: Callable[[list], dict], trials: list[Trial], candidates: 
             c.fit_explained = 1.0 - rss / rss0
             c.bic_change = _bic(rss, n, len(added) + len(eff.params)) - _bic(rss0, n, len(added))
             if hold:
-                h1 = residual_vector(ev.one(added + [(eff, sol.x)]), hold, st)
+                h1 = residual_vector(ev.one(added + [(eff, sol.x)]), hold, st, n_expected=h0.size)
                 c.holdout_explained = 1.0 - float(h1 @ h1) / float(h0 @ h0)
 
         strongest = [c for c in cands[: st.top_k] if c.linear_explained > 0]
