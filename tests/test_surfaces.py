@@ -338,3 +338,80 @@ def test_real_knee_every_structure(knee_surfaces):
         back = S.read_surface(out / f"{name}.stl")
         assert len(back.faces) == r["n_faces"] and S.is_watertight(back.faces), name
     print("\n" + "\n".join(lines))
+
+
+def _noisy_sheet(thickness=1.2, flip=0.15, seed=0, rc=15.0):
+    """A curved plate (cylindrical shell segment, radius rc, ~2 voxels thick, 80 deg x 18 mm)
+    on the rotated anisotropic grid, with a fraction ``flip`` of the voxels next to its faces
+    (both sides) flipped at random: like a thin, noisy segmented cartilage."""
+    import SimpleITK as sitk
+    from scipy import ndimage
+
+    def inside(p):
+        r = np.hypot(p[:, 0], p[:, 2] + rc)
+        ang = np.degrees(np.arctan2(p[:, 0], p[:, 2] + rc))
+        return (np.abs(r - rc) <= thickness / 2) & (np.abs(ang) <= 40) & (np.abs(p[:, 1]) <= 9)
+
+    img, _ = _label_image(inside, size=(56, 44, 40))
+    a = sitk.GetArrayFromImage(img)
+    m = a > 0
+    layer = (m & ~ndimage.binary_erosion(m)) | (ndimage.binary_dilation(m) & ~m)
+    a = np.where(layer & (np.random.default_rng(seed).random(a.shape) < flip), 1 - a, a)
+    out = sitk.GetImageFromArray(a.astype(np.uint8))
+    out.CopyInformation(img)
+    return out
+
+
+def test_thin_noisy_sheet_keeps_volume():
+    """The Gaussian presmoothing takes volume from a thin noisy sheet (measured -4.9 % at the
+    0.5 level, beyond the 2 % limit: the failure seen on segmented patellar cartilage); the
+    volume-matched level restores it, and the surface stays within the issue's distance
+    targets of the voxel boundary."""
+    img = _noisy_sheet()
+    with pytest.raises(MeshError, match="'sheet' \\(label 1\\).*volume"):
+        S.label_to_surface(img, 1, SurfaceParams(volume_matched_level=False), name="sheet")
+    surf, info = S._label_to_surface(img, 1, SurfaceParams(), "sheet")
+    assert info["smoothed_volume_change_at_level_0.5"] < -0.03  # the blur's loss is real
+    assert 0.3 <= info["presmooth_level"] < 0.49
+    assert abs(info["volume_change_before_restore"]) < 0.01
+    rep = S.surface_report(surf, img, 1)
+    assert rep["watertight"] and rep["n_components"] == 1
+    # the restored volume is the cleaned binary's; the report's reference also holds the
+    # stray flipped voxels the largest-component step drops (measured 0.36 % of the volume)
+    assert rep["volume_mm3"] == pytest.approx(info["reference_volume_mm3"], rel=1e-3)
+    assert abs(rep["relative_volume_change"]) < 0.01
+    assert rep["distance_mean_mm"] <= 0.25 and rep["distance_p95_mm"] <= 1.0
+
+
+def test_volume_matched_level_leaves_thick_shapes_at_half():
+    """A sphere loses almost no volume to the blur: the level stays at 0.5 and the surface is
+    the one of the plain 0.5 level."""
+    img, _ = _label_image(_sphere)
+    _, info = S._label_to_surface(img, 1, SurfaceParams(), None)
+    assert info["presmooth_level"] == 0.5
+    assert abs(info["smoothed_volume_change_at_level_0.5"]) < 0.002
+
+
+def test_subsampled_marching_cubes_on_fine_grid():
+    """On a 0.15 mm grid (finer than max_grid_mm 0.4) marching cubes samples every 2nd voxel:
+    about 4x fewer triangles before decimation, the same accuracy as the full grid."""
+    import SimpleITK as sitk
+
+    n, h, r = 120, 0.15, 7.0
+    idx = (np.arange(n) - (n - 1) / 2) * h
+    X, Y, Z = np.meshgrid(idx, idx, idx, indexing="ij")
+    img = sitk.GetImageFromArray((X ** 2 + Y ** 2 + Z ** 2 <= r * r).astype(np.uint8))
+    img.SetSpacing((h, h, h))
+    img.SetOrigin((-(n - 1) / 2 * h,) * 3)
+    out = {}
+    for grid in (0.4, None):
+        surf, info = S._label_to_surface(img, 1, SurfaceParams(max_grid_mm=grid), None)
+        rr = np.linalg.norm(surf.vertices, axis=1)
+        out[grid] = (info, np.abs(rr - r).mean(), np.abs(rr - r).max())
+        assert S.is_watertight(surf.faces)
+        assert S.mesh_volume(surf.vertices, surf.faces) == pytest.approx(4 / 3 * math.pi * r ** 3,
+                                                                        rel=0.002)
+    assert out[0.4][0]["marching_cubes_step"] == [2, 2, 2]
+    assert out[None][0]["marching_cubes_step"] == [1, 1, 1]
+    assert out[0.4][0]["marching_cubes_faces"] < 0.3 * out[None][0]["marching_cubes_faces"]
+    assert out[0.4][1] < 0.03 and out[0.4][2] < 0.1  # h / 2 = 0.075 mm

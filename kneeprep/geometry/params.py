@@ -20,6 +20,20 @@ class SurfaceParams(BaseModel):
         description="Standard deviation (in voxels, per axis) of the Gaussian applied to the "
                     "binary mask before marching cubes; 0 = none. Light smoothing (<= 0.6) "
                     "removes voxel staircases without thinning 2-3-voxel cartilage.")
+    volume_matched_level: bool = Field(
+        True,
+        description="Extract the presmoothed surface at the iso-level in [0.3, 0.7] at "
+                    "which the Taubin-smoothed surface encloses the unsmoothed binary's volume "
+                    "(within 0.2 %) instead of at 0.5: the blur takes volume from thin and "
+                    "noisy parts (a noisy 1-2 voxel segmented patellar cartilage lost 4.7 % at "
+                    "0.5). Thick structures stay at 0.5 at no extra cost.")
+    max_grid_mm: Optional[float] = Field(
+        0.4, gt=0.0,
+        description="Axes whose voxel spacing is finer than this [mm] are meshed on every "
+                    "s-th voxel (s = floor(max_grid_mm / spacing), blur widened to s * "
+                    "presmooth_sigma_vox voxels as anti-alias filter), e.g. a 0.18 mm CT "
+                    "is meshed at 0.36 mm; null = always the full voxel grid. Should stay "
+                    "at or below half of target_edge_mm.")
     smoothing: Literal["taubin", "none"] = Field(
         "taubin", description="Mesh smoothing after marching cubes: 'taubin' (lambda/mu, "
                               "volume preserving low-pass) or 'none'.")

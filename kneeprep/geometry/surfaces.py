@@ -54,16 +54,29 @@ def _edges(f: np.ndarray) -> np.ndarray:
 
 
 def _unique_edges(f: np.ndarray) -> np.ndarray:
-    """Undirected edges (k, 2), each once, lower index first."""
+    """Undirected edges (k, 2), each once, lower index first (sorted keys; much
+    faster than ``np.unique`` on millions of edges)."""
     e = np.sort(_edges(np.asarray(f, dtype=np.int64)), axis=1)
     n = int(e.max()) + 1 if len(e) else 1
-    key = np.unique(e[:, 0] * n + e[:, 1])
+    key = e[:, 0] * n + e[:, 1]
+    key.sort()
+    if len(key):
+        key = key[np.r_[True, key[1:] != key[:-1]]]
     return np.stack([key // n, key % n], axis=1)
 
 
 def mean_edge_length(v: np.ndarray, f: np.ndarray) -> float:
+    """Mean length [mm] of the undirected edges of faces f (m, 3) on v (n, 3)."""
     e = _unique_edges(f)
     return float(np.linalg.norm(v[e[:, 1]] - v[e[:, 0]], axis=1).mean())
+
+
+def _mean_halfedge_length(v: np.ndarray, f: np.ndarray) -> float:
+    """Mean length over the half-edges (equals :func:`mean_edge_length` on a closed
+    manifold, where every edge has two half-edges); no sorting."""
+    d = np.concatenate([v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 1]],
+                        v[f[:, 0]] - v[f[:, 2]]])
+    return float(np.sqrt(np.einsum("ij,ij->i", d, d)).mean())
 
 
 def is_watertight(f: np.ndarray) -> bool:
@@ -130,7 +143,39 @@ def _label_mask(label_img, label_value: int) -> np.ndarray:
     return np.ascontiguousarray((a == label_value).transpose(2, 1, 0))
 
 
+def _label_crop(label_img, label_value: int, pad) -> tuple[np.ndarray, np.ndarray] | None:
+    """Boolean mask of one label cropped to its bounding box grown by ``pad`` zero
+    voxels per axis (int or (3,) in ITK order), in ITK index order (i, j, k), and
+    the full-image index of its first voxel (may be negative); None if empty.
+
+    Only the bounding box is transposed and copied (the full image is compared
+    once), which matters for 512 x 512 x 200 images."""
+    import SimpleITK as sitk
+
+    if label_img.GetDimension() != 3 or label_img.GetNumberOfComponentsPerPixel() != 1:
+        raise ImageError(f"label image must be a 3-D scalar image, got dimension "
+                         f"{label_img.GetDimension()} with "
+                         f"{label_img.GetNumberOfComponentsPerPixel()} components")
+    a = sitk.GetArrayViewFromImage(label_img)  # (k, j, i)
+    m = a == label_value
+    lo, hi = [], []
+    for ax in range(3):  # array axes k, j, i
+        hit = np.flatnonzero(m.any(axis=tuple(b for b in range(3) if b != ax)))
+        if len(hit) == 0:
+            return None
+        lo.append(int(hit[0]))
+        hi.append(int(hit[-1]) + 1)
+    pad = np.broadcast_to(np.asarray(pad, dtype=int), (3,))  # ITK order (i, j, k)
+    lo_i, hi_i = np.array(lo[::-1]), np.array(hi[::-1])
+    sub = np.zeros(tuple(hi_i - lo_i + 2 * pad), dtype=bool)
+    box = m[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]].transpose(2, 1, 0)
+    sub[tuple(slice(q, q + h - l) for q, l, h in zip(pad, lo_i, hi_i))] = box
+    return sub, lo_i - pad
+
+
 def _clean_mask(mask: np.ndarray, largest: bool, fill: bool) -> np.ndarray:
+    """Largest 26-connected component and/or cavity filling of a mask whose border
+    voxels are empty (a cropped, padded mask)."""
     from scipy import ndimage
 
     if largest:
@@ -140,7 +185,11 @@ def _clean_mask(mask: np.ndarray, largest: bool, fill: bool) -> np.ndarray:
             sizes[0] = 0
             mask = lab == int(np.argmax(sizes))
     if fill:
-        mask = ndimage.binary_fill_holes(mask)
+        # cavities = background not 6-connected to the outside; the padded corner
+        # voxel is outside.  One labelling pass instead of binary_fill_holes'
+        # iterated dilations (same result for the default 6-connected background).
+        bg, _ = ndimage.label(~mask)
+        mask = bg != bg[0, 0, 0]
     return mask
 
 
@@ -155,23 +204,32 @@ def _crop(mask: np.ndarray, pad: int) -> tuple[np.ndarray, np.ndarray]:
     return sub, lo - pad
 
 
-def _marching_cubes(sub: np.ndarray, offset: np.ndarray, A: np.ndarray, o: np.ndarray,
-                    sigma: float) -> tuple[np.ndarray, np.ndarray]:
-    """Marching cubes at 0.5 on the (blurred) cropped binary ``sub`` whose first
-    voxel has full-image index ``offset``; returns physical vertices and faces
-    oriented outward.  ``sub`` must have >= 2 + 4 sigma empty voxels on each side."""
+def _blurred_field(sub: np.ndarray, sigma: float, step) -> np.ndarray:
+    """Float32 field of the binary ``sub`` blurred by a Gaussian of ``sigma`` meshing
+    voxels and sampled every ``step[a]``-th voxel along axis a (the blur of sigma *
+    step fine voxels is the anti-alias filter of the sub-sampling)."""
     from scipy import ndimage
-    from skimage.measure import marching_cubes
 
+    step = np.broadcast_to(np.asarray(step, dtype=int), (3,))
     field = sub.astype(np.float32)
     if sigma > 0:
-        field = ndimage.gaussian_filter(field, sigma=sigma, mode="constant")
-    if field.max() <= 0.5:
-        raise MeshError("the structure is too thin to survive the Gaussian presmoothing "
-                        f"(sigma {sigma} voxels); lower presmooth_sigma_vox")
-    verts, faces, _, _ = marching_cubes(field, level=0.5, method="lewiner",
+        field = ndimage.gaussian_filter(field, sigma=tuple(float(sigma * s) for s in step),
+                                        mode="constant")
+    if np.any(step > 1):
+        field = np.ascontiguousarray(field[::step[0], ::step[1], ::step[2]])
+    return field
+
+
+def _mc_field(field: np.ndarray, level: float, offset: np.ndarray, step, A: np.ndarray,
+              o: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Marching cubes of ``field`` at ``level``; sample (a, b, c) of the field is
+    full-image index ``offset + step * (a, b, c)``.  Physical vertices, outward faces."""
+    from skimage.measure import marching_cubes
+
+    verts, faces, _, _ = marching_cubes(field, level=level, method="lewiner",
                                         allow_degenerate=False)
-    verts = verts + np.asarray(offset, dtype=float)[None, :]  # full-image index (i, j, k)
+    step = np.broadcast_to(np.asarray(step, dtype=float), (3,))
+    verts = verts * step[None, :] + np.asarray(offset, dtype=float)[None, :]
     v = o[None, :] + verts @ A.T
     f = faces.astype(np.int64)
     if mesh_volume(v, f) < 0:  # a reflecting direction matrix flips the winding
@@ -179,8 +237,73 @@ def _marching_cubes(sub: np.ndarray, offset: np.ndarray, A: np.ndarray, o: np.nd
     return v, f
 
 
+def _marching_cubes(sub: np.ndarray, offset: np.ndarray, A: np.ndarray, o: np.ndarray,
+                    sigma: float, step=1) -> tuple[np.ndarray, np.ndarray]:
+    """Marching cubes at 0.5 on the (blurred, sub-sampled) cropped binary ``sub``
+    whose first voxel has full-image index ``offset``; returns physical vertices and
+    faces oriented outward.  ``sub`` must have >= (2 + 4 sigma) * step empty voxels
+    on each side."""
+    field = _blurred_field(sub, sigma, step)
+    if field.max() <= 0.5:
+        raise MeshError("the structure is too thin to survive the Gaussian presmoothing "
+                        f"(sigma {sigma} voxels); lower presmooth_sigma_vox")
+    return _mc_field(field, 0.5, offset, step, A, o)
+
+
 def _pad_for(sigma: float) -> int:
     return 2 + int(math.ceil(4 * sigma))
+
+
+def _mc_step(spacing: np.ndarray, max_grid_mm: float | None) -> np.ndarray:
+    """Per-axis sampling step (ITK order): axes finer than ``max_grid_mm`` are sampled
+    every floor(max_grid_mm / spacing)-th voxel."""
+    sp = np.asarray(spacing, dtype=float)
+    if max_grid_mm is None:
+        return np.ones(3, dtype=int)
+    return np.maximum(1, np.floor(max_grid_mm / sp + 1e-9)).astype(int)
+
+
+def _volume_matched_mc(field, offset, step, A, o, target: float, sigma: float, smooth,
+                       bounds=(0.3, 0.7), tol: float = 0.002, max_iter: int = 4):
+    """Marching cubes of the blurred field at the level in ``bounds`` for which the
+    smoothed surface ``smooth(v, f)`` encloses ``target`` [mm^3] (the unsmoothed
+    binary's volume).
+
+    The Gaussian presmoothing removes volume from thin and noisy parts (a
+    protruding voxel or a 1-2 voxel sheet loses part of its 0.5 level set) and
+    Taubin smoothing of small, strongly curved shapes adds some; moving the level
+    compensates both.  The enclosed volume falls monotonically with the level;
+    secant steps on it, starting at 0.5 (where nearly every thick structure already
+    meets ``tol``, so this costs nothing there).
+
+    Returns (v, f, level, change_at_half): smoothed vertices, faces, the level and
+    the relative volume change of the smoothed surface at level 0.5."""
+    lo_l, hi_l = bounds
+    level = 0.5
+    v0, f = _mc_field(field, level, offset, step, A, o)
+    v = smooth(v0, f)
+    vol = mesh_volume(v, f)
+    change_at_half = vol / target - 1.0
+    prev = None
+    for _ in range(max_iter):
+        if abs(vol / target - 1) <= tol:
+            break
+        if prev is None:  # d(distance)/d(level) of a blurred step edge ~ sqrt(2 pi) sigma
+            h = float(np.mean(np.linalg.norm(A, axis=0) * np.asarray(step)))  # mm per sample
+            slope = -mesh_area(v, f) * math.sqrt(2 * math.pi) * max(sigma, 0.3) * h
+        else:
+            slope = (vol - prev[1]) / (level - prev[0])
+            if not slope < 0:
+                break
+        new = float(np.clip(level + (target - vol) / slope, lo_l, hi_l))
+        if new == level:
+            break
+        prev = (level, vol)
+        level = new
+        v0, f = _mc_field(field, level, offset, step, A, o)
+        v = smooth(v0, f)
+        vol = mesh_volume(v, f)
+    return v, f, level, change_at_half
 
 
 # -------------------------------------------------------------------- mesh steps
@@ -196,16 +319,19 @@ def taubin_smooth(v: np.ndarray, f: np.ndarray, iterations: int = 10, lam: float
 
     if iterations <= 0:
         return v.copy()
-    e = _unique_edges(f)
+    e = _edges(np.asarray(f, dtype=np.int64))
     n = len(v)
-    W = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
-                      shape=(n, n)).tocsr()
-    deg = np.asarray(W.sum(axis=1)).ravel()
-    P = sp.diags(1.0 / np.maximum(deg, 1.0)) @ W  # neighbour average
-    x = v.copy()
+    # symmetric adjacency from the half-edges; duplicates are summed, then set to 1
+    W = sp.csr_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
+                      shape=(n, n))
+    W.sum_duplicates()
+    W.data[:] = 1.0
+    deg = np.diff(W.indptr).astype(float)
+    P = (sp.diags(1.0 / np.maximum(deg, 1.0)) @ W).tocsr()  # neighbour average
+    x = np.array(v, dtype=float, order="C")
     for _ in range(iterations):
-        x = x + lam * (P @ x - x)
-        x = x + mu * (P @ x - x)
+        x += lam * (P @ x - x)
+        x += mu * (P @ x - x)
     return x
 
 
@@ -213,13 +339,13 @@ def _decimate(v, f, target_edge: float | None):
     """Quadric decimation towards a mean edge length ``target_edge`` [mm].
 
     fast-simplification first (fast); its collapses occasionally glue two close
-    sheets along an edge (a non-manifold edge).  Then VTK's vtkQuadricDecimation
-    (volume preserving, slower) is tried, then milder reductions (1.1, 1.25, 1.5 x
-    the faces); if every try fails the undecimated mesh is kept (RuntimeWarning).
+    sheets along an edge (a non-manifold edge).  Then milder reductions (1.1, 1.25 x
+    the faces), VTK's vtkQuadricDecimation (volume preserving, slower), 1.5 x, VTK at
+    1.25 x; if every try fails the undecimated mesh is kept (RuntimeWarning).
     """
     if target_edge is None:
         return v, f
-    cur = mean_edge_length(v, f)
+    cur = _mean_halfedge_length(v, f)
     if cur >= target_edge:
         return v, f
     keep = (cur / target_edge) ** 2
@@ -242,8 +368,9 @@ def _decimate(v, f, target_edge: float | None):
         out = pd.decimate(1.0 - k, volume_preservation=True)
         return np.asarray(out.points), np.asarray(out.faces).reshape(-1, 4)[:, 1:]
 
-    for method, factor in ((fast, 1.0), (vtk_quadric, 1.0), (fast, 1.1), (fast, 1.25),
-                           (vtk_quadric, 1.25), (fast, 1.5)):
+    # milder fast reductions before the (10-20 x slower) VTK decimation
+    for method, factor in ((fast, 1.0), (fast, 1.1), (fast, 1.25), (vtk_quadric, 1.0),
+                           (fast, 1.5), (vtk_quadric, 1.25)):
         k = keep * factor
         if k >= 0.98:
             break
@@ -287,12 +414,11 @@ def voxel_boundary_surface(label_img, label_value: int) -> TriSurface:
     """The voxel boundary of one label: marching cubes at 0.5 on the unsmoothed
     binary (no component filtering), in physical mm, outward faces.  The
     reference for :func:`surface_report`'s distance figures."""
-    mask = _label_mask(label_img, label_value)
-    if not mask.any():
+    crop = _label_crop(label_img, label_value, _pad_for(0.0))
+    if crop is None:
         raise MeshError(f"label {label_value}: no voxels")
     A, o = _index_to_physical(label_img)
-    sub, off = _crop(mask, _pad_for(0.0))
-    v, f = _marching_cubes(sub, off, A, o, 0.0)
+    v, f = _marching_cubes(crop[0], crop[1], A, o, 0.0)
     return TriSurface(v, f)
 
 
@@ -328,25 +454,37 @@ def _label_to_surface(label_img, label_value, params, name):
 
     p = params if params is not None else SurfaceParams()
     what = f"structure {name!r} (label {label_value})" if name else f"label {label_value}"
-    mask = _label_mask(label_img, label_value)
-    if not mask.any():
+    step = _mc_step(label_img.GetSpacing(), p.max_grid_mm)
+    crop = _label_crop(label_img, label_value, _pad_for(p.presmooth_sigma_vox) * step)
+    if crop is None:
         raise MeshError(f"{what}: the label map has no voxels with this label")
+    sub, off = crop
     A, o = _index_to_physical(label_img)
-    sub, off = _crop(mask, _pad_for(p.presmooth_sigma_vox))
-    n_vox = int(sub.sum())
+    n_vox = int(np.count_nonzero(sub))
     sub = _clean_mask(sub, p.keep_largest_component, p.fill_holes)
     v_ref, f_ref = _marching_cubes(sub, off, A, o, 0.0)
     target_volume = mesh_volume(v_ref, f_ref)
-    if p.presmooth_sigma_vox > 0:
-        try:
-            v, f = _marching_cubes(sub, off, A, o, p.presmooth_sigma_vox)
-        except MeshError as exc:
-            raise MeshError(f"{what}: {exc}") from None
+    level, change_at_half = 0.5, 0.0
+
+    def smooth(v, f):
+        if p.smoothing != "taubin":
+            return v
+        return taubin_smooth(v, f, p.smoothing_iterations, p.taubin_lambda, p.taubin_mu)
+
+    if p.presmooth_sigma_vox > 0 or np.any(step > 1):
+        field = _blurred_field(sub, p.presmooth_sigma_vox, step)
+        if field.max() <= 0.5:
+            raise MeshError(f"{what}: the structure is too thin to survive the Gaussian "
+                            f"presmoothing (sigma {p.presmooth_sigma_vox} voxels); lower "
+                            f"presmooth_sigma_vox")
+        v, f, level, change_at_half = _volume_matched_mc(
+            field, off, step, A, o, target_volume, p.presmooth_sigma_vox, smooth,
+            max_iter=4 if p.volume_matched_level else 0)
+        del field
     else:
-        v, f = v_ref, f_ref
+        v, f = smooth(v_ref, f_ref), f_ref
+    del v_ref, f_ref
     n_mc = len(f)
-    if p.smoothing == "taubin":
-        v = taubin_smooth(v, f, p.smoothing_iterations, p.taubin_lambda, p.taubin_mu)
     v, f = _decimate(v, f, p.target_edge_mm)
     v, f = _repair(v, f)
     if p.smoothing == "taubin" and p.post_smoothing_iterations > 0:
@@ -361,8 +499,11 @@ def _label_to_surface(label_img, label_value, params, name):
                         f"{100 * change:+.1f} % (limit {100 * p.max_volume_change:.1f} %); "
                         f"use less smoothing")
     v = _restore_volume(v, f, target_volume)
-    info = {"n_voxels": n_vox, "n_voxels_meshed": int(sub.sum()),
-            "marching_cubes_faces": int(n_mc), "volume_change_before_restore": float(change),
+    info = {"n_voxels": n_vox, "n_voxels_meshed": int(np.count_nonzero(sub)),
+            "marching_cubes_step": [int(x) for x in step],
+            "marching_cubes_faces": int(n_mc), "presmooth_level": float(level),
+            "smoothed_volume_change_at_level_0.5": float(change_at_half),
+            "volume_change_before_restore": float(change),
             "reference_volume_mm3": float(target_volume)}
     return TriSurface(v, f), info
 
@@ -466,7 +607,7 @@ def surface_report(surf: TriSurface, label_img=None, label_value: int | None = N
     extra = {}
     if label_img is not None and label_value is not None:
         ref = voxel_boundary_surface(label_img, label_value)
-        nvox = int(_label_mask(label_img, label_value).sum())
+        nvox = int(np.count_nonzero(_label_crop(label_img, label_value, 0)[0]))
         extra["voxel_boundary"] = {"area_mm2": mesh_area(ref.vertices, ref.faces),
                                    "volume_mm3": mesh_volume(ref.vertices, ref.faces),
                                    "n_voxels": nvox,
