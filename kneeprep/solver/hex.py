@@ -41,6 +41,11 @@ over time for the dissipated energy), [3] unused (0).  The returned float is
 [0] + [1], whose negative gradient is the non-dissipative part of the force.
 
 Mass: lumped, rho V0 / 8 per element node (``lumped_mass``).
+
+Kernels: a blocked kernel (BLK elements at a time, vectorised by LLVM) for
+both integrations, optionally on numba threads with per-thread force buffers;
+and a plain one-element-at-a-time reference kernel (``reference=True``) that
+the tests compare it with.  See docs/solver-hex.md for figures.
 """
 from __future__ import annotations
 
@@ -60,7 +65,7 @@ NAT = np.array([[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1],
 HG_BASE = np.stack([NAT[:, 0] * NAT[:, 1], NAT[:, 1] * NAT[:, 2],
                     NAT[:, 2] * NAT[:, 0], NAT[:, 0] * NAT[:, 1] * NAT[:, 2]])  # (4, 8)
 GAUSS = NAT / math.sqrt(3.0)  # 2x2x2 points, weights 1
-PARALLEL_MIN_ELEMENTS = 4000
+PARALLEL_MIN_ELEMENTS = 20000  # threads pay off only for large bodies (and suffer on a busy box)
 
 
 def shape_gradients_nat(pt) -> np.ndarray:
