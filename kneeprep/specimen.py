@@ -19,6 +19,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .errors import SpecimenError
+from .geometry.mesh_params import MeshParams
 from .geometry.params import QualityThresholds, SurfaceParams
 from .imaging.params import RegistrationParams, SegmentationParams
 from .model.params import (ConditionParams, ContactParams, LigamentsParams, LoadCaseParams, MaterialsParams,
@@ -105,8 +106,8 @@ class SpecimenFile(_Strict):
     surfaces: Surfaces = Field(default_factory=Surfaces)
     landmarks: Landmarks | None = None
     structures: list[str] = Field(default_factory=lambda: list(STRUCTURES), description="Structures to build.")
-    mesh: dict[str, Any] = Field(default_factory=dict, description="Template morphing parameters (kneeprep.geometry.mesh_params.MeshParams).")
-    quality: QualityThresholds = Field(default_factory=QualityThresholds, description="Mesh-quality acceptance thresholds.")
+    mesh: MeshParams = Field(default_factory=MeshParams, description="Hex template morphing onto cartilage and menisci (`side` is taken from `specimen.side`).")
+    quality: QualityThresholds = Field(default_factory=QualityThresholds, description="Mesh-quality acceptance thresholds (min scaled Jacobian and max aspect ratio also steer the mesh stage unless `mesh` sets its own).")
     ligaments: LigamentsParams = Field(default_factory=LigamentsParams, description="Ligament bundles: attachments (landmarks, table or atlas), Blankevoort parameters, overrides.")
     menisci: MenisciParams = Field(default_factory=MenisciParams, description="Meniscus material, horn and periphery springs.")
     contact: ContactParams = Field(default_factory=ContactParams, description="Contact pairs and pressure-overclosure laws.")

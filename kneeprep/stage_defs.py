@@ -93,13 +93,20 @@ def _surfaces_outputs(spec: Specimen, layout: Layout) -> list[Path]:
 
 
 # -- mesh ---------------------------------------------------------------------
+def mesh_params(spec: Specimen):
+    """The mesh stage's parameters: the specimen's `mesh` section with the side of the
+    specimen and the `quality` thresholds the section does not set itself."""
+    m, q = spec.data.mesh, spec.data.quality
+    upd = {"side": spec.side}
+    for f in ("min_scaled_jacobian", "max_aspect_ratio"):
+        if f not in m.model_fields_set:
+            upd[f] = getattr(q, f)
+    return m.model_copy(update=upd)
+
+
 def _mesh_run(spec: Specimen, layout: Layout, out: Path) -> dict:
-    from .geometry.mesh_params import MeshParams
     from .geometry.mesh_stage import run_mesh
-    params = dict(spec.data.mesh)
-    params.setdefault("side", spec.side)
-    params.setdefault("quality", spec.data.quality.model_dump())
-    return run_mesh(layout.surfaces, _soft(spec), MeshParams.model_validate(params), out)
+    return run_mesh(layout.surfaces, _soft(spec), mesh_params(spec), out)
 
 
 # -- assemble -----------------------------------------------------------------
@@ -207,7 +214,7 @@ STAGE_DEFS: dict[str, Stage] = {
         _surfaces_run, _surfaces_outputs, "labels -> smoothed, decimated, watertight surfaces"),
     "mesh": Stage(
         "mesh", lambda s: bool(_soft(s)), lambda s, L: [L.surface(x) for x in s.data.structures],
-        lambda s: {"mesh": s.data.mesh, "quality": s.data.quality.model_dump(), "side": s.side}, _mesh_run,
+        lambda s: {"mesh": mesh_params(s).model_dump(mode="json")}, _mesh_run,
         lambda s, L: [L.hex_mesh(x) for x in _soft(s)] + [L.mesh / "mesh_quality.json"],
         "morph hex templates onto cartilage and menisci"),
     "assemble": Stage(

@@ -91,8 +91,8 @@ segmentation:
     surface_hu: null
 
     # Radius of the morphological closing that fills thin gaps in the cortex before hole filling,
-    # mm.
-    closing_mm: 1.0
+    # mm (0 = none; slow on big volumes and can bridge bones a few voxels apart).
+    closing_mm: 0.0
 
     # Bone components smaller than this with no seed are dropped, mm^3.
     min_component_mm3: 200.0
@@ -146,6 +146,17 @@ surfaces:
     # 2-3-voxel cartilage.
     presmooth_sigma_vox: 0.5
 
+    # Extract the presmoothed surface at the iso-level in [0.3, 0.5] whose enclosed volume matches
+    # the unsmoothed binary's (within 0.2 %) instead of at 0.5: the blur takes volume from thin
+    # and noisy parts (a noisy 1-2 voxel segmented cartilage sheet lost 4.7 % at 0.5).
+    volume_matched_level: true
+
+    # Axes whose voxel spacing is finer than this [mm] are meshed on every s-th voxel (s =
+    # floor(max_grid_mm / spacing), blur widened to s * presmooth_sigma_vox voxels as anti-alias
+    # filter), e.g. a 0.18 mm CT is meshed at 0.36 mm; null = always the full voxel grid. Should
+    # stay at or below half of target_edge_mm.
+    max_grid_mm: 0.4
+
     # Mesh smoothing after marching cubes: 'taubin' (lambda/mu, volume preserving low-pass) or
     # 'none'.
     smoothing: "taubin"
@@ -194,10 +205,101 @@ landmarks:
 # Structures to build.
 structures: ["femur", "tibia", "patella", "fibula", "femoral_cartilage", "medial_tibial_cartilage", "lateral_tibial_cartilage", "patellar_cartilage", "medial_meniscus", "lateral_meniscus"]
 
-# Template morphing parameters (kneeprep.geometry.mesh_params.MeshParams).
-mesh: {}
+# Hex template morphing onto cartilage and menisci (`side` is taken from `specimen.side`).
+mesh:
+  # Structures to mesh (kneeprep.structures names).
+  structures: ["femoral_cartilage", "medial_tibial_cartilage", "lateral_tibial_cartilage", "patellar_cartilage", "medial_meniscus", "lateral_meniscus"]
 
-# Mesh-quality acceptance thresholds.
+  # Knee side; templates are right knees and are mirrored for a left knee.
+  side: "right"
+
+  # Frame of the surfaces, giving the anatomical directions used to orient the templates; 'none' =
+  # orient by principal axes only (no orientation check).
+  frame: "LPS"
+
+  # Explicit anatomical axes (3x3 rows: anterior, superior, subject's right) in the surface frame;
+  # overrides 'frame'.
+  axes: null
+
+  # Folder of template .vtu/.json files (default: the project's templates/).
+  templates_dir: null
+
+  # Rigid + affine ICP iterations.
+  icp_iterations: 30
+
+  # Iterated Gaussian-RBF registration steps (kernel width shrinks geometrically).
+  nonrigid_iterations: 10
+
+  # First RBF kernel width as a fraction of the template's bounding-box diagonal.
+  sigma_start: 0.25
+
+  # Last RBF kernel width in element sizes.
+  sigma_end: 2.5
+
+  # Ridge weight of the RBF fit (relative to the kernel's diagonal).
+  rbf_regularization: 0.05
+
+  # Fit onto the target: 'columns' (top face slid on the target, columns dropped to the bottom
+  # face; cartilage), 'project' (boundary nodes moved onto their target parts in guarded steps;
+  # menisci); 'auto' picks by template kind.
+  method: "auto"
+
+  # Quality-guarded smoothing sweeps with boundary nodes sliding on the target.
+  smooth_iterations: 40
+
+  # Sweeps of local quality optimisation (trial moves of the nodes of poor elements).
+  optimize_iterations: 12
+
+  # Elements below this scaled Jacobian get their nodes optimised.
+  optimize_target: 0.55
+
+  # Largest rotation [deg] the alignment may make away from the anatomical orientation before the
+  # template is declared unalignable.
+  max_rotation_deg: 45.0
+
+  # Also fit the mirrored template and refuse the morph when the mirror fits much better (wrong
+  # knee side).
+  check_side: true
+
+  # Largest RMS alignment residual, as a fraction of the target's size, before the fit is declared
+  # bad.
+  max_fit_rms: 0.12
+
+  # Allowed template->target scale factors (singular values of the affine map).
+  scale_range: [0.3, 3.0]
+
+  # Target faces closer than this [mm] to the underlying bone (and facing it) form the deep face.
+  bone_distance: 0.8
+
+  # Cartilage/meniscus rim: where the target is thinner than this [mm] the sliver is left out of
+  # the mesh so rim elements keep a usable height (reported as volume and target-to-mesh
+  # distance).
+  rim_thickness: 0.6
+
+  # Repair small holes / flipped normals of targets (with a warning in the report) instead of
+  # raising MeshError.
+  repair: true
+
+  # Quality target: min scaled Jacobian.
+  min_scaled_jacobian: 0.3
+
+  # Quality target: scaled Jacobian of 99 % of the elements.
+  scaled_jacobian_p1: 0.5
+
+  # Quality target: max aspect ratio.
+  max_aspect_ratio: 10.0
+
+  # Target [mm]: mean boundary-to-target distance.
+  max_mean_distance: 0.1
+
+  # Target [mm]: max boundary-to-target distance.
+  max_max_distance: 0.5
+
+  # Target: relative volume error.
+  max_volume_error: 0.02
+
+# Mesh-quality acceptance thresholds (min scaled Jacobian and max aspect ratio also steer the mesh
+# stage unless `mesh` sets its own).
 quality:
   # Every element's minimum corner Jacobian must be > this [mm^3].
   min_jacobian: 0.0
@@ -458,6 +560,11 @@ solver:
   # Upper bound on the increment [s] (keeps soft models and their output smooth). A Step.target_dt
   # above it wins (mass scaling).
   max_dt: 0.001
+
+  # After each output chunk, set dt from the measured contact stiffness (x2 margin) within the
+  # contact-free stable step; every increment is still checked and dt reduced if contact stiffens
+  # beyond it.
+  adaptive_dt: true
 
   # Refuse a fixed dt above the estimated stable step (False: the user takes responsibility;
   # instability is then caught by the NaN / energy checks).

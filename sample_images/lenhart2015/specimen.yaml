@@ -30,6 +30,9 @@ materials:
   frames:                      # OpenSim patella_r frame = default pf translation (53, 5, 4) mm
     patella: [[1, 0, 0, 53.0], [0, 1, 0, 5.0], [0, 0, 1, 4.0], [0, 0, 0, 1]]
 
+mesh:
+  frame: opensim                # surfaces are in OpenSim body axes (+x anterior, +y superior, +z lateral)
+
 menisci:
   enabled: false                # set true once the mesh stage gives OUT/mesh/<meniscus>.vtu
 
