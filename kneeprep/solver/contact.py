@@ -201,6 +201,12 @@ def contact_forces(master, slave_body, v_off, sv_loc, sv_node, sv_area,
         cbase = c_off[q]
         ccy = c_shape[q, 1]
         ccz = c_shape[q, 2]
+        iIm = np.empty(3)
+        iIs = np.ones(3)
+        for j in range(3):
+            iIm[j] = 1.0 / Ip[m, j]
+            if sb >= 0:
+                iIs[j] = 1.0 / Ip[sb, j]
         # master angular velocity (world)
         wm = np.empty(3)
         for r in range(3):
@@ -242,9 +248,10 @@ def contact_forces(master, slave_body, v_off, sv_loc, sv_node, sv_area,
             gn = np.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
             if gn == 0.0:
                 continue
-            n0 = (A[0, 0] * g0 + A[1, 0] * g1 + A[2, 0] * g2) / gn
-            n1 = (A[0, 1] * g0 + A[1, 1] * g1 + A[2, 1] * g2) / gn
-            n2 = (A[0, 2] * g0 + A[1, 2] * g1 + A[2, 2] * g2) / gn
+            ign = 1.0 / gn
+            n0 = (A[0, 0] * g0 + A[1, 0] * g1 + A[2, 0] * g2) * ign
+            n1 = (A[0, 1] * g0 + A[1, 1] * g1 + A[2, 1] * g2) * ign
+            n2 = (A[0, 2] * g0 + A[1, 2] * g1 + A[2, 2] * g2) * ign
             # world point: x_world = A^T (x_ref - bvec)
             y0 = xr0 - bvec[0]
             y1 = xr1 - bvec[1]
@@ -319,9 +326,9 @@ def contact_forces(master, slave_body, v_off, sv_loc, sv_node, sv_area,
             if pr > out[q, OUT_PMAX]:
                 out[q, OUT_PMAX] = pr
             # stability bound: dp/dh * A * (w_master + w_slave)
-            w = _compliance(Rp, Ip, inv_m, m, rm0, rm1, rm2, n0, n1, n2)
+            w = _compliance(Rp, iIm, inv_m, m, rm0, rm1, rm2, n0, n1, n2)
             if sb >= 0:
-                w += _compliance(Rp, Ip, inv_m, sb, rs0, rs1, rs2, n0, n1, n2)
+                w += _compliance(Rp, iIs, inv_m, sb, rs0, rs1, rs2, n0, n1, n2)
             else:
                 w += inv_mn[nd]
             out[q, OUT_OMEGA2] += dp * area * w
@@ -329,7 +336,8 @@ def contact_forces(master, slave_body, v_off, sv_loc, sv_node, sv_area,
 
 
 @njit(cache=True, inline="always")
-def _compliance(Rp, Ip, inv_m, bi, r0, r1, r2, n0, n1, n2):
+def _compliance(Rp, iI, inv_m, bi, r0, r1, r2, n0, n1, n2):
+    """1/m + (r x n)^T I^-1 (r x n) of body bi; iI (3,) = 1 / principal moments."""
     if inv_m[bi] == 0.0:
         return 0.0
     u0 = r1 * n2 - r2 * n1
@@ -338,5 +346,5 @@ def _compliance(Rp, Ip, inv_m, bi, r0, r1, r2, n0, n1, n2):
     s = 0.0
     for j in range(3):
         b = Rp[bi, 0, j] * u0 + Rp[bi, 1, j] * u1 + Rp[bi, 2, j] * u2
-        s += b * b / Ip[bi, j]
+        s += b * b * iI[j]
     return inv_m[bi] + s
