@@ -68,8 +68,10 @@ class Material:
       "neo_hookean"           C10, D1
       "orthotropic_fung"      E1, E2, E3, nu12, nu13, nu23, G12, G13, G23, c
                               (small-strain constants; axis 3 = fiber,
-                              circumferential for menisci; c = Fung exponent
-                              scale, dimensionless; bulk modulus implied)
+                              circumferential for menisci; c = Fung scale
+                              [MPa]: W = c/2 (exp(Q) - 1) + volumetric term,
+                              Q = E:C0:E / c; bulk modulus implied by C0,
+                              see docs/solver-hex.md)
     """
     name: str
     kind: Literal["rigid", "linear_elastic", "neo_hookean", "orthotropic_fung"]
