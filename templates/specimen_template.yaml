@@ -146,9 +146,10 @@ surfaces:
     # 2-3-voxel cartilage.
     presmooth_sigma_vox: 0.5
 
-    # Extract the presmoothed surface at the iso-level in [0.3, 0.5] whose enclosed volume matches
-    # the unsmoothed binary's (within 0.2 %) instead of at 0.5: the blur takes volume from thin
-    # and noisy parts (a noisy 1-2 voxel segmented cartilage sheet lost 4.7 % at 0.5).
+    # Extract the presmoothed surface at the iso-level in [0.3, 0.7] at which the Taubin-smoothed
+    # surface encloses the unsmoothed binary's volume (within 0.2 %) instead of at 0.5: the blur
+    # takes volume from thin and noisy parts (a noisy 1-2 voxel segmented patellar cartilage lost
+    # 4.7 % at 0.5). Thick structures stay at 0.5 at no extra cost.
     volume_matched_level: true
 
     # Axes whose voxel spacing is finer than this [mm] are meshed on every s-th voxel (s =
@@ -433,7 +434,8 @@ menisci:
     # MPa
     G23: 2.0
 
-    # Fung exponent scale [-] (1 = the small-strain constants set the initial stiffness).
+    # Fung scale c [MPa]: W = c/2 (exp(Q) - 1) + volumetric term with Q = E:C0:E / c; the small-
+    # strain constants set the initial stiffness for any c.
     c: 1.0
 
     # tonne/mm^3 (assumed, water-like).

@@ -69,7 +69,7 @@ class FungMaterialParams(_Strict):
     G12: float = Field(12.5, gt=0, description="MPa")
     G13: float = Field(2.0, gt=0, description="MPa")
     G23: float = Field(2.0, gt=0, description="MPa")
-    c: float = Field(1.0, gt=0, description="Fung exponent scale [-] (1 = the small-strain constants set the initial stiffness).")
+    c: float = Field(1.0, gt=0, description="Fung scale c [MPa]: W = c/2 (exp(Q) - 1) + volumetric term with Q = E:C0:E / c; the small-strain constants set the initial stiffness for any c.")
     density: float = Field(1.0e-9, gt=0, description="tonne/mm^3 (assumed, water-like).")
 
 
