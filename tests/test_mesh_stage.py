@@ -73,11 +73,15 @@ def test_outputs_and_hex_body(built):
             assert len(hb.node_sets[k]) > 0
         # set masks agree with the report's element count
         assert q["structures"][s]["quality"]["n_elements"] == n_el
-    if ds == "pymskt":  # meniscus fibres are circumferential: horizontal, across the radius
+    if ds == "pymskt":  # meniscus fibres follow the arc: parallel to the line joining
+        # consecutive element centres along the circumferential grid index (template order)
+        from kneeprep.geometry.templates import load_template
+        tp = load_template("medial_meniscus").params
         hb = read_hex_body(out / "medial_meniscus.vtu", "mm", "m")
-        c = hb.nodes[hb.elements].mean(1); c0 = c.mean(0)
-        rad = c - c0; rad[:, 2] = 0; rad /= np.linalg.norm(rad, axis=1, keepdims=True)
-        assert np.median(np.abs((hb.element_axes[:, 2] * rad).sum(1))) < 0.3
+        c = hb.nodes[hb.elements].mean(1).reshape(tp["n_height"], tp["n_radial"], tp["n_circ"], 3)
+        tan = np.gradient(c, axis=2).reshape(-1, 3)
+        tan /= np.linalg.norm(tan, axis=1, keepdims=True)
+        assert np.median(np.abs((hb.element_axes[:, 2] * tan).sum(1))) > 0.98
 
 
 @pytest.mark.slow
