@@ -66,6 +66,10 @@ def _parser() -> argparse.ArgumentParser:
     lp.add_argument("--case", help="load case the trials belong to")
     lp.add_argument("--condition", default="intact")
     lp.add_argument("--out", help="build directory (default: results/<specimen id>)")
+    lp.add_argument("--effects", nargs="+", help="candidate effects (default: all registered; see docs/loop.md)")
+    lp.add_argument("--structures", nargs="+", help="ligament structures for per-structure effects (default: all in the model)")
+    lp.add_argument("--workers", type=int, default=2, help="parallel simulations (default 2)")
+    lp.add_argument("--max-nfev", type=int, default=40, help="simulations per nonlinear refit at most")
     return p
 
 

@@ -92,6 +92,9 @@ class Measured(_Strict):
     case: str = Field(description="Load case the trial corresponds to.")
     condition: str = Field("intact", description="Condition the trial corresponds to.")
     role: Literal["fit", "holdout"] = Field("fit", description="Use the trial for fitting or only for judging.")
+    align: Literal["time", "cycle"] = Field("time", description="time: the trial's time_s is the simulation's time; cycle: the trial's frames are one cycle of a periodic protocol (e.g. phase-binned dynamic MRI), matched to the simulated cycle by its phase.")
+    cycle_start_s: float | None = Field(None, description="align=cycle: simulated time [s] at which the cycle to compare starts.")
+    cycle_period_s: float | None = Field(None, gt=0, description="align=cycle: period of the protocol [s].")
 
 
 class SpecimenFile(_Strict):

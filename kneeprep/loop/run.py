@@ -40,6 +40,7 @@ class CaseSimulator:
     trial_cases: dict[str, str]
     side: str
     solver_options: dict | None = None
+    cycles: dict[str, tuple[float, float]] | None = None  # trial -> (start_s, period_s)
 
     def __call__(self, effects) -> dict[str, dict]:
         from ..post.tables import kinematics_table
@@ -51,7 +52,17 @@ class CaseSimulator:
             if not res.complete:
                 raise KneeprepError(f"loop: simulation of case {case!r} did not complete: {res.message}")
             tables[case] = apply_output_effects(kinematics_table(m, res, self.side), effects)
-        return {t: tables[c] for t, c in self.trial_cases.items()}
+        out = {}
+        for t, c in self.trial_cases.items():
+            tab = tables[c]
+            if self.cycles and t in self.cycles:
+                start, period = self.cycles[t]
+                tt = tab["time_s"]
+                w = (tt >= start - 1e-9) & (tt <= start + period + 1e-9)
+                tab = {k: np.asarray(v)[w] for k, v in tab.items() if np.ndim(v) == 1 and len(v) == len(tt)}
+                tab["cycle_pct"] = (tab["time_s"] - start) / period * 100.0
+            out[t] = tab
+        return out
 
 
 def read_trial(path: str | Path, side: str = "right") -> dict:
@@ -66,22 +77,37 @@ def read_trial(path: str | Path, side: str = "right") -> dict:
     return tables.read_csv(p, allow_nan=True)
 
 
-def prepare_trials(entries: list[tuple[str, str, str]], sim_tables: dict[str, dict], align_by: str = "time_s",
-                   side: str = "right") -> list[Trial]:
-    """entries: (path, role, case). Checks NaN frames, units and side against the
-    un-modified model's simulation of that case."""
-    trials = []
-    for path, role, case in entries:
-        name = Path(path).name
-        tab = check_frames(read_trial(path, side), name)
+def _entry(e) -> dict:
+    if isinstance(e, dict):
+        return {"align": "time", "cycle_start_s": None, "cycle_period_s": None, **e}
+    path, role, case = e
+    return {"path": path, "role": role, "case": case, "align": "time", "cycle_start_s": None, "cycle_period_s": None}
+
+
+def prepare_trials(entries: list, sim_tables: dict[str, dict], side: str = "right") -> tuple[list[Trial], dict]:
+    """entries: dicts {path, role, case, align, cycle_start_s, cycle_period_s} (or (path, role,
+    case) tuples). Checks NaN frames, units and side against the un-modified model's simulation
+    of that case, and aligns cycle trials. Returns the trials and the alignment records."""
+    from .align import cycle_align
+    from .residuals import align
+    trials, records = [], {}
+    for e in map(_entry, entries):
+        name = Path(e["path"]).name
+        tab = check_frames(read_trial(e["path"], side), name)
         tab.pop("_dropped_frames", None)
-        sim = sim_tables[case]
+        sim = sim_tables[e["case"]]
+        by = "time_s"
+        if e["align"] == "cycle":
+            if e["cycle_start_s"] is None or e["cycle_period_s"] is None:
+                raise KneeprepError(f"{name}: align=cycle needs cycle_start_s and cycle_period_s")
+            tab, sim, rec = cycle_align(tab, sim, e["cycle_start_s"], e["cycle_period_s"], name=name)
+            by = "cycle_pct"
+            records[name] = rec
         check_units(tab, sim, name)
-        from .residuals import align
-        _, s_on, m_on = align(sim, tab, by=align_by, trial=name)
+        _, s_on, m_on = align(sim, tab, by=by, trial=name)
         check_side(m_on, s_on, name)
-        trials.append(Trial(name=name, table=tab, role=role, align_by=align_by))
-    return trials
+        trials.append(Trial(name=name, table=tab, role=e["role"], align_by=by))
+    return trials, records
 
 
 def write_overlay(out_dir: Path, spec_path: Path, report: dict) -> tuple[Path, Path]:
@@ -142,20 +168,22 @@ def load_overlay_effects(path: str | Path) -> list:
     return out
 
 
-def run_loop(models: dict[str, Model], entries: list[tuple[str, str, str]], side: str, out_dir: str | Path,
+def run_loop(models: dict[str, Model], entries: list, side: str, out_dir: str | Path,
              spec_path: str | Path | None = None, candidate_names: list[str] | None = None,
-             settings: LoopSettings | None = None, workers: int = 2, align_by: str = "time_s",
-             solver_options: dict | None = None, progress=print) -> dict:
-    """Run the whole loop for measured trials ``entries`` = [(path, role, case)]."""
+             settings: LoopSettings | None = None, workers: int = 2,
+             solver_options: dict | None = None, progress=print, candidate_effects: list | None = None) -> dict:
+    """Run the whole loop for measured trials ``entries`` (dicts or (path, role, case))."""
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
-    sim = CaseSimulator(models, {Path(p).name: c for p, _, c in entries}, side, solver_options)
+    ents = [_entry(e) for e in entries]
+    cycles = {Path(e["path"]).name: (e["cycle_start_s"], e["cycle_period_s"]) for e in ents if e["align"] == "cycle"}
+    sim = CaseSimulator(models, {Path(e["path"]).name: e["case"] for e in ents}, side, solver_options, cycles)
     base_tables = {}
     for case, model in models.items():
         base_tables[case] = CaseSimulator({case: model}, {"_": case}, side, solver_options)([])["_"]
-    trials = prepare_trials(entries, base_tables, align_by, side)
+    trials, alignment = prepare_trials(ents, base_tables, side)
     first = next(iter(models.values()))
-    cands = all_candidates(first, candidate_names)
+    cands = candidate_effects or all_candidates(first, candidate_names)
     if workers > 1:
         with ProcessPoolExecutor(workers) as pool:
             rep = diagnose(sim, trials, cands, settings, map_fn=pool.map, progress=progress)
@@ -172,6 +200,7 @@ def run_loop(models: dict[str, Model], entries: list[tuple[str, str, str]], side
         "effects_added": rep["effects_added"],
         "rounds": rep["rounds"],
         "n_simulations": rep["n_simulations"],
+        "alignment": alignment,
         "settings": rep["settings"],
     }
     if spec_path is not None:
@@ -198,7 +227,7 @@ def run_loop_cli(args) -> int:
     entries = [(str(Path(p).resolve()), "fit", args.case) for p in args.measured]
     entries += [(str(Path(p).resolve()), "holdout", args.case) for p in args.holdout]
     if not entries:
-        entries = [(str(m.path), m.role, m.case) for m in spec.data.measured]
+        entries = [m.model_dump(mode="json", exclude={"condition"}) for m in spec.data.measured]
         conds = {m.condition for m in spec.data.measured}
         if len(conds) > 1:
             raise KneeprepError(f"{spec.path}: measured trials span conditions {sorted(conds)}; run the loop per condition with --condition")
@@ -211,8 +240,11 @@ def run_loop_cli(args) -> int:
         raise KneeprepError(f"no measured trials: give --measured FILE or list them under `measured:` in {spec.path}")
     build(spec, out, until="decks")
     L = Layout.of(out)
-    models = {c: read_kdeck(L.kdeck(condition, c)) for c in sorted({e[2] for e in entries})}
-    rep = run_loop(models, entries, spec.side, L.loop, spec_path=spec.path)
+    models = {c: read_kdeck(L.kdeck(condition, c)) for c in sorted({_entry(e)["case"] for e in entries})}
+    cands = all_candidates(next(iter(models.values())), getattr(args, "effects", None), getattr(args, "structures", None))
+    settings = LoopSettings(max_nfev=getattr(args, "max_nfev", 40))
+    rep = run_loop(models, entries, spec.side, L.loop, spec_path=spec.path, candidate_effects=cands,
+                   settings=settings, workers=getattr(args, "workers", 2))
     print(f"effects added: {[e['name'] + (':' + e['target'] if e['target'] else '') for e in rep['effects_added']] or 'none needed'}")
     print(f"report: {L.loop / 'report.html'}")
     return 0

@@ -52,5 +52,9 @@ conditions:
 
 measured:
   # pairing of the measured "passive" trial with the inertial-load protocol is assumed
-  - {path: measured/dynamic_mri/passive_body_transformations.sto, case: dynamic_mri_inertia, condition: intact, role: fit}
-  - {path: measured/dynamic_mri/elastic_body_transformations.sto, case: dynamic_mri_elastic, condition: intact, role: holdout}
+  # the trials are 60 phase-binned frames of one 2 s cycle (0.5 Hz): compared with the second
+  # simulated cycle (protocol 3..5 s after the 0.2 s settle step), phase matched on the flexion
+  - {path: measured/dynamic_mri/passive_body_transformations.sto, case: dynamic_mri_inertia, condition: intact, role: fit,
+     align: cycle, cycle_start_s: 3.2, cycle_period_s: 2.0}
+  - {path: measured/dynamic_mri/elastic_body_transformations.sto, case: dynamic_mri_elastic, condition: intact, role: holdout,
+     align: cycle, cycle_start_s: 3.2, cycle_period_s: 2.0}
