@@ -32,8 +32,8 @@ def _kernel_times(model, poses, reps=200):
     @njit
     def c(n, cp, st, bd, nd):
         for _ in range(n):
-            contact_forces(cp.master, cp.slave_body, cp.v_off, cp.sv_loc, cp.sv_node, cp.sv_area, cp.g_off,
-                           cp.g_shape, cp.g_origin, cp.g_h, cp.sdf, cp.c_off, cp.c_shape, cp.coarse, cp.law, cp.lp,
+            contact_forces(cp.master, cp.slave_body, cp.v_off, cp.sv_loc, cp.sv_node, cp.sv_area,
+                           cp.g_shape, cp.g_origin, cp.g_h, cp.blocks, cp.bid, cp.c_off, cp.c_shape, cp.coarse, cp.law, cp.lp,
                            cp.tab_off, cp.tab, cp.mu, cp.h_min, 1.0, st.c, st.Rp, st.v, st.pi, bd.Ip, bd.Q, bd.com,
                            bd.inv_m, st.xn, st.vn, nd.inv_m, st.F, st.T, st.fn, cp.out, 1e-4)
 

@@ -85,10 +85,12 @@ def law_slope_estimate(law: int, lp: np.ndarray, tab: np.ndarray) -> float:
 
 
 @njit(cache=True, inline="always")
-def _sdf_dist(flat, base, nx, ny, nz, ox, oy, oz, inv_h, x, y, z, need_grad, skip, coarse, cbase, cy, cz, out):
-    """Trilinear query of a flat (nx*ny*nz*4) grid starting at base. Returns
-    False outside the grid; out[0] = distance, out[1:4] = gradient if need_grad
-    or the distance is <= 0 (the caller passes need_grad for clearance laws)."""
+def _sdf_dist(blocks, bid, nx, ny, nz, ox, oy, oz, inv_h, x, y, z, need_grad, skip, coarse, cbase, cy, cz, out):
+    """Trilinear query of a narrow-band grid (state.sdf_blocks: 5^3-node blocks of
+    4 channels, one per 4^3 cells, stored only where contact is possible).
+    Returns False outside the grid; out[0] = distance (or a lower bound > skip
+    for rejected points), out[1:4] = gradient if need_grad or the distance is
+    <= 0 (the caller passes need_grad for clearance laws)."""
     fx = (x - ox) * inv_h
     fy = (y - oy) * inv_h
     fz = (z - oz) * inv_h
@@ -98,16 +100,18 @@ def _sdf_dist(flat, base, nx, ny, nz, ox, oy, oz, inv_h, x, y, z, need_grad, ski
     j = int(fy)
     k = int(fz)
     # cheap reject on the small coarse grid (lower bound of the block)
-    lb = coarse[cbase + ((i >> 2) * cy + (j >> 2)) * cz + (k >> 2)]
-    if lb > skip:
-        out[0] = lb
+    ci = cbase + ((i >> 2) * cy + (j >> 2)) * cz + (k >> 2)
+    lb = coarse[ci]
+    blk = bid[ci]
+    if lb > skip or blk < 0:
+        out[0] = max(lb, skip + 1.0)
         return True
     u = fx - i
     v = fy - j
     w = fz - k
-    sx = ny * nz * 4
-    sy = nz * 4
-    b = base + i * sx + j * sy + k * 4
+    sx = 100
+    sy = 20
+    b = blk * 500 + (i & 3) * sx + (j & 3) * sy + (k & 3) * 4
     # second reject on the nearest fine node (within sqrt(3)/2 h; 1-Lipschitz)
     bn = b
     if u > 0.5:
@@ -116,10 +120,11 @@ def _sdf_dist(flat, base, nx, ny, nz, ox, oy, oz, inv_h, x, y, z, need_grad, ski
         bn += sy
     if w > 0.5:
         bn += 4
-    dn = flat[bn] - 0.8661 / inv_h
+    dn = blocks[bn] - 0.8661 / inv_h
     if dn > skip:
         out[0] = dn
         return True
+    flat = blocks
     u1 = 1.0 - u
     v1 = 1.0 - v
     w1 = 1.0 - w
@@ -141,7 +146,8 @@ def _sdf_dist(flat, base, nx, ny, nz, ox, oy, oz, inv_h, x, y, z, need_grad, ski
 
 @njit(cache=True)
 def contact_forces(master, slave_body, v_off, sv_loc, sv_node, sv_area,
-                   g_off, g_shape, g_origin, g_h, sdf, c_off, c_shape, coarse, law, lp, tab_off, tab, mu, h_min, v_reg,
+                   g_shape, g_origin, g_h, blocks, bid, c_off, c_shape, coarse, law, lp, tab_off, tab, mu, h_min,
+                   v_reg,
                    c, Rp, v, pi, Ip, Q, com, inv_m, xn, vn, inv_mn, F, T, fn, out, dt):
     """Add the forces of all contact pairs.
 
@@ -192,7 +198,6 @@ def contact_forces(master, slave_body, v_off, sv_loc, sv_node, sv_area,
         oy = g_origin[q, 1]
         oz = g_origin[q, 2]
         inv_h = 1.0 / g_h[q]
-        base = g_off[q]
         hmin = h_min[q]
         lpq = lp[q]
         tabq = tab[tab_off[q]:tab_off[q + 1]]
@@ -230,7 +235,7 @@ def contact_forces(master, slave_body, v_off, sv_loc, sv_node, sv_area,
                 xr0 = A[0, 0] * xn[nd, 0] + A[0, 1] * xn[nd, 1] + A[0, 2] * xn[nd, 2] + bvec[0]
                 xr1 = A[1, 0] * xn[nd, 0] + A[1, 1] * xn[nd, 1] + A[1, 2] * xn[nd, 2] + bvec[1]
                 xr2 = A[2, 0] * xn[nd, 0] + A[2, 1] * xn[nd, 1] + A[2, 2] * xn[nd, 2] + bvec[2]
-            if not _sdf_dist(sdf, base, nx, ny, nz, ox, oy, oz, inv_h, xr0, xr1, xr2, need_grad, skip,
+            if not _sdf_dist(blocks, bid, nx, ny, nz, ox, oy, oz, inv_h, xr0, xr1, xr2, need_grad, skip,
                              coarse, cbase, ccy, ccz, qv):
                 continue
             h = -qv[0]

@@ -242,7 +242,7 @@ def compute_forces(t, dt, alpha, bd, st, sp, cp, ld, nd, gravity, v_reg):
                            sp.a_kind, sp.a_idx, sp.a_loc, sp.b_kind, sp.b_idx, sp.b_loc,
                            c, Rp, v, pi, Ip, st.xn, st.vn, F, T, fn, sp.force, sp.length, dt)
     Uc, Dc = contact_forces(cp.master, cp.slave_body, cp.v_off, cp.sv_loc, cp.sv_node, cp.sv_area,
-                            cp.g_off, cp.g_shape, cp.g_origin, cp.g_h, cp.sdf, cp.c_off, cp.c_shape,
+                            cp.g_shape, cp.g_origin, cp.g_h, cp.blocks, cp.bid, cp.c_off, cp.c_shape,
                             cp.coarse, cp.law, cp.lp,
                             cp.tab_off, cp.tab, cp.mu, cp.h_min, v_reg,
                             c, Rp, v, pi, Ip, Q, com, inv_m, st.xn, st.vn, nd.inv_m, F, T, fn,

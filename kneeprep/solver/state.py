@@ -39,8 +39,8 @@ Nodes = namedtuple("Nodes", "m_phys inv_m")
 State = namedtuple("State", "c Rp v pi xn vn F T fn Fext Text fext E vh pih vnh Es")
 Springs = namedtuple("Springs", "law k L0 e_l c_d tension_only a_kind a_idx a_loc b_kind b_idx b_loc "
                                 "force length")
-Contacts = namedtuple("Contacts", "master slave_body v_off sv_loc sv_node sv_area g_off g_shape "
-                                  "g_origin g_h sdf c_off c_shape coarse law lp tab_off tab mu h_min out")
+Contacts = namedtuple("Contacts", "master slave_body v_off sv_loc sv_node sv_area g_shape "
+                                  "g_origin g_h blocks bid c_off c_shape coarse law lp tab_off tab mu h_min out")
 
 #: signed-distance grids by content hash of the master surface (+ grid parameters), so
 #: repeated runs of one model (load cases, conditions) build each grid once per process
@@ -77,6 +77,25 @@ def coarse_bound(dist: np.ndarray, b: int = COARSE) -> np.ndarray:
                 sl = pad[di:di + cs[0] * b:b, dj:dj + cs[1] * b:b, dk:dk + cs[2] * b:b]
                 np.minimum(out, sl[:cs[0], :cs[1], :cs[2]], out=out)
     return out
+
+
+def sdf_blocks(data: np.ndarray, coarse: np.ndarray, threshold: float, b: int = COARSE):
+    """Narrow-band storage of an SDF grid: for every coarse block whose lower bound
+    is <= threshold, the (b+1)^3 nodes x 4 channels covering its cells.
+
+    Returns (blocks (k, b+1, b+1, b+1, 4) float32, ids (coarse shape) int64 with
+    the block index or -1)."""
+    cs = coarse.shape
+    sel = np.argwhere(coarse <= threshold)
+    ids = np.full(cs, -1, np.int64)
+    ids[tuple(sel.T)] = np.arange(len(sel))
+    nx, ny, nz = data.shape[:3]
+    pad = np.pad(data, [(0, max(cs[0] * b + 1 - nx, 0)), (0, max(cs[1] * b + 1 - ny, 0)),
+                        (0, max(cs[2] * b + 1 - nz, 0)), (0, 0)], mode="edge")
+    blocks = np.empty((len(sel), b + 1, b + 1, b + 1, 4), np.float32)
+    for n, (I, J, K) in enumerate(sel):
+        blocks[n] = pad[I * b:I * b + b + 1, J * b:J * b + b + 1, K * b:K * b + b + 1]
+    return blocks, ids
 
 
 def locality_order(points: np.ndarray, cell: float) -> np.ndarray:
@@ -324,7 +343,8 @@ def compile_model(model: Model, params: SolverParams | None = None, sdf_cache: d
     # contacts
     npair = len(model.contacts)
     sv_loc, sv_node, sv_area, v_off = [], [], [], [0]
-    g_off, g_shape, g_origin, g_h, sdf_parts = [], [], [], [], []
+    g_shape, g_origin, g_h = [], [], []
+    ugrids, pair_grid = [], []
     law = np.zeros(npair, np.int64)
     lp = np.zeros((npair, 4))
     tabs, tab_off = [], [0]
@@ -335,7 +355,6 @@ def compile_model(model: Model, params: SolverParams | None = None, sdf_cache: d
     slave_normals = []
     grids = []
     node_surfaces = {}
-    goff = 0
     coff = 0
     grid_slot: dict[int, tuple] = {}
     coarse_parts, c_off, c_shape = [], [], []
@@ -361,13 +380,12 @@ def compile_model(model: Model, params: SolverParams | None = None, sdf_cache: d
         grids.append(g)
         if id(g) not in grid_slot:      # pairs with the same master share one grid copy
             coarse = coarse_bound(g.data[..., 0], COARSE)
-            grid_slot[id(g)] = (goff, coff, coarse.shape)
-            sdf_parts.append(g.data.reshape(-1))
+            grid_slot[id(g)] = (len(ugrids), coff, coarse.shape)
+            ugrids.append((g, coarse))
             coarse_parts.append(coarse.reshape(-1))
-            goff += g.data.size
             coff += coarse.size
-        o_, co_, csh = grid_slot[id(g)]
-        g_off.append(o_)
+        u_, co_, csh = grid_slot[id(g)]
+        pair_grid.append(u_)
         c_off.append(co_)
         c_shape.append(csh)
         g_shape.append(g.shape)
@@ -442,14 +460,24 @@ def compile_model(model: Model, params: SolverParams | None = None, sdf_cache: d
         for q, cpair in enumerate(model.contacts):
             if cpair.law == "tabular" and tabs[q][0, 0] >= 0:
                 h_min[q] = 0.0
+    # narrow-band blocks: only the coarse blocks whose lower bound can give contact
+    # for some pair using the grid are stored (overlapping (B+1)^3-node blocks)
+    block_parts, bid_parts, nblk = [], [], 0
+    for u, (g, coarse) in enumerate(ugrids):
+        T = max([-h_min[q] for q in range(npair) if pair_grid[q] == u] + [0.0]) + 1e-6
+        blk, ids = sdf_blocks(g.data, coarse, T, COARSE)
+        bid_parts.append(np.where(ids >= 0, ids + nblk, -1).astype(np.int32).reshape(-1))
+        block_parts.append(blk.reshape(-1))
+        nblk += len(blk)
     contacts = Contacts(
         master=master, slave_body=slave_body, v_off=np.asarray(v_off, np.int64),
         sv_loc=np.ascontiguousarray(np.concatenate(sv_loc)) if sv_loc else np.zeros((0, 3)),
         sv_node=np.concatenate(sv_node) if sv_node else np.zeros(0, np.int64),
         sv_area=np.concatenate(sv_area) if sv_area else np.zeros(0),
-        g_off=np.asarray(g_off, np.int64), g_shape=np.asarray(g_shape, np.int64).reshape(npair, 3),
+        g_shape=np.asarray(g_shape, np.int64).reshape(npair, 3),
         g_origin=np.asarray(g_origin, float).reshape(npair, 3), g_h=np.asarray(g_h, float),
-        sdf=np.concatenate(sdf_parts) if sdf_parts else np.zeros(0, np.float32),
+        blocks=np.concatenate(block_parts) if block_parts else np.zeros(0, np.float32),
+        bid=np.concatenate(bid_parts) if bid_parts else np.zeros(0, np.int32),
         c_off=np.asarray(c_off, np.int64), c_shape=np.asarray(c_shape, np.int64).reshape(npair, 3),
         coarse=np.concatenate(coarse_parts) if coarse_parts else np.zeros(0, np.float32),
         law=law, lp=lp, tab_off=np.asarray(tab_off, np.int64),
