@@ -932,36 +932,6 @@ def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_ite
     return X
 
 
-def untangle(X, elements, topo: _Topo, proj: _Projector, n_iter=200, step=0.05, target=0.2):
-    """Move the free (interior) nodes of elements with low scaled Jacobian up the gradient of
-    the corner Jacobians (numerical, per node) until every element is above ``target``."""
-    free = ~proj.fixed
-    for _ in range(n_iter):
-        sj = _scaled_jacobian(X, elements)
-        bad = sj < target
-        if not bad.any():
-            break
-        cand = np.unique(elements[bad])
-        cand = cand[free[cand]]
-        if len(cand) == 0:
-            break
-        # finite-difference gradient of the sum of min(sj, target) over the node's elements
-        ne = topo.node_elem[cand]
-        base = np.minimum(sj, target)
-        h = 1e-3 * np.median(np.linalg.norm(X[topo.edges[:, 0]] - X[topo.edges[:, 1]], axis=1))
-        g = np.zeros((len(cand), 3))
-        for d in range(3):
-            Xp = X.copy(); Xp[cand, d] += h
-            sp_ = np.minimum(_scaled_jacobian(Xp, elements), target)
-            g[:, d] = ne @ (sp_ - base) / h
-        # nodes share elements: move a third of them at a time is not needed with small steps
-        gl = np.linalg.norm(g, axis=1, keepdims=True)
-        elen = h / 1e-3
-        X = X.copy()
-        X[cand] += step * elen * g / np.maximum(gl, 1e-300)
-    return X
-
-
 # =========================================================================== measures
 def _quad_samples(X, quads, n=3):
     """Points on bilinear quads at an n x n grid of parameters (incl. corners)."""
@@ -1083,7 +1053,6 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
             raise MeshError(f"{name}: bone surface must have (n,3) vertices and >= 20 faces")
         bsurf = Surface(bv, bf)
         # only the bone near the target matters
-        _, dnear, _ = Surface(tgt.v, tgt.f).closest(bsurf.centroid) if False else (None, None, None)
         dn = cKDTree(tgt.v).query(bsurf.centroid)[0]
         keep = dn < 15.0
         if keep.sum() < 20:

@@ -195,14 +195,11 @@ def _ogrid_disk(n_core: int, n_ring: int, core_frac: float = 0.55):
     u = np.linspace(-1, 1, n_core + 1)
     blocks = []
     U, V = np.meshgrid(u, u, indexing="xy")
-    # core: square slightly bulged toward the circle for better angles
-    r = np.maximum(np.abs(U), np.abs(V))
     cx, cy = U * s, V * s
     blocks.append(np.stack([cx, cy], -1))
     t = np.linspace(0, 1, n_ring + 1)
     for side in range(4):
         # edge of the core square from corner to corner (counter-clockwise)
-        ang0 = -0.75 * np.pi + side * 0.5 * np.pi
         edge_u = np.linspace(-1, 1, n_core + 1)
         rot = np.array([[np.cos(side * np.pi / 2), -np.sin(side * np.pi / 2)],
                         [np.sin(side * np.pi / 2), np.cos(side * np.pi / 2)]])
@@ -212,8 +209,6 @@ def _ogrid_disk(n_core: int, n_ring: int, core_frac: float = 0.55):
         # blend radially (ring block axes: i along edge, j radial)
         pts = sq[None, :, :] * (1 - t)[:, None, None] + circ[None, :, :] * t[:, None, None]
         blocks.append(pts)
-        del ang0
-    del r
     return blocks
 
 
@@ -264,7 +259,6 @@ def plate_template(name: str, semi_ap: float, semi_ml: float, thickness: float, 
         return lab
 
     def axes_fn(nd, el):
-        c = nd[el].mean(axis=1)
         a3 = np.tile(n_t, (len(el), 1))
         hint = np.tile(R @ np.array([1.0, 0.0, 0.0]), (len(el), 1))
         return _frame_axes(a3, hint)  # axis 3 = thickness direction for cartilage
@@ -330,10 +324,8 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
     # make sure the arc runs anterior -> posterior
     if pts[0, -1, 0, 0] < pts[0, -1, -1, 0]:
         pts = pts[:, :, ::-1]
-    nodes = pts.reshape(-1, 3)
     # grid index i = circumferential (fastest), j = radial, k = height
-    pts_ijk = np.transpose(pts, (0, 1, 2, 3))
-    nodes = pts_ijk.reshape(-1, 3)
+    nodes = pts.reshape(-1, 3)
     elements = _grid_elements((n_circ, n_radial, n_height))
     eidx = np.arange(len(elements)).reshape(n_height, n_radial, n_circ)
     nh = max(1, int(round(horn_fraction * n_circ)))
