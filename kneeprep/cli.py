@@ -8,6 +8,7 @@
     kneeprep validate SPEC                       check a specimen.yaml
     kneeprep status [--out DIR] SPEC             what ran, when, and what is stale
     kneeprep loop SPEC --measured FILE ...       close the loop with measured data
+    kneeprep experiment laxity|sweep|study|...   the studies' experiments (docs/experiments.md)
 """
 from __future__ import annotations
 
@@ -70,6 +71,9 @@ def _parser() -> argparse.ArgumentParser:
     lp.add_argument("--structures", nargs="+", help="ligament structures for per-structure effects (default: all in the model)")
     lp.add_argument("--workers", type=int, default=2, help="parallel simulations (default 2)")
     lp.add_argument("--max-nfev", type=int, default=40, help="simulations per nonlinear refit at most")
+
+    from .experiments import cli as _exp_cli
+    _exp_cli.add_parsers(sub)
     return p
 
 
@@ -184,6 +188,9 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_status(args)
         if args.cmd == "loop":
             return _cmd_loop(args)
+        if args.cmd == "experiment":
+            from .experiments.cli import run as _exp_run
+            return _exp_run(args)
     except KneeprepError as e:
         print(f"kneeprep: error: {e}", file=sys.stderr)
         return 1

@@ -8,7 +8,6 @@ from __future__ import annotations
 from pathlib import Path
 
 from .errors import KneeprepError
-from .layout import Layout
 
 
 def specimens(config: dict) -> dict[str, str]:
@@ -43,5 +42,15 @@ def cases(config: dict, specimen: str) -> list[tuple[str, str]]:
 
 
 def case_outputs(config: dict, specimen: str, out: str, filename: str) -> list[str]:
-    L = Layout.of(Path(out) / specimen)
-    return [str(L.case_dir(c, k) / filename) for c, k in cases(config, specimen)]
+    """Per-case files in the same (relative or absolute) form as the rules' outputs,
+    OUT/<specimen>/<condition>/<case>/<filename>, so Snakemake can match them."""
+    return [f"{out}/{specimen}/{c}/{k}/{filename}" for c, k in cases(config, specimen)]
+
+
+def executable() -> str:
+    """The kneeprep command of the Python running Snakemake (so rules work without an
+    activated virtual environment); falls back to `kneeprep` on the PATH."""
+    import shutil
+    import sys
+    cand = Path(sys.executable).parent / "kneeprep"
+    return str(cand) if cand.exists() else (shutil.which("kneeprep") or "kneeprep")

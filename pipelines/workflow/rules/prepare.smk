@@ -6,34 +6,34 @@ rule images:
     input: spec = lambda w: SPECS[w.specimen]
     output: OUT + "/{specimen}/.stamps/images.json"
     log: OUT + "/{specimen}/logs/images.log"
-    shell: "kneeprep images {input.spec} --out {OUT}/{wildcards.specimen} --quiet --stamp {output} > {log} 2>&1"
+    shell: "{KP} images {input.spec} --out {OUT}/{wildcards.specimen} --quiet --stamp {output} > {log} 2>&1"
 
 rule segment:
     input: spec = lambda w: SPECS[w.specimen], prev = OUT + "/{specimen}/.stamps/images.json"
     output: OUT + "/{specimen}/.stamps/segment.json"
     log: OUT + "/{specimen}/logs/segment.log"
-    shell: "kneeprep segment {input.spec} --out {OUT}/{wildcards.specimen} --quiet --stamp {output} > {log} 2>&1"
+    shell: "{KP} segment {input.spec} --out {OUT}/{wildcards.specimen} --quiet --stamp {output} > {log} 2>&1"
 
 rule surfaces:
     input: spec = lambda w: SPECS[w.specimen], prev = OUT + "/{specimen}/.stamps/segment.json"
     output: OUT + "/{specimen}/.stamps/surfaces.json"
     log: OUT + "/{specimen}/logs/surfaces.log"
-    shell: "kneeprep surfaces {input.spec} --out {OUT}/{wildcards.specimen} --quiet --stamp {output} > {log} 2>&1"
+    shell: "{KP} surfaces {input.spec} --out {OUT}/{wildcards.specimen} --quiet --stamp {output} > {log} 2>&1"
 
 rule mesh:
     input: spec = lambda w: SPECS[w.specimen], prev = OUT + "/{specimen}/.stamps/surfaces.json"
     output: OUT + "/{specimen}/.stamps/mesh.json"
     log: OUT + "/{specimen}/logs/mesh.log"
-    shell: "kneeprep mesh {input.spec} --out {OUT}/{wildcards.specimen} --quiet --stamp {output} > {log} 2>&1"
+    shell: "{KP} mesh {input.spec} --out {OUT}/{wildcards.specimen} --quiet --stamp {output} > {log} 2>&1"
 
 rule assemble:
     input: spec = lambda w: SPECS[w.specimen], prev = OUT + "/{specimen}/.stamps/mesh.json"
     output: OUT + "/{specimen}/.stamps/assemble.json"
     log: OUT + "/{specimen}/logs/assemble.log"
-    shell: "kneeprep assemble {input.spec} --out {OUT}/{wildcards.specimen} --quiet --stamp {output} > {log} 2>&1"
+    shell: "{KP} assemble {input.spec} --out {OUT}/{wildcards.specimen} --quiet --stamp {output} > {log} 2>&1"
 
 rule decks:
     input: spec = lambda w: SPECS[w.specimen], prev = OUT + "/{specimen}/.stamps/assemble.json"
     output: OUT + "/{specimen}/.stamps/decks.json"
     log: OUT + "/{specimen}/logs/decks.log"
-    shell: "kneeprep decks {input.spec} --out {OUT}/{wildcards.specimen} --quiet --stamp {output} > {log} 2>&1"
+    shell: "{KP} decks {input.spec} --out {OUT}/{wildcards.specimen} --quiet --stamp {output} > {log} 2>&1"

@@ -5,4 +5,4 @@ rule report:
         tables = lambda w: kp.case_outputs(config, w.specimen, OUT, "kinematics.csv")
     output: OUT + "/{specimen}/report/index.html"
     log: OUT + "/{specimen}/logs/report.log"
-    shell: "kneeprep report {input.spec} --out {OUT}/{wildcards.specimen} --quiet > {log} 2>&1"
+    shell: "{KP} report {input.spec} --out {OUT}/{wildcards.specimen} --quiet > {log} 2>&1"

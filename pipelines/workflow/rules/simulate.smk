@@ -6,7 +6,7 @@ rule solve:
     log: OUT + "/{specimen}/logs/solve_{condition}_{case}.log"
     threads: 1
     resources: mem_mb = 4000
-    shell: "kneeprep solve {OUT}/{wildcards.specimen}/{wildcards.condition}/{wildcards.case}/{wildcards.case}.kdeck --quiet > {log} 2>&1"
+    shell: "{KP} solve {OUT}/{wildcards.specimen}/{wildcards.condition}/{wildcards.case}/{wildcards.case}.kdeck --quiet > {log} 2>&1"
 
 rule post:
     input:
@@ -14,4 +14,4 @@ rule post:
         results = OUT + "/{specimen}/{condition}/{case}/results.h5"
     output: OUT + "/{specimen}/{condition}/{case}/kinematics.csv"
     log: OUT + "/{specimen}/logs/post_{condition}_{case}.log"
-    shell: "kneeprep post {input.spec} --out {OUT}/{wildcards.specimen} --condition {wildcards.condition} --case {wildcards.case} --quiet > {log} 2>&1"
+    shell: "{KP} post {input.spec} --out {OUT}/{wildcards.specimen} --condition {wildcards.condition} --case {wildcards.case} --quiet > {log} 2>&1"
