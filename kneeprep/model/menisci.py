@@ -34,31 +34,11 @@ def horn_stiffness(E: float, A: float, N: int, L: float) -> float:
 
 
 def read_hex_body(vtu_path: str | Path, name: str, material: str) -> HexBody:
-    """HexBody from the mesh stage's .vtu (kneeprep.geometry.mesh_stage.read_hex_body when
-    available; otherwise read here: point data ``set_*``, cell data ``eset_*``, ``surf_*`` and
-    ``axis1..3``)."""
-    try:
-        from ..geometry.mesh_stage import read_hex_body as _rhb
-        return _rhb(vtu_path, name, material)
-    except ImportError:
-        pass
-    import meshio
-
-    from ..geometry.templates import arrays_to_sets
-    path = Path(vtu_path)
-    if not path.exists():
-        raise KneeprepError(f"{path}: hex mesh of {name} not found (run the mesh stage)")
-    m = meshio.read(path)
-    el = m.get_cells_type("hexahedron")
-    if len(el) == 0:
-        raise KneeprepError(f"{path}: no hexahedron cells")
-    cd = {k: v[0] for k, v in m.cell_data.items()}
-    ns, es, sf = arrays_to_sets(m.point_data, cd)
-    try:
-        axes = np.stack([np.asarray(cd[f"axis{i + 1}"], float) for i in range(3)], axis=1)
-    except KeyError:
-        raise KneeprepError(f"{path}: cell data axis1/axis2/axis3 (element axes) missing") from None
-    return HexBody(name, np.asarray(m.points, float), el.astype(np.int64), material, axes, ns, es, sf)
+    """HexBody from the mesh stage's .vtu (kneeprep.geometry.mesh_stage.read_hex_body)."""
+    from ..geometry.mesh_stage import read_hex_body as _read
+    if not Path(vtu_path).exists():
+        raise KneeprepError(f"{vtu_path}: hex mesh of {name} not found (run the mesh stage)")
+    return _read(vtu_path, name, material)
 
 
 def node_set(h: HexBody, name: str) -> tuple[str, np.ndarray]:
