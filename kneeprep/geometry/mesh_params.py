@@ -46,6 +46,12 @@ class MeshParams(BaseModel):
         "their target parts in guarded steps; menisci); 'auto' picks by template kind.")
     smooth_iterations: int = Field(40, ge=0, description="Quality-guarded smoothing sweeps with "
                                    "boundary nodes sliding on the target.")
+    untangle_iterations: int = Field(40, ge=0, description="Largest number of untangling sweeps "
+                                     "(Knupp-style penalty on corner Jacobians below beta) run "
+                                     "after the fit, before the smoothing.")
+    untangle_beta: float = Field(0.05, gt=0, lt=1, description="Untangling target beta of each "
+                                 "corner Jacobian as a fraction of the product of the element's "
+                                 "mean edge lengths (0.05 ~ scaled Jacobian 0.05).")
     optimize_iterations: int = Field(12, ge=0, description="Sweeps of local quality optimisation "
                                      "(trial moves of the nodes of poor elements).")
     optimize_target: float = Field(0.55, description="Elements below this scaled Jacobian get "

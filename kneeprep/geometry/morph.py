@@ -250,8 +250,9 @@ def hex_metrics(nodes: np.ndarray, elements: np.ndarray) -> dict:
 
 def _scaled_jacobian(nodes, elements):
     """Fast min-corner scaled Jacobian, (m,)."""
-    from kneeprep.geometry.templates import hex_corner_jacobians
-    return hex_corner_jacobians(nodes, elements).min(axis=1)
+    from kneeprep.geometry.untangle import corner_sj_min
+    return corner_sj_min(np.ascontiguousarray(nodes, dtype=float),
+                         np.ascontiguousarray(elements, dtype=np.int64))
 
 
 # =========================================================================== target handling
@@ -849,13 +850,31 @@ def project_guarded(X, elements, topo: _Topo, proj, n_steps: int = 6, guard: flo
     return X
 
 
+def _n_inverted(X, elements) -> int:
+    """Number of elements with a non-positive corner determinant."""
+    from kneeprep.geometry.untangle import _corner_dets
+    return int((_corner_dets(np.ascontiguousarray(X, float),
+                             np.ascontiguousarray(elements, np.int64)).min(1) <= 0).sum())
+
+
+def _untangle(X, elements, proj, p: MeshParams):
+    """kneeprep.geometry.untangle.untangle with the projector's node groups (boundary nodes
+    slide on their target parts) and column coupling."""
+    from kneeprep.geometry.untangle import untangle
+    return untangle(X, elements, proj.groups, fixed=getattr(proj, "fixed", None),
+                    coupled=getattr(proj, "coupled", None), post=getattr(proj, "post", None),
+                    n_sweeps=p.untangle_iterations, beta_frac=p.untangle_beta)
+
+
 def _element_score(X, elements, ar_scale: float = 5.0):
     """min(scaled Jacobian, ar_scale / aspect ratio) per element: one number that punishes
     inverted, skewed and (beyond aspect ratio 2 x ar_scale ...) stretched elements."""
-    x = X[elements]
-    L = np.linalg.norm(x[:, HEX_EDGES[:, 1]] - x[:, HEX_EDGES[:, 0]], axis=2)
-    ar = L.max(1) / np.maximum(L.min(1), 1e-12)
-    return np.minimum(_scaled_jacobian(X, elements), ar_scale / ar)
+    from kneeprep.geometry.untangle import element_score
+    return element_score(np.ascontiguousarray(X, dtype=float),
+                         np.ascontiguousarray(elements, dtype=np.int64), float(ar_scale))
+
+
+from kneeprep.geometry.untangle import _greedy_sets  # noqa: E402
 
 
 def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_iter: int = 12):
@@ -887,16 +906,10 @@ def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_ite
         if len(bad) == 0:
             break
         rest = np.unique(elements[bad])
-        sets = []
-        taken = np.zeros(len(elements), bool)
-        while len(rest):
-            taken[:] = False
-            cur = np.zeros(len(rest), bool)
-            for r, i in enumerate(rest):
-                e = nel[i][nel[i] >= 0]
-                if not taken[e].any():
-                    taken[e] = True; cur[r] = True
-            sets.append(rest[cur]); rest = rest[~cur]
+        # independent sets (first-fit colouring: the same sets as taking greedy maximal
+        # independent sets one after the other)
+        colour = _greedy_sets(rest.astype(np.int64), nel[rest].astype(np.int64), len(elements))
+        sets = [rest[colour == c] for c in range(int(colour.max()) + 1)]
         h = np.median(np.linalg.norm(X[topo.edges[:, 0]] - X[topo.edges[:, 1]], axis=1))
         for nodes in sets:
             lap = (topo.adj[nodes] @ X) / deg[nodes, None]
@@ -914,12 +927,14 @@ def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_ite
             trials = [lap - X[nodes]] + [np.broadcast_to(d * st, (len(nodes), 3))
                                          for st in (0.3 * h, 0.1 * h) for d in dirs]
             g = gid[nodes]
-            for tr in trials:
+            # all trial positions at once; each group's projector is called once per set
+            Ys = X[nodes][None] + np.stack([np.broadcast_to(tr, (len(nodes), 3))
+                                            for tr in trials])
+            for k in np.unique(g[g >= 0]):
+                m = g == k
+                Ys[:, m] = fns[k](Ys[:, m].reshape(-1, 3))[0].reshape(len(trials), -1, 3)
+            for Y in Ys:
                 Xt = X.copy()
-                Y = X[nodes] + tr
-                for k in np.unique(g[g >= 0]):
-                    m = g == k
-                    Y[m] = fns[k](Y[m])[0]
                 Xt[nodes] = Y
                 if post is not None:
                     Xt = post(Xt)
@@ -1123,14 +1138,21 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         proj = _Projector(topo, tgt, face_lab, bsurf, open_sheet)
         X = project_guarded(X, t.elements, topo, proj)
     times["project_s"] = time.perf_counter() - t3
-    # ---- smoothing
+    # ---- untangling, smoothing
     t4 = time.perf_counter()
+    X, unt = _untangle(X, t.elements, proj, p)
+    times["untangle_s"] = time.perf_counter() - t4
+    t4b = time.perf_counter()
     X = smooth(X, t.elements, topo, proj, p.smooth_iterations // 2)
     if method == "project":  # a last guarded pass brings held-back nodes onto the target
         X = project_guarded(X, t.elements, topo, proj, n_steps=2)
     X = optimize_quality(X, t.elements, topo, proj, target=p.optimize_target,
                          n_iter=p.optimize_iterations)
-    times["smooth_s"] = time.perf_counter() - t4
+    if _n_inverted(X, t.elements):  # the smoothing never inverts; a last pass for leftovers
+        X, unt2 = _untangle(X, t.elements, proj, p)
+        unt["n_inverted_final_pass_before"] = unt2["n_inverted_before"]
+        unt["n_inverted_final_pass_after"] = unt2["n_inverted_after"]
+    times["smooth_s"] = time.perf_counter() - t4b
     # ---- report
     t5 = time.perf_counter()
     q = hex_metrics(X, t.elements)
@@ -1162,6 +1184,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
             warnings.append(f"{name}: quality/fit target '{k}' not met")
     times["report_s"] = time.perf_counter() - t5
     times["total_s"] = time.perf_counter() - t0
+    quality["untangle"] = unt
     report = dict(structure=name, template=t.name, method=method, template_side=template.side,
                   mirrored=mirrored, kind=t.kind, target_open_sheet=open_sheet,
                   target_faces=int(len(tgt.f)), bone_used=bsurf is not None,
@@ -1367,6 +1390,7 @@ class _ColumnFit:
                 X[rc[:, 1:-1]] = X[rc[:, :1]] + fr * (X[rc[:, -1:]] - X[rc[:, :1]])
                 return X
             pr.post = relayer
+            pr.coupled = rc
             for k in range(1, nl):
                 g[f"side_layer{k}"] = (np.zeros(0, np.int64), None)
             pr.fixed = np.zeros(self.topo.n, bool); pr.fixed[rc.ravel()] = True
