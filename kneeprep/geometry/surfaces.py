@@ -5,13 +5,14 @@ The specimen frame is the physical frame of the label image (ITK LPS, mm).  A
 voxel index (i, j, k) (ITK order: i fastest) maps to the physical point
 ``origin + D @ (spacing * (i, j, k))`` with ``D`` the direction-cosine matrix.
 
-Pipeline of :func:`label_to_surface`: binary mask of one label -> (optional)
-largest 26-connected component and cavity filling -> crop with padding (so a
-structure cut by the field of view still gets a closed surface) -> optional
-light Gaussian blur of the binary -> marching cubes at 0.5 (scikit-image) ->
-index-to-physical map -> Taubin lambda/mu smoothing -> quadric decimation to a
-target edge length (fast-simplification) -> repair (trimesh) -> volume
-restoration by a uniform normal offset -> outward orientation.
+Pipeline of :func:`label_to_surface`: binary mask of one label cropped with
+padding (so a structure cut by the field of view still gets a closed surface) ->
+(optional) largest 26-connected component and cavity filling -> light Gaussian
+blur of the binary (sub-sampled on grids finer than ``max_grid_mm``) -> marching
+cubes (scikit-image) at the iso-level where the Taubin-smoothed surface keeps the
+binary's volume -> index-to-physical map -> quadric decimation to a target edge
+length (fast-simplification) -> repair (trimesh) -> volume restoration by a
+uniform normal offset -> outward orientation.
 """
 from __future__ import annotations
 
@@ -131,18 +132,6 @@ def _index_to_physical(img) -> tuple[np.ndarray, np.ndarray]:
     return d * s[None, :], np.asarray(img.GetOrigin(), dtype=float)
 
 
-def _label_mask(label_img, label_value: int) -> np.ndarray:
-    """Boolean mask in ITK index order (i, j, k)."""
-    import SimpleITK as sitk
-
-    if label_img.GetDimension() != 3 or label_img.GetNumberOfComponentsPerPixel() != 1:
-        raise ImageError(f"label image must be a 3-D scalar image, got dimension "
-                         f"{label_img.GetDimension()} with "
-                         f"{label_img.GetNumberOfComponentsPerPixel()} components")
-    a = sitk.GetArrayViewFromImage(label_img)  # (k, j, i)
-    return np.ascontiguousarray((a == label_value).transpose(2, 1, 0))
-
-
 def _label_crop(label_img, label_value: int, pad) -> tuple[np.ndarray, np.ndarray] | None:
     """Boolean mask of one label cropped to its bounding box grown by ``pad`` zero
     voxels per axis (int or (3,) in ITK order), in ITK index order (i, j, k), and
@@ -191,17 +180,6 @@ def _clean_mask(mask: np.ndarray, largest: bool, fill: bool) -> np.ndarray:
         bg, _ = ndimage.label(~mask)
         mask = bg != bg[0, 0, 0]
     return mask
-
-
-def _crop(mask: np.ndarray, pad: int) -> tuple[np.ndarray, np.ndarray]:
-    """The mask's bounding box grown by ``pad`` zero voxels on every side, and the
-    index of its first voxel in the full image (may be negative)."""
-    idx = np.argwhere(mask)
-    lo, hi = idx.min(axis=0), idx.max(axis=0) + 1
-    sub = np.zeros(tuple(hi - lo + 2 * pad), dtype=bool)
-    sub[tuple(slice(pad, pad + h - l) for l, h in zip(lo, hi))] = mask[
-        tuple(slice(l, h) for l, h in zip(lo, hi))]
-    return sub, lo - pad
 
 
 def _blurred_field(sub: np.ndarray, sigma: float, step) -> np.ndarray:
