@@ -62,6 +62,18 @@ def _penalty(X, el, beta):
 
 
 @njit(cache=True)
+def _n_bad(X, el):
+    """(m,) number of corners with a non-positive determinant per element."""
+    det = _corner_dets(X, el)
+    out = np.zeros(el.shape[0], np.int64)
+    for e in range(el.shape[0]):
+        for c in range(8):
+            if det[e, c] <= 0.0:
+                out[e] += 1
+    return out
+
+
+@njit(cache=True)
 def _cross(u0, u1, u2, v0, v1, v2):
     return u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0
 
@@ -216,6 +228,7 @@ def untangle(X, elements, groups, fixed=None, coupled=None, post=None, n_sweeps:
         ``sweeps``, ``moves`` (accepted node moves).
     """
     X = np.array(X, dtype=float)
+    X0 = X.copy()
     el = np.ascontiguousarray(elements, dtype=np.int64)
     n, m = len(X), len(el)
     x = X[el]
@@ -284,8 +297,9 @@ def untangle(X, elements, groups, fixed=None, coupled=None, post=None, n_sweeps:
             # shortest incident edge of each node
             nb = el[np.maximum(e_in, 0)]  # (k, kmax, 8)
             dl = np.linalg.norm(X[nb] - x0[:, None, None], axis=3)
-            dl = np.where((e_in >= 0)[..., None] & (dl > 0), dl, np.inf).min(axis=(1, 2))
-            dl = np.where(np.isfinite(dl), dl, 0.0)
+            # mean length of the node's edges (the 3 edge neighbours in each element)
+            ok_e = (e_in >= 0)[..., None] & (dl > 0)
+            dl = np.where(ok_e, dl, 0.0).sum(axis=(1, 2)) / np.maximum(ok_e.sum(axis=(1, 2)), 1)
             step = _newton_steps(X, el, beta, nodes, nel, P, step_frac * dl)
             fp = foot[nodes]
             fpi = np.maximum(fp, 0)
@@ -293,6 +307,9 @@ def untangle(X, elements, groups, fixed=None, coupled=None, post=None, n_sweeps:
             pen_all = np.zeros(m)
             pen_all[used_el] = _penalty(X, el[used_el], beta[used_el])
             f_old = np.where(fp >= 0, pen_all[fpi], 0.0).sum(1)
+            nb_all = np.zeros(m, np.int64)
+            nb_all[used_el] = _n_bad(X, el[used_el])
+            b_old = np.where(fp >= 0, nb_all[fpi], 0).sum(1)
             todo = np.ones(len(nodes), bool)
             for frac in (1.0, 0.5, 0.25):
                 if not todo.any():
@@ -308,7 +325,11 @@ def untangle(X, elements, groups, fixed=None, coupled=None, post=None, n_sweeps:
                 pen_t = np.zeros(m)
                 pen_t[used_el] = _penalty(Xt, el[used_el], beta[used_el])
                 f_new = np.where(fp >= 0, pen_t[fpi], 0.0).sum(1)
-                ok = todo & (f_new < f_old * (1 - 1e-6))
+                nb_t = np.zeros(m, np.int64)
+                nb_t[used_el] = _n_bad(Xt, el[used_el])
+                b_new = np.where(fp >= 0, nb_t[fpi], 0).sum(1)
+                # lower penalty and no more inverted corners around the node
+                ok = todo & (f_new < f_old * (1 - 1e-6)) & (b_new <= b_old)
                 X[nodes[ok]] = Y[ok]
                 todo &= ~ok
                 moved += int(ok.sum())
@@ -317,7 +338,12 @@ def untangle(X, elements, groups, fixed=None, coupled=None, post=None, n_sweeps:
         info["moves"] += moved
         if moved == 0:
             break
-    info["n_inverted_after"] = int((_corner_dets(X, el).min(1) <= 0).sum())
+    n_inv = int((_corner_dets(X, el).min(1) <= 0).sum())
+    if n_inv > n_inv0:  # never hand back a mesh with more inverted elements
+        X = np.array(X0)
+        n_inv = n_inv0
+        info["reverted"] = True
+    info["n_inverted_after"] = n_inv
     return X, info
 
 
