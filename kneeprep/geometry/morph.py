@@ -163,6 +163,8 @@ class Surface:
         iterations; exact on meshes of even triangle size)."""
         if not exact:
             k = k_max = 16
+        else:
+            return self._closest_exact(p)
         p = np.ascontiguousarray(np.atleast_2d(np.asarray(p, float)))
         n = len(p)
         best_d = np.full(n, np.inf); best_p = np.zeros_like(p); best_f = np.zeros(n, np.int64)
@@ -181,6 +183,51 @@ class Surface:
             ok = (dc[:, -1] - self.rmax >= np.sqrt(bd)) | (k >= min(len(self.f), k_max))
             todo = todo[~ok]
             k = min(4 * k, len(self.f), k_max)
+        return best_p, np.sqrt(best_d), best_f
+
+    def _samples(self):
+        """k-d tree of patch centres: every triangle split into n^2 similar sub-triangles
+        (n = ceil(radius / median radius)), so every patch has a radius <= r0 and the
+        closest-point certificate needs few candidates even on meshes of uneven triangles."""
+        if getattr(self, "_stree", None) is None:
+            r0 = max(float(np.median(self.radius)), 1e-12)
+            nsub = np.maximum(np.ceil(self.radius / r0).astype(np.int64), 1)
+            cen, par = [self.centroid[nsub == 1]], [np.flatnonzero(nsub == 1)]
+            for ns in np.unique(nsub[nsub > 1]):
+                fi = np.flatnonzero(nsub == ns)
+                uv = [(i + 1 / 3, j + 1 / 3) for i in range(ns) for j in range(ns - i)]
+                uv += [(i + 2 / 3, j + 2 / 3) for i in range(ns - 1) for j in range(ns - 1 - i)]
+                uv = np.array(uv) / ns
+                a, b, c = (self.v[self.f[fi, q]] for q in range(3))
+                pts = (a[:, None] + uv[None, :, :1] * (b - a)[:, None]
+                       + uv[None, :, 1:] * (c - a)[:, None])
+                cen.append(pts.reshape(-1, 3)); par.append(np.repeat(fi, len(uv)))
+            self._scen = np.concatenate(cen)
+            self._spar = np.concatenate(par).astype(np.int64)
+            self._srad = float((self.radius / nsub).max()) if len(self.f) else 0.0
+            self._stree = cKDTree(self._scen)
+        return self._stree
+
+    def _closest_exact(self, p, k: int = 16):
+        """Exact closest points: candidates from the nearest patch centres, grown until no
+        other patch (radius <= r0) can hold a closer point."""
+        tree = self._samples()
+        p = np.ascontiguousarray(np.atleast_2d(np.asarray(p, float)))
+        n = len(p); ns = len(self._scen)
+        best_d = np.full(n, np.inf); best_p = np.zeros_like(p); best_f = np.zeros(n, np.int64)
+        todo = np.arange(n)
+        k = min(k, ns)
+        while len(todo):
+            dc, idx = tree.query(p[todo], k=k)
+            idx = np.asarray(idx).reshape(len(todo), -1)
+            dc = np.asarray(dc).reshape(len(todo), -1)
+            cand = np.ascontiguousarray(self._spar[idx])
+            bp = best_p[todo]; bd = best_d[todo]; bf = best_f[todo]
+            _closest_candidates(p[todo], self.v, self.f, cand, bp, bd, bf)
+            best_p[todo] = bp; best_d[todo] = bd; best_f[todo] = bf
+            ok = (dc[:, -1] - self._srad >= np.sqrt(bd)) | (k >= ns)
+            todo = todo[~ok]
+            k = min(4 * k, ns)
         return best_p, np.sqrt(best_d), best_f
 
     def subset(self, face_mask: np.ndarray) -> "Surface":
@@ -814,12 +861,18 @@ def smooth(X, elements, topo: _Topo, proj: _Projector, n_iter: int, guard: float
         avg = M @ X
         Xn[movable] = X[movable] + omega * (avg[movable] - X[movable])
         Xn = proj.project(Xn)
-        for _rev in range(4):
+        # undo the moves of the nodes of spoilt elements until none is left (each round
+        # undoes at least one node, so this ends; undoing one element's nodes can spoil a
+        # neighbour, hence the loop)
+        while True:
             sjn = _scaled_jacobian(Xn, elements)
             bad = (sjn < np.minimum(sj, guard)) & (sjn < sj - 1e-9)
             if not bad.any():
                 break
             nodes_bad = np.unique(elements[bad])
+            nodes_bad = nodes_bad[(Xn[nodes_bad] != X[nodes_bad]).any(1)]
+            if len(nodes_bad) == 0:
+                break
             Xn[nodes_bad] = X[nodes_bad]
         sj = _scaled_jacobian(Xn, elements)
         X = Xn
@@ -893,12 +946,9 @@ def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_ite
     dirs = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
                      if abs(a) + abs(b) + abs(c) in (1, 3)], float)
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    ne = topo.node_elem.tocsr()
-    cnt = np.diff(ne.indptr)
-    nel = -np.ones((n, max(8, int(cnt.max()))), int)
-    for i in range(n):
-        e = ne.indices[ne.indptr[i]:ne.indptr[i + 1]]
-        nel[i, :len(e)] = e
+    # elements each node's move changes (a rim column end moves its column's inner nodes too)
+    from kneeprep.geometry.untangle import footprints
+    nel = footprints(elements, n, getattr(proj, "coupled", None))
     deg = np.maximum(np.asarray(topo.adj.sum(1)).ravel(), 1)
     for _ in range(n_iter):
         sj = _element_score(X, elements)

@@ -191,6 +191,27 @@ def _padded_lists(rows, cols, n):
     return out
 
 
+def footprints(el, n, coupled=None):
+    """(n, k) elements whose shape a node's move changes (-1 padded): its own elements and, for
+    an end of a ``coupled`` column (inner nodes follow the ends), those of the column's inner
+    nodes."""
+    el = np.asarray(el, np.int64)
+    m = len(el)
+    nel = _padded_lists(el.ravel(), np.repeat(np.arange(m), 8), n)
+    foot_rows = [el.ravel()]; foot_cols = [np.repeat(np.arange(m), 8)]
+    if coupled is not None and coupled.shape[1] > 2:
+        inner = coupled[:, 1:-1]
+        for end in (coupled[:, 0], coupled[:, -1]):
+            for j in range(inner.shape[1]):
+                e = nel[inner[:, j]]
+                rr = np.repeat(end, e.shape[1]); cc = e.ravel()
+                ok = cc >= 0
+                foot_rows.append(rr[ok]); foot_cols.append(cc[ok])
+    fr = np.concatenate(foot_rows); fc = np.concatenate(foot_cols)
+    key = np.unique(fr * m + fc)
+    return _padded_lists(key // m, key % m, n)
+
+
 def untangle(X, elements, groups, fixed=None, coupled=None, post=None, n_sweeps: int = 40,
              beta_frac: float = 0.05, step_frac: float = 0.3, eps: float = 1e-3):
     """Remove negative corner Jacobians by moving nodes (see the module docstring).
@@ -255,20 +276,9 @@ def untangle(X, elements, groups, fixed=None, coupled=None, post=None, n_sweeps:
     movable = gid != -2
     if fixed is not None:
         movable &= ~np.asarray(fixed, bool) | (gid >= 0)
-    # footprint: a column end also owns the elements of its column's inner nodes
-    foot_rows = [el.ravel()]; foot_cols = [np.repeat(np.arange(m), 8)]
     if coupled is not None and coupled.shape[1] > 2:
-        inner = coupled[:, 1:-1]
-        movable[inner.ravel()] = False
-        for end in (coupled[:, 0], coupled[:, -1]):
-            for j in range(inner.shape[1]):
-                e = nel[inner[:, j]]
-                rr = np.repeat(end, e.shape[1]); cc = e.ravel()
-                ok = cc >= 0
-                foot_rows.append(rr[ok]); foot_cols.append(cc[ok])
-    fr = np.concatenate(foot_rows); fc = np.concatenate(foot_cols)
-    key = np.unique(fr * m + fc)
-    foot = _padded_lists(key // m, key % m, n)
+        movable[coupled[:, 1:-1].ravel()] = False
+    foot = footprints(el, n, coupled)
     eye = np.eye(3)
     for sweep in range(n_sweeps):
         pen = _penalty(X, el, beta)
