@@ -972,7 +972,12 @@ def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_ite
             def score(Xt):
                 v = _element_score(Xt, sub)
                 return np.where(li >= 0, v[np.maximum(li, 0)], np.inf).min(1)
+
+            def n_inv(Xt):  # inverted elements around each node (score <= 0 <=> SJ <= 0)
+                v = _element_score(Xt, sub)
+                return ((li >= 0) & (v[np.maximum(li, 0)] <= 0)).sum(1)
             best_val = score(X)
+            best_inv = n_inv(X)
             best_pos = X[nodes].copy()
             trials = [lap - X[nodes]] + [np.broadcast_to(d * st, (len(nodes), 3))
                                          for st in (0.3 * h, 0.1 * h) for d in dirs]
@@ -989,7 +994,13 @@ def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_ite
                 if post is not None:
                     Xt = post(Xt)
                 val = score(Xt)
+                # a better worst element, and never more inverted ones (a max-min step could
+                # trade one deeply inverted element for several slightly inverted ones)
                 better = val > best_val + 1e-6
+                if (best_val <= 0).any():
+                    ni = n_inv(Xt)
+                    better &= ni <= best_inv
+                    best_inv[better] = ni[better]
                 best_val[better] = val[better]; best_pos[better] = Y[better]
             X = X.copy(); X[nodes] = best_pos
             if post is not None:
