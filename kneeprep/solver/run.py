@@ -29,7 +29,7 @@ from .integrate import (E_DAMP, E_FRIC, E_KIN, E_MASS, E_UCON, E_UHEX, E_USPR, E
                         compute_forces, energy_scale, finish, init_half, run_chunk, runaway, _kick_energy, _kinetic)
 from .params import SolverParams
 from .state import Compiled, body_poses, compile_model
-from .timestep import stable_step
+from .timestep import critical_dt, stable_step
 
 
 class _Recorder:
@@ -227,7 +227,7 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
             comp.loads.active[:] = [(not L.steps) or (step.name in L.steps) for L in model.loads]
             K0 = _kinetic(comp.bodies.inv_m, comp.bodies.Ip, st.v, st.pi, comp.nodes.inv_m, st.vn)
             sdt = stable_step(comp, target_dt=step.target_dt, fixed_dt=params.dt, step_name=step.name,
-                              check=params.check_dt)
+                              check=params.check_dt, mass_damping=step.damping)
             K1 = _kinetic(comp.bodies.inv_m, comp.bodies.Ip, st.v, st.pi, comp.nodes.inv_m, st.vn)
             st.E[E_MASS] += K1 - K0
             added = sdt.added_mass
@@ -258,7 +258,9 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
                     span = t_chunk_end - t
                     nst = max(1, int(math.ceil(span / dt - 1e-9)))
                     dtc = span / nst
-                    om2_lim = 0.9 * (2.0 / dtc) ** 2 - sdt.omega2_static
+                    # largest omega^2 central differences take at dtc with damping rate beta
+                    # (inverse of timestep.critical_dt): 4/dt^2 - 2 beta/dt
+                    om2_lim = 0.9 * (4.0 / dtc ** 2 - 2.0 * sdt.beta_static / dtc) - sdt.omega2_static
                     if n_inc == 0:
                         e0 = st.E[E_KIN] + st.E[E_USPR] + st.E[E_UCON] + st.E[E_UHEX]
                         # leapfrog-consistent kinetic energy at t = 0 for the first increment
@@ -298,7 +300,8 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
                     if status == 0 and params.adaptive_dt and len(cp.master) and done >= 20:
                         # step from the measured contact stiffness (x2 margin), within the
                         # contact-free stable step, max_dt and the mass-scaling target
-                        dt_meas = params.safety_factor * 2.0 / math.sqrt(sdt.omega2_static + 2.0 * peak + 1e-300)
+                        dt_meas = params.safety_factor * critical_dt(sdt.omega2_static + 2.0 * peak + 1e-300,
+                                                                     sdt.beta_static)
                         dt = min(sdt.dt_free, dt_meas)
                         if step.target_dt > 0:
                             dt = min(dt, max(step.target_dt, sdt.dt))
@@ -308,7 +311,7 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
                     if status == 3:
                         # measured contact stiffness above what dt allows: reduce dt
                         om2 = sdt.omega2_static + 1.5 * peak
-                        new_dt = params.safety_factor * 2.0 / math.sqrt(om2)
+                        new_dt = params.safety_factor * critical_dt(om2, sdt.beta_static)
                         q = int(np.argmax(cp.out[:, OUT_OMEGA2]))
                         note = (f"step {step.name!r} t={t:.5g}: dt {dtc:.3g} -> {new_dt:.3g} s "
                                 f"(contact {model.contacts[q].name!r} stiffer than estimated)")

@@ -13,6 +13,19 @@ for a body, so translational and rotational modes are both covered):
   the active points;
 - hex bodies: H7's element bound (kneeprep.solver.hex.stable_dt).
 
+Damping shortens the critical step.  Per body / node the damping rate
+beta = 2 zeta omega [1/s] is the step's mass-proportional damping alpha plus
+sum c_e w_e over its spring dashpots, c_e = c_d k / L0 [N s/mm] (Blankevoort
+damping force c_d k de/dt with e = L/L0 - 1).  Central differences with the
+damping force from the lagged velocity v(n+1/2) is stable for (characteristic
+polynomial of x'' + beta x' + omega^2 x = 0, Jury's test)::
+
+    dt <= (2/omega) (sqrt(1 + zeta^2) - zeta) = 2 / (beta/2 + sqrt(omega^2 + beta^2/4))
+
+the classical damped-oscillator bound (Belytschko, Liu & Moran, Nonlinear
+Finite Elements, 2000, sec. 6.3).  The dashpot is counted whether or not the
+spring is stretching (it acts only then), which is on the safe side.
+
 dt = safety_factor * min(dt_c).  Mass scaling (Step.target_dt > 0) multiplies
 the mass and inertia of every body or node (hex body: all its nodes) whose own
 bound is below the target by (target / dt_b)^2 until the target is met.
@@ -36,6 +49,7 @@ class StepDt:
     controlling: str          # what sets dt_stable
     omega2_static: float      # largest per-body/node omega^2 without contact [1/s^2]
     added_mass: float = 0.0   # tonne, total over bodies and nodes
+    beta_static: float = 0.0  # largest damping rate beta = 2 zeta omega over bodies/nodes [1/s]
     dt_free: float = np.inf   # stable step without contact (springs, hex), capped by max_dt [s]
     scaled: list[str] = field(default_factory=list)
 
@@ -133,6 +147,73 @@ def omega2_terms(comp: Compiled, contact_fraction: float | None = None):
     return om_b, om_n, who_b, who_n
 
 
+def critical_dt(omega2, beta=0.0):
+    """Critical step [s] of central differences for x'' + beta x' + omega^2 x = 0.
+
+    Parameters
+    ----------
+    omega2 : float or (n,) array, 1/s^2
+    beta : float or (n,) array, damping rate 2 zeta omega [1/s] (>= 0)
+
+    Returns
+    -------
+    2 / (beta/2 + sqrt(omega^2 + beta^2/4)) (= (2/omega)(sqrt(1+zeta^2) - zeta)); inf where
+    both are zero.
+    """
+    om2 = np.asarray(omega2, dtype=float)
+    b = np.asarray(beta, dtype=float)
+    den = 0.5 * b + np.sqrt(om2 + 0.25 * b * b)
+    with np.errstate(divide="ignore"):
+        out = np.where(den > 0, 2.0 / np.where(den > 0, den, 1.0), np.inf)
+    return float(out) if out.ndim == 0 else out
+
+
+def damping_rates(comp: Compiled):
+    """Per-body and per-node damping rate of the spring dashpots [1/s].
+
+    beta = sum over the damped Blankevoort springs touching the body / node of
+    c_e w_e, c_e = c_d k / L0 [N s/mm], w_e the inverse effective mass of the two
+    ends along the spring (as in omega2_terms).  The step's mass damping alpha is
+    not included (add it).
+
+    Returns
+    -------
+    beta_b : (nb,) 1/s;  beta_n : (N,) 1/s
+    """
+    st, bd, sp = comp.state, comp.bodies, comp.springs
+    beta_b = np.zeros(len(comp.body_names))
+    beta_n = np.zeros(comp.n_nodes)
+    for s in range(len(comp.model.springs)):
+        if sp.law[s] != 0 or sp.c_d[s] <= 0.0:
+            continue
+        ends = []
+        for kind, idx, loc in ((sp.a_kind[s], sp.a_idx[s], sp.a_loc[s]), (sp.b_kind[s], sp.b_idx[s], sp.b_loc[s])):
+            p = st.xn[idx].copy() if kind == 1 else st.c[idx] + st.Rp[idx] @ loc
+            ends.append((int(kind), int(idx), p))
+        d = ends[1][2] - ends[0][2]
+        L = np.linalg.norm(d)
+        if L == 0:
+            continue
+        n = d / L
+        w = 0.0
+        for kind, idx, p in ends:
+            if kind == 1:
+                w += comp.nodes.inv_m[idx]
+            else:
+                w += _comp_np(st.Rp[idx], bd.Ip[idx], bd.inv_m[idx], (p - st.c[idx])[None], n[None])[0]
+        val = sp.c_d[s] * sp.k[s] / sp.L0[s] * w
+        for kind, idx, _ in ends:
+            (beta_n if kind == 1 else beta_b)[idx] += val
+    return beta_b, beta_n
+
+
+def _mass_factor(om2, beta_s, alpha, dt_target):
+    """Mass factor f making the damped critical step equal dt_target [s]:
+    (alpha + beta_s/f)/2 + sqrt(om2/f + (alpha + beta_s/f)^2/4) = 2/dt_target."""
+    a = 2.0 / dt_target
+    return (om2 + a * beta_s) / (a * max(a - alpha, 1e-3 * a))
+
+
 def hex_dt(comp: Compiled) -> list[tuple[float, int]]:
     """Critical step (no safety factor) and controlling element per hex body."""
     out = []
@@ -182,9 +263,12 @@ def added_mass(comp: Compiled) -> float:
 
 
 def stable_step(comp: Compiled, target_dt: float = 0.0, fixed_dt: float = 0.0,
-                step_name: str = "", check: bool = True) -> StepDt:
+                step_name: str = "", check: bool = True, mass_damping: float = 0.0) -> StepDt:
     """Time step of a step: the stable step (with mass scaling to target_dt when
     given) or the user's fixed dt, checked against the stable one.
+
+    mass_damping is the step's mass-proportional damping alpha [1/s]; it and the
+    spring dashpots shorten the critical step (see the module docstring).
 
     Raises
     ------
@@ -194,17 +278,30 @@ def stable_step(comp: Compiled, target_dt: float = 0.0, fixed_dt: float = 0.0,
     sf = comp.params.safety_factor
     reset_masses(comp)
     scaled: list[str] = []
+    alpha = float(mass_damping)
+
+    def zeta_note(om2, beta):
+        return f", zeta {beta / (2.0 * np.sqrt(om2)):.2g}" if beta > 0 and om2 > 0 else ""
+
     for _ in range(6):
         om_b, om_n, who_b, who_n = omega2_terms(comp)
+        bs_b, bs_n = damping_rates(comp)
         hx = hex_dt(comp)
         cands = []   # (dt, name, kind, index)
         for b in range(len(om_b)):
             if om_b[b] > 0 and not comp.fixed[b]:
-                cands.append((sf * 2.0 / np.sqrt(om_b[b]), f"body {comp.body_names[b]} ({who_b[b][1]})", 0, b))
+                bb = alpha + bs_b[b]
+                cands.append((sf * critical_dt(om_b[b], bb),
+                              f"body {comp.body_names[b]} ({who_b[b][1]}{zeta_note(om_b[b], bb)})", 0, b))
+        dt_n = None
         if len(om_n):
-            j = int(np.argmax(om_n))
-            if om_n[j] > 0:
-                cands.append((sf * 2.0 / np.sqrt(om_n[j]), f"hex node {j} ({who_n.get(j, (0, ''))[1]})", 1, j))
+            live = om_n > 0
+            dt_n = np.full(len(om_n), np.inf)
+            dt_n[live] = sf * critical_dt(om_n[live], alpha + bs_n[live])
+            j = int(np.argmin(dt_n))
+            if np.isfinite(dt_n[j]):
+                cands.append((float(dt_n[j]), f"hex node {j} ({who_n.get(j, (0, ''))[1]}"
+                              f"{zeta_note(om_n[j], alpha + bs_n[j])})", 1, j))
         for part, (dte, e) in zip(comp.hex_parts, hx):
             if dte <= 0.0:
                 raise SolverError(f"step {step_name!r}: hex body {part.name!r} element {e} is inverted")
@@ -218,19 +315,22 @@ def stable_step(comp: Compiled, target_dt: float = 0.0, fixed_dt: float = 0.0,
         for dtc, name, kind, idx in cands:
             if dtc >= target_dt:
                 continue
-            f = (target_dt / dtc) ** 2 * 1.0001
             if kind == 0:
+                f = _mass_factor(om_b[idx], bs_b[idx], alpha, target_dt / sf) * 1.0001
                 _scale_body(comp, idx, f)
             elif kind == 1:
-                bad = np.nonzero(sf * 2.0 / np.sqrt(np.maximum(om_n, 1e-300)) < target_dt)[0]
-                ff = (target_dt * np.sqrt(om_n[bad]) / (2 * sf)) ** 2 * 1.0001
+                bad = np.nonzero(dt_n < target_dt)[0]
+                ff = np.array([_mass_factor(om_n[i], bs_n[i], alpha, target_dt / sf) for i in bad]) * 1.0001
                 comp.nodes.inv_m[bad] /= ff
             elif kind == 2:
+                f = (target_dt / dtc) ** 2 * 1.0001
                 part = comp.hex_parts[idx]
                 _scale_nodes(comp, slice(part.offset, part.offset + part.n), f)
             scaled.append(name)
     om_b, om_n, _, _ = omega2_terms(comp, contact_fraction=0.0)
+    bs_b, bs_n = damping_rates(comp)
     om_static = float(max(om_b.max() if len(om_b) else 0.0, om_n.max() if len(om_n) else 0.0))
+    beta_static = alpha + float(max(bs_b.max() if len(bs_b) else 0.0, bs_n.max() if len(bs_n) else 0.0))
     dt = min(dt_s, comp.params.max_dt) if target_dt <= 0 else min(target_dt, dt_s)
     if fixed_dt > 0:
         if check and fixed_dt > dt_s * (1 + 1e-9):
@@ -241,9 +341,9 @@ def stable_step(comp: Compiled, target_dt: float = 0.0, fixed_dt: float = 0.0,
         raise SolverError(f"step {step_name!r}: no stiffness in the model and no dt given; set SolverParams.dt")
     dt_free = comp.params.max_dt
     if om_static > 0:
-        dt_free = min(dt_free, sf * 2.0 / np.sqrt(om_static))
+        dt_free = min(dt_free, sf * critical_dt(om_static, beta_static))
     for dte, _ in hex_dt(comp):
         dt_free = min(dt_free, sf * dte)
     return StepDt(dt=float(dt), dt_stable=float(dt_s), controlling=ctrl, omega2_static=om_static,
-                  dt_free=float(dt_free),
+                  dt_free=float(dt_free), beta_static=float(beta_static),
                   added_mass=added_mass(comp), scaled=sorted(set(scaled)))
