@@ -1209,10 +1209,18 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         X = project_guarded(X, t.elements, topo, proj, n_steps=2)
     X = optimize_quality(X, t.elements, topo, proj, target=p.optimize_target,
                          n_iter=p.optimize_iterations)
-    if _n_inverted(X, t.elements):  # the smoothing never inverts; a last pass for leftovers
-        X, unt2 = _untangle(X, t.elements, proj, p)
-        unt["n_inverted_final_pass_before"] = unt2["n_inverted_before"]
-        unt["n_inverted_final_pass_after"] = unt2["n_inverted_after"]
+    if _n_inverted(X, t.elements):  # the smoothing never inverts; last passes for leftovers
+        n_before = _n_inverted(X, t.elements)
+        for _ in range(2):  # untangling, then optimisation of the worst elements (never more
+            X, unt2 = _untangle(X, t.elements, proj, p)  # inverted ones), twice at most
+            if unt2["n_inverted_after"] == 0:
+                break
+            X = optimize_quality(X, t.elements, topo, proj, target=p.optimize_target,
+                                 n_iter=max(1, p.optimize_iterations // 3))
+            if _n_inverted(X, t.elements) == 0:
+                break
+        unt["n_inverted_final_pass_before"] = n_before
+        unt["n_inverted_final_pass_after"] = _n_inverted(X, t.elements)
     times["smooth_s"] = time.perf_counter() - t4b
     # ---- report
     t5 = time.perf_counter()
