@@ -101,3 +101,54 @@ def test_block_hanging_on_node_springs_under_gravity():
     W = rho * 10.0 * 10.0 * 5.0 * g
     assert res.spring_forces[-1].sum() == pytest.approx(W, rel=1e-3)
     np.testing.assert_allclose(res.spring_forces[-1], W / 4, rtol=1e-3)
+
+
+def test_surface_tributary_areas_of_a_face():
+    from kneeprep.solver.state import hex_surface_areas
+    h = _block(nx=4, ny=4, nz=2, lz=8.0)
+    bottom_faces = np.array([[e, 0] for e in range(16)])        # layer 0, face S1 (z = 0)
+    area, nrm = hex_surface_areas(h.nodes, h.elements, bottom_faces)
+    assert area.sum() == pytest.approx(100.0)
+    b = h.node_sets["bottom"]
+    x, y = h.nodes[b, 0], h.nodes[b, 1]
+    n_edges = np.isclose(np.abs(x), 5.0).astype(int) + np.isclose(np.abs(y), 5.0).astype(int)
+    # 2.5 x 2.5 mm faces: interior 4 quarters, edge 2, corner 1
+    np.testing.assert_allclose(area[b], 6.25 / 4 * np.array([4, 2, 1])[n_edges])
+    np.testing.assert_allclose(nrm[b], [[0, 0, -1]] * len(b), atol=1e-12)
+    assert np.all(area[np.setdiff1d(np.arange(len(area)), b)] == 0)
+
+
+def test_two_layer_node_set_with_surface_presses_uniformly():
+    """A 10 x 10 mm face on a rigid plane, slave named like a two-layer node set
+    (nodes of the bottom element layer, as from an element set) and a surface
+    of the bottom faces: p = K h needs the uniform h = F / (K A), A = 100 mm^2
+    (node-set areas gave 180 mm^2, h 0.4e-3 mm at corners, ~1e-3 mm inside)."""
+    pytest.importorskip("kneeprep.solver.hex")
+    E, nu, F, lz, K = 10.0, 0.3, 2.0, 8.0, 20.0
+    block = _block(nx=4, ny=4, nz=2, lz=lz)
+    block.node_sets["contact"] = np.nonzero(block.nodes[:, 2] <= lz / 2 + 1e-9)[0]
+    block.surfaces["contact"] = np.array([[e, 0] for e in range(16)])
+    base = RigidBody("base", 0.0, np.zeros(3), np.zeros((3, 3)), surfaces={"top": slab(40, 40, 10, top=0.0)},
+                     fixed=True)
+    plate_surf = slab(40, 40, 10, top=0.0)
+    plate_surf.vertices[:, 2] = -plate_surf.vertices[:, 2] + lz
+    plate_surf.faces = plate_surf.faces[:, ::-1].copy()
+    platen = RigidBody("platen", 1e-5, np.array([0.0, 0.0, lz + 5.0]), np.eye(3) * 1e-2,
+                       surfaces={"bottom": plate_surf})
+    contacts = [ContactPair("base_block", ("base", "top"), ("block", "contact"), params={"stiffness": K}),
+                ContactPair("platen_block", ("platen", "bottom"), ("block", "top"), params={"stiffness": 200.0})]
+    loads = [Load("press", "force", "platen", vector=np.array([0, 0, -1.0]), point=np.array([0, 0, lz + 5.0]),
+                  magnitude=F, amplitude="ramp"),
+             Load("no_tilt_x", "prescribed_rotation", "platen", axis=np.array([1.0, 0, 0]), magnitude=0.0),
+             Load("no_tilt_y", "prescribed_rotation", "platen", axis=np.array([0, 1.0, 0]), magnitude=0.0)]
+    model = Model("press", bodies=[base, platen], hex_bodies=[block],
+                  materials=[Material("soft", "linear_elastic", 1e-9, {"E": E, "nu": nu})],
+                  contacts=contacts, loads=loads,
+                  amplitudes=[Amplitude("ramp", np.array([0.0, 0.01]), np.array([0.0, 1.0]))],
+                  steps=[Step("press", 0.03, damping=3000.0, output_interval=0.005)])
+    res = run_model(model, progress=False)
+    assert res.complete
+    assert res.contact_area[-1, 0] == pytest.approx(100.0, rel=1e-9)
+    assert res.contact_force[-1, 0, 2] == pytest.approx(F, rel=2e-3)
+    h = -res.hex_positions["block"][-1][block.node_sets["bottom"], 2]
+    np.testing.assert_allclose(h, F / (K * 100.0), rtol=0.01)

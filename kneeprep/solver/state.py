@@ -220,6 +220,37 @@ def hex_node_areas(nodes: np.ndarray, elements: np.ndarray, subset: np.ndarray |
     return area, nrm / ln[:, None]
 
 
+def hex_surface_areas(nodes: np.ndarray, elements: np.ndarray, faces: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Tributary area (1/4 of each adjacent face's area) [mm^2] and outward unit
+    normal (n, 3) per node of a named element-face surface.
+
+    Parameters
+    ----------
+    nodes : (n, 3) mm;  elements : (m, 8) hex8 (C3D8 order)
+    faces : (k, 2) int, (element index, face index 0..5 in Abaqus S1..S6 order)
+    """
+    x = np.asarray(nodes, float)
+    el = np.asarray(elements, np.int64)
+    ef = np.asarray(faces, np.int64).reshape(-1, 2)
+    if ef.size and (ef[:, 0].min() < 0 or ef[:, 0].max() >= len(el) or ef[:, 1].min() < 0 or ef[:, 1].max() > 5):
+        raise ValueError("surface faces: (element, face 0..5) pairs within the mesh expected")
+    quads = el[ef[:, 0]][np.arange(len(ef))[:, None], HEX_FACES[ef[:, 1]]]
+    cen = x[el[ef[:, 0]]].mean(axis=1)
+    fc = x[quads].mean(axis=1)
+    cr = np.cross(x[quads[:, 2]] - x[quads[:, 0]], x[quads[:, 3]] - x[quads[:, 1]])
+    cr[np.einsum("ij,ij->i", cr, fc - cen) < 0] *= -1.0        # out of its element
+    a = 0.5 * np.linalg.norm(cr, axis=1)
+    area = np.zeros(len(x))
+    nrm = np.zeros((len(x), 3))
+    for j in range(4):
+        np.add.at(area, quads[:, j], a / 4.0)
+        np.add.at(nrm, quads[:, j], cr)
+    ln = np.linalg.norm(nrm, axis=1)
+    ln[ln == 0] = 1.0
+    return area, nrm / ln[:, None]
+
+
 def compile_model(model: Model, params: SolverParams | None = None, sdf_cache: dict | None = None) -> Compiled:
     """Check a Model and build the solver arrays.
 
@@ -410,12 +441,29 @@ def compile_model(model: Model, params: SolverParams | None = None, sdf_cache: d
             slave_normals.append(nrm[keep])
         elif sbn in hex_names:
             o, n, h = hex_names[sbn]
-            if ssn not in h.node_sets:
-                raise _err(model, f"{where}: hex body {sbn!r} has no node set {ssn!r}")
-            ids = np.asarray(h.node_sets[ssn], np.int64)
-            if ids.size and (ids.min() < 0 or ids.max() >= n):
-                raise _err(model, f"{where}: node set {ssn!r} index out of range")
-            area, nrm = hex_node_areas(h.nodes, h.elements, subset=ids)
+            if ssn in h.surfaces:
+                # named element-face surface: each node gets a quarter of its faces' areas
+                try:
+                    area, nrm = hex_surface_areas(h.nodes, h.elements, h.surfaces[ssn])
+                except ValueError as e:
+                    raise _err(model, f"{where}: hex body {sbn!r} surface {ssn!r}: {e}") from None
+                ids = np.nonzero(area > 0)[0]
+            elif ssn in h.node_sets:
+                ids = np.asarray(h.node_sets[ssn], np.int64)
+                if ids.size and (ids.min() < 0 or ids.max() >= n):
+                    raise _err(model, f"{where}: node set {ssn!r} index out of range")
+                # exterior faces with all four nodes in the set (one side of a one-layer set)
+                area, nrm = hex_node_areas(h.nodes, h.elements, subset=ids)
+                inset = np.zeros(n, bool)
+                inset[ids] = True
+                if inset[np.asarray(h.elements)].all(axis=1).any():
+                    import warnings
+                    warnings.warn(f"{where}: node set {ssn!r} of hex body {sbn!r} holds whole elements, so its "
+                                  f"contact areas include the side faces of that layer; give the body a named "
+                                  f"surface {ssn!r} (element faces) for tributary areas of the contact side only",
+                                  stacklevel=2)
+            else:
+                raise _err(model, f"{where}: hex body {sbn!r} has no surface or node set {ssn!r}")
             node_surfaces[f"{sbn}/{ssn}"] = (area, nrm)
             keep = ids[area[ids] > 0]
             keep = keep[locality_order(np.asarray(h.nodes, float)[keep], g.spacing * COARSE)]
