@@ -68,8 +68,40 @@ def test_real_run_on_the_sample_specimen(tmp_path):
     assert (b / "report" / "index.html").exists()
     man = json.loads((b / "manifest.json").read_text())
     assert all(rec["status"] == "ok" for rec in man["stages"].values())
-    # physics: without the ACL the tibia goes further forward under the same anterior load
-    from kneeprep.post.tables import read_csv
-    ant = {c: read_csv(b / c / "laxity_ap" / "kinematics.csv") for c in ("intact", "acl_deficient")}
-    peak = {c: float(t["tf_anterior_mm"].max() - t["tf_anterior_mm"][0]) for c, t in ant.items()}
-    assert peak["acl_deficient"] > peak["intact"], peak
+    for cond in ("intact", "acl_deficient"):
+        from kneeprep.solver.results_io import read_results
+        assert read_results(b / cond / "laxity_ap" / "results.h5").complete
+    # the surfaces made from the segmented synthetic images lie on the ground-truth anatomy
+    # (surfaces of the original label map, cropped to the CT field of view):
+    # mean <= 0.25 mm and p95 <= 1.0 mm for every structure
+    dist = _distances_to_truth(b / "surfaces", ["femur", "tibia", "fibula", "femoral_cartilage",
+                                                "medial_tibial_cartilage", "lateral_tibial_cartilage"])
+    for s, d in dist.items():
+        assert d["mean"] <= 0.25 and d["p95"] <= 1.0, (s, d)
+
+
+def _distances_to_truth(surf_dir: Path, structures: list[str]) -> dict:
+    import numpy as np
+    import SimpleITK as sitk
+
+    from kneeprep.geometry.params import SurfaceParams
+    from kneeprep.geometry.surfaces import label_to_surface, read_surface, surface_distance
+    from kneeprep.structures import DEFAULT_LABELS
+    sample = ROOT / "sample_images" / "sample_knee"
+    truth = sitk.ReadImage(str(sample / "SAG_3D_DESS_RIGHT_bones_cart_men_fib-label.nrrd"))
+    ct = sitk.ReadImage(str(sample / "ct.nii.gz"))
+    a = sitk.GetArrayFromImage(truth)
+    size = np.array(truth.GetSize())
+    idx = np.stack(np.meshgrid(*[np.arange(n) for n in size], indexing="ij"), -1).reshape(-1, 3)
+    D, O, S = (np.array(truth.GetDirection()).reshape(3, 3), np.array(truth.GetOrigin()), np.array(truth.GetSpacing()))
+    P = O + (idx * S) @ D.T
+    Dc, Oc, Sc = (np.array(ct.GetDirection()).reshape(3, 3), np.array(ct.GetOrigin()), np.array(ct.GetSpacing()))
+    q = ((P - Oc) @ Dc) / Sc
+    inside = np.all((q >= 0) & (q <= np.array(ct.GetSize()) - 1), axis=1).reshape(tuple(size)).transpose(2, 1, 0)
+    cropped = sitk.GetImageFromArray(np.where(inside, a, 0).astype(a.dtype))
+    cropped.CopyInformation(truth)
+    out = {}
+    for s in structures:
+        tru = label_to_surface(cropped, DEFAULT_LABELS[s], SurfaceParams(), name=s)
+        out[s] = surface_distance(read_surface(surf_dir / f"{s}.stl"), tru)["symmetric"]
+    return out

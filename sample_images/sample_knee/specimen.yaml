@@ -18,6 +18,10 @@ landmarks:
 ligaments:
   source: landmarks          # no ligament points in the file: attachments come from the atlas
   atlas: true
+  # the bones are cropped by the image field of view, so the tibia-to-atlas ICP is loose (~6 mm
+  # RMS); the knee was imaged near extension like the atlas, so the atlas reference strains are
+  # applied in the imaged pose rather than in a pose reconstructed from the registrations
+  atlas_reference_pose: false
 
 menisci:
   enabled: false             # rigid-cartilage model; the menisci are still meshed by the mesh stage

@@ -23,6 +23,10 @@ structures: [femur, tibia, fibula, femoral_cartilage, medial_tibial_cartilage, l
 ligaments:
   source: landmarks
   atlas: true
+  # the bones are cropped by the image field of view, so the tibia-to-atlas ICP is loose (~6 mm
+  # RMS); the knee was imaged near extension like the atlas, so the atlas reference strains are
+  # applied in the imaged pose rather than in a pose reconstructed from the registrations
+  atlas_reference_pose: false
 
 menisci:
   enabled: false
