@@ -20,26 +20,40 @@ DATA = Path(__file__).resolve().parent / "data" / "meshing"
 FRAMES = {"pymskt": "LPS", "lenhart2015": "opensim"}
 # a subset per dataset keeps the test time down; the figures of all twelve (dataset, structure)
 # pairs are in docs/meshing.md (made with the same run_mesh)
-STRUCTS_OF = {"pymskt": ["medial_tibial_cartilage", "medial_meniscus"],
-              "lenhart2015": ["patellar_cartilage", "lateral_meniscus"]}
+STRUCTS_OF = {"pymskt": ["medial_tibial_cartilage", "medial_meniscus", "femoral_cartilage",
+                         "patellar_cartilage"],
+              "lenhart2015": ["patellar_cartilage", "lateral_meniscus", "lateral_tibial_cartilage"]}
 STRUCTS = sorted({s for v in STRUCTS_OF.values() for s in v})
 CHECKS = ["positive_jacobian", "min_scaled_jacobian", "scaled_jacobian_99pct", "aspect_ratio",
           "mean_distance", "max_distance", "volume"]
 
 # (dataset, structure) -> checks not met yet (measured on this machine, see docs/meshing.md)
 KNOWN_FAILING: dict = {
-    ("pymskt", "medial_tibial_cartilage"): {"max_distance": "max 0.59 mm",
-                                            "volume": "volume error -3.3 %"},
+    ("pymskt", "medial_tibial_cartilage"): {"max_distance": "max 0.60 mm",
+                                            "volume": "volume error -3.4 %"},
     ("pymskt", "medial_meniscus"): {"aspect_ratio": "max AR 10.2", "max_distance": "max 1.10 mm",
                                     "volume": "volume error -3.5 %"},
+    # positive Jacobians since the untangling step (13 and 25 inverted elements before)
+    ("pymskt", "femoral_cartilage"): {
+        "min_scaled_jacobian": "min SJ 0.04", "scaled_jacobian_99pct": "1st percentile SJ 0.08",
+        "aspect_ratio": "max AR 78", "max_distance": "max 7.72 mm",
+        "volume": "volume error -2.4 %"},
+    ("pymskt", "patellar_cartilage"): {
+        "min_scaled_jacobian": "min SJ 0.01", "scaled_jacobian_99pct": "1st percentile SJ 0.04",
+        "aspect_ratio": "max AR 74", "max_distance": "max 2.60 mm",
+        "volume": "volume error -6.4 %"},
     ("lenhart2015", "patellar_cartilage"): {
-        "min_scaled_jacobian": "min SJ 0.21", "scaled_jacobian_99pct": "1st percentile SJ 0.42",
-        "aspect_ratio": "max AR 11.5", "max_distance": "max 0.67 mm",
-        "volume": "volume error -3.0 %"},
+        "aspect_ratio": "max AR 10.6", "max_distance": "max 0.68 mm",
+        "volume": "volume error -3.6 %"},
     ("lenhart2015", "lateral_meniscus"): {
         "min_scaled_jacobian": "min SJ 0.27", "scaled_jacobian_99pct": "1st percentile SJ 0.30",
         "aspect_ratio": "max AR 12.5", "max_distance": "max 0.68 mm",
         "volume": "volume error -4.4 %"},
+    # untangling: 72 -> 3 inverted elements (25 in the final mesh before it); the rest sit where
+    # the subchondral-bone sheet ends under the rim and the bottom nodes cannot slide further
+    ("lenhart2015", "lateral_tibial_cartilage"): {
+        "positive_jacobian": "3 inverted elements", "min_scaled_jacobian": "min SJ -0.05",
+        "scaled_jacobian_99pct": "1st percentile SJ 0.035", "aspect_ratio": "max AR 121"},
 }
 
 
