@@ -103,3 +103,33 @@ def test_engine_survives_a_candidate_whose_simulation_fails():
     cand = [c for c in rep["rounds"][0]["candidates"] if c["effect"] == "unstable"][0]
     assert "unstable time step" in cand["evidence"]["simulation_failed"]
     assert cand["explained_fraction"] == 0.0
+
+
+def test_overlay_and_report_files(tmp_path):
+    """The overlay is plain YAML with the effect and its provenance; the user's file is untouched."""
+    import json
+
+    import yaml
+
+    from kneeprep.loop.report import write_loop_html
+    from kneeprep.loop.run import write_overlay
+    trials = _measured({"kA": 10.0})
+    rep = diagnose(simulate, trials, CANDIDATES, LoopSettings())
+    curves = {"base": rep.pop("_base_sim"), "final": rep.pop("_final_sim"), "trials": trials}
+    rep.pop("_added")
+    spec = tmp_path / "specimen.yaml"
+    spec.write_text("specimen: {id: k, side: right}\nsurfaces: {files: {femur: f.stl}}\n")
+    before = spec.read_text()
+    report = {"trials": {n: {"role": rep["before"][n]["role"],
+                             "dofs": {d: {"before": rep["before"][n]["dofs"][d], "after": rep["after"][n]["dofs"][d]}
+                                      for d in rep["before"][n]["dofs"]}} for n in rep["before"]},
+              "candidates": rep["rounds"][0]["candidates"], "effects_added": rep["effects_added"],
+              "rounds": rep["rounds"], "n_simulations": rep["n_simulations"]}
+    ov, sp = write_overlay(tmp_path, spec, report)
+    data = yaml.safe_load(ov.read_text())
+    assert data["effects"][0]["name"] == "acl_stiffness"
+    assert abs(data["effects"][0]["params"]["kA"] - 0.5) < 0.05
+    assert spec.read_text() == before
+    assert yaml.safe_load(sp.read_text())["overlays"] == [str(ov)]
+    html = write_loop_html(tmp_path, json.loads(json.dumps(report)), curves).read_text()
+    assert "acl_stiffness" in html and html.count("<img") == 2

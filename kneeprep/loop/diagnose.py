@@ -203,7 +203,7 @@ def diagnose(simulate: Callable[[list], dict], trials: list[Trial], candidates: 
         r0 = residual_vector(cur_sim, fit, st)
         n = r0.size
         rss0 = float(r0 @ r0)
-        norm_rms = np.sqrt(rss0 / n)
+        norm_rms = float(np.sqrt(rss0 / n))
         h0 = residual_vector(cur_sim, hold, st) if hold else None
         say(f"round {len(rounds) + 1}: normalised fit RMS {norm_rms:.2f}")
         if norm_rms <= st.noise_level:

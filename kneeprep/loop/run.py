@@ -11,6 +11,7 @@ Writes into OUT/loop/:
 from __future__ import annotations
 
 import copy
+import json
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -22,7 +23,7 @@ import yaml
 
 from .. import __version__
 from ..errors import KneeprepError
-from ..io_util import file_hash, write_json_atomic, write_text_atomic
+from ..io_util import _json_default, file_hash, write_json_atomic, write_text_atomic
 from ..model.model import Model
 from .checks import check_frames, check_side, check_units
 from .diagnose import LoopSettings, Trial, diagnose
@@ -126,6 +127,7 @@ def write_overlay(out_dir: Path, spec_path: Path, report: dict) -> tuple[Path, P
                      for i, r in enumerate(report["rounds"])],
     }
     ov = out_dir / "overlay.yaml"
+    overlay = json.loads(json.dumps(overlay, default=_json_default))  # plain floats for YAML
     write_text_atomic(ov, yaml.safe_dump(overlay, sort_keys=False))
     user = yaml.safe_load(Path(spec_path).read_text())
     user = copy.deepcopy(user)
@@ -203,6 +205,7 @@ def run_loop(models: dict[str, Model], entries: list, side: str, out_dir: str | 
         "alignment": alignment,
         "settings": rep["settings"],
     }
+    write_json_atomic(out_dir / "loop_report.json", report)  # kept even if the overlay step fails
     if spec_path is not None:
         ov, sp = write_overlay(out_dir, Path(spec_path), report)
         report["overlay"] = str(ov)
