@@ -93,3 +93,31 @@ def test_fixed_dt_above_the_damped_bound_is_refused():
     undamped = SF * 2.0 / omega
     with pytest.raises(SolverError, match="exceeds the stable step"):
         run_model(model, progress=False, dt=0.9 * undamped)
+
+
+def test_mass_scaling_to_target_with_damping_uses_the_damped_factor():
+    k, m, L, c_d, alpha = 1000.0, 1e-3, 50.0, 0.01, 50.0
+    model = oscillator(k=k, m=m, stretch=0.0, length=L, duration=0.05, interval=0.025, law="blankevoort",
+                       damping=alpha)
+    model.springs[0].damping = c_d
+    omega2 = k / L / m
+    beta_s = c_d * k / L / m
+    dt0 = SF * _closed_form(np.sqrt(omega2), alpha + beta_s)
+    target = 2.0 * dt0
+    model.steps[0].target_dt = target
+    res = run_model(model, progress=False, max_dt=1.0)
+    # (alpha + beta_s/f)/2 + sqrt(omega2/f + (alpha + beta_s/f)^2/4) = 2 SF / target
+    a = 2.0 * SF / target
+    f = (omega2 + a * beta_s) / (a * (a - alpha))
+    ms = m * f
+    assert SF * _closed_form(np.sqrt(k / L / ms), alpha + c_d * k / L / ms) == pytest.approx(target, rel=1e-12)
+    assert float(res.energy["mass_scaling_added_mass"][-1]) == pytest.approx(m * (f * 1.0001 - 1), rel=1e-6)
+    assert float(res.meta["step.free.dt"]) == pytest.approx(target, rel=1e-5)
+
+
+def test_target_dt_beyond_the_mass_damping_limit_is_refused():
+    model = oscillator(k=1000.0, m=1e-3, stretch=0.0, length=50.0, duration=0.05, law="blankevoort",
+                       damping=300.0)
+    model.steps[0].target_dt = 2.0 * SF / 300.0 * 1.01     # -alpha m v alone: dt < 2 SF / alpha
+    with pytest.raises(SolverError, match="out of reach of mass scaling"):
+        run_model(model, progress=False, max_dt=1.0)

@@ -279,6 +279,10 @@ def stable_step(comp: Compiled, target_dt: float = 0.0, fixed_dt: float = 0.0,
     reset_masses(comp)
     scaled: list[str] = []
     alpha = float(mass_damping)
+    if target_dt > 0 and alpha > 0 and 2.0 * sf / target_dt <= alpha:
+        raise SolverError(f"step {step_name!r}: target_dt {target_dt:g} s is out of reach of mass scaling: the "
+                          f"step's mass damping {alpha:g} /s alone limits the step to "
+                          f"2*safety_factor/damping = {2.0 * sf / alpha:g} s")
 
     def zeta_note(om2, beta):
         return f", zeta {beta / (2.0 * np.sqrt(om2)):.2g}" if beta > 0 and om2 > 0 else ""
