@@ -188,6 +188,16 @@ def _report_run(spec: Specimen, layout: Layout, out: Path) -> dict:
     return run_report(layout.root, layout.report)
 
 
+def _report_inputs(spec: Specimen, layout: Layout) -> list[Path]:
+    """What the report shows: per-case tables and the earlier stages' JSON summaries (not the
+    manifest itself, which every stage rewrites)."""
+    p = [layout.surfaces / "surface_report.json", layout.mesh / "mesh_quality.json",
+         layout.assemble / "assemble_report.json"]
+    if spec.data.cases:
+        p += [f for c, k in case_pairs(spec) for f in (layout.kinematics(c, k), layout.forces(c, k))]
+    return [x for x in p if x.exists()]
+
+
 def _always(spec: Specimen) -> bool:
     return True
 
@@ -238,6 +248,6 @@ STAGE_DEFS: dict[str, Stage] = {
         lambda s, L: [L.kinematics(c, k) for c in _conditions(s) for k in _cases(s)],
         "Grood-Suntay kinematics, forces, contact"),
     "report": Stage(
-        "report", _always, lambda s, L: [p for p in (L.manifest,) if p.exists()],
+        "report", _always, lambda s, L: _report_inputs(s, L),
         lambda s: {}, _report_run, lambda s, L: [L.report / "index.html"], "HTML report with figures and tables"),
 }
