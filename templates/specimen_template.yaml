@@ -248,6 +248,14 @@ mesh:
   # Quality-guarded smoothing sweeps with boundary nodes sliding on the target.
   smooth_iterations: 40
 
+  # Largest number of untangling sweeps (Knupp-style penalty on corner Jacobians below beta) run
+  # after the fit, before the smoothing.
+  untangle_iterations: 40
+
+  # Untangling target beta of each corner Jacobian as a fraction of the product of the element's
+  # mean edge lengths (0.05 ~ scaled Jacobian 0.05).
+  untangle_beta: 0.05
+
   # Sweeps of local quality optimisation (trial moves of the nodes of poor elements).
   optimize_iterations: 12
 
