@@ -27,10 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from kneeprep.errors import MeshError
-
-#: Faces of a hex8 element (0-based node indices, Abaqus S1..S6 order).
-HEX_FACES = np.array([[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4],
-                      [1, 2, 6, 5], [2, 3, 7, 6], [3, 0, 4, 7]])  # outward normals
+from kneeprep.geometry.quality import HEX_FACES  # hex8 faces, Abaqus S1..S6 order, outward normals
 
 #: Anatomical axes of the template frame (rows: anterior, superior, lateral of a right knee).
 TEMPLATE_AXES = np.eye(3)

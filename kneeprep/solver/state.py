@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import SolverError
+from ..geometry.quality import HEX_FACES
 from ..model.model import Model
 from .contact import LAW_EXPONENTIAL, LAW_LINEAR, LAW_TABULAR, N_OUT
 from .integrate import N_E
@@ -155,6 +156,21 @@ def _err(model: Model, what: str) -> SolverError:
     return SolverError(f"model {model.name!r}: {what}")
 
 
+def _tributary(n: int, corners: np.ndarray, face_area: np.ndarray, face_normal: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Share each face's area equally among its corner nodes and sum the (area-weighted)
+    face normals per node: (n,) areas [mm^2] and (n, 3) unit normals (0 where a node has none)."""
+    k = corners.shape[1]
+    area = np.zeros(n)
+    nrm = np.zeros((n, 3))
+    for j in range(k):
+        np.add.at(area, corners[:, j], face_area / k)
+        np.add.at(nrm, corners[:, j], face_normal)
+    ln = np.linalg.norm(nrm, axis=1)
+    ln[ln == 0] = 1.0
+    return area, nrm / ln[:, None]
+
+
 def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Vertex area weights (1/3 of adjacent triangle areas) [mm^2] and
     area-weighted unit vertex normals (n, 3)."""
@@ -162,18 +178,11 @@ def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, n
     f = np.asarray(faces, np.int64)
     cr = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     a = 0.5 * np.linalg.norm(cr, axis=1)
-    area = np.zeros(len(v))
-    nrm = np.zeros((len(v), 3))
-    for j in range(3):
-        np.add.at(area, f[:, j], a / 3.0)
-        np.add.at(nrm, f[:, j], cr)
-    ln = np.linalg.norm(nrm, axis=1)
-    ln[ln == 0] = 1.0
-    return area, nrm / ln[:, None]
+    return _tributary(len(v), f, a, cr)
 
 
-# Abaqus C3D8 faces S1..S6 (0-based local node indices)
-HEX_FACES = np.array([[0, 1, 2, 3], [4, 7, 6, 5], [0, 4, 5, 1], [1, 5, 6, 2], [2, 6, 7, 3], [3, 7, 4, 0]])
+# The hex-face functions below use quality.HEX_FACES (Abaqus S1..S6) and orient each quad out
+# of its element from the element centroid.
 
 
 def hex_exterior_faces(elements: np.ndarray, nodes: np.ndarray | None = None) -> np.ndarray:
@@ -210,14 +219,7 @@ def hex_node_areas(nodes: np.ndarray, elements: np.ndarray, subset: np.ndarray |
     x = np.asarray(nodes, float)
     cr = np.cross(x[quads[:, 2]] - x[quads[:, 0]], x[quads[:, 3]] - x[quads[:, 1]])
     a = 0.5 * np.linalg.norm(cr, axis=1)
-    area = np.zeros(len(x))
-    nrm = np.zeros((len(x), 3))
-    for j in range(4):
-        np.add.at(area, quads[:, j], a / 4.0)
-        np.add.at(nrm, quads[:, j], cr)
-    ln = np.linalg.norm(nrm, axis=1)
-    ln[ln == 0] = 1.0
-    return area, nrm / ln[:, None]
+    return _tributary(len(x), quads, a, cr)
 
 
 def hex_surface_areas(nodes: np.ndarray, elements: np.ndarray, faces: np.ndarray
@@ -241,14 +243,7 @@ def hex_surface_areas(nodes: np.ndarray, elements: np.ndarray, faces: np.ndarray
     cr = np.cross(x[quads[:, 2]] - x[quads[:, 0]], x[quads[:, 3]] - x[quads[:, 1]])
     cr[np.einsum("ij,ij->i", cr, fc - cen) < 0] *= -1.0        # out of its element
     a = 0.5 * np.linalg.norm(cr, axis=1)
-    area = np.zeros(len(x))
-    nrm = np.zeros((len(x), 3))
-    for j in range(4):
-        np.add.at(area, quads[:, j], a / 4.0)
-        np.add.at(nrm, quads[:, j], cr)
-    ln = np.linalg.norm(nrm, axis=1)
-    ln[ln == 0] = 1.0
-    return area, nrm / ln[:, None]
+    return _tributary(len(x), quads, a, cr)
 
 
 def compile_model(model: Model, params: SolverParams | None = None, sdf_cache: dict | None = None) -> Compiled:
