@@ -118,7 +118,8 @@ def test_overlay_and_report_files(tmp_path):
     curves = {"base": rep.pop("_base_sim"), "final": rep.pop("_final_sim"), "trials": trials}
     rep.pop("_added")
     spec = tmp_path / "specimen.yaml"
-    spec.write_text("specimen: {id: k, side: right}\nsurfaces: {files: {femur: f.stl}}\n")
+    (tmp_path / "f.stl").write_text("solid f\nendsolid f\n")
+    spec.write_text("specimen: {id: k, side: right}\nstructures: [femur]\nsurfaces: {files: {femur: f.stl}}\n")
     before = spec.read_text()
     report = {"trials": {n: {"role": rep["before"][n]["role"],
                              "dofs": {d: {"before": rep["before"][n]["dofs"][d], "after": rep["after"][n]["dofs"][d]}
@@ -131,5 +132,8 @@ def test_overlay_and_report_files(tmp_path):
     assert abs(data["effects"][0]["params"]["kA"] - 0.5) < 0.05
     assert spec.read_text() == before
     assert yaml.safe_load(sp.read_text())["overlays"] == [str(ov)]
+    from kneeprep.specimen import load_specimen
+    copy = load_specimen(sp)  # the copy is a valid specimen from its own folder
+    assert copy.data.surfaces.files["femur"] == (tmp_path / "f.stl").resolve()
     html = write_loop_html(tmp_path, json.loads(json.dumps(report)), curves).read_text()
     assert "acl_stiffness" in html and html.count("<img") == 2

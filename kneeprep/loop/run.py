@@ -10,7 +10,6 @@ Writes into OUT/loop/:
 """
 from __future__ import annotations
 
-import copy
 import json
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -129,31 +128,15 @@ def write_overlay(out_dir: Path, spec_path: Path, report: dict) -> tuple[Path, P
     ov = out_dir / "overlay.yaml"
     overlay = json.loads(json.dumps(overlay, default=_json_default))  # plain floats for YAML
     write_text_atomic(ov, yaml.safe_dump(overlay, sort_keys=False))
-    user = yaml.safe_load(Path(spec_path).read_text())
-    user = copy.deepcopy(user)
-    base = Path(spec_path).parent
-    _absolutise(user, base)
-    user.setdefault("overlays", [])
+    # the user's specimen as validated, every path already absolute (so the copy works from
+    # OUT/loop/), plus the overlay
+    from ..specimen import load_specimen
+    user = load_specimen(spec_path).data.model_dump(mode="json")
     user["overlays"] = list(user["overlays"]) + [str(ov)]
     sp = out_dir / "specimen.overlay.yaml"
     write_text_atomic(sp, "# Written by kneeprep loop: the user's specimen plus the overlay of effects found.\n"
                       + yaml.safe_dump(user, sort_keys=False))
     return ov, sp
-
-
-def _absolutise(obj, base: Path):
-    if isinstance(obj, dict):
-        for k, v in obj.items():
-            if isinstance(v, str) and (k == "path" or k.endswith("_path") or k == "table"):
-                p = Path(v)
-                obj[k] = str(p if p.is_absolute() else (base / p).resolve())
-            elif k == "files" and isinstance(v, dict):
-                obj[k] = {s: str(Path(f) if Path(f).is_absolute() else (base / f).resolve()) for s, f in v.items()}
-            else:
-                _absolutise(v, base)
-    elif isinstance(obj, list):
-        for v in obj:
-            _absolutise(v, base)
 
 
 def load_overlay_effects(path: str | Path) -> list:
