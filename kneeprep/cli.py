@@ -18,12 +18,7 @@ from pathlib import Path
 
 from . import __version__
 from .errors import KneeprepError
-from .layout import STAGES
-
-
-def _default_out(spec_path: str) -> Path:
-    from .specimen import load_specimen
-    return Path("results") / load_specimen(spec_path).id
+from .layout import STAGES, build_dir
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -81,7 +76,7 @@ def _cmd_build(args) -> int:
     from .specimen import load_specimen
     from .stages import build
     spec = load_specimen(args.spec)
-    out = Path(args.out) if args.out else Path("results") / spec.id
+    out = build_dir(args.out, spec.id)
     status = build(spec, out, until=args.until, force=args.force, progress=not args.quiet)
     for k, v in status.items():
         print(f"  {k:<9} {v}")
@@ -104,7 +99,7 @@ def _cmd_stage(args) -> int:
     from .layout import Layout
     from .stages import run_stage
     spec = load_specimen(args.spec)
-    out = Path(args.out) if args.out else Path("results") / spec.id
+    out = build_dir(args.out, spec.id)
     st = STAGE_DEFS[args.cmd]
     layout = Layout.of(out)
     if not st.applies(spec):
@@ -151,7 +146,7 @@ def _cmd_status(args) -> int:
     from .stage_defs import STAGE_DEFS
     from .stages import is_up_to_date, read_manifest
     spec = load_specimen(args.spec)
-    L = Layout.of(args.out or Path("results") / spec.id)
+    L = Layout.of(build_dir(args.out, spec.id))
     man = read_manifest(L)
     for name in STAGES:
         st = STAGE_DEFS[name]

@@ -25,6 +25,11 @@ STAGES = ("images", "segment", "surfaces", "mesh", "assemble", "decks", "solve",
 PER_CASE_STAGES = ("decks", "solve", "post")
 
 
+def build_dir(out: str | Path | None, specimen_id: str) -> Path:
+    """The build directory: ``out`` if given, else ``results/<specimen id>``."""
+    return Path(out) if out else Path("results") / specimen_id
+
+
 @dataclass(frozen=True)
 class Layout:
     """Paths of one build directory (one specimen)."""

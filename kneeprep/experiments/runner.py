@@ -64,11 +64,11 @@ def load_base_model(source, *, patella: bool = True, menisci: bool = False, buil
         if p.is_dir():
             p = p / "assemble" / "model.kdeck"
         if p.suffix in (".yaml", ".yml"):
-            from ..layout import Layout
+            from ..layout import Layout, build_dir as default_build_dir
             from ..specimen import load_specimen
             from ..stages import build
             spec = load_specimen(p)
-            out = Path(build_dir) if build_dir else Path("results") / spec.id
+            out = default_build_dir(build_dir, spec.id)
             build(spec, out, until="assemble", progress=False)
             p = Layout.of(out).model
             from ..formats.native import read_kdeck

@@ -205,11 +205,11 @@ def run_loop(models: dict[str, Model], entries: list, side: str, out_dir: str | 
 def run_loop_cli(args) -> int:
     """Entry of `kneeprep loop SPEC --measured F [...] --case C [--condition N] [--holdout F ...] --out DIR`."""
     from ..formats.native import read_kdeck
-    from ..layout import Layout
+    from ..layout import Layout, build_dir
     from ..specimen import load_specimen
     from ..stages import build
     spec = load_specimen(args.spec)
-    out = Path(args.out) if args.out else Path("results") / spec.id
+    out = build_dir(args.out, spec.id)
     entries = [(str(Path(p).resolve()), "fit", args.case) for p in args.measured]
     entries += [(str(Path(p).resolve()), "holdout", args.case) for p in args.holdout]
     if not entries:
