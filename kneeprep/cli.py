@@ -97,7 +97,8 @@ def _cmd_stage(args) -> int:
     from .specimen import load_specimen
     from .stage_defs import STAGE_DEFS
     from .layout import Layout
-    from .stages import run_stage
+    from .stages import SHOW_PROGRESS, run_stage
+    SHOW_PROGRESS.set(not getattr(args, "quiet", False))
     spec = load_specimen(args.spec)
     out = build_dir(args.out, spec.id)
     st = STAGE_DEFS[args.cmd]

@@ -152,9 +152,11 @@ def _decks_outputs(spec: Specimen, layout: Layout) -> list[Path]:
 
 def solve_cases(spec: Specimen, layout: Layout, pairs: list[tuple[str, str]]) -> dict:
     from .solver.run import solve_deck
+    from .stages import SHOW_PROGRESS
     done = {}
     for c, k in pairs:
-        res = solve_deck(layout.kdeck(c, k), layout.case_dir(c, k), params=spec.data.solver)
+        res = solve_deck(layout.kdeck(c, k), layout.case_dir(c, k), progress=SHOW_PROGRESS.get(),
+                         params=spec.data.solver)
         done[f"{c}/{k}"] = {"complete": bool(res.complete), "frames": int(len(res.time)), "message": res.message}
     return done
 

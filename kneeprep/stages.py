@@ -10,6 +10,7 @@ intact; per-case files are each written atomically.
 """
 from __future__ import annotations
 
+import contextvars
 import hashlib
 import json
 import shutil
@@ -26,6 +27,10 @@ from .errors import KneeprepError
 from .io_util import file_hash, write_json_atomic
 from .layout import PER_CASE_STAGES, STAGES, Layout
 from .specimen import Specimen
+
+# Whether long work inside a stage (the solver's increments) may draw its own progress bar; set by
+# build(progress=...) so that ``kneeprep build --quiet`` silences every bar, not only the stage bar.
+SHOW_PROGRESS: contextvars.ContextVar[bool] = contextvars.ContextVar("kneeprep_show_progress", default=True)
 
 
 class StageError(KneeprepError):
@@ -158,18 +163,22 @@ def build(spec: Specimen, out: str | Path, until: str | None = None, force: bool
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     console = Console(stderr=True)
-    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                  TimeElapsedColumn(), console=console, disable=not progress, transient=False) as bar:
-        task = bar.add_task(f"building {spec.id}", total=len(todo))
-        for st in todo:
-            bar.update(task, description=f"{spec.id}: {st.name}")
-            if not st.applies(spec):
-                status[st.name] = "not applicable"
-            elif not force and is_up_to_date(st, spec, layout, read_manifest(layout)):
-                status[st.name] = "skipped"
-            else:
-                run_stage(st, spec, layout)
-                status[st.name] = "ran"
-            bar.advance(task)
-        bar.update(task, description=f"{spec.id}: done")
+    token = SHOW_PROGRESS.set(bool(progress))
+    try:
+        with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                      TimeElapsedColumn(), console=console, disable=not progress, transient=False) as bar:
+            task = bar.add_task(f"building {spec.id}", total=len(todo))
+            for st in todo:
+                bar.update(task, description=f"{spec.id}: {st.name}")
+                if not st.applies(spec):
+                    status[st.name] = "not applicable"
+                elif not force and is_up_to_date(st, spec, layout, read_manifest(layout)):
+                    status[st.name] = "skipped"
+                else:
+                    run_stage(st, spec, layout)
+                    status[st.name] = "ran"
+                bar.advance(task)
+            bar.update(task, description=f"{spec.id}: done")
+    finally:
+        SHOW_PROGRESS.reset(token)
     return status

@@ -68,3 +68,22 @@ def test_until_unknown_stage(spec, tmp_path):
     from kneeprep.errors import KneeprepError
     with pytest.raises(KneeprepError, match="unknown stage"):
         build(spec, tmp_path / "o", until="nonsense", progress=False)
+
+
+@pytest.mark.parametrize("progress", [False, True])
+def test_quiet_build_reaches_work_inside_stages(spec, tmp_path, progress):
+    """build(progress=False) (``kneeprep build --quiet``) must silence the solver's own bar too:
+    the stage body sees the setting through stages.SHOW_PROGRESS, restored after the build."""
+    from kneeprep.stages import SHOW_PROGRESS
+    seen = []
+    defs = _defs([])
+    st = defs["surfaces"]
+    inner = st.run
+
+    def run(s, layout, out):
+        seen.append(SHOW_PROGRESS.get())
+        return inner(s, layout, out)
+    defs["surfaces"] = Stage(st.name, st.applies, st.inputs, st.params, run, st.outputs)
+    build(spec, tmp_path / "o", progress=progress, stage_defs=defs)
+    assert seen == [progress]
+    assert SHOW_PROGRESS.get() is True
