@@ -274,10 +274,14 @@ def build_lenhart2015_model(menisci: bool = False, patella: bool = True, contact
                             root: str | Path = LENHART2015_DIR) -> Model:
     """The lenhart2015 knee: rigid femur (fixed), tibia (+fibula) and patella with cartilage
     surfaces, one Blankevoort spring per ligament-table bundle (slack lengths from the table),
-    cartilage contact pairs (TF medial, TF lateral, PF); menisci optional (need hex meshes).
+    cartilage contact pairs (TF medial, TF lateral, PF); menisci optional: deformable hex bodies
+    from ``hex_meshes`` (meniscus name -> .vtu or HexBody), by default the shipped mesh-stage
+    meshes ``<root>/meshes/{medial,lateral}_meniscus.vtu`` (sample_images/lenhart2015/make_meshes.py).
 
     ``patella=False`` drops the patella and the PF structures (a TF-only model)."""
     root = Path(root)
+    if menisci and hex_meshes is None:
+        hex_meshes = {m: root / "meshes" / f"{m}.vtu" for m in ("medial_meniscus", "lateral_meniscus")}
     surfs = lenhart2015_surfaces(root)
     if not patella:
         surfs = {k: v for k, v in surfs.items() if SURFACE_OWNER.get(k) != "patella"}

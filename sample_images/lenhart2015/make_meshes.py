@@ -1,0 +1,119 @@
+"""Regenerate the lenhart2015 meniscus hex meshes with kneeprep's own mesh stage.
+
+Usage::
+
+    python sample_images/lenhart2015/make_meshes.py [OUT_DIR]
+
+Runs :func:`kneeprep.geometry.mesh_stage.run_mesh` (default :class:`MeshParams`, frame "opensim":
++x anterior, +y superior, +z lateral of this right knee) on ``surfaces/medial_meniscus.stl`` and
+``surfaces/lateral_meniscus.stl`` (model frame, mm) and writes ``meshes/{medial,lateral}_meniscus.vtu``
+(binary, zlib-compressed VTU with the stage's cell/point data) plus ``meshes/mesh_quality.json``.
+Then checks every element: all eight corner Jacobians positive; the fibre axis (axis 3)
+circumferential: along the arc tangent of the meniscus skeleton (:func:`arc_tangents`) with
+|cos| >= ``MIN_TANGENT_COS`` in the body of the meniscus (the horn ends excluded, where the horns
+curl inwards), and nowhere steeper than |cos| ``MAX_SUPERIOR_COS`` to the superior axis.  Exits non-zero when a check fails.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+MENISCI = ("medial_meniscus", "lateral_meniscus")
+#: angular bins of the meniscal arc (about the inner-rim centroid) for the skeleton tangent
+ARC_BINS = 24
+#: end bins on each side counted as horn (they curl towards the centre: the angle parametrisation
+#: of the arc does not hold there)
+HORN_BINS = 2
+#: smallest |cos| between the fibre axis and the arc tangent in the body of the meniscus
+MIN_TANGENT_COS = 0.7
+#: largest |cos| between the fibre axis and the superior (+y) axis anywhere
+MAX_SUPERIOR_COS = 0.7
+
+
+def corner_jacobians(nodes: np.ndarray, elements: np.ndarray) -> np.ndarray:
+    """(m, 8) determinants of the three edge vectors at each hex8 corner (C3D8 order) [mm^3]."""
+    # neighbours of each corner along the local +xi/+eta/+zeta edges, right-handed for a
+    # positively oriented C3D8 element
+    nb = np.array([[1, 3, 4], [2, 0, 5], [3, 1, 6], [0, 2, 7],
+                   [7, 5, 0], [4, 6, 1], [5, 7, 2], [6, 4, 3]])
+    X = nodes[elements]                       # (m, 8, 3)
+    out = np.empty(elements.shape)
+    for c in range(8):
+        a = X[:, nb[c, 0]] - X[:, c]
+        b = X[:, nb[c, 1]] - X[:, c]
+        d = X[:, nb[c, 2]] - X[:, c]
+        out[:, c] = np.einsum("ij,ij->i", np.cross(a, b), d)
+    return out
+
+
+def arc_tangents(h) -> tuple[np.ndarray, np.ndarray]:
+    """Arc tangent at each element of a meniscus and its angular bin.
+
+    The transverse plane is normal to +y.  Element centroids are binned by their angle about the
+    inner-rim node centroid (the angle origin in the middle of the largest empty sector, the gap
+    between the horns); the mean centroid of each bin is a point of the meniscus skeleton and the
+    tangent is its central difference.  Independent of the template's element axes.
+
+    Returns
+    -------
+    tangent (m, 3) unit vectors, bin index (m,) in 0..ARC_BINS-1 (0 and the last at the horns)
+    """
+    from kneeprep.model.menisci import node_set
+    cen = h.nodes[h.elements].mean(axis=1)
+    c0 = h.nodes[node_set(h, "inner_rim")[1]].mean(axis=0)
+    ang = np.arctan2(cen[:, 2] - c0[2], cen[:, 0] - c0[0])
+    s = np.sort(ang)
+    gaps = np.diff(np.r_[s, s[0] + 2 * np.pi])
+    g = int(np.argmax(gaps))
+    a = np.mod(ang - (s[g] + gaps[g] / 2), 2 * np.pi)
+    edges = np.linspace(a.min(), a.max(), ARC_BINS + 1)
+    idx = np.clip(np.digitize(a, edges) - 1, 0, ARC_BINS - 1)
+    P = np.array([cen[idx == i].mean(axis=0) for i in range(ARC_BINS)])
+    T = np.gradient(P, axis=0)
+    T /= np.linalg.norm(T, axis=1)[:, None]
+    return T[idx], idx
+
+
+def check_mesh(path: Path) -> dict:
+    """Corner-Jacobian and fibre-direction check of one meniscus VTU; returns a summary dict."""
+    from kneeprep.geometry.mesh_stage import read_hex_body
+    h = read_hex_body(path, path.stem, "meniscus")
+    J = corner_jacobians(h.nodes, h.elements)
+    fib = h.element_axes[:, 2] / np.linalg.norm(h.element_axes[:, 2], axis=1)[:, None]
+    T, idx = arc_tangents(h)
+    c_tan = np.abs(np.einsum("ij,ij->i", fib, T))
+    body = (idx >= HORN_BINS) & (idx < ARC_BINS - HORN_BINS)
+    c_sup = np.abs(fib[:, 1])
+    return {"elements": int(len(h.elements)), "nodes": int(len(h.nodes)),
+            "min_corner_jacobian_mm3": float(J.min()), "negative_corners": int((J <= 0).sum()),
+            "body_elements": int(body.sum()),
+            "body_min_fibre_tangent_cos": float(c_tan[body].min()),
+            "body_mean_fibre_tangent_cos": float(c_tan[body].mean()),
+            "horn_mean_fibre_tangent_cos": float(c_tan[~body].mean()),
+            "max_fibre_superior_cos": float(c_sup.max()),
+            "ok": bool(J.min() > 0 and c_tan[body].min() >= MIN_TANGENT_COS and c_sup.max() <= MAX_SUPERIOR_COS)}
+
+
+def main(out_dir: Path = HERE / "meshes") -> int:
+    from kneeprep.geometry.mesh_params import MeshParams
+    from kneeprep.geometry.mesh_stage import run_mesh
+    out_dir = Path(out_dir)
+    with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / "surfaces"
+        src.mkdir()
+        for m in MENISCI:
+            shutil.copy(HERE / "surfaces" / f"{m}.stl", src / f"{m}.stl")
+        run_mesh(src, list(MENISCI), MeshParams(frame="opensim", side="right"), out_dir)
+    rep = {m: check_mesh(out_dir / f"{m}.vtu") for m in MENISCI}
+    print(json.dumps(rep, indent=1))
+    return 0 if all(r["ok"] for r in rep.values()) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(*(Path(a) for a in sys.argv[1:2])))
