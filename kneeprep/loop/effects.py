@@ -119,7 +119,8 @@ def _lig_stiff(model: Model, v: np.ndarray, target: str | None) -> Model:
 
 
 @register(Effect("ligament_damping", "Viscous damping of all ligaments (c_d, s, Blankevoort/OpenSim form)",
-                 (Param("c_d", "s", 0.0, 0.05, 0.0, 0.003),)))
+                 (Param("c_d", "s", 0.0, 0.05, 0.0, 0.003),),
+                 acts_on=("tf_valgus_deg", "tf_external_deg", "tf_lateral_mm", "tf_anterior_mm", "tf_superior_mm")))
 def _lig_damping(model: Model, v: np.ndarray, target: str | None) -> Model:
     for s in model.springs:
         if s.law == "blankevoort":
