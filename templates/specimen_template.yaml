@@ -245,6 +245,13 @@ mesh:
   # menisci); 'auto' picks by template kind.
   method: "auto"
 
+  # How the articular face of a template goes onto an OPEN articular sheet: 'disk_map' (sheet and
+  # template face mapped to the unit disk by harmonic maps with matched boundaries; each node
+  # takes the sheet point at its disk position), 'slide' (projected and smoothed on the sheet, rim
+  # on the sheet boundary); 'auto' = disk_map for the femoral sheet template, slide for the
+  # plates.
+  sheet_placement: "auto"
+
   # Quality-guarded smoothing sweeps with boundary nodes sliding on the target.
   smooth_iterations: 40
 

@@ -44,6 +44,12 @@ class MeshParams(BaseModel):
         "auto", description="Fit onto the target: 'columns' (top face slid on the target, "
         "columns dropped to the bottom face; cartilage), 'project' (boundary nodes moved onto "
         "their target parts in guarded steps; menisci); 'auto' picks by template kind.")
+    sheet_placement: Literal["auto", "disk_map", "slide"] = Field(
+        "auto", description="How the articular face of a template goes onto an OPEN "
+        "articular sheet: 'disk_map' (sheet and template face mapped to the unit disk by "
+        "harmonic maps with matched boundaries; each node takes the sheet point at its disk "
+        "position), 'slide' (projected and smoothed on the sheet, rim on the sheet boundary); "
+        "'auto' = disk_map for the femoral sheet template, slide for the plates.")
     smooth_iterations: int = Field(40, ge=0, description="Quality-guarded smoothing sweeps with "
                                    "boundary nodes sliding on the target.")
     untangle_iterations: int = Field(40, ge=0, description="Largest number of untangling sweeps "

@@ -817,6 +817,31 @@ def _harmonic(X_old, X_new_fixed, fixed, adj):
     return out
 
 
+def _harmonic_extend(A, values, known):
+    """Values (n,) known on ``known`` extended to the other nodes of the graph with adjacency A
+    (n, n) as the discrete harmonic function (each unknown = mean of its neighbours); a piece
+    of the graph without known values gets their median."""
+    from scipy.sparse.linalg import spsolve
+    out = np.where(known, values, np.median(values[known]))
+    u = np.flatnonzero(~known)
+    if len(u) == 0:
+        return out
+    deg = np.asarray(A.sum(1)).ravel()
+    L = (sp.diags(deg) - A).tocsr()
+    Luu = L[u][:, u] + sp.diags(np.where(deg[u] > 0, 0.0, 1.0)) * 1e-12
+    rhs = -(L[u][:, np.flatnonzero(known)] @ values[known])
+    import scipy.sparse.csgraph as cg
+    _, lab = cg.connected_components(L[u][:, u] != 0, directed=False)
+    # pieces with no known neighbour keep the median (their Laplacian block is singular)
+    touch = np.zeros(lab.max() + 1, bool)
+    np.logical_or.at(touch, lab, np.asarray(abs(L[u][:, np.flatnonzero(known)]).sum(1)).ravel() > 0)
+    ok = touch[lab]
+    if ok.any():
+        sub = np.flatnonzero(ok)
+        out[u[sub]] = spsolve(Luu[sub][:, sub].tocsc(), rhs[sub])
+    return out
+
+
 # =========================================================================== smoothing
 def _smoothing_operators(topo: _Topo, proj: _Projector):
     """Row-normalised neighbour-averaging matrices: interior (all edges), boundary nodes (their
@@ -1030,17 +1055,20 @@ def _quads_to_tris(X, quads):
 
 
 def boundary_distances(X, topo: _Topo, tgt: Surface, bone: Surface | None, open_sheet: bool,
-                       face_lab=None):
+                       face_lab=None, deep_mask=None):
     """Distances [mm] between the mesh boundary and the target.
 
     mesh_to_target: samples of the boundary quads (3x3 per quad) to the target (open sheet:
-    articular face to the sheet, deep face to the bone; side faces are not measured).
+    articular face to the sheet, deep face to the bone where the bone lies under it, i.e. the
+    deep quads selected by ``deep_mask`` (k,) bool; side faces are not measured).
     target_to_mesh: target vertices to the mesh boundary (open sheet: sheet vertices to the
     articular face).
     """
     parts = topo.parts
     if open_sheet:
         art = topo.faces["articular"]; deep = topo.faces["deep"]
+        if deep_mask is not None:
+            deep = deep[deep_mask]
         s_a = _quad_samples(X, art); s_d = _quad_samples(X, deep)
         d1 = np.concatenate([tgt.closest(s_a, exact=True)[1], bone.closest(s_d, exact=True)[1]])
         V, F = _quads_to_tris(X, art)
@@ -1055,21 +1083,48 @@ def boundary_distances(X, topo: _Topo, tgt: Surface, bone: Surface | None, open_
     return dict(mesh_to_target=st(d1), target_to_mesh=st(d2))
 
 
+def sheet_coverage(sheet: Surface, bone: Surface, pts=None):
+    """Which points (default: the sheet's vertices) have the bone under them: the closest bone
+    point is a foot point (the offset is within 26 deg of the bone normal there), not a point on
+    the end of the bone sheet.  Returns (covered (k,) bool, closest points (k, 3), distances (k,))."""
+    pts = sheet.v if pts is None else pts
+    q, d, fi = bone.closest(pts)
+    w = pts - q
+    cosb = np.abs((w * bone.normals[fi]).sum(1)) / np.maximum(np.linalg.norm(w, axis=1), 1e-300)
+    return (d < 1e-6) | (cosb > 0.9), q, d
+
+
+def _vertex_adjacency(f, n):
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    A = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
+                      shape=(n, n)).tocsr()
+    A.data[:] = 1.0
+    return A
+
+
 def sheet_volume(sheet: Surface, bone: Surface) -> float:
     """Volume [mm^3] between an open articular sheet and the bone: prisms from each sheet
     triangle to the points where the vertex normals (pointing to the bone) meet the bone
-    (closest bone point where a ray misses)."""
+    Where the ray misses the bone, or the sheet overhangs the end of the bone sheet (no bone
+    under the vertex, :func:`sheet_coverage`), the deep point is the vertex moved down its
+    normal by the thickness extended harmonically from the vertices with a hit (the rule the
+    mesh's deep face follows there)."""
     import trimesh
     vn = vertex_normals(sheet.v, sheet.f)
-    q, _, _ = bone.closest(sheet.v)
+    cov, q, dq = sheet_coverage(sheet, bone)
     if np.mean(((q - sheet.v) * vn).sum(1)) < 0:
         vn = -vn
     bm = trimesh.Trimesh(bone.v, bone.f, process=False)
     loc, ray, _ = bm.ray.intersects_location(sheet.v, vn, multiple_hits=False)
     hit = q.copy()
     dist = np.linalg.norm(loc - sheet.v[ray], axis=1)
-    ok = dist < 3 * np.linalg.norm(q[ray] - sheet.v[ray], axis=1) + 1.0
+    ok = (dist < 3 * np.linalg.norm(q[ray] - sheet.v[ray], axis=1) + 1.0) & cov[ray]
     hit[ray[ok]] = loc[ok]
+    known = np.zeros(len(sheet.v), bool); known[ray[ok]] = True
+    if (~known).any() and known.any():  # no bone along the normal: extended thickness
+        th = np.zeros(len(sheet.v)); th[ray[ok]] = dist[ok]
+        t = _harmonic_extend(_vertex_adjacency(sheet.f, len(sheet.v)), th, known)
+        hit[~known] = sheet.v[~known] + t[~known, None] * vn[~known]
     a, b, c = (sheet.v[sheet.f[:, k]] for k in range(3))
     A, B, C = (hit[sheet.f[:, k]] for k in range(3))
     tet = lambda p, q_, r, s: np.einsum("ij,ij->i", q_ - p, np.cross(r - p, s - p)) / 6.0  # noqa
@@ -1193,7 +1248,8 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     method = p.method if p.method != "auto" else ("project" if t.kind == "meniscus" else "columns")
     if method == "columns":
         cf = _ColumnFit(t, topo, tgt, face_lab, bsurf, open_sheet, p.rim_thickness)
-        X = cf.fit(X, n_smooth=p.smooth_iterations)
+        X = cf.fit(X, n_smooth=p.smooth_iterations, sheet_map=p.sheet_placement == "disk_map" or (
+            p.sheet_placement == "auto" and t.kind == "sheet"))
         proj = cf.projector()
     else:
         proj = _Projector(topo, tgt, face_lab, bsurf, open_sheet)
@@ -1226,7 +1282,18 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     t5 = time.perf_counter()
     q = hex_metrics(X, t.elements)
     sjv = q["scaled_jacobian"]
-    dist = boundary_distances(X, topo, tgt, bsurf, open_sheet)
+    deep_mask = cf.deep_covered_quads() if (method == "columns" and open_sheet) else None
+    dist = boundary_distances(X, topo, tgt, bsurf, open_sheet, deep_mask=deep_mask)
+    if deep_mask is not None and not deep_mask.all():
+        cov_t = sheet_coverage(tgt, bsurf, tgt.centroid)[0]
+        tri_a = 0.5 * np.linalg.norm(face_normals(tgt.v, tgt.f, unit=False), axis=1)
+        frac = float(tri_a[~cov_t].sum() / tri_a.sum())
+        dist["deep_faces_extrapolated"] = int((~deep_mask).sum())
+        dist["sheet_area_fraction_without_bone"] = frac
+        warnings.append(f"{name}: {100 * frac:.1f} % of the articular sheet has no bone under "
+                        f"it (the bone sheet ends); the deep face of {int((~deep_mask).sum())} "
+                        f"elements there follows the thickness extended from where the bone "
+                        f"is (not measured against the bone)")
     vol_mesh = float(q["volume"].sum())
     vol_tgt = sheet_volume(tgt, bsurf) if open_sheet else signed_volume(tgt.v, tgt.f)
     n_inv = int((q["jacobian"] <= 0).sum())
@@ -1257,7 +1324,9 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     report = dict(structure=name, template=t.name, method=method, template_side=template.side,
                   mirrored=mirrored, kind=t.kind, target_open_sheet=open_sheet,
                   target_faces=int(len(tgt.f)), bone_used=bsurf is not None,
-                  target_part_area_mm2=part_area, alignment=align_info, quality=quality,
+                  target_part_area_mm2=part_area, alignment=align_info,
+                  sheet_map=getattr(cf, "map_info", None) if method == "columns" else None,
+                  quality=quality,
                   distance_mm=dist, volume_mesh_mm3=vol_mesh, volume_target_mm3=vol_tgt,
                   volume_error=vol_mesh / vol_tgt - 1, checks=checks,
                   all_checks_pass=bool(all(checks.values())), warnings=warnings,
@@ -1354,6 +1423,7 @@ class _ColumnFit:
         # interior top nodes average all top neighbours; rim nodes only rim neighbours
         rows = np.r_[a, b]; cols_ = np.r_[b, a]
         keep = ~rim[rows] | (rim[rows] & rim[cols_])
+        self.A_top = sp.csr_matrix((np.ones(len(rows)), (rows, cols_)), shape=(len(T),) * 2)
         M = sp.csr_matrix((np.ones(keep.sum()), (rows[keep], cols_[keep])), shape=(len(T),) * 2)
         cnt = np.asarray(M.sum(1)).ravel()
         self.M = sp.diags(1.0 / np.maximum(cnt, 1)) @ M
@@ -1414,18 +1484,28 @@ class _ColumnFit:
             P = Q
         return P
 
-    def fit(self, X, n_smooth=40, omega=0.6):
+    def fit(self, X, n_smooth=40, omega=0.6, sheet_map=False):
         X = X.copy()
         T = self.cols[:, -1]; rim = self.rim_col
-        P = self._slide(X[T], self.top_surf, self.top_rim.closest, n_smooth, omega)
+        self.map_info = None
+        if sheet_map and self.bot_rim is None:
+            # open sheet: top face placed by a disk parametrisation of the sheet
+            from kneeprep.geometry.param2d import map_face_onto_sheet
+            top = TOP_BOTTOM[self.t.kind][0]
+            Y, self.map_info = map_face_onto_sheet(self.top_surf.v, self.top_surf.f, X,
+                                                   self.topo.faces[top])
+            P = Y[T]
+        else:
+            P = self._slide(X[T], self.top_surf, self.top_rim.closest, n_smooth, omega)
         X[T] = P
         B = self.cols[:, 0]
         # start each bottom node below its top node, then smooth it on the bottom surface
         B0 = self.bot_surf.closest(P)[0]
+        self.uncovered = np.zeros(len(T), bool)
         if self.bot_rim is not None:
             Bp = self._slide(B0, self.bot_surf, self.bot_rim.closest, max(5, n_smooth // 2), omega)
-        else:  # bone under an open sheet: every column drops straight onto the bone
-            Bp = B0
+        else:  # bone under an open sheet: every column drops onto the bone where there is bone
+            Bp = self._deep_open(X, P)
         X[B] = Bp
         nl = self.cols.shape[1] - 1
         for k in range(1, nl):
@@ -1433,7 +1513,41 @@ class _ColumnFit:
         if self.side_surf is not None and nl > 1 and self.project_side:
             mid = self.cols[rim, 1:-1].ravel()
             X[mid] = self.side_surf.closest(X[mid])[0]
+        self._X_fit = X.copy()
         return X
+
+    def deep_covered_quads(self) -> np.ndarray:
+        """(k,) bool per bottom-face quad: all its nodes have the bone under them."""
+        bot = TOP_BOTTOM[self.t.kind][1]
+        un = np.zeros(self.topo.n, bool); un[self.cols[self.uncovered, 0]] = True
+        return ~un[self.topo.faces[bot]].any(1)
+
+    def _deep_open(self, X, P):
+        """Bottom nodes under an open sheet: the closest bone point where the bone lies under
+        the top node (the closest point is a foot point: the offset is along the bone normal),
+        else (the sheet overhangs the end of the bone sheet) the top node moved down its
+        articular normal by the thickness extended harmonically from the covered nodes."""
+        bone = self.bot_surf
+        top = TOP_BOTTOM[self.t.kind][0]
+        T = self.cols[:, -1]
+        q, d, fi = bone.closest(P)
+        Xn = X.copy(); Xn[T] = P
+        nn = _node_normals(Xn, self.topo.faces[top], self.topo.n)[T]
+        for _ in range(3):  # smoothed normals (pointing away from the bone)
+            nn = self.A_top @ nn + nn
+            nn /= np.maximum(np.linalg.norm(nn, axis=1, keepdims=True), 1e-300)
+        w = P - q
+        cosb = np.abs((w * bone.normals[fi]).sum(1)) / np.maximum(np.linalg.norm(w, axis=1),
+                                                                    1e-300)
+        cov = (d < 1e-6) | (cosb > 0.9)
+        self.uncovered = ~cov
+        if cov.all():
+            return q
+        if not cov.any():
+            raise MeshError(f"{self.t.name}: the bone surface lies under none of the articular "
+                            f"sheet's nodes (wrong bone surface?)")
+        t = _harmonic_extend(self.A_top, d, cov)
+        return np.where(cov[:, None], q, P - t[:, None] * nn)
 
     def projector(self):
         """A projector for :func:`smooth`: top / bottom faces slide on their parts, rims on
@@ -1441,10 +1555,18 @@ class _ColumnFit:
         menisci)."""
         rim = self.rim_col
         T = self.cols[:, -1]; B = self.cols[:, 0]
+        unc = self.uncovered
         g = {"top": (T[~rim], self.top_surf.closest), "top_rim": (T[rim], self.top_rim.closest),
-             "bottom": (B[~rim], self.bot_surf.closest)}
-        g["bottom_rim"] = (B[rim], self.bot_rim.closest if self.bot_rim is not None
+             "bottom": (B[~rim & ~unc], self.bot_surf.closest)}
+        g["bottom_rim"] = (B[rim & ~unc], self.bot_rim.closest if self.bot_rim is not None
                            else self.bot_surf.closest)
+        if unc.any():  # deep nodes past the end of the bone slide on the extrapolated deep face
+            bot = TOP_BOTTOM[self.t.kind][1]
+            q = self.topo.faces[bot]
+            un = np.zeros(self.topo.n, bool); un[B[unc]] = True
+            q = q[un[q].any(1)]
+            V, F = _quads_to_tris(self._X_fit, q)
+            g["bottom_extrapolated"] = (B[unc], Surface(V, F).closest)
         if self.side_surf is not None and self.project_side and self.cols.shape[1] > 2:
             g["side"] = (self.cols[rim, 1:-1].ravel(), self.side_surf.closest)
         pr = _Projector.__new__(_Projector)

@@ -395,6 +395,7 @@ def sheet_template(name: str, radius: float, width_ml: float, arc_deg: float, th
     if notch_ml > 0 and notch_arc_deg > 0:
         ec = nodes[elements].mean(axis=1) - np.asarray(centre, float)
         ang = np.rad2deg(np.arctan2(ec[:, 1], ec[:, 0]))
+        ang = np.where(ang > 60.0 + 1e-9, ang - 360.0, ang)  # unwrapped: the arc runs 60 -> 60-arc
         keep = ~((np.abs(ec[:, 2]) < notch_ml / 2) & (ang < 60.0 - arc_deg + notch_arc_deg))
         elements = elements[keep]
         used, inv = np.unique(elements, return_inverse=True)

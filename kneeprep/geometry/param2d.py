@@ -1,0 +1,222 @@
+"""Disk parametrisation of open sheets, used to place a template's face on an open target sheet.
+
+Both the target sheet (triangles) and the template face (quads, already roughly registered to
+the sheet) are mapped to the unit disk by a discrete harmonic map (cotangent weights clamped
+positive, so by Tutte/Floater's theorem the map of a disk-like mesh onto a convex boundary is
+one-to-one; Floater 1997, Comput. Aided Geom. Des. 14:231-250), with the same boundary
+correspondence: points of the template rim are matched to the sheet's boundary loop by
+arc length between anchor points (rim nodes whose closest loop points keep the cyclic order).
+Each template node then takes the 3D point of the sheet at its disk position (barycentric
+interpolation in the sheet's disk triangulation), so the face lands on the sheet exactly and its
+rim on the sheet's boundary, without the folds a closest-point projection makes where the
+sheet and the template differ in shape (femoral notch, trochlea).
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+
+def _loops_from_edges(e: np.ndarray) -> list[np.ndarray]:
+    """Ordered vertex loops of a set of boundary edges (k, 2) (each vertex in two edges)."""
+    nb: dict[int, list[int]] = {}
+    for a, b in e:
+        nb.setdefault(int(a), []).append(int(b)); nb.setdefault(int(b), []).append(int(a))
+    seen: set[int] = set()
+    loops = []
+    for start in nb:
+        if start in seen:
+            continue
+        loop = [start]; seen.add(start); prev = None; cur = start
+        while True:
+            nxt = [v for v in nb[cur] if v != prev and (v not in seen or v == start)]
+            if not nxt or nxt[0] == start:
+                break
+            prev, cur = cur, nxt[0]
+            loop.append(cur); seen.add(cur)
+        loops.append(np.array(loop, np.int64))
+    return loops
+
+
+def boundary_loop(faces: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+    """Ordered vertex indices of the longest boundary loop of a polygon mesh (faces (m, k))."""
+    k = faces.shape[1]
+    e = np.concatenate([faces[:, [i, (i + 1) % k]] for i in range(k)])
+    key = np.sort(e, axis=1)
+    u, c = np.unique(key, axis=0, return_counts=True)
+    loops = _loops_from_edges(u[c == 1])
+    if not loops:
+        raise ValueError("mesh has no boundary")
+
+    def length(lp):
+        return np.linalg.norm(vertices[np.roll(lp, -1)] - vertices[lp], axis=1).sum()
+    return max(loops, key=length)
+
+
+def fill_holes_fan(v: np.ndarray, f: np.ndarray):
+    """Close every boundary loop but the longest with a fan of triangles around a new vertex at
+    the loop's centroid (so the sheet is a disk for the parametrisation).  Returns
+    (vertices, faces, number of holes closed)."""
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    key = np.sort(e, axis=1)
+    u, c = np.unique(key, axis=0, return_counts=True)
+    loops = _loops_from_edges(u[c == 1])
+    if len(loops) <= 1:
+        return v, f, 0
+    length = [np.linalg.norm(v[np.roll(lp, -1)] - v[lp], axis=1).sum() for lp in loops]
+    outer = int(np.argmax(length))
+    # directed boundary edges (as they appear in the faces) give the fan its orientation
+    directed = {(int(a), int(b)) for a, b in e}
+    V = [v]; F = [f]; n = len(v)
+    for i, lp in enumerate(loops):
+        if i == outer or len(lp) < 3:
+            continue
+        nxt = np.roll(lp, -1)
+        # a boundary edge a->b used by a face: the fan uses b->a
+        fwd = (int(lp[0]), int(nxt[0])) in directed
+        V.append(v[lp].mean(0, keepdims=True))
+        fan = np.column_stack([nxt, lp, np.full(len(lp), n)]) if fwd else \
+            np.column_stack([lp, nxt, np.full(len(lp), n)])
+        F.append(fan); n += 1
+    return np.concatenate(V), np.concatenate(F), len(V) - 1
+
+
+def cotan_laplacian(v: np.ndarray, f: np.ndarray, floor: float = 1e-3) -> sp.csr_matrix:
+    """Symmetric weights (n, n) of the cotangent Laplacian, each clamped to >= ``floor`` x the
+    mean weight (positive weights keep the harmonic map one-to-one)."""
+    n = len(v)
+    rows, cols, w = [], [], []
+    for i in range(3):
+        a, b, c = f[:, i], f[:, (i + 1) % 3], f[:, (i + 2) % 3]
+        u1 = v[b] - v[a]; u2 = v[c] - v[a]
+        cot = (u1 * u2).sum(1) / np.maximum(np.linalg.norm(np.cross(u1, u2), axis=1), 1e-300)
+        rows += [b, c]; cols += [c, b]; w += [0.5 * cot, 0.5 * cot]
+    W = sp.coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(n, n)).tocsr()
+    W.sum_duplicates()
+    m = float(np.abs(W.data).mean()) if W.nnz else 1.0
+    W.data = np.maximum(W.data, floor * m)
+    return W
+
+
+def disk_map(v: np.ndarray, f: np.ndarray, loop: np.ndarray, s_loop: np.ndarray) -> np.ndarray:
+    """(n, 2) harmonic map of a triangle mesh to the unit disk; vertex ``loop[i]`` goes to the
+    angle 2 pi ``s_loop[i]``.  Vertices not connected to the loop stay at the origin."""
+    from scipy.sparse.linalg import spsolve
+    n = len(v)
+    W = cotan_laplacian(v, f)
+    uv = np.zeros((n, 2))
+    uv[loop] = np.column_stack([np.cos(2 * np.pi * s_loop), np.sin(2 * np.pi * s_loop)])
+    fixed = np.zeros(n, bool); fixed[loop] = True
+    used = np.zeros(n, bool); used[f.ravel()] = True
+    free = np.flatnonzero(~fixed & used)
+    if len(free):
+        L = (sp.diags(np.asarray(W.sum(1)).ravel()) - W).tocsr()
+        Lff = L[free][:, free].tocsc()
+        rhs = -(L[free][:, loop] @ uv[loop])
+        uv[free] = np.column_stack([spsolve(Lff, rhs[:, 0]), spsolve(Lff, rhs[:, 1])])
+    return uv
+
+
+def _cum_length(pts: np.ndarray) -> np.ndarray:
+    """Arc-length parameter in [0, 1) of the points of a closed polyline."""
+    seg = np.linalg.norm(np.roll(pts, -1, axis=0) - pts, axis=1)
+    s = np.r_[0.0, np.cumsum(seg)[:-1]]
+    return s / seg.sum()
+
+
+def _lis(seq: np.ndarray) -> np.ndarray:
+    """Indices of a longest strictly increasing subsequence of ``seq``."""
+    import bisect
+    tails, tails_i, prev = [], [], -np.ones(len(seq), np.int64)
+    for i, x in enumerate(seq):
+        j = bisect.bisect_left(tails, x)
+        if j == len(tails):
+            tails.append(x); tails_i.append(i)
+        else:
+            tails[j] = x; tails_i[j] = i
+        prev[i] = tails_i[j - 1] if j > 0 else -1
+    out = []
+    i = tails_i[-1] if tails_i else -1
+    while i >= 0:
+        out.append(i); i = prev[i]
+    return np.array(out[::-1], np.int64)
+
+
+def rim_correspondence(rim_pts: np.ndarray, loop_pts: np.ndarray) -> tuple[np.ndarray, dict]:
+    """Loop parameter (k,) in [0, 1) of each template rim point (ordered loop (k, 3)) on the
+    target boundary loop (ordered (l, 3)): anchors = rim points whose closest loop points keep
+    the cyclic order (longest increasing run, either orientation), the rest by template arc
+    length between anchors."""
+    s_loop = _cum_length(loop_pts)
+    tree = cKDTree(loop_pts)
+    # closest loop vertex parameter (a dense loop: vertex spacing << rim spacing)
+    _, j = tree.query(rim_pts)
+    s = s_loop[j]
+    best = None
+    n = len(rim_pts)
+    for sign in (1.0, -1.0):
+        sq = (sign * (s - s[0])) % 1.0
+        for start in range(0, n, max(1, n // 16)):
+            # re-base the cycle at ``start`` so a wrong first anchor does not spoil the run
+            order = np.roll(np.arange(n), -start)
+            q = (sq[order] - sq[start]) % 1.0
+            keep = _lis(q)
+            if best is None or len(keep) > len(best[3]):
+                best = (sign, start, order, keep, q, sq)
+    sign, start, order, keep, q, sq = best
+    t_rim = _cum_length(rim_pts)
+    ta = (t_rim[order[keep]] - t_rim[start]) % 1.0
+    qa = q[keep]
+    xp = np.r_[ta[-1] - 1.0, ta, ta[0] + 1.0]
+    fp = np.r_[qa[-1] - 1.0, qa, qa[0] + 1.0]
+    out = np.interp((t_rim - t_rim[start]) % 1.0, xp, fp)
+    s_final = (s[0] + sign * (out + sq[start])) % 1.0
+    return s_final, dict(n_anchors=int(len(keep)), n_rim=int(n), reversed=bool(sign < 0))
+
+
+def locate(uv: np.ndarray, f: np.ndarray, q: np.ndarray, k: int = 24):
+    """Triangle and barycentric coordinates of 2D points q (p, 2) in the 2D triangulation
+    (uv (n, 2), f (m, 3)); a point outside every candidate triangle gets the candidate with the
+    least-negative barycentric coordinate, clamped."""
+    tri = uv[f]
+    cen = tri.mean(1)
+    tree = cKDTree(cen)
+    k = min(k, len(f))
+    _, idx = tree.query(q, k=k)
+    idx = idx.reshape(len(q), -1)
+    a = tri[idx, 0]; b = tri[idx, 1]; c = tri[idx, 2]
+    v0 = b - a; v1 = c - a; v2 = q[:, None, :] - a
+    den = v0[..., 0] * v1[..., 1] - v1[..., 0] * v0[..., 1]
+    den = np.where(np.abs(den) > 1e-300, den, 1e-300)
+    l1 = (v2[..., 0] * v1[..., 1] - v1[..., 0] * v2[..., 1]) / den
+    l2 = (v0[..., 0] * v2[..., 1] - v2[..., 0] * v0[..., 1]) / den
+    l0 = 1 - l1 - l2
+    lam = np.stack([l0, l1, l2], -1)
+    score = lam.min(-1)
+    j = score.argmax(1)
+    r = np.arange(len(q))
+    bary = np.clip(lam[r, j], 0, None)
+    bary /= bary.sum(1, keepdims=True)
+    return idx[r, j], bary, score[r, j]
+
+
+def map_face_onto_sheet(sheet_v: np.ndarray, sheet_f: np.ndarray, X: np.ndarray,
+                        quads: np.ndarray) -> tuple[np.ndarray, dict]:
+    """New positions (n, 3) of the nodes of a quad face (``quads`` (q, 4) into X (n, 3), a disk)
+    on the open sheet (``sheet_v`` (nv, 3) mm, ``sheet_f`` (m, 3)); rows of nodes not in
+    ``quads`` are returned unchanged.  Returns (positions, info)."""
+    sheet_v, sheet_f, n_holes = fill_holes_fan(sheet_v, sheet_f)
+    loop_t = boundary_loop(sheet_f, sheet_v)
+    rim = boundary_loop(quads, X)
+    s_rim, info = rim_correspondence(X[rim], sheet_v[loop_t])
+    uv_t = disk_map(sheet_v, sheet_f, loop_t, _cum_length(sheet_v[loop_t]))
+    tri = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    uv_q = disk_map(X, tri, rim, s_rim)
+    nodes = np.unique(quads)
+    fi, bary, score = locate(uv_t, sheet_f, uv_q[nodes])
+    out = X.copy()
+    out[nodes] = np.einsum("pk,pkd->pd", bary, sheet_v[sheet_f[fi]])
+    info.update(n_outside=int((score < -1e-9).sum()), n_holes_filled=n_holes)
+    return out, info

@@ -1,0 +1,102 @@
+"""Tests of kneeprep.geometry.param2d (disk parametrisation used on open articular sheets)."""
+import numpy as np
+
+from kneeprep.geometry import morph as M
+from kneeprep.geometry import param2d as P
+
+
+def _grid_tris(n, size=10.0):
+    u = np.linspace(0, size, n + 1)
+    U, V = np.meshgrid(u, u)
+    v = np.column_stack([U.ravel(), V.ravel(), np.zeros(U.size)])
+    i = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    f = np.concatenate([np.stack([i[:-1, :-1], i[:-1, 1:], i[1:, 1:]], -1).reshape(-1, 3),
+                        np.stack([i[:-1, :-1], i[1:, 1:], i[1:, :-1]], -1).reshape(-1, 3)])
+    return v, f
+
+
+def _grid_quads(m, lo, hi):
+    w = np.linspace(lo, hi, m + 1)
+    A, B = np.meshgrid(w, w)
+    X = np.column_stack([A.ravel(), B.ravel(), np.zeros(A.size)])
+    i = np.arange((m + 1) ** 2).reshape(m + 1, m + 1)
+    q = np.stack([i[:-1, :-1], i[:-1, 1:], i[1:, 1:], i[1:, :-1]], -1).reshape(-1, 4)
+    return X, q
+
+
+def _quad_area_signs(Y, q):
+    a = Y[q]
+    return np.cross(a[:, 1] - a[:, 0], a[:, 3] - a[:, 0])[:, 2]
+
+
+def test_disk_map_is_one_to_one_and_on_the_circle():
+    v, f = _grid_tris(20)
+    loop = P.boundary_loop(f, v)
+    assert len(loop) == 80
+    uv = P.disk_map(v, f, loop, P._cum_length(v[loop]))
+    assert np.allclose(np.linalg.norm(uv[loop], axis=1), 1.0)
+    a = uv[f]
+    cr = np.cross(np.c_[a[:, 1] - a[:, 0], np.zeros(len(f))], np.c_[a[:, 2] - a[:, 0], np.zeros(len(f))])[:, 2]
+    assert (cr > 0).all() or (cr < 0).all()  # no flipped triangle
+
+
+def test_square_grid_fills_the_square_sheet():
+    """A smaller grid registered inside a square sheet is spread over the whole sheet: its rim on
+    the sheet boundary, corners (anchors) at the sheet's corners, no quad flipped, exactly on z=0."""
+    v, f = _grid_tris(30)
+    X, q = _grid_quads(8, 1.0, 9.0)
+    Y, info = P.map_face_onto_sheet(v, f, X, q)
+    assert info["n_anchors"] >= 0.9 * info["n_rim"]
+    assert np.allclose(Y[:, 2], 0.0)
+    assert np.allclose(Y[:, :2].min(0), 0.0, atol=1e-9) and np.allclose(Y[:, :2].max(0), 10.0)
+    s = _quad_area_signs(Y, q)
+    assert (s > 0).all()
+    # a symmetric problem has a symmetric answer: the middle node goes to the middle
+    assert np.allclose(Y[40, :2], [5.0, 5.0], atol=1e-6)
+
+
+def test_sheet_with_a_hole_is_closed_for_the_map():
+    v, f = _grid_tris(30)
+    c = v[f].mean(1)
+    keep = np.linalg.norm(c[:, :2] - 5.0, axis=1) > 1.5  # a round hole in the middle
+    used, inv = np.unique(f[keep], return_inverse=True)
+    v2, f2 = v[used], inv.reshape(-1, 3)
+    V, F, n = P.fill_holes_fan(v2, f2)
+    assert n == 1 and len(V) == len(v2) + 1
+    e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    _, cnt = np.unique(e, axis=0, return_counts=True)
+    assert (cnt == 1).sum() == 120  # only the outer square boundary is left
+    X, q = _grid_quads(10, 1.0, 9.0)
+    Y, info = P.map_face_onto_sheet(v2, f2, X, q)
+    assert info["n_holes_filled"] == 1
+    assert (_quad_area_signs(Y, q) > 0).all()
+
+
+def test_rim_correspondence_survives_a_reversed_loop():
+    t = np.linspace(0, 1, 40, endpoint=False)
+    loop = np.column_stack([np.cos(2 * np.pi * t), np.sin(2 * np.pi * t), 0 * t])[::-1]
+    r = np.linspace(0, 1, 12, endpoint=False) + 0.01
+    rim = 0.9 * np.column_stack([np.cos(2 * np.pi * r), np.sin(2 * np.pi * r), 0 * r])
+    s, info = P.rim_correspondence(rim, loop)
+    assert info["reversed"] and info["n_anchors"] == 12
+    ang = np.angle(np.exp(2j * np.pi * s) * 1.0)
+    # loop parameter s walks the reversed loop: angle = -2 pi s (+ start); differences match
+    d = np.diff(np.unwrap(-ang))
+    assert np.allclose(d, 2 * np.pi / 12, atol=2 * np.pi / 40)
+
+
+def test_sheet_volume_and_coverage_with_extrapolated_thickness():
+    """A 10 x 10 mm sheet 2 mm above a bone plane that covers only half of it: the covered half is
+    found, and the volume counts the other half at the thickness extended from the covered one
+    (analytic: 10 x 10 x 2 = 200 mm^3)."""
+    v, f = _grid_tris(20)
+    sheet = M.Surface(v + [0.0, 0.0, 2.0], f)
+    bv, bf = _grid_tris(10, 10.0)
+    bv = bv * [0.5, 1.0, 1.0]  # bone plane x in [0, 5]
+    bone = M.Surface(bv, bf)
+    cov, _, d = M.sheet_coverage(sheet, bone)
+    # covered: the closest bone point is a foot point (offset within 26 deg of the normal), so
+    # an overhang up to 2 mm x tan(26 deg) = 0.97 mm still counts as covered
+    assert cov[sheet.v[:, 0] <= 5.0].all() and not cov[sheet.v[:, 0] > 6.0].any()
+    assert np.allclose(d[sheet.v[:, 0] <= 5.0], 2.0)
+    assert abs(M.sheet_volume(sheet, bone) - 200.0) < 1e-6
