@@ -205,3 +205,83 @@ def test_atlas_slack_lengths_use_the_atlas_reference_pose():
     model2, _ = build_model(moved, ligaments=LigamentsParams(structures=structures, atlas_reference_pose=False))
     for s in model2.springs:  # the naive alternative: reference strains imposed at the imaged pose
         assert spring_strain(s) == pytest.approx(rows[s.name].reference_strain, abs=1e-9)
+
+
+# --- atlas mapping onto bones cropped by the field of view -------------------------------------
+_SCAN = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # anatomical -> LPS (supine knee)
+
+
+def _rigid(angles_deg, shift):
+    from scipy.spatial.transform import Rotation
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", angles_deg, degrees=True).as_matrix() @ _SCAN
+    T[:3, 3] = shift
+    return T
+
+
+def _voxel_surface(vertices, faces, pitch=0.7, z_min=-np.inf):
+    """The surface a segmentation would give: the solid voxelised on an axis-aligned grid, the
+    voxels below z_min removed (an image field of view), meshed by kneeprep.geometry.surfaces."""
+    import SimpleITK as sitk
+    import trimesh
+
+    from kneeprep.geometry.surfaces import label_to_surface
+    vg = trimesh.Trimesh(vertices, faces).voxelized(pitch).fill()
+    a = vg.matrix.astype(np.uint8)
+    origin = vg.transform[:3, 3]
+    a[:, :, origin[2] + pitch * np.arange(a.shape[2]) < z_min] = 0
+    img = sitk.GetImageFromArray(np.ascontiguousarray(a.transpose(2, 1, 0)))
+    img.SetSpacing((pitch,) * 3)
+    img.SetOrigin(tuple(float(x) for x in origin))
+    return label_to_surface(img, 1)
+
+
+def _tibial_attachments():
+    from kneeprep.model.library import read_ligament_table
+    return np.array([r.point_b if r.body_b == "tibia" else r.point_a for r in read_ligament_table()
+                     if "tibia" in (r.body_a, r.body_b)])
+
+
+def test_atlas_onto_itself_is_exact():
+    """Mapping the atlas onto a rigidly moved copy of itself returns the moved attachments to
+    1e-6 mm (the closest points become the moved vertices themselves)."""
+    from kneeprep.model.library import AtlasRegistration, lenhart2015_atlas_bones
+    from kneeprep.model.model import TriSurface
+    bones = lenhart2015_atlas_bones()
+    T = _rigid([8, -12, 15], [-70.0, -5.0, 10.0])
+    moved = {b: TriSurface(s.vertices @ T[:3, :3].T + T[:3, 3], s.faces) for b, s in bones.items()}
+    reg = AtlasRegistration(moved, "right", atlas_surfaces=bones)
+    pts = _tibial_attachments()
+    Tt, rms = reg("tibia")
+    assert rms < 1e-6
+    err = np.linalg.norm(pts @ Tt[:3, :3].T + Tt[:3, 3] - (pts @ T[:3, :3].T + T[:3, 3]), axis=1)
+    assert err.max() < 1e-6, err.max()
+
+
+def test_crop_caps_found_only_on_cut_bones():
+    from kneeprep.model.library import crop_caps, lenhart2015_atlas_bones
+    bones = lenhart2015_atlas_bones()
+    tib = bones["tibia"]
+    caps = crop_caps(tib)            # the atlas tibia itself ends in a cut shaft (y = -103.8 mm)
+    v = tib.vertices
+    assert caps.any() and np.all(v[caps, 1] < v[:, 1].min() + 2.0 + 1e-9)
+    assert not crop_caps(bones["patella"]).any() and not crop_caps(bones["femur"]).any()
+
+
+def test_atlas_mapping_onto_a_tibia_cropped_by_the_field_of_view():
+    """The sample-knee failure: a tibia cut 43 mm below its top by the image field of view
+    (segmented, with a flat lid) against the 87 mm atlas tibia.  Matching all points (the old
+    ICP) lays the atlas sideways (attachments ~40 mm off); with the crop caps excluded the
+    tibial attachments land within 1.5 mm of where the known motion puts them (voxels 0.7 mm)."""
+    from kneeprep.model.library import AtlasRegistration, lenhart2015_atlas_bones
+    bones = lenhart2015_atlas_bones()
+    T = _rigid([8, -12, 15], [-70.0, -5.0, 10.0])
+    tib = bones["tibia"]
+    spec = _voxel_surface(tib.vertices @ T[:3, :3].T + T[:3, 3], tib.faces, z_min=-48.0)
+    assert np.ptp(spec.vertices[:, 2]) < 45.0          # really cropped (the atlas tibia is 87 mm long)
+    reg = AtlasRegistration({"tibia": spec}, "right", atlas_surfaces=bones)
+    Tt, rms = reg("tibia")
+    pts = _tibial_attachments()
+    err = np.linalg.norm(pts @ Tt[:3, :3].T + Tt[:3, 3] - (pts @ T[:3, :3].T + T[:3, 3]), axis=1)
+    assert err.max() < 1.5, err.max()
+    assert reg.info["tibia"]["specimen_cap_vertices"] > 0

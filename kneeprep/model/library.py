@@ -187,24 +187,81 @@ def structure_of_group(group: str, point_a: np.ndarray, body_a: str, point_b: np
 
 
 # ---------------------------------------------------------------------------
+def crop_caps(surface, *, axes=None, band: float = 0.5, angle_tol_deg: float = 5.0, min_area: float = 150.0,
+              margin: float = 2.0) -> np.ndarray:
+    """Vertices on the flat caps where a surface was cut by an image field of view.
+
+    A bone segmented from an image that crops it gets a flat lid on the boundary plane of the
+    grid; those vertices are not bone surface and must not take part in a registration.  A cap is
+    found at an extreme of the surface along each of ``axes`` (the image grid axes; default the
+    model-frame axes): the faces within ``band`` of the extreme whose normal is within
+    ``angle_tol_deg`` of that axis must cover at least ``min_area``.  A natural bone end is curved,
+    so its extreme band is a small patch (a sphere of radius 40 mm gives 2 pi R band = 126 mm^2 at
+    0.5 mm), far below the 300-1200 mm^2 of a cut shaft.
+
+    Parameters
+    ----------
+    surface : TriSurface (vertices (n, 3) mm, faces (m, 3)).
+    axes : (3, 3) columns = grid directions in the model frame, or None (identity).
+    band, margin : mm; vertices within ``margin`` of a cap plane are flagged (the cap's rounded rim).
+    Returns
+    -------
+    (n,) bool mask of cap vertices (all False when no cap is found).
+    """
+    v = np.asarray(surface.vertices, float)
+    f = np.asarray(surface.faces, dtype=np.int64)
+    A = np.eye(3) if axes is None else np.asarray(axes, float)
+    tri = v[f]
+    cr = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area2 = np.linalg.norm(cr, axis=1)
+    ok = area2 > 0
+    nrm = np.zeros_like(cr)
+    nrm[ok] = cr[ok] / area2[ok, None]
+    cen = tri.mean(axis=1)
+    cos_tol = np.cos(np.radians(angle_tol_deg))
+    mask = np.zeros(len(v), bool)
+    for k in range(3):
+        a = A[:, k] / np.linalg.norm(A[:, k])
+        pv, pc, na = v @ a, cen @ a, nrm @ a
+        for sgn, ext in ((1.0, pv.max()), (-1.0, pv.min())):
+            flat = (sgn * (pc - ext) > -band) & (sgn * na > cos_tol)
+            if 0.5 * area2[flat].sum() >= min_area:
+                mask |= sgn * (pv - ext) > -margin
+    return mask
+
+
 def register_bone(atlas_vertices, specimen_vertices, *, initial=None, max_iterations: int = 60,
-                  sample: int = 4000, seed: int = 0) -> tuple[np.ndarray, float]:
-    """Rigid ICP of an atlas bone surface onto a specimen bone surface.
+                  sample: int = 4000, seed: int = 0, specimen_exclude=None, trim: float = 0.9,
+                  tolerance: float = 1e-7) -> tuple[np.ndarray, float]:
+    """Rigid trimmed ICP of an atlas bone surface onto a specimen bone surface.
+
+    Each iteration pairs every (sampled) atlas point with its closest specimen vertex, drops the
+    pairs whose specimen vertex is excluded (``specimen_exclude``: the crop caps of a bone cut by
+    the field of view, so the part of the atlas beyond the cut pairs with nothing - the
+    boundary-rejection rule of Turk & Levoy 1994, SIGGRAPH, "Zippered polygon meshes"), keeps the
+    ``trim`` fraction of the rest with the smallest distances (partial overlap), and solves the
+    best rigid motion of the pairs in closed form (SVD, Arun et al. 1987).
 
     Parameters
     ----------
     atlas_vertices : (n, 3) mm, atlas frame.
     specimen_vertices : (m, 3) mm, specimen/model frame.
-    initial : (4, 4) optional starting transform; default aligns the centroids and principal
-        axes is NOT attempted (bones are assumed roughly pre-aligned, e.g. same anatomical
-        convention); centroids are aligned.
+    initial : (4, 4) optional starting transform atlas -> specimen; default aligns the centroids.
+    specimen_exclude : (m,) bool, optional; specimen vertices that may not be matched.
+    trim : fraction of the remaining pairs kept (by distance).
+    tolerance : relative change of the RMS at which the iteration stops.
+
     Returns
     -------
-    T : (4, 4) atlas -> specimen transform; rms : float RMS closest-point distance [mm].
+    T : (4, 4) atlas -> specimen transform; rms : float RMS distance of the kept pairs [mm].
     """
     from scipy.spatial import cKDTree
     A = np.asarray(atlas_vertices, float)
     B = np.asarray(specimen_vertices, float)
+    if specimen_exclude is not None:
+        B = B[~np.asarray(specimen_exclude, bool)]
+    if len(B) < 3 or len(A) < 3:
+        raise KneeprepError("register_bone: fewer than 3 usable points")
     rng = np.random.default_rng(seed)
     if len(A) > sample:
         A = A[rng.choice(len(A), sample, replace=False)]
@@ -214,12 +271,22 @@ def register_bone(atlas_vertices, specimen_vertices, *, initial=None, max_iterat
         T = np.asarray(initial, float).copy()
     else:
         T[:3, 3] = B.mean(axis=0) - A.mean(axis=0)
+    excl_tree = None
+    if specimen_exclude is not None and np.any(specimen_exclude):
+        excl_tree = cKDTree(np.asarray(specimen_vertices, float)[np.asarray(specimen_exclude, bool)])
     prev = np.inf
     rms = np.inf
     for _ in range(max_iterations):
         X = A @ T[:3, :3].T + T[:3, 3]
         d, idx = tree.query(X)
-        keep = d <= np.percentile(d, 90)  # trim outliers (partial overlap)
+        use = np.ones(len(X), bool)
+        if excl_tree is not None:  # an atlas point nearer to a cap than to real bone lies beyond the cut
+            de, _ = excl_tree.query(X)
+            use = d <= de
+        if use.sum() < 3:
+            raise KneeprepError("register_bone: no atlas point overlaps the specimen bone")
+        thr = np.quantile(d[use], trim)
+        keep = use & (d <= thr)
         P, Q = X[keep], B[idx[keep]]
         pc, qc = P.mean(axis=0), Q.mean(axis=0)
         U, _, Vt = np.linalg.svd((P - pc).T @ (Q - qc))
@@ -230,10 +297,29 @@ def register_bone(atlas_vertices, specimen_vertices, *, initial=None, max_iterat
         step[:3, 3] = qc - R @ pc
         T = step @ T
         rms = float(np.sqrt(np.mean(d[keep] ** 2)))
-        if abs(prev - rms) < 1e-5 * max(rms, 1e-3):
+        if abs(prev - rms) <= tolerance * max(rms, 1e-3):
             break
         prev = rms
     return T, rms
+
+
+def overlap_score(T, atlas_vertices, specimen_vertices, specimen_exclude=None, clip: float = 5.0) -> float:
+    """Two-way truncated fit error of an atlas -> specimen transform [mm^2] (lower is better).
+
+    Mean of min(d, clip)^2 over the atlas points that face real specimen bone (not a crop cap)
+    and over the specimen's non-cap vertices against the moved atlas.  Unlike the RMS of the
+    pairs an ICP kept, it cannot be lowered by fitting only a part of either bone: points left
+    without a partner cost clip^2."""
+    from scipy.spatial import cKDTree
+    A = np.asarray(atlas_vertices, float) @ T[:3, :3].T + T[:3, 3]
+    B = np.asarray(specimen_vertices, float)
+    ex = np.zeros(len(B), bool) if specimen_exclude is None else np.asarray(specimen_exclude, bool)
+    d, idx = cKDTree(B).query(A)
+    use = ~ex[idx]
+    s_a = np.mean(np.minimum(d[use], clip) ** 2) if use.any() else clip ** 2
+    d2, _ = cKDTree(A).query(B[~ex])
+    s_b = np.mean(np.minimum(d2, clip) ** 2) if len(d2) else clip ** 2
+    return float(0.5 * (s_a + s_b))
 
 
 # ---------------------------------------------------------------------------
@@ -258,21 +344,46 @@ def _candidates(A: np.ndarray, B: np.ndarray, mirror: bool) -> list[np.ndarray]:
     return out
 
 
-def register_bone_robust(atlas_vertices, specimen_vertices, mirror: bool = False) -> tuple[np.ndarray, float]:
-    """ICP from several initial orientations (see :func:`_candidates`); the lowest RMS wins.
-    ``mirror``: the specimen is the other side (left vs the right atlas): the result includes
-    the reflection z -> -z of the atlas."""
+def register_bone_robust(atlas_vertices, specimen_vertices, mirror: bool = False, *, specimen_exclude=None,
+                         atlas_exclude=None, rotations=None, shifts=(-20.0, 0.0, 20.0)) -> tuple[np.ndarray, float]:
+    """ICP from several starts; the start whose converged fit has the lowest
+    :func:`overlap_score` wins.
+
+    Starts: the rotations of :func:`_candidates` (identity, anatomical -> LPS, principal axes)
+    plus ``rotations`` (e.g. from landmark frames), each with the centroids aligned and then
+    shifted by ``shifts`` [mm] along the atlas long axis (y) carried by the rotation (a bone cropped
+    by the field of view has its centroid off the atlas's).  ``mirror``: the specimen is the other
+    side (left vs the right atlas): the result includes the reflection z -> -z of the atlas.
+    ``specimen_exclude`` / ``atlas_exclude``: (n,) bool masks of crop-cap vertices (see
+    :func:`crop_caps`) left out of the matching.
+
+    Returns
+    -------
+    T : (4, 4) atlas -> specimen; rms : RMS of the final ICP's kept pairs [mm].
+    """
     A = np.asarray(atlas_vertices, float)
+    if atlas_exclude is not None:
+        A = A[~np.asarray(atlas_exclude, bool)]
     B = np.asarray(specimen_vertices, float)
+    Bk = B if specimen_exclude is None else B[~np.asarray(specimen_exclude, bool)]
+    starts = list(_candidates(A, Bk, mirror)) + [np.asarray(R, float) for R in (rotations or [])]
+    rng = np.random.default_rng(1)
+    A_s = A[rng.choice(len(A), min(len(A), 1500), replace=False)]
+    B_s_idx = rng.choice(len(B), min(len(B), 3000), replace=False)
+    B_s = B[B_s_idx]
+    ex_s = None if specimen_exclude is None else np.asarray(specimen_exclude, bool)[B_s_idx]
     best = (None, np.inf)
-    for R in _candidates(A, B, mirror):  # short coarse runs pick the start
-        T0 = np.eye(4)
-        T0[:3, :3] = R
-        T0[:3, 3] = B.mean(0) - R @ A.mean(0)
-        T, rms = register_bone(A, B, initial=T0, max_iterations=15, sample=800)
-        if rms < best[1]:
-            best = (T, rms)
-    return register_bone(A, B, initial=best[0])
+    for R in starts:  # short coarse runs pick the start
+        for sh in shifts:
+            T0 = np.eye(4)
+            T0[:3, :3] = R
+            T0[:3, 3] = Bk.mean(0) - R @ A.mean(0) + sh * R[:, 1]
+            T, _ = register_bone(A_s, B, initial=T0, max_iterations=20, sample=800, specimen_exclude=specimen_exclude,
+                                 tolerance=1e-4)
+            s = overlap_score(T, A_s, B_s, ex_s)
+            if s < best[1]:
+                best = (T, s)
+    return register_bone(A, B, initial=best[0], specimen_exclude=specimen_exclude)
 
 
 _LENHART_BONES = {"femur": "femur_subchondral_bone.stl", "tibia": "tibia.stl", "patella": "patella.stl"}
@@ -285,12 +396,20 @@ def lenhart2015_atlas_bones() -> dict:
 
 
 class AtlasRegistration:
-    """Lazy, cached atlas -> specimen rigid registrations per bone (ICP on the bone surfaces)."""
+    """Lazy, cached atlas -> specimen rigid registrations per bone (ICP on the bone surfaces).
 
-    def __init__(self, bones: dict, side: str, atlas_surfaces: dict | None = None):
+    Crop caps (:func:`crop_caps`) of both surfaces are left out of the matching, so a bone cut by
+    the image field of view is matched only where the two bones overlap.  ``frames``: optional
+    body -> (4, 4) specimen anatomical frame (e.g. from landmarks); its rotation, applied to the
+    atlas's own frame (identity for lenhart2015), is one more ICP start.  ``info`` records, per
+    bone, the cap vertex counts and the overlap score of the result."""
+
+    def __init__(self, bones: dict, side: str, atlas_surfaces: dict | None = None, frames: dict | None = None):
         self.bones, self.mirror = bones, side == "left"
         self._atlas = atlas_surfaces
+        self.frames = dict(frames or {})
         self.done: dict[str, tuple[np.ndarray, float]] = {}
+        self.info: dict[str, dict] = {}
 
     def __call__(self, body: str) -> tuple[np.ndarray, float]:
         if body not in self.done:
@@ -300,8 +419,18 @@ class AtlasRegistration:
                 raise KneeprepError(f"atlas mapping: atlas has no {body} surface")
             if body not in self.bones:
                 raise KneeprepError(f"atlas mapping: the specimen has no {body} bone surface")
-            self.done[body] = register_bone_robust(self._atlas[body].vertices, self.bones[body].vertices,
-                                                   mirror=self.mirror)
+            atlas, spec = self._atlas[body], self.bones[body]
+            ex_a, ex_s = crop_caps(atlas), crop_caps(spec)
+            rots = []
+            if body in self.frames:
+                R = np.asarray(self.frames[body], float)[:3, :3]
+                rots.append(R @ np.diag([1.0, 1.0, -1.0]) if self.mirror else R)
+            T, rms = register_bone_robust(atlas.vertices, spec.vertices, mirror=self.mirror, specimen_exclude=ex_s,
+                                          atlas_exclude=ex_a, rotations=rots)
+            self.done[body] = (T, rms)
+            self.info[body] = {"rms_mm": rms, "specimen_cap_vertices": int(ex_s.sum()),
+                               "atlas_cap_vertices": int(ex_a.sum()),
+                               "overlap_score_mm2": overlap_score(T, np.asarray(atlas.vertices)[~ex_a], spec.vertices, ex_s)}
         return self.done[body]
 
 
