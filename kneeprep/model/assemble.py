@@ -218,6 +218,8 @@ def build_model(surfaces: dict[str, TriSurface], *, name: str = "knee", side: st
     from .library import AtlasRegistration
     reg = AtlasRegistration({b.name: b.surfaces["bone"] for b in bodies}, side, atlas_surfaces)
     report["anatomical_frames"] = anatomical_frames(model, side, mats.anatomical_frames, landmarks, reg)
+    # landmark frames give the atlas ICP one more start (a cropped bone's principal axes mislead)
+    reg.frames.update({b.name: b.anatomical_frame for b in bodies if report["anatomical_frames"][b.name] == "landmarks"})
     for bname, F in mats.frames.items():
         F = np.asarray(F, float)
         if F.shape != (4, 4) or not np.allclose(F[:3, :3].T @ F[:3, :3], np.eye(3), atol=1e-6):
@@ -235,7 +237,7 @@ def build_model(surfaces: dict[str, TriSurface], *, name: str = "knee", side: st
         springs, snaps, skipped = ligament_springs(model, lig, landmarks, side=side, atlas_surfaces=atlas_surfaces,
                                                    registration=reg)
         report["skipped"] = skipped
-    report["atlas_registration"] = {b: {"T": T, "rms_mm": r} for b, (T, r) in reg.done.items()}
+    report["atlas_registration"] = {b: {"T": T, "rms_mm": r, **reg.info.get(b, {})} for b, (T, r) in reg.done.items()}
     present = {b.name for b in bodies}
     springs = [s for s in springs if s.a.body in present and s.b.body in present]
     model.springs.extend(springs)
