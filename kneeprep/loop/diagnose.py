@@ -173,14 +173,23 @@ class _Evaluator:
             out.append(sim)
         return out
 
+    def seed(self, model_effects, sim: dict) -> None:
+        """Store a simulation made elsewhere (counted as a run)."""
+        with self._lock:
+            self._cache[self._key(model_effects)] = sim
+            self.n_runs += 1
+
     def one(self, effects):
         return self.many([effects])[0]
 
 
 def diagnose(simulate: Callable[[list], dict], trials: list[Trial], candidates: list[Effect],
              settings: LoopSettings | None = None, map_fn: Callable | None = None,
-             progress: Callable[[str], None] | None = None) -> dict:
+             progress: Callable[[str], None] | None = None, base_sim: dict | None = None) -> dict:
     """Rank the candidates, add the effects the data call for, report before/after.
+
+    ``base_sim``: the simulation without effects (``simulate([])``) when the caller has
+    it already (it is then not run again; it counts in ``n_simulations``).
 
     Returns a dict with keys ``rounds`` (per round: ranked candidates), ``effects_added``
     (list of {name, target, params}), ``before`` and ``after`` (trial_stats),
@@ -193,6 +202,8 @@ def diagnose(simulate: Callable[[list], dict], trials: list[Trial], candidates: 
     if not fit:
         raise ValueError("diagnose: at least one trial must have role 'fit'")
     ev = _Evaluator(simulate, map_fn)
+    if base_sim is not None:
+        ev.seed([], base_sim)
     added: list[tuple[Effect, np.ndarray]] = []
     base_sim = ev.one([])
     before = trial_stats(base_sim, trials)

@@ -43,6 +43,10 @@ class CaseSimulator:
     cycles: dict[str, tuple[float, float]] | None = None  # trial -> (start_s, period_s)
 
     def __call__(self, effects) -> dict[str, dict]:
+        return self.trial_tables(self.case_tables(effects))
+
+    def case_tables(self, effects) -> dict[str, dict]:
+        """One solver run per case with ``effects`` applied: case name -> kinematics table."""
         from ..post.tables import kinematics_table
         from ..solver.run import run_model
         tables = {}
@@ -52,6 +56,10 @@ class CaseSimulator:
             if not res.complete:
                 raise KneeprepError(f"loop: simulation of case {case!r} did not complete: {res.message}")
             tables[case] = apply_output_effects(kinematics_table(m, res, self.side), effects)
+        return tables
+
+    def trial_tables(self, tables: dict[str, dict]) -> dict[str, dict]:
+        """Per-trial tables from the case tables (cycle trials cut to their cycle, with cycle_pct)."""
         out = {}
         for t, c in self.trial_cases.items():
             tab = tables[c]
@@ -163,17 +171,16 @@ def run_loop(models: dict[str, Model], entries: list, side: str, out_dir: str | 
     ents = [_entry(e) for e in entries]
     cycles = {Path(e["path"]).name: (e["cycle_start_s"], e["cycle_period_s"]) for e in ents if e["align"] == "cycle"}
     sim = CaseSimulator(models, {Path(e["path"]).name: e["case"] for e in ents}, side, solver_options, cycles)
-    base_tables = {}
-    for case, model in models.items():
-        base_tables[case] = CaseSimulator({case: model}, {"_": case}, side, solver_options)([])["_"]
+    base_tables = sim.case_tables([])   # the un-modified model: checks, alignment and the diagnosis base
     trials, alignment = prepare_trials(ents, base_tables, side)
     first = next(iter(models.values()))
     cands = candidate_effects or all_candidates(first, candidate_names)
+    base_sim = sim.trial_tables(base_tables)
     if workers > 1:
         with ProcessPoolExecutor(workers) as pool:
-            rep = diagnose(sim, trials, cands, settings, map_fn=pool.map, progress=progress)
+            rep = diagnose(sim, trials, cands, settings, map_fn=pool.map, progress=progress, base_sim=base_sim)
     else:
-        rep = diagnose(sim, trials, cands, settings, progress=progress)
+        rep = diagnose(sim, trials, cands, settings, progress=progress, base_sim=base_sim)
     rep.pop("_added", None)
     curves = {"base": rep.pop("_base_sim"), "final": rep.pop("_final_sim"), "trials": trials}
     report = {
