@@ -22,7 +22,8 @@ FRAMES = {"pymskt": "LPS", "lenhart2015": "opensim"}
 # pairs are in docs/meshing.md (made with the same run_mesh)
 STRUCTS_OF = {"pymskt": ["medial_tibial_cartilage", "medial_meniscus", "femoral_cartilage",
                          "patellar_cartilage"],
-              "lenhart2015": ["patellar_cartilage", "lateral_meniscus", "lateral_tibial_cartilage"]}
+              "lenhart2015": ["patellar_cartilage", "lateral_meniscus", "lateral_tibial_cartilage",
+                              "femoral_cartilage"]}
 STRUCTS = sorted({s for v in STRUCTS_OF.values() for s in v})
 CHECKS = ["positive_jacobian", "min_scaled_jacobian", "scaled_jacobian_99pct", "aspect_ratio",
           "mean_distance", "max_distance", "volume"]
@@ -33,27 +34,32 @@ KNOWN_FAILING: dict = {
                                             "volume": "volume error -3.4 %"},
     ("pymskt", "medial_meniscus"): {"aspect_ratio": "max AR 10.2", "max_distance": "max 1.10 mm",
                                     "volume": "volume error -3.5 %"},
-    # positive Jacobians since the untangling step (13 and 25 inverted elements before)
+    # positive Jacobians since the untangling step; template notch no longer bridged (3672 el.)
     ("pymskt", "femoral_cartilage"): {
-        "min_scaled_jacobian": "min SJ 0.04", "scaled_jacobian_99pct": "1st percentile SJ 0.08",
-        "aspect_ratio": "max AR 78", "max_distance": "max 7.72 mm",
-        "volume": "volume error -2.4 %"},
+        "min_scaled_jacobian": "min SJ 0.000", "scaled_jacobian_99pct": "1st percentile SJ 0.04",
+        "aspect_ratio": "max AR 215", "max_distance": "max 3.33 mm",
+        "volume": "volume error -2.5 %"},
     ("pymskt", "patellar_cartilage"): {
         "min_scaled_jacobian": "min SJ 0.01", "scaled_jacobian_99pct": "1st percentile SJ 0.04",
         "aspect_ratio": "max AR 74", "max_distance": "max 2.60 mm",
         "volume": "volume error -6.4 %"},
     ("lenhart2015", "patellar_cartilage"): {
-        "aspect_ratio": "max AR 10.6", "max_distance": "max 0.68 mm",
-        "volume": "volume error -3.6 %"},
+        "aspect_ratio": "max AR 17.3", "max_distance": "max 0.72 mm",
+        "volume": "volume error -3.4 %"},
     ("lenhart2015", "lateral_meniscus"): {
         "min_scaled_jacobian": "min SJ 0.27", "scaled_jacobian_99pct": "1st percentile SJ 0.30",
         "aspect_ratio": "max AR 12.5", "max_distance": "max 0.68 mm",
         "volume": "volume error -4.4 %"},
-    # untangling: 72 -> 3 inverted elements (25 in the final mesh before it); the rest sit where
-    # the subchondral-bone sheet ends under the rim and the bottom nodes cannot slide further
+    # positive Jacobians since the deep face past the end of the subchondral-bone sheet follows
+    # the extended thickness (3 inverted elements before); volume: the rim sliver < 0.6 mm
+    # (2.4 % of the target volume) is not meshed
     ("lenhart2015", "lateral_tibial_cartilage"): {
-        "positive_jacobian": "3 inverted elements", "min_scaled_jacobian": "min SJ -0.05",
-        "scaled_jacobian_99pct": "1st percentile SJ 0.035", "aspect_ratio": "max AR 121"},
+        "min_scaled_jacobian": "min SJ 0.087", "aspect_ratio": "max AR 17.8",
+        "volume": "volume error -2.2 %"},
+    # positive Jacobians since the disk-map placement + deep-face extension (121 inverted before)
+    ("lenhart2015", "femoral_cartilage"): {
+        "min_scaled_jacobian": "min SJ 0.003", "scaled_jacobian_99pct": "1st percentile SJ 0.076",
+        "aspect_ratio": "max AR 95", "max_distance": "max 1.85 mm"},
 }
 
 

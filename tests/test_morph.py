@@ -138,3 +138,49 @@ def test_closest_point_matches_brute_force():
     allq = M.closest_on_triangles(p[:, None], tri[None, :, 0], tri[None, :, 1], tri[None, :, 2])
     dd = np.linalg.norm(allq - p[:, None], axis=2).min(1)
     assert np.allclose(d, dd, atol=1e-9)
+
+
+def test_target_far_smaller_than_template_is_rejected(plate):
+    """A target a fifth of the template's size (a wrong structure or a mis-scaled surface; not
+    a units slip) is refused by the scale check, naming the scale factors."""
+    v, f = _boundary_surface(plate)
+    with pytest.raises(MeshError, match=r"scale factors .* outside mesh.scale_range"):
+        M.morph_template(plate, TriSurface(0.2 * v, f), None, MeshParams(frame="opensim"))
+
+
+def test_open_sheet_past_the_end_of_the_bone(plate):
+    """Open articular sheet (the plate's articular face) over a bone sheet (its deep face) that
+    ends under the anterior third: the deep face there follows the thickness extended from where
+    the bone is, which for this constant-thickness plate is exact: volume = template volume,
+    deep nodes where the template's are, and a warning names the uncovered fraction."""
+    t = plate
+    qa = face_nodes(t.elements, t.surfaces["articular"])
+    qd = face_nodes(t.elements, t.surfaces["deep"])
+    fa = np.concatenate([qa[:, [0, 1, 2]], qa[:, [0, 2, 3]]])
+    cd = t.nodes[qd].mean(1)
+    qd0 = qd
+    qd = qd[cd[:, 0] < 6.0]  # the bone ends at x = 6 mm (anterior third uncovered)
+    fd = np.concatenate([qd[:, [0, 1, 2]], qd[:, [0, 2, 3]]])
+    used, inv = np.unique(fd, return_inverse=True)
+    bone = TriSurface(t.nodes[used], inv.reshape(-1, 3))
+    res = M.morph_template(t, TriSurface(t.nodes, fa), bone, MeshParams(frame="opensim"))
+    rep = res.report
+    assert rep["target_open_sheet"] and rep["quality"]["n_inverted"] == 0
+    frac = rep["distance_mm"]["sheet_area_fraction_without_bone"]
+    assert 0.1 < frac < 0.35
+    assert any("no bone under" in w for w in rep["warnings"])
+    v0 = M.hex_volume(t.nodes, t.elements)
+    # the target volume with the bone cut short equals the one with the whole deep face as bone
+    # (prisms along the vertex normals: +1.0 % on this domed plate in both cases)
+    used, inv = np.unique(np.concatenate([qd0[:, [0, 1, 2]], qd0[:, [0, 2, 3]]]), return_inverse=True)
+    full = M.sheet_volume(M.Surface(t.nodes, fa[:, ::-1] if rep["target_open_sheet"] else fa),
+                          M.Surface(t.nodes[used], inv.reshape(-1, 3)))
+    assert rep["volume_target_mm3"] == pytest.approx(full, rel=0.002)
+    assert rep["volume_mesh_mm3"] == pytest.approx(v0, rel=0.02)
+    deep = res.node_sets["deep"]
+    unc = deep[res.nodes[deep, 0] > 8.0]
+    # the uncovered deep nodes are 2.5 mm (the plate's thickness, a vertical offset of the domed
+    # faces) below the sheet, to within the 0.25 mm the extension along the smoothed articular
+    # normals of a domed plate allows (the bone-covered side has the same spread)
+    sheet = M.Surface(t.nodes, fa)
+    assert np.allclose(sheet.closest(res.nodes[unc])[1], 2.5, atol=0.25)

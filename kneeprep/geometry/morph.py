@@ -1566,7 +1566,8 @@ class _ColumnFit:
             un = np.zeros(self.topo.n, bool); un[B[unc]] = True
             q = q[un[q].any(1)]
             V, F = _quads_to_tris(self._X_fit, q)
-            g["bottom_extrapolated"] = (B[unc], Surface(V, F).closest)
+            ext = Surface(V, F)
+            g["bottom_extrapolated"] = (B[unc], ext.closest)
         if self.side_surf is not None and self.project_side and self.cols.shape[1] > 2:
             g["side"] = (self.cols[rim, 1:-1].ravel(), self.side_surf.closest)
         pr = _Projector.__new__(_Projector)
@@ -1577,7 +1578,26 @@ class _ColumnFit:
             nl = rc.shape[1] - 1
             fr = (np.arange(1, nl) / nl)[None, :, None]
 
-            def relayer(X, rc=rc, fr=fr):
+            if self.bot_rim is None:
+                # open sheet: a rim column's deep node stays under its top node (on the bone,
+                # or on the extrapolated deep face past the bone's end), so the side faces do
+                # not lean in as the deep rim would shrink under smoothing
+                rc_unc = unc[rim]
+                fns = [(np.flatnonzero(~rc_unc), self.bot_surf.closest)]
+                if rc_unc.any():
+                    fns.append((np.flatnonzero(rc_unc), ext.closest))
+                brim = set(B[rim].tolist())
+                for k in ("bottom_rim", "bottom_extrapolated"):
+                    if k in g:
+                        idx, fn = g[k]
+                        g[k] = (np.array([i for i in idx if i not in brim], np.int64), fn)
+            else:
+                fns = []
+
+            def relayer(X, rc=rc, fr=fr, fns=fns):
+                for sel, fn in fns:
+                    if len(sel):
+                        X[rc[sel, 0]] = fn(X[rc[sel, -1]])[0]
                 X[rc[:, 1:-1]] = X[rc[:, :1]] + fr * (X[rc[:, -1:]] - X[rc[:, :1]])
                 return X
             pr.post = relayer
