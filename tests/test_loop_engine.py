@@ -22,7 +22,7 @@ def _load(trial):
 
 def _simulate_params(p, trial):
     P = _load(trial)
-    k = p["kA"] * (P > 0) + p["kP"] * (P <= 0)
+    k = p["kA"] * (P > 0) + p["kP"] * (P <= 0) + p.get("k_men", 0.0)
     x = P / k + p["slack"] * np.sign(P)
     rot = 0.05 * P + p["offset_rot"]
     return {"time_s": T, "tf_anterior_mm": x + p["offset_x"], "tf_external_deg": rot}
@@ -46,6 +46,17 @@ CANDIDATES = [
     _eff("frame_offset_x", "offset_x", -5.0, 5.0, 0.0, "add", ("tf_anterior_mm",)),
     _eff("frame_offset_rot", "offset_rot", -5.0, 5.0, 0.0, "add", ("tf_external_deg",)),
 ]
+
+
+def _menisci(p, v, target):
+    """Discrete effect: a 'meniscus' present adds stiffness k_men [N/mm] in both directions
+    (prior 2..40: once present it cannot vanish)."""
+    assert "k_men" not in p, "a discrete effect is applied once"
+    return dict(p) | {"k_men": v[0]}
+
+
+MENISCI = Effect("menisci", "menisci present", (Param("k_men", "N/mm", 2.0, 40.0, 0.0, 1.0, start=10.0),),
+                 kind="model", acts_on=("tf_anterior_mm",), apply=_menisci, discrete=True)
 
 
 def simulate(effects):
@@ -137,3 +148,26 @@ def test_overlay_and_report_files(tmp_path):
     assert copy.data.surfaces.files["femur"] == (tmp_path / "f.stl").resolve()
     html = write_loop_html(tmp_path, json.loads(json.dumps(report)), curves).read_text()
     assert "acl_stiffness" in html and html.count("<img") == 2
+
+
+def test_discrete_effect_is_traced_with_its_switch_counted():
+    """A present/absent effect (menisci) with a parameter: named first, parameter recovered,
+    and its BIC change counts two parameters (the stiffness and the switch)."""
+    trials = _measured({"k_men": 15.0})
+    rep = diagnose(simulate, trials, CANDIDATES + [MENISCI], LoopSettings())
+    first = rep["effects_added"][0]
+    assert first["name"] == "menisci" and first["discrete"] is True
+    assert abs(first["params"]["k_men"] - 15.0) <= 1.5
+    cand = rep["rounds"][0]["candidates"][0]
+    assert cand["effect"] == "menisci" and cand["n_params"] == 2
+    n = 2 * T.size   # fitted residuals: anterior and external of trial a
+    assert cand["bic_change"] == pytest.approx(n * np.log(1.0 - cand["fit_explained_fraction"]) + 2 * np.log(n))
+    b = rep["before"]["b"]["dofs"]["tf_anterior_mm"]["rms"]
+    a = rep["after"]["b"]["dofs"]["tf_anterior_mm"]["rms"]
+    assert a <= 0.4 * b, (b, a)
+
+
+def test_discrete_effect_not_added_for_noise_only():
+    """With noise only, a discrete candidate (whose smallest setting is a real change) is not added."""
+    rep = diagnose(simulate, _measured({}), CANDIDATES + [MENISCI], LoopSettings(noise_level=0.0))
+    assert rep["effects_added"] == [], rep["effects_added"]

@@ -60,7 +60,7 @@ class LoopSettings:
     top_k: int = 3                # candidates refit nonlinearly per round
     max_effects: int = 3
     min_holdout_gain: float = 0.10  # added effect must cut held-out normalised RSS by this fraction
-    max_nfev: int = 40
+    max_nfev: int = 40            # simulations per nonlinear refit of a model effect at most (FD Jacobian included)
 
 
 @dataclass
@@ -76,7 +76,7 @@ class Candidate:
 
     def as_dict(self) -> dict:
         e = self.effect
-        d = {"effect": e.name, "target": e.target, "kind": e.kind,
+        d = {"effect": e.name, "target": e.target, "kind": e.kind, "discrete": e.discrete, "n_params": e.n_params,
              "params": {p.name: {"unit": p.unit, "prior": [p.lo, p.hi]} for p in e.params},
              "linear_estimate": dict(zip([p.name for p in e.params], map(float, self.linear_params))),
              "explained_fraction": float(self.linear_explained)}
@@ -110,6 +110,10 @@ def trial_stats(sim: dict[str, dict], trials: list[Trial]) -> dict:
         _, s_on, m_on = align(sim[t.name], t.measured(), by=t.align_by, dofs=t.dofs, trial=t.name)
         out[t.name] = {"role": t.role, "dofs": {d: stats(r).as_dict() for d, r in residual_table(s_on, m_on).items()}}
     return out
+
+
+class _BudgetSpent(Exception):
+    """A refit used its simulation budget (LoopSettings.max_nfev)."""
 
 
 def _bic(rss: float, n: int, p: int) -> float:
@@ -220,11 +224,15 @@ def diagnose(simulate: Callable[[list], dict], trials: list[Trial], candidates: 
         if norm_rms <= st.noise_level:
             rounds.append({"normalised_rms": norm_rms, "stopped": "residual at the noise level", "candidates": []})
             break
-        # 1. finite-difference sensitivities, all candidates in one parallel batch
+        # 1. finite-difference sensitivities, all candidates in one parallel batch; a discrete
+        #    effect is run switched on at its start values and the differences taken from there
         jobs, index = [], []
         for ci, eff in enumerate(remaining):
-            x0 = eff.null_values()
+            x0 = eff.start_values()
             lo, hi = eff.bounds()
+            if eff.discrete:
+                jobs.append(added + [(eff, x0)])
+                index.append((ci, -1, 0.0))
             for pi, p in enumerate(eff.params):
                 h = p.fd_step()
                 if x0[pi] + h > hi[pi]:
@@ -235,26 +243,36 @@ def diagnose(simulate: Callable[[list], dict], trials: list[Trial], candidates: 
                 index.append((ci, pi, h))
         sims = ev.many(jobs)
         J = {ci: np.zeros((n, len(e.params))) for ci, e in enumerate(remaining)}
+        r_at = {ci: r0 for ci in range(len(remaining))}  # residual where the linearisation is taken
         failed: dict[int, str] = {}
         for (ci, pi, h), sim in zip(index, sims):
+            if pi < 0:
+                if isinstance(sim, SimulationFailed):
+                    failed[ci] = sim.message
+                else:
+                    r_at[ci] = residual_vector(sim, fit, st)
+        for (ci, pi, h), sim in zip(index, sims):
+            if pi < 0 or ci in failed:
+                continue
             if isinstance(sim, SimulationFailed):
                 failed[ci] = sim.message
                 continue
-            J[ci][:, pi] = (residual_vector(sim, fit, st) - r0) / h
+            J[ci][:, pi] = (residual_vector(sim, fit, st) - r_at[ci]) / h
         cands = []
         for ci, eff in enumerate(remaining):
             A = J[ci]
+            rb = r_at[ci]
             lo, hi = eff.bounds()
-            x0 = eff.null_values()
+            x0 = eff.start_values()
             if ci in failed:
                 cands.append(Candidate(eff, x0, 0.0, evidence={"simulation_failed": failed[ci]}))
                 continue
-            if not np.any(A):
+            if not np.any(A) and not eff.discrete:
                 cands.append(Candidate(eff, x0, 0.0, evidence={"sensitivity_norm": 0.0}))
                 continue
-            dp, *_ = np.linalg.lstsq(A, -r0, rcond=None)
+            dp = np.linalg.lstsq(A, -rb, rcond=None)[0] if np.any(A) else np.zeros(len(x0))
             xl = np.clip(x0 + dp, lo, hi)
-            rl = r0 + A @ (xl - x0)
+            rl = rb + A @ (xl - x0)
             frac = 1.0 - float(rl @ rl) / rss0
             cands.append(Candidate(eff, xl, frac, evidence={"sensitivity_norm": float(np.linalg.norm(A)),
                                                             "dofs": list(eff.acts_on)}))
@@ -267,17 +285,42 @@ def diagnose(simulate: Callable[[list], dict], trials: list[Trial], candidates: 
             span = hi - lo
             x_start = np.clip(c.linear_params, lo + 1e-9 * span, hi - 1e-9 * span)
 
-            def fun(x):
-                return residual_vector(ev.one(added + [(eff, x)]), fit, st, n_expected=n)
+            if not eff.params:   # a discrete effect with nothing to fit: switched on as it is
+                x_fit = np.zeros(0)
+                r = residual_vector(ev.one(added + [(eff, x_fit)]), fit, st, n_expected=n)
+                _judge(c, x_fit, float(r @ r))
+                return
+            # budget: simulations of this refit at most (finite-difference Jacobian calls
+            # included); output effects cost no simulation
+            budget = st.max_nfev if eff.kind == "model" else 100 * (len(eff.params) + 1)
+            calls, best = [0], [x_start, np.inf]
 
-            sol = least_squares(fun, x_start, bounds=(lo, hi), x_scale=span, diff_step=0.02,
-                                max_nfev=st.max_nfev)
-            rss = float(sol.fun @ sol.fun)
-            c.fitted_params = sol.x
+            def fun(x):
+                if calls[0] >= budget:
+                    raise _BudgetSpent
+                calls[0] += 1
+                r = residual_vector(ev.one(added + [(eff, x)]), fit, st, n_expected=n)
+                if float(r @ r) < best[1]:
+                    best[:] = [np.array(x, float), float(r @ r)]
+                return r
+
+            try:
+                sol = least_squares(fun, x_start, bounds=(lo, hi), x_scale=span, diff_step=0.02,
+                                    max_nfev=budget)
+                x_fit, rss = sol.x, float(sol.fun @ sol.fun)
+            except _BudgetSpent:
+                x_fit, rss = best
+            c.evidence["refit_simulations"] = calls[0]
+            _judge(c, x_fit, rss)
+
+        def _judge(c: Candidate, x_fit: np.ndarray, rss: float) -> None:
+            eff = c.effect
+            c.fitted_params = x_fit
             c.fit_explained = 1.0 - rss / rss0
-            c.bic_change = _bic(rss, n, len(added) + len(eff.params)) - _bic(rss0, n, len(added))
+            p_added = sum(e.n_params for e, _ in added)
+            c.bic_change = _bic(rss, n, p_added + eff.n_params) - _bic(rss0, n, p_added)
             if hold:
-                h1 = residual_vector(ev.one(added + [(eff, sol.x)]), hold, st, n_expected=h0.size)
+                h1 = residual_vector(ev.one(added + [(eff, x_fit)]), hold, st, n_expected=h0.size)
                 c.holdout_explained = 1.0 - float(h1 @ h1) / float(h0 @ h0)
 
         strongest = [c for c in cands[: st.top_k] if c.linear_explained > 0]
@@ -301,7 +344,7 @@ def diagnose(simulate: Callable[[list], dict], trials: list[Trial], candidates: 
     after = trial_stats(cur_sim, trials)
     return {
         "rounds": rounds,
-        "effects_added": [{"name": e.name, "target": e.target, "kind": e.kind,
+        "effects_added": [{"name": e.name, "target": e.target, "kind": e.kind, "discrete": e.discrete,
                            "params": dict(zip([p.name for p in e.params], map(float, v))),
                            "units": {p.name: p.unit for p in e.params}} for e, v in added],
         "before": before, "after": after, "n_simulations": ev.n_runs,

@@ -37,6 +37,7 @@ class Param:
     hi: float
     null: float
     step: float | None = None  # finite-difference step; default 5 % of the prior range
+    start: float | None = None  # discrete effects: the value first tried when switched on (default: null)
 
     def fd_step(self) -> float:
         return self.step if self.step is not None else 0.05 * (self.hi - self.lo)
@@ -51,6 +52,10 @@ class Effect:
     acts_on: tuple[str, ...] = ()
     target: str | None = None
     apply: Callable | None = field(default=None, compare=False)
+    # discrete: present or absent (e.g. menisci, a missing structure).  Absent = not applied at
+    # all, which no parameter value reproduces; when present its parameters start at
+    # Param.start.  The switch counts as one more parameter in the selection penalty.
+    discrete: bool = False
 
     @property
     def key(self) -> str:
@@ -58,6 +63,18 @@ class Effect:
 
     def null_values(self) -> np.ndarray:
         return np.array([p.null for p in self.params], float)
+
+    def start_values(self) -> np.ndarray:
+        """Where the sensitivities are taken: the null, or for a discrete effect its start."""
+        if not self.discrete:
+            return self.null_values()
+        return np.array([p.null if p.start is None else p.start for p in self.params], float)
+
+    @property
+    def n_params(self) -> int:
+        """Parameters counted by the selection penalty (BIC): the continuous ones plus the
+        present/absent switch of a discrete effect."""
+        return len(self.params) + (1 if self.discrete else 0)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return np.array([p.lo for p in self.params]), np.array([p.hi for p in self.params])
