@@ -204,3 +204,34 @@ def test_run_assemble_with_landmarks_and_atlas(tmp_path):
     assert all(r["estimated"] and r["source"] == "atlas" for r in acl)
     # PT reference strain: the library default (mean of the lenhart2015 SIMM values)
     assert all(r["strain_ref"] == pytest.approx(0.0117, abs=1e-9) for r in pt)
+
+
+def test_closed_cartilage_shell_master_becomes_bone_plus_cartilage():
+    """A 2 mm closed cartilage shell as contact master: a slave point 1.5 mm under the articular
+    surface is nearer the shell's bone-side face, so the shell's signed distance says 0.5 mm and
+    pushes it out through the far side.  The bone + cartilage solid measures 1.5 mm from the
+    articular surface.  Open sheets (lenhart2015) are kept."""
+    import trimesh
+
+    from kneeprep.model.assemble import bone_with_cartilage, solid_contact_masters
+    from kneeprep.model.model import Model, RigidBody
+    bone, cart = _box([0, 0, 0], [20, 20, 10]), _box([2, 2, 10], [18, 18, 12])
+    p = np.array([[10.0, 10.0, 10.5]])
+    shell = trimesh.proximity.signed_distance(trimesh.Trimesh(cart.vertices, cart.faces), p)[0]
+    u = bone_with_cartilage(bone, cart)
+    solid = trimesh.proximity.signed_distance(trimesh.Trimesh(u.vertices, u.faces), p)[0]
+    assert shell == pytest.approx(0.5, abs=1e-9) and solid == pytest.approx(1.5, abs=1e-9)
+    assert trimesh.Trimesh(u.vertices, u.faces).volume == pytest.approx(20 * 20 * 10 + 16 * 16 * 2, rel=1e-9)
+    bodies = [RigidBody("femur", 1e-4, np.zeros(3), np.eye(3) * 1e-3, surfaces={"bone": bone, "femoral_cartilage": cart},
+                        fixed=True),
+              RigidBody("tibia", 1e-4, np.zeros(3), np.eye(3) * 1e-3,
+                        surfaces={"bone": _box([0, 0, -20], [20, 20, -1]),
+                                  "medial_tibial_cartilage": _box([2, 2, -1], [9, 18, 0])})]
+    m = Model(name="t", bodies=bodies)
+    m.contacts.append(ContactPair("tf_medial", ("femur", "femoral_cartilage"), ("tibia", "medial_tibial_cartilage"),
+                                  "linear", {"stiffness": 4.7}))
+    assert solid_contact_masters(m) == {"tf_medial": "femoral_cartilage_on_bone"}
+    assert m.contacts[0].master == ("femur", "femoral_cartilage_on_bone")
+    # an open articular sheet (the lenhart2015 femoral cartilage) is left as it is
+    lm = build_lenhart2015_model(patella=False)
+    assert all(c.master == ("femur", "femoral_cartilage") for c in lm.contacts)

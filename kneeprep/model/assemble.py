@@ -11,6 +11,7 @@ run_decks(spec_or_kdeck, layout_or_cases, ...)       deck stage (<condition>/<ca
 """
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -148,6 +149,52 @@ def _check_unique(model: Model) -> None:
             raise KneeprepError(f"assemble: duplicate {kind} name(s) {dup}")
 
 
+def bone_with_cartilage(bone: TriSurface, cartilage: TriSurface) -> TriSurface:
+    """The closed surface of bone and cartilage together (boolean union, manifold3d) [mm].
+
+    A cartilage layer segmented from an image is a closed shell about 2 mm thick.  As a rigid
+    contact master its signed distance changes sign half-way through the layer, so a slave
+    pressed more than about 1 mm into it is pushed out through the far side (seen on the sample
+    knee under an 8 N m internal torque: 350 N of medial contact, 1.1 mm overclosure, then the
+    tibia passed through the femoral cartilage).  Bone + cartilage is one solid whose outer
+    surface is the articular surface, so overclosure is measured from it however deep."""
+    import trimesh
+    u = trimesh.boolean.union([trimesh.Trimesh(bone.vertices, bone.faces, process=True),
+                               trimesh.Trimesh(cartilage.vertices, cartilage.faces, process=True)], engine="manifold")
+    if len(u.faces) == 0 or not u.is_watertight:
+        raise KneeprepError("assemble: the union of bone and cartilage surfaces is empty or not closed")
+    return TriSurface(np.asarray(u.vertices, float), np.asarray(u.faces, dtype=np.int64))
+
+
+def _watertight(surface: TriSurface) -> bool:
+    import trimesh
+    return bool(trimesh.Trimesh(surface.vertices, surface.faces, process=True).is_watertight)
+
+
+def solid_contact_masters(model: Model) -> dict:
+    """Replace every contact master that is a closed cartilage shell on a bone by the closed
+    bone + cartilage surface (:func:`bone_with_cartilage`, stored on the body as
+    ``<cartilage>_on_bone``).  Open cartilage sheets (lenhart2015: articular surface only) are
+    left as they are.  Returns {pair name: master surface used}."""
+    out, made = {}, {}
+    for i, c in enumerate(model.contacts):
+        body_name, surf = c.master
+        body = model.body(body_name)
+        if not surf.endswith("cartilage") or "bone" not in body.surfaces or surf not in body.surfaces:
+            out[c.name] = surf
+            continue
+        key = (body_name, surf)
+        if key not in made:
+            made[key] = None
+            if _watertight(body.surfaces[surf]):
+                body.surfaces[f"{surf}_on_bone"] = bone_with_cartilage(body.surfaces["bone"], body.surfaces[surf])
+                made[key] = f"{surf}_on_bone"
+        if made[key] is not None:
+            model.contacts[i] = replace(c, master=(body_name, made[key]))
+        out[c.name] = made[key] or surf
+    return out
+
+
 def springs_from_table(table_path, lig: LigamentsParams, structures: list[str] | None = None) -> tuple[list[Spring], list[dict]]:
     """One spring per table row (the table is the specimen's own set, model frame, mm).
 
@@ -245,6 +292,7 @@ def build_model(surfaces: dict[str, TriSurface], *, name: str = "knee", side: st
         from .menisci import add_menisci
         report["menisci"] = add_menisci(model, men, hex_meshes or {}, con, landmarks=landmarks)
     model.contacts.extend(_contact.cartilage_pairs(bodies, con))
+    report["contact_masters"] = solid_contact_masters(model)
     _check_unique(model)
     for s in model.springs:
         L = spring_length(s)

@@ -18,9 +18,11 @@ landmarks:
 ligaments:
   source: landmarks          # no ligament points in the file: attachments come from the atlas
   atlas: true
-  # the bones are cropped by the image field of view, so the tibia-to-atlas ICP is loose (~6 mm
-  # RMS); the knee was imaged near extension like the atlas, so the atlas reference strains are
-  # applied in the imaged pose rather than in a pose reconstructed from the registrations
+  # the bones are cropped by the image field of view; the atlas ICP leaves the crop caps out
+  # (tibia RMS 1.3 mm over the overlap).  The knee was imaged near extension like the atlas (the
+  # label map's diaphyses are 6 deg apart), so the atlas reference strains are applied in the
+  # imaged pose: the femoral ICP of the atlas's subchondral sheet is loose about the flexion axis
+  # (its frame is 12 deg off the diaphysis), so a pose rebuilt from the registrations would not be
   atlas_reference_pose: false
 
 menisci:
