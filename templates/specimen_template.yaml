@@ -623,6 +623,20 @@ solver:
   # Increments between NaN / energy / stability checks.
   check_interval: 200
 
+  # Hex-node slave points that start inside their master (initial overclosure, e.g. a segmented
+  # meniscus overlapping the femoral cartilage in the imaged pose): 'shrink' offsets each one's
+  # overclosure and resolves it smoothly over interference_time (Abaqus *CONTACT INTERFERENCE,
+  # SHRINK; the work is booked as external work); 'none' applies the full penalty from t = 0.
+  interference: "shrink"
+
+  # Time over which initial hex-node overclosures are resolved [s]; 0 = the duration of the first
+  # step.
+  interference_time: 0.0
+
+  # Models with hex bodies: advance each output chunk in one compiled loop (serial hex kernel);
+  # False = the Python-level loop (needed for the threaded hex kernel, used automatically then).
+  compiled_hex: true
+
   # Write a VTU/PVD series next to results.h5.
   write_vtk: true
 

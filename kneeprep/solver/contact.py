@@ -27,8 +27,8 @@ LAW_EXPONENTIAL = 1
 LAW_TABULAR = 2
 
 # per-pair output columns
-OUT_FX, OUT_FY, OUT_FZ, OUT_AREA, OUT_PA, OUT_PAX, OUT_PAY, OUT_PAZ, OUT_OMEGA2, OUT_NACTIVE, OUT_PMAX = range(11)
-N_OUT = 11
+OUT_FX, OUT_FY, OUT_FZ, OUT_AREA, OUT_PA, OUT_PAX, OUT_PAY, OUT_PAZ, OUT_OMEGA2, OUT_NACTIVE, OUT_PMAX, OUT_PAH0 = range(12)
+N_OUT = 12
 
 
 @njit(cache=True, inline="always")
@@ -153,9 +153,18 @@ def contact_forces(master, slave_body, v_off, sv_loc, sv_node, sv_area,
 
     Writes per-pair statistics into out (npairs, N_OUT): total force on the
     slave (3), contact area, sum p A, sum p A x (3) (for the centre of
-    pressure), omega^2 bound sum(dp/dh A_i w_i) of the active points (w_i =
-    inverse effective mass of the two bodies for the contact normal), number
-    of active points, peak pressure.
+    pressure), omega^2 bound of the active points, number of active points,
+    peak pressure, sum p A h0 (interference offsets, below).  The omega^2
+    bound of a rigid slave is sum(dp/dh A_i w_i) (w_i = inverse effective mass
+    of the two bodies for the contact normal); of hex-node slaves the larger of
+    the largest node term dp/dh A_i (w_i + sqrt(w_i w_m)) and the master's sum
+    of dp/dh A_i (w_m + sqrt(w_i w_m)) (Gershgorin rows, as timestep.py: each
+    node is its own mode, not one body with the others).
+
+    Interference offsets: for hex-node slave points (``sv_node >= 0``) the
+    first column of ``sv_loc`` (unused otherwise) is an overclosure offset h0
+    [mm] subtracted from the penetration, h_eff = h - h0; run.py sets it from
+    the initial overclosure and shrinks it to 0 (SolverParams.interference).
     Returns (stored penalty energy [N mm], friction dissipation over dt [N mm]).
     """
     U = 0.0
@@ -222,6 +231,8 @@ def contact_forces(master, slave_body, v_off, sv_loc, sv_node, sv_area,
             for r in range(3):
                 ws[r] = (Rp[sb, r, 0] * pi[sb, 0] / Ip[sb, 0] + Rp[sb, r, 1] * pi[sb, 1] / Ip[sb, 1]
                          + Rp[sb, r, 2] * pi[sb, 2] / Ip[sb, 2])
+        node_max = 0.0
+        master_sum = 0.0
         for iv in range(v_off[q], v_off[q + 1]):
             if sb >= 0:
                 l0 = sv_loc[iv, 0]
@@ -239,6 +250,8 @@ def contact_forces(master, slave_body, v_off, sv_loc, sv_node, sv_area,
                              coarse, cbase, ccy, ccz, qv):
                 continue
             h = -qv[0]
+            if sb < 0:
+                h -= sv_loc[iv, 0]
             if h <= hmin:
                 continue
             pr, dp, Ue = law_eval(law[q], lpq, tabq, h)
@@ -330,14 +343,57 @@ def contact_forces(master, slave_body, v_off, sv_loc, sv_node, sv_area,
             out[q, OUT_NACTIVE] += 1.0
             if pr > out[q, OUT_PMAX]:
                 out[q, OUT_PMAX] = pr
-            # stability bound: dp/dh * A * (w_master + w_slave)
+            # stability bound
             w = _compliance(Rp, iIm, inv_m, m, rm0, rm1, rm2, n0, n1, n2)
             if sb >= 0:
                 w += _compliance(Rp, iIs, inv_m, sb, rs0, rs1, rs2, n0, n1, n2)
+                out[q, OUT_OMEGA2] += dp * area * w
             else:
-                w += inv_mn[nd]
-            out[q, OUT_OMEGA2] += dp * area * w
+                out[q, OUT_PAH0] += fnrm * sv_loc[iv, 0]
+                wn = inv_mn[nd]
+                cross = np.sqrt(w * wn)
+                master_sum += dp * area * (w + cross)
+                tn = dp * area * (wn + cross)
+                if tn > node_max:
+                    node_max = tn
+        if sb < 0:
+            out[q, OUT_OMEGA2] = max(node_max, master_sum)
     return U, D
+
+
+@njit(cache=True)
+def node_overclosure(master, slave_body, v_off, sv_node, g_shape, g_origin, g_h, blocks, bid, c_off, c_shape,
+                     coarse, c, Rp, Q, com, xn, out):
+    """Overclosure h = -signed distance [mm] of every hex-node slave point of every pair in
+    its master's grid at the current state (out (V,), NaN outside the grid or for rigid
+    slave points; a far point gets a large negative value)."""
+    qv = np.empty(4)
+    A = np.empty((3, 3))
+    bvec = np.empty(3)
+    for q in range(master.shape[0]):
+        m = master[q]
+        for i in range(3):
+            for j in range(3):
+                s = 0.0
+                for l in range(3):
+                    s += Q[m, i, l] * Rp[m, j, l]
+                A[i, j] = s
+        for i in range(3):
+            bvec[i] = com[m, i] - (A[i, 0] * c[m, 0] + A[i, 1] * c[m, 1] + A[i, 2] * c[m, 2])
+        inv_h = 1.0 / g_h[q]
+        for iv in range(v_off[q], v_off[q + 1]):
+            out[iv] = np.nan
+            if slave_body[q] >= 0:
+                continue
+            nd = sv_node[iv]
+            xr0 = A[0, 0] * xn[nd, 0] + A[0, 1] * xn[nd, 1] + A[0, 2] * xn[nd, 2] + bvec[0]
+            xr1 = A[1, 0] * xn[nd, 0] + A[1, 1] * xn[nd, 1] + A[1, 2] * xn[nd, 2] + bvec[1]
+            xr2 = A[2, 0] * xn[nd, 0] + A[2, 1] * xn[nd, 1] + A[2, 2] * xn[nd, 2] + bvec[2]
+            if _sdf_dist(blocks, bid, g_shape[q, 0], g_shape[q, 1], g_shape[q, 2], g_origin[q, 0], g_origin[q, 1],
+                         g_origin[q, 2], inv_h, xr0, xr1, xr2, False, 0.0, coarse, c_off[q], c_shape[q, 1],
+                         c_shape[q, 2], qv):
+                out[iv] = -qv[0]
+    return out
 
 
 @njit(cache=True, inline="always")

@@ -1286,8 +1286,22 @@ def _sym3_max_eig(a11, a22, a33, a12, a13, a23):
 
 @njit(cache=True, error_model="numpy")
 def _stable_dt(x, conn, bmean, vol0, g_lam, k_hg, hg_lam, kind, mat, d_max, rho, b1):
+    out = np.empty(conn.shape[0])
+    _element_dts(x, conn, bmean, vol0, g_lam, k_hg, hg_lam, kind, mat, d_max, rho, b1, out)
     best = 1e300
     ib = -1
+    for e in range(conn.shape[0]):
+        if not out[e] > 0.0:
+            return 0.0, e
+        if out[e] < best:
+            best = out[e]
+            ib = e
+    return best, ib
+
+
+@njit(cache=True, error_model="numpy")
+def _element_dts(x, conn, bmean, vol0, g_lam, k_hg, hg_lam, kind, mat, d_max, rho, b1, out):
+    """Critical step of every element into out (m,); 0 for an inverted element."""
     fac = math.sqrt(1.0 + b1 * b1) - b1
     for e in range(conn.shape[0]):
         f11 = f12 = f13 = f21 = f22 = f23 = f31 = f32 = f33 = 0.0
@@ -1311,7 +1325,8 @@ def _stable_dt(x, conn, bmean, vol0, g_lam, k_hg, hg_lam, kind, mat, d_max, rho,
         J = (f11 * (f22 * f33 - f23 * f32) + f12 * (f23 * f31 - f21 * f33)
              + f13 * (f21 * f32 - f22 * f31))
         if not J > 0.0:
-            return 0.0, e
+            out[e] = 0.0
+            continue
         c11 = f11 * f11 + f21 * f21 + f31 * f31
         c22 = f12 * f12 + f22 * f22 + f32 * f32
         c33 = f13 * f13 + f23 * f23 + f33 * f33
@@ -1323,11 +1338,7 @@ def _stable_dt(x, conn, bmean, vol0, g_lam, k_hg, hg_lam, kind, mat, d_max, rho,
         lc = _sym3_max_eig(c11, c22, c33, c12, c13, c23)
         amax = tangent_bound(kind, mat, d_max, c11, c22, c33, c12, c13, c23, J) * lc + snorm
         w2 = 8.0 * (amax * g_lam[e] + k_hg[e] * hg_lam[e] / vol0[e]) / rho
-        dt = 2.0 / math.sqrt(w2) * fac
-        if dt < best:
-            best = dt
-            ib = e
-    return best, ib
+        out[e] = 2.0 / math.sqrt(w2) * fac
 
 
 def stable_dt(data: HexData, x: np.ndarray) -> tuple[float, int]:
@@ -1353,6 +1364,17 @@ def stable_dt(data: HexData, x: np.ndarray) -> tuple[float, int]:
     dt, e = _stable_dt(x, data.conn, data.bmean, data.vol0, data.g_lam, data.k_hg, data.hg_lam,
                        data.kind, data.mat, data.d_max, data.density, data.bulk_viscosity[0])
     return float(dt), int(e)
+
+
+def element_dt(data: HexData, x: np.ndarray) -> np.ndarray:
+    """Critical step of every element at positions x, (m,) [s] (the bound of
+    :func:`stable_dt` per element, with the element's own lumped mass
+    rho V0 / 8 per node; 0 for an inverted element).  No safety factor."""
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    out = np.empty(len(data.conn))
+    _element_dts(x, data.conn, data.bmean, data.vol0, data.g_lam, data.k_hg, data.hg_lam,
+                 data.kind, data.mat, data.d_max, data.density, data.bulk_viscosity[0], out)
+    return out
 
 
 def locality_order(nodes: np.ndarray, elements: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -4,6 +4,8 @@ Light module: imports only pydantic.  Units mm, N, s, tonne.
 """
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field
 
 
@@ -62,6 +64,20 @@ class SolverParams(BaseModel):
         1.0, ge=0.0, description="Absolute floor of the energy balance check [N mm].")
     check_interval: int = Field(
         200, gt=0, description="Increments between NaN / energy / stability checks.")
+    interference: Literal["shrink", "none"] = Field(
+        "shrink", description="Hex-node slave points that start inside their master (initial "
+                              "overclosure, e.g. a segmented meniscus overlapping the femoral "
+                              "cartilage in the imaged pose): 'shrink' offsets each one's "
+                              "overclosure and resolves it smoothly over interference_time "
+                              "(Abaqus *CONTACT INTERFERENCE, SHRINK; the work is booked as "
+                              "external work); 'none' applies the full penalty from t = 0.")
+    interference_time: float = Field(
+        0.0, ge=0.0, description="Time over which initial hex-node overclosures are resolved [s]; "
+                                 "0 = the duration of the first step.")
+    compiled_hex: bool = Field(
+        True, description="Models with hex bodies: advance each output chunk in one compiled loop "
+                          "(serial hex kernel); False = the Python-level loop (needed for the "
+                          "threaded hex kernel, used automatically then).")
     write_vtk: bool = Field(True, description="Write a VTU/PVD series next to results.h5.")
     vtk_max_frames: int = Field(
         60, gt=0, description="At most this many frames (evenly subsampled) in the VTU series.")

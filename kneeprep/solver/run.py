@@ -20,15 +20,17 @@ import time as _time
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from ..errors import SolverError
 from ..model.model import Model
 from ..model.results import Results
-from .contact import OUT_AREA, OUT_FX, OUT_FZ, OUT_OMEGA2, OUT_PA, OUT_PAX, OUT_PAZ
+from .contact import OUT_AREA, OUT_FX, OUT_FZ, OUT_OMEGA2, OUT_PA, OUT_PAH0, OUT_PAX, OUT_PAZ, node_overclosure
 from .integrate import (E_DAMP, E_FRIC, E_KIN, E_MASS, E_UCON, E_UHEX, E_USPR, E_WEXT, advance, balance,
                         compute_forces, energy_scale, finish, init_half, run_chunk, runaway, _kick_energy, _kinetic)
 from .params import SolverParams
 from .state import Compiled, body_poses, compile_model
+from .hex import _blocked_serial
 from .timestep import critical_dt, stable_step
 
 
@@ -122,6 +124,121 @@ def _hex_forces(comp: Compiled, dt: float) -> None:
     st.E[E_UHEX] = Uh
 
 
+class _Interference:
+    """Initial overclosure of hex-node slave points, resolved smoothly (SolverParams.interference
+    = 'shrink'): each point's offset h0 (its overclosure at t = 0) goes to 0 as
+    1 - (3 s^2 - 2 s^3), s = t / T; the work of the shrinking offsets, sum p A dh0, is booked
+    as external work (it is what pushes the surfaces apart)."""
+
+    def __init__(self, comp: Compiled, T: float):
+        cp, st, bd = comp.contacts, comp.state, comp.bodies
+        h = np.empty(len(cp.sv_node))
+        node_overclosure(cp.master, cp.slave_body, cp.v_off, cp.sv_node, cp.g_shape, cp.g_origin, cp.g_h,
+                         cp.blocks, cp.bid, cp.c_off, cp.c_shape, cp.coarse, st.c, st.Rp, bd.Q, bd.com, st.xn, h)
+        h = np.where(np.isfinite(h), h, 0.0)
+        self.idx = np.nonzero(h > 0.0)[0]
+        self.h0 = h[self.idx]
+        self.T = float(T)
+        self.r_arr = np.ones(1)      # current offset factor r (shared with the compiled loop)
+        self.comp = comp
+        band = comp.params.sdf_band
+        if len(self.h0) and self.h0.max() > band - 0.5:
+            q = int(np.searchsorted(cp.v_off, self.idx[int(np.argmax(self.h0))], side="right") - 1)
+            raise SolverError(f"contact pair {comp.model.contacts[q].name!r}: initial overclosure of its hex-node "
+                              f"slaves reaches {self.h0.max():.3g} mm, beyond the exact band of the master's "
+                              f"signed-distance grid (sdf_band {band:g} mm, clamped there); set sdf_band to at "
+                              f"least the overclosure + 1 mm")
+        cp.sv_loc[self.idx, 0] = self.h0
+        self.report = []
+        for q, pair in enumerate(comp.model.contacts):
+            sel = (self.idx >= cp.v_off[q]) & (self.idx < cp.v_off[q + 1])
+            if sel.any():
+                self.report.append(f"{pair.name}: {int(sel.sum())} points, max {self.h0[sel].max():.3g} mm")
+
+    def __bool__(self):
+        return len(self.idx) > 0
+
+    def update(self, t: float) -> None:
+        """Set the offsets for time t (before the forces at t are computed)."""
+        cp = self.comp.contacts
+        _shrink_update(t, self.T, self.r_arr, self.idx, self.h0, cp.sv_loc, cp.out, self.comp.state.E)
+
+
+@njit(cache=True)
+def _shrink_update(t, T, r_arr, idx, h0, sv_loc, out, E):
+    """Offsets h0 r(t), r = 1 - (3 s^2 - 2 s^3), s = t / T; the work of the change at the last
+    computed pressures, sum p A h0 (r_old - r) = sum(p A offset) (1 - r / r_old), goes to E_WEXT."""
+    r_old = r_arr[0]
+    if r_old == 0.0 or len(idx) == 0:
+        return
+    s = min(max(t / T, 0.0), 1.0) if T > 0.0 else 1.0
+    r = 1.0 - s * s * (3.0 - 2.0 * s)
+    pah = 0.0
+    for q in range(out.shape[0]):
+        pah += out[q, OUT_PAH0]
+    E[E_WEXT] += pah * (1.0 - r / r_old)
+    for j in range(len(idx)):
+        sv_loc[idx[j], 0] = h0[j] * r
+    r_arr[0] = r
+
+
+@njit(cache=True)
+def _hex_chunk(nsteps, t0, dt, alpha, bd, st, sp, cp, ld, nd, gravity, v_reg, check_every, bal0, e0, tol,
+               lim_factor, floor, omega2_max, sweeps, offs, ns, cbs, ebs, ms, integs, kinds, mats, rhos, cds,
+               b1s, b2s, flags, ens, sh_T, sh_r, sh_idx, sh_h0):
+    """run_chunk with hex bodies (serial blocked kernel of kneeprep.solver.hex per part, parts as
+    homogeneous tuples) and the interference shrink, in one compiled loop.  Status as run_chunk,
+    plus 4 = an inverted element (flags[part][0] holds it)."""
+    peak = 0.0
+    for n in range(nsteps):
+        t = t0 + (n + 1) * dt
+        advance(dt, t, bd, st, nd, ld, sweeps)
+        _shrink_update(t, sh_T, sh_r, sh_idx, sh_h0, cp.sv_loc, cp.out, st.E)
+        compute_forces(t, dt, alpha, bd, st, sp, cp, ld, nd, gravity, v_reg)
+        uh = 0.0
+        for k in range(len(cbs)):
+            o = offs[k]
+            flags[k][0] = -1
+            _blocked_serial(st.xn[o:o + ns[k]], st.vn[o:o + ns[k]], st.fn[o:o + ns[k]], cbs[k], ebs[k], ms[k],
+                            integs[k], kinds[k], mats[k], rhos[k], cds[k], b1s[k], b2s[k], flags[k], ens[k])
+            if flags[k][0] >= 0:
+                return n + 1, 4, peak
+            uh += ens[k][0] + ens[k][1]
+            st.E[E_DAMP] += ens[k][2] * dt
+        st.E[E_UHEX] = uh
+        finish(dt, bd, st, nd)
+        o2 = 0.0
+        for q in range(cp.out.shape[0]):
+            o2 += cp.out[q, OUT_OMEGA2]
+        if o2 > peak:
+            peak = o2
+        if peak > omega2_max:
+            return n + 1, 3, peak
+        if (n + 1) % check_every == 0 or n == nsteps - 1:
+            b = balance(st.Es)
+            if not np.isfinite(b) or not np.isfinite(st.c).all() or not np.isfinite(st.xn).all():
+                return n + 1, 1, peak
+            if runaway(st.Es, bal0, e0, tol, lim_factor, floor):
+                return n + 1, 2, peak
+    return nsteps, 0, peak
+
+
+def _hex_args(comp: Compiled):
+    """Per-part tuples for _hex_chunk, or None when a part needs the Python path (threaded kernel)."""
+    import math as _m
+    parts = comp.hex_parts
+    if not parts or any(p.data.parallel for p in parts):
+        return None
+    d = [p.data for p in parts]
+    return (np.array([p.offset for p in parts], np.int64), np.array([p.n for p in parts], np.int64),
+            tuple(x.cb for x in d), tuple(x.eb for x in d), np.array([len(x.conn) for x in d], np.int64),
+            np.array([x.integration for x in d], np.int64), np.array([x.kind for x in d], np.int64),
+            tuple(np.ascontiguousarray(x.mat, dtype=np.float64) for x in d),
+            np.array([x.density for x in d]), np.array([_m.sqrt(x.p_modulus / x.density) for x in d]),
+            np.array([x.bulk_viscosity[0] for x in d]), np.array([x.bulk_viscosity[1] for x in d]),
+            tuple(x.flags for x in d), tuple(x.energies for x in d))
+
+
 def _blame(comp: Compiled) -> str:
     """Name the body or node with a non-finite or the largest velocity."""
     st = comp.state
@@ -177,11 +294,19 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
     comp = compile_model(model, params)
     if setup is not None:
         setup(comp)
+    shrink = None
+    if params.interference == "shrink" and comp.hex_parts and len(comp.contacts.master):
+        shrink = _Interference(comp, params.interference_time or (model.steps[0].duration if model.steps else 0.0))
+        if not shrink:
+            shrink = None
     t_compile = _time.perf_counter() - wall0
     rec = _Recorder(comp)
     st = comp.state
     cp = comp.contacts
     meta: dict[str, object] = {"solver": "kneeprep explicit central difference", "compile_s": f"{t_compile:.3f}"}
+    if shrink is not None:
+        meta["interference"] = (f"initial hex-node overclosure resolved over {shrink.T:g} s (shrink): "
+                                + "; ".join(shrink.report))
     warnings: list[str] = []
     total = model.total_time()
     t = 0.0
@@ -192,6 +317,9 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
     gravity = comp.gravity
     v_reg = params.friction_velocity
     has_hex = bool(comp.hex_parts)
+    hex_args = _hex_args(comp) if params.compiled_hex else None
+    sh_args = ((shrink.T, shrink.r_arr, shrink.idx, shrink.h0) if shrink is not None
+               else (0.0, np.zeros(1), np.zeros(0, np.int64), np.zeros(0)))
     n_inc = 0
     added = 0.0
     wall_loop = 0.0
@@ -273,9 +401,21 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
                         rec.energy["balance"][0] = bal0
                     tl0 = _time.perf_counter()
                     tc0 = _time.process_time()
-                    if has_hex:
+                    if hex_args is not None:
+                        done, status, peak = _hex_chunk(
+                            nst, t, dtc, step.damping, comp.bodies, st, comp.springs, cp, comp.loads, comp.nodes,
+                            gravity, v_reg, params.check_interval, bal0, e0, params.energy_tolerance, lim_factor,
+                            params.energy_floor, max(om2_lim, 0.0) if len(cp.master) else np.inf, _sweeps(comp),
+                            *hex_args, *sh_args)
+                        if status == 4:
+                            k = next(i for i, p in enumerate(comp.hex_parts) if p.data.flags[0] >= 0)
+                            e = int(comp.hex_parts[k].data.flags[0])
+                            raise fail(f"step {step.name!r}, t = {t + done * dtc:.6g} s (increment {n_inc + done}): "
+                                       f"hex body {comp.hex_parts[k].name!r}: element {e} (nodes "
+                                       f"{comp.hex_parts[k].data.conn[e].tolist()}) is inverted (det F <= 0)")
+                    elif has_hex:
                         done, status, peak = _python_chunk(comp, nst, t, dtc, step.damping, gravity, v_reg,
-                                                           params, bal0, e0, lim_factor, om2_lim)
+                                                           params, bal0, e0, lim_factor, om2_lim, shrink)
                     else:
                         done, status, peak = run_chunk(nst, t, dtc, step.damping, comp.bodies, st, comp.springs,
                                                        cp, comp.loads, comp.nodes, gravity, v_reg,
@@ -362,7 +502,7 @@ def _sweeps(comp: Compiled) -> int:
 
 
 def _python_chunk(comp: Compiled, nsteps, t0, dt, alpha, gravity, v_reg, params, bal0, e0, lim_factor,
-                  om2_lim):
+                  om2_lim, shrink=None):
     """Python-level loop for models with hex bodies (same scheme as run_chunk)."""
     st, bd, cp = comp.state, comp.bodies, comp.contacts
     peak = 0.0
@@ -370,6 +510,8 @@ def _python_chunk(comp: Compiled, nsteps, t0, dt, alpha, gravity, v_reg, params,
     for n in range(nsteps):
         t = t0 + (n + 1) * dt
         advance(dt, t, bd, st, comp.nodes, comp.loads, sweeps)
+        if shrink is not None:
+            shrink.update(t)
         compute_forces(t, dt, alpha, bd, st, comp.springs, cp, comp.loads, comp.nodes, gravity, v_reg)
         try:
             _hex_forces(comp, dt)

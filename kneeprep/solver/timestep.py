@@ -1,17 +1,22 @@
 """Stable time step, mass scaling and control gains.
 
 Critical step of central differences: dt_c = 2 / omega_max.  omega_max^2 is
-bounded per rigid body / hex node by the sum over the stiffness terms that
-touch it of k_e * w_e, with w_e the sum of the inverse effective masses of the
-two ends for a force along the element direction (1/m + (r x n)^T I^-1 (r x n)
-for a body, so translational and rotational modes are both covered):
+bounded per rigid body / hex node (Gershgorin's theorem on D^-1 M^-1/2 K M^-1/2 D,
+any positive scaling D) by the sum over the stiffness terms that touch it of
+k_e w_e, with w_a, w_b the inverse effective masses of the two ends for a force
+along the element direction (1/m + (r x n)^T I^-1 (r x n) for a body, so
+translational and rotational modes are both covered; 0 for a fixed body):
+w_e = w_a + w_b between two bodies (D = M^-1/2 there; exact for one pair), and
+w_e = w_self + sqrt(w_a w_b) between a body and a hex node (D = the body's there;
+for one element the larger of its two end bounds is >= the exact w_a + w_b), so
+a heavy body tied to many light hex nodes is not charged the nodes' 1/m:
 
 - springs: k_e = k / L0 (Blankevoort, its largest slope) or k (linear) [N/mm];
 - contact pairs: k_e = dp/dh * A_i per slave point; for a rigid slave the sum
   over all its points times ``contact_area_fraction`` (the part assumed to be
   in contact at once), re-checked during the run against the measured sum over
   the active points;
-- hex bodies: H7's element bound (kneeprep.solver.hex.stable_dt).
+- hex bodies: H7's element bound per element (kneeprep.solver.hex.element_dt).
 
 Damping shortens the critical step.  Per body / node the damping rate
 beta = 2 zeta omega [1/s] is the step's mass-proportional damping alpha plus
@@ -27,8 +32,14 @@ Finite Elements, 2000, sec. 6.3).  The dashpot is counted whether or not the
 spring is stretching (it acts only then), which is on the safe side.
 
 dt = safety_factor * min(dt_c).  Mass scaling (Step.target_dt > 0) multiplies
-the mass and inertia of every body or node (hex body: all its nodes) whose own
-bound is below the target by (target / dt_b)^2 until the target is met.
+the mass and inertia of every body or node whose own bound is below the target
+by the factor that puts it on the target, until the target is met.  Hex
+elements are scaled one by one (element density scaling, as Abaqus/Explicit's
+variable mass scaling): element e below the target gets its density times
+f_e = (target / dt_e)^2, and a node's mass becomes at least
+sum_e f_e rho V_e / 8 over its elements, so only the small elements of a mesh
+gain mass.  Nodes and hex elements are scaled first; bodies only when they
+are still below the target with the scaled nodes.
 """
 from __future__ import annotations
 
@@ -109,10 +120,16 @@ def omega2_terms(comp: Compiled, contact_fraction: float | None = None):
             continue
         n = d / L
         ke = sp.k[s] / sp.L0[s] if sp.law[s] == 0 else sp.k[s]
-        w = comp1(sp.a_kind[s], sp.a_idx[s], pa, n) + comp1(sp.b_kind[s], sp.b_idx[s], pb, n)
-        val = ke * w
-        add(sp.a_kind[s], sp.a_idx[s], val, f"spring {spr.name}")
-        add(sp.b_kind[s], sp.b_idx[s], val, f"spring {spr.name}")
+        wa = comp1(sp.a_kind[s], sp.a_idx[s], pa, n)
+        wb = comp1(sp.b_kind[s], sp.b_idx[s], pb, n)
+        # body-body: w_a + w_b (exact for the pair); with a hex node: sqrt(w_a w_b)
+        cross = np.sqrt(wa * wb) if (sp.a_kind[s] == 1 or sp.b_kind[s] == 1) else None
+        if cross is None:
+            add(sp.a_kind[s], sp.a_idx[s], ke * (wa + wb), f"spring {spr.name}")
+            add(sp.b_kind[s], sp.b_idx[s], ke * (wa + wb), f"spring {spr.name}")
+            continue
+        add(sp.a_kind[s], sp.a_idx[s], ke * (wa + cross), f"spring {spr.name}")
+        add(sp.b_kind[s], sp.b_idx[s], ke * (wb + cross), f"spring {spr.name}")
 
     for q, pair in enumerate(comp.model.contacts):
         m = int(cp.master[q])
@@ -135,13 +152,15 @@ def omega2_terms(comp: Compiled, contact_fraction: float | None = None):
             n = nrm_ref
             w = comp.nodes.inv_m[nodes].copy()
         w_m = _comp_np(st.Rp[m], bd.Ip[m], bd.inv_m[m], p - st.c[m], n)
-        terms = kp * A * (w + w_m)
-        total = frac * float(terms.sum())
         name = f"contact {pair.name}"
-        add(0, m, total, name)
         if sb >= 0:
+            total = frac * float((kp * A * (w + w_m)).sum())
+            add(0, m, total, name)
             add(0, sb, total, name)
         else:
+            cross = np.sqrt(w * w_m)
+            add(0, m, frac * float((kp * A * (w_m + cross)).sum()), name)
+            terms = kp * A * (w + cross)
             for j, nd in enumerate(cp.sv_node[i0:i1]):
                 add(1, int(nd), float(terms[j]), name)
     return om_b, om_n, who_b, who_n
@@ -214,16 +233,53 @@ def _mass_factor(om2, beta_s, alpha, dt_target):
     return (om2 + a * beta_s) / (a * max(a - alpha, 1e-3 * a))
 
 
-def hex_dt(comp: Compiled) -> list[tuple[float, int]]:
-    """Critical step (no safety factor) and controlling element per hex body."""
-    out = []
+def _elem_factor(part) -> np.ndarray:
+    """Element density factors f_e of a hex part (1 = unscaled), kept on the part."""
+    f = getattr(part, "elem_factor", None)
+    if f is None or len(f) != len(part.data.conn):
+        f = np.ones(len(part.data.conn))
+        part.elem_factor = f
+    return f
+
+
+def hex_element_dt(comp: Compiled) -> list[np.ndarray]:
+    """Critical step (no safety factor) of every element per hex body, with the
+    element density factors of mass scaling: dt_e sqrt(f_e), (m,) arrays [s]."""
     if not comp.hex_parts:
-        return out
+        return []
     from . import hex as hexmod
+    out = []
     for part in comp.hex_parts:
         x = comp.state.xn[part.offset:part.offset + part.n]
-        out.append(hexmod.stable_dt(part.data, x))
+        out.append(hexmod.element_dt(part.data, x) * np.sqrt(_elem_factor(part)))
     return out
+
+
+def hex_dt(comp: Compiled) -> list[tuple[float, int]]:
+    """Critical step (no safety factor, with element mass scaling) and controlling
+    element per hex body; (0.0, e) when element e is inverted."""
+    out = []
+    for d in hex_element_dt(comp):
+        bad = np.nonzero(~(d > 0.0))[0]
+        e = int(bad[0]) if len(bad) else int(np.argmin(d))
+        out.append((0.0 if len(bad) else float(d[e]), e))
+    return out
+
+
+def _scale_hex_elements(comp: Compiled, k: int, dts: np.ndarray, dt_target: float) -> int:
+    """Raise the density factor of the elements of hex part k whose critical step
+    ``dts`` (with their current factor, no safety factor) is below dt_target, and
+    the node masses to at least sum_e f_e rho V_e / 8; returns the number scaled."""
+    part = comp.hex_parts[k]
+    f = _elem_factor(part)
+    low = dts < dt_target
+    f[low] *= (dt_target / dts[low]) ** 2 * 1.0001
+    d = part.data
+    m_el = np.bincount(d.conn.ravel(), weights=np.repeat(f * d.density * d.vol0 / 8.0, 8), minlength=part.n)
+    sl = slice(part.offset, part.offset + part.n)
+    cur = 1.0 / comp.nodes.inv_m[sl]
+    comp.nodes.inv_m[sl] = 1.0 / np.maximum(cur, m_el)
+    return int(low.sum())
 
 
 def _scale_body(comp: Compiled, b: int, f: float):
@@ -251,6 +307,8 @@ def reset_masses(comp: Compiled):
     mn = comp.nodes.m_phys
     ok = mn > 0
     comp.nodes.inv_m[ok] = 1.0 / mn[ok]
+    for part in comp.hex_parts:
+        _elem_factor(part)[:] = 1.0
 
 
 def added_mass(comp: Compiled) -> float:
@@ -290,7 +348,12 @@ def stable_step(comp: Compiled, target_dt: float = 0.0, fixed_dt: float = 0.0,
     for _ in range(6):
         om_b, om_n, who_b, who_n = omega2_terms(comp)
         bs_b, bs_n = damping_rates(comp)
-        hx = hex_dt(comp)
+        hx_el = hex_element_dt(comp)
+        hx = []
+        for d in hx_el:
+            bad = np.nonzero(~(d > 0.0))[0]
+            e = int(bad[0]) if len(bad) else int(np.argmin(d))
+            hx.append((0.0 if len(bad) else float(d[e]), e))
         cands = []   # (dt, name, kind, index)
         for b in range(len(om_b)):
             if om_b[b] > 0 and not comp.fixed[b]:
@@ -315,9 +378,11 @@ def stable_step(comp: Compiled, target_dt: float = 0.0, fixed_dt: float = 0.0,
         dt_s, ctrl, _, _ = min(cands, key=lambda c: c[0])
         if target_dt <= 0 or dt_s >= target_dt * (1 - 1e-9):
             break
-        # scale everything below the target
+        # scale everything below the target; nodes and hex elements first (a body's
+        # bound falls when the light nodes tied to it gain mass)
+        low_nodes = any(dtc < target_dt and kind in (1, 2) for dtc, _, kind, _ in cands)
         for dtc, name, kind, idx in cands:
-            if dtc >= target_dt:
+            if dtc >= target_dt or (kind == 0 and low_nodes):
                 continue
             if kind == 0:
                 f = _mass_factor(om_b[idx], bs_b[idx], alpha, target_dt / sf) * 1.0001
@@ -327,9 +392,8 @@ def stable_step(comp: Compiled, target_dt: float = 0.0, fixed_dt: float = 0.0,
                 ff = np.array([_mass_factor(om_n[i], bs_n[i], alpha, target_dt / sf) for i in bad]) * 1.0001
                 comp.nodes.inv_m[bad] /= ff
             elif kind == 2:
-                f = (target_dt / dtc) ** 2 * 1.0001
-                part = comp.hex_parts[idx]
-                _scale_nodes(comp, slice(part.offset, part.offset + part.n), f)
+                n_el = _scale_hex_elements(comp, idx, hx_el[idx], target_dt / sf)
+                name = f"{n_el} of {len(hx_el[idx])} elements of hex body {comp.hex_parts[idx].name}"
             scaled.append(name)
     om_b, om_n, _, _ = omega2_terms(comp, contact_fraction=0.0)
     bs_b, bs_n = damping_rates(comp)
