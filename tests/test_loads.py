@@ -111,18 +111,29 @@ def test_dynamic_mri_and_passive_flexion(base):
 
 
 def test_gait_case_default_profile(base):
-    m = make_case(base, {"kind": "gait", "name": "gait"})
+    m = make_case(base, {"kind": "gait", "name": "gait", "ankle_ml_control": "load"})
     names = {x.name for x in m.loads}
-    assert {"quadriceps", "hip_vertical", "ankle_flexion_torque", "ankle_ie_torque", "ankle_ml_force"} <= names
+    assert {"quadriceps", "hip_vertical", "ankle_flexion_torque", "ankle_ie_torque", "ankle_ml_force",
+            "knee_flexion"} <= names
     q = [x for x in m.loads if x.name == "quadriceps"][0]
     assert q.kind == "actuator" and q.body == "patella" and q.relative_to == "femur"
     exc = _amp(m, "gait_quad_excursion")
-    # excursion = -40 mm x flexion change (rad): at the swing peak (~60 deg) the quadriceps has lengthened ~38 mm
-    assert exc(m.total_time() * 0 + 0.2 + 0.72) == pytest.approx(-40 * np.radians(59.49 - 5.0), rel=0.02)
+    # first-guess excursion = -40 mm x flexion (rad, from the reference pose): at the swing peak (~60 deg) the
+    # quadriceps has lengthened ~41 mm
+    assert exc(m.total_time() * 0 + 0.2 + 0.72) == pytest.approx(-40 * np.radians(59.49), rel=0.02)
     d = directions(base, "right")
     ie = [x for x in m.loads if x.name == "ankle_ie_torque"][0]
     assert np.dot(ie.vector * ie.magnitude, -d["external"]) == pytest.approx(1000.0)  # + = internal, N m -> N mm
+    # the rig chain (kneeprep.model.loads.gait_case): the hip load pushes the sled down, the femur is free
     hip = [x for x in m.loads if x.name == "hip_vertical"][0]
-    assert np.dot(hip.vector, d["superior"]) > 0.99  # pushes the tibia toward the femur
+    assert hip.body == "hip_sled" and np.dot(hip.vector, d["superior"]) < -0.99
+    assert not m.body("femur").fixed and base.body("femur").fixed
+    assert sum(x.name.startswith("hip_slider.") for x in m.loads) == 5
+    assert sum(x.name.startswith("hip_hinge.") for x in m.loads) == 5
+    assert sum(x.name.startswith("ankle_joint.") for x in m.loads) == 2
+    held = make_case(base, {"kind": "gait", "name": "gait", "ankle_ml_control": "displacement",
+                            "flexion_control": "quadriceps"})
+    assert sum(x.name.startswith("ankle_joint.") for x in held.loads) == 3
+    assert "ankle_ml_force" not in {x.name for x in held.loads} and "knee_flexion" not in {x.name for x in held.loads}
     with pytest.raises(KneeprepError, match="already has steps"):
         make_case(m, {"kind": "passive_flexion", "name": "again"})

@@ -242,14 +242,43 @@ def dynamic_mri_case(model: Model, case, side: str, tibia_r_offset=(6.0, 0.0, 0.
 
 
 def gait_case(model: Model, case, side: str) -> Model:
-    """Knee-simulator gait.  The femur is fixed, so the hip vertical load is applied as the equal
-    compressive force on the tibia at the ankle point along the femoral superior axis; the
-    quadriceps is an actuator (patella superior pole -> a femoral point ``hip_distance`` above the
-    joint line) whose excursion follows the profile (or moment arm x flexion); ankle flexion and
-    internal-external torques and the ankle medial-lateral load act on the tibia (signs:
-    ankle_flexion_Nm flexes the knee, ankle_ie_Nm is internal-positive, ankle_ml_N lateral-positive;
-    hip_vertical_N compresses the joint).  Loads named
-    ``hamstrings*`` are scaled by ``meta['scale_hamstrings']`` if a condition set it."""
+    """Knee-simulator gait on a model of the rig's kinematic chain (Kansas-type, 5 actuators).
+
+    Rig frame (model frame at the reference pose, the knee straight): vertical ``v`` = femoral
+    superior axis, medial-lateral ``ml`` = the femoral flexion axis made normal to ``v``.
+
+    * hip assembly: a body ``hip_sled`` (mass ``case.sled_mass``) on a vertical slider to the
+      ground through the hip point H (``hip_distance`` above the joint line along ``v``); the
+      femur (made free here) hangs from it on a flexion hinge about ``ml`` through H;
+    * ankle assembly: the tibia's ankle point A (``ankle_distance`` below the joint line along the
+      tibial superior axis) stays on a ground line along ``ml`` (ankle flexion, ab-adduction and
+      internal-external rotation free, medial-lateral translation free);
+    * actuators: hip vertical load on the sled at H (downwards, compressing the leg); the
+      quadriceps, an actuator from the patella's superior pole to a femoral point
+      ``quad_distance`` above the joint line, whose excursion follows the profile column
+      ``quad_excursion_mm`` (else ``-quad_moment_arm`` x flexion from the reference pose, a first
+      guess; :func:`kneeprep.experiments.gait.calibrate_excursion` tunes it so flexion follows
+      the profile, as the rig's controller does); ankle flexion torque (+ flexes the knee) and
+      internal-external torque (+ internal) on the tibia; ankle medial-lateral force at A
+      (+ lateral).  Optional ``hamstrings_N``: a force on the tibia 30 mm below and 20 mm behind
+      the joint-line centre, towards H (direction fixed in the femur), reacting on the sled at H;
+      scaled by ``meta['scale_hamstrings']`` if a condition set it.
+
+    ``case.flexion_control``: ``"quadriceps"`` leaves knee flexion to the balance of the loads
+    (open loop on the excursion); ``"prescribed"`` also makes knee flexion (tibia relative to the
+    femur, about the femoral flexion axis) follow ``flexion_deg``, a load ``knee_flexion`` whose
+    constraint moment is the part of the flexion moment the quadriceps did not carry: with the
+    excursion calibrated until that moment is ~0 (kneeprep.experiments.gait), this is the rig's
+    flexion controller in its ideal limit, and the run stays stable while the excursion is tuned.
+
+    With these joints the chain has exactly the knee's six degrees of freedom, so knee flexion
+    comes out of the balance of the hip load against the quadriceps (the hip load's moment arm
+    about the knee grows with flexion) and the knee cannot buckle sideways or run away as a free
+    tibia under a dead load did.  Joints are point locks (kneeprep.solver.joints); their
+    reactions are solver outputs.
+    """
+    from ..solver import joints
+    from .model import RigidBody
     d = directions(model, side)
     path = case.profile or DEFAULT_GAIT_PROFILE
     need = ["percent", "flexion_deg", "hip_vertical_N", "ankle_flexion_Nm", "ankle_ie_Nm", "ankle_ml_N"]
@@ -259,7 +288,7 @@ def gait_case(model: Model, case, side: str) -> Model:
     if "quad_excursion_mm" in cols:
         exc = cols["quad_excursion_mm"]
     else:
-        exc = -case.quad_moment_arm * np.radians(cols["flexion_deg"] - cols["flexion_deg"][0])  # lengthens with flexion
+        exc = -case.quad_moment_arm * np.radians(cols["flexion_deg"])  # lengthens with flexion
     amps, loads = [], []
 
     def amp(name, values, settle_value=None):
@@ -268,36 +297,62 @@ def gait_case(model: Model, case, side: str) -> Model:
         amps.append(Amplitude(f"{case.name}_{name}", np.array(ts[:-1] + list(t)), np.array(vs[:-1] + list(values))))
         return f"{case.name}_{name}"
 
-    ankle = d["joint_line"] - case.ankle_distance * d["superior"]
-    pat = model.body("patella") if any(b.name == "patella" for b in model.bodies) else None
-    if pat is None:
+    if not any(b.name == "patella" for b in model.bodies):
         raise KneeprepError(f"case {case.name}: gait needs a patella (quadriceps actuator)")
-    pv = pat.surfaces["bone"].vertices
-    top = pv[np.argmax(pv @ d["femur_superior"])]
-    quad_origin = d["joint_line"] + case.hip_distance * d["femur_superior"]
+    if any(b.name == "hip_sled" for b in model.bodies):
+        raise KneeprepError(f"case {case.name}: the base model already has a body 'hip_sled'")
+    v = d["femur_superior"]
+    ml = _unit(d["flexion_axis"] - v * (d["flexion_axis"] @ v))
+    H = d["joint_line"] + case.hip_distance * v
+    A = d["joint_line"] - case.ankle_distance * d["superior"]
+    pv = model.body("patella").surfaces["bone"].vertices
+    top = pv[np.argmax(pv @ v)]
+    quad_origin = d["joint_line"] + case.quad_distance * v
+    r_g = 50.0  # sled radius of gyration [mm] (inertia only; the sled cannot rotate)
+    sled = RigidBody("hip_sled", mass=case.sled_mass, com=H.copy(), inertia=np.eye(3) * case.sled_mass * r_g ** 2)
+
+    loads += joints.slider("hip_slider", "hip_sled", None, H, v, arm=case.joint_arm)
+    loads += joints.hinge("hip_hinge", "femur", "hip_sled", H, ml, arm=case.joint_arm)
+    if case.ankle_ml_control == "load":
+        loads += joints.point_on_line("ankle_joint", "tibia", None, A, ml)
+    else:      # medial-lateral axis in displacement control: the ankle point is held (a ball joint)
+        loads += joints.ball("ankle_joint", "tibia", None, A)
     loads.append(Load("quadriceps", "actuator", "patella", point=top, relative_to="femur", point_b=quad_origin,
                       magnitude=1.0, amplitude=amp("quad_excursion", exc, settle_value=exc[0])))
-    loads.append(Load("hip_vertical", "force", "tibia", vector=d["femur_superior"].copy(), point=ankle, magnitude=s,
+    if case.flexion_control == "prescribed":
+        loads.append(_flexion_load(d, amp("flexion", np.radians(cols["flexion_deg"]))))
+    loads.append(Load("hip_vertical", "force", "hip_sled", vector=-v, point=H.copy(), magnitude=s,
                       amplitude=amp("hip_vertical", cols["hip_vertical_N"]), frame="global"))
     loads.append(Load("ankle_flexion_torque", "torque", "tibia", vector=d["flexion_axis"].copy(), magnitude=1000.0 * s,
                       amplitude=amp("ankle_flexion", cols["ankle_flexion_Nm"]), frame="tibia"))
     loads.append(Load("ankle_ie_torque", "torque", "tibia", vector=d["external"].copy(), magnitude=-1000.0 * s,
                       amplitude=amp("ankle_ie", cols["ankle_ie_Nm"]), frame="tibia"))
-    loads.append(Load("ankle_ml_force", "force", "tibia", vector=d["lateral"].copy(), point=ankle, magnitude=s,
-                      amplitude=amp("ankle_ml", cols["ankle_ml_N"]), frame="tibia"))
+    if case.ankle_ml_control == "load":
+        loads.append(Load("ankle_ml_force", "force", "tibia", vector=d["lateral"].copy(), point=A.copy(), magnitude=s,
+                          amplitude=amp("ankle_ml", cols["ankle_ml_N"]), frame="global"))
     if "hamstrings_N" in cols:
         scale = float(model.meta.get("scale_hamstrings", 1.0))
         post = d["joint_line"] - 30.0 * d["superior"] - 20.0 * d["anterior"]
-        loads.append(Load("hamstrings", "force", "tibia", vector=_unit(d["femur_superior"] - 0.3 * d["anterior"]),
-                          point=post, magnitude=s * scale, amplitude=amp("hamstrings", cols["hamstrings_N"]),
-                          frame="global"))
+        u = _unit(H - post)
+        ha = amp("hamstrings", cols["hamstrings_N"])
+        loads.append(Load("hamstrings", "force", "tibia", vector=u, point=post, magnitude=s * scale, amplitude=ha,
+                          frame="femur"))
+        loads.append(Load("hamstrings_reaction", "force", "hip_sled", vector=-u, point=H.copy(), magnitude=s * scale,
+                          amplitude=ha, frame="femur"))
     steps = [Step("settle", case.settle, damping=case.damping, output_interval=case.output_interval),
-             Step("gait", float(case.cycle_time), damping=0.0, output_interval=case.output_interval)]
+             Step("gait", float(case.cycle_time), damping=case.gait_damping, output_interval=case.output_interval)]
     m = copy.deepcopy(model)
+    m.body("femur").fixed = False
+    if not (m.body("femur").mass > 0):
+        raise KneeprepError(f"case {case.name}: the femur needs a mass > 0 to hang in the rig")
+    m.bodies.append(sled)
     m.amplitudes += amps
     m.loads += loads
     m.steps += steps
-    m.meta.update({"case": case.name, "case_kind": "gait", "profile": str(path)})
+    m.frames["gait_rig"] = np.vstack([H, A, v, ml])
+    m.meta.update({"case": case.name, "case_kind": "gait", "profile": str(path),
+                   "gait_rig": "hip sled (vertical slider) + femoral flexion hinge at H; ankle point A on a "
+                               "medial-lateral line; frames['gait_rig'] rows = H, A, vertical, medial-lateral"})
     return m
 
 

@@ -153,15 +153,23 @@ class PassiveFlexionCase(_CaseBase):
 
 
 class GaitCase(_CaseBase):
-    """Knee-simulator gait: hip vertical load, quadriceps excursion actuator, ankle flexion and IE
-    torques, ankle ML load, from a profile CSV (default: kneeprep/data/gait_profile_default.csv)."""
+    """Knee-simulator gait on the rig's kinematic chain (hip sled on a vertical slider with a
+    femoral flexion hinge; ankle point on a medial-lateral line): hip vertical load, quadriceps
+    excursion actuator, ankle flexion and IE torques, ankle ML load, from a profile CSV (default:
+    kneeprep/data/gait_profile_default.csv).  See kneeprep.model.loads.gait_case."""
     kind: Literal["gait"] = "gait"
-    profile: Path | None = Field(None, description="CSV with columns percent, flexion_deg, hip_vertical_N, ankle_flexion_Nm, ankle_ie_Nm, ankle_ml_N and optional quad_excursion_mm.")
+    profile: Path | None = Field(None, description="CSV with columns percent, flexion_deg, hip_vertical_N, ankle_flexion_Nm, ankle_ie_Nm, ankle_ml_N and optional quad_excursion_mm, hamstrings_N.")
     cycle_time: float = Field(1.0, gt=0, description="Duration of one cycle [s].")
     load_scale: float = Field(1.0, gt=0, description="Scale on all load columns.")
-    quad_moment_arm: float = Field(40.0, gt=0, description="mm; excursion = moment arm x flexion (rad) when the profile has no quad_excursion_mm.")
-    hip_distance: float = Field(400.0, gt=0, description="Hip load point above the joint line on the femoral axis [mm].")
-    ankle_distance: float = Field(400.0, gt=0, description="Ankle load point below the joint line [mm].")
+    quad_moment_arm: float = Field(40.0, gt=0, description="mm; first-guess excursion = -moment arm x flexion (rad, from the reference pose) when the profile has no quad_excursion_mm.")
+    hip_distance: float = Field(400.0, gt=0, description="Hip point (sled slider and flexion hinge) above the joint line on the femoral axis [mm].")
+    ankle_distance: float = Field(400.0, gt=0, description="Ankle point below the joint line on the tibial axis [mm].")
+    quad_distance: float = Field(400.0, gt=0, description="Femoral end of the quadriceps actuator above the joint line on the femoral axis [mm].")
+    sled_mass: float = Field(1e-3, gt=0, description="Hip sled mass [tonne] (1e-3 = 1 kg; a numerical choice: the rig's heavier sled is gravity-compensated and moves slowly).")
+    joint_arm: float = Field(50.0, gt=0, description="Lever of the rotation locks of the rig joints [mm].")
+    flexion_control: Literal["quadriceps", "prescribed"] = Field("prescribed", description="quadriceps: flexion left to the load balance (open loop on the excursion); prescribed: knee flexion also follows the profile, its constraint moment = what the quadriceps did not carry (~0 after kneeprep.experiments.gait.calibrate_excursion).")
+    ankle_ml_control: Literal["load", "displacement"] = Field("displacement", description="Ankle medial-lateral axis: displacement (held at its start, ankle_ml_N not applied; the rig can run every axis in either mode) or load (free, ankle_ml_N applied; the lenhart2015 knee without menisci buckles into varus under the stance hip load that way, see docs/solver.md).")
+    gait_damping: float = Field(20.0, ge=0, description="Mass-proportional damping in the gait step [1/s] (drag alpha m v on the bones and sled; see docs/solver.md, gait).")
 
 
 class DynamicMRICase(_CaseBase):

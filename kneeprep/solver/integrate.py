@@ -112,7 +112,7 @@ def advance(dt, t_next, bd, st, nd, ld, sweeps):
         st.E[E_WEXT] += project_controls(t_next, dt, ld.kind, ld.body, ld.rel, ld.loc_a, ld.loc_b, ld.axis,
                                          ld.magnitude, ld.amp, ld.active, ld.ref_len, ld.amp_off, ld.amp_t,
                                          ld.amp_v, c, Rp, v, pi, inv_m, Ip, bd.Q, ld.force, ld.lam_prev,
-                                         ld.rate_prev, sweeps)
+                                         ld.rate_prev, sweeps, ld.block)
     # energy snapshot at the integer step n: kinetic 1/2 m v(n-1/2).v(n+1/2)
     Es = st.Es
     for k in range(Es.shape[0]):

@@ -21,6 +21,15 @@ constraint force (impulse / dt) is an output; for actuators it is the
 connector tension (positive pulling the two points together).  Several
 controls are satisfied together by a few Gauss-Seidel sweeps.  Vectors given
 in a body frame rotate with that body.
+
+Joint blocks (kneeprep.solver.joints): consecutive point locks
+(prescribed_translation) of one joint (``block`` id >= 0, same body pair) are
+solved together in each sweep, exactly: the impulses lam (k,) solve
+K lam = want - J v with K = J M^-1 J^T (k x k, both bodies), so a hinge or a
+slider is met in one pass whatever the coupling of its rows.  When any joint
+is active, all active controls are instead solved in one global system of
+the same form (_solve_all): a chain (slider -> sled -> hinge -> femur ->
+knee -> tibia -> ankle line) then needs no sweeps at all.
 """
 from __future__ import annotations
 
@@ -237,8 +246,230 @@ def _jmj(b, lin, ang, inv_m, Rp, Ip):
 
 
 @njit(cache=True)
+def _world_point(c, Rp, b, loc):
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = c[b, i] + Rp[b, i, 0] * loc[0] + Rp[b, i, 1] * loc[1] + Rp[b, i, 2] * loc[2]
+    return out
+
+
+@njit(cache=True)
+def _response(b, lin, ang, inv_m, Rp, Ip):
+    """Velocity change (dv (3,), domega (3,) world) of body b per unit impulse (lin, ang)."""
+    dv = np.zeros(3)
+    dw = np.zeros(3)
+    if inv_m[b] == 0.0:
+        return dv, dw
+    for i in range(3):
+        dv[i] = lin[i] * inv_m[b]
+    for j in range(3):
+        a = (Rp[b, 0, j] * ang[0] + Rp[b, 1, j] * ang[1] + Rp[b, 2, j] * ang[2]) / Ip[b, j]
+        for i in range(3):
+            dw[i] += Rp[b, i, j] * a
+    return dv, dw
+
+
+@njit(cache=True)
+def _solve_block(l0, k, t_next, dt, body, rel, loc_a, loc_b, axis, magnitude, amp, amp_off, amp_t, amp_v,
+                 c, Rp, v, pi, inv_m, Ip, Q, out_force, last_want):
+    """Exact impulses of the k point locks l0 .. l0+k-1 of one joint (same body pair)."""
+    b = body[l0]
+    r_ = rel[l0]
+    JL = np.zeros((k, 2, 3))     # linear Jacobian rows of body b (0) and r (1)
+    JA = np.zeros((k, 2, 3))     # angular
+    rhs = np.zeros(k)
+    want = np.zeros(k)
+    for q in range(k):
+        l = l0 + q
+        target = magnitude[l] * amp_eval(amp_off, amp_t, amp_v, amp[l], t_next)
+        cur = control_value(3, b, r_, loc_a[l], loc_b[l], axis[l], 0.0, c, Rp, Q)
+        want[q] = (target - cur) / dt
+        n = _rot_world(Rp, Q, r_, axis[l])
+        pa = _world_point(c, Rp, b, loc_a[l])
+        la, aa = _jac(b, pa, n, c, False)
+        rate = 0.0
+        if inv_m[b] != 0.0:
+            rate += _jv(b, la, aa, v, Rp, pi, Ip)
+        for i in range(3):
+            JL[q, 0, i] = la[i]
+            JA[q, 0, i] = aa[i]
+        if r_ >= 0:
+            lr, ar = _jac(r_, pa, n, c, False)   # the locked point of r coincides with pa
+            if inv_m[r_] != 0.0:
+                rate -= _jv(r_, lr, ar, v, Rp, pi, Ip)
+            for i in range(3):
+                JL[q, 1, i] = -lr[i]
+                JA[q, 1, i] = -ar[i]
+        rhs[q] = want[q] - rate
+    K = np.zeros((k, k))
+    for j in range(k):
+        dvb, dwb = _response(b, JL[j, 0], JA[j, 0], inv_m, Rp, Ip)
+        dvr = np.zeros(3)
+        dwr = np.zeros(3)
+        if r_ >= 0:
+            dvr, dwr = _response(r_, JL[j, 1], JA[j, 1], inv_m, Rp, Ip)
+        for i in range(k):
+            s = 0.0
+            for m in range(3):
+                s += JL[i, 0, m] * dvb[m] + JA[i, 0, m] * dwb[m]
+                if r_ >= 0:
+                    s += JL[i, 1, m] * dvr[m] + JA[i, 1, m] * dwr[m]
+            K[i, j] = s
+    tr = 0.0
+    for i in range(k):
+        tr += K[i, i]
+    if tr <= 0.0:
+        return
+    for i in range(k):
+        K[i, i] += 1e-12 * tr       # redundant locks: a least-norm-like split
+    lam = np.linalg.solve(K, rhs)
+    lin = np.zeros(3)
+    ang = np.zeros(3)
+    for q in range(k):
+        for i in range(3):
+            lin[i] = JL[q, 0, i] * lam[q]
+            ang[i] = JA[q, 0, i] * lam[q]
+        _apply_impulse(b, lin, ang, inv_m, Rp, v, pi)
+        if r_ >= 0:
+            for i in range(3):
+                lin[i] = JL[q, 1, i] * lam[q]
+                ang[i] = JA[q, 1, i] * lam[q]
+            _apply_impulse(r_, lin, ang, inv_m, Rp, v, pi)
+        out_force[l0 + q] += lam[q] / dt
+        last_want[l0 + q] = want[q]
+
+
+@njit(cache=True)
+def _solve_all(t_next, dt, kind, body, rel, loc_a, loc_b, axis, magnitude, amp, active, ref_len,
+               amp_off, amp_t, amp_v, c, Rp, v, pi, inv_m, Ip, Q, out_force, last_want):
+    """All active controls solved together, exactly: K lam = want - J v with K = J M^-1 J^T over
+    every row (prescribed motions, actuators, joint locks), so chains of joints (a hinge on a
+    slider on the ground ...) are met in one pass whatever their mass ratios."""
+    nl = kind.shape[0]
+    idx = np.empty(nl, np.int64)
+    k = 0
+    for l in range(nl):
+        if kind[l] >= 2 and active[l]:
+            idx[k] = l
+            k += 1
+    if k == 0:
+        return
+    JL = np.zeros((k, 2, 3))
+    JA = np.zeros((k, 2, 3))
+    RV = np.zeros((k, 2, 3))     # velocity responses per unit impulse of the row
+    RW = np.zeros((k, 2, 3))
+    bb = np.empty((k, 2), np.int64)
+    rhs = np.zeros(k)
+    want = np.zeros(k)
+    ok = np.ones(k, np.bool_)
+    for q in range(k):
+        l = idx[q]
+        kk = kind[l]
+        b = body[l]
+        r_ = rel[l]
+        bb[q, 0] = b
+        bb[q, 1] = r_
+        target = magnitude[l] * amp_eval(amp_off, amp_t, amp_v, amp[l], t_next)
+        cur = control_value(kk, b, r_, loc_a[l], loc_b[l], axis[l], ref_len[l], c, Rp, Q)
+        err = target - cur
+        if kk == 2:
+            if err > np.pi:
+                err -= 2.0 * np.pi
+            elif err < -np.pi:
+                err += 2.0 * np.pi
+        want[q] = err / dt
+        pa = _world_point(c, Rp, b, loc_a[l])
+        pb = pa
+        if kk == 2 or kk == 3:
+            n = _rot_world(Rp, Q, r_, axis[l])
+        else:
+            if r_ >= 0:
+                pb = _world_point(c, Rp, r_, loc_b[l])
+            else:
+                pb = np.empty(3)
+                for i in range(3):
+                    pb[i] = loc_b[l, i]
+            d = pb - pa
+            L = np.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
+            if L <= 1e-12:
+                ok[q] = False
+                continue
+            n = d / L
+        rot_only = kk == 2
+        la, aa = _jac(b, pa, n, c, rot_only)
+        rate = 0.0
+        if inv_m[b] != 0.0:
+            rate += _jv(b, la, aa, v, Rp, pi, Ip)
+        for i in range(3):
+            JL[q, 0, i] = la[i]
+            JA[q, 0, i] = aa[i]
+        dv, dw = _response(b, la, aa, inv_m, Rp, Ip)
+        for i in range(3):
+            RV[q, 0, i] = dv[i]
+            RW[q, 0, i] = dw[i]
+        if r_ >= 0:
+            lr, ar = _jac(r_, pb, n, c, rot_only)
+            if inv_m[r_] != 0.0:
+                rate -= _jv(r_, lr, ar, v, Rp, pi, Ip)
+            for i in range(3):
+                lr[i] = -lr[i]
+                ar[i] = -ar[i]
+                JL[q, 1, i] = lr[i]
+                JA[q, 1, i] = ar[i]
+            dv, dw = _response(r_, lr, ar, inv_m, Rp, Ip)
+            for i in range(3):
+                RV[q, 1, i] = dv[i]
+                RW[q, 1, i] = dw[i]
+        rhs[q] = want[q] - rate
+    K = np.zeros((k, k))
+    for i in range(k):
+        for j in range(k):
+            s = 0.0
+            for si in range(2):
+                bi_ = bb[i, si]
+                if bi_ < 0:
+                    continue
+                for sj in range(2):
+                    if bb[j, sj] != bi_:
+                        continue
+                    for m in range(3):
+                        s += JL[i, si, m] * RV[j, sj, m] + JA[i, si, m] * RW[j, sj, m]
+            K[i, j] = s
+    tr = 0.0
+    for i in range(k):
+        if not ok[i] or K[i, i] <= 0.0:
+            for j in range(k):
+                K[i, j] = 0.0
+                K[j, i] = 0.0
+            K[i, i] = 1.0
+            rhs[i] = 0.0
+            ok[i] = False
+        tr = max(tr, K[i, i])
+    for i in range(k):
+        K[i, i] += 1e-12 * tr       # redundant rows: a near least-norm split
+    lam = np.linalg.solve(K, rhs)
+    lin = np.zeros(3)
+    ang = np.zeros(3)
+    for q in range(k):
+        if not ok[q]:
+            continue
+        l = idx[q]
+        for si in range(2):
+            bq = bb[q, si]
+            if bq < 0:
+                continue
+            for i in range(3):
+                lin[i] = JL[q, si, i] * lam[q]
+                ang[i] = JA[q, si, i] * lam[q]
+            _apply_impulse(bq, lin, ang, inv_m, Rp, v, pi)
+        out_force[l] += lam[q] / dt
+        last_want[l] = want[q]
+
+
+@njit(cache=True)
 def project_controls(t_next, dt, kind, body, rel, loc_a, loc_b, axis, magnitude, amp, active, ref_len,
-                     amp_off, amp_t, amp_v, c, Rp, v, pi, inv_m, Ip, Q, out_force, lam_prev, rate_prev, sweeps):
+                     amp_off, amp_t, amp_v, c, Rp, v, pi, inv_m, Ip, Q, out_force, lam_prev, rate_prev, sweeps,
+                     block):
     """Impulses that make every active control reach its target at t_next
     after a drift of dt with the current velocities (in place).  Writes the
     constraint force impulse / dt per control into out_force (N, or N mm for
@@ -252,10 +483,29 @@ def project_controls(t_next, dt, kind, body, rel, loc_a, loc_b, axis, magnitude,
     for l in range(nl):
         if kind[l] >= 2:
             out_force[l] = 0.0 if active[l] else np.nan
+    direct = False
+    for l in range(nl):
+        if block[l] >= 0 and active[l]:
+            direct = True
+    if direct:
+        # models with joints: one exact solve of all controls together (joint chains couple
+        # strongly and converge slowly in Gauss-Seidel sweeps)
+        _solve_all(t_next, dt, kind, body, rel, loc_a, loc_b, axis, magnitude, amp, active, ref_len,
+                   amp_off, amp_t, amp_v, c, Rp, v, pi, inv_m, Ip, Q, out_force, last_want)
+        sweeps = 0
     for sw in range(sweeps):
         for l in range(nl):
             k = kind[l]
             if k < 2 or not active[l]:
+                continue
+            if block[l] >= 0:
+                if l > 0 and block[l - 1] == block[l]:
+                    continue                      # solved with the block's first row
+                kb = 1
+                while l + kb < nl and block[l + kb] == block[l]:
+                    kb += 1
+                _solve_block(l, kb, t_next, dt, body, rel, loc_a, loc_b, axis, magnitude, amp, amp_off, amp_t,
+                             amp_v, c, Rp, v, pi, inv_m, Ip, Q, out_force, last_want)
                 continue
             b = body[l]
             r_ = rel[l]

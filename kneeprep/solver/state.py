@@ -112,7 +112,31 @@ def locality_order(points: np.ndarray, cell: float) -> np.ndarray:
             code |= ((q[:, ax] >> bit) & 1) << (3 * bit + ax)
     return np.argsort(code, kind="stable")
 Loads = namedtuple("Loads", "kind body rel frame vec loc_a loc_b axis magnitude amp active "
-                            "ref_len amp_off amp_t amp_v value force lam_prev rate_prev")
+                            "ref_len amp_off amp_t amp_v value force lam_prev rate_prev block")
+
+
+def joint_blocks(loads) -> np.ndarray:
+    """Block id (nl,) of each load: consecutive point locks (prescribed_translation, magnitude 0,
+    no amplitude) of one joint (name ``<joint>.<tag>``, same body, relative_to and steps) share
+    an id (solved together, loads.project_controls); -1 for every other load."""
+    nl = len(loads)
+    blk = np.full(nl, -1, np.int64)
+    key_prev, nb = None, -1
+    for i, L in enumerate(loads):
+        key = None
+        if L.kind == "prescribed_translation" and L.magnitude == 0.0 and L.amplitude is None and "." in L.name:
+            key = (L.name.rsplit(".", 1)[0], L.body, L.relative_to, tuple(L.steps))
+        if key is not None:
+            if key != key_prev:
+                nb += 1
+            blk[i] = nb
+        key_prev = key
+    # a block of one lock is an ordinary control
+    ids, cnt = np.unique(blk[blk >= 0], return_counts=True)
+    for b_, n_ in zip(ids, cnt):
+        if n_ < 2:
+            blk[blk == b_] = -1
+    return blk
 
 
 @dataclass
@@ -601,7 +625,8 @@ def compile_model(model: Model, params: SolverParams | None = None, sdf_cache: d
                   amp_off=np.asarray(amp_off, np.int64),
                   amp_t=np.concatenate(amp_t) if amp_t else np.zeros(0),
                   amp_v=np.concatenate(amp_v) if amp_v else np.zeros(0),
-                  value=np.zeros(nl), force=np.full(nl, np.nan), lam_prev=np.zeros(nl), rate_prev=np.zeros(nl))
+                  value=np.zeros(nl), force=np.full(nl, np.nan), lam_prev=np.zeros(nl), rate_prev=np.zeros(nl),
+                  block=joint_blocks(model.loads))
 
     # initial state: reference pose at rest
     Rp0 = Q.copy()
