@@ -184,3 +184,26 @@ def test_open_sheet_past_the_end_of_the_bone(plate):
     # normals of a domed plate allows (the bone-covered side has the same spread)
     sheet = M.Surface(t.nodes, fa)
     assert np.allclose(sheet.closest(res.nodes[unc])[1], 2.5, atol=0.25)
+
+
+def test_ray_hits_match_trimesh():
+    """The sheet-volume rays (own Moller-Trumbore on nearby candidates) hit where trimesh's
+    exhaustive ray caster does, for rays from points over a meniscus boundary surface."""
+    import trimesh
+    t = load_template("medial_meniscus")
+    v, f = _boundary_surface(t)
+    s = M.Surface(v, f)
+    rng = np.random.default_rng(3)
+    o = v[rng.choice(len(v), 300)] + np.array([0.0, 4.0, 0.0]) + rng.normal(0, 0.3, (300, 3))
+    d = np.tile([0.0, -1.0, 0.0], (300, 1)) + rng.normal(0, 0.1, (300, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    dq = s.closest(o)[1]
+    loc, ray = M._ray_hits(s, o, d, dq)
+    loc2, ray2, _ = trimesh.Trimesh(v, f, process=False).ray.intersects_location(
+        o, d, multiple_hits=False)
+    t1 = dict(zip(ray.tolist(), np.linalg.norm(loc - o[ray], axis=1)))
+    t2 = dict(zip(ray2.tolist(), np.linalg.norm(loc2 - o[ray2], axis=1)))
+    near = {k for k, x in t2.items() if x < 3 * dq[k] + 1}  # the hits sheet_volume accepts
+    assert len(near) > 200
+    assert near <= set(t1)
+    assert max(abs(t1[k] - t2[k]) for k in near) < 1e-9

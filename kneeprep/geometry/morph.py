@@ -1102,6 +1102,56 @@ def _vertex_adjacency(f, n):
     return A
 
 
+@njit(cache=True)
+def _ray_candidates(o, d, v, f, cand, t_out):
+    """Nearest forward hit (Moller-Trumbore) of rays o + t d (unit d) with the candidate
+    triangles cand (k, c) (-1 = none); writes t (inf = miss) to t_out."""
+    for i in range(o.shape[0]):
+        best = np.inf
+        for j in range(cand.shape[1]):
+            tr = cand[i, j]
+            if tr < 0:
+                continue
+            a = v[f[tr, 0]]; b = v[f[tr, 1]]; c = v[f[tr, 2]]
+            e1 = b - a; e2 = c - a
+            px = d[i, 1] * e2[2] - d[i, 2] * e2[1]
+            py = d[i, 2] * e2[0] - d[i, 0] * e2[2]
+            pz = d[i, 0] * e2[1] - d[i, 1] * e2[0]
+            det = e1[0] * px + e1[1] * py + e1[2] * pz
+            if abs(det) < 1e-14:
+                continue
+            inv = 1.0 / det
+            s0 = o[i, 0] - a[0]; s1 = o[i, 1] - a[1]; s2 = o[i, 2] - a[2]
+            u = (s0 * px + s1 * py + s2 * pz) * inv
+            if u < -1e-12 or u > 1 + 1e-12:
+                continue
+            qx = s1 * e1[2] - s2 * e1[1]; qy = s2 * e1[0] - s0 * e1[2]; qz = s0 * e1[1] - s1 * e1[0]
+            w = (d[i, 0] * qx + d[i, 1] * qy + d[i, 2] * qz) * inv
+            if w < -1e-12 or u + w > 1 + 1e-12:
+                continue
+            t = (e2[0] * qx + e2[1] * qy + e2[2] * qz) * inv
+            if t > 0 and t < best:
+                best = t
+        t_out[i] = best
+
+
+def _ray_hits(bone: Surface, o: np.ndarray, d: np.ndarray, d_closest: np.ndarray):
+    """First hits of rays o + t d (unit d (k, 3)) with the bone, searched among the triangles
+    near the points at t = 1, 2 and 3 x the closest-point distance (a hit farther than that
+    is not accepted by the caller anyway).  Returns (hit points (h, 3), ray indices (h,))."""
+    k = min(24, len(bone.f))
+    cands = []
+    for m in (1.0, 2.0, 3.0):
+        _, idx = bone.tree.query(o + (m * d_closest + 0.3)[:, None] * d, k=k)
+        cands.append(np.asarray(idx).reshape(len(o), -1))
+    cand = np.ascontiguousarray(np.concatenate(cands, axis=1), dtype=np.int64)
+    t = np.full(len(o), np.inf)
+    _ray_candidates(np.ascontiguousarray(o, float), np.ascontiguousarray(d, float), bone.v,
+                    bone.f, cand, t)
+    ray = np.flatnonzero(np.isfinite(t))
+    return o[ray] + t[ray, None] * d[ray], ray
+
+
 def sheet_volume(sheet: Surface, bone: Surface) -> float:
     """Volume [mm^3] between an open articular sheet and the bone: prisms from each sheet
     triangle to the points where the vertex normals (pointing to the bone) meet the bone
@@ -1114,8 +1164,7 @@ def sheet_volume(sheet: Surface, bone: Surface) -> float:
     cov, q, dq = sheet_coverage(sheet, bone)
     if np.mean(((q - sheet.v) * vn).sum(1)) < 0:
         vn = -vn
-    bm = trimesh.Trimesh(bone.v, bone.f, process=False)
-    loc, ray, _ = bm.ray.intersects_location(sheet.v, vn, multiple_hits=False)
+    loc, ray = _ray_hits(bone, sheet.v, vn, dq)
     hit = q.copy()
     dist = np.linalg.norm(loc - sheet.v[ray], axis=1)
     ok = (dist < 3 * np.linalg.norm(q[ray] - sheet.v[ray], axis=1) + 1.0) & cov[ray]
@@ -1594,10 +1643,22 @@ class _ColumnFit:
             else:
                 fns = []
 
-            def relayer(X, rc=rc, fr=fr, fns=fns):
-                for sel, fn in fns:
+            cache = {}  # the deep node is a function of the top node: re-project moved ones
+
+            def relayer(X, rc=rc, fr=fr, fns=fns, cache=cache):
+                for k, (sel, fn) in enumerate(fns):
                     if len(sel):
-                        X[rc[sel, 0]] = fn(X[rc[sel, -1]])[0]
+                        top = X[rc[sel, -1]]
+                        if k in cache:
+                            old_top, old_bot = cache[k]
+                            mv = (top != old_top).any(1)
+                            bot = old_bot.copy()
+                            if mv.any():
+                                bot[mv] = fn(top[mv])[0]
+                        else:
+                            bot = fn(top)[0]
+                        cache[k] = (top.copy(), bot)
+                        X[rc[sel, 0]] = bot
                 X[rc[:, 1:-1]] = X[rc[:, :1]] + fr * (X[rc[:, -1:]] - X[rc[:, :1]])
                 return X
             pr.post = relayer
