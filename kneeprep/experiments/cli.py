@@ -119,7 +119,7 @@ def run(args) -> int:
         return 0
     from .runner import load_base_model
     opts = {"dt": args.dt} if getattr(args, "dt", None) else None
-    patella = args.exp_cmd in ("gait", "dynamic-mri") or getattr(args, "patella", False)
+    patella = args.exp_cmd in ("gait", "dynamic-mri", "sweep", "study") or getattr(args, "patella", False)
     base = load_base_model(args.source, patella=patella)
     conds = expand_conditions(parse_conditions(args.conditions)) if getattr(args, "conditions", None) else None
     if args.exp_cmd == "laxity":

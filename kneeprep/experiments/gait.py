@@ -43,14 +43,17 @@ PROFILE_COLUMNS = ["percent", "flexion_deg", "hip_vertical_N", "ankle_flexion_Nm
 
 @dataclass
 class GaitCalibration:
-    """percent (k,), excursion_mm (k,) per profile row; residual_Nm: RMS flexion-constraint
-    moment over the cycle per run [N m] (run 0 = seating run); peak_residual_Nm per run;
+    """percent (k,), excursion_mm (k,) per profile row; residual_Nm: RMS over the profile rows of
+    the flexion-constraint moment (smoothed over ``smooth`` frames) per run [N m] (run 0 = the
+    seating run when there is one); peak_residual_Nm: its largest magnitude; frame_rms_Nm: RMS
+    of the unsmoothed moment over the gait frames (includes the ringing of the bones);
     model / results / controls of the last run (controls: load name -> (n,) constraint force)."""
     percent: np.ndarray
     excursion_mm: np.ndarray
     residual_Nm: list[float] = field(default_factory=list)
     peak_residual_Nm: list[float] = field(default_factory=list)
     quad_peak_N: list[float] = field(default_factory=list)
+    frame_rms_Nm: list[float] = field(default_factory=list)
     gain_median: list[float] = field(default_factory=list)
     moment_rows: list = field(default_factory=list)
     model: Model | None = None
@@ -136,7 +139,8 @@ def _smooth(x, n):
 
 def calibrate_excursion(base: Model, case, side: str | None = None, *, iterations: int = 3,
                         seat_force: float = 300.0, gain: float = 6000.0, smooth: int = 3, relax: float = 0.7,
-                        solver_options: dict | None = None, workdir=None) -> GaitCalibration:
+                        solver_options: dict | None = None, workdir=None,
+                        initial_excursion=None) -> GaitCalibration:
     """Quadriceps excursion per profile row that makes the quadriceps carry the knee's flexion
     moment along the profile (module docstring).
 
@@ -152,6 +156,8 @@ def calibrate_excursion(base: Model, case, side: str | None = None, *, iteration
         change between calibration runs)
     smooth : moving-average width over output frames of the moment before each update
     relax : under-relaxation of each update
+    initial_excursion : (k,) mm per profile row to start from (e.g. another condition's
+        calibration); the seating run is then skipped
 
     Returns
     -------
@@ -180,23 +186,31 @@ def calibrate_excursion(base: Model, case, side: str | None = None, *, iteration
     def record(m, res, ctrl):
         M = np.nan_to_num(ctrl["knee_flexion"])
         gait = res.time >= case.settle
-        cal.residual_Nm.append(float(np.sqrt(np.mean(M[gait] ** 2)) / 1000.0))
-        cal.peak_residual_Nm.append(float(np.abs(M[gait]).max() / 1000.0))
+        Mr = at_rows(res, _smooth(M, smooth))
+        cal.residual_Nm.append(float(np.sqrt(np.mean(Mr ** 2)) / 1000.0))
+        cal.peak_residual_Nm.append(float(np.abs(Mr).max() / 1000.0))
+        cal.frame_rms_Nm.append(float(np.sqrt(np.mean(M[gait] ** 2)) / 1000.0))
         cal.model, cal.results, cal.controls = m, res, ctrl
-        return at_rows(res, _smooth(M, smooth))
+        return Mr
 
-    # 0. seating run: constant quadriceps tension
-    m_q = build(np.zeros(len(pct)))
-    m0 = _seat(m_q, seat_force)
-    res, ctrl = run_with_controls(m0, ["knee_flexion"], **opts)
-    if not res.complete:
-        raise KneeprepError(f"gait calibration: the seating run stopped early: {res.message}")
-    q = [L for L in m_q.loads if L.name == "quadriceps"][0]
-    L_ref = float(np.linalg.norm(np.asarray(q.point_b) - np.asarray(q.point)))
-    M = record(m0, res, ctrl)
-    cal.quad_peak_N.append(float(seat_force))
-    exc = (L_ref - at_rows(res, quad_length(m_q, res))) - M / gain
     prev = None
+    if initial_excursion is None:
+        # 0. seating run: constant quadriceps tension
+        m_q = build(np.zeros(len(pct)))
+        m0 = _seat(m_q, seat_force)
+        res, ctrl = run_with_controls(m0, ["knee_flexion"], **opts)
+        if not res.complete:
+            raise KneeprepError(f"gait calibration: the seating run stopped early: {res.message}")
+        q = [L for L in m_q.loads if L.name == "quadriceps"][0]
+        L_ref = float(np.linalg.norm(np.asarray(q.point_b) - np.asarray(q.point)))
+        M = record(m0, res, ctrl)
+        cal.quad_peak_N.append(float(seat_force))
+        exc = (L_ref - at_rows(res, quad_length(m_q, res))) - M / gain
+    else:
+        exc = np.asarray(initial_excursion, float).reshape(-1).copy()
+        if exc.shape != pct.shape:
+            raise KneeprepError(f"gait calibration: initial_excursion has {exc.size} values, the profile "
+                                f"{src} has {pct.size} rows")
     for k in range(iterations):
         m = build(exc)
         res, ctrl = run_with_controls(m, ["knee_flexion"], **opts)
@@ -231,7 +245,8 @@ class CalibratedGaitCase:
     ``meta['gait_residual_Nm']``), ``"quadriceps"`` releases it (open loop on the calibrated
     excursion)."""
     gait: object = None
-    iterations: int = 3
+    iterations: int = 4
+    initial_excursion: object = None
     seat_force: float = 300.0
     flexion_control: str = "prescribed"
     solver_options: dict | None = None
@@ -248,7 +263,8 @@ class CalibratedGaitCase:
         from ..model.loads import make_case
         tmp = Path(tempfile.mkdtemp(prefix="kneeprep_gait_"))
         cal = calibrate_excursion(model, self.gait, side, iterations=self.iterations, seat_force=self.seat_force,
-                                  solver_options=self.solver_options, workdir=tmp)
+                                  solver_options=self.solver_options, workdir=tmp,
+                                  initial_excursion=self.initial_excursion)
         self.last = cal
         p = write_profile(tmp / "calibrated_profile.csv", cal.columns, cal.excursion_mm,
                           note=f"residual flexion moment per run [N m]: {np.round(cal.residual_Nm, 3).tolist()}")

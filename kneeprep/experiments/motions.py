@@ -75,15 +75,19 @@ def run_gait(base, out_dir, *, conditions=INTACT, profile=None, cycle_time: floa
     """Knee-simulator gait (one cycle) per condition: kinematics and contact vs % cycle.
 
     ``profile``: gait profile CSV (default: :data:`HAMSTRING_PROFILE`, the default kneeprep
-    profile plus an assumed hamstring force).  The base model needs a patella.
+    profile plus an assumed hamstring force).  The base model needs a patella.  The case is the
+    rig chain (kneeprep.model.loads.gait_case) with the quadriceps excursion calibrated per
+    condition (:class:`kneeprep.experiments.gait.CalibratedGaitCase`, 4 iterations).
     Files: ``<condition>/gait/kinematics.csv``, ``gait.png``, ``gait_summary.json``."""
+    from .gait import CalibratedGaitCase
     out = Path(out_dir)
-    case = GaitCase(name="gait", profile=profile or HAMSTRING_PROFILE, cycle_time=cycle_time, settle=settle)
+    g = GaitCase(name="gait", profile=profile or HAMSTRING_PROFILE, cycle_time=cycle_time, settle=settle)
+    case = CalibratedGaitCase(gait=g, iterations=4, solver_options=solver_options, name="gait")
     runs = run_many(base, [(c, case) for c in conditions], out, solver_options, jobs)
     tables = {r["condition"]: read_table(r) for r in runs}
     fig = _kin_figure(tables, lambda t: gait_percent(t, settle, cycle_time), "gait cycle [%]", "Knee-simulator gait",
                       out / "gait.png", extra=("tf_contact_N", "quadriceps_N", "tf_flexion_deg"))
-    return _summ(out, "gait", runs, tables, {"profile": str(case.profile), "figure": str(fig)})
+    return _summ(out, "gait", runs, tables, {"profile": str(g.profile), "figure": str(fig)})
 
 
 def run_dynamic_mri(base, out_dir, protocol, *, conditions=INTACT, measured=None, solver_options=None,

@@ -84,8 +84,10 @@ def run_study(base, out_dir, *, timing: str | dict = "full", laxity_flexion=(0.0
     """Run the laxity and sweep experiments into ``out_dir/laxity`` and ``out_dir/gait_sweeps`` and
     write the side-by-side comparison (``study_comparison.csv``, ``study_summary.json``).
 
-    ``base``: a tibiofemoral (or full) base Model.  ``reuse``: take an experiment's existing
-    summary JSON in ``out_dir`` instead of running it again."""
+    ``base``: a base Model; the laxity runs use it without the patella (tibiofemoral), the sweeps
+    with it (with a patella: the knee-simulator gait on the rig chain; without: the tibiofemoral
+    swing-phase case).  ``reuse``: take an experiment's existing summary JSON in ``out_dir``
+    instead of running it again."""
     out = Path(out_dir)
     rows, summary = [], {"experiment": "study"}
     if laxity:
@@ -93,7 +95,8 @@ def run_study(base, out_dir, *, timing: str | dict = "full", laxity_flexion=(0.0
         if reuse and lp.is_file():
             lax = json.loads(lp.read_text())
         else:
-            lax = run_laxity(base, out / "laxity", flexion_deg=laxity_flexion, timing=timing,
+            from .runner import drop_patella
+            lax = run_laxity(drop_patella(base), out / "laxity", flexion_deg=laxity_flexion, timing=timing,
                              solver_options=solver_options, jobs=jobs, reuse=reuse)
         rows += acl_rows(lax)
         for r in lax["literature"]:
@@ -102,7 +105,8 @@ def run_study(base, out_dir, *, timing: str | dict = "full", laxity_flexion=(0.0
                          "acl_deficient - intact", r["model_value"], r["lit_value"], r["unit"], r["load"]])
         summary["laxity"] = str(out / "laxity" / "laxity_summary.json")
     if peer:
-        rows += peer_anterior_rows(base, out / "peer_anterior_laxity", solver_options=solver_options, jobs=jobs,
+        from .runner import drop_patella
+        rows += peer_anterior_rows(drop_patella(base), out / "peer_anterior_laxity", solver_options=solver_options, jobs=jobs,
                                    reuse=reuse)
     if sweeps:
         sp = out / "gait_sweeps" / "gait_sweeps_summary.json"

@@ -12,6 +12,11 @@ The second study's quantities, computed here per condition over a window of the 
 
 Reference condition: the PCL sweep's 100 % (= intact) for PCL residuals; the 100 % hamstring
 condition at PCL 15 % for the hamstring sweep.
+
+The load case: on a model with a patella, the knee-simulator gait on the rig chain
+(:func:`kneeprep.model.loads.gait_case`) with the quadriceps excursion calibrated per condition
+(:mod:`kneeprep.experiments.gait`); :class:`SwingPhaseCase` (tibiofemoral, flexion prescribed, no
+quadriceps) remains for models without a patella.
 """
 from __future__ import annotations
 
@@ -232,8 +237,22 @@ def _traces_figure(groups: list[tuple[str, list, dict]], case, window, path: Pat
     return savefig(fig, path)
 
 
+def rig_gait_case(base, side: str | None = None, *, solver_options=None, iterations: int = 2, workdir=None):
+    """The sweeps' default case on a model with a patella: the knee-simulator gait on the rig chain
+    with the hamstring profile (:data:`HAMSTRING_PROFILE`), its quadriceps excursion calibrated
+    once on ``base`` (seating run + 4 iterations) and then re-calibrated per condition from there
+    (``iterations`` runs each), as the rig's flexion controller would for each condition."""
+    from ..model.params import GaitCase
+    from .gait import CalibratedGaitCase, calibrate_excursion
+    from .motions import HAMSTRING_PROFILE
+    g = GaitCase(name="gait", profile=HAMSTRING_PROFILE)
+    cal = calibrate_excursion(base, g, side, iterations=4, solver_options=solver_options, workdir=workdir)
+    return CalibratedGaitCase(gait=g, iterations=iterations, initial_excursion=cal.excursion_mm,
+                              solver_options=solver_options, name="gait"), cal
+
+
 def run_gait_sweeps(base, out_dir, *, pcl_values=PCL_VALUES, hamstring_values=HAMSTRING_VALUES,
-                    pcl_residual: float = 0.15, case: SwingPhaseCase | None = None, window=STUDY_WINDOW_PCT,
+                    pcl_residual: float = 0.15, case=None, window=STUDY_WINDOW_PCT,
                     solver_options=None, jobs: int = 1, reuse: bool = False) -> dict:
     """PCL residual-stiffness sweep and hamstring-force sweep (at ``pcl_residual``) in the
     hamstring-loaded phase of gait, with the second study's numbers beside.
@@ -244,8 +263,9 @@ def run_gait_sweeps(base, out_dir, *, pcl_values=PCL_VALUES, hamstring_values=HA
     out_dir : output folder
     pcl_values : PCL residual fractions (1.0 = intact is the reference and is added if missing)
     hamstring_values : hamstring factors at ``pcl_residual`` (1.0 added if missing; empty = skip)
-    case : the load case (default SwingPhaseCase()); any object with ``name``, ``build(model,
-        side)`` and ``percent(time_s)``
+    case : the load case; any object with ``name``, ``build(model, side)``, ``percent(time_s)``
+        and ``start_percent``.  Default: the rig gait (:func:`rig_gait_case`) when ``base`` has a
+        patella, else the tibiofemoral :class:`SwingPhaseCase` (no quadriceps, so no rig)
     window : gait-cycle window [%] of the means
 
     Returns
@@ -255,7 +275,15 @@ def run_gait_sweeps(base, out_dir, *, pcl_values=PCL_VALUES, hamstring_values=HA
     ``gait_sweeps_traces.png`` (anterior translation and contact force vs gait %), per run ``<condition>/<case>/kinematics.csv``.
     """
     out = Path(out_dir)
-    case = case or SwingPhaseCase()
+    calibration = None
+    if case is None:
+        if any(b.name == "patella" for b in base.bodies):
+            out.mkdir(parents=True, exist_ok=True)
+            case, cal = rig_gait_case(base, solver_options=solver_options, workdir=out / "calibration_intact")
+            calibration = {"residual_Nm": cal.residual_Nm, "quad_peak_N": cal.quad_peak_N,
+                           "percent": cal.percent.tolist(), "excursion_mm": cal.excursion_mm.tolist()}
+        else:
+            case = SwingPhaseCase()
     pv = sorted({1.0, *map(float, pcl_values)}, reverse=True)
     hv = sorted({1.0, *map(float, hamstring_values)}, reverse=True) if hamstring_values else []
     pcl = expand_conditions(sweep_conditions("pcl", pv))
@@ -289,7 +317,8 @@ def run_gait_sweeps(base, out_dir, *, pcl_values=PCL_VALUES, hamstring_values=HA
                                                          if ham else [])
     files.append(str(_traces_figure(groups, case, window, out / "gait_sweeps_traces.png")))
     complete = all(r["complete"] for r in runs)
-    summary = {"experiment": "gait_sweeps", "case": {k: str(v) for k, v in vars(case).items()},
+    summary = {"experiment": "gait_sweeps", "case": {k: str(v) for k, v in vars(case).items() if k != "last"},
+               "calibration": calibration,
                "window_percent": list(window), "pcl": rows_p, "hamstrings": rows_h, "runs": runs,
                "complete": complete, "files": files}
     write_summary(out / "gait_sweeps_summary.json", summary)

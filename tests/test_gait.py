@@ -1,0 +1,91 @@
+"""One knee-simulator gait cycle on lenhart2015 (rigid cartilage contact, patella) on the rig's
+kinematic chain, with the quadriceps excursion calibrated so the quadriceps carries the knee's
+flexion moment (kneeprep.experiments.gait)."""
+import numpy as np
+import pytest
+
+from kneeprep.experiments.gait import calibrate_excursion, write_profile
+from kneeprep.model.loads import _read_table, make_case
+from kneeprep.model.params import GaitCase
+from kneeprep.post.tables import kinematics_table
+from kneeprep.solver.run import run_model
+
+
+def hip_moment(model, res):
+    """Flexion moment demand [N mm] (n,) of the hip load about the knee: |F_hip| times the
+    distance of the femoral flexion-axis point from the line hip point H -> ankle point A
+    (current poses; both rig points move with their bodies), the statics of the chain with zero
+    ankle torques."""
+    H, A = model.frames["gait_rig"][0], model.frames["gait_rig"][1]
+    bi = {n: i for i, n in enumerate(res.body_names)}
+    P = res.body_poses
+    h = np.einsum("nij,j->ni", P[:, bi["femur"], :3, :3], H) + P[:, bi["femur"], :3, 3]
+    a = np.einsum("nij,j->ni", P[:, bi["tibia"], :3, :3], A) + P[:, bi["tibia"], :3, 3]
+    k = P[:, bi["femur"], :3, 3]      # femoral flexion-axis point = femoral origin (0, 0, 0) here
+    u = (a - h) / np.linalg.norm(a - h, axis=1, keepdims=True)
+    r = (k - h) - np.einsum("ni,ni->n", k - h, u)[:, None] * u
+    j = res.load_names.index("hip_vertical")
+    return np.abs(res.load_values[:, j]) * np.linalg.norm(r, axis=1)
+
+
+@pytest.fixture(scope="module")
+def gait_run(tmp_path_factory):
+    from kneeprep.model.assemble import build_lenhart2015_model
+    base = build_lenhart2015_model()
+    case = GaitCase(name="gait", output_interval=0.005)
+    tmp = tmp_path_factory.mktemp("gait")
+    cal = calibrate_excursion(base, case, iterations=2, workdir=tmp)
+    return base, case, cal, tmp
+
+
+@pytest.mark.slow
+def test_gait_cycle_quadriceps_carries_the_flexion_moment(gait_run):
+    base, case, cal, _ = gait_run
+    m, res = cal.model, cal.results
+    assert res.complete, res.message
+    tab = kinematics_table(m, res, "right")
+    prof = _read_table(m.meta["profile"], ["percent", "flexion_deg"])
+    pct = (tab["time_s"] - case.settle) / case.cycle_time * 100
+    g = pct >= 0
+    # flexion held to the profile (Grood-Suntay flexion vs the prescribed twist about the femoral axis)
+    want = np.interp(pct[g], prof["percent"], prof["flexion_deg"])
+    assert np.abs(tab["tf_flexion_deg"][g] - want).max() < 0.5
+    # the calibration converges: the residual flexion moment the constraint still carries drops
+    # below a fifth of the RMS flexion moment demand of the hip load (statics of the chain)
+    demand = hip_moment(m, res)
+    assert cal.residual_Nm[-1] < cal.residual_Nm[0]
+    assert cal.residual_Nm[-1] < 0.2 * np.sqrt(np.mean(demand[g] ** 2)) / 1000.0
+    # quadriceps: in tension through stance and of the size the statics ask for: the moment demand
+    # over the quadriceps force is an effective quadriceps moment arm, which must lie in the band of
+    # human patellar-tendon moment arms, ~30-50 mm (Krevolin, Pandy & Pearce 2004, J Biomech
+    # 37:785), widened to 20-60 mm for the patellar lever between the quadriceps and the tendon
+    q = tab["quadriceps_N"]
+    hip = np.abs(res.load_values[:, res.load_names.index("hip_vertical")])
+    stance = g & (hip >= 300.0)
+    assert (q[stance] > 0).all()
+    peak = stance & (hip >= 0.9 * hip.max())
+    arm = demand[peak] / q[peak]
+    assert 20.0 < np.median(arm) < 60.0
+    # energy balance closes: residual drift below 2 % of the largest energy term (external work in)
+    E = res.energy
+    scale = max(np.abs(E["external_work"]).max(), np.abs(E["damping"]).max())
+    assert np.abs(E["balance"] - E["balance"][0]).max() < 0.02 * scale
+
+
+@pytest.mark.slow
+def test_gait_open_loop_on_the_calibrated_excursion_follows_stance(gait_run):
+    """With flexion released (quadriceps mode, the excursion from the calibration) the balance of
+    hip load and quadriceps sets flexion: it follows the profile through stance and early swing
+    (5-65 % of the cycle) within 4 deg (the calibration residual of 2 iterations and the passive
+    knee near extension, where the small hip-load moment cannot flex the knee, are the error)."""
+    base, case, cal, tmp = gait_run
+    p = write_profile(tmp / "open_loop.csv", cal.columns, cal.excursion_mm)
+    m = make_case(base, case.model_copy(update={"profile": p, "flexion_control": "quadriceps"}))
+    res = run_model(m, progress=False)
+    tab = kinematics_table(m, res, "right")
+    pct = (tab["time_s"] - case.settle) / case.cycle_time * 100
+    w = (pct >= 5) & (pct <= 65)
+    want = np.interp(pct[w], cal.percent, cal.columns["flexion_deg"])
+    err = tab["tf_flexion_deg"][w] - want
+    assert np.abs(err).max() < 4.0
+    assert np.sqrt(np.mean(err ** 2)) < 2.0
