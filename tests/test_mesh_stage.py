@@ -54,12 +54,12 @@ KNOWN_FAILING: dict = {
     # the extended thickness (3 inverted elements before); volume: the rim sliver < 0.6 mm
     # (2.4 % of the target volume) is not meshed
     ("lenhart2015", "lateral_tibial_cartilage"): {
-        "min_scaled_jacobian": "min SJ 0.087", "aspect_ratio": "max AR 17.8",
-        "volume": "volume error -2.2 %"},
+        "min_scaled_jacobian": "min SJ 0.19", "aspect_ratio": "max AR 15.8",
+        "volume": "volume error -2.4 %"},
     # positive Jacobians since the disk-map placement + deep-face extension (121 inverted before)
     ("lenhart2015", "femoral_cartilage"): {
-        "min_scaled_jacobian": "min SJ 0.003", "scaled_jacobian_99pct": "1st percentile SJ 0.076",
-        "aspect_ratio": "max AR 95", "max_distance": "max 1.85 mm"},
+        "min_scaled_jacobian": "min SJ 0.025", "scaled_jacobian_99pct": "1st percentile SJ 0.17",
+        "aspect_ratio": "max AR 92", "max_distance": "max 1.60 mm"},
 }
 
 

@@ -1609,14 +1609,16 @@ class _ColumnFit:
              "bottom": (B[~rim & ~unc], self.bot_surf.closest)}
         g["bottom_rim"] = (B[rim & ~unc], self.bot_rim.closest if self.bot_rim is not None
                            else self.bot_surf.closest)
-        if unc.any():  # deep nodes past the end of the bone slide on the extrapolated deep face
+        if unc.any():
+            # the deep face as fitted (on the bone where the bone is, extrapolated past its
+            # end) is one surface: deep nodes slide across the end of the bone sheet instead of
+            # bunching on its edge (lenhart2015 femur: min SJ 0.003 -> 0.025, 1st percentile
+            # 0.08 -> 0.17 against the bone + a separate extrapolated face)
             bot = TOP_BOTTOM[self.t.kind][1]
-            q = self.topo.faces[bot]
-            un = np.zeros(self.topo.n, bool); un[B[unc]] = True
-            q = q[un[q].any(1)]
-            V, F = _quads_to_tris(self._X_fit, q)
-            ext = Surface(V, F)
-            g["bottom_extrapolated"] = (B[unc], ext.closest)
+            V, F = _quads_to_tris(self._X_fit, self.topo.faces[bot])
+            joined = Surface(V, F)
+            g["bottom"] = (B[~rim], joined.closest)
+            g["bottom_rim"] = (B[rim], joined.closest)
         if self.side_surf is not None and self.project_side and self.cols.shape[1] > 2:
             g["side"] = (self.cols[rim, 1:-1].ravel(), self.side_surf.closest)
         pr = _Projector.__new__(_Projector)
@@ -1629,17 +1631,9 @@ class _ColumnFit:
 
             if self.bot_rim is None:
                 # open sheet: a rim column's deep node stays under its top node (on the bone,
-                # or on the extrapolated deep face past the bone's end), so the side faces do
-                # not lean in as the deep rim would shrink under smoothing
-                rc_unc = unc[rim]
-                fns = [(np.flatnonzero(~rc_unc), self.bot_surf.closest)]
-                if rc_unc.any():
-                    fns.append((np.flatnonzero(rc_unc), ext.closest))
-                brim = set(B[rim].tolist())
-                for k in ("bottom_rim", "bottom_extrapolated"):
-                    if k in g:
-                        idx, fn = g[k]
-                        g[k] = (np.array([i for i in idx if i not in brim], np.int64), fn)
+                # or on the joined deep face past the bone's end), so the side faces do not
+                # lean in as the deep rim would shrink under smoothing
+                fns = [(np.arange(len(rc)), g.pop("bottom_rim")[1])]
             else:
                 fns = []
 
