@@ -7,7 +7,11 @@ process CPU time (the box is shared: CPU time is what the code costs, wall what 
 increments, time per increment, and the time split (contact, springs, hex elements = none here,
 output, rest = integration, loads, controls, checks), for the case as built (no mass scaling)
 and with mass scaling to target_dt = 2.5e-4 s and 5e-4 s (added mass reported).
-Usage: python bench/bench_solver.py [--runs 3]
+``--menisci``: the same protocol with the deformable menisci (2944 hex8, Fung orthotropic, horn
+and periphery springs, meniscus-cartilage contact; element mass scaling to target_dt 2e-5 s,
+sdf_band 5 mm for the initial overclosure), one run, with the kernel split (contact, springs,
+hex elements) per increment.
+Usage: python bench/bench_solver.py [--runs 3] [--menisci]
 """
 from __future__ import annotations
 
@@ -61,10 +65,62 @@ def _kernel_times(model, poses, reps=200):
     return out, int(cp.v_off[-1]), len(model.springs)
 
 
+def _hex_kernel_time(model, reps=200):
+    """Median per-increment CPU cost of the hex element forces of all hex bodies [s]."""
+    from kneeprep.solver import hex as hexmod
+    from kneeprep.solver.state import compile_model
+    comp = compile_model(model)
+    ts = []
+    for _ in range(5):
+        t = time.process_time()
+        for _ in range(reps):
+            for p in comp.hex_parts:
+                sl = slice(p.offset, p.offset + p.n)
+                f = np.zeros((p.n, 3))
+                hexmod.internal_forces(p.data, np.ascontiguousarray(comp.state.xn[sl]),
+                                       np.ascontiguousarray(comp.state.vn[sl]), f, check=False)
+        ts.append((time.process_time() - t) / reps)
+    return float(np.median(ts)), sum(len(p.data.conn) for p in comp.hex_parts)
+
+
+def menisci(runs: int):
+    from kneeprep.model.assemble import build_lenhart2015_model
+    from kneeprep.model.loads import make_case
+    from kneeprep.model.params import PeerAnteriorLaxityCase
+    from kneeprep.solver.run import run_model
+    case = make_case(build_lenhart2015_model(menisci=True), PeerAnteriorLaxityCase(name="anterior_laxity"))
+    for s in case.steps:
+        s.target_dt = 2e-5
+    walls, cpus, res = [], [], None
+    for _ in range(runs):
+        t = time.perf_counter()
+        c0 = time.process_time()
+        res = run_model(case, progress=False, sdf_band=5.0)
+        walls.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c0)
+    (t_con, t_spr), nv, ns = _kernel_times(case, res.body_poses[[len(res.time) // 2]])
+    t_hex, ne = _hex_kernel_time(case)
+    n = int(res.meta["increments"])
+    cpu_loop = float(res.meta["cpu_loop_s"])
+    ib = res.body_names.index("tibia")
+    tx = res.body_poses[:, ib, 0, 3]
+    gain = np.interp(3.0, res.time, tx) - np.interp(2.0, res.time, tx)
+    print(f"menisci, target_dt 2e-5: wall {np.median(walls):.1f} s, CPU {np.median(cpus):.1f} s (median of {runs}), "
+          f"{n} increments, {cpu_loop / n * 1e6:.0f} us CPU/increment, added mass "
+          f"{res.energy['mass_scaling_added_mass'][-1] * 1e3:.3f} kg, anterior gain {gain:.2f} mm")
+    print(f"   per increment (kernels alone, CPU): contact {t_con * 1e6:.0f} us ({nv} slave points), springs "
+          f"{t_spr * 1e6:.0f} us ({ns}), hex elements {t_hex * 1e6:.0f} us ({ne} elements, "
+          f"{t_hex / ne * 1e9:.0f} ns/element); rest (integration, loads, checks) "
+          f"~{max(cpu_loop / n - t_con - t_spr - t_hex, 0) * 1e6:.0f} us; output {float(res.meta['wall_output_s']):.2f} s")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--menisci", action="store_true")
     a = ap.parse_args()
+    if a.menisci:
+        return menisci(a.runs)
     from kneeprep.model.assemble import build_lenhart2015_model
     from kneeprep.model.loads import make_case
     from kneeprep.model.params import PeerAnteriorLaxityCase

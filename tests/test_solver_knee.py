@@ -64,3 +64,47 @@ def test_anterior_laxity_healthy_and_acl_deficient_vs_peer():
           f"translation at 100 N: healthy {h_abs:.2f} (peer {h_peer_abs:.2f}), ACLd {a_abs:.2f} (peer {a_peer_abs:.2f})")
     assert abs(h_mine - h_peer) <= 1.5, (h_mine, h_peer)
     assert a_mine >= 2.0 * h_mine, (a_mine, h_mine)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not __import__("os").environ.get("KNEEPREP_MENISCI_KNEE"),
+                    reason="deformable menisci: ~150k increments x 2 (about 6 CPU-min on this 2-core box); "
+                           "set KNEEPREP_MENISCI_KNEE=1 (figures in docs/solver.md)")
+def test_anterior_laxity_with_menisci_vs_peer():
+    """The same protocol with the deformable hex menisci (shipped mesh-stage meshes), element mass
+    scaling to 2e-5 s and the initial meniscus-cartilage overclosure (up to 3.9 mm at the medial
+    anterior horn in the reference pose) shrunk over the settle step."""
+    from kneeprep.model.assemble import build_lenhart2015_model
+    from kneeprep.model.conditions import apply_condition
+    from kneeprep.model.loads import make_case
+    from kneeprep.model.params import ConditionParams, PeerAnteriorLaxityCase
+    from kneeprep.solver.run import run_model
+
+    case = make_case(build_lenhart2015_model(menisci=True), PeerAnteriorLaxityCase(name="anterior_laxity"))
+    t_unloaded = sum(s.duration for s in case.steps[:3])
+    t_loaded = case.total_time()
+    gains = {}
+    for cond in ("healthy", "acld"):
+        m = case if cond == "healthy" else apply_condition(case, ConditionParams(name="acld", preset="acl_deficient"))
+        for s in m.steps:
+            s.target_dt = 2e-5
+        res = run_model(m, progress=False, sdf_band=5.0)
+        assert res.complete
+        assert "interference" in res.meta
+        ib = res.body_names.index("tibia")
+        tx = res.body_poses[:, ib, 0, 3]
+        gains[cond] = _at(res.time, tx, t_loaded) - _at(res.time, tx, t_unloaded)
+        # the menisci stay on the plateau: nodes within 10 mm of where they started, in the tibia frame
+        T = res.body_poses[-1, ib]
+        for name, X in res.hex_positions.items():
+            rel = (X[-1] - T[:3, 3]) @ T[:3, :3] - X[0]
+            assert np.linalg.norm(rel, axis=1).max() < 10.0, name
+        bal = res.energy["balance"]
+        assert abs(bal[-1] - bal[0]) < 0.15 * res.energy["external_work"][-1]
+    peer = _peer("healthy")
+    peer_gain = _at(peer["time_s"], peer["knee_tx_r_mm"], t_loaded) - _at(peer["time_s"], peer["knee_tx_r_mm"],
+                                                                         t_unloaded)
+    print(f"\nwith menisci: anterior gain healthy {gains['healthy']:.2f} mm (peer {peer_gain:.2f}), "
+          f"ACL-deficient {gains['acld']:.2f} mm")
+    assert abs(gains["healthy"] - peer_gain) <= 1.5
+    assert gains["acld"] >= 2.0 * gains["healthy"]
