@@ -121,3 +121,20 @@ def test_ligament_from_landmarks_and_errors(bones):
                     landmarks=Landmarks({k: v for k, v in pts.items() if "patella" in k}, "model"), materials=ident)
     with pytest.raises(KneeprepError, match="no landmarks named ALS"):
         build_model(surfs, ligaments=LigamentsParams(structures=["ALS"]), materials=ident)
+
+
+def test_digitized_lcl_on_the_fibular_head_stays_there():
+    """The LCL and PFL insert on the fibula, which rides on the tibia body: a digitized point on
+    the fibular head is snapped to the fibula (distance ~0), not dragged to the tibia (5.9 mm
+    away in lenhart2015, beyond the 5 mm snap limit: it used to be refused as far from any bone)."""
+    from kneeprep.model.assemble import build_model, lenhart2015_surfaces
+    from kneeprep.model.params import LigamentsParams, MaterialsParams
+    surfs = lenhart2015_surfaces()
+    fib = surfs["fibula"]
+    top = fib.vertices[np.argsort(fib.vertices[:, 1])[-1]]          # fibular head apex
+    c, _ = _surface_point(surfs["femur"], 200)
+    lm = Landmarks({"LCL_femur": c, "LCL_tibia": top}, "model")
+    model, rep = build_model(surfs, ligaments=LigamentsParams(structures=["LCL"]), landmarks=lm,
+                             materials=MaterialsParams(anatomical_frames="identity"))
+    for s, r in zip(model.springs, rep["springs"]):
+        assert np.linalg.norm(s.b.point - top) < 0.5 and r["snap_b_mm"] < 0.5, (s.b.point, r)

@@ -32,13 +32,13 @@ def test_dry_run_two_specimens(tmp_path):
     r = _snakemake(tmp_path, config, "-n", "--cores", "2", "--quiet", "rules")
     assert r.returncode == 0, r.stdout + r.stderr
     text = r.stdout + r.stderr
-    # sample_knee: 2 conditions x 1 case; lenhart2015: 2 conditions x 4 cases -> 10 solves, 10 posts
+    # sample_knee: 2 conditions x 3 cases; lenhart2015: 2 conditions x 4 cases -> 14 solves, 14 posts
     counts = {}
     for line in text.splitlines():
         parts = line.split()
         if len(parts) == 2 and parts[1].isdigit():
             counts[parts[0]] = int(parts[1])
-    assert counts.get("solve") == 10 and counts.get("post") == 10, text
+    assert counts.get("solve") == 14 and counts.get("post") == 14, text
     assert counts.get("report") == 2 and counts.get("images") == 2, text
     assert not out.exists(), "a dry run must not write results"
 
@@ -71,6 +71,10 @@ def test_real_run_on_the_sample_specimen(tmp_path):
     for cond in ("intact", "acl_deficient"):
         from kneeprep.solver.results_io import read_results
         assert read_results(b / cond / "laxity_ap" / "results.h5").complete
+    _check_sample_mechanics(b / "intact" / "laxity_ap" / "kinematics.csv", settle_end=0.1, hold_end=0.35)
+    # the cropped tibia is registered to the atlas over the overlap only (old: 6.5 mm RMS, sideways)
+    reg = json.loads((b / "assemble" / "assemble_report.json").read_text())["atlas_registration"]
+    assert reg["tibia"]["rms_mm"] < 2.0 and reg["tibia"]["specimen_cap_vertices"] > 0, reg["tibia"]
     # the surfaces made from the segmented synthetic images lie on the ground-truth anatomy
     # (surfaces of the original label map, cropped to the CT field of view):
     # mean <= 0.25 mm and p95 <= 1.0 mm for every structure
@@ -78,6 +82,29 @@ def test_real_run_on_the_sample_specimen(tmp_path):
                                                 "medial_tibial_cartilage", "lateral_tibial_cartilage"])
     for s, d in dist.items():
         assert d["mean"] <= 0.25 and d["p95"] <= 1.0, (s, d)
+
+
+def _check_sample_mechanics(path: Path, settle_end: float, hold_end: float) -> None:
+    """The intact sample knee in the quick AP laxity case (settle 0.1 s, flex 30 deg in 0.2 s,
+    hold, +-80 N): the tibia stays seated while settling (the old atlas mapping dropped it 40 mm
+    and slid it 45 mm laterally), follows the prescribed flexion, and its AP laxity is a few mm
+    (literature total AP laxity at 20-30 deg: 5.5-5.8 mm, Markolf 1978, Komzak 2013)."""
+    import numpy as np
+
+    from kneeprep.post.tables import read_csv
+    k = read_csv(path, allow_nan=True)
+    t = k["time_s"]
+    settle = t <= settle_end + 1e-9
+    for c in ("tf_lateral_mm", "tf_anterior_mm", "tf_superior_mm"):
+        assert np.abs(k[c][settle] - k[c][0]).max() < 3.0, (c, k[c][settle])
+    for c in ("tf_valgus_deg", "tf_external_deg"):
+        assert np.abs(k[c][settle] - k[c][0]).max() < 3.0, (c, k[c][settle])
+    hold = int(np.argmin(np.abs(t - hold_end)))
+    assert k["tf_flexion_deg"][hold] - k["tf_flexion_deg"][0] == pytest.approx(30.0, abs=1.5)
+    f = k["applied_anterior_N"]
+    ap = k["tf_anterior_mm"][int(np.argmax(f))] - k["tf_anterior_mm"][int(np.argmin(f))]
+    assert f.max() == pytest.approx(80.0, rel=0.02) and f.min() == pytest.approx(-80.0, rel=0.02)
+    assert 2.0 < ap < 12.0, ap
 
 
 def _distances_to_truth(surf_dir: Path, structures: list[str]) -> dict:

@@ -434,6 +434,16 @@ class AtlasRegistration:
         return self.done[body]
 
 
+def _join(surfaces):
+    """One TriSurface of several (vertices stacked, faces re-indexed)."""
+    from .model import TriSurface
+    if len(surfaces) == 1:
+        return surfaces[0]
+    off = np.cumsum([0] + [len(x.vertices) for x in surfaces[:-1]])
+    return TriSurface(np.vstack([x.vertices for x in surfaces]),
+                      np.vstack([np.asarray(x.faces) + o for x, o in zip(surfaces, off)]))
+
+
 def ligament_springs(model, lig, landmarks, *, side: str = "right", atlas_surfaces: dict | None = None,
                      atlas_table=None, registration: AtlasRegistration | None = None):
     """Springs of every selected library structure from digitized landmarks or the atlas.
@@ -453,6 +463,10 @@ def ligament_springs(model, lig, landmarks, *, side: str = "right", atlas_surfac
     from .landmarks import closest_points, snap_to_bone
     from .ligaments import distribute_fibers, make_bundles
     bones = {b.name: b.surfaces["bone"] for b in model.bodies if "bone" in b.surfaces}
+    # attachment surfaces: the bone plus the other bones the body carries (the fibula on the tibia
+    # body: LCL and PFL insert on the fibular head)
+    attach = {b.name: _join([b.surfaces[k] for k in ("bone", "fibula") if k in b.surfaces])
+              for b in model.bodies if "bone" in b.surfaces}
     explicit = lig.structures is not None
     structures = list(lig.structures) if explicit else [s for s in LIBRARY if s not in ("ALS", "QT")] + ["ALS", "QT"]
     dup = sorted({s for s in structures if structures.count(s) > 1})
@@ -484,14 +498,14 @@ def ligament_springs(model, lig, landmarks, *, side: str = "right", atlas_surfac
         if ra is not None and rb is not None:
             moved_a = moved_b = np.zeros(d.n_bundles)
             if lig.snap:  # check and snap every digitized point, then the fibers spread between them
-                ra, raw_a = snap_to_bone(ra, ba, bones, max_distance=lig.snap_max_distance,
+                ra, raw_a = snap_to_bone(ra, ba, attach, max_distance=lig.snap_max_distance,
                                          names=landmarks.region_names(f"{s}_{ba}"))
-                rb, raw_b = snap_to_bone(rb, bb, bones, max_distance=lig.snap_max_distance,
+                rb, raw_b = snap_to_bone(rb, bb, attach, max_distance=lig.snap_max_distance,
                                          names=landmarks.region_names(f"{s}_{bb}"))
             pa, pb = distribute_fibers(ra, rb, d.n_bundles)
             if lig.snap:
-                pa, fa = snap_to_bone(pa, ba, bones, max_distance=np.inf, check_other=False)
-                pb, fb = snap_to_bone(pb, bb, bones, max_distance=np.inf, check_other=False)
+                pa, fa = snap_to_bone(pa, ba, attach, max_distance=np.inf, check_other=False)
+                pb, fb = snap_to_bone(pb, bb, attach, max_distance=np.inf, check_other=False)
                 moved_a = np.full(len(pa), raw_a.max()) + fa
                 moved_b = np.full(len(pb), raw_b.max()) + fb
             kw = {"slack_length": ovd["slack_length"]} if "slack_length" in ovd else {"reference_strain": d.reference_strain}
@@ -529,8 +543,8 @@ def ligament_springs(model, lig, landmarks, *, side: str = "right", atlas_surfac
         new = make_bundles(s, ba, pa, bb, pb, stiffness=d.stiffness, linear_strain=d.linear_strain, damping=damping,
                            estimated=True, names=[r.bundle for r in rows], min_length=lig.min_length,
                            reference_poses=poses, **kw)
-        _, da = closest_points(bones[ba], pa)
-        _, db = closest_points(bones[bb], pb)
+        _, da = closest_points(attach[ba], pa)
+        _, db = closest_points(attach[bb], pb)
         for i, sp in enumerate(new):
             snaps[sp.name] = {"bone_distance_a_mm": float(da[i]), "bone_distance_b_mm": float(db[i]),
                               "source": "atlas", "icp_rms_a_mm": rms_a, "icp_rms_b_mm": rms_b}

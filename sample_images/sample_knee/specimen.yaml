@@ -28,12 +28,14 @@ ligaments:
 menisci:
   enabled: false             # rigid-cartilage model; the menisci are still meshed by the mesh stage
 
-cases:
+cases:   # flexion angles are from the imaged pose (Grood-Suntay flexion 6.9 deg there)
   - name: laxity_ap
     kind: laxity
     dof: ap
     magnitude: 80.0
     flexion_deg: [30.0]
+  - {name: laxity_vv, kind: laxity, dof: vv, magnitude: 10.0, flexion_deg: [30.0]}
+  - {name: laxity_ie, kind: laxity, dof: ie, magnitude: 8.0, flexion_deg: [30.0]}
 
 conditions:
   - {name: intact, preset: intact}
