@@ -171,3 +171,21 @@ def test_discrete_effect_not_added_for_noise_only():
     """With noise only, a discrete candidate (whose smallest setting is a real change) is not added."""
     rep = diagnose(simulate, _measured({}), CANDIDATES + [MENISCI], LoopSettings(noise_level=0.0))
     assert rep["effects_added"] == [], rep["effects_added"]
+
+
+def test_refit_backs_off_from_a_linear_estimate_the_model_cannot_run():
+    """The linear estimate (slack 1.5) lies where the 'solver' fails (slack > 1.0); the refit
+    halves the step from the start until the model runs, reports the failures, and still
+    fits within the working range."""
+    def slack_apply(p, v, target):
+        if v[0] > 1.0:
+            raise RuntimeError("runaway energy")
+        return dict(p) | {"slack": p["slack"] + v[0]}
+    fragile = Effect("slack", "slack", (Param("slack", "mm", -3.0, 3.0, 0.0, 0.3),), kind="model",
+                     acts_on=("tf_anterior_mm",), apply=slack_apply)
+    rep = diagnose(simulate, _measured({"slack": 1.5}), [fragile], LoopSettings(max_nfev=30))
+    cand = rep["rounds"][0]["candidates"][0]
+    assert cand["evidence"]["refit_failed_simulations"]["count"] >= 1
+    assert "runaway energy" in cand["evidence"]["refit_failed_simulations"]["last"]
+    assert 0.5 < cand["fitted"]["slack"] <= 1.0
+    assert cand["fit_explained_fraction"] > 0.3

@@ -293,24 +293,43 @@ def diagnose(simulate: Callable[[list], dict], trials: list[Trial], candidates: 
             # budget: simulations of this refit at most (finite-difference Jacobian calls
             # included); output effects cost no simulation
             budget = st.max_nfev if eff.kind == "model" else 100 * (len(eff.params) + 1)
-            calls, best = [0], [x_start, np.inf]
+            calls, best, failures = [0], [x_start, np.inf], []
 
             def fun(x):
                 if calls[0] >= budget:
                     raise _BudgetSpent
                 calls[0] += 1
-                r = residual_vector(ev.one(added + [(eff, x)]), fit, st, n_expected=n)
+                sim = ev.one(added + [(eff, x)])
+                if isinstance(sim, SimulationFailed):
+                    failures.append(sim.message)
+                r = residual_vector(sim, fit, st, n_expected=n)
                 if float(r @ r) < best[1]:
                     best[:] = [np.array(x, float), float(r @ r)]
                 return r
 
+            # a linear estimate the model cannot run at: halve the step from the start values
+            # (up to 3 times) so that the refit starts where the simulation works
+            x_ref = eff.start_values()
             try:
+                for _ in range(3):
+                    sim0 = ev.one(added + [(eff, x_start)])
+                    if not isinstance(sim0, SimulationFailed):
+                        break
+                    calls[0] += 1
+                    failures.append(sim0.message)
+                    x_start = np.clip(x_ref + 0.5 * (x_start - x_ref), lo + 1e-9 * span, hi - 1e-9 * span)
+                if calls[0] >= budget:
+                    raise _BudgetSpent
                 sol = least_squares(fun, x_start, bounds=(lo, hi), x_scale=span, diff_step=0.02,
                                     max_nfev=budget)
                 x_fit, rss = sol.x, float(sol.fun @ sol.fun)
             except _BudgetSpent:
                 x_fit, rss = best
             c.evidence["refit_simulations"] = calls[0]
+            if failures:
+                c.evidence["refit_failed_simulations"] = {"count": len(failures), "last": failures[-1]}
+                if len(failures) >= calls[0]:   # the model ran nowhere in the refit: no fit to judge
+                    return
             _judge(c, x_fit, rss)
 
         def _judge(c: Candidate, x_fit: np.ndarray, rss: float) -> None:
