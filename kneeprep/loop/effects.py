@@ -181,6 +181,37 @@ def _gravity(model: Model, v: np.ndarray, target: str | None) -> Model:
     return model
 
 
+MENISCI = ("medial_meniscus", "lateral_meniscus")
+
+
+@register(Effect("menisci", "Menisci present (hex bodies from the mesh stage, horn and periphery springs, "
+                 "meniscus-cartilage contact); horn_scale scales the horn attachment modulus (600 MPa)",
+                 (Param("horn_scale", "-", 0.25, 4.0, 1.0, 0.25, start=1.0),), discrete=True,
+                 acts_on=("tf_valgus_deg", "tf_external_deg", "tf_lateral_mm", "tf_anterior_mm", "tf_superior_mm")))
+def _menisci(model: Model, v: np.ndarray, target: str | None) -> Model:
+    """Needs ``model.meta['meniscus_meshes']`` (meniscus name -> .vtu of the mesh stage; the
+    loop sets it from OUT/mesh/); ``model.meta['meniscus_target_dt']`` [s], if set, is the
+    mass-scaling target step given to every step that has none (the menisci's own stable
+    step is far below the rigid model's)."""
+    from ..model.menisci import add_menisci
+    from ..model.params import ContactParams, MenisciParams
+    have = [h.name for h in model.hex_bodies if h.name in MENISCI]
+    if have:
+        raise KneeprepError(f"effect menisci: model {model.name!r} already has {have}")
+    meshes = model.meta.get("meniscus_meshes")
+    if not meshes or any(m not in meshes for m in MENISCI):
+        raise KneeprepError(f"effect menisci: model {model.name!r} has no meniscus hex meshes in "
+                            f"meta['meniscus_meshes'] (expected {list(MENISCI)}; run the mesh stage)")
+    p = MenisciParams(enabled=True)
+    p = p.model_copy(update={"horn_modulus": p.horn_modulus * float(v[0])})
+    add_menisci(model, p, {k: meshes[k] for k in MENISCI}, ContactParams())
+    tdt = float(model.meta.get("meniscus_target_dt", 0.0) or 0.0)
+    for st in model.steps:
+        if tdt > 0 and st.target_dt == 0:
+            st.target_dt = tdt
+    return model
+
+
 # -- measurement artefacts ---------------------------------------------------------
 _TRANSLATIONS = ("tf_lateral_mm", "tf_anterior_mm", "tf_superior_mm")
 _ROTATIONS = ("tf_flexion_deg", "tf_valgus_deg", "tf_external_deg")
@@ -207,10 +238,16 @@ def _lag(table: dict, v: np.ndarray, target: str | None) -> dict:
     return table
 
 
+# effects tried only when named: a model with hex menisci runs at a stable step ~100x below the
+# rigid model's, so one such candidate can cost more than all the others together
+OPT_IN = {"menisci"}
+
+
 def candidates(model: Model, names: list[str] | None = None, structures: list[str] | None = None) -> list[Effect]:
-    """The candidate list for a diagnosis: every registered effect, per-structure
-    ones expanded over the model's ligament structures (or the ones given)."""
-    names = names or list(REGISTRY)
+    """The candidate list for a diagnosis: every registered effect (but the OPT_IN ones,
+    unless named), per-structure ones expanded over the model's ligament structures (or the
+    ones given)."""
+    names = names or [n for n in REGISTRY if n not in OPT_IN]
     unknown = [n for n in names if n not in REGISTRY]
     if unknown:
         raise KneeprepError(f"unknown effect(s) {unknown}; known: {sorted(REGISTRY)}")

@@ -234,6 +234,10 @@ def run_loop_cli(args) -> int:
     build(spec, out, until="decks")
     L = Layout.of(out)
     models = {c: read_kdeck(L.kdeck(condition, c)) for c in sorted({_entry(e)["case"] for e in entries})}
+    meshes = {m: str(L.hex_mesh(m)) for m in ("medial_meniscus", "lateral_meniscus")}
+    if all(Path(p).exists() for p in meshes.values()):
+        for m in models.values():   # for the `menisci` candidate effect
+            m.meta.setdefault("meniscus_meshes", meshes)
     cands = all_candidates(next(iter(models.values())), getattr(args, "effects", None), getattr(args, "structures", None))
     settings = LoopSettings(max_nfev=getattr(args, "max_nfev", 40))
     rep = run_loop(models, entries, spec.side, L.loop, spec_path=spec.path, candidate_effects=cands,
