@@ -127,3 +127,35 @@ def test_missing_surface(tmp_path):
 def test_unknown_structure(tmp_path):
     with pytest.raises(MeshError, match="unknown structure"):
         run_mesh(DATA / "pymskt", ["tibia"], MeshParams(), tmp_path / "out")
+
+
+def test_inverted_elements_are_reported(tmp_path):
+    """A target the mesh cannot follow without inverting (the articular face dented 4 mm deep
+    through a 2.5 mm plate) with untangling / smoothing / optimisation switched off: the mesh is
+    written, and the inverted elements are said in a warning, in mesh_quality.json and in the
+    VTU's cell data."""
+    import meshio
+    import trimesh
+
+    from kneeprep.geometry.templates import face_nodes, load_template
+    t = load_template("medial_tibial_cartilage")
+    q = np.concatenate([face_nodes(t.elements, t.surfaces[p]) for p in t.face_parts])
+    f = np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+    used, inv = np.unique(f, return_inverse=True)
+    v = t.nodes[used].copy(); f = inv.reshape(-1, 3)
+    art = np.zeros(len(t.nodes), bool); art[t.node_sets["articular"]] = True
+    r = np.linalg.norm(v[:, [0, 2]], axis=1)
+    m = art[used] & (r < 5.0)
+    v[m, 1] -= 4.0 * (1 - r[m] / 5.0)
+    src = tmp_path / "surf"; src.mkdir()
+    trimesh.Trimesh(v, f, process=False).export(src / "medial_tibial_cartilage.stl")
+    p = MeshParams(frame="opensim", untangle_iterations=0, optimize_iterations=0,
+                   smooth_iterations=0, max_fit_rms=0.5)
+    with pytest.warns(UserWarning, match="INVERTED"):
+        res = run_mesh(src, ["medial_tibial_cartilage"], p, tmp_path / "mesh")
+    s = res["summary"]["medial_tibial_cartilage"]
+    assert s["n_inverted"] > 0 and not s["all_checks_pass"]
+    rep = json.loads(Path(res["quality"]).read_text())["structures"]["medial_tibial_cartilage"]
+    assert rep["checks"]["positive_jacobian"] is False
+    mesh = meshio.read(tmp_path / "mesh" / "medial_tibial_cartilage.vtu")
+    assert (mesh.cell_data["jacobian"][0] <= 0).sum() == s["n_inverted"]
