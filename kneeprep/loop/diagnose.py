@@ -346,12 +346,11 @@ def diagnose(simulate: Callable[[list], dict], trials: list[Trial], candidates: 
         if strongest:
             with ThreadPoolExecutor(len(strongest)) as tp:
                 list(tp.map(refit, strongest))
-        refit = [c for c in cands if c.fitted_params is not None]
-        rank_key = (lambda c: -(c.holdout_explained if c.holdout_explained is not None else c.fit_explained))
-        refit.sort(key=rank_key)
-        ranked = refit + [c for c in cands if c.fitted_params is None]
+        fitted = [c for c in cands if c.fitted_params is not None]
+        fitted.sort(key=lambda c: -(c.holdout_explained if c.holdout_explained is not None else c.fit_explained))
+        ranked = fitted + [c for c in cands if c.fitted_params is None]
         rounds.append({"normalised_rms": norm_rms, "candidates": [c.as_dict() for c in ranked]})
-        best = refit[0] if refit else None
+        best = fitted[0] if fitted else None
         gain = None if best is None else (best.holdout_explained if hold else best.fit_explained)
         if best is None or best.bic_change >= 0 or gain is None or gain < st.min_holdout_gain:
             rounds[-1]["stopped"] = "no candidate explains the residual beyond the parameter penalty"
