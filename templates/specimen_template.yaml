@@ -266,6 +266,11 @@ mesh:
   # Sweeps of local quality optimisation (trial moves of the nodes of poor elements).
   optimize_iterations: 12
 
+  # Last step: sweeps of least-squares fitting of the bilinear boundary faces to the target (nodes
+  # move along their normals so the faces straddle a curved target instead of cutting chords
+  # inside it); 0 = nodes stay exactly on the target.
+  face_fit_iterations: 3
+
   # Elements below this scaled Jacobian get their nodes optimised.
   optimize_target: 0.55
 

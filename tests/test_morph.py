@@ -207,3 +207,38 @@ def test_ray_hits_match_trimesh():
     assert len(near) > 200
     assert near <= set(t1)
     assert max(abs(t1[k] - t2[k]) for k in near) < 1e-9
+
+
+def test_fit_faces_removes_the_chord_error_of_a_cylindrical_shell():
+    """A hex shell 10 < r < 12 mm over 90 deg, 6 cells round: with nodes on the cylinders the
+    bilinear faces cut chords (volume off by the sag); the face fit moves the nodes so the faces
+    straddle the cylinders and the volume error shrinks to a small fraction (exact volume
+    (12^2 - 10^2) / 2 x pi / 2 x 5 mm)."""
+    from kneeprep.geometry.templates import _grid_elements, _orient, boundary_faces
+    nt, nr, nz = 6, 2, 3
+    th = np.linspace(0, np.pi / 2, nt + 1); r = np.linspace(10, 12, nr + 1)
+    z = np.linspace(0, 5, nz + 1)
+    Z, R, T = np.meshgrid(z, r, th, indexing="ij")
+    X = np.column_stack([(R * np.cos(T)).ravel(), (R * np.sin(T)).ravel(), Z.ravel()])
+    el = _orient(X, _grid_elements((nt, nr, nz)))
+    bf = boundary_faces(el)
+    q = face_nodes(el, bf)
+    c = X[q].mean(1); rc = np.linalg.norm(c[:, :2], axis=1)
+    nq = np.cross(X[q[:, 2]] - X[q[:, 0]], X[q[:, 3]] - X[q[:, 1]])
+    radial = np.abs((nq[:, :2] * c[:, :2]).sum(1)) > 0.9 * np.linalg.norm(nq, axis=1) * rc
+
+    def cyl(radius):
+        def fn(p):
+            rr = np.linalg.norm(p[:, :2], axis=1, keepdims=True)
+            out = p.copy(); out[:, :2] *= radius / rr
+            return out, None
+        return fn
+    sets = [(q[radial & (rc > 11.0)], cyl(12.0)), (q[radial & (rc < 11.0)], cyl(10.0))]
+    exact = (12 ** 2 - 10 ** 2) / 2 * np.pi / 2 * 5
+    v0 = M.hex_volume(X, el)
+    Y = M.fit_faces(X, el, sets, n_iter=6)
+    v1 = M.hex_volume(Y, el)
+    assert abs(v0 / exact - 1) > 0.01  # the chord error being fixed
+    assert abs(v1 / exact - 1) < 0.2 * abs(v0 / exact - 1)
+    assert np.allclose(Y[:, 2], X[:, 2])  # moves along the (radial) face normals only
+    assert M._scaled_jacobian(Y, el).min() > 0.9

@@ -60,6 +60,11 @@ class MeshParams(BaseModel):
                                  "mean edge lengths (0.05 ~ scaled Jacobian 0.05).")
     optimize_iterations: int = Field(12, ge=0, description="Sweeps of local quality optimisation "
                                      "(trial moves of the nodes of poor elements).")
+    face_fit_iterations: int = Field(3, ge=0, description="Last step: sweeps of least-squares "
+                                     "fitting of the bilinear boundary faces to the target (nodes "
+                                     "move along their normals so the faces straddle a curved "
+                                     "target instead of cutting chords inside it); 0 = nodes stay "
+                                     "exactly on the target.")
     optimize_target: float = Field(0.55, description="Elements below this scaled Jacobian get "
                                    "their nodes optimised.")
     max_rotation_deg: float = Field(45.0, gt=0, description="Largest rotation [deg] the alignment "

@@ -928,6 +928,71 @@ def project_guarded(X, elements, topo: _Topo, proj, n_steps: int = 6, guard: flo
     return X
 
 
+def fit_faces(X, elements, face_sets, n_iter: int = 3, omega: float = 0.4, guard: float = 0.5,
+              max_step: float = 0.1, ar_guard: float = 10.0):
+    """Least-squares fit of the bilinear boundary faces to their target surfaces.
+
+    A node on a curved target with its faces spanning chords leaves the faces inside a convex
+    surface (outside a concave one): volume and distance errors of the order of the sag
+    h^2 / (8 R).  Each sweep samples every face of ``face_sets`` (list of (quads (k, 4)
+    outward, closest-point function)) at 4 x 4 midpoint-rule points, takes the signed offset of each sample
+    from its closest target point along the face normal, and moves every node along its normal
+    by the Jacobi (Gauss-Newton) step that zeroes the bilinear-weighted offsets of its samples
+    (times ``omega``: 0.4 ~ 1 / 2.32, the ratio sum N / sum N^2 of a node's weights over its
+    samples, so a uniform offset is removed in one sweep; at most ``max_step`` mm).  Moves that would lower an element's scaled
+    Jacobian below min(its value, ``guard``), or raise its aspect ratio above max(its value,
+    ``ar_guard``), are undone node by node.  Nodes then sit off the
+    target by a fraction of the sag, with the faces straddling it."""
+    n = len(X)
+    s = (np.arange(4) + 0.5) / 4  # midpoint rule: equal weights = the face's area integral
+    u, v = (a.ravel() for a in np.meshgrid(s, s))
+    N = np.stack([(1 - u) * (1 - v), u * (1 - v), u * v, (1 - u) * v], 1)  # (16, 4)
+    def aspect(Y):
+        L = np.linalg.norm(Y[elements[:, HEX_EDGES[:, 1]]] - Y[elements[:, HEX_EDGES[:, 0]]],
+                           axis=2)
+        return L.max(1) / np.maximum(L.min(1), 1e-300)
+    sj = _scaled_jacobian(X, elements)
+    ar = aspect(X)
+    for _ in range(n_iter):
+        num = np.zeros(n); den = np.zeros(n); nsum = np.zeros((n, 3))
+        for quads, fn in face_sets:
+            if len(quads) == 0:
+                continue
+            a = X[quads]
+            fnrm = np.cross(a[:, 2] - a[:, 0], a[:, 3] - a[:, 1])
+            fnrm /= np.maximum(np.linalg.norm(fnrm, axis=1, keepdims=True), 1e-300)
+            P = np.einsum("sk,qkd->qsd", N, a)
+            q = fn(P.reshape(-1, 3))[0].reshape(P.shape)
+            off = ((P - q) * fnrm[:, None, :]).sum(-1)  # > 0: sample outside the target
+            for c in range(4):
+                np.add.at(num, quads[:, c], off @ N[:, c])
+                np.add.at(den, quads[:, c], float(N[:, c] @ N[:, c]))
+                np.add.at(nsum, quads[:, c], fnrm)
+        m = den > 0
+        if not m.any():
+            break
+        nn = nsum / np.maximum(np.linalg.norm(nsum, axis=1, keepdims=True), 1e-300)
+        step = np.zeros(n)
+        step[m] = np.clip(-omega * num[m] / den[m], -max_step, max_step)
+        Xn = X + step[:, None] * nn
+        while True:
+            sjn = _scaled_jacobian(Xn, elements)
+            arn = aspect(Xn)
+            bad = ((sjn < np.minimum(sj, guard)) & (sjn < sj - 1e-9)) | \
+                ((arn > np.maximum(ar, ar_guard)) & (arn > ar + 1e-9))
+            if not bad.any():
+                break
+            nb = np.unique(elements[bad])
+            nb = nb[(Xn[nb] != X[nb]).any(1)]
+            if len(nb) == 0:
+                break
+            Xn[nb] = X[nb]
+        sj = _scaled_jacobian(Xn, elements)
+        ar = aspect(Xn)
+        X = Xn
+    return X
+
+
 def _n_inverted(X, elements) -> int:
     """Number of elements with a non-positive corner determinant."""
     from kneeprep.geometry.untangle import _corner_dets
@@ -1326,6 +1391,16 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                 break
         unt["n_inverted_final_pass_before"] = n_before
         unt["n_inverted_final_pass_after"] = _n_inverted(X, t.elements)
+    if p.face_fit_iterations:
+        if open_sheet:
+            fs = [(topo.faces["articular"], lambda q_: tgt.closest(q_, exact=True))]
+            dq = topo.faces["deep"]
+            if method == "columns":
+                dq = dq[cf.deep_covered_quads()]
+            fs.append((dq, lambda q_: bsurf.closest(q_, exact=True)))
+        else:
+            fs = [(topo.bquads, lambda q_: tgt.closest(q_, exact=True))]
+        X = fit_faces(X, t.elements, fs, n_iter=p.face_fit_iterations)
     times["smooth_s"] = time.perf_counter() - t4b
     # ---- report
     t5 = time.perf_counter()
