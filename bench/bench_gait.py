@@ -8,7 +8,7 @@ its total); the timed run is the final gait run with that excursion (flexion hel
 profile, the quadriceps carrying the flexion moment).  Prints medians of several runs after a
 warm-up: wall and process CPU, increments, the time split from the solver's meta (integration
 loop incl. contact/springs/elements, output, setup), and the physical summary of the run.
-Usage: python bench/bench_gait.py [--runs 3] [--iterations 3] [--no-menisci]
+Usage: python bench/bench_gait.py [--runs 3] [--iterations 3] [--no-menisci] [--target-dt 2e-5]
 """
 from __future__ import annotations
 
@@ -42,20 +42,33 @@ def _summary(model, res, case):
     return "; ".join(rows)
 
 
-def _time(model, runs, **opts):
+def _time(model, runs, warmup=True, **opts):
+    from kneeprep.errors import SolverError
     from kneeprep.solver.run import run_model
-    run_model(model, progress=False, **opts)          # warm-up (compile, SDF)
+
+    def one():
+        try:
+            return run_model(model, progress=False, **opts)
+        except SolverError as e:          # keep the partial results: report how far it got
+            if getattr(e, "results", None) is None:
+                raise
+            return e.results
+
+    if warmup:
+        one()                                          # warm-up (compile, SDF)
     walls, cpus, res = [], [], None
     for _ in range(runs):
         t = time.perf_counter()
         c0 = time.process_time()
-        res = run_model(model, progress=False, **opts)
+        res = one()
         walls.append(time.perf_counter() - t)
         cpus.append(time.process_time() - c0)
     return float(np.median(walls)), float(np.median(cpus)), res
 
 
 def _split(res, wall):
+    if "wall_loop_s" not in res.meta:
+        return "(run stopped early: no time split)"
     loop = float(res.meta["wall_loop_s"])
     outp = float(res.meta["wall_output_s"])
     return (f"loop {loop:.2f} s (CPU {float(res.meta['cpu_loop_s']):.2f}), output {outp:.2f} s, "
@@ -68,6 +81,8 @@ def main():
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--iterations", type=int, default=3)
     ap.add_argument("--no-menisci", action="store_true")
+    ap.add_argument("--menisci-runs", type=int, default=1)
+    ap.add_argument("--target-dt", type=float, default=2e-5, help="mass-scaling target step with menisci [s]")
     a = ap.parse_args()
     from kneeprep.experiments.gait import calibrate_excursion, write_profile
     from kneeprep.model.assemble import LENHART2015_DIR, build_lenhart2015_model
@@ -95,10 +110,16 @@ def main():
         return
     bm = build_lenhart2015_model(menisci=True)
     mm = make_case(bm, c)
+    for s in mm.steps:
+        s.target_dt = a.target_dt
     nel = sum(len(h.elements) for h in bm.hex_bodies)
-    w, cpu, res = _time(mm, a.runs, sdf_band=4.0)
-    print(f"gait cycle with deformable menisci ({nel} hex elements): wall {w:.2f} s, CPU {cpu:.2f} s "
-          f"(medians of {a.runs}); {_split(res, w)}; complete={res.complete}")
+    # sdf_band 5 mm: the shipped meniscus meshes start up to ~4 mm into the femoral cartilage
+    # (the solver shrinks that interference away in the first step)
+    w, cpu, res = _time(mm, a.menisci_runs, warmup=False, sdf_band=5.0)
+    print(f"gait cycle with deformable menisci ({nel} hex elements, element mass scaling to target_dt "
+          f"{a.target_dt:g} s, added mass {res.energy['mass_scaling_added_mass'][-1] * 1e3:.3f} kg): wall {w:.2f} s, "
+          f"CPU {cpu:.2f} s (median of {a.menisci_runs}, no warm-up); {_split(res, w)}; complete={res.complete} "
+          f"(reached t = {res.time[-1]:.3f} of {mm.total_time():.3f} s{'' if res.complete else ': ' + res.message})")
     print("   " + _summary(mm, res, case))
 
 

@@ -140,7 +140,8 @@ def _smooth(x, n):
 def calibrate_excursion(base: Model, case, side: str | None = None, *, iterations: int = 3,
                         seat_force: float = 300.0, gain: float = 6000.0, smooth: int = 3, relax: float = 0.7,
                         solver_options: dict | None = None, workdir=None,
-                        initial_excursion=None) -> GaitCalibration:
+                        initial_excursion=None, swing_window=None, quad_tone: float = 50.0,
+                        tone_stiffness: float = 150.0, initial_ankle_torque=None) -> GaitCalibration:
     """Quadriceps excursion per profile row that makes the quadriceps carry the knee's flexion
     moment along the profile (module docstring).
 
@@ -158,6 +159,13 @@ def calibrate_excursion(base: Model, case, side: str | None = None, *, iteration
     relax : under-relaxation of each update
     initial_excursion : (k,) mm per profile row to start from (e.g. another condition's
         calibration); the seating run is then skipped
+    swing_window : (start, end) percent, optional: rows inside carry the flexion moment by the
+        ankle flexion torque instead (updated ``+= relax M``), the quadriceps being driven to
+        ``quad_tone`` [N] (excursion steps (F - tone) / ``tone_stiffness`` [N/mm], at most 2 mm;
+        the torque update takes the moment expected after that step, M - gain x step):
+        late swing as in vivo, where the shank's inertia (in the rig: the ankle flexion torque of
+        the profile) extends the knee against the hamstrings and the quadriceps is nearly silent
+    initial_ankle_torque : (k,) N m per row to start the ankle flexion torque from
 
     Returns
     -------
@@ -193,6 +201,11 @@ def calibrate_excursion(base: Model, case, side: str | None = None, *, iteration
         cal.model, cal.results, cal.controls = m, res, ctrl
         return Mr
 
+    win = np.zeros(len(pct), bool)
+    if swing_window is not None:
+        win = (pct >= swing_window[0]) & (pct <= swing_window[1])
+    if initial_ankle_torque is not None:
+        cols["ankle_flexion_Nm"] = np.asarray(initial_ankle_torque, float).reshape(-1).copy()
     prev = None
     if initial_excursion is None:
         # 0. seating run: constant quadriceps tension
@@ -221,7 +234,7 @@ def calibrate_excursion(base: Model, case, side: str | None = None, *, iteration
         cal.quad_peak_N.append(float(q_force.max()))
         G = np.full(len(pct), gain)
         if prev is not None:
-            dm, de = M_new - prev[1], exc - prev[0]
+            dm, de = np.where(win, 0.0, M_new) - prev[1], np.where(win, 0.0, exc - prev[0])
             if float(de @ de) > 0:
                 g = float(np.clip((dm @ de) / (de @ de), gain / 3, 3 * gain))
                 with np.errstate(divide="ignore", invalid="ignore"):
@@ -230,8 +243,19 @@ def calibrate_excursion(base: Model, case, side: str | None = None, *, iteration
         cal.gain_median.append(float(np.median(G)))
         cal.moment_rows.append(M_new.copy())
         prev = (exc.copy(), M_new)
-        exc = exc - relax * _smooth(M_new, 3) / G
+        step = relax * _smooth(M_new, 3) / G
+        if win.any():
+            # swing window: the ankle flexion torque takes the flexion moment (N mm -> N m), and
+            # the quadriceps is driven to its tone along its series stiffness (bounded steps)
+            q_rows = at_rows(res, _smooth(q_force, smooth))
+            step = np.where(win, np.clip((q_rows - quad_tone) / tone_stiffness, -2.0, 2.0), step)
+            # the torque takes the moment expected after this quadriceps step (dM/d exc = gain)
+            m_next = _smooth(M_new, 3) - gain * step
+            cols["ankle_flexion_Nm"] = cols["ankle_flexion_Nm"] + np.where(win, relax * m_next / 1000.0, 0.0)
+            prev = (exc.copy(), np.where(win, 0.0, M_new))
+        exc = exc - step
     cal.excursion_mm = exc
+    cal.columns = cols
     return cal
 
 
@@ -247,6 +271,8 @@ class CalibratedGaitCase:
     gait: object = None
     iterations: int = 4
     initial_excursion: object = None
+    swing_window: object = None
+    initial_ankle_torque: object = None
     seat_force: float = 300.0
     flexion_control: str = "prescribed"
     solver_options: dict | None = None
@@ -264,7 +290,8 @@ class CalibratedGaitCase:
         tmp = Path(tempfile.mkdtemp(prefix="kneeprep_gait_"))
         cal = calibrate_excursion(model, self.gait, side, iterations=self.iterations, seat_force=self.seat_force,
                                   solver_options=self.solver_options, workdir=tmp,
-                                  initial_excursion=self.initial_excursion)
+                                  initial_excursion=self.initial_excursion, swing_window=self.swing_window,
+                                  initial_ankle_torque=self.initial_ankle_torque)
         self.last = cal
         p = write_profile(tmp / "calibrated_profile.csv", cal.columns, cal.excursion_mm,
                           note=f"residual flexion moment per run [N m]: {np.round(cal.residual_Nm, 3).tolist()}")

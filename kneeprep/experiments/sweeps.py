@@ -237,17 +237,29 @@ def _traces_figure(groups: list[tuple[str, list, dict]], case, window, path: Pat
     return savefig(fig, path)
 
 
-def rig_gait_case(base, side: str | None = None, *, solver_options=None, iterations: int = 2, workdir=None):
+#: late-swing rows whose flexion moment the rig's ankle flexion torque carries (the quadriceps at a
+#: low tone), as in vivo: the quadriceps is silent in mid and terminal swing until ~95 % of the
+#: cycle while the shank's inertia extends the knee against the hamstrings (Perry & Burnfield 2010)
+SWING_WINDOW_PCT = (72.0, 94.0)
+
+
+def rig_gait_case(base, side: str | None = None, *, solver_options=None, iterations: int = 2, workdir=None,
+                  swing_window=SWING_WINDOW_PCT):
     """The sweeps' default case on a model with a patella: the knee-simulator gait on the rig chain
-    with the hamstring profile (:data:`HAMSTRING_PROFILE`), its quadriceps excursion calibrated
-    once on ``base`` (seating run + 4 iterations) and then re-calibrated per condition from there
-    (``iterations`` runs each), as the rig's flexion controller would for each condition."""
+    with the hamstring profile (:data:`HAMSTRING_PROFILE`), its quadriceps excursion (and, inside
+    ``swing_window``, the ankle flexion torque) calibrated once on ``base`` (seating run + 4
+    iterations) and then re-calibrated per condition from there (``iterations`` runs each), as the
+    rig's controllers would for each condition.  ``swing_window=None``: the quadriceps carries the
+    flexion moment over the whole cycle (then it co-contracts against the hamstrings in late swing,
+    pulling the tibia anteriorly, and the PCL stays slack)."""
     from ..model.params import GaitCase
     from .gait import CalibratedGaitCase, calibrate_excursion
     from .motions import HAMSTRING_PROFILE
     g = GaitCase(name="gait", profile=HAMSTRING_PROFILE)
-    cal = calibrate_excursion(base, g, side, iterations=4, solver_options=solver_options, workdir=workdir)
+    cal = calibrate_excursion(base, g, side, iterations=4, solver_options=solver_options, workdir=workdir,
+                              swing_window=swing_window)
     return CalibratedGaitCase(gait=g, iterations=iterations, initial_excursion=cal.excursion_mm,
+                              initial_ankle_torque=cal.columns["ankle_flexion_Nm"], swing_window=swing_window,
                               solver_options=solver_options, name="gait"), cal
 
 
@@ -281,7 +293,9 @@ def run_gait_sweeps(base, out_dir, *, pcl_values=PCL_VALUES, hamstring_values=HA
             out.mkdir(parents=True, exist_ok=True)
             case, cal = rig_gait_case(base, solver_options=solver_options, workdir=out / "calibration_intact")
             calibration = {"residual_Nm": cal.residual_Nm, "quad_peak_N": cal.quad_peak_N,
-                           "percent": cal.percent.tolist(), "excursion_mm": cal.excursion_mm.tolist()}
+                           "percent": cal.percent.tolist(), "excursion_mm": cal.excursion_mm.tolist(),
+                           "ankle_flexion_Nm": cal.columns["ankle_flexion_Nm"].tolist(),
+                           "swing_window_percent": list(SWING_WINDOW_PCT)}
         else:
             case = SwingPhaseCase()
     pv = sorted({1.0, *map(float, pcl_values)}, reverse=True)
