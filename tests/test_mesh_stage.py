@@ -30,36 +30,34 @@ CHECKS = ["positive_jacobian", "min_scaled_jacobian", "scaled_jacobian_99pct", "
 
 # (dataset, structure) -> checks not met yet (measured on this machine, see docs/meshing.md)
 KNOWN_FAILING: dict = {
-    ("pymskt", "medial_tibial_cartilage"): {"max_distance": "max 0.60 mm",
-                                            "volume": "volume error -3.4 %"},
-    ("pymskt", "medial_meniscus"): {"aspect_ratio": "max AR 10.2", "max_distance": "max 1.10 mm",
-                                    "volume": "volume error -3.5 %"},
+    # pymskt medial tibial cartilage meets every target since the face fit (max 0.60 mm,
+    # volume -3.4 % before)
+    ("pymskt", "medial_meniscus"): {"aspect_ratio": "max AR 10.2", "max_distance": "max 0.91 mm"},
     # positive Jacobians since the untangling step; template notch no longer bridged (3672 el.)
     ("pymskt", "femoral_cartilage"): {
         "min_scaled_jacobian": "min SJ 0.000", "scaled_jacobian_99pct": "1st percentile SJ 0.04",
-        "aspect_ratio": "max AR 215", "max_distance": "max 3.33 mm",
-        "volume": "volume error -2.5 %"},
+        "aspect_ratio": "max AR 215", "max_distance": "max 3.33 mm"},
     ("pymskt", "patellar_cartilage"): {
         "min_scaled_jacobian": "min SJ 0.01", "scaled_jacobian_99pct": "1st percentile SJ 0.04",
         "aspect_ratio": "max AR 74", "max_distance": "max 2.60 mm",
-        "volume": "volume error -6.4 %"},
-    ("lenhart2015", "patellar_cartilage"): {
-        "aspect_ratio": "max AR 17.3", "max_distance": "max 0.72 mm",
-        "volume": "volume error -3.4 %"},
+        "volume": "volume error -3.6 %"},
+    ("lenhart2015", "patellar_cartilage"): {"aspect_ratio": "max AR 17.1"},
     ("lenhart2015", "lateral_meniscus"): {
         "min_scaled_jacobian": "min SJ 0.27", "scaled_jacobian_99pct": "1st percentile SJ 0.30",
         "aspect_ratio": "max AR 12.5", "max_distance": "max 0.68 mm",
-        "volume": "volume error -4.4 %"},
+        "volume": "volume error -2.2 %"},
     # positive Jacobians since the deep face past the end of the subchondral-bone sheet follows
-    # the extended thickness (3 inverted elements before); volume: the rim sliver < 0.6 mm
-    # (2.4 % of the target volume) is not meshed
+    # the extended thickness (3 inverted elements before)
     ("lenhart2015", "lateral_tibial_cartilage"): {
-        "min_scaled_jacobian": "min SJ 0.19", "aspect_ratio": "max AR 15.8",
-        "volume": "volume error -2.4 %"},
-    # positive Jacobians since the disk-map placement + deep-face extension (121 inverted before)
+        "min_scaled_jacobian": "min SJ 0.19", "aspect_ratio": "max AR 15.8"},
+    # positive Jacobians since the disk-map placement + deep-face extension (121 inverted before);
+    # volume: +2.5 % since the face fit (the articular face no longer sits 0.06 mm inside the
+    # sheet, the deep face is still 0.04 mm into the bone on average; +0.6 % before, by the two
+    # chord errors cancelling)
     ("lenhart2015", "femoral_cartilage"): {
         "min_scaled_jacobian": "min SJ 0.025", "scaled_jacobian_99pct": "1st percentile SJ 0.17",
-        "aspect_ratio": "max AR 92", "max_distance": "max 1.60 mm"},
+        "aspect_ratio": "max AR 92", "max_distance": "max 1.60 mm",
+        "volume": "volume error +2.5 %"},
 }
 
 
