@@ -89,3 +89,41 @@ def test_gait_open_loop_on_the_calibrated_excursion_follows_stance(gait_run):
     err = tab["tf_flexion_deg"][w] - want
     assert np.abs(err).max() < 4.0
     assert np.sqrt(np.mean(err ** 2)) < 2.0
+
+
+def test_gait_case_chain_has_the_knee_dofs_only(tmp_path):
+    """The rig chain adds one body (the sled) and 5 + 5 + 2 locks (slider, hinge, ankle point on
+    the ML line): with the femur, tibia, patella and sled free that leaves 4 x 6 - 12 - 1 = 11 DOF
+    = the knee's 6 + the patella's 6 - 1 (quadriceps actuator); holding the ankle ML axis (3 ankle
+    locks) takes one more, tying the knee's ML translation to tibial ab/adduction about the ankle
+    (5 knee DOF).  The seating variant swaps the actuator for an equal and
+    opposite force pair; a written profile reads back exactly; the quadriceps line at the
+    reference pose has the actuator's reference length."""
+    from kneeprep.experiments.gait import _seat, quad_length
+    from kneeprep.model.assemble import build_lenhart2015_model
+    from kneeprep.model.results import Results
+    base = build_lenhart2015_model()
+    for ml, n_locks, knee in (("load", 12, 6), ("displacement", 13, 5)):
+        m = make_case(base, GaitCase(name="gait", flexion_control="quadriceps", ankle_ml_control=ml))
+        free = [b for b in m.bodies if not b.fixed]
+        locks = [x for x in m.loads if x.kind == "prescribed_translation" and x.magnitude == 0.0]
+        assert {b.name for b in free} == {"femur", "tibia", "patella", "hip_sled"}
+        assert len(locks) == n_locks
+        assert 6 * len(free) - len(locks) - 1 == knee + 5
+    s = _seat(m, 250.0)
+    f = {x.name: x for x in s.loads}
+    assert "quadriceps" not in f
+    np.testing.assert_allclose(f["quad_seat"].vector, -f["quad_seat_reaction"].vector)
+    assert f["quad_seat"].magnitude == f["quad_seat_reaction"].magnitude == 250.0
+    cols = _read_table(m.meta["profile"], ["percent", "flexion_deg", "hip_vertical_N", "ankle_flexion_Nm",
+                                           "ankle_ie_Nm", "ankle_ml_N"])
+    exc = np.linspace(-3.0, 2.0, len(cols["percent"]))
+    p = write_profile(tmp_path / "p.csv", cols, exc)
+    back = _read_table(p, ["percent", "quad_excursion_mm"])
+    np.testing.assert_allclose(back["quad_excursion_mm"], exc, atol=1e-6)
+    np.testing.assert_allclose(back["percent"], cols["percent"])
+    nb = len(m.bodies)
+    res = Results(time=np.zeros(1), step=np.zeros(1, int), step_names=["settle"], body_names=[b.name for b in m.bodies],
+                  body_poses=np.tile(np.eye(4), (1, nb, 1, 1)))
+    q = [x for x in m.loads if x.name == "quadriceps"][0]
+    assert quad_length(m, res)[0] == pytest.approx(np.linalg.norm(q.point_b - q.point))

@@ -271,7 +271,9 @@ def gait_case(model: Model, case, side: str) -> Model:
     excursion calibrated until that moment is ~0 (kneeprep.experiments.gait), this is the rig's
     flexion controller in its ideal limit, and the run stays stable while the excursion is tuned.
 
-    With these joints the chain has exactly the knee's six degrees of freedom, so knee flexion
+    With the ankle ML axis in load control the chain has exactly the knee's six degrees of
+    freedom (held in displacement control, the knee's ML translation is tied to tibial
+    ab/adduction about the ankle: five), so knee flexion
     comes out of the balance of the hip load against the quadriceps (the hip load's moment arm
     about the knee grows with flexion) and the knee cannot buckle sideways or run away as a free
     tibia under a dead load did.  Joints are point locks (kneeprep.solver.joints); their
