@@ -1,6 +1,7 @@
 """One knee-simulator gait cycle on lenhart2015 (rigid cartilage contact, patella) on the rig's
 kinematic chain, with the quadriceps excursion calibrated so the quadriceps carries the knee's
-flexion moment (kneeprep.experiments.gait)."""
+flexion moment, except in late swing where the ankle flexion torque does (kneeprep.experiments.gait;
+the hamstring profile of the sweeps)."""
 import numpy as np
 import pytest
 
@@ -31,10 +32,12 @@ def hip_moment(model, res):
 @pytest.fixture(scope="module")
 def gait_run(tmp_path_factory):
     from kneeprep.model.assemble import build_lenhart2015_model
+    from kneeprep.experiments.motions import HAMSTRING_PROFILE
+    from kneeprep.experiments.sweeps import SWING_WINDOW_PCT
     base = build_lenhart2015_model()
-    case = GaitCase(name="gait", output_interval=0.005)
+    case = GaitCase(name="gait", output_interval=0.005, profile=HAMSTRING_PROFILE)
     tmp = tmp_path_factory.mktemp("gait")
-    cal = calibrate_excursion(base, case, iterations=2, workdir=tmp)
+    cal = calibrate_excursion(base, case, iterations=2, workdir=tmp, swing_window=SWING_WINDOW_PCT)
     return base, case, cal, tmp
 
 
@@ -66,6 +69,16 @@ def test_gait_cycle_quadriceps_carries_the_flexion_moment(gait_run):
     peak = stance & (hip >= 0.9 * hip.max())
     arm = demand[peak] / q[peak]
     assert 20.0 < np.median(arm) < 60.0
+    # late-swing window (hamstrings active): the ankle flexion torque takes over the flexion moment
+    # and the quadriceps drops towards its 50 N tone (the whole-cycle quadriceps calibration left
+    # it at ~310 N there, co-contracting against the hamstrings; 151 N after the 2 iterations here)
+    from kneeprep.experiments.sweeps import SWING_WINDOW_PCT
+    lo, hi = SWING_WINDOW_PCT
+    inside = (cal.percent >= lo) & (cal.percent <= hi)
+    assert np.all(cal.columns["ankle_flexion_Nm"][~inside] == 0.0)
+    assert np.abs(cal.columns["ankle_flexion_Nm"][inside]).max() > 5.0
+    w = (pct >= lo + 4) & (pct <= hi)
+    assert q[w].mean() < 200.0
     # energy balance closes: residual drift below 2 % of the largest energy term (external work in)
     E = res.energy
     scale = max(np.abs(E["external_work"]).max(), np.abs(E["damping"]).max())
