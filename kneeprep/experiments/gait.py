@@ -20,6 +20,11 @@ quadriceps did not carry, is ~0 over the cycle:
    smoothed over 5 rows (raw row-wise secants were too noisy and diverged; one scalar was too
    slow where the patellar mechanism is stiffer, in swing).
 
+Optionally (``swing_window``) the rows of late swing hand the flexion moment to the ankle
+flexion torque instead, with the quadriceps driven to a low tone: the rig analogue of the
+inertial extension of the shank against the hamstrings while the quadriceps is silent, which the
+PCL sweeps of the second study depend on (kneeprep.experiments.sweeps.rig_gait_case).
+
 The result (:class:`GaitCalibration`) holds the excursion per profile row, the moment residual
 per iteration and the last run; the calibrated case is an ordinary GaitCase with a profile that
 has a ``quad_excursion_mm`` column (:func:`write_profile`).  :class:`CalibratedGaitCase` does all
