@@ -599,7 +599,8 @@ solver:
   sdf_spacing: 0.5
 
   # Narrow band around a master surface where the signed distance is exact [mm]; beyond it the
-  # grid is clamped.
+  # grid is clamped. Widened automatically (x1.6 steps, reported in meta) when an initial hex-node
+  # overclosure reaches it (interference: shrink).
   sdf_band: 3.0
 
   # Upper bound on grid cells per master surface; the spacing grows to respect it.

@@ -18,11 +18,11 @@ K = 200.0       # MPa/mm, linear pressure-overclosure slope
 H0 = 0.3        # mm, initial overclosure of the block's bottom face
 
 
-def _sunk_block_model(duration=0.05, damping=3000.0):
-    """10 x 10 x 5 mm block whose bottom face starts H0 inside a fixed rigid base; no gravity,
+def _sunk_block_model(duration=0.05, damping=3000.0, h0=H0):
+    """10 x 10 x 5 mm block whose bottom face starts h0 inside a fixed rigid base; no gravity,
     no loads: the only thing that moves it is the contact."""
     block = _block(nx=3, ny=3, nz=2, lz=5.0)
-    block.nodes[:, 2] -= H0
+    block.nodes[:, 2] -= h0
     base = RigidBody("base", 0.0, np.zeros(3), np.zeros((3, 3)), surfaces={"top": slab(40, 40, 10, top=0.0)},
                      fixed=True)
     return Model("sunk", bodies=[base], hex_bodies=[block],
@@ -48,6 +48,19 @@ def test_interference_shrink_resolves_the_overclosure_and_books_its_work():
     assert W > 0.0
     bal = res.energy["balance"]
     assert abs(bal[-1] - bal[0]) < 0.01 * W
+
+
+def test_overclosure_beyond_the_exact_band_widens_it():
+    """1.2 mm deep start with sdf_band 1 mm: the grid would clamp the overclosure at 1 mm, so the
+    band is widened (x1.6 steps, reported) and the block still ends at rest on the base."""
+    pytest.importorskip("kneeprep.solver.hex")
+    m = _sunk_block_model(h0=1.2)
+    res = run_model(m, progress=False, interference_time=0.02, sdf_band=1.0)
+    assert res.complete
+    assert res.meta["sdf_band"].startswith("sdf_band 1 -> 2.56 mm")
+    assert "max 1.2 mm" in res.meta["interference"]
+    bottom = res.hex_positions["block"][-1][m.hex_bodies[0].node_sets["bottom"], 2]
+    assert np.abs(bottom).max() < 1e-3
 
 
 def test_without_shrink_the_full_penalty_acts_at_t0():

@@ -39,7 +39,9 @@ class SolverParams(BaseModel):
         0.5, gt=0.0, description="Signed-distance grid spacing of rigid master surfaces [mm].")
     sdf_band: float = Field(
         3.0, gt=0.0, description="Narrow band around a master surface where the signed "
-                                 "distance is exact [mm]; beyond it the grid is clamped.")
+                                 "distance is exact [mm]; beyond it the grid is clamped. "
+                                 "Widened automatically (x1.6 steps, reported in meta) when an "
+                                 "initial hex-node overclosure reaches it (interference: shrink).")
     sdf_max_cells: int = Field(
         6_000_000, gt=1000, description="Upper bound on grid cells per master surface; the "
                                         "spacing grows to respect it.")

@@ -124,6 +124,14 @@ def _hex_forces(comp: Compiled, dt: float) -> None:
     st.E[E_UHEX] = Uh
 
 
+class _BandTooNarrow(SolverError):
+    """Initial hex-node overclosure beyond the exact band of a master's grid."""
+
+    def __init__(self, msg: str, depth: float):
+        super().__init__(msg)
+        self.depth = depth
+
+
 class _Interference:
     """Initial overclosure of hex-node slave points, resolved smoothly (SolverParams.interference
     = 'shrink'): each point's offset h0 (its overclosure at t = 0) goes to 0 as
@@ -144,10 +152,10 @@ class _Interference:
         band = comp.params.sdf_band
         if len(self.h0) and self.h0.max() > band - 0.5:
             q = int(np.searchsorted(cp.v_off, self.idx[int(np.argmax(self.h0))], side="right") - 1)
-            raise SolverError(f"contact pair {comp.model.contacts[q].name!r}: initial overclosure of its hex-node "
-                              f"slaves reaches {self.h0.max():.3g} mm, beyond the exact band of the master's "
-                              f"signed-distance grid (sdf_band {band:g} mm, clamped there); set sdf_band to at "
-                              f"least the overclosure + 1 mm")
+            raise _BandTooNarrow(f"contact pair {comp.model.contacts[q].name!r}: initial overclosure of its "
+                                 f"hex-node slaves reaches {self.h0.max():.3g} mm, beyond the exact band of the "
+                                 f"master's signed-distance grid (sdf_band {band:g} mm, clamped there); set "
+                                 f"sdf_band to at least the overclosure + 1 mm", float(self.h0.max()))
         cp.sv_loc[self.idx, 0] = self.h0
         self.report = []
         for q, pair in enumerate(comp.model.contacts):
@@ -295,8 +303,25 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
     if setup is not None:
         setup(comp)
     shrink = None
+    band_note = None
     if params.interference == "shrink" and comp.hex_parts and len(comp.contacts.master):
-        shrink = _Interference(comp, params.interference_time or (model.steps[0].duration if model.steps else 0.0))
+        T_shrink = params.interference_time or (model.steps[0].duration if model.steps else 0.0)
+        band0 = params.sdf_band
+        for attempt in range(4):
+            try:
+                shrink = _Interference(comp, T_shrink)
+                break
+            except _BandTooNarrow:
+                if attempt == 3:
+                    raise
+                # widen the exact band of the grids until it holds the overclosure (reported)
+                params = params.model_copy(update={"sdf_band": params.sdf_band * 1.6})
+                comp = compile_model(model, params)
+                if setup is not None:
+                    setup(comp)
+        if params.sdf_band != band0:
+            band_note = (f"sdf_band {band0:g} -> {params.sdf_band:g} mm: the initial hex-node overclosure "
+                         f"(max {shrink.h0.max():.3g} mm) must lie inside the grids' exact band")
         if not shrink:
             shrink = None
     t_compile = _time.perf_counter() - wall0
@@ -304,6 +329,8 @@ def run_model(model: Model, out_dir: str | Path | None = None, progress: bool = 
     st = comp.state
     cp = comp.contacts
     meta: dict[str, object] = {"solver": "kneeprep explicit central difference", "compile_s": f"{t_compile:.3f}"}
+    if band_note is not None:
+        meta["sdf_band"] = band_note
     if shrink is not None:
         meta["interference"] = (f"initial hex-node overclosure resolved over {shrink.T:g} s (shrink): "
                                 + "; ".join(shrink.report))
