@@ -45,7 +45,7 @@ KNOWN_FAILING: dict = {
     ("lenhart2015", "lateral_meniscus"): {
         "min_scaled_jacobian": "min SJ 0.27", "scaled_jacobian_99pct": "1st percentile SJ 0.30",
         "aspect_ratio": "max AR 12.5", "max_distance": "max 0.68 mm",
-        "volume": "volume error -2.2 %"},
+        "volume": "volume error -2.1 %"},
     # positive Jacobians since the deep face past the end of the subchondral-bone sheet follows
     # the extended thickness (3 inverted elements before)
     ("lenhart2015", "lateral_tibial_cartilage"): {

@@ -935,18 +935,18 @@ def fit_faces(X, elements, face_sets, n_iter: int = 3, omega: float = 0.4, guard
     A node on a curved target with its faces spanning chords leaves the faces inside a convex
     surface (outside a concave one): volume and distance errors of the order of the sag
     h^2 / (8 R).  Each sweep samples every face of ``face_sets`` (list of (quads (k, 4)
-    outward, closest-point function)) at 4 x 4 midpoint-rule points, takes the signed offset of each sample
+    outward, closest-point function)) at 3 x 3 midpoint-rule points, takes the signed offset of each sample
     from its closest target point along the face normal, and moves every node along its normal
     by the Jacobi (Gauss-Newton) step that zeroes the bilinear-weighted offsets of its samples
-    (times ``omega``: 0.4 ~ 1 / 2.32, the ratio sum N / sum N^2 of a node's weights over its
+    (times ``omega``: 0.4 ~ 1 / 2.38, the ratio sum N / sum N^2 of a node's weights over its
     samples, so a uniform offset is removed in one sweep; at most ``max_step`` mm).  Moves that would lower an element's scaled
     Jacobian below min(its value, ``guard``), or raise its aspect ratio above max(its value,
     ``ar_guard``), are undone node by node.  Nodes then sit off the
     target by a fraction of the sag, with the faces straddling it."""
     n = len(X)
-    s = (np.arange(4) + 0.5) / 4  # midpoint rule: equal weights = the face's area integral
+    s = (np.arange(3) + 0.5) / 3  # midpoint rule: equal weights = the face's area integral
     u, v = (a.ravel() for a in np.meshgrid(s, s))
-    N = np.stack([(1 - u) * (1 - v), u * (1 - v), u * v, (1 - u) * v], 1)  # (16, 4)
+    N = np.stack([(1 - u) * (1 - v), u * (1 - v), u * v, (1 - u) * v], 1)  # (9, 4)
     def aspect(Y):
         L = np.linalg.norm(Y[elements[:, HEX_EDGES[:, 1]]] - Y[elements[:, HEX_EDGES[:, 0]]],
                            axis=2)
@@ -1393,13 +1393,13 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         unt["n_inverted_final_pass_after"] = _n_inverted(X, t.elements)
     if p.face_fit_iterations:
         if open_sheet:
-            fs = [(topo.faces["articular"], lambda q_: tgt.closest(q_, exact=True))]
+            fs = [(topo.faces["articular"], tgt.closest)]
             dq = topo.faces["deep"]
             if method == "columns":
                 dq = dq[cf.deep_covered_quads()]
-            fs.append((dq, lambda q_: bsurf.closest(q_, exact=True)))
+            fs.append((dq, bsurf.closest))
         else:
-            fs = [(topo.bquads, lambda q_: tgt.closest(q_, exact=True))]
+            fs = [(topo.bquads, tgt.closest)]
         X = fit_faces(X, t.elements, fs, n_iter=p.face_fit_iterations)
     times["smooth_s"] = time.perf_counter() - t4b
     # ---- report
