@@ -9,7 +9,7 @@ first, recover horn_scale within the stated tolerance and cut the held-out anter
 >= 60 %.  A meniscus simulation costs ~2 CPU-min (1.1 ms per increment, 110k increments), too
 much for CI: this is a script (one run), its figures are in docs/loop.md.
 
-Usage: python bench/bench_loop_menisci.py [--hidden 1.0] [--max-nfev 4] [--workers 2]
+Usage: python bench/bench_loop_menisci.py [--hidden 2.0] [--max-nfev 3] [--max-effects 1] [--workers 2]
 """
 from __future__ import annotations
 
@@ -54,6 +54,8 @@ def main(argv=None) -> int:
     ap.add_argument("--hidden", type=float, default=1.0, help="horn_scale of the hidden menisci")
     ap.add_argument("--max-nfev", type=int, default=4)
     ap.add_argument("--top-k", type=int, default=2)
+    ap.add_argument("--max-effects", type=int, default=1,
+                    help="rounds (1: with menisci added every further candidate run is a meniscus run)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--json", help="write the diagnosis summary here")
@@ -81,7 +83,7 @@ def main(argv=None) -> int:
         cands.append(REGISTRY[name].with_target(target) if target else REGISTRY[name])
     t0 = time.perf_counter()
     with ProcessPoolExecutor(a.workers) as pool:
-        rep = diagnose(sim, trials, cands, LoopSettings(top_k=a.top_k, max_nfev=a.max_nfev), map_fn=pool.map,
+        rep = diagnose(sim, trials, cands, LoopSettings(top_k=a.top_k, max_nfev=a.max_nfev, max_effects=a.max_effects), map_fn=pool.map,
                        progress=lambda s: print("  " + s, flush=True))
     wall, cpu = time.perf_counter() - t0, _cpu() - c0
     print(f"diagnosis: {wall:.0f} s wall, {cpu:.0f} s CPU incl. the data run, {rep['n_simulations']} simulations, "

@@ -53,3 +53,17 @@ def test_reference_strain_offset_and_damping(tf_model):
     np.testing.assert_allclose(a1, a0 / 1.04)
     d = apply_effects(tf_model, [(REGISTRY["ligament_damping"], np.array([0.003]))])
     assert {s.damping for s in d.springs if s.law == "blankevoort"} == {0.003}
+
+
+def test_patellar_frame_offset_moves_only_the_patellar_columns():
+    e = REGISTRY["patellar_frame_offset"]
+    assert e.kind == "output" and len(e.params) == 6
+    tab = {"time_s": np.arange(4.0), "pf_superior_mm": np.zeros(4), "pf_flexion_deg": np.ones(4),
+           "tf_anterior_mm": np.full(4, 2.0)}
+    v = np.array([1.5, 0, 0, 0, 0, -11.0])
+    from kneeprep.loop.effects import apply_output_effects
+    out = apply_output_effects(tab, [(e, v)])
+    np.testing.assert_allclose(out["pf_superior_mm"], -11.0)
+    np.testing.assert_allclose(out["pf_flexion_deg"], 2.5)
+    np.testing.assert_allclose(out["tf_anterior_mm"], 2.0)
+    np.testing.assert_allclose(tab["pf_superior_mm"], 0.0)     # the input table is not changed

@@ -228,6 +228,21 @@ def _frame_offset(table: dict, v: np.ndarray, target: str | None) -> dict:
     return table
 
 
+_PF = ("pf_flexion_deg", "pf_lateral_tilt_deg", "pf_lateral_spin_deg", "pf_lateral_mm", "pf_anterior_mm",
+       "pf_superior_mm")
+
+
+@register(Effect("patellar_frame_offset", "Rigid offset between measured and model patellar frames "
+                 "(small-angle, per PF Grood-Suntay DOF)",
+                 tuple(Param(f"d_{d}", "mm" if d.endswith("_mm") else "deg", -15.0, 15.0, 0.0, 0.5) for d in _PF),
+                 kind="output", acts_on=_PF))
+def _pf_frame_offset(table: dict, v: np.ndarray, target: str | None) -> dict:
+    for d, dv in zip(_PF, v):
+        if d in table:
+            table[d] = table[d] + dv
+    return table
+
+
 @register(Effect("time_lag", "Lag of the measured signal behind the model (s)",
                  (Param("lag", "s", -0.2, 0.2, 0.0, 0.01),), kind="output"))
 def _lag(table: dict, v: np.ndarray, target: str | None) -> dict:
