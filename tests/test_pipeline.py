@@ -43,6 +43,19 @@ def test_dry_run_two_specimens(tmp_path):
     assert not out.exists(), "a dry run must not write results"
 
 
+def test_given_config_replaces_the_bundled_one(tmp_path):
+    """A lab's --configfile lists its own specimens only; Snakemake's nested merge would have added
+    the bundled config's specimens to it (the real run below then also built the full sample)."""
+    pytest.importorskip("snakemake")
+    config = {"out": str(tmp_path / "r"), "specimens": {"sample_knee_quick": "sample_images/sample_knee/specimen_quick.yaml"}}
+    r = _snakemake(tmp_path, config, "-n", "--cores", "2", "--quiet", "rules")
+    assert r.returncode == 0, r.stdout + r.stderr
+    counts = {p[0]: int(p[1]) for p in (ln.split() for ln in (r.stdout + r.stderr).splitlines())
+              if len(p) == 2 and p[1].isdigit()}
+    # one specimen, 2 conditions x 1 case
+    assert counts.get("images") == 1 and counts.get("solve") == 2 and counts.get("report") == 1, counts
+
+
 def test_config_names_an_undeclared_condition(tmp_path):
     pytest.importorskip("snakemake")
     config = {"out": str(tmp_path / "r"), "specimens": {"lenhart2015": "sample_images/lenhart2015/specimen.yaml"},
