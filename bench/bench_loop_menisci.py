@@ -9,7 +9,9 @@ first, recover horn_scale within the stated tolerance and cut the held-out anter
 >= 60 %.  A meniscus simulation costs ~2 CPU-min (1.1 ms per increment, 110k increments), too
 much for CI: this is a script (one run), its figures are in docs/loop.md.
 
-Usage: python bench/bench_loop_menisci.py [--hidden 2.0] [--max-nfev 3] [--max-effects 1] [--workers 2]
+Usage: python bench/bench_loop_menisci.py [--hidden 2.0] [--max-nfev 8] [--top-k 1] [--max-effects 1] [--workers 2]
+Checks printed at the end: menisci named first and added, horn_scale within +-10 % of the hidden
+value, held-out RMS cut >= 60 % in A-P, I-E and V-V.
 """
 from __future__ import annotations
 
@@ -52,8 +54,8 @@ def knee_case():
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--hidden", type=float, default=1.0, help="horn_scale of the hidden menisci")
-    ap.add_argument("--max-nfev", type=int, default=4)
-    ap.add_argument("--top-k", type=int, default=2)
+    ap.add_argument("--max-nfev", type=int, default=8)
+    ap.add_argument("--top-k", type=int, default=1)
     ap.add_argument("--max-effects", type=int, default=1,
                     help="rounds (1: with menisci added every further candidate run is a meniscus run)")
     ap.add_argument("--workers", type=int, default=2)
@@ -99,6 +101,17 @@ def main(argv=None) -> int:
     for tr in ("fit", "holdout"):
         print(f"{tr}: " + "  ".join(f"{d} {rep['before'][tr]['dofs'][d]['rms']:.2f} -> {rep['after'][tr]['dofs'][d]['rms']:.2f}"
                                     for d in rep["before"][tr]["dofs"]))
+    ranked = rep["rounds"][0]["candidates"]
+    added = rep["effects_added"]
+    got = added[0]["params"].get("horn_scale") if added and added[0]["name"] == "menisci" else None
+    checks = {"menisci named first": ranked[0]["effect"] == "menisci",
+              "only menisci added": [e["name"] for e in added] == ["menisci"],
+              "horn_scale within 10 %": got is not None and abs(got - a.hidden) <= 0.1 * a.hidden}
+    for d in ("tf_anterior_mm", "tf_external_deg", "tf_valgus_deg"):
+        b, f = rep["before"]["holdout"]["dofs"][d]["rms"], rep["after"]["holdout"]["dofs"][d]["rms"]
+        checks[f"held-out {d} cut >= 60 %"] = f <= 0.4 * b
+    for k, ok in checks.items():
+        print(f"  {'PASS' if ok else 'FAIL'}  {k}")
     if a.json:
         out = {k: rep[k] for k in ("rounds", "effects_added", "before", "after", "n_simulations")}
         out.update(wall_s=wall, cpu_s=cpu, data_wall_s=t_data, hidden=a.hidden)
