@@ -29,18 +29,26 @@ HEX_CORNERS = np.array([[0, 1, 3, 4], [1, 2, 0, 5], [2, 3, 1, 6], [3, 0, 2, 7],
 
 
 @njit(cache=True)
+def _corner_edges(X, el, e, c):
+    """The three edge vectors a, b, d [mm] from corner c of element e (HEX_CORNERS order), as
+    nine scalars a0, a1, a2, b0, b1, b2, d0, d1, d2; their triple product is the corner Jacobian."""
+    ic = el[e, HEX_CORNERS[c, 0]]
+    ia = el[e, HEX_CORNERS[c, 1]]
+    ib = el[e, HEX_CORNERS[c, 2]]
+    idd = el[e, HEX_CORNERS[c, 3]]
+    return (X[ia, 0] - X[ic, 0], X[ia, 1] - X[ic, 1], X[ia, 2] - X[ic, 2],
+            X[ib, 0] - X[ic, 0], X[ib, 1] - X[ic, 1], X[ib, 2] - X[ic, 2],
+            X[idd, 0] - X[ic, 0], X[idd, 1] - X[ic, 1], X[idd, 2] - X[ic, 2])
+
+
+@njit(cache=True)
 def _corner_dets(X, el):
     """(m, 8) corner determinants [mm^3]."""
     m = el.shape[0]
     out = np.empty((m, 8))
     for e in range(m):
         for c in range(8):
-            ic = el[e, HEX_CORNERS[c, 0]]
-            ia = el[e, HEX_CORNERS[c, 1]]; ib = el[e, HEX_CORNERS[c, 2]]
-            idd = el[e, HEX_CORNERS[c, 3]]
-            a0 = X[ia, 0] - X[ic, 0]; a1 = X[ia, 1] - X[ic, 1]; a2 = X[ia, 2] - X[ic, 2]
-            b0 = X[ib, 0] - X[ic, 0]; b1 = X[ib, 1] - X[ic, 1]; b2 = X[ib, 2] - X[ic, 2]
-            d0 = X[idd, 0] - X[ic, 0]; d1 = X[idd, 1] - X[ic, 1]; d2 = X[idd, 2] - X[ic, 2]
+            a0, a1, a2, b0, b1, b2, d0, d1, d2 = _corner_edges(X, el, e, c)
             out[e, c] = (a0 * (b1 * d2 - b2 * d1) + a1 * (b2 * d0 - b0 * d2)
                          + a2 * (b0 * d1 - b1 * d0))
     return out
@@ -101,12 +109,7 @@ def _newton_steps(X, el, beta, nodes, nel, P, hmax, n_active=4):
                         loc = s
                 if loc < 0 or ng >= 64:
                     continue
-                ic = el[e, HEX_CORNERS[c, 0]]
-                ia = el[e, HEX_CORNERS[c, 1]]; ib = el[e, HEX_CORNERS[c, 2]]
-                idd = el[e, HEX_CORNERS[c, 3]]
-                a0 = X[ia, 0] - X[ic, 0]; a1 = X[ia, 1] - X[ic, 1]; a2 = X[ia, 2] - X[ic, 2]
-                b0 = X[ib, 0] - X[ic, 0]; b1 = X[ib, 1] - X[ic, 1]; b2 = X[ib, 2] - X[ic, 2]
-                d0 = X[idd, 0] - X[ic, 0]; d1 = X[idd, 1] - X[ic, 1]; d2 = X[idd, 2] - X[ic, 2]
+                a0, a1, a2, b0, b1, b2, d0, d1, d2 = _corner_edges(X, el, e, c)
                 ga = _cross(b0, b1, b2, d0, d1, d2)
                 gb = _cross(d0, d1, d2, a0, a1, a2)
                 gd = _cross(a0, a1, a2, b0, b1, b2)
@@ -366,12 +369,7 @@ def corner_sj_min(X, el):
     for e in range(m):
         best = np.inf
         for c in range(8):
-            ic = el[e, HEX_CORNERS[c, 0]]
-            ia = el[e, HEX_CORNERS[c, 1]]; ib = el[e, HEX_CORNERS[c, 2]]
-            idd = el[e, HEX_CORNERS[c, 3]]
-            a0 = X[ia, 0] - X[ic, 0]; a1 = X[ia, 1] - X[ic, 1]; a2 = X[ia, 2] - X[ic, 2]
-            b0 = X[ib, 0] - X[ic, 0]; b1 = X[ib, 1] - X[ic, 1]; b2 = X[ib, 2] - X[ic, 2]
-            d0 = X[idd, 0] - X[ic, 0]; d1 = X[idd, 1] - X[ic, 1]; d2 = X[idd, 2] - X[ic, 2]
+            a0, a1, a2, b0, b1, b2, d0, d1, d2 = _corner_edges(X, el, e, c)
             det = (a0 * (b1 * d2 - b2 * d1) + a1 * (b2 * d0 - b0 * d2)
                    + a2 * (b0 * d1 - b1 * d0))
             ln = (np.sqrt(a0 * a0 + a1 * a1 + a2 * a2) * np.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
