@@ -246,6 +246,21 @@ def _jmj(b, lin, ang, inv_m, Rp, Ip):
 
 
 @njit(cache=True)
+def _wanted_rate(l, k, t_next, dt, body, rel, loc_a, loc_b, axis, magnitude, amp, ref_len, amp_off, amp_t,
+                 amp_v, c, Rp, Q):
+    """Rate of control l [mm/s or rad/s] that reaches its target at t_next from the current value
+    in one step (a twist error wrapped into (-pi, pi])."""
+    target = magnitude[l] * amp_eval(amp_off, amp_t, amp_v, amp[l], t_next)
+    err = target - control_value(k, body[l], rel[l], loc_a[l], loc_b[l], axis[l], ref_len[l], c, Rp, Q)
+    if k == 2:
+        if err > np.pi:
+            err -= 2.0 * np.pi
+        elif err < -np.pi:
+            err += 2.0 * np.pi
+    return err / dt
+
+
+@njit(cache=True)
 def _world_point(c, Rp, b, loc):
     out = np.empty(3)
     for i in range(3):
@@ -369,15 +384,8 @@ def _solve_all(t_next, dt, kind, body, rel, loc_a, loc_b, axis, magnitude, amp, 
         r_ = rel[l]
         bb[q, 0] = b
         bb[q, 1] = r_
-        target = magnitude[l] * amp_eval(amp_off, amp_t, amp_v, amp[l], t_next)
-        cur = control_value(kk, b, r_, loc_a[l], loc_b[l], axis[l], ref_len[l], c, Rp, Q)
-        err = target - cur
-        if kk == 2:
-            if err > np.pi:
-                err -= 2.0 * np.pi
-            elif err < -np.pi:
-                err += 2.0 * np.pi
-        want[q] = err / dt
+        want[q] = _wanted_rate(l, kk, t_next, dt, body, rel, loc_a, loc_b, axis, magnitude, amp, ref_len,
+                               amp_off, amp_t, amp_v, c, Rp, Q)
         pa = _world_point(c, Rp, b, loc_a[l])
         pb = pa
         if kk == 2 or kk == 3:
@@ -509,15 +517,8 @@ def project_controls(t_next, dt, kind, body, rel, loc_a, loc_b, axis, magnitude,
                 continue
             b = body[l]
             r_ = rel[l]
-            target = magnitude[l] * amp_eval(amp_off, amp_t, amp_v, amp[l], t_next)
-            cur = control_value(k, b, r_, loc_a[l], loc_b[l], axis[l], ref_len[l], c, Rp, Q)
-            err = target - cur
-            if k == 2:
-                if err > np.pi:
-                    err -= 2.0 * np.pi
-                elif err < -np.pi:
-                    err += 2.0 * np.pi
-            want = err / dt
+            want = _wanted_rate(l, k, t_next, dt, body, rel, loc_a, loc_b, axis, magnitude, amp, ref_len,
+                                amp_off, amp_t, amp_v, c, Rp, Q)
             # world direction and points
             if k == 2:
                 n = _rot_world(Rp, Q, r_, axis[l])
@@ -526,21 +527,15 @@ def project_controls(t_next, dt, kind, body, rel, loc_a, loc_b, axis, magnitude,
                 sign = 1.0
             elif k == 3:
                 n = _rot_world(Rp, Q, r_, axis[l])
-                pa = np.empty(3)
-                for i in range(3):
-                    pa[i] = c[b, i] + Rp[b, i, 0] * loc_a[l, 0] + Rp[b, i, 1] * loc_a[l, 1] + Rp[b, i, 2] * loc_a[l, 2]
+                pa = _world_point(c, Rp, b, loc_a[l])
                 pb = pa
                 sign = 1.0
             else:
-                pa = np.empty(3)
-                pb = np.empty(3)
-                for i in range(3):
-                    pa[i] = c[b, i] + Rp[b, i, 0] * loc_a[l, 0] + Rp[b, i, 1] * loc_a[l, 1] + Rp[b, i, 2] * loc_a[l, 2]
-                    if r_ >= 0:
-                        pb[i] = (c[r_, i] + Rp[r_, i, 0] * loc_b[l, 0] + Rp[r_, i, 1] * loc_b[l, 1]
-                                 + Rp[r_, i, 2] * loc_b[l, 2])
-                    else:
-                        pb[i] = loc_b[l, i]
+                pa = _world_point(c, Rp, b, loc_a[l])
+                if r_ >= 0:
+                    pb = _world_point(c, Rp, r_, loc_b[l])
+                else:
+                    pb = loc_b[l].copy()
                 d = pb - pa
                 L = np.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
                 if L <= 1e-12:
