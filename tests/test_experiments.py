@@ -73,6 +73,28 @@ def test_cli_conditions_and_parsing(capsys):
             ecli.parse_conditions(bad)
 
 
+def test_base_changes_parse_and_apply(tf_model):
+    ch = ecli.parse_changes("remove:POL, remove:PFL1,scale:LCL=0.5")
+    assert [(c.action, c.target, c.factor) for c in ch] == [("remove", "POL", 1.0), ("remove", "PFL1", 1.0),
+                                                            ("scale", "LCL", 0.5)]
+    m = ecli.apply_base_changes(tf_model, ch)
+    n_pol = sum(s.structure == "POL" for s in tf_model.springs)
+    assert n_pol > 0 and not any(s.structure == "POL" for s in m.springs)
+    assert [s.name for s in m.springs if s.structure == "PFL"] == [
+        s.name for s in tf_model.springs if s.structure == "PFL" and s.name != "PFL1"]
+    k0 = {s.name: s.stiffness for s in tf_model.springs}
+    for s in m.springs:
+        assert s.stiffness == (0.5 * k0[s.name] if s.structure == "LCL" else k0[s.name])
+    assert m.meta["base_changes"] == "remove:POL,remove:PFL1,scale:LCL=0.5" and "condition" not in m.meta
+    assert len(tf_model.springs) == len(m.springs) + n_pol + 1       # the base itself is untouched
+    assert ecli.apply_base_changes(tf_model, []) is tf_model
+    for bad in ("drop:POL", "remove:", "scale:LCL", "scale:LCL=x", "scale:LCL=-1"):
+        with pytest.raises(KneeprepError, match="base change"):
+            ecli.parse_changes(bad)
+    with pytest.raises(KneeprepError, match="unknown target 'XYZ'"):
+        ecli.apply_base_changes(tf_model, ecli.parse_changes("remove:XYZ"))
+
+
 def _synthetic_laxity(compliance, offset, angles=(0.0, 30.0), peak=80.0):
     """Flexion held at each angle; load 0 -> +peak -> -peak -> 0; displacement = offset + c * load."""
     t, f, load = [], [], []

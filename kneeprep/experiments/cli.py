@@ -53,6 +53,41 @@ def parse_conditions(s: str) -> list[ConditionParams]:
     return out
 
 
+def parse_changes(s: str) -> list:
+    """``remove:POL,scale:LCL=0.5`` -> a list of ConditionChange (for ``--base-changes``)."""
+    from ..model.params import ConditionChange
+    out = []
+    for tok in [t.strip() for t in s.split(",") if t.strip()]:
+        action, _, rest = tok.partition(":")
+        if action == "remove" and rest and "=" not in rest:
+            out.append(ConditionChange(target=rest, action="remove"))
+        elif action == "scale" and "=" in rest:
+            target, v = rest.split("=", 1)
+            try:
+                f = float(v)
+            except ValueError:
+                raise KneeprepError(f"base change {tok!r}: {v!r} is not a number") from None
+            if f < 0:
+                raise KneeprepError(f"base change {tok!r}: the factor must be >= 0")
+            out.append(ConditionChange(target=target, action="scale", factor=f))
+        else:
+            raise KneeprepError(f"base change {tok!r}: expected remove:<target> or scale:<target>=<factor>")
+    return out
+
+
+def apply_base_changes(base, changes: list):
+    """``base`` with ``changes`` applied (a deep copy), recorded in ``meta['base_changes']``; the
+    conditions and calibrations of an experiment then start from this model."""
+    if not changes:
+        return base
+    from ..model.conditions import apply_condition
+    m = apply_condition(base, ConditionParams(name="base", changes=changes))
+    m.meta.pop("condition", None)
+    m.meta["base_changes"] = ",".join(f"{c.action}:{c.target}" + (f"={c.factor:g}" if c.action == "scale" else "")
+                                      for c in changes)
+    return m
+
+
 def add_parsers(subparsers) -> None:
     """Add the ``experiment`` command (with its sub-commands) to an argparse subparsers object."""
     e = subparsers.add_parser("experiment", help="run the studies' experiments (laxity, gait sweeps, ...)")
@@ -66,6 +101,9 @@ def add_parsers(subparsers) -> None:
         p.add_argument("--dt", type=float, help="solver time step override [s]")
         if conditions is not None:
             p.add_argument("--conditions", default=conditions, help=f"comma separated (default {conditions})")
+        p.add_argument("--base-changes", default="",
+                       help="changes applied to the base model before everything else (calibrations "
+                            "included), e.g. remove:POL,remove:PFL,scale:LCL=0.5: a sensitivity study")
 
     lx = esub.add_parser("laxity", help="AP/VV/IE laxity envelopes vs flexion, with literature bands")
     common(lx, "intact,acl_deficient")
@@ -120,7 +158,7 @@ def run(args) -> int:
     from .runner import load_base_model
     opts = {"dt": args.dt} if getattr(args, "dt", None) else None
     patella = args.exp_cmd in ("gait", "dynamic-mri", "sweep", "study") or getattr(args, "patella", False)
-    base = load_base_model(args.source, patella=patella)
+    base = apply_base_changes(load_base_model(args.source, patella=patella), parse_changes(args.base_changes))
     conds = expand_conditions(parse_conditions(args.conditions)) if getattr(args, "conditions", None) else None
     if args.exp_cmd == "laxity":
         from .laxity import run_laxity

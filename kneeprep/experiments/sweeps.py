@@ -406,7 +406,7 @@ def run_gait_sweeps(base, out_dir, *, pcl_values=PCL_VALUES, hamstring_values=HA
         files.append(str(_budget_figure(budgets, window, out / "gait_sweeps_budget.png")))
     complete = all(r["complete"] for r in runs)
     summary = {"force_budget": budgets, "experiment": "gait_sweeps", "case": {k: str(v) for k, v in vars(case).items() if k != "last"},
-               "calibration": calibration,
+               "calibration": calibration, "base_changes": base.meta.get("base_changes", ""),
                "window_percent": list(window), "pcl": rows_p, "hamstrings": rows_h, "runs": runs,
                "complete": complete, "files": files}
     write_summary(out / "gait_sweeps_summary.json", summary)
