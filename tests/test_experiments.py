@@ -204,6 +204,20 @@ def test_window_means_needs_frames():
         window_means(t, np.array([0.0, 10, 20, 30, 40]))
 
 
+def test_window_means_flag_subluxation():
+    pct = np.linspace(0.0, 100.0, 11)
+    t = {"tf_anterior_mm": -np.arange(11.0), "tf_superior_mm": np.full(11, 1.0),
+         "tf_medial_contact_N": np.full(11, 100.0), "tf_lateral_contact_N": np.full(11, 50.0)}
+    m = window_means(t, pct, (75.0, 100.0))           # frames at 80, 90, 100 %
+    assert m["frames"] == 3 and m["tf_anterior_mm"] == pytest.approx(-9.0) and m["tf_contact_N"] == 150.0
+    assert m["max_separation_mm"] == 1.0 and m["subluxed"] is False
+    t["tf_superior_mm"][3] = -24.0                     # the joint came apart outside the window too
+    m = window_means(t, pct, (75.0, 100.0))
+    assert m["max_separation_mm"] == 24.0 and m["subluxed"] is True
+    t["tf_superior_mm"][3] = 9.9
+    assert window_means(t, pct, (75.0, 100.0))["subluxed"] is False
+
+
 def test_tibial_force_budget_components_and_frames():
     """The force budget of the tibia (kneeprep.experiments.budget) on hand-made results: a femur at
     rest, a tibia turned 30 deg about z and shifted in frame 1; each source's force on the tibia,

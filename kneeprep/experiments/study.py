@@ -19,6 +19,11 @@ from .sweeps import run_gait_sweeps
 COMPARISON_HEADER = ["figure", "condition", "kneeprep", "study", "unit", "note"]
 
 
+def _sublux_note(row: dict) -> str:
+    return (f"; SUBLUXED (tibia {row['max_separation_mm']:.0f} mm along superior): not a displacement effect"
+            if row.get("subluxed") else "")
+
+
 def acl_rows(lax: dict, angle: float = 30.0) -> list[list]:
     """ACL resection vs intact under the anterior load at ``angle`` (the study: 25-30 deg)."""
     # (lists from a reused JSON summary may hold None for NaN)
@@ -132,13 +137,13 @@ def run_study(base, out_dir, *, timing: str | dict = "full", laxity_flexion=(0.0
         for r in sw["pcl"]:
             rows.append([f"posterior tibial displacement increase, gait {sw['window_percent'][0]:g}-"
                          f"{sw['window_percent'][1]:g} % mean", r["condition"], r["posterior_change_mm"],
-                         r["study_posterior_change_mm"], "mm", "vs PCL 100 %"])
+                         r["study_posterior_change_mm"], "mm", "vs PCL 100 %" + _sublux_note(r)])
             rows.append(["TF contact force change, same window", r["condition"], r["contact_change_N"],
-                         r["study_contact_change_N"], "N", "vs PCL 100 %"])
+                         r["study_contact_change_N"], "N", "vs PCL 100 %" + _sublux_note(r)])
         for r in sw["hamstrings"]:
             rows.append(["reduction of posterior tibial displacement by lower hamstring force, same window",
                          r["condition"], r["posterior_reduction_mm"], r["study_posterior_reduction_mm"], "mm",
-                         "vs hamstrings 100 % at PCL 15 %"])
+                         "vs hamstrings 100 % at PCL 15 %" + _sublux_note(r)])
         rows += budget_rows(sw)
         summary["gait_sweeps"] = str(out / "gait_sweeps" / "gait_sweeps_summary.json")
     write_rows(out / "study_comparison.csv", COMPARISON_HEADER, rows)

@@ -39,6 +39,10 @@ STUDY_PCL_POSTERIOR_MM = {0.5: 1.3, 0.4: 1.5, 0.3: 3.6, 0.2: 8.0, 0.15: 10.0}
 STUDY_PCL_CONTACT_N = {0.5: 70.0, 0.4: 90.0, 0.3: 190.0, 0.2: 500.0, 0.15: 500.0}
 STUDY_HAMSTRING_REDUCTION_MM = {0.9: 2.5, 0.8: 3.5, 0.7: 7.3, 0.6: 7.6}
 STUDY_WINDOW_PCT = (76.0, 100.0)
+#: a sweep run whose tibia moved more than this along the superior axis [mm] came apart
+#: (subluxation): its window means are flagged ``subluxed`` and are not a displacement effect
+#: (the same limit as the laxity runs', :func:`kneeprep.experiments.laxity.run_laxity`)
+MAX_SEPARATION_MM = 10.0
 
 
 def sweep_conditions(kind: str, values=None, pcl_residual: float = 0.15) -> list[ConditionParams]:
@@ -149,7 +153,10 @@ class SwingPhaseCase:
 
 def window_means(table: dict[str, np.ndarray], percent: np.ndarray, window=STUDY_WINDOW_PCT) -> dict[str, float]:
     """Means over the gait-cycle window [%] of tf_anterior_mm, the TF contact force (medial +
-    lateral) and the PCL force (PCLal_N + PCLpm_N where present)."""
+    lateral) and the PCL force (PCLal_N + PCLpm_N where present); ``max_separation_mm``: the
+    largest |tf_superior_mm| of the whole run (:func:`~kneeprep.experiments.laxity.joint_separation`)
+    and ``subluxed`` (it exceeds :data:`MAX_SEPARATION_MM`)."""
+    from .laxity import joint_separation
     w = (percent >= window[0]) & (percent <= window[1])
     if w.sum() < 2:
         raise KneeprepError(f"gait window {window} %: fewer than 2 output frames inside (run too short?)")
@@ -159,6 +166,9 @@ def window_means(table: dict[str, np.ndarray], percent: np.ndarray, window=STUDY
     p = [table[k] for k in ("PCLal_N", "PCLpm_N") if k in table]
     out["pcl_N"] = float(np.mean(np.sum(p, axis=0)[w])) if p else 0.0
     out["frames"] = int(w.sum())
+    sep = joint_separation(table)
+    out["max_separation_mm"] = sep
+    out["subluxed"] = bool(sep > MAX_SEPARATION_MM)
     return out
 
 
@@ -195,6 +205,10 @@ def _figure(rows_pcl, rows_ham, path: Path) -> Path:
             sy = s_post
             ax2[0].set_ylabel("posterior tibial displacement\nincrease vs intact [mm]")
         ax2[0].plot(x[o], post[o], "o-", label="kneeprep (lenhart2015)")
+        bad = np.array([bool(r.get("subluxed")) for r in rows])
+        if bad.any():
+            for a, y in ((ax2[0], post), (ax2[1], con)):
+                a.plot(x[bad], y[bad], "x", color="red", ms=10, mew=2, label="subluxed (not a displacement)")
         ax2[0].plot(np.array(list(sy)) * 100, list(sy.values()), "s--", color="0.4", label="second study")
         ax2[1].plot(x[o], con[o], "o-", label="kneeprep (lenhart2015)")
         if s_con:

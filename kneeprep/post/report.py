@@ -36,7 +36,11 @@ PF_LABELS = [("pf_flexion_deg", "PF flexion (deg)"), ("pf_lateral_spin_deg", "La
              ("pf_anterior_mm", "Anterior (mm)"), ("pf_superior_mm", "Superior (mm)")]
 SUMMARY_COLUMNS = ("condition", "case", "frames", "flexion_min_deg", "flexion_max_deg", "anterior_min_mm",
                    "anterior_max_mm", "valgus_min_deg", "valgus_max_deg", "external_min_deg", "external_max_deg",
-                   "quadriceps_max_N", "tf_contact_max_N", "pf_contact_max_N", "lig_total_max_N")
+                   "quadriceps_max_N", "tf_contact_max_N", "pf_contact_max_N", "lig_total_max_N",
+                   "separation_max_mm", "subluxed")
+#: a case whose tibia moved more than this along the superior axis [mm] came apart (subluxation):
+#: flagged in the summary (the laxity and sweep experiments use the same limit)
+MAX_SEPARATION_MM = 10.0
 _PALETTE = ["#c0392b", "#e67e22", "#2e8b57", "#8e44ad", "#17a2b8", "#7f6000", "#d63384", "#555555"]
 _INTACT = "#1f3b73"
 
@@ -387,10 +391,13 @@ def _summary_rows(cases) -> list[list[str]]:
         fl, ap = _rng(get(k, "tf_flexion_deg")), _rng(get(k, "tf_anterior_mm"))
         vv, ie = _rng(get(k, "tf_valgus_deg")), _rng(get(k, "tf_external_deg"))
         tf = np.asarray(f.get("tf_contact_N", np.array([np.nan])))
+        si = np.abs(np.asarray(get(k, "tf_superior_mm"), float))
+        sep = float(np.nanmax(si)) if np.isfinite(si).any() else float("nan")
         rows.append([cond, case, str(len(k["time_s"])), _num(fl[0]), _num(fl[1]), _num(ap[0]), _num(ap[1]),
                      _num(vv[0]), _num(vv[1]), _num(ie[0]), _num(ie[1]),
                      _num(_rng(get(k, "quadriceps_N"))[1]), _num(_rng(tf)[1]),
-                     _num(_rng(get(k, "pf_contact_N"))[1]), _num(_rng(f.get("lig_total_N", [np.nan]))[1])])
+                     _num(_rng(get(k, "pf_contact_N"))[1]), _num(_rng(f.get("lig_total_N", [np.nan]))[1]),
+                     _num(sep), "" if not np.isfinite(sep) else ("yes" if sep > MAX_SEPARATION_MM else "no")])
     return rows
 
 
