@@ -12,7 +12,7 @@ from kneeprep.experiments import cli as ecli
 from kneeprep.experiments.laxity import compare_literature, envelope, run_laxity
 from kneeprep.experiments.runner import drop_patella, load_base_model
 from kneeprep.experiments.sweeps import (HAMSTRING_VALUES, PCL_VALUES, SwingPhaseCase, run_gait_sweeps,
-                                         sweep_conditions, sweep_value, window_means)
+                                         sweep_conditions, sweep_effects, sweep_value, window_means)
 from kneeprep.model.conditions import apply_condition, expand_conditions
 
 
@@ -196,6 +196,12 @@ def test_pcl_sweep_monotone_and_hamstrings_reduce(tf_model, tmp_path):
     push = {k: v["sources"]["lig:PCLal"]["anterior_N"] + v["sources"]["lig:PCLpm"]["anterior_N"] for k, v in b.items()}
     assert push["pcl_residual_0.15"] < push["pcl_residual_1"]
     assert (tmp_path / "force_budget.csv").is_file() and (tmp_path / "gait_sweeps_budget.png").is_file()
+    # the PCL alone carrying a pull: a weaker PCL needs more posterior shift for the same pull
+    alone = {(r["pull"], r["fraction"]): r["increase_mm"] for r in s["pcl_alone"]}
+    for P in ("intact", 50.0, 150.0):
+        assert alone[(P, 0.15)] > alone[(P, 0.5)] > 0.0, P
+    assert alone[("intact", 0.15)] < alone[(150.0, 0.15)]      # the intact PCL carries far less than 150 N here
+    assert (tmp_path / "pcl_alone.csv").is_file()
 
 
 def test_window_means_needs_frames():
@@ -215,7 +221,11 @@ def test_window_means_flag_subluxation():
     m = window_means(t, pct, (75.0, 100.0))
     assert m["max_separation_mm"] == 24.0 and m["subluxed"] is True
     t["tf_superior_mm"][3] = 9.9
-    assert window_means(t, pct, (75.0, 100.0))["subluxed"] is False
+    ok = window_means(t, pct, (75.0, 100.0))
+    assert ok["subluxed"] is False
+    rows = {r["condition"]: r for r in sweep_effects({"ref": m, "b": ok}, {"ref": 1.0, "b": 0.5}, "ref")}
+    assert rows["b"]["reference_subluxed"] and rows["ref"]["subluxed"] and not rows["b"]["subluxed"]
+    assert not sweep_effects({"ref": ok, "b": m}, {"ref": 1.0, "b": 0.5}, "ref")[1]["reference_subluxed"]
 
 
 def test_tibial_force_budget_components_and_frames():
@@ -271,6 +281,74 @@ def test_tibial_force_budget_components_and_frames():
     assert w["load:ham"]["anterior_N"] == b["load:ham"]["anterior_N"][1]
     with pytest.raises(ValueError, match="reaction"):
         tibial_force_budget(model, res, {"ankle": reac[:1]})
+
+
+def test_posterior_support_curve_by_hand():
+    """posterior_support_curve on hand-made poses: a femur at rest, a tibia turned 10 deg about z;
+    one PCL bundle.  The tibial insertion moved by -s along the tibia's anterior axis gives a
+    bundle length, a Blankevoort tension (toe k e^2 / (4 e_l) up to 2 e_l, then k (e - e_l)) and its
+    anterior component on the tibia, all worked out here; the stiffness factor scales it; bundles
+    of other structures take no part."""
+    from kneeprep.experiments.budget import posterior_support_curve
+    from kneeprep.model.model import Endpoint, Model, RigidBody, Spring
+    from kneeprep.model.results import Results
+
+    def body(name):
+        return RigidBody(name, mass=1e-3, com=np.zeros(3), inertia=np.eye(3))
+
+    pf, pt = np.array([-12.0, 30.0, 4.0]), np.array([-20.0, -5.0, 1.0])   # femoral end posterior-superior
+    L_ref = np.linalg.norm(pf - pt)
+    k, e_l, L0 = 900.0, 0.03, L_ref / 1.01
+    model = Model("pcl", bodies=[body("femur"), body("tibia")],
+                  springs=[Spring("pcl1", "PCLal", "blankevoort", Endpoint("tibia", pt), Endpoint("femur", pf), k, L0,
+                                  linear_strain=e_l),
+                           Spring("lcl1", "LCL", "blankevoort", Endpoint("femur", pf), Endpoint("tibia", -pt), 1e4, 1.0)])
+    a = np.radians(10.0)
+    R = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    poses = np.tile(np.eye(4), (2, 2, 1, 1))
+    poses[1, 1, :3, :3] = R
+    poses[1, 1, :3, 3] = [0.3, 0.2, 0.1]
+    res = Results(time=np.array([0.0, 0.1]), step=np.zeros(2, int), step_names=["s"], body_names=["femur", "tibia"],
+                  body_poses=poses, spring_names=["pcl1", "lcl1"], spring_structures=["PCLal", "LCL"],
+                  spring_forces=np.zeros((2, 2)))
+    shifts = np.array([0.0, 0.5, 2.0, 6.0])
+    got = posterior_support_curve(model, res, [0, 1], shifts)
+    for i, (Rt, t) in enumerate(((np.eye(3), np.zeros(3)), (R, poses[1, 1, :3, 3]))):
+        ant = Rt[:, 0]                                   # tibial anterior axis (identity anatomical frame)
+        for j, sft in enumerate(shifts):
+            d = pf - (Rt @ pt + t - sft * ant)
+            e = np.linalg.norm(d) / L0 - 1.0
+            F = 0.0 if e <= 0 else (k * e * e / (4 * e_l) if e <= 2 * e_l else k * (e - e_l))
+            assert got[i, j] == pytest.approx(F * d @ ant / np.linalg.norm(d), rel=1e-12, abs=1e-12), (i, j)
+    assert got[0, -1] > got[0, 0] > 0                    # moving the tibia back stretches the bundle
+    assert np.allclose(posterior_support_curve(model, res, [0, 1], shifts, factor=0.15), 0.15 * got, rtol=1e-12)
+    with pytest.raises(ValueError, match="no femur-tibia bundles"):
+        posterior_support_curve(model, res, [0], shifts, structures=("ACLam",))
+    # pcl_alone_rows: the shift where the weakened bundle pushes back with P, minus the intact one's,
+    # found here by root finding on the hand formula
+    from scipy.optimize import brentq
+
+    from kneeprep.experiments.budget import pcl_alone_rows
+
+    def push(i, sft, fac):
+        Rt, t = ((np.eye(3), np.zeros(3)), (R, poses[1, 1, :3, 3]))[i]
+        d = pf - (Rt @ pt + t - sft * Rt[:, 0])
+        e = np.linalg.norm(d) / L0 - 1.0
+        F = 0.0 if e <= 0 else (k * e * e / (4 * e_l) if e <= 2 * e_l else k * (e - e_l))
+        return fac * F * d @ Rt[:, 0] / np.linalg.norm(d)
+
+    def first_shift(i, fac, P):          # first shift at which the bundle pushes back with P
+        return 0.0 if push(i, 0.0, fac) >= P else brentq(lambda x: push(i, x, fac) - P, 0.0, 40.0)
+
+    rows = pcl_alone_rows(model, res, [True, True], [0.5, 0.15], pulls=(20.0,), structures=("PCLal",))
+    assert [(r["pull"], r["fraction"]) for r in rows] == [("intact", 0.5), (20.0, 0.5), ("intact", 0.15), (20.0, 0.15)]
+    for r in rows:
+        inc = []
+        for i in (0, 1):
+            P = push(i, 0.0, 1.0) if r["pull"] == "intact" else r["pull"]
+            inc.append(first_shift(i, r["fraction"], P) - first_shift(i, 1.0, P))
+        assert r["increase_mm"] == pytest.approx(np.mean(inc), abs=2e-3), r     # 0.05 mm samples, linear between
+    assert rows[3]["increase_mm"] > rows[1]["increase_mm"] > 0
 
 
 def test_study_budget_rows():

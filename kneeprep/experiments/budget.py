@@ -201,3 +201,93 @@ def run_budgets(base: Model, conditions, case, out_dir, window, *, solver_option
     write_rows(Path(out_dir) / "force_budget.csv", ["condition", "source", "anterior_N", "superior_N", "magnitude_N"],
                rows)
     return result
+
+
+def posterior_support_curve(model: Model, results, frames, shifts_mm, structures=("PCLal", "PCLpm"),
+                            factor: float = 1.0, tibia_bodies=("tibia", "fibula"), femur: str = "femur") -> np.ndarray:
+    """What the given ligament structures alone push back with when the tibia is moved posteriorly.
+
+    At each of ``frames`` of ``results`` the tibia (and fibula) is translated by ``-s`` along its
+    own anterior axis (tibial anatomical frame), the femur held, for each ``s`` in ``shifts_mm``;
+    each bundle of ``structures`` between the femur and the tibia is re-stretched and its
+    Blankevoort tension (stiffness x ``factor``) resolved on the tibia's anterior axis.  A quasi-
+    static check of the solver's result that uses no solver: the posterior displacement a weakened
+    ligament needs to carry a given posterior pull when nothing else takes part.
+
+    Parameters
+    ----------
+    frames : (f,) int, output frame indices
+    shifts_mm : (m,) posterior shifts [mm] (0 = the frame's pose)
+    structures : ligament structure names (bundles with one end on ``femur``)
+    factor : stiffness factor (e.g. 0.15 for a PCL at 15 % residual stiffness)
+
+    Returns
+    -------
+    (f, m) anterior push of those bundles on the tibia [N] (positive = resists the posterior shift)
+    """
+    from ..model.ligaments import blankevoort_force
+    from ..post.forces import endpoint_positions
+    from ..post.tables import anatomical_frames
+    frames = np.atleast_1d(np.asarray(frames, int))
+    shifts = np.atleast_1d(np.asarray(shifts_mm, float))
+    ant = anatomical_frames(model, results)["tibia"][frames, :3, 0]        # (f, 3) tibial anterior axis
+    out = np.zeros((len(frames), len(shifts)))
+    sel = [s for s in model.springs if s.structure in structures
+           and {s.a.body, s.b.body} & set(tibia_bodies) and femur in (s.a.body, s.b.body)]
+    if not sel:
+        raise ValueError(f"no femur-tibia bundles of {structures} in the model")
+    for s in sel:
+        tib, fem = (s.a, s.b) if s.a.body in tibia_bodies else (s.b, s.a)
+        pt = endpoint_positions(model, results, tib)[frames]                  # (f, 3)
+        pf = endpoint_positions(model, results, fem)[frames]
+        d = pf[:, None, :] - (pt[:, None, :] - shifts[None, :, None] * ant[:, None, :])   # (f, m, 3)
+        L = np.linalg.norm(d, axis=2)
+        F = blankevoort_force(L / s.slack_length - 1.0, s.stiffness * factor, s.linear_strain)
+        out += F * np.einsum("fmi,fi->fm", d, ant) / L
+    return out
+
+
+#: posterior pulls [N] of :func:`pcl_alone_rows` (the intact PCL's own push is added)
+ALONE_PULLS_N = (25.0, 50.0, 100.0, 150.0, 200.0)
+
+
+def pcl_alone_rows(model: Model, results, mask, fractions, pulls=ALONE_PULLS_N, max_shift_mm: float = 40.0,
+                   structures=("PCLal", "PCLpm")) -> list[dict]:
+    """The PCL-sweep effect when the PCL alone carries a given posterior pull (quasi-static, from
+    :func:`posterior_support_curve` on the intact run's poses, no solver).
+
+    For each residual fraction r and pull P: the mean over the frames ``mask`` of the posterior
+    shift at which the r-PCL pushes back with P, minus that of the intact PCL [mm] (NaN where the
+    PCL cannot reach P within ``max_shift_mm``).  ``pull`` ``"intact"``: P = the intact PCL's own
+    push at each frame (the load it carries in the run), i.e. the increase if a weakened PCL
+    carried the same load with no help from anything else.
+
+    Returns
+    -------
+    list of {"pull": "intact" | P [N], "pull_mean_N", "fraction", "increase_mm"}
+    """
+    frames = np.flatnonzero(np.asarray(mask, bool))
+    shifts = np.linspace(0.0, max_shift_mm, int(round(max_shift_mm / 0.05)) + 1)
+    ref = posterior_support_curve(model, results, frames, shifts, structures)
+
+    def shift_for(curve, F):
+        """The first shift at which each frame's curve reaches F (linear between samples)."""
+        out = np.full(len(F), np.nan)
+        for i, (c, f) in enumerate(zip(curve, F)):
+            hit = np.flatnonzero(c >= f)
+            if not hit.size:
+                continue
+            j = hit[0]
+            out[i] = 0.0 if j == 0 else shifts[j - 1] + (f - c[j - 1]) / (c[j] - c[j - 1]) * (shifts[j] - shifts[j - 1])
+        return out
+
+    own = ref[:, 0]
+    rows = []
+    for r in fractions:
+        cur = posterior_support_curve(model, results, frames, shifts, structures, factor=float(r))
+        for P in ("intact", *pulls):
+            F = own if P == "intact" else np.full(len(frames), float(P))
+            inc = shift_for(cur, F) - shift_for(ref, F)
+            rows.append({"pull": P, "pull_mean_N": float(np.mean(F)), "fraction": float(r),
+                         "increase_mm": float(np.mean(inc)) if np.isfinite(inc).all() else float("nan")})
+    return rows

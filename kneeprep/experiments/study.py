@@ -20,8 +20,9 @@ COMPARISON_HEADER = ["figure", "condition", "kneeprep", "study", "unit", "note"]
 
 
 def _sublux_note(row: dict) -> str:
-    return (f"; SUBLUXED (tibia {row['max_separation_mm']:.0f} mm along superior): not a displacement effect"
-            if row.get("subluxed") else "")
+    if row.get("subluxed"):
+        return f"; SUBLUXED (tibia {row['max_separation_mm']:.0f} mm along superior): not a displacement effect"
+    return "; the reference run subluxed: not a displacement effect" if row.get("reference_subluxed") else ""
 
 
 def acl_rows(lax: dict, angle: float = 30.0) -> list[list]:

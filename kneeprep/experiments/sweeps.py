@@ -174,19 +174,25 @@ def window_means(table: dict[str, np.ndarray], percent: np.ndarray, window=STUDY
 
 def sweep_effects(means: dict[str, dict], values: dict[str, float], reference: str) -> list[dict]:
     """Per condition: the window means and their change from ``reference`` (posterior
-    displacement increase = -(anterior - anterior_ref) [mm], contact force change [N])."""
+    displacement increase = -(anterior - anterior_ref) [mm], contact force change [N]);
+    ``reference_subluxed`` says the reference run came apart (then no change is meaningful)."""
     if reference not in means:
         raise KneeprepError(f"sweep reference condition {reference!r} was not run")
     ref = means[reference]
     rows = []
     for name, m in means.items():
         rows.append({"condition": name, "value": values[name], **m,
+                     "reference_subluxed": bool(ref.get("subluxed", False)),
                      "posterior_change_mm": -(m["tf_anterior_mm"] - ref["tf_anterior_mm"]),
                      "contact_change_N": m["tf_contact_N"] - ref["tf_contact_N"]})
     return rows
 
 
-def _figure(rows_pcl, rows_ham, path: Path) -> Path:
+#: pulls of the "PCL alone" curves drawn on the sweep figure (see :func:`_pcl_alone`)
+FIGURE_ALONE_PULLS = ("intact", 150.0)
+
+
+def _figure(rows_pcl, rows_ham, path: Path, alone=None) -> Path:
     plt = pyplot()
     panels = [(rows_pcl, "PCL residual stiffness [%]", STUDY_PCL_POSTERIOR_MM, STUDY_PCL_CONTACT_N),
               (rows_ham, "hamstring force at PCL 15 % [%]", None, None)]
@@ -205,11 +211,20 @@ def _figure(rows_pcl, rows_ham, path: Path) -> Path:
             sy = s_post
             ax2[0].set_ylabel("posterior tibial displacement\nincrease vs intact [mm]")
         ax2[0].plot(x[o], post[o], "o-", label="kneeprep (lenhart2015)")
-        bad = np.array([bool(r.get("subluxed")) for r in rows])
+        bad = np.array([bool(r.get("subluxed") or r.get("reference_subluxed")) for r in rows])
         if bad.any():
             for a, y in ((ax2[0], post), (ax2[1], con)):
-                a.plot(x[bad], y[bad], "x", color="red", ms=10, mew=2, label="subluxed (not a displacement)")
+                a.plot(x[bad], y[bad], "x", color="red", ms=10, mew=2,
+                       label="subluxed, or vs a subluxed reference (not a displacement)")
         ax2[0].plot(np.array(list(sy)) * 100, list(sy.values()), "s--", color="0.4", label="second study")
+        if s_post is not None and alone:
+            for P, ls in zip(FIGURE_ALONE_PULLS, (":", "-.")):
+                pts = sorted(((r["fraction"] * 100, r["increase_mm"]) for r in alone if r["pull"] == P), reverse=True)
+                if pts:
+                    lab = ("PCL alone, its intact load (quasi-static)" if P == "intact"
+                           else f"PCL alone, {P:g} N pull (quasi-static)")
+                    ax2[0].plot([100.0] + [p[0] for p in pts], [0.0] + [p[1] for p in pts],
+                                ls, color="0.55", label=lab)
         ax2[1].plot(x[o], con[o], "o-", label="kneeprep (lenhart2015)")
         if s_con:
             ax2[1].plot(np.array(list(s_con)) * 100, list(s_con.values()), "s--", color="0.4", label="second study")
@@ -337,6 +352,23 @@ def rig_gait_case(base, side: str | None = None, *, solver_options=None, iterati
                               name="gait"), cal
 
 
+def _pcl_alone(base, intact, case, window, fractions, solver_options):
+    """:func:`kneeprep.experiments.budget.pcl_alone_rows` on one more run of the reference
+    condition (None if the model has no PCL bundles or the run has no frame in the window)."""
+    from ..model.conditions import apply_condition
+    from ..solver.run import run_model
+    from .budget import pcl_alone_rows
+    if not fractions or not any(s.structure in ("PCLal", "PCLpm") for s in base.springs):
+        return None
+    m = case.build(apply_condition(base, intact), base.meta.get("side", "right"))
+    res = run_model(m, progress=False, **(solver_options or {}))
+    pct = case.percent(res.time)
+    mask = (pct >= window[0]) & (pct <= window[1])
+    if mask.sum() < 2:
+        return None
+    return pcl_alone_rows(m, res, mask, fractions)
+
+
 def run_gait_sweeps(base, out_dir, *, pcl_values=PCL_VALUES, hamstring_values=HAMSTRING_VALUES,
                     pcl_residual: float = 0.15, case=None, window=STUDY_WINDOW_PCT,
                     solver_options=None, jobs: int = 1, reuse: bool = False, budget: bool = True) -> dict:
@@ -356,7 +388,10 @@ def run_gait_sweeps(base, out_dir, *, pcl_values=PCL_VALUES, hamstring_values=HA
     budget : also write the window-mean force budget of the tibia (``force_budget.csv``,
         ``gait_sweeps_budget.png``,
         :func:`kneeprep.experiments.budget.run_budgets`) for PCL 100 % and ``pcl_residual`` (the
-        case built once more per condition and run with the ankle lock's reaction recorded)
+        case built once more per condition and run with the ankle lock's reaction recorded), and
+        ``pcl_alone.csv``: the posterior displacement increase each PCL residual would give if the
+        PCL alone carried its intact load, or a fixed pull (:func:`kneeprep.experiments.budget.pcl_alone_rows`,
+        quasi-static on one more run of PCL 100 %)
 
     Returns
     -------
@@ -407,19 +442,24 @@ def run_gait_sweeps(base, out_dir, *, pcl_values=PCL_VALUES, hamstring_values=HA
         if rows:
             hdr = list(rows[0])
             files.append(str(write_rows(out / name, hdr, [[r[k] for k in hdr] for r in rows])))
-    files.append(str(_figure(rows_p, rows_h, out / "gait_sweeps.png")))
     groups = [("PCL residual stiffness", pcl, tables)] + ([(f"hamstring force at PCL {pcl_residual * 100:g} %", ham, tables)]
                                                          if ham else [])
     files.append(str(_traces_figure(groups, case, window, out / "gait_sweeps_traces.png")))
-    budgets = None
+    budgets = alone = None
     if budget:
         from .budget import run_budgets
         pick = [c for c in pcl if round(sweep_value(c), 4) in (1.0, round(float(pcl_residual), 4))]
         budgets = run_budgets(base, pick, case, out, window, solver_options=solver_options, jobs=jobs)
         files.append(str(out / "force_budget.csv"))
         files.append(str(_budget_figure(budgets, window, out / "gait_sweeps_budget.png")))
+        alone = _pcl_alone(base, pcl[0], case, window, sorted({round(sweep_value(c), 4) for c in pcl[1:]}, reverse=True),
+                           solver_options)
+        if alone is not None:
+            hdr = list(alone[0])
+            files.append(str(write_rows(out / "pcl_alone.csv", hdr, [[r[k] for k in hdr] for r in alone])))
+    files.append(str(_figure(rows_p, rows_h, out / "gait_sweeps.png", alone)))
     complete = all(r["complete"] for r in runs)
-    summary = {"force_budget": budgets, "experiment": "gait_sweeps", "case": {k: str(v) for k, v in vars(case).items() if k != "last"},
+    summary = {"force_budget": budgets, "pcl_alone": alone, "experiment": "gait_sweeps", "case": {k: str(v) for k, v in vars(case).items() if k != "last"},
                "calibration": calibration, "base_changes": base.meta.get("base_changes", ""),
                "window_percent": list(window), "pcl": rows_p, "hamstrings": rows_h, "runs": runs,
                "complete": complete, "files": files}
