@@ -23,7 +23,10 @@ def main(argv) -> int:
     from kneeprep.experiments.sweeps import STUDY_HAMSTRING_REDUCTION_MM, STUDY_PCL_POSTERIOR_MM
     plt = pyplot()
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.2))
-    for spec in specs:
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    alone_drawn = False
+    for n, spec in enumerate(specs):
+        color = colors[n % len(colors)]
         d, _, label = spec.partition("=")
         s = json.loads((Path(d) / "gait_sweeps_summary.json").read_text())
         label = label or s.get("base_changes") or "lenhart2015 as built"
@@ -33,13 +36,23 @@ def main(argv) -> int:
                 continue
             x = np.array([r["value"] for r in rows]) * 100
             y = sign * np.array([r[key] for r in rows])
-            bad = np.array([bool(r.get("subluxed") or r.get("reference_subluxed")) for r in rows])
+            ref_bad = any(r.get("subluxed") for r in rows if r["value"] == 1.0)   # summaries before the flag
+            bad = np.array([bool(r.get("subluxed") or r.get("reference_subluxed") or ref_bad) for r in rows])
             o = np.argsort(x)
-            line, = ax.plot(x[o][~bad[o]], y[o][~bad[o]], "o-", label=label)
+            ax.plot(x[o][~bad[o]], y[o][~bad[o]], "o-", color=color, label=label)
             if bad.any():
                 ax.plot(x[bad], y[bad], "x", color="red", ms=10, mew=2)
             print(f"{label:<45} " + " ".join(f"{xv:g}%:{yv:+.2f}{'(SUBLUXED)' if b else ''}"
                                               for xv, yv, b in zip(x[o], y[o], bad[o])))
+        if s.get("pcl_alone") and not alone_drawn:      # the quasi-static "PCL alone" curves of the first
+            alone_drawn = True                             # sweep that has them
+            for P, ls in (("intact", ":"), (150.0, "-.")):
+                pts = sorted(((r["fraction"] * 100, r["increase_mm"]) for r in s["pcl_alone"] if r["pull"] == P),
+                             reverse=True)
+                lab = (f"PCL alone, its intact load ({label}; quasi-static)" if P == "intact"
+                       else f"PCL alone, {P:g} N pull ({label}; quasi-static)")
+                a1.plot([100.0] + [p[0] for p in pts], [0.0] + [p[1] for p in pts], ls, color="0.5", label=lab)
+                print(f"{lab:<45} " + " ".join(f"{xv:g}%:{yv:+.2f}" for xv, yv in pts))
     for ax, study in ((a1, STUDY_PCL_POSTERIOR_MM), (a2, STUDY_HAMSTRING_REDUCTION_MM)):
         ax.plot(np.array(list(study)) * 100, list(study.values()), "s--", color="0.3", label="second study")
         ax.invert_xaxis()
