@@ -362,3 +362,29 @@ def test_study_budget_rows():
     assert [r[0].split(": ")[-1] for r in rows] == ["load:hamstrings", "lig:PCLal"]
     assert rows[0][1:5] == ["pcl_residual_1", -58.0, None, "N"] and len(rows[0]) == len(COMPARISON_HEADER)
     assert budget_rows({"pcl": []}) == []
+
+
+def test_study_rows_from_a_reused_sweep(tmp_path):
+    """run_study with reuse reads the sweep summary and lists the sweep rows (subluxed ones say so)
+    and the PCL-alone rows beside the study's figures."""
+    from kneeprep.experiments.study import run_study
+    sw = {"window_percent": [76.0, 100.0], "force_budget": None,
+          "pcl": [{"condition": "pcl_residual_1", "value": 1.0, "posterior_change_mm": 0.0, "contact_change_N": 0.0,
+                   "study_posterior_change_mm": None, "study_contact_change_N": None},
+                  {"condition": "pcl_residual_0.15", "value": 0.15, "posterior_change_mm": 6.4, "contact_change_N": -190.0,
+                   "study_posterior_change_mm": 10.0, "study_contact_change_N": 500.0, "subluxed": True,
+                   "max_separation_mm": 49.0}],
+          "hamstrings": [],
+          "pcl_alone": [{"pull": "intact", "pull_mean_N": 14.6, "fraction": 0.15, "increase_mm": 2.35},
+                        {"pull": 50.0, "pull_mean_N": 50.0, "fraction": 0.15, "increase_mm": 4.45},
+                        {"pull": 150.0, "pull_mean_N": 150.0, "fraction": 0.15, "increase_mm": 8.95}]}
+    (tmp_path / "gait_sweeps").mkdir()
+    (tmp_path / "gait_sweeps" / "gait_sweeps_summary.json").write_text(json.dumps(sw))
+    s = run_study(None, tmp_path, laxity=False, peer=False, reuse=True)
+    rows = s["comparison"]
+    sub = [r for r in rows if r["condition"] == "pcl_residual_0.15" and r["figure"].startswith("posterior tibial")]
+    assert len(sub) == 1 and sub[0]["kneeprep"] == 6.4 and "SUBLUXED (tibia 49 mm" in sub[0]["note"]
+    alone = [r for r in rows if "PCL alone" in r["figure"]]
+    assert [(r["kneeprep"], r["study"]) for r in alone] == [(2.35, 10.0), (8.95, 10.0)]
+    assert "its intact load" in alone[0]["figure"] and "150 N" in alone[1]["figure"]
+    assert (tmp_path / "study_comparison.csv").is_file()

@@ -14,7 +14,7 @@ import numpy as np
 
 from .laxity import run_laxity
 from .runner import write_rows, write_summary
-from .sweeps import run_gait_sweeps
+from .sweeps import STUDY_PCL_POSTERIOR_MM, run_gait_sweeps
 
 COMPARISON_HEADER = ["figure", "condition", "kneeprep", "study", "unit", "note"]
 
@@ -145,6 +145,12 @@ def run_study(base, out_dir, *, timing: str | dict = "full", laxity_flexion=(0.0
             rows.append(["reduction of posterior tibial displacement by lower hamstring force, same window",
                          r["condition"], r["posterior_reduction_mm"], r["study_posterior_reduction_mm"], "mm",
                          "vs hamstrings 100 % at PCL 15 %" + _sublux_note(r)])
+        for r in sw.get("pcl_alone") or []:
+            if r["pull"] in ("intact", 150.0):
+                what = ("its intact load" if r["pull"] == "intact" else f"a {r['pull']:g} N posterior pull")
+                rows.append([f"posterior increase if the PCL alone carried {what} (quasi-static, same window)",
+                             f"pcl_residual_{r['fraction']:g}", r["increase_mm"],
+                             STUDY_PCL_POSTERIOR_MM.get(round(r["fraction"], 2)), "mm", "vs PCL 100 %"])
         rows += budget_rows(sw)
         summary["gait_sweeps"] = str(out / "gait_sweeps" / "gait_sweeps_summary.json")
     write_rows(out / "study_comparison.csv", COMPARISON_HEADER, rows)
