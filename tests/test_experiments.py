@@ -388,3 +388,19 @@ def test_study_rows_from_a_reused_sweep(tmp_path):
     assert [(r["kneeprep"], r["study"]) for r in alone] == [(2.35, 10.0), (8.95, 10.0)]
     assert "its intact load" in alone[0]["figure"] and "150 N" in alone[1]["figure"]
     assert (tmp_path / "study_comparison.csv").is_file()
+
+
+def test_swing_tone_targets_taper():
+    from kneeprep.experiments.gait import swing_tone_targets
+    pct = np.arange(60.0, 101.0, 2.0)
+    q = np.where(pct < 72, 640.0, 300.0)
+    flat = swing_tone_targets(pct, (72.0, 94.0), 10.0, 0.0, q)
+    assert np.all(flat == 10.0)
+    t = swing_tone_targets(pct, (72.0, 94.0), 10.0, 6.0, q)
+    want = {72.0: 640.0, 74.0: 10 + 630 * 2 / 3, 76.0: 10 + 630 / 3, 78.0: 10.0, 90.0: 10.0}
+    for p_, v in want.items():
+        assert t[pct == p_][0] == pytest.approx(v)
+    # a quadriceps already below its tone at the window's start: no taper above the tone
+    assert np.all(swing_tone_targets(pct, (72.0, 94.0), 10.0, 6.0, np.full(len(pct), 3.0)) == 10.0)
+    # no row before the window: the plain tone
+    assert np.all(swing_tone_targets(pct, (50.0, 94.0), 10.0, 6.0, q) == 10.0)

@@ -142,11 +142,25 @@ def _smooth(x, n):
     return np.convolve(pad, k, mode="valid")
 
 
+def swing_tone_targets(pct, swing_window, quad_tone: float, tone_taper: float, q_rows) -> np.ndarray:
+    """Quadriceps force target per profile row inside ``swing_window`` [N]: ``quad_tone``, or
+    with ``tone_taper`` > 0 [gait %] a linear fall from the force ``q_rows`` had at the last row
+    before the window (if higher) to ``quad_tone`` over the first ``tone_taper`` % of the window."""
+    pct = np.asarray(pct, float)
+    tone = np.full(len(pct), float(quad_tone))
+    before = np.flatnonzero(pct < swing_window[0])
+    if tone_taper > 0 and before.size:
+        w = np.clip(1.0 - (pct - swing_window[0]) / tone_taper, 0.0, 1.0)
+        tone += max(float(np.asarray(q_rows, float)[before[-1]]) - quad_tone, 0.0) * w
+    return tone
+
+
 def calibrate_excursion(base: Model, case, side: str | None = None, *, iterations: int = 3,
                         seat_force: float = 300.0, gain: float = 6000.0, smooth: int = 3, relax: float = 0.7,
                         solver_options: dict | None = None, workdir=None,
                         initial_excursion=None, swing_window=None, quad_tone: float = 50.0,
-                        tone_stiffness: float = 150.0, initial_ankle_torque=None) -> GaitCalibration:
+                        tone_stiffness: float = 150.0, initial_ankle_torque=None,
+                        tone_taper: float = 0.0) -> GaitCalibration:
     """Quadriceps excursion per profile row that makes the quadriceps carry the knee's flexion
     moment along the profile (module docstring).
 
@@ -171,6 +185,9 @@ def calibrate_excursion(base: Model, case, side: str | None = None, *, iteration
         late swing as in vivo, where the shank's inertia (in the rig: the ankle flexion torque of
         the profile) extends the knee against the hamstrings and the quadriceps is nearly silent
     initial_ankle_torque : (k,) N m per row to start the ankle flexion torque from
+    tone_taper : gait percent over which the quadriceps target falls linearly from its force at the
+        last row before ``swing_window`` to ``quad_tone`` (0: a step to the tone at the window's
+        start, which jolts the lightly loaded knee)
 
     Returns
     -------
@@ -253,7 +270,8 @@ def calibrate_excursion(base: Model, case, side: str | None = None, *, iteration
             # swing window: the ankle flexion torque takes the flexion moment (N mm -> N m), and
             # the quadriceps is driven to its tone along its series stiffness (bounded steps)
             q_rows = at_rows(res, _smooth(q_force, smooth))
-            step = np.where(win, np.clip((q_rows - quad_tone) / tone_stiffness, -2.0, 2.0), step)
+            tone = swing_tone_targets(pct, swing_window, quad_tone, tone_taper, q_rows)
+            step = np.where(win, np.clip((q_rows - tone) / tone_stiffness, -2.0, 2.0), step)
             # the torque takes the moment expected after this quadriceps step (dM/d exc = gain)
             m_next = _smooth(M_new, 3) - gain * step
             cols["ankle_flexion_Nm"] = cols["ankle_flexion_Nm"] + np.where(win, relax * m_next / 1000.0, 0.0)
@@ -282,6 +300,7 @@ class CalibratedGaitCase:
     seat_force: float = 300.0
     quad_tone: float = 50.0
     tone_stiffness: float = 150.0
+    tone_taper: float = 0.0
     flexion_control: str = "prescribed"
     solver_options: dict | None = None
     name: str = "gait"
@@ -300,6 +319,7 @@ class CalibratedGaitCase:
                                   solver_options=self.solver_options, workdir=tmp,
                                   initial_excursion=self.initial_excursion, swing_window=self.swing_window,
                                   initial_ankle_torque=self.initial_ankle_torque, quad_tone=self.quad_tone,
+                                  tone_taper=self.tone_taper,
                                   tone_stiffness=self.tone_stiffness)
         self.last = cal
         p = write_profile(tmp / "calibrated_profile.csv", cal.columns, cal.excursion_mm,

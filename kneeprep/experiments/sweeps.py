@@ -299,6 +299,10 @@ def _budget_figure(budgets: dict, window, path: Path, min_n: float = 1.0) -> Pat
 #: instead changed the PCL effect from 1.50 to 1.27 mm and slowed the calibration
 #: (docs/experiments.md); after 94 % the quadriceps stays below 35 N here anyway.
 SWING_WINDOW_PCT = (72.0, 94.0)
+#: gait % over which the quadriceps target falls from its force at the window's start to the tone
+#: (session 4): a step there (640 -> ~0 N within 2 % of the cycle) jolted the lightly loaded knee
+#: and made the tibia chatter (external rotation jumping 6 deg between frames) through 72-80 %
+SWING_TONE_TAPER = 6.0
 
 
 #: proximal end of the rig's hamstring line, (anterior, superior) mm from the hip point in the femur
@@ -328,6 +332,7 @@ SWING_TONE_STIFFNESS = 60.0
 def rig_gait_case(base, side: str | None = None, *, solver_options=None, iterations: int = 4, workdir=None,
                   swing_window=SWING_WINDOW_PCT, hamstrings_origin=LENHART2015_HAMSTRINGS_ORIGIN,
                   quad_tone: float = SWING_QUAD_TONE_N, tone_stiffness: float = SWING_TONE_STIFFNESS,
+                  tone_taper: float = SWING_TONE_TAPER,
                   profile=None):
     """The sweeps' default case on a model with a patella: the knee-simulator gait on the rig chain
     with the hamstring profile (:data:`RIG_HAMSTRING_PROFILE`), its quadriceps excursion (and, inside
@@ -337,7 +342,8 @@ def rig_gait_case(base, side: str | None = None, *, solver_options=None, iterati
     flexion moment over the whole cycle (then it co-contracts against the hamstrings in late swing,
     pulling the tibia anteriorly, and the PCL stays slack).  ``hamstrings_origin``: see
     :data:`LENHART2015_HAMSTRINGS_ORIGIN` (None: towards the hip point); ``quad_tone`` [N]: the
-    quadriceps force inside ``swing_window``; ``profile``: gait profile CSV (default
+    quadriceps force inside ``swing_window``, reached over its first ``tone_taper`` % (a linear
+    fall from the force at the window's start, :func:`~kneeprep.experiments.gait.swing_tone_targets`); ``profile``: gait profile CSV (default
     :data:`RIG_HAMSTRING_PROFILE`; :data:`~kneeprep.experiments.motions.HAMSTRING_PROFILE` is the
     earlier assumed 300 N at 92 %)."""
     from ..model.params import GaitCase
@@ -345,10 +351,12 @@ def rig_gait_case(base, side: str | None = None, *, solver_options=None, iterati
     g = GaitCase(name="gait", profile=profile or RIG_HAMSTRING_PROFILE,
                  hamstrings_origin=None if hamstrings_origin is None else tuple(map(float, hamstrings_origin)))
     cal = calibrate_excursion(base, g, side, iterations=4, solver_options=solver_options, workdir=workdir,
-                              swing_window=swing_window, quad_tone=quad_tone, tone_stiffness=tone_stiffness)
+                              swing_window=swing_window, quad_tone=quad_tone, tone_stiffness=tone_stiffness,
+                              tone_taper=tone_taper)
     return CalibratedGaitCase(gait=g, iterations=iterations, initial_excursion=cal.excursion_mm,
                               initial_ankle_torque=cal.columns["ankle_flexion_Nm"], swing_window=swing_window,
-                              quad_tone=quad_tone, tone_stiffness=tone_stiffness, solver_options=solver_options,
+                              quad_tone=quad_tone, tone_stiffness=tone_stiffness, tone_taper=tone_taper,
+                              solver_options=solver_options,
                               name="gait"), cal
 
 
@@ -411,6 +419,7 @@ def run_gait_sweeps(base, out_dir, *, pcl_values=PCL_VALUES, hamstring_values=HA
                            "swing_window_percent": list(SWING_WINDOW_PCT), "profile": str(case.gait.profile),
                            "hamstrings_origin_mm": list(case.gait.hamstrings_origin or ()),
                            "quad_tone_N": case.quad_tone, "tone_stiffness_N_per_mm": case.tone_stiffness,
+                           "tone_taper_percent": case.tone_taper,
                            "iterations_per_condition": case.iterations}
         else:
             case = SwingPhaseCase()
