@@ -968,6 +968,13 @@ def _template_weights(topo: _Topo, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 #: or a graded ring; see docs/meshing.md).
 SMOOTH_TEMPLATE_WEIGHTS = False
 
+#: Meniscus templates (method "project"): re-place the nodes station by station after the
+#: guarded projection (kneeprep.geometry.meniscus_fit.place_stations, options in
+#: MENISCUS_STATIONS_OPTS).  Off: on the four meniscus meshes of bench/mesh_table.py every
+#: variant tried met fewer targets (docs/meshing.md, session 4); kept for experiments.
+MENISCUS_STATIONS = False
+MENISCUS_STATIONS_OPTS: dict = {}
+
 
 def smooth(X, elements, topo: _Topo, proj: _Projector, n_iter: int, guard: float = 0.5,
            omega: float = 0.5):
@@ -1491,6 +1498,11 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     else:
         proj = _Projector(topo, tgt, face_lab, bsurf, open_sheet)
         X = project_guarded(X, t.elements, topo, proj)
+        if t.kind == "meniscus" and MENISCUS_STATIONS:
+            from kneeprep.geometry import meniscus_fit
+            X, proj, _ = meniscus_fit.place_sections(
+                X, meniscus_fit.meniscus_grid(t), proj, tgt,
+                axis=(tr, L @ np.array([0.0, 1.0, 0.0])), **MENISCUS_STATIONS_OPTS)
     times["project_s"] = time.perf_counter() - t3
     # ---- untangling, smoothing
     t4 = time.perf_counter()
