@@ -1,4 +1,4 @@
-"""Cross-section-aware placement of a structured meniscus template on its target.
+"""Cross-section placement of a structured meniscus template on its target (experimental).
 
 The meniscus template (:func:`kneeprep.geometry.templates.meniscus_template`) is a structured
 (n_circ x n_radial x n_height) block: node (i, j, k) = i circumferential (anterior -> posterior
@@ -7,33 +7,37 @@ horn), j radial (inner rim -> periphery), k height (inferior -> superior) has in
 (n_radial + 1) x (n_height + 1) quad grid whose border runs over the inferior face, the
 periphery, the superior face and the inner rim.
 
-After the boundary nodes have been projected onto their target parts
-(:func:`kneeprep.geometry.morph.project_guarded`), a 3-D harmonic interior lets neighbouring
-stations shear into each other, and the registration leaves the boundary nodes unevenly spread
-along the cross-section contours.  :func:`place_stations` rebuilds the placement station by
-station:
+Why (docs/meshing.md, session 4): after the "project" fit the stations of the lenhart2015
+menisci are far from planar (border nodes up to 4.8 mm off the station's plane with 1-2 mm
+between stations: the registration slides the faces' nodes along the arc by different
+amounts), so the elements shear circumferentially; the label-based inner-rim strip is a jagged
+sliver a few tenths of a mm high at the wedge tip.
 
-1. a centreline through the station centroids (smoothed, stations re-spaced evenly by arc
-   length); station i's plane passes through its centreline point, normal to the centreline;
-2. every border node of an inner station slides on its target part (part-boundary polyline
-   for the edge nodes) into its station plane (alternating plane projection and target
-   projection);
-3. the nodes of each of the station's four sides are spread evenly by arc length between the
-   side's corner nodes (and slid back onto the target and the plane);
-4. interior nodes of every station by transfinite (Coons) interpolation of its four sides;
-   the end stations (horn end caps) are re-projected onto their end-cap parts.
+:func:`place_sections` re-builds each inner station on the target's own cross-section:
 
-The result is a starting point for the untangling / smoothing / optimisation steps of the
-morph (they run unchanged afterwards).
+1. the station plane passes through the station's centroid (centroids smoothed and re-spaced
+   evenly along the arc) and contains the template's superior axis mapped by the alignment
+   (the template's stations are half-planes around that axis; planes through one axis never
+   cross inside the meniscus, planes normal to a curved centreline do), optionally turned
+   toward the centreline normal or the end-cap normal near the horns;
+2. the target's section in that plane (:func:`_contour_2d`, :func:`_chain_loops`) gets a
+   structured grid (:func:`section_grid`): inner rim cut where the section is ``h_cut`` thick
+   (the wedge tip beyond it is left out), outer corners at the section's support points,
+   border nodes evenly along the contour, interior by a Coons patch (:func:`coons_patch`);
+3. sections much wider than the station (a plane cutting a horn lengthwise) or with a poor
+   2-D grid are rejected; accepted stations are blended into kept ones over ``n_ramp``
+   stations.
+
+It is OFF in the morph (``kneeprep.geometry.morph.MENISCUS_STATIONS``): it makes the middle of
+the arc clean (no element below scaled Jacobian 0.5 between the horns on the lenhart2015
+menisci, against 60-70 before), but no variant tried handled the horns, which set the
+minimum and the 1st percentile, and the cut tip costs volume (figures in docs/meshing.md).
 """
 from __future__ import annotations
 
 import numpy as np
 
 from kneeprep.errors import MeshError
-
-
-_DEBUG: dict = {}
 
 
 def meniscus_grid(template) -> np.ndarray:
@@ -129,39 +133,12 @@ def even_polyline(P: np.ndarray) -> np.ndarray:
     return out
 
 
-def _smooth_centreline(C: np.ndarray, n_iter: int = 4) -> np.ndarray:
+def _smooth_centreline(C: np.ndarray, n_iter: int = 0) -> np.ndarray:
     """Centreline points (m, 3): a few Laplacian sweeps (ends fixed), then even spacing."""
     C = C.copy()
     for _ in range(n_iter):
         C[1:-1] = 0.5 * C[1:-1] + 0.25 * (C[:-2] + C[2:])
     return even_polyline(C)
-
-
-class _GroupProjector:
-    """Projects any subset of boundary nodes onto their own target parts (the morph's
-    projector groups)."""
-
-    def __init__(self, proj, n: int):
-        self.fns = []
-        self.group = -np.ones(n, int)
-        for g, (idx, fn) in enumerate(proj.groups.values()):
-            self.group[idx] = g
-            self.fns.append(fn)
-
-    def __call__(self, ids: np.ndarray, P: np.ndarray) -> np.ndarray:
-        P = P.copy()
-        g = self.group[ids]
-        for gi in np.unique(g):
-            if gi < 0:
-                continue
-            m = g == gi
-            P[m] = self.fns[gi](P[m])[0]
-        return P
-
-
-def _station_sides(G: np.ndarray, i: int):
-    """Index arrays of the four sides of station i: bottom (j), top (j), inner (k), outer (k)."""
-    return G[0, :, i], G[-1, :, i], G[:, 0, i], G[:, -1, i]
 
 
 def _contour_2d(tgt, c, n, e_a, e_b, radius):
@@ -198,190 +175,6 @@ def _span_at(S: np.ndarray, a: float):
     return float(b.min()), float(b.max())
 
 
-def _truncate_inner(X, G, i, tgt, c, n, h_min, cut_always=False):
-    """Inner rim of station i cut where the target is ``h_min`` thick (if its labelled inner
-    side is shorter; with ``cut_always`` in every station):
-    returns the new (bottom-inner, top-inner) corners or None."""
-    bi, ti = X[G[0, 0, i]], X[G[-1, 0, i]]
-    h_lab = float(np.linalg.norm(ti - bi))
-    if h_lab >= h_min and not cut_always:
-        return None
-    outer_mid = 0.5 * (X[G[0, -1, i]] + X[G[-1, -1, i]])
-    inner_mid = 0.5 * (bi + ti)
-    e_a = inner_mid - outer_mid; e_a = e_a - (e_a @ n) * n
-    width = float(np.linalg.norm(e_a))
-    if width <= 0:
-        return None
-    e_a = e_a / width
-    e_b = np.cross(n, e_a)
-    S = _contour_2d(tgt, c, n, e_a, e_b, radius=2.0 * width)
-    if len(S) < 3:
-        return None
-    a_in = float((inner_mid - c) @ e_a); a_out = float((outer_mid - c) @ e_a)
-    # walk outward from the labelled inner rim until the section is h_min thick
-    lo, hi = 0.5 * (a_in + a_out), a_in  # lo: thick enough (checked), hi: too thin
-    sp = _span_at(S, lo)
-    if sp is None or sp[1] - sp[0] < h_min:
-        return None
-    for _ in range(30):
-        mid = 0.5 * (lo + hi)
-        sp = _span_at(S, mid)
-        if sp is not None and sp[1] - sp[0] >= h_min:
-            lo = mid
-        else:
-            hi = mid
-    b0, b1 = _span_at(S, lo)
-    return c + lo * e_a + b0 * e_b, c + lo * e_a + b1 * e_b
-
-
-def place_stations(X: np.ndarray, G: np.ndarray, proj, tgt=None, n_outer: int = 3,
-                   n_plane: int = 4, spacing: bool = True, inner_height_min: float = 0.0,
-                   n_end: int = 1, move_inner: bool = True, cut_always: bool = False,
-                   axis=None):
-    """Station-by-station placement of a meniscus block on its target (module docstring).
-
-    Parameters
-    ----------
-    X : ndarray, shape (n, 3)
-        Node positions (mm) with the boundary nodes on (or near) their target parts.
-    G : ndarray, int, shape (nh + 1, nr + 1, nc + 1)
-        :func:`meniscus_grid` of the template.
-    proj : kneeprep.geometry.morph._Projector
-        The morph's projector (``groups``: name -> (node indices, closest-point function)).
-    tgt : kneeprep.geometry.morph.Surface
-        The whole target surface (needed when ``inner_height_min`` > 0).
-    n_outer : int
-        Rounds of (even side spacing, plane + target projection).
-    n_plane : int
-        Alternating plane / target projections per round.
-    spacing : bool
-        Spread each side's nodes evenly by arc length.
-    inner_height_min : float
-        Stations whose labelled inner rim is shorter than this (mm) have their inner rim cut
-        where the target section is this thick (the wedge tip is left out); their inner-rim
-        nodes then slide on the cut face instead of the target.
-    n_end : int
-        Stations this close to either end (the end caps: 1) are only projected onto the
-        target, not into a plane.
-    move_inner : bool
-        Move the inner-rim side (and its corners) too; False keeps them where the projection
-        put them.
-    cut_always : bool
-        Cut every inner station's rim where the section is inner_height_min thick (a blunt
-        inner wall taller than that is kept: the cut is at the wall).
-    axis : (point (3,), direction (3,)) or None
-        If given, station i's plane contains this axis and its centreline point (the
-        template's stations are half-planes around its superior axis; the morph passes that
-        axis mapped by the alignment), so no two station planes cross inside the meniscus;
-        else the plane is normal to the centreline.
-
-    Returns
-    -------
-    X : ndarray, shape (n, 3)
-        New positions: border nodes on their target parts, interior nodes by Coons patches.
-    proj : projector
-        ``proj`` itself, or a copy whose groups put the cut inner-rim nodes on the cut face.
-    """
-    X = np.array(X, float)
-    nh1, nr1, nc1 = G.shape
-    pg = _GroupProjector(proj, len(X))
-    loops = [np.concatenate([G[0, :, i], G[1:, -1, i], G[-1, -2::-1, i], G[-2:0:-1, 0, i]])
-             for i in range(nc1)]
-    if (pg.group[np.concatenate(loops)] < 0).any():
-        raise MeshError("meniscus station border node without a target part (template sets "
-                        "and the structured grid disagree)")
-    C = np.array([X[lp].mean(0) for lp in loops])
-    # stations near the ends keep their place (no plane there); the rest is evened out
-    a, b = max(n_end - 1, 0), nc1 - max(n_end, 1)
-    C[a:b + 1] = _smooth_centreline(C[a:b + 1])
-    tan = np.zeros_like(C)
-    tan[1:-1] = C[2:] - C[:-2]
-    if axis is not None:  # planes through a common axis (never cross inside the meniscus)
-        p0, d = (np.asarray(a, float) for a in axis)
-        d = d / np.linalg.norm(d)
-        ta = np.cross(d[None, :], C - p0)
-        ta *= np.sign((ta * tan).sum(1))[:, None]
-        tan[1:-1] = ta[1:-1]
-    tan /= np.maximum(np.linalg.norm(tan, axis=1, keepdims=True), 1e-12)
-
-    def to_plane(i, ids, P):
-        if i < n_end or i > nc1 - 1 - n_end:  # end caps (and next stations): target only
-            return pg(ids, P)
-        for _ in range(n_plane):
-            P = P - ((P - C[i]) @ tan[i])[:, None] * tan[i]
-            P = pg(ids, P)
-        return P
-
-    cut = np.zeros(nc1, bool)
-    _DEBUG.update(C=C, tan=tan)
-    for _ in range(n_outer):
-        for i in range(nc1):
-            ids = loops[i]
-            if not move_inner:
-                ids = ids[~np.isin(ids, G[:, 0, i])]
-            X[ids] = to_plane(i, ids, X[ids])
-            inner = G[:, 0, i]
-            cut[i] = False
-            if inner_height_min > 0 and n_end <= i <= nc1 - 1 - n_end:
-                tc = _truncate_inner(X, G, i, tgt, C[i], tan[i], inner_height_min,
-                                     cut_always)
-                if tc is not None:
-                    cut[i] = True
-                    w = np.linspace(0, 1, nh1)[:, None]
-                    X[inner] = (1 - w) * tc[0] + w * tc[1]
-            for si, side in enumerate(_station_sides(G, i) if spacing else ()):
-                if (cut[i] or not move_inner) and si == 2:
-                    continue
-                mid = side[1:-1]
-                if len(mid):
-                    X[mid] = even_polyline(X[side])[1:-1]
-            keep = ids if not cut[i] else ids[~np.isin(ids, inner)]
-            X[keep] = to_plane(i, keep, X[keep])
-    for i in range(nc1):
-        b, t, a, o = _station_sides(G, i)
-        P = coons_patch(X[b], X[t], X[a], X[o])
-        sub = G[1:-1, 1:-1, i].ravel()
-        X[sub] = P[1:-1, 1:-1].reshape(-1, 3)
-        if i == 0 or i == nc1 - 1:  # end-cap face nodes back onto the end-cap part
-            X[sub] = pg(sub, X[sub])
-    if not cut.any():
-        return X, proj
-    return X, _cut_projector(proj, X, G, cut)
-
-
-def _cut_projector(proj, X, G, cut):
-    """Copy of ``proj`` in which the inner-rim nodes of the cut stations slide on the cut inner
-    face (its quads as placed), their corner nodes on the cut face's bottom / top lines."""
-    import copy
-    from kneeprep.geometry.morph import Polyline, Surface
-    nh1, nr1, nc1 = G.shape
-    F = G[:, 0, :]  # inner face grid (k, i)
-    q = np.stack([F[:-1, :-1], F[:-1, 1:], F[1:, 1:], F[1:, :-1]], -1).reshape(-1, 4)
-    tri = np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
-    face = Surface(X, tri)
-    lines = {}
-    for k, nm in ((0, "inferior"), (nh1 - 1, "superior")):
-        line = G[k, 0, :]
-        lines[nm] = Polyline(X[line[:-1]], X[line[1:]])
-    st = np.flatnonzero(cut)
-    mid = G[1:-1, 0, :][:, st].ravel()
-    bot = G[0, 0, st]; top = G[-1, 0, st]
-    moved = np.concatenate([mid, bot, top])
-    groups = {}
-    for key, (idx, fn) in proj.groups.items():
-        rest = idx[~np.isin(idx, moved)]
-        if len(rest):
-            groups[key] = (rest, fn)
-    groups["inner_cut"] = (mid, face.closest)
-    groups["inferior+inner_cut"] = (bot, lines["inferior"].closest)
-    groups["inner_cut+superior"] = (top, lines["superior"].closest)
-    p2 = copy.copy(proj)
-    p2.groups = groups
-    p2.fixed = proj.fixed.copy()
-    return p2
-
-
-# --------------------------------------------------------------------------- contour placement
 def _chain_loops(S: np.ndarray, tol: float = 1e-6):
     """Closed (or open) polylines from unordered segments S (m, 2, d) whose end points match
     (within ``tol``).  Returns a list of (k, d) point arrays (a closed loop repeats no point)."""
@@ -454,7 +247,8 @@ def _at_arc(P: np.ndarray, s: np.ndarray) -> np.ndarray:
     return np.column_stack([np.interp(s, d, Q[:, c]) for c in range(P.shape[1])])
 
 
-def section_grid(loop: np.ndarray, nr: int, nh: int, h_cut: float):
+def section_grid(loop: np.ndarray, nr: int, nh: int, h_cut: float, principal: bool = False,
+                 spacing: str = "arc", corner_scale: bool = True, n_smooth: int = 0):
     """Structured (nh + 1) x (nr + 1) grid on a meniscus cross-section.
 
     Parameters
@@ -464,14 +258,30 @@ def section_grid(loop: np.ndarray, nr: int, nh: int, h_cut: float):
     nr, nh : int
         Radial and height cells.
     h_cut : float
-        The inner rim is cut where the section is this thick (mm): the inner side is the
-        straight chord there (the wedge tip beyond is left out); > 0.
+        The inner rim is cut where the section is this thick (mm, > 0): the inner side is the
+        straight chord there (the wedge tip beyond it is left out).
+    principal : bool
+        Work in the section's principal axes (the long axis as the radial direction, oriented
+        like a) instead of (a, b).
+    spacing : {"arc", "vertical"}
+        Bottom / top nodes evenly by arc length along the contour between the corners
+        ("arc"), or where the lines a = const, evenly spaced from the outer corner to the
+        cut, leave the section ("vertical").
+    corner_scale : bool
+        Outer corners = support points toward the outer diagonals of the section scaled to a
+        unit box (True), or toward the 45-degree outer diagonals in mm (False).
+    n_smooth : int
+        Winslow sweeps of the interior nodes (:func:`winslow_smooth`) after the Coons patch.
 
     Returns
     -------
     P : ndarray, shape (nh + 1, nr + 1, 2)
-        Grid points (k height, j radial): the border on the contour (inner side: the chord),
-        the interior by a Coons patch.
+        Grid points (k height, j radial) in (a, b): bottom / top nodes on the contour where
+        the lines a' = const (radial positions evenly spaced from the outer corner to the cut)
+        leave the section, the outer side along the contour between the outer corners (the
+        section's support points toward the lower / upper outer diagonal), the inner side the
+        chord of the cut; interior by a Coons patch.
+
     Raises
     ------
     ValueError
@@ -480,11 +290,20 @@ def section_grid(loop: np.ndarray, nr: int, nh: int, h_cut: float):
     L = np.asarray(loop, float)
     if len(L) < 6 or h_cut <= 0:
         raise ValueError("section_grid: need a contour of >= 6 points and h_cut > 0")
-    if _signed_area(L) < 0:
-        L = L[::-1]  # counter-clockwise in (a, b): bottom runs toward +a
-    a, b = L[:, 0], L[:, 1]
-    segs = np.stack([L, np.roll(L, -1, axis=0)], 1)
-    # inner cut: largest a at which the section is h_cut thick
+    R = np.eye(2)
+    if principal:
+        c0 = L.mean(0)
+        ev = np.linalg.svd(L - c0, full_matrices=False)[2]
+        e1 = ev[0] * (1 if ev[0, 0] >= 0 else -1)
+        e2 = np.array([-e1[1], e1[0]])
+        if e2[1] < 0:
+            e2 = -e2
+        R = np.stack([e1, e2])  # rows: new axes in (a, b)
+    M = L @ R.T
+    if _signed_area(M) < 0:
+        M = M[::-1]
+    a, b = M[:, 0], M[:, 1]
+    segs = np.stack([M, np.roll(M, -1, axis=0)], 1)
     a_lo, a_hi = float(a.min()), float(a.max())
     grid_a = np.linspace(a_lo, a_hi, 200)
     th = np.array([np.diff(_span_at(segs, x) or (0.0, 0.0))[0] for x in grid_a])
@@ -499,40 +318,71 @@ def section_grid(loop: np.ndarray, nr: int, nh: int, h_cut: float):
             lo = mid
         else:
             hi = mid
-    b0, b1 = _span_at(segs, lo)
-    BI = np.array([lo, b0]); TI = np.array([lo, b1])
-    # outer corners: support points of the section (scaled to a unit box) toward the lower /
-    # upper outer diagonal
-    W = max(a_hi - a_lo, 1e-9); H = max(float(b.max() - b.min()), 1e-9)
-    u = (a - a_lo) / W; v = (b - b.min()) / H
-    iBO = int(np.argmin(u + v)); iTO = int(np.argmin(u - v + 1))
-    # the contour with the inner tip replaced by the chord: arc positions of the corners
-    d = _arc(L); per = d[-1]
-
-    def arc_of(p):
-        # arc length of the contour point closest to p
-        ab = segs[:, 1] - segs[:, 0]
-        t = np.clip(((p - segs[:, 0]) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-300), 0, 1)
-        q = segs[:, 0] + t[:, None] * ab
-        k = int(np.argmin(np.linalg.norm(q - p, axis=1)))
-        return d[k] + t[k] * (d[k + 1] - d[k])
-
-    sBO, sTO, sBI, sTI = d[iBO], d[iTO], arc_of(BI), arc_of(TI)
-    # counter-clockwise order: BO -> (bottom) -> BI -> [cut] -> TI -> (top) -> TO -> (outer) -> BO
-
-    def span(s0, s1):
-        return np.mod(s1 - s0, per)
-
-    if not (span(sBO, sBI) < span(sBO, sTI) < span(sBO, sTO)):
-        raise ValueError("section_grid: corners out of order on the contour")
-    lr = np.linspace(0, 1, nr + 1); lh = np.linspace(0, 1, nh + 1)
-    bottom = _at_arc(L, sBO + span(sBO, sBI) * lr)[::-1]  # j = 0 (inner) .. nr (outer)
-    top = _at_arc(L, sTI + span(sTI, sTO) * lr)
-    outer = _at_arc(L, sTO + span(sTO, sBO) * lh)[::-1]  # k = 0 (bottom) .. nh (top)
-    bottom[0] = BI; top[0] = TI
-    outer[0] = bottom[-1]; outer[-1] = top[-1]
+    a_cut = lo
+    b0, b1 = _span_at(segs, a_cut)
+    BI = np.array([a_cut, b0]); TI = np.array([a_cut, b1])
+    if corner_scale:
+        W = max(a_hi - a_lo, 1e-9); H = max(float(b.max() - b.min()), 1e-9)
+        u = (a - a_lo) / W; v = (b - b.min()) / H
+    else:  # support points toward the 45-degree outer diagonals (mm)
+        u = a; v = b
+    iBO = int(np.argmin(u + v)); iTO = int(np.argmin(u - v))
+    BO, TO = M[iBO], M[iTO]
+    if not (BO[0] < a_cut and TO[0] < a_cut and TO[1] > BO[1]):
+        raise ValueError("section_grid: outer corners not outside the cut")
+    lr = np.linspace(0, 1, nr + 1)
+    d = _arc(M); per = d[-1]
+    sBO, sTO = d[iBO], d[iTO]
+    if spacing == "vertical":
+        bottom = np.empty((nr + 1, 2)); top = np.empty((nr + 1, 2))
+        for j in range(nr + 1):
+            ab = a_cut + (BO[0] - a_cut) * lr[j]; at = a_cut + (TO[0] - a_cut) * lr[j]
+            spb = _span_at(segs, ab); spt = _span_at(segs, at)
+            if spb is None or spt is None:
+                raise ValueError("section_grid: a radial line misses the section")
+            bottom[j] = (ab, spb[0]); top[j] = (at, spt[1])
+    else:
+        def arc_of(p):  # arc length of the contour point closest to p
+            ab = segs[:, 1] - segs[:, 0]
+            t = np.clip(((p - segs[:, 0]) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-300),
+                        0, 1)
+            q = segs[:, 0] + t[:, None] * ab
+            k = int(np.argmin(np.linalg.norm(q - p, axis=1)))
+            return d[k] + t[k] * (d[k + 1] - d[k])
+        sBI, sTI = arc_of(BI), arc_of(TI)
+        if not (np.mod(sBI - sBO, per) < np.mod(sTI - sBO, per) < np.mod(sTO - sBO, per)):
+            raise ValueError("section_grid: corners out of order on the contour")
+        bottom = _at_arc(M, sBO + np.mod(sBI - sBO, per) * lr)[::-1]  # j = 0 inner .. nr outer
+        top = _at_arc(M, sTI + np.mod(sTO - sTI, per) * lr)
+    bottom[0] = BI; top[0] = TI; bottom[-1] = BO; top[-1] = TO
+    lh = np.linspace(0, 1, nh + 1)
+    # outer side: the contour from TO on to BO through the outer end
+    outer = _at_arc(M, sTO + np.mod(sBO - sTO, per) * lh)[::-1]  # k = 0 (BO) .. nh (TO)
+    outer[0] = BO; outer[-1] = TO
     inner = BI + lh[:, None] * (TI - BI)
-    return coons_patch(bottom, top, inner, outer)
+    P = coons_patch(bottom, top, inner, outer)
+    P = winslow_smooth(P, n_smooth)
+    return P @ R  # back to (a, b)
+
+
+def winslow_smooth(P: np.ndarray, n_iter: int) -> np.ndarray:
+    """Interior nodes of a structured 2-D grid P (m, n, 2) moved by ``n_iter`` Jacobi sweeps of
+    the Winslow (inverse-Laplace) equations alpha x_ss - 2 beta x_st + gamma x_tt = 0 with the
+    border fixed (Thompson, Warsi & Mastin 1985, Numerical Grid Generation, ch. 6); spreads
+    the lines of a skewed transfinite grid evenly without letting them cross on convex
+    domains."""
+    P = np.array(P, float)
+    for _ in range(n_iter):
+        xs = 0.5 * (P[1:-1, 2:] - P[1:-1, :-2])    # d/dj
+        xt = 0.5 * (P[2:, 1:-1] - P[:-2, 1:-1])    # d/dk
+        alpha = (xt * xt).sum(-1); gamma = (xs * xs).sum(-1); beta = (xs * xt).sum(-1)
+        cross = P[2:, 2:] - P[2:, :-2] - P[:-2, 2:] + P[:-2, :-2]
+        num = (alpha[..., None] * (P[1:-1, 2:] + P[1:-1, :-2])
+               + gamma[..., None] * (P[2:, 1:-1] + P[:-2, 1:-1])
+               - 0.5 * beta[..., None] * cross)
+        den = 2.0 * (alpha + gamma)[..., None]
+        P[1:-1, 1:-1] = num / np.maximum(den, 1e-300)
+    return P
 
 
 def _signed_area(P: np.ndarray) -> float:
@@ -540,7 +390,8 @@ def _signed_area(P: np.ndarray) -> float:
     return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
 
 
-def _station_planes(X, G, loops, axis, n_end, n_blend=0):
+def _station_planes(X, G, loops, axis, n_end, n_blend=0, end_normals=None,
+                    end_mode="cap"):
     """Centreline points C (nc+1, 3) and plane normals (nc+1, 3) of the stations."""
     nc1 = G.shape[2]
     C = np.array([X[lp].mean(0) for lp in loops])
@@ -549,6 +400,8 @@ def _station_planes(X, G, loops, axis, n_end, n_blend=0):
     tan = np.zeros_like(C)
     tan[1:-1] = C[2:] - C[:-2]
     tan[0] = C[1] - C[0]; tan[-1] = C[-1] - C[-2]
+    tan /= np.maximum(np.linalg.norm(tan, axis=1, keepdims=True), 1e-12)
+    tc = tan.copy()  # centreline tangents
     if axis is not None:
         p0, d = (np.asarray(v, float) for v in axis)
         d = d / np.linalg.norm(d)
@@ -556,10 +409,20 @@ def _station_planes(X, G, loops, axis, n_end, n_blend=0):
         ta *= np.sign((ta * tan).sum(1))[:, None]
         tan = ta
     tan /= np.maximum(np.linalg.norm(tan, axis=1, keepdims=True), 1e-12)
-    if n_blend > 0:  # near the horn ends the planes turn toward the end caps' planes
+    if n_blend > 0 and end_mode == "centreline":
         for end, sgn in ((0, 1), (nc1 - 1, -1)):
-            Q = X[loops[end]]
-            n0 = np.linalg.svd(Q - Q.mean(0))[2][-1]
+            for k in range(n_blend):
+                i = end + sgn * k
+                wgt = 1.0 - k / n_blend
+                v = (1 - wgt) * tan[i] + wgt * tc[i]
+                tan[i] = v / np.linalg.norm(v)
+    elif n_blend > 0:  # near the horn ends the planes turn toward the end caps' planes
+        for end, sgn in ((0, 1), (nc1 - 1, -1)):
+            if end_normals is not None and end_normals[0 if end == 0 else 1] is not None:
+                n0 = np.asarray(end_normals[0 if end == 0 else 1], float)
+            else:
+                Q = X[loops[end]]
+                n0 = np.linalg.svd(Q - Q.mean(0))[2][-1]
             if n0 @ tan[end] < 0:
                 n0 = -n0
             for k in range(n_blend):
@@ -568,6 +431,30 @@ def _station_planes(X, G, loops, axis, n_end, n_blend=0):
                 v = (1 - wgt) * tan[i] + wgt * n0
                 tan[i] = v / np.linalg.norm(v)
     return C, tan
+
+
+def _layer_elements(G, i):
+    """Hex8 connectivity (n_height * n_radial, 8) of the element layer between stations i and
+    i + 1 (the template's node order)."""
+    a = G[:-1, :-1, i]; b = G[:-1, :-1, i + 1]; c = G[:-1, 1:, i + 1]; d = G[:-1, 1:, i]
+    e = G[1:, :-1, i]; f = G[1:, :-1, i + 1]; g = G[1:, 1:, i + 1]; h = G[1:, 1:, i]
+    return np.stack([a, b, c, d, e, f, g, h], -1).reshape(-1, 8)
+
+
+def _end_normals(proj):
+    """Area-weighted mean outward normals (3,) of the target's anterior / posterior horn-end
+    parts (None where the projector has no such part)."""
+    out = []
+    topo = getattr(proj, "topo", None)
+    for nm in ("anterior_horn_end", "posterior_horn_end"):
+        k = topo.parts.index(nm) if topo is not None and nm in topo.parts else None
+        ps = proj.part_surf.get(k) if k is not None else None
+        if ps is None:
+            out.append(None); continue
+        tri = ps.v[ps.f]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).sum(0)
+        out.append(n / np.linalg.norm(n) if np.linalg.norm(n) > 0 else None)
+    return out
 
 
 def _min_quad_sj(P: np.ndarray) -> float:
@@ -593,7 +480,9 @@ def _point_in_polygon(p, P) -> bool:
 
 def place_sections(X: np.ndarray, G: np.ndarray, proj, tgt, axis=None, h_cut: float = 0.6,
                    n_end: int = 1, n_blend: int = 0, n_ramp: int = 3,
-                   max_width_ratio: float = 1.6, min_section_sj: float = 0.3):
+                   max_width_ratio: float = 1.6, min_section_sj: float = 0.3,
+                   end_mode: str = "cap", end_caps: bool = False, principal: bool = False,
+                   spacing: str = "arc", corner_scale: bool = True, n_smooth2d: int = 0):
     """Each inner station's nodes re-built on the target's cross-section in its plane.
 
     Station i (n_end <= i <= n_circ - n_end) gets the plane through its (smoothed, evenly
@@ -634,7 +523,7 @@ def place_sections(X: np.ndarray, G: np.ndarray, proj, tgt, axis=None, h_cut: fl
     nh1, nr1, nc1 = G.shape
     loops = [np.concatenate([G[0, :, i], G[1:, -1, i], G[-1, -2::-1, i], G[-2:0:-1, 0, i]])
              for i in range(nc1)]
-    C, tan = _station_planes(X, G, loops, axis, n_end, n_blend)
+    C, tan = _station_planes(X, G, loops, axis, n_end, n_blend, _end_normals(proj), end_mode)
     placed = np.zeros(nc1, bool)
     Xnew = X.copy()
     for i in range(n_end, nc1 - n_end):
@@ -645,6 +534,13 @@ def place_sections(X: np.ndarray, G: np.ndarray, proj, tgt, axis=None, h_cut: fl
         if w <= 0:
             continue
         e_a /= w
+        if axis is not None:  # height measured along the (mapped) superior axis
+            d = np.asarray(axis[1], float)
+            e_b = d - (d @ n) * n
+            e_b /= np.linalg.norm(e_b)
+            e_a = np.cross(e_b, n)
+            if e_a @ (inner_mid - outer_mid) < 0:
+                e_a = -e_a
         e_b = np.cross(n, e_a)
         if (X[G[-1, :, i]].mean(0) - X[G[0, :, i]].mean(0)) @ e_b < 0:
             e_b = -e_b
@@ -662,7 +558,8 @@ def place_sections(X: np.ndarray, G: np.ndarray, proj, tgt, axis=None, h_cut: fl
             continue
         lp = best if isinstance(best, np.ndarray) else best[1]
         try:
-            P = section_grid(lp, nr1 - 1, nh1 - 1, h_cut)
+            P = section_grid(lp, nr1 - 1, nh1 - 1, h_cut, principal, spacing, corner_scale,
+                             n_smooth2d)
         except ValueError:
             continue
         # a plane cutting a horn lengthwise gives a section much wider than the station
@@ -680,11 +577,27 @@ def place_sections(X: np.ndarray, G: np.ndarray, proj, tgt, axis=None, h_cut: fl
     Gi = G.transpose(2, 0, 1).reshape(nc1, -1)  # station -> its nodes
     for i in np.flatnonzero(wgt > 0):
         X[Gi[i]] = (1 - wgt[i]) * X[Gi[i]] + wgt[i] * Xnew[Gi[i]]
+    caps = []
+    if end_caps:  # an end cap copies its neighbour station's grid, moved onto the target
+        for e, nb in ((0, 1), (nc1 - 1, nc1 - 2)):
+            if wgt[nb] <= 0:
+                continue
+            Y = X[Gi[nb]] + (X[Gi[e]].mean(0) - X[Gi[nb]].mean(0))
+            Y = tgt.closest(Y)[0]
+            Xc = X.copy(); Xc[Gi[e]] = Y
+            from kneeprep.geometry.morph import _scaled_jacobian
+            el = _layer_elements(G, min(e, nb))
+            if np.median(_scaled_jacobian(X, el)) < 0:  # mirrored template: other node order
+                el = el[:, [0, 3, 2, 1, 4, 7, 6, 5]]
+            if _scaled_jacobian(Xc, el).min() > _scaled_jacobian(X, el).min():
+                X = Xc; caps.append(e)
     info = dict(stations_placed=int(placed.sum()), stations_kept=int(nc1 - placed.sum()),
-                weights=np.round(wgt, 3).tolist())
+                weights=np.round(wgt, 3).tolist(), end_caps_copied=caps)
     if not placed.any():
         return X, proj, info
     st = np.flatnonzero(placed)
+    if caps:
+        st = np.union1d(st, caps)
     face = {  # name -> node indices of the placed stations
         "inferior": G[0, 1:-1, :][:, st].ravel(), "superior": G[-1, 1:-1, :][:, st].ravel(),
         "periphery": G[1:-1, -1, :][:, st].ravel(), "inner_cut": G[1:-1, 0, :][:, st].ravel()}
@@ -709,3 +622,4 @@ def place_sections(X: np.ndarray, G: np.ndarray, proj, tgt, axis=None, h_cut: fl
     p2.groups = groups
     p2.fixed = proj.fixed.copy()
     return X, p2, info
+

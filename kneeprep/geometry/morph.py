@@ -968,10 +968,11 @@ def _template_weights(topo: _Topo, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 #: or a graded ring; see docs/meshing.md).
 SMOOTH_TEMPLATE_WEIGHTS = False
 
-#: Meniscus templates (method "project"): re-place the nodes station by station after the
-#: guarded projection (kneeprep.geometry.meniscus_fit.place_stations, options in
-#: MENISCUS_STATIONS_OPTS).  Off: on the four meniscus meshes of bench/mesh_table.py every
-#: variant tried met fewer targets (docs/meshing.md, session 4); kept for experiments.
+#: Meniscus templates (method "project"): re-build the inner stations on the target's cross-
+#: sections after the guarded projection (kneeprep.geometry.meniscus_fit.place_sections,
+#: keyword options in MENISCUS_STATIONS_OPTS).  Off: on the four meniscus meshes of
+#: bench/mesh_table.py every variant tried left more targets unmet (the horns; docs/meshing.md,
+#: session 4); kept for experiments.
 MENISCUS_STATIONS = False
 MENISCUS_STATIONS_OPTS: dict = {}
 

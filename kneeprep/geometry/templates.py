@@ -298,7 +298,8 @@ def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def meniscus_template(name: str, radius_outer: float, width: float, height_outer: float,
                       height_inner: float, arc_deg: float, n_circ: int, n_radial: int,
                       n_height: int, opening_dir=(0.0, 0.0, 1.0), horn_fraction: float = 0.15,
-                      posterior_widening: float = 0.3) -> HexTemplate:
+                      posterior_widening: float = 0.3, horn_taper: float = 1.0,
+                      horn_taper_fraction: float = 0.0) -> HexTemplate:
     """C-shaped meniscus: a trapezoidal wedge (outer wall ``height_outer``, inner edge
     ``height_inner``, flat inferior face at y = 0, superior face sloping down inward) swept
     around the superior (y) axis through ``arc_deg`` degrees.
@@ -310,6 +311,9 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
     Element axes: axis 1 radial (outward), axis 2 superior, axis 3 circumferential (fibre,
     anterior -> posterior).  Element sets ``anterior_horn`` / ``posterior_horn``: the first /
     last ``horn_fraction`` of the arc; node sets of the same names plus ``*_end`` (end caps).
+    ``horn_taper`` < 1: over the first / last ``horn_taper_fraction`` of the arc the section
+    height shrinks smoothly (cosine ramp) to ``horn_taper`` times its value at the end caps
+    (meniscal horns thin toward their insertions); 1 = no taper.
     """
     if min(n_circ, n_radial, n_height) < 2:
         raise MeshError(f"template {name}: need >= 2 elements in every direction")
@@ -321,6 +325,12 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
     hj = np.linspace(0, 1, n_height + 1)
     base = np.arctan2(op[0], op[2])
     pts = np.empty((n_height + 1, n_radial + 1, n_circ + 1, 3))
+    sarc = np.linspace(0, 1, n_circ + 1)
+    taper = np.ones(n_circ + 1)
+    if horn_taper < 1.0 and horn_taper_fraction > 0:
+        dist_end = np.minimum(sarc, 1 - sarc) / horn_taper_fraction  # 0 at an end cap
+        ramp = 0.5 * (1 - np.cos(np.pi * np.clip(dist_end, 0, 1)))  # 0 at the end, 1 inside
+        taper = horn_taper + (1 - horn_taper) * ramp
     for k, phi in enumerate(phis):
         ang = base + phi
         e_r = np.array([np.sin(ang), 0.0, np.cos(ang)])
@@ -328,7 +338,7 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
         post = max(0.0, -e_r[0])
         w = width * (1 + posterior_widening * post)
         r = radius_outer - w * (1 - ai)
-        hmax = height_inner + (height_outer - height_inner) * ai
+        hmax = (height_inner + (height_outer - height_inner) * ai) * taper[k]
         for j, h in enumerate(hj):
             pts[j, :, k] = r[:, None] * e_r[None, :] + (h * hmax)[:, None] * np.array([0, 1.0, 0])
     # make sure the arc runs anterior -> posterior
@@ -368,6 +378,8 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
                   height_inner=height_inner, arc_deg=arc_deg, n_circ=n_circ,
                   n_radial=n_radial, n_height=n_height, opening_dir=list(map(float, op)),
                   horn_fraction=horn_fraction, posterior_widening=posterior_widening)
+    if horn_taper < 1.0 and horn_taper_fraction > 0:
+        params.update(horn_taper=horn_taper, horn_taper_fraction=horn_taper_fraction)
     t = _finish(name, "meniscus", nodes, elements, axes_fn, classify, params,
                 extra_esets={"anterior_horn": ant, "posterior_horn": post})
     t.node_sets["anterior_horn_end"] = t.node_sets.pop("anterior_end")

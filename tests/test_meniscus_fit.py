@@ -1,0 +1,178 @@
+"""Tests of kneeprep.geometry.meniscus_fit (cross-section placement of meniscus blocks) and of
+the meniscus template's horn taper option, with geometric answers."""
+import numpy as np
+import pytest
+
+from kneeprep.errors import MeshError
+from kneeprep.geometry import meniscus_fit as MF
+from kneeprep.geometry import templates as T
+
+
+def _polygon(corners, n_per_edge=30):
+    c = np.asarray(corners, float)
+    return np.vstack([np.linspace(c[i], c[(i + 1) % len(c)], n_per_edge, endpoint=False)
+                      for i in range(len(c))])
+
+
+def test_meniscus_grid_is_the_template_numbering():
+    t = T.load_template("medial_meniscus")
+    G = MF.meniscus_grid(t)
+    nc, nr, nh = (t.params[k] for k in ("n_circ", "n_radial", "n_height"))
+    assert G.shape == (nh + 1, nr + 1, nc + 1)
+    # every station lies in a half-plane containing the superior (y) axis of the template
+    for i in range(nc + 1):
+        P = t.nodes[G[:, :, i].ravel()][:, [0, 2]]
+        d = P[np.argmax(np.linalg.norm(P, axis=1))]
+        assert np.abs(P[:, 0] * d[1] - P[:, 1] * d[0]).max() < 1e-9 * np.abs(P).max()
+    # the grid's faces are the template's named node sets
+    assert set(G[0].ravel()) == set(t.node_sets["inferior"].tolist())
+    assert set(G[-1].ravel()) == set(t.node_sets["superior"].tolist())
+    assert set(G[:, -1].ravel()) == set(t.node_sets["periphery"].tolist())
+    assert set(G[:, 0].ravel()) == set(t.node_sets["inner_rim"].tolist())
+    assert set(G[:, :, 0].ravel()) == set(t.node_sets["anterior_horn_end"].tolist())
+    assert set(G[:, :, -1].ravel()) == set(t.node_sets["posterior_horn_end"].tolist())
+    # element e -> (k, j, i) = unravel_index(e, (nh, nr, nc))
+    k, j, i = np.unravel_index(123, (nh, nr, nc))
+    assert set(t.elements[123].tolist()) == {G[a, b, c] for a in (k, k + 1) for b in (j, j + 1)
+                                             for c in (i, i + 1)}
+    # the mirrored (left-knee) template keeps the node numbering
+    assert np.array_equal(MF.meniscus_grid(t.mirrored()), G)
+
+
+def test_meniscus_grid_rejects_other_blocks():
+    t = T.load_template("medial_tibial_cartilage")
+    with pytest.raises(MeshError, match="meniscus params"):
+        MF.meniscus_grid(t)
+    m = T.load_template("medial_meniscus")
+    m.params = dict(m.params, n_circ=m.params["n_circ"] - 1)
+    with pytest.raises(MeshError, match="nodes, expected"):
+        MF.meniscus_grid(m)
+
+
+def test_coons_patch_reproduces_bilinear_and_template_stations():
+    rng = np.random.default_rng(3)
+    c = rng.normal(size=(4, 3))  # corners p00, p10 (j), p01 (k), p11
+    u = np.linspace(0, 1, 9)[None, :, None]; v = np.linspace(0, 1, 5)[:, None, None]
+    B = (1 - u) * (1 - v) * c[0] + u * (1 - v) * c[1] + (1 - u) * v * c[2] + u * v * c[3]
+    P = MF.coons_patch(B[0], B[-1], B[:, 0], B[:, -1])
+    assert np.abs(P - B).max() < 1e-12
+    t = T.load_template("lateral_meniscus")
+    G = MF.meniscus_grid(t)
+    for i in (0, 17, 40):
+        S = t.nodes[G[:, :, i]]
+        P = MF.coons_patch(S[0], S[-1], S[:, 0], S[:, -1])
+        assert np.abs(P - S).max() < 1e-9
+
+
+def test_even_polyline():
+    P = np.array([[0, 0, 0], [0.5, 0, 0], [3.0, 0, 0], [3.0, 0.2, 0], [3.0, 1.0, 0]])
+    Q = MF.even_polyline(P)  # length 4: points at arc 0, 1, 2, 3, 4
+    assert np.allclose(Q, [[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0], [3, 1, 0]])
+
+
+def test_winslow_keeps_a_uniform_grid_and_unskews_a_sheared_one():
+    a, b = np.meshgrid(np.linspace(0, 8, 9), np.linspace(0, 2, 5))
+    P = np.stack([a, b], -1)
+    assert np.abs(MF.winslow_smooth(P, 50) - P).max() < 1e-12
+    # a parallelogram grid sheared inside a rectangle (interior lines leaning): the Winslow
+    # sweeps straighten the interior toward the uniform grid of the same border
+    Q = P.copy()
+    Q[1:-1, 1:-1, 0] += 0.6 * np.sin(np.pi * Q[1:-1, 1:-1, 1] / 2)
+    R = MF.winslow_smooth(Q, 200)
+    assert np.abs(R - P).max() < 1e-3 < np.abs(Q - P).max()
+
+
+def test_section_grid_on_a_wedge():
+    # wedge section: outer wall a = 0 (height 4), bottom to the tip (8, 1.5), top back to (0, 4)
+    L = _polygon([[0, 0], [8, 1.5], [0, 4]])
+    P = MF.section_grid(L, 8, 4, h_cut=0.6)
+    assert P.shape == (5, 9, 2)
+    # thickness at a: (4 - 2.5 a / 8) - 1.5 a / 8 = 4 - a / 2 -> 0.6 at a = 6.8
+    assert np.allclose(P[:, 0, 0], 6.8, atol=1e-6)
+    assert np.allclose(P[[0, -1], 0, 1], [1.275, 1.875], atol=1e-6)
+    assert np.allclose(P[:, -1], np.c_[np.zeros(5), np.linspace(0, 4, 5)], atol=1e-9)
+    # bottom nodes on the bottom line b = 1.5 a / 8, evenly spaced
+    assert np.allclose(P[0, :, 1], 1.5 * P[0, :, 0] / 8, atol=1e-9)
+    assert np.allclose(np.diff(P[0, :, 0]), -6.8 / 8, atol=1e-6)
+    assert MF._min_quad_sj(P) > 0.9
+    with pytest.raises(ValueError, match="nowhere"):
+        MF.section_grid(L, 8, 4, h_cut=5.0)
+
+
+def test_chain_loops_and_contour_of_a_box():
+    import trimesh
+
+    from kneeprep.geometry.morph import Surface
+    L = _polygon([[0, 0], [2, 0], [2, 1], [0, 1]], 5)
+    S = np.stack([L, np.roll(L, -1, axis=0)], 1)
+    S2 = np.concatenate([S, S + 10.0])[np.random.default_rng(0).permutation(2 * len(S))]
+    loops = MF._chain_loops(S2)
+    assert sorted(len(lp) for lp in loops) == [len(L), len(L)]
+    assert all(abs(abs(MF._signed_area(lp)) - 2.0) < 1e-9 for lp in loops)
+    box = trimesh.creation.box(extents=(4.0, 2.0, 6.0))
+    tgt = Surface(box.vertices, box.faces)
+    seg = MF._contour_2d(tgt, np.array([0.0, 0.0, 0.5]), np.array([0, 0, 1.0]),
+                         np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), radius=10.0)
+    lp = MF._chain_loops(seg)
+    assert len(lp) == 1
+    assert abs(abs(MF._signed_area(lp[0])) - 8.0) < 1e-9  # the 4 x 2 rectangle
+    assert MF._span_at(seg, 1.0) == pytest.approx((-1.0, 1.0))
+
+
+def _template_target(t):
+    """The template's own boundary as a target Surface, its faces labelled by part."""
+    from kneeprep.geometry.morph import Surface
+    quads, lab = [], []
+    for k, p in enumerate(t.face_parts):
+        q = T.face_nodes(t.elements, t.surfaces[p])
+        quads.append(q); lab.append(np.full(2 * len(q), k))
+    q = np.concatenate(quads)
+    f = np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+    lab = np.concatenate([np.r_[np.full(len(a), k), np.full(len(a), k)]
+                          for k, a in enumerate(quads)])
+    return Surface(t.nodes, f), lab
+
+
+def test_place_sections_reproduces_a_symmetric_template():
+    """On the template's own surface (no posterior widening: stations evenly spaced around the
+    superior axis) the re-built stations are the template's stations."""
+    from kneeprep.geometry.morph import _Projector, _scaled_jacobian, _Topo
+    t = T.meniscus_template("m", 16.0, 6.5, 6.0, 1.2, 270.0, 36, 8, 4, (0, 0, 1), 0.15, 0.0)
+    tgt, lab = _template_target(t)
+    topo = _Topo(t)
+    proj = _Projector(topo, tgt, lab, None, False)
+    G = MF.meniscus_grid(t)
+    X, p2, info = MF.place_sections(t.nodes, G, proj, tgt, axis=(np.zeros(3), [0, 1.0, 0]))
+    assert info["stations_placed"] == 35 and info["stations_kept"] == 2
+    assert np.abs(X - t.nodes).max() < 0.05  # centroids re-spaced by arc length: ~0.01 mm
+    assert _scaled_jacobian(X, t.elements).min() > _scaled_jacobian(t.nodes, t.elements).min() - 0.02
+    # placed border nodes are on the target; each station lies in a plane through the axis
+    border = np.concatenate([G[0, :, 1:-1].ravel(), G[-1, :, 1:-1].ravel(),
+                             G[:, -1, 1:-1].ravel()])
+    assert tgt.closest(X[border])[1].max() < 1e-6
+    for i in range(1, 36):
+        P = X[G[:, :, i].ravel()][:, [0, 2]]
+        d = P[np.argmax(np.linalg.norm(P, axis=1))]
+        assert np.abs(P[:, 0] * d[1] - P[:, 1] * d[0]).max() < 1e-6 * np.abs(P).max()
+    # the re-built nodes moved to groups that slide on the whole target / the placed lines
+    assert {"inferior~section", "superior~section", "periphery~section",
+            "inner_cut"} <= set(p2.groups)
+    moved = np.concatenate([idx for k, (idx, _) in p2.groups.items()])
+    assert len(moved) == len(np.unique(moved))  # every node in one group only
+
+
+def test_horn_taper():
+    kw = dict(radius_outer=16.0, width=6.5, height_outer=6.0, height_inner=1.2, arc_deg=270.0,
+              n_circ=40, n_radial=8, n_height=4)
+    t0 = T.meniscus_template("m", **kw)
+    t1 = T.meniscus_template("m", **kw, horn_taper=0.4, horn_taper_fraction=0.25)
+    G = MF.meniscus_grid(t0)
+    h0 = t0.nodes[G[-1, -1], 1]; h1 = t1.nodes[G[-1, -1], 1]  # outer-wall top height per station
+    assert h1[0] == pytest.approx(0.4 * h0[0]) and h1[-1] == pytest.approx(0.4 * h0[-1])
+    assert np.allclose(h1[10:31], h0[10:31])  # untouched past 25 % of the arc
+    assert np.all(np.diff(h1[:11]) > 0)  # smooth ramp
+    assert t1.params["horn_taper"] == 0.4 and "horn_taper" not in t0.params
+    from kneeprep.geometry.quality import hex_quality
+    assert hex_quality(t1.nodes, t1.elements)["scaled_jacobian"].min() > 0.5
+    for k in ("superior", "inferior", "periphery", "inner_rim", "anterior_horn_end"):
+        assert np.array_equal(t1.node_sets[k], t0.node_sets[k])
