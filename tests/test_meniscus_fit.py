@@ -171,6 +171,9 @@ def test_horn_taper():
     assert h1[0] == pytest.approx(0.4 * h0[0]) and h1[-1] == pytest.approx(0.4 * h0[-1])
     assert np.allclose(h1[10:31], h0[10:31])  # untouched past 25 % of the arc
     assert np.all(np.diff(h1[:11]) > 0)  # smooth ramp
+    assert np.allclose(t1.nodes[G[-1, 0], 1], t0.nodes[G[-1, 0], 1])  # inner edge height kept
+    t2 = T.meniscus_template("m", **kw, horn_taper=0.1, horn_taper_fraction=0.25)
+    assert t2.nodes[G[-1, -1, 0], 1] == pytest.approx(1.2)  # not below the inner height
     assert t1.params["horn_taper"] == 0.4 and "horn_taper" not in t0.params
     from kneeprep.geometry.quality import hex_quality
     assert hex_quality(t1.nodes, t1.elements)["scaled_jacobian"].min() > 0.5

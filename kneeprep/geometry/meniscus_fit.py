@@ -409,7 +409,18 @@ def _station_planes(X, G, loops, axis, n_end, n_blend=0, end_normals=None,
         ta *= np.sign((ta * tan).sum(1))[:, None]
         tan = ta
     tan /= np.maximum(np.linalg.norm(tan, axis=1, keepdims=True), 1e-12)
-    if n_blend > 0 and end_mode == "centreline":
+    if n_blend > 0 and end_mode == "fit":  # toward each station's own best-fit plane
+        for end, sgn in ((0, 1), (nc1 - 1, -1)):
+            for k in range(n_blend):
+                i = end + sgn * k
+                Q = X[G[:, :, i].ravel()]
+                nf = np.linalg.svd(Q - Q.mean(0), full_matrices=False)[2][-1]
+                if nf @ tan[i] < 0:
+                    nf = -nf
+                wgt = 1.0 - k / n_blend
+                v = (1 - wgt) * tan[i] + wgt * nf
+                tan[i] = v / np.linalg.norm(v)
+    elif n_blend > 0 and end_mode == "centreline":
         for end, sgn in ((0, 1), (nc1 - 1, -1)):
             for k in range(n_blend):
                 i = end + sgn * k

@@ -311,9 +311,10 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
     Element axes: axis 1 radial (outward), axis 2 superior, axis 3 circumferential (fibre,
     anterior -> posterior).  Element sets ``anterior_horn`` / ``posterior_horn``: the first /
     last ``horn_fraction`` of the arc; node sets of the same names plus ``*_end`` (end caps).
-    ``horn_taper`` < 1: over the first / last ``horn_taper_fraction`` of the arc the section
-    height shrinks smoothly (cosine ramp) to ``horn_taper`` times its value at the end caps
-    (meniscal horns thin toward their insertions); 1 = no taper.
+    ``horn_taper`` < 1: over the first / last ``horn_taper_fraction`` of the arc the outer
+    wall height shrinks smoothly (cosine ramp) to ``horn_taper`` x ``height_outer`` at the end
+    caps (not below ``height_inner``; the inner edge keeps its height, so the horn elements
+    keep their aspect ratio): meniscal horns thin toward their insertions; 1 = no taper.
     """
     if min(n_circ, n_radial, n_height) < 2:
         raise MeshError(f"template {name}: need >= 2 elements in every direction")
@@ -338,7 +339,8 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
         post = max(0.0, -e_r[0])
         w = width * (1 + posterior_widening * post)
         r = radius_outer - w * (1 - ai)
-        hmax = (height_inner + (height_outer - height_inner) * ai) * taper[k]
+        h_out = max(height_inner, height_outer * taper[k])
+        hmax = height_inner + (h_out - height_inner) * ai
         for j, h in enumerate(hj):
             pts[j, :, k] = r[:, None] * e_r[None, :] + (h * hmax)[:, None] * np.array([0, 1.0, 0])
     # make sure the arc runs anterior -> posterior
