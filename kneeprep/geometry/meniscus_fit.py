@@ -493,7 +493,8 @@ def place_sections(X: np.ndarray, G: np.ndarray, proj, tgt, axis=None, h_cut: fl
                    n_end: int = 1, n_blend: int = 0, n_ramp: int = 3,
                    max_width_ratio: float = 1.6, min_section_sj: float = 0.3,
                    end_mode: str = "cap", end_caps: bool = False, principal: bool = False,
-                   spacing: str = "arc", corner_scale: bool = True, n_smooth2d: int = 0):
+                   spacing: str = "arc", corner_scale: bool = True, n_smooth2d: int = 0,
+                   guard: bool = False):
     """Each inner station's nodes re-built on the target's cross-section in its plane.
 
     Station i (n_end <= i <= n_circ - n_end) gets the plane through its (smoothed, evenly
@@ -517,6 +518,22 @@ def place_sections(X: np.ndarray, G: np.ndarray, proj, tgt, axis=None, h_cut: fl
         Thickness (mm) at which the inner wedge tip is cut.
     n_end : int
         Stations this close to an end keep their nodes (1: only the end caps).
+    n_blend, end_mode : int, {"cap", "centreline", "fit"}
+        Over the last ``n_blend`` stations at each end the plane normal turns toward the
+        end cap's mean normal, the centreline tangent or the station's best-fit normal.
+    n_ramp : int
+        Re-built stations next to kept ones are blended in over this many stations.
+    max_width_ratio, min_section_sj : float
+        A section wider than this times the station, or whose 2-D grid has a smaller
+        corner sine, is rejected (the station keeps its nodes).
+    end_caps : bool
+        An end cap takes its neighbour's re-built grid (moved onto the target) when that
+        raises the minimum scaled Jacobian of the layer between them.
+    principal, spacing, corner_scale, n_smooth2d
+        Passed to :func:`section_grid`.
+    guard : bool
+        Instead of the ramp: all re-built stations in, then the stations next to an element
+        layer whose minimum scaled Jacobian fell below min(before, 0.5) go back, until none.
 
     Returns
     -------
@@ -586,8 +603,40 @@ def place_sections(X: np.ndarray, G: np.ndarray, proj, tgt, axis=None, h_cut: fl
         dist = np.abs(np.arange(nc1)[:, None] - kept[None, :]).min(1).astype(float)
     wgt = np.where(placed, np.minimum(1.0, dist / max(n_ramp, 1)), 0.0)
     Gi = G.transpose(2, 0, 1).reshape(nc1, -1)  # station -> its nodes
-    for i in np.flatnonzero(wgt > 0):
-        X[Gi[i]] = (1 - wgt[i]) * X[Gi[i]] + wgt[i] * Xnew[Gi[i]]
+    if guard:
+        # greedy, station by station: a re-built station is taken only if the elements of
+        # its two layers do not get a lower minimum scaled Jacobian (so nothing gets worse
+        # locally); the transitions need no ramp then
+        from kneeprep.geometry.morph import _scaled_jacobian
+        lay = [_layer_elements(G, i) for i in range(nc1 - 1)]
+        if np.median(_scaled_jacobian(X, lay[nc1 // 2])) < 0:
+            lay = [el[:, [0, 3, 2, 1, 4, 7, 6, 5]] for el in lay]
+
+        def local(Y, i):
+            el = np.concatenate([lay[k] for k in (i - 1, i) if 0 <= k < nc1 - 1])
+            return float(_scaled_jacobian(Y, el).min())
+        # all re-built stations in, then stations next to a layer that got worse (its
+        # minimum below min(before, 0.5)) go back, until no layer is worse
+        X0 = X.copy()
+        before = np.array([_scaled_jacobian(X0, el).min() for el in lay])
+        on = placed.copy()
+        for _ in range(nc1):
+            Y = X0.copy()
+            for i in np.flatnonzero(on):
+                Y[Gi[i]] = Xnew[Gi[i]]
+            after = np.array([_scaled_jacobian(Y, el).min() for el in lay])
+            worse = np.flatnonzero((after < np.minimum(before, 0.5)) & (after < before - 1e-9))
+            back = np.unique(np.r_[worse, worse + 1])
+            back = back[on[back]]
+            if len(back) == 0:
+                break
+            on[back] = False
+        X = Y
+        placed = on
+        wgt = on.astype(float)
+    else:
+        for i in np.flatnonzero(wgt > 0):
+            X[Gi[i]] = (1 - wgt[i]) * X[Gi[i]] + wgt[i] * Xnew[Gi[i]]
     caps = []
     if end_caps:  # an end cap copies its neighbour station's grid, moved onto the target
         for e, nb in ((0, 1), (nc1 - 1, nc1 - 2)):
