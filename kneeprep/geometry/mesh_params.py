@@ -84,6 +84,26 @@ class MeshParams(BaseModel):
                                  "target-to-mesh distance).")
     repair: bool = Field(True, description="Repair small holes / flipped normals of targets (with "
                          "a warning in the report) instead of raising MeshError.")
+    close_tunnels: bool = Field(False, description="Closed plate targets (tibial, patellar "
+                                "cartilage) with tunnels through the plate (genus > 0, label-map "
+                                "artefacts) are repaired before the morph: each tunnel is plugged "
+                                "at the plate's own top and bottom levels (kneeprep.geometry."
+                                "repair), with a warning and 'target_repair' in the report (genus, "
+                                "volume and area added, figures against the original surface); a "
+                                "target that cannot be repaired raises MeshError.  False = the "
+                                "mesh follows the tunnels.")
+    tunnel_strict: bool = Field(False, description="Raise MeshError when a plate target keeps "
+                                "handles after the tunnel repair (handles that do not run through "
+                                "the thickness, or narrower than tunnel_voxel); False = mesh it "
+                                "with them and say so in a warning.")
+    tunnel_voxel: float = Field(0.3, gt=0, description="Grid spacing [mm] of the tunnel repair "
+                                "(columns cast through the plate, plug surfaces).")
+    tunnel_min_area: float = Field(2.0, ge=0, description="Only tunnels whose cross-section "
+                                   "through the plate is at least this [mm^2] are plugged; "
+                                   "smaller ones are left (the morph caps the small holes of a "
+                                   "plate target for the fit).")
+    tunnel_margin: float = Field(1.0, ge=0, description="How far [mm] a tunnel's plug reaches "
+                                 "past its edge into the full-thickness plate.")
     min_scaled_jacobian: float = Field(0.3, description="Quality target: min scaled Jacobian.")
     scaled_jacobian_p1: float = Field(0.5, description="Quality target: scaled Jacobian of 99 % "
                                       "of the elements.")

@@ -1409,6 +1409,10 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         t = t.mirrored(); mirrored = True
     is_cart = t.kind in ("plate", "sheet")
     tgt, open_sheet = prepare_target(target, name, allow_open=is_cart, params=p, warnings=warnings)
+    repair = None
+    if t.kind == "plate" and not open_sheet and p.close_tunnels:  # tunnels -> plugged (genus 0)
+        from kneeprep.geometry.repair import repair_plate_target
+        tgt, repair = repair_plate_target(tgt, name, p, warnings)
     bsurf = None
     if bone is not None:
         bv = np.asarray(bone.vertices, float); bf = np.asarray(bone.faces, np.int64)
@@ -1570,6 +1574,9 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     for k, ok in checks.items():
         if not ok and k != "positive_jacobian":
             warnings.append(f"{name}: quality/fit target '{k}' not met")
+    if repair is not None:
+        from kneeprep.geometry.repair import against_original
+        repair.info.update(against_original(X, topo.bquads, repair, tgt, vol_mesh, p))
     times["report_s"] = time.perf_counter() - t5
     times["total_s"] = time.perf_counter() - t0
     quality["untangle"] = unt
@@ -1580,6 +1587,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                   sheet_map=getattr(cf, "map_info", None) if method == "columns" else None,
                   holes_capped=dict(getattr(cf, "holes_capped", {})) if method == "columns"
                   else {},
+                  target_repair=repair.info if repair is not None else None,
                   quality=quality,
                   distance_mm=dist, volume_mesh_mm3=vol_mesh, volume_target_mm3=vol_tgt,
                   volume_error=vol_mesh / vol_tgt - 1, checks=checks,
