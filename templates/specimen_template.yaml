@@ -308,6 +308,28 @@ mesh:
   # raising MeshError.
   repair: true
 
+  # Closed plate targets (tibial, patellar cartilage) with tunnels through the plate (genus > 0,
+  # label-map artefacts) are repaired before the morph: each tunnel is plugged at the plate's own
+  # top and bottom levels (kneeprep.geometry.repair), with a warning and 'target_repair' in the
+  # report (genus, volume and area added, figures against the original surface); a target that
+  # cannot be repaired raises MeshError.  False = the mesh follows the tunnels.
+  close_tunnels: false
+
+  # Raise MeshError when a plate target keeps handles after the tunnel repair (handles that do not
+  # run through the thickness, or narrower than tunnel_voxel); False = mesh it with them and say
+  # so in a warning.
+  tunnel_strict: false
+
+  # Grid spacing [mm] of the tunnel repair (columns cast through the plate, plug surfaces).
+  tunnel_voxel: 0.3
+
+  # Only tunnels whose cross-section through the plate is at least this [mm^2] are plugged;
+  # smaller ones are left (the morph caps the small holes of a plate target for the fit).
+  tunnel_min_area: 2.0
+
+  # How far [mm] a tunnel's plug reaches past its edge into the full-thickness plate.
+  tunnel_margin: 1.0
+
   # Quality target: min scaled Jacobian.
   min_scaled_jacobian: 0.3
 

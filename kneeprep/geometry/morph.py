@@ -1444,12 +1444,15 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     else:
         src_mask = topo.is_boundary
     # an open sheet does not constrain the thickness direction: similarity fit only
-    L, tr, align_info = align(t.nodes[src_mask], tgt, A, p, name, affine=not open_sheet)
+    # a repaired target is aligned to as the original: the ICP samples target vertices, and
+    # the plugs' vertices would change its start and end (scale 1 -> 0.89 on a test plate)
+    tgt_al = tgt if repair is None else repair.original
+    L, tr, align_info = align(t.nodes[src_mask], tgt_al, A, p, name, affine=not open_sheet)
     if p.check_side:
         # a chiral template must fit better than its mirror image, else the side is wrong
         tm = t.mirrored()
         try:
-            _, _, info_m = align(tm.nodes[src_mask], tgt, A, p, name, affine=not open_sheet)
+            _, _, info_m = align(tm.nodes[src_mask], tgt_al, A, p, name, affine=not open_sheet)
             rms_m = info_m["rms_mm"]
         except MeshError:
             rms_m = np.inf

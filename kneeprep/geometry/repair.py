@@ -353,6 +353,8 @@ def _marching(sdf, o, h):
 
 def _union_plugs(Y, f, U, zt, zb, o, h, n, inset, margin):
     """Original surface united with the plugs by manifold3d's exact boolean (float64)."""
+    tri_area = float(np.median(0.5 * np.linalg.norm(np.cross(Y[f[:, 1]] - Y[f[:, 0]],
+                                                             Y[f[:, 2]] - Y[f[:, 0]]), axis=1)))
     import manifold3d as m3
     from scipy import ndimage as ndi
     lab, nl = ndi.label(U)
@@ -368,6 +370,16 @@ def _union_plugs(Y, f, U, zt, zb, o, h, n, inset, margin):
                         h, (sl[0].stop - sl[0].start, sl[1].stop - sl[1].start, n[2]), inset, margin)
         sub = np.pad(sub, 1, constant_values=h)
         pv, pf = _marching(sub, o + h * np.array([sl[0].start - 1, sl[1].start - 1, -1]), h)
+        # as coarse as the original's triangles: the morph's alignment and registration sample
+        # the target's vertices, so a plug of dense marching-cubes vertices would bias them
+        n_want = max(64, int(_area(pv, pf) / tri_area))
+        if len(pf) > 1.5 * n_want:
+            dv, df = _decimate(pv, pf, n_want)
+            try:
+                if surface_genus(dv, df) == 0 and _signed_volume(dv, df) > 0:
+                    pv, pf = dv, df
+            except MeshError:
+                pass
         pm = m3.Manifold(m3.Mesh64(vert_properties=np.ascontiguousarray(pv, np.float64),
                                    tri_verts=np.ascontiguousarray(pf, np.uint64)))
         if pm.status() != m3.Error.NoError:
