@@ -226,3 +226,21 @@ def test_label_map_patellar_cartilage_with_tunnels(ds, tmp_path):
     assert tr["mesh_to_original_real"]["mean"] <= 0.1
     assert rep["quality"]["n_inverted"] == 0
     assert res["summary"][s]["n_inverted"] == 0
+
+
+def test_strict_counts_the_small_tunnels_left_on_purpose():
+    """strict raises only for handles beyond the small tunnels left under min_area: a plate
+    with a 3 mm tunnel, a 0.6 mm one and a handle standing on it has genus 3; after the repair
+    genus 2 is left, one more than the small tunnel."""
+    T = 2.0
+    ring = (m3.Manifold.cylinder(2.0, 5.0, 5.0, 48, center=True)
+            - m3.Manifold.cylinder(3.0, 3.5, 3.5, 48, center=True)).rotate((90, 0, 0))
+    plate = (m3.Manifold.cube((40, 20, T), center=True)
+             - m3.Manifold.cylinder(T + 2, 3.0, 3.0, 48, center=True).translate((-12, 0, 0))
+             - m3.Manifold.cylinder(T + 2, 0.6, 0.6, 16, center=True).translate((12, 0, 0)))
+    v, f = _arrays(plate + ring.translate((0, 0, T / 2 + 2.0)))
+    assert surface_genus(v, f) == 3
+    with pytest.raises(MeshError, match="genus 2 is left \\(1 tunnel"):
+        close_plate_tunnels(v, f, min_area=2.0, strict=True)
+    rep = close_plate_tunnels(v, f, min_area=2.0, strict=False)
+    assert rep.info["tunnels_closed"] == 1 and rep.info["genus_after"] == 2

@@ -224,8 +224,9 @@ def close_plate_tunnels(vertices: np.ndarray, faces: np.ndarray, voxel: float = 
         Tunnels whose footprint (cross-section along the thickness axis) is smaller than this
         [mm^2] are left open.
     strict : bool
-        Raise MeshError when handles are left after the repair (else they are returned in
-        ``info["genus_after"]``; with no tunnel found the surface is returned unchanged).
+        Raise MeshError when more handles are left after the repair than the tunnels left on
+        purpose (under ``min_area``); else they are returned in ``info["genus_after"]`` (with
+        no tunnel plugged the surface is returned unchanged).
 
     Returns
     -------
@@ -307,11 +308,13 @@ def close_plate_tunnels(vertices: np.ndarray, faces: np.ndarray, voxel: float = 
         g1 = surface_genus(Xn, mf)
     except MeshError as e:
         raise MeshError(f"{name}: the repaired target is not a closed surface ({e})") from e
-    if g1 != 0 and strict and not small_area:
+    if g1 > len(small_area) and strict:  # more handles than the small tunnels left on purpose
         raise MeshError(f"{name}: the target surface has genus {g0} (tunnels through the "
                         f"segmented structure); the repair closed {n_holes} tunnel(s) through "
-                        f"the plate's thickness but genus {g1} is left (a handle that does not "
-                        f"run through the thickness, or one narrower than the {h} mm columns); "
+                        f"the plate's thickness but genus {g1} is left ({len(small_area)} "
+                        f"tunnel(s) under min_area {min_area} mm^2 left on purpose; the other(s): "
+                        f"handles that do not run through the thickness, or narrower than the "
+                        f"{h} mm columns); "
                         f"fix the segmentation, or set mesh.tunnel_strict: false (mesh it with "
                         f"the handle) or mesh.close_tunnels: false")
     vol0, vol1 = _signed_volume(v, f), _signed_volume(Xn, mf)
