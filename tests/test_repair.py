@@ -161,7 +161,9 @@ def _template_plate_with_tunnel(radius=2.5):
 def test_morph_on_a_plate_target_with_a_tunnel():
     """morph_template with close_tunnels on a template-shaped plate with a 5 mm tunnel: the
     target is repaired (genus 1 -> 0, warned, in the report with its figures against the
-    original surface) and the mesh follows the repaired target without an inverted element."""
+    original surface) and the mesh follows the repaired target without an inverted element.
+    Without the repair the same target leaves 5 targets unmet (min SJ 0.24, AR 16.7, max
+    distance 2.0 mm, volume +2.7 %), docs/meshing.md."""
     from kneeprep.geometry.mesh_params import MeshParams
     from kneeprep.geometry.morph import morph_template
     from kneeprep.geometry.templates import load_template
@@ -185,9 +187,10 @@ def test_morph_on_a_plate_target_with_a_tunnel():
     assert tr["volume_error_original"] == pytest.approx(
         r["volume_mesh_mm3"] / tr["volume_before_mm3"] - 1)
     assert tr["volume_after_mm3"] == pytest.approx(r["volume_target_mm3"])
-    # (the volume error against the repaired target is -4.0 % here: the alignment's initial
-    # scale comes from the target vertices' spread, which the plug's vertices shrink, and the
-    # ICP settles at scale 0.89; see docs/meshing.md)
+    # the repaired target is the template's own shape (but for the plug's 0.05 mm inset), so
+    # the morph meets every issue-3 target on it (aligned on the original surface: with the
+    # plug's vertices in the ICP it settled at scale 0.89, volume -4.0 %)
+    assert abs(r["volume_error"]) <= 0.02 and r["all_checks_pass"], r["checks"]
 
 
 DATA = __import__("pathlib").Path(__file__).resolve().parent / "data" / "meshing"
