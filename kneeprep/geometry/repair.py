@@ -10,17 +10,20 @@ closes every tunnel that runs through the thickness:
 2. every grid column along the thickness axis (spacing ``voxel`` mm) is cast against the
    surface (exact ray / triangle hits): the columns with hits are the plate's footprint; the
    parity of the hits below each grid point gives inside / outside;
-3. holes of the footprint are the tunnels; each is widened by ``margin`` mm into full-thickness
-   plate, and over it the top and bottom heights of the plate are extended harmonically
-   (discrete Laplace equation on the grid, the heights of the surrounding columns fixed): a
-   plug that spans the tunnel at the plate's own top and bottom levels;
-4. the repaired solid is the union of the plate and the plugs: signed distance = min(signed
-   distance of the original surface, signed distance of the plugs), the original's exact
-   (closest points on its triangles) in a band of 2.5 voxels around the surface; its zero level
-   is extracted by marching cubes and brought back to the input frame (rotation and offset
-   only, so the mm frame is exact; where no plug is, the new surface lies on the original to
-   a fraction of the voxel size squared over the curvature radius);
-5. the result must be one closed surface of genus 0, else :class:`~kneeprep.errors.MeshError`.
+3. holes of the footprint are the tunnels (those with a footprint >= ``min_area`` mm^2 are
+   plugged); each is widened by ``margin`` mm into the plate, and over it the plate's top and
+   bottom heights are extended harmonically (discrete Laplace equation on the grid, the
+   heights of the surrounding columns fixed): a plug between bottom + e and top - e, e =
+   ``inset`` over the tunnel, diving to inset + 0.3 x the thickness at the widened region's
+   edge so the plug's edge stays buried in the plate;
+4. ``method="union"`` (default): the plug alone is meshed (marching cubes of its signed
+   distance, decimated to the original's median triangle area) and united with the original
+   surface by an exact mesh boolean (manifold3d, float64), so every original triangle away from
+   the plugs is kept as it is (mm frame exact); ``method="resample"``: the union re-extracted
+   as a whole by marching cubes of min(signed distances) (the original's exact in a band of
+   1.75 voxels), every face resampled;
+5. the result is checked to be closed and its genus computed again; handles left beyond the
+   small tunnels left on purpose raise :class:`~kneeprep.errors.MeshError` when ``strict``.
 
 Lengths mm, volumes mm^3, areas mm^2.
 """
