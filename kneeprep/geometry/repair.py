@@ -3,8 +3,8 @@
 A label map's plate cartilage (tibial, patellar) can come out of marching cubes with tunnels
 through its thickness (segmentation gaps): the closed surface then has genus > 0, while a real
 cartilage plate is a disk-like solid (genus 0).  The hex template is genus 0, so the morph
-either follows the tunnel walls with stretched elements or bridges them.  :func:`close_plate_tunnels`
-closes every tunnel that runs through the thickness:
+either follows the tunnel walls with stretched elements or bridges them.
+:func:`close_plate_tunnels` closes every tunnel that runs through the thickness:
 
 1. the plate's frame: principal axes of the (area-weighted) surface, thickness = the smallest;
 2. every grid column along the thickness axis (spacing ``voxel`` mm) is cast against the
@@ -373,7 +373,8 @@ def _union_plugs(Y, f, U, zt, zb, o, h, n, inset, margin):
         sl = tuple(slice(max(0, s.start - 3), s.stop + 3) for s in sl)
         Uk = np.zeros_like(U); Uk[sl] = (lab == k)[sl]
         sub = _plug_sdf(Uk[sl], zt[sl], zb[sl], o + h * np.array([sl[0].start, sl[1].start, 0]),
-                        h, (sl[0].stop - sl[0].start, sl[1].stop - sl[1].start, n[2]), inset, margin)
+                        h, (sl[0].stop - sl[0].start, sl[1].stop - sl[1].start, n[2]), inset,
+                        margin)
         sub = np.pad(sub, 1, constant_values=h)
         pv, pf = _marching(sub, o + h * np.array([sl[0].start - 1, sl[1].start - 1, -1]), h)
         # as coarse as the original's triangles: the morph's alignment and registration sample
