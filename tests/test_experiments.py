@@ -404,3 +404,28 @@ def test_swing_tone_targets_taper():
     assert np.all(swing_tone_targets(pct, (72.0, 94.0), 10.0, 6.0, np.full(len(pct), 3.0)) == 10.0)
     # no row before the window: the plain tone
     assert np.all(swing_tone_targets(pct, (50.0, 94.0), 10.0, 6.0, q) == 10.0)
+
+
+def test_sweep_survives_a_condition_whose_case_fails(tf_model, tmp_path):
+    """A condition whose case cannot be built (e.g. a calibration run that stopped) is recorded as
+    failed, with no tables; the other conditions of the sweep still run and are reported."""
+    from kneeprep.errors import SolverError
+
+    class Failing(SwingPhaseCase):
+        def build(self, model, side):
+            if model.meta.get("condition") == "pcl_residual_0.5":
+                raise SolverError("step 'gait', t = 1.16 s: runaway energy (test)")
+            return super().build(model, side)
+
+    s = run_gait_sweeps(tf_model, tmp_path, pcl_values=(1.0, 0.5, 0.15), hamstring_values=(), case=Failing(),
+                        budget=False)
+    assert not s["complete"]
+    rows = {r["condition"]: r for r in s["pcl"]}
+    assert rows["pcl_residual_0.5"]["failed"] and np.isnan(rows["pcl_residual_0.5"]["posterior_change_mm"])
+    assert not rows["pcl_residual_0.15"]["failed"] and rows["pcl_residual_0.15"]["posterior_change_mm"] > 0
+    info = json.loads((tmp_path / "pcl_residual_0.5" / "swing" / "run.json").read_text())
+    assert info["kinematics"] is None and "runaway energy (test)" in info["message"] and not info["complete"]
+    assert (tmp_path / "gait_sweeps.png").is_file()
+    with pytest.raises(KneeprepError, match="no kinematics table"):
+        from kneeprep.experiments.runner import read_table
+        read_table(info)

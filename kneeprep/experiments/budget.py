@@ -162,9 +162,13 @@ def window_budget(budget: dict, mask) -> dict[str, dict[str, float]]:
 
 def _budget_one(args):
     base, cond, case, side, window, solver_options = args
+    from ..errors import SolverError
     from ..model.conditions import apply_condition
-    m = case.build(apply_condition(base, cond), side)
-    res, reac, _ = run_with_reactions(m, **(solver_options or {}))
+    try:
+        m = case.build(apply_condition(base, cond), side)
+        res, reac, _ = run_with_reactions(m, **(solver_options or {}))
+    except SolverError:            # the condition's calibration or run stopped: no budget for it
+        return None, False
     pct = case.percent(res.time)
     mask = (pct >= window[0]) & (pct <= window[1])
     if mask.sum() < 2:
@@ -195,8 +199,8 @@ def run_budgets(base: Model, conditions, case, out_dir, window, *, solver_option
             outs = list(ex.map(_budget_one, work))
     result, rows = {}, []
     for c, (wb, complete) in zip(conditions, outs):
-        result[c.name] = {"complete": complete, "sources": wb}
-        for src, v in sorted(wb.items(), key=lambda kv: kv[1]["anterior_N"]):
+        result[c.name] = {"complete": complete, "sources": wb or {}}
+        for src, v in sorted((wb or {}).items(), key=lambda kv: kv[1]["anterior_N"]):
             rows.append([c.name, src, v["anterior_N"], v["superior_N"], v["magnitude_N"]])
     write_rows(Path(out_dir) / "force_budget.csv", ["condition", "source", "anterior_N", "superior_N", "magnitude_N"],
                rows)

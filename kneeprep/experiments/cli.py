@@ -186,7 +186,8 @@ def run(args) -> int:
             print(f"{r['condition']:<24} anterior {r['tf_anterior_mm']:+7.2f} mm  posterior change "
                   f"{r['posterior_change_mm']:+6.2f} mm  contact change {r['contact_change_N']:+7.1f} N"
                   + (f"  SUBLUXED (tibia {r['max_separation_mm']:.0f} mm along superior)" if r.get("subluxed")
-                     else "  (reference run subluxed)" if r.get("reference_subluxed") else ""))
+                     else "  (reference run subluxed)" if r.get("reference_subluxed")
+                     else "  FAILED (see INCOMPLETE below)" if r.get("failed") else ""))
     elif args.exp_cmd == "study":
         from .study import run_study
         s = run_study(base, args.out, timing=args.timing, solver_options=opts, jobs=args.jobs, reuse=args.reuse,

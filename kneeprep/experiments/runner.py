@@ -105,7 +105,9 @@ def run_one(base: Model, condition: ConditionParams, case, out_dir, solver_optio
     Returns
     -------
     dict: condition, case, dir, complete, message, wall_s, frames, kinematics (path), forces (path).
-    A run that stops early still writes its tables (``complete`` False).
+    A run that stops early still writes its tables (``complete`` False).  A case whose building
+    fails with a SolverError (a calibration run that stopped) is recorded the same way with no
+    tables (``kinematics`` / ``forces`` None, ``frames`` 0), so one condition does not stop a sweep.
     """
     from ..errors import SolverError
     from ..model.conditions import apply_condition
@@ -117,7 +119,15 @@ def run_one(base: Model, condition: ConditionParams, case, out_dir, solver_optio
     d = Path(out_dir) / condition.name / case.name
     d.mkdir(parents=True, exist_ok=True)
     cm = apply_condition(base, condition)
-    m = case.build(cm, side) if hasattr(case, "build") else make_case(cm, case, side)
+    t0 = time.perf_counter()
+    try:
+        m = case.build(cm, side) if hasattr(case, "build") else make_case(cm, case, side)
+    except SolverError as e:     # e.g. a calibration run of a CalibratedGaitCase stopped
+        info = {"condition": condition.name, "case": case.name, "dir": str(d), "complete": False,
+                "message": f"building the case failed: {e}", "wall_s": round(time.perf_counter() - t0, 2),
+                "frames": 0, "kinematics": None, "forces": None}
+        write_json_atomic(d / "run.json", info)
+        return info
     t0 = time.perf_counter()
     try:
         res = run_model(m, progress=False, **(solver_options or {}))
@@ -149,7 +159,8 @@ def _done(out_dir, condition, case) -> dict | None:
     if not p.is_file():
         return None
     info = json.loads(p.read_text())
-    return info if Path(info.get("kinematics", "")).is_file() else None
+    k = info.get("kinematics")
+    return info if k and Path(k).is_file() else None
 
 
 def run_many(base: Model, jobs_list: list[tuple], out_dir, solver_options: dict | None = None,
@@ -202,8 +213,10 @@ def write_summary(path, obj) -> Path:
 
 
 def read_table(info: dict) -> dict[str, np.ndarray]:
-    """The kinematics table of a :func:`run_one` result."""
+    """The kinematics table of a :func:`run_one` result (KneeprepError for a run that has none)."""
     from ..post.tables import read_csv
+    if not info.get("kinematics"):
+        raise KneeprepError(f"{info.get('condition')}/{info.get('case')}: no kinematics table ({info.get('message')})")
     return read_csv(info["kinematics"], required=None, allow_nan=True)
 
 

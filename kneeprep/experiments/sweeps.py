@@ -246,7 +246,9 @@ def _traces_figure(groups: list[tuple[str, list, dict]], case, window, path: Pat
     cmap = plt.get_cmap("viridis")
     for col, (title, conds, tables) in enumerate(groups):
         for j, c in enumerate(conds):
-            t = tables[c.name]
+            t = tables.get(c.name)
+            if t is None:               # a condition whose case could not be built
+                continue
             pc = case.percent(t["time_s"])
             keep = pc >= case.start_percent
             colour = cmap(j / max(1, len(conds) - 1))
@@ -368,8 +370,12 @@ def _pcl_alone(base, intact, case, window, fractions, solver_options):
     from .budget import pcl_alone_rows
     if not fractions or not any(s.structure in ("PCLal", "PCLpm") for s in base.springs):
         return None
-    m = case.build(apply_condition(base, intact), base.meta.get("side", "right"))
-    res = run_model(m, progress=False, **(solver_options or {}))
+    from ..errors import SolverError
+    try:
+        m = case.build(apply_condition(base, intact), base.meta.get("side", "right"))
+        res = run_model(m, progress=False, **(solver_options or {}))
+    except SolverError:
+        return None
     pct = case.percent(res.time)
     mask = (pct >= window[0]) & (pct <= window[1])
     if mask.sum() < 2:
@@ -431,10 +437,14 @@ def run_gait_sweeps(base, out_dir, *, pcl_values=PCL_VALUES, hamstring_values=HA
     runs = run_many(base, [(c, case) for c in conds], out, solver_options, jobs, reuse=reuse)
     means, values, tables = {}, {}, {}
     for c, r in zip(conds, runs):
+        values[c.name] = sweep_value(c)
+        if not r.get("kinematics"):        # the case could not be built (a calibration run stopped)
+            means[c.name] = {"tf_anterior_mm": float("nan"), "tf_contact_N": float("nan"), "pcl_N": float("nan"),
+                             "frames": 0, "max_separation_mm": float("nan"), "subluxed": False, "failed": True}
+            continue
         t = read_table(r)
         tables[c.name] = t
-        means[c.name] = window_means(t, case.percent(t["time_s"]), window)
-        values[c.name] = sweep_value(c)
+        means[c.name] = {**window_means(t, case.percent(t["time_s"]), window), "failed": not r["complete"]}
     ref_p = pcl[0].name
     rows_p = sweep_effects({c.name: means[c.name] for c in pcl}, values, ref_p)
     for r in rows_p:
