@@ -81,6 +81,35 @@ def test_actuator_force_equals_spring_force_in_equilibrium():
     assert res.spring_forces[-1, 0] == pytest.approx(24.0, rel=1e-3)
 
 
+@pytest.mark.parametrize("locked", [False, True])
+def test_actuator_only_pulls(locked):
+    """An actuator asked to lengthen (negative excursion) cannot push: it goes slack, the body
+    stays where the spring (at its slack length) leaves it and the actuator force is 0; when the
+    target comes back below the actual length it pulls again and the force balances the spring
+    (k x 3 mm).  ``locked``: the body's y and z held by a joint block, which solves all controls
+    together (the other code path)."""
+    g = ground()
+    b = ball("slider", mass=1e-3, com=(50.0, 0.0, 0.0))
+    spr = Spring("s", "t", "linear", Endpoint("ground", np.array([100.0, 0, 0])),
+                 Endpoint("slider", np.array([50.0, 0, 0])), stiffness=4.0, slack_length=50.0, tension_only=False)
+    loads = [Load("quad", "actuator", "slider", point=np.array([50.0, 0, 0]), relative_to="ground",
+                  point_b=np.array([0.0, 0, 0]), magnitude=6.0, amplitude="exc")]
+    if locked:
+        loads += [Load(f"lock.{a}", "prescribed_translation", "slider", relative_to="ground", axis=ax,
+                       point=np.array([50.0, 0, 0]), magnitude=0.0)
+                  for a, ax in (("y", np.array([0.0, 1, 0])), ("z", np.array([0.0, 0, 1])))]
+    model = Model("act", bodies=[g, b], springs=[spr], loads=loads,
+                  amplitudes=[Amplitude("exc", np.array([0.0, 0.1, 0.2, 0.3]), np.array([0.0, -1.0, -1.0, 0.5]))],
+                  steps=[Step("pull", 0.5, damping=100.0, output_interval=0.01)])
+    res = run_model(model, progress=False)
+    slack = res.time <= 0.2
+    assert np.abs(res.body_poses[slack, 1, 0, 3]).max() < 1e-9       # never pushed away
+    assert np.nanmax(np.abs(res.actuator_forces[slack, 0])) < 1e-9     # (frame 0: no increment yet, NaN)
+    assert np.nanmin(res.actuator_forces[:, 0]) >= 0.0
+    assert res.body_poses[-1, 1, 0, 3] == pytest.approx(-3.0, abs=1e-4)
+    assert res.actuator_forces[-1, 0] == pytest.approx(12.0, rel=1e-3)
+
+
 def test_prescribed_translation_and_body_frame_force():
     """A body turned 90 deg about z (prescribed) carries a force given in its own
     frame along its x axis, which then acts along global +y; a prescribed

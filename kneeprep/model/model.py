@@ -190,7 +190,8 @@ class Load:
       "actuator"  a connector between ``point`` on ``body`` and ``point_b`` on
                 ``relative_to`` whose length change (excursion, shortening
                 positive) follows magnitude * amplitude [mm]; its force is an
-                output (e.g. quadriceps)
+                output (e.g. quadriceps); it only pulls: where the target would
+                need a push it goes slack (force 0) instead
     frame: "global" (vector fixed in the model frame) or a body name (vector
         given in reference orientation, rotates with that body).
     vector: (3,) direction times unit magnitude, scaled by magnitude * amplitude.

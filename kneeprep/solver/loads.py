@@ -8,7 +8,9 @@ kinds (kneeprep.model.model.Load):
   3 prescribed_translation  displacement of the body point along axis relative
               to relative_to follows magnitude * amp(t) [mm]
   4 actuator  length of the connector point (body) - point_b (relative_to)
-              follows L_ref - magnitude * amp(t) (shortening positive) [mm]
+              follows L_ref - magnitude * amp(t) (shortening positive) [mm],
+              pulling only: where holding the target would take a push, the
+              connector goes slack (tension 0) until its length is back at the target
 
 Controls (2-4) are kinematic constraints enforced exactly on the velocities
 (project_controls): after the first half kick of an increment the two bodies
@@ -456,6 +458,22 @@ def _solve_all(t_next, dt, kind, body, rel, loc_a, loc_b, axis, magnitude, amp, 
     for i in range(k):
         K[i, i] += 1e-12 * tr       # redundant rows: a near least-norm split
     lam = np.linalg.solve(K, rhs)
+    # actuators only pull (a muscle-tendon connector): a row that would push is released (the
+    # connector goes slack this increment) and the rest solved again, until none pushes
+    for _it in range(k):
+        released = False
+        for q in range(k):
+            if ok[q] and kind[idx[q]] == 4 and lam[q] < 0.0:
+                for j in range(k):
+                    K[q, j] = 0.0
+                    K[j, q] = 0.0
+                K[q, q] = 1.0
+                rhs[q] = 0.0
+                ok[q] = False
+                released = True
+        if not released:
+            break
+        lam = np.linalg.solve(K, rhs)
     lin = np.zeros(3)
     ang = np.zeros(3)
     for q in range(k):
@@ -558,6 +576,10 @@ def project_controls(t_next, dt, kind, body, rel, loc_a, loc_b, axis, magnitude,
             if w <= 0.0:
                 continue
             lam = sign * (want - rate) / w
+            if k == 4 and out_force[l] * dt + lam < 0.0:
+                lam = -out_force[l] * dt          # actuators only pull: the total impulse stays >= 0
+                if lam == 0.0:
+                    continue
             for i in range(3):
                 la[i] *= lam
                 aa[i] *= lam
