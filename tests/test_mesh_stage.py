@@ -57,13 +57,12 @@ KNOWN_FAILING: dict = {
     ("lenhart2015", "lateral_tibial_cartilage"): {
         "min_scaled_jacobian": "min SJ 0.19", "aspect_ratio": "max AR 15.8"},
     # positive Jacobians since the disk-map placement + deep-face extension (121 inverted before);
-    # volume: +2.5 % since the face fit (the articular face no longer sits 0.06 mm inside the
-    # sheet, the deep face is still 0.04 mm into the bone on average; +0.6 % before, by the two
-    # chord errors cancelling)
+    # volume +2.5 -> +0.3 % since the columns with no bone under them end on the sheet's own
+    # deep surface (the one the target volume is measured to; session 4); min SJ 0.025, 1st
+    # percentile 0.17, AR 92, max 1.60 mm before
     ("lenhart2015", "femoral_cartilage"): {
-        "min_scaled_jacobian": "min SJ 0.025", "scaled_jacobian_99pct": "1st percentile SJ 0.17",
-        "aspect_ratio": "max AR 92", "max_distance": "max 1.60 mm",
-        "volume": "volume error +2.5 %"},
+        "min_scaled_jacobian": "min SJ 0.004", "scaled_jacobian_99pct": "1st percentile SJ 0.12",
+        "aspect_ratio": "max AR 111", "max_distance": "max 1.91 mm"},
 }
 
 

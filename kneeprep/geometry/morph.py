@@ -1335,14 +1335,15 @@ def _ray_hits(bone: Surface, o: np.ndarray, d: np.ndarray, d_closest: np.ndarray
     return o[ray] + t[ray, None] * d[ray], ray
 
 
-def sheet_volume(sheet: Surface, bone: Surface) -> float:
-    """Volume [mm^3] between an open articular sheet and the bone: prisms from each sheet
-    triangle to the points where the vertex normals (pointing to the bone) meet the bone
-    Where the ray misses the bone, or the sheet overhangs the end of the bone sheet (no bone
-    under the vertex, :func:`sheet_coverage`), the deep point is the vertex moved down its
-    normal by the thickness extended harmonically from the vertices with a hit (the rule the
-    mesh's deep face follows there)."""
-    import trimesh
+def sheet_deep_points(sheet: Surface, bone: Surface):
+    """The deep point under every vertex of an open articular sheet: where its normal (pointing
+    to the bone) meets the bone; where the ray misses the bone, or the sheet overhangs the end
+    of the bone sheet (no bone under the vertex, :func:`sheet_coverage`), the vertex moved down
+    its normal by the thickness extended harmonically from the vertices with a hit.
+
+    Returns (deep points (nv, 3) mm, hit (nv,) bool: the point is on the bone).  The sheet's
+    triangles over these points are the deep surface that :func:`sheet_volume` measures to and
+    that an open sheet's mesh follows where there is no bone."""
     vn = vertex_normals(sheet.v, sheet.f)
     cov, q, dq = sheet_coverage(sheet, bone)
     if np.mean(((q - sheet.v) * vn).sum(1)) < 0:
@@ -1357,6 +1358,14 @@ def sheet_volume(sheet: Surface, bone: Surface) -> float:
         th = np.zeros(len(sheet.v)); th[ray[ok]] = dist[ok]
         t = _harmonic_extend(_vertex_adjacency(sheet.f, len(sheet.v)), th, known)
         hit[~known] = sheet.v[~known] + t[~known, None] * vn[~known]
+    return hit, known
+
+
+def sheet_volume(sheet: Surface, bone: Surface) -> float:
+    """Volume [mm^3] between an open articular sheet and the bone: prisms from each sheet
+    triangle to its vertices' deep points (:func:`sheet_deep_points`: where the vertex normals
+    meet the bone, else the extended thickness; the rule the mesh's deep face follows there)."""
+    hit, _ = sheet_deep_points(sheet, bone)
     a, b, c = (sheet.v[sheet.f[:, k]] for k in range(3))
     A, B, C = (hit[sheet.f[:, k]] for k in range(3))
     tet = lambda p, q_, r, s: np.einsum("ij,ij->i", q_ - p, np.cross(r - p, s - p)) / 6.0  # noqa
@@ -1621,6 +1630,36 @@ def _morphed_axes(t: HexTemplate, X: np.ndarray) -> np.ndarray:
 #: mean distance over 0.1 mm).  Not for the femoral sheet (1st percentile 0.041 -> 0.027).
 HOLE_PERIMETER_H = 8.0
 PIN_CORNERS = True
+#: Open sheets: a column whose top node has no bone under it ends on the sheet's own deep
+#: surface (sheet_deep_points: the sheet moved down its vertex normals by the thickness
+#: extended over the sheet), the surface the target volume is measured to.  Before (False):
+#: the thickness extended over the template face from the covered columns, down the smoothed
+#: articular normal; lenhart2015 femoral cartilage: those columns were 0.34 mm thicker on
+#: average than the reference there (1202 against 743 mm^3 over the 12.7 % of the sheet with
+#: no bone under it: most of the +2.5 % volume error).  Femoral sheet template only.
+SHEET_DEEP_EXTENSION = True
+
+
+def _sheet_deep_at(sheet: Surface, deep: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Points (k, 3) of the deep surface (the sheet's triangles over ``deep`` (nv, 3)) under the
+    points p (k, 3): the closest sheet point's barycentric coordinates applied to the deep
+    vertices."""
+    q, _, fi = sheet.closest(p)
+    a, b, c = (sheet.v[sheet.f[fi, k]] for k in range(3))
+    lam = _barycentric(q, a, b, c)
+    return np.einsum("pk,pkd->pd", lam, deep[sheet.f[fi]])
+
+
+def _barycentric(q, a, b, c):
+    """(k, 3) barycentric coordinates of points q in triangles (a, b, c) (each (k, 3)),
+    clamped to the triangle."""
+    v0, v1, v2 = b - a, c - a, q - a
+    d00 = (v0 * v0).sum(1); d01 = (v0 * v1).sum(1); d11 = (v1 * v1).sum(1)
+    d20 = (v2 * v0).sum(1); d21 = (v2 * v1).sum(1)
+    den = np.where(np.abs(d00 * d11 - d01 ** 2) > 1e-300, d00 * d11 - d01 ** 2, 1e-300)
+    l1 = (d11 * d20 - d01 * d21) / den; l2 = (d00 * d21 - d01 * d20) / den
+    lam = np.clip(np.column_stack([1 - l1 - l2, l1, l2]), 0.0, None)
+    return lam / np.maximum(lam.sum(1, keepdims=True), 1e-300)
 TOP_BOTTOM = {"plate": ("articular", "deep"), "sheet": ("articular", "deep"),
               "meniscus": ("superior", "inferior")}
 
@@ -1704,12 +1743,18 @@ class _ColumnFit:
                 if keep.sum() > 0.5 * len(keep):
                     top_s = _largest_piece(tgt.subset(keep))
             self.top_surf = top_s
+            # the femoral sheet only (the open plates keep the extension over the template face:
+            # lenhart2015 medial tibial min SJ 0.303 -> 0.082 with the sheet's own deep surface)
+            use = SHEET_DEEP_EXTENSION and t.kind == "sheet"
+            self.sheet = tgt if use else None
+            self.sheet_deep = sheet_deep_points(tgt, bone)[0] if use else None
             be = top_s.boundary_edges()
             self.top_rim = Polyline(top_s.v[be[:, 0]], top_s.v[be[:, 1]])
             self.bot_surf = bone
             self.bot_rim = None
             self.side_surf = None
         else:
+            self.sheet = None
             ee, fa, fb = _face_edges(tgt.f)
             la, lb = face_lab[fa], face_lab[fb]
             sideset = np.isin(la, side), np.isin(lb, side)
@@ -1828,6 +1873,13 @@ class _ColumnFit:
         if not cov.any():
             raise MeshError(f"{self.t.name}: the bone surface lies under none of the articular "
                             f"sheet's nodes (wrong bone surface?)")
+        if SHEET_DEEP_EXTENSION and self.sheet is not None:
+            # the deep point of the sheet under the node (sheet_deep_points: the thickness
+            # extended over the sheet from where its normals meet the bone): the same deep
+            # surface the target volume (sheet_volume) is measured to
+            out = q.copy()
+            out[~cov] = _sheet_deep_at(self.sheet, self.sheet_deep, P[~cov])
+            return out
         t = _harmonic_extend(self.A_top, d, cov)
         return np.where(cov[:, None], q, P - t[:, None] * nn)
 

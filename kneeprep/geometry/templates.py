@@ -381,10 +381,133 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
 
 
 # --------------------------------------------------------------------------- femoral sheet
+def _loop_2d(quads: np.ndarray) -> np.ndarray:
+    """Ordered node loop (k,) of the boundary of a disk-like 2D quad mesh (edges used once)."""
+    e = np.concatenate([quads[:, [i, (i + 1) % 4]] for i in range(4)])
+    key = np.sort(e, axis=1)
+    u, c = np.unique(key, axis=0, return_counts=True)
+    b = u[c == 1]
+    nb: dict[int, list[int]] = {}
+    for a, bb in b:
+        nb.setdefault(int(a), []).append(int(bb)); nb.setdefault(int(bb), []).append(int(a))
+    if any(len(v) != 2 for v in nb.values()):
+        raise MeshError("sheet template core: boundary is not a single simple loop")
+    start = int(b[0, 0]); loop = [start]; prev = -1; cur = start
+    while True:
+        nxt = [v for v in nb[cur] if v != prev][0]
+        if nxt == start:
+            break
+        loop.append(nxt); prev, cur = cur, nxt
+    if len(loop) != len(nb):
+        raise MeshError("sheet template core: boundary has more than one loop")
+    return np.array(loop, np.int64)
+
+
+def _sheet_ring_2d(s_lo: float, s_hi: float, width_ml: float, s_roof: float | None,
+                   notch_ml: float, n_s: int, n_z: int, ring_width: float, n_ring: int,
+                   corner_round: float):
+    """2D quad mesh (param coordinates s along the arc [mm], z medial-lateral [mm]) of the U
+    sheet: a structured core inset by ``ring_width`` on every side plus ``n_ring`` rows of
+    cells around its whole boundary (O-grid-like), so no boundary node is a grid corner.
+
+    Returns (points (n, 2), quads (m, 4) counter-clockwise in (s, z), ring row (m,) int: 0 =
+    core, 1..n_ring counted outward)."""
+    w = ring_width
+    notch = s_roof is not None and notch_ml > 0
+
+    def lines(bounds, n_total):
+        lengths = np.diff(bounds)
+        counts = np.maximum(1, np.round(n_total * lengths / lengths.sum()).astype(int))
+        return np.unique(np.concatenate([np.linspace(a, b, k + 1) for a, b, k in
+                                         zip(bounds[:-1], bounds[1:], counts)]))
+    sb = [s_lo + w, s_roof + w, s_hi - w] if notch else [s_lo + w, s_hi - w]
+    zb = ([-width_ml / 2 + w, -notch_ml / 2 - w, notch_ml / 2 + w, width_ml / 2 - w] if notch
+          else [-width_ml / 2 + w, width_ml / 2 - w])
+    if min(np.diff(sb).min(), np.diff(zb).min()) <= 0:
+        raise MeshError(f"sheet template: ring_width {w} mm leaves no core (arc / notch / width "
+                        f"too small)")
+    sl = lines(np.array(sb), n_s); zl = lines(np.array(zb), n_z)
+    S, Z = np.meshgrid(sl, zl, indexing="xy")   # (nz, ns)
+    pts = np.column_stack([S.ravel(), Z.ravel()])
+    ns = len(sl)
+    idx = np.arange(len(pts)).reshape(len(zl), ns)
+    q = np.stack([idx[:-1, :-1], idx[:-1, 1:], idx[1:, 1:], idx[1:, :-1]], -1).reshape(-1, 4)
+    c = pts[q].mean(1)
+    if notch:
+        q = q[~((np.abs(c[:, 1]) < notch_ml / 2 + w) & (c[:, 0] < s_roof + w))]
+    used, inv = np.unique(q, return_inverse=True)
+    pts = pts[used]; q = inv.reshape(-1, 4)
+    loop = _loop_2d(q)
+    P = pts[loop]
+    area = 0.5 * np.sum(P[:, 0] * np.roll(P[:, 1], -1) - np.roll(P[:, 0], -1) * P[:, 1])
+    if area < 0:
+        loop = loop[::-1]; P = P[::-1]
+    e_out = np.roll(P, -1, axis=0) - P             # edge i: P[i] -> P[i+1]
+    e_out /= np.linalg.norm(e_out, axis=1, keepdims=True)
+    n_edge = np.column_stack([e_out[:, 1], -e_out[:, 0]])   # outward (right of a CCW loop)
+    n1 = np.roll(n_edge, 1, axis=0); n2 = n_edge              # edges before / after node i
+    e1 = np.roll(e_out, 1, axis=0)
+    turn = e1[:, 0] * e_out[:, 1] - e1[:, 1] * e_out[:, 0]   # > 0 convex corner (left turn)
+    bis = n1 + n2
+    miter = bis / (1.0 + (n1 * n2).sum(1))[:, None]          # offsets every edge by w exactly
+    rnd = bis / np.linalg.norm(bis, axis=1, keepdims=True)   # unit length (rounded corner)
+    cr = float(corner_round)
+    # straight rim: the miter (= the edge normal); convex corners: rounded .. sharp; concave
+    # corners (notch roof): the unit bisector (a miter of length sqrt 2 w would cross the
+    # next ray when w is about one cell)
+    d = np.where((turn > 1e-9)[:, None], cr * rnd + (1 - cr) * miter,
+                 np.where((turn < -1e-9)[:, None], rnd, miter)) * w
+    # the outline's turn at a concave corner is relaxed by a few sweeps of Laplacian smoothing
+    # along the outer loop (the corner ray and its neighbours' rays would make reflex cells)
+    O = P + d
+    conc = np.flatnonzero(turn < -1e-9)
+    if len(conc):
+        near = np.zeros(len(P), bool)
+        for i in conc:
+            near[(i + np.arange(-2, 3)) % len(P)] = True
+        for _ in range(8):
+            avg = 0.5 * (np.roll(O, 1, axis=0) + np.roll(O, -1, axis=0))
+            O[near] = 0.5 * O[near] + 0.5 * avg[near]
+    all_pts = [pts]; quads = [q]; rows = [np.zeros(len(q), int)]
+    prev = loop; k = len(loop); n = len(pts)
+    for j in range(1, n_ring + 1):
+        new = np.arange(n, n + k)
+        all_pts.append(P + (O - P) * (j / n_ring))
+        nxt = np.roll(np.arange(k), -1)
+        quads.append(np.column_stack([prev, new, new[nxt], prev[nxt]]))
+        rows.append(np.full(k, j))
+        prev = new; n += k
+    return np.concatenate(all_pts), np.concatenate(quads), np.concatenate(rows)
+
+
+def _sheet_ring_template(name, radius, width_ml, arc_deg, thickness, n_arc, n_ml, n_layers,
+                         notch_ml, notch_arc_deg, centre, n_ring, ring_width, corner_round):
+    """Hex sheet from the 2D ring mesh of :func:`_sheet_ring_2d` swept through the thickness
+    around the lateral axis (deep face at ``radius``)."""
+    rm = radius + 0.5 * thickness   # arc-length parameter measured at the mid-surface
+    a_hi = np.deg2rad(60.0); a_lo = np.deg2rad(60.0 - arc_deg)
+    s_roof = rm * np.deg2rad(60.0 - arc_deg + notch_arc_deg) if notch_ml > 0 and \
+        notch_arc_deg > 0 else None
+    pts, q, rows = _sheet_ring_2d(rm * a_lo, rm * a_hi, width_ml, s_roof, notch_ml, n_arc, n_ml,
+                                  ring_width, n_ring, corner_round)
+    th = pts[:, 0] / rm
+    n2 = len(pts)
+    layers = []
+    for k in range(n_layers + 1):
+        r = radius + thickness * k / n_layers
+        layers.append(np.column_stack([r * np.cos(th), r * np.sin(th), pts[:, 1]]))
+    nodes = np.concatenate(layers) + np.asarray(centre, float)
+    el = np.concatenate([np.column_stack([q + k * n2, q + (k + 1) * n2])
+                         for k in range(n_layers)])
+    ring_rows = np.tile(rows, n_layers)
+    return nodes, el, ring_rows
+
+
 def sheet_template(name: str, radius: float, width_ml: float, arc_deg: float, thickness: float,
                    n_arc: int, n_ml: int, n_layers: int, notch_ml: float = 0.0,
                    notch_arc_deg: float = 0.0, centre=(0.0, 0.0, 0.0), trochlea_taper_ml: float = 0.0,
-                   trochlea_taper_deg: float = 60.0) -> HexTemplate:
+                   trochlea_taper_deg: float = 60.0, n_ring: int = 0, ring_width: float = 0.0,
+                   corner_round: float = 1.0) -> HexTemplate:
     """Curved cartilage sheet around the lateral (z) axis: articular face at ``radius +
     thickness``, deep face at ``radius``; the arc starts anteriorly-superiorly (trochlea) and
     runs over the distal to the posterior side.  ``notch_ml`` > 0 removes the central
@@ -397,6 +520,17 @@ def sheet_template(name: str, radius: float, width_ml: float, arc_deg: float, th
     scaled alike (same elements and topology).  The corners of the trochlear end are then
     obtuse instead of square, as the trochlear cartilage narrows superiorly, so a morph does
     not have to fold square corners into a rounded outline.
+
+    ``n_ring`` > 0: the structured grid (``n_arc`` x ``n_ml`` cells, notch cut out) is the core,
+    inset by ``ring_width`` [mm] on every side, and ``n_ring`` rows of cells run around its
+    whole boundary (an O-grid-like ring; ``ring_width`` = their total width), so the rim has no
+    grid corner: a corner cell mapped onto a smooth outline has a ~180 deg angle (scaled
+    Jacobian ~0), whereas a rim node of the ring is shared by two cells of ~90 deg each.  The
+    core's convex corners become interior nodes of valence 3 (their ring rays along the
+    bisector, length ``ring_width`` x (``corner_round`` x 1 + (1 - ``corner_round``) x sqrt 2):
+    1 = rounded, 0 = sharp outline corner), the notch's concave corners valence 5.  The sheet's
+    outline (arc, width, notch) stays that of ``arc_deg`` / ``width_ml`` / ``notch_*``; the
+    taper is not available with a ring.
     """
     if not 0.0 <= trochlea_taper_ml < width_ml / 2:
         raise MeshError(f"template {name}: trochlea_taper_ml={trochlea_taper_ml}, expected "
@@ -406,6 +540,22 @@ def sheet_template(name: str, radius: float, width_ml: float, arc_deg: float, th
                         f"0 < value <= arc_deg - notch_arc_deg = {arc_deg - notch_arc_deg}")
     if n_layers < 2:
         raise MeshError(f"template {name}: n_layers={n_layers}, expected >= 2")
+    if n_ring < 0 or (n_ring > 0 and (ring_width <= 0 or trochlea_taper_ml > 0
+                                       or not 0.0 <= corner_round <= 1.0)):
+        raise MeshError(f"template {name}: n_ring={n_ring} needs ring_width > 0 (got "
+                        f"{ring_width}), corner_round in [0, 1] (got {corner_round}) and no "
+                        f"trochlea taper")
+    ctr = np.asarray(centre, float)
+    if n_ring > 0:
+        nodes, elements, ring_rows = _sheet_ring_template(
+            name, radius, width_ml, arc_deg, thickness, n_arc, n_ml, n_layers, notch_ml,
+            notch_arc_deg, centre, n_ring, ring_width, corner_round)
+        return _finish_sheet(name, nodes, elements, ctr, dict(
+            radius=radius, width_ml=width_ml, arc_deg=arc_deg, thickness=thickness, n_arc=n_arc,
+            n_ml=n_ml, n_layers=n_layers, notch_ml=notch_ml, notch_arc_deg=notch_arc_deg,
+            centre=list(map(float, centre)), trochlea_taper_ml=0.0,
+            trochlea_taper_deg=float(trochlea_taper_deg), n_ring=int(n_ring),
+            ring_width=float(ring_width), corner_round=float(corner_round)))
     # arc angle measured in the x-y plane from +x (anterior) going to -y (distal) to -x
     th = np.deg2rad(np.linspace(60.0, 60.0 - arc_deg, n_arc + 1))
     zz = np.linspace(-width_ml / 2, width_ml / 2, n_ml + 1)
@@ -430,7 +580,16 @@ def sheet_template(name: str, radius: float, width_ml: float, arc_deg: float, th
         elements = elements[keep]
         used, inv = np.unique(elements, return_inverse=True)
         nodes = nodes[used]; elements = inv.reshape(-1, 8)
-    ctr = np.asarray(centre, float)
+    params = dict(radius=radius, width_ml=width_ml, arc_deg=arc_deg, thickness=thickness,
+                  n_arc=n_arc, n_ml=n_ml, n_layers=n_layers, notch_ml=notch_ml,
+                  notch_arc_deg=notch_arc_deg, centre=list(map(float, centre)),
+                  trochlea_taper_ml=float(trochlea_taper_ml),
+                  trochlea_taper_deg=float(trochlea_taper_deg))
+    return _finish_sheet(name, nodes, elements, ctr, params)
+
+
+def _finish_sheet(name, nodes, elements, ctr, params) -> HexTemplate:
+    """Face labels (radial normal: articular out, deep in, else side) and thickness axes."""
 
     def classify(c, n):
         rad = c - ctr; rad[:, 2] = 0; rad /= np.linalg.norm(rad, axis=1, keepdims=True)
@@ -443,11 +602,6 @@ def sheet_template(name: str, radius: float, width_ml: float, arc_deg: float, th
         hint = np.tile([0, 0, 1.0], (len(el), 1))
         return _frame_axes(rad, hint)
 
-    params = dict(radius=radius, width_ml=width_ml, arc_deg=arc_deg, thickness=thickness,
-                  n_arc=n_arc, n_ml=n_ml, n_layers=n_layers, notch_ml=notch_ml,
-                  notch_arc_deg=notch_arc_deg, centre=list(map(float, centre)),
-                  trochlea_taper_ml=float(trochlea_taper_ml),
-                  trochlea_taper_deg=float(trochlea_taper_deg))
     return _finish(name, "sheet", nodes, elements, axes_fn, classify, params)
 
 
