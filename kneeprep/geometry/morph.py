@@ -1465,6 +1465,15 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                 f"{rms_m:.2f} mm against {align_info['rms_mm']:.2f} mm): the template is for "
                 f"the other knee side, or mesh.side ({p.side}) is wrong")
     X = t.nodes @ L.T + tr
+    closed_tgt = None
+    if CLOSED_SHEET_CUT and t.kind == "sheet" and not open_sheet and bsurf is not None:
+        # closed target of the sheet template: mesh its articular part as an open sheet over
+        # its deep part (aligned on the whole closed target above)
+        fl0 = label_target_parts(tgt, X, topo, bsurf, t.kind, p.bone_distance)
+        closed_tgt = tgt
+        tgt, bsurf = cut_closed_sheet(tgt, fl0, topo.parts)
+        open_sheet = True
+        src_mask = topo.member[:, topo.parts.index("articular")]
     times["align_s"] = time.perf_counter() - t1
     h = float(np.median(np.linalg.norm(X[topo.edges[:, 0]] - X[topo.edges[:, 1]], axis=1)))
     # ---- non-rigid
@@ -1489,7 +1498,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     method = p.method if p.method != "auto" else ("project" if t.kind == "meniscus" else "columns")
     if method == "columns":
         cf = _ColumnFit(t, topo, tgt, face_lab, bsurf, open_sheet, p.rim_thickness,
-                        hole_perimeter=HOLE_PERIMETER_H * h)
+                        hole_perimeter=HOLE_PERIMETER_H * h, sheet_deep_all=closed_tgt is not None)
         X = cf.fit(X, n_smooth=p.smooth_iterations, sheet_map=p.sheet_placement == "disk_map" or (
             p.sheet_placement == "auto" and t.kind == "sheet"))
         proj = cf.projector()
@@ -1529,7 +1538,9 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         unt["n_inverted_final_pass_before"] = n_before
         unt["n_inverted_final_pass_after"] = _n_inverted(X, t.elements)
     if p.face_fit_iterations:
-        if open_sheet:
+        if closed_tgt is not None:
+            fs = [(topo.bquads, closed_tgt.closest)]
+        elif open_sheet:
             fs = [(topo.faces["articular"], tgt.closest)]
             dq = topo.faces["deep"]
             if method == "columns":
@@ -1544,8 +1555,13 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     q = hex_metrics(X, t.elements)
     sjv = q["scaled_jacobian"]
     deep_mask = cf.deep_covered_quads() if (method == "columns" and open_sheet) else None
-    dist = boundary_distances(X, topo, tgt, bsurf, open_sheet, deep_mask=deep_mask)
-    if deep_mask is not None and not deep_mask.all():
+    if closed_tgt is not None:  # cut closed target: measured against the whole closed surface
+        dist = boundary_distances(X, topo, closed_tgt, None, False)
+        dist["closed_target_cut"] = dict(sheet_faces=int(len(tgt.f)), deep_faces=int(len(bsurf.f)),
+                                         deep_faces_extrapolated=int((~deep_mask).sum()))
+    else:
+        dist = boundary_distances(X, topo, tgt, bsurf, open_sheet, deep_mask=deep_mask)
+    if deep_mask is not None and not deep_mask.all() and closed_tgt is None:
         cov_t = sheet_coverage(tgt, bsurf, tgt.centroid)[0]
         tri_a = 0.5 * np.linalg.norm(face_normals(tgt.v, tgt.f, unit=False), axis=1)
         frac = float(tri_a[~cov_t].sum() / tri_a.sum())
@@ -1556,7 +1572,10 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                         f"elements there follows the thickness extended from where the bone "
                         f"is (not measured against the bone)")
     vol_mesh = float(q["volume"].sum())
-    vol_tgt = sheet_volume(tgt, bsurf) if open_sheet else signed_volume(tgt.v, tgt.f)
+    if closed_tgt is not None:
+        vol_tgt = signed_volume(closed_tgt.v, closed_tgt.f)
+    else:
+        vol_tgt = sheet_volume(tgt, bsurf) if open_sheet else signed_volume(tgt.v, tgt.f)
     n_inv = int((q["jacobian"] <= 0).sum())
     quality = dict(
         n_elements=int(len(t.elements)), n_nodes=int(len(X)),
@@ -1584,6 +1603,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     quality["untangle"] = unt
     report = dict(structure=name, template=t.name, method=method, template_side=template.side,
                   mirrored=mirrored, kind=t.kind, target_open_sheet=open_sheet,
+                  closed_target_cut=closed_tgt is not None,
                   target_faces=int(len(tgt.f)), bone_used=bsurf is not None,
                   target_part_area_mm2=part_area, alignment=align_info,
                   sheet_map=getattr(cf, "map_info", None) if method == "columns" else None,
@@ -1660,6 +1680,74 @@ def _barycentric(q, a, b, c):
     l1 = (d11 * d20 - d01 * d21) / den; l2 = (d00 * d21 - d01 * d20) / den
     lam = np.clip(np.column_stack([1 - l1 - l2, l1, l2]), 0.0, None)
     return lam / np.maximum(lam.sum(1, keepdims=True), 1e-300)
+
+
+#: A closed target of the femoral sheet template (a label map's cartilage) is cut into its
+#: articular part (the sheet) and its deep part (in place of the bone) and then meshed like an
+#: open articular sheet (disk map; every column ends on the sheet's deep surface, which is the
+#: deep part where the sheet's normals meet it), the face fit against the whole closed target;
+#: distances and volume are measured against the closed target.  Off: pyMSKT femoral min SJ
+#: 0.000 -> 0.042, 1st percentile 0.041 -> 0.159, AR 215 -> 41, but max distance 3.33 -> 3.35 mm,
+#: volume -0.1 -> -0.8 %, mean distance 0.070 -> 0.098 mm: the same four targets missed (see
+#: docs/meshing.md, session 4).
+CLOSED_SHEET_CUT = False
+
+
+def _clean_sheet(s: Surface, n_iter: int = 10) -> Surface:
+    """The largest edge-connected piece of a triangle sheet without bow-tie vertices (a vertex
+    on more than two boundary edges, where two parts of a label map's face touch at a point):
+    faces at such vertices are dropped (few) until none is left."""
+    for _ in range(n_iter):
+        s = _largest_piece(s)
+        be = s.boundary_edges()
+        deg = np.bincount(be.ravel(), minlength=len(s.v))
+        bad = deg > 2
+        if not bad.any():
+            break
+        s = s.subset(~bad[s.f].any(1))
+    return s
+
+
+#: Femoral sheet: the part of the (trimmed) articular sheet the top face is mapped onto is its
+#: morphological opening with this radius [mm] (0 = off): peninsulas narrower than 2 x radius
+#: (a label map's hooks and tongues at the trochlea) are left out, bays are kept, so the
+#: structured rim follows a smoother outline.
+SHEET_OPENING_RADIUS = 0.0
+
+
+def sheet_opening(s: Surface, radius: float) -> Surface:
+    """Morphological opening of a triangle sheet (faces by centroid, Euclidean distances): the
+    faces within ``radius`` [mm] of a face at least ``radius`` from the sheet's boundary; the
+    largest clean piece of it (:func:`_clean_sheet`).  Returns the sheet unchanged when the
+    opening would keep less than half of its faces."""
+    if radius <= 0:
+        return s
+    be = s.boundary_edges()
+    rim = Polyline(s.v[be[:, 0]], s.v[be[:, 1]])
+    d = rim.closest(s.centroid)[1]
+    core = d >= radius
+    if core.sum() < 0.5 * len(s.f):
+        return s
+    dk = cKDTree(s.centroid[core]).query(s.centroid, distance_upper_bound=radius * 1.0001)[0]
+    keep = np.isfinite(dk)
+    out = _clean_sheet(s.subset(keep))
+    return out if len(out.f) >= 0.5 * len(s.f) else s
+
+
+def cut_closed_sheet(tgt: Surface, face_lab: np.ndarray, parts) -> tuple[Surface, Surface]:
+    """The articular sheet and the deep surface of a closed cartilage target whose faces are
+    labelled (``face_lab`` (m,) index into ``parts``: articular / deep / side): the articular
+    faces' largest clean piece (:func:`_clean_sheet`) and the deep faces' largest piece.
+    Raises MeshError when either is too small (fewer than 20 faces)."""
+    ia, idp = parts.index("articular"), parts.index("deep")
+    if (face_lab == ia).sum() < 20 or (face_lab == idp).sum() < 20:
+        raise MeshError("closed sheet target: articular or deep part not found (fewer than 20 "
+                        "faces)")
+    sheet = _clean_sheet(tgt.subset(face_lab == ia))
+    deep = _largest_piece(tgt.subset(face_lab == idp))
+    if len(sheet.f) < 20:
+        raise MeshError("closed sheet target: the articular part has no clean piece")
+    return sheet, deep
 TOP_BOTTOM = {"plate": ("articular", "deep"), "sheet": ("articular", "deep"),
               "meniscus": ("superior", "inferior")}
 
@@ -1689,8 +1777,10 @@ class _ColumnFit:
     below each top node, inner layers by linear interpolation, side nodes on the side parts."""
 
     def __init__(self, t: HexTemplate, topo: _Topo, tgt: Surface, face_lab, bone, open_sheet,
-                 rim_thickness: float = 0.0, hole_perimeter: float = 0.0):  # noqa: C901
+                 rim_thickness: float = 0.0, hole_perimeter: float = 0.0,
+                 sheet_deep_all: bool = False):  # noqa: C901
         self.t = t; self.topo = topo
+        self.sheet_deep_all = sheet_deep_all  # open sheets: every column on the sheet's deep surface
         top, bot = TOP_BOTTOM[t.kind]
         P = topo.parts
         it, ib = P.index(top), P.index(bot)
@@ -1742,6 +1832,8 @@ class _ColumnFit:
                 keep = th >= rim_thickness
                 if keep.sum() > 0.5 * len(keep):
                     top_s = _largest_piece(tgt.subset(keep))
+            if t.kind == "sheet" and SHEET_OPENING_RADIUS > 0:
+                top_s = sheet_opening(top_s, SHEET_OPENING_RADIUS)
             self.top_surf = top_s
             # the femoral sheet only (the open plates keep the extension over the template face:
             # lenhart2015 medial tibial min SJ 0.303 -> 0.082 with the sheet's own deep surface)
@@ -1877,6 +1969,8 @@ class _ColumnFit:
             # the deep point of the sheet under the node (sheet_deep_points: the thickness
             # extended over the sheet from where its normals meet the bone): the same deep
             # surface the target volume (sheet_volume) is measured to
+            if self.sheet_deep_all:
+                return _sheet_deep_at(self.sheet, self.sheet_deep, P)
             out = q.copy()
             out[~cov] = _sheet_deep_at(self.sheet, self.sheet_deep, P[~cov])
             return out
@@ -1904,6 +1998,10 @@ class _ColumnFit:
             joined = Surface(V, F)
             g["bottom"] = (B[~rim], joined.closest)
             g["bottom_rim"] = (B[rim], joined.closest)
+        if self.sheet_deep_all and self.sheet is not None:
+            ds_ = Surface(self.sheet_deep, self.sheet.f)
+            g["bottom"] = (B[~rim], ds_.closest)
+            g["bottom_rim"] = (B[rim], ds_.closest)
         if self.side_surf is not None and self.project_side and self.cols.shape[1] > 2:
             g["side"] = (self.cols[rim, 1:-1].ravel(), self.side_surf.closest)
         pr = _Projector.__new__(_Projector)
