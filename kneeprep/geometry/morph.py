@@ -1658,6 +1658,11 @@ PIN_CORNERS = True
 #: average than the reference there (1202 against 743 mm^3 over the 12.7 % of the sheet with
 #: no bone under it: most of the +2.5 % volume error).  Femoral sheet template only.
 SHEET_DEEP_EXTENSION = True
+#: Femoral sheet: the rim sliver left out (thinner than rim_thickness) is judged by the thickness
+#: down to the sheet's deep surface (sheet_deep_points), not by the distance to the closest bone
+#: point: past the end of a bone sheet that distance is to the bone's edge, which cut false thin
+#: bays into the lenhart2015 sheet (upper trochlea, medial and lateral, and a hole in the groove).
+SHEET_TRIM_DEEP = True
 
 
 def _sheet_deep_at(sheet: Surface, deep: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -1825,21 +1830,26 @@ class _ColumnFit:
         self.pinned = rim & (nq == 1) & PIN_CORNERS
         self.top_surf = tgt.subset(face_lab == it) if (face_lab == it).any() else tgt
         if open_sheet:
+            # the femoral sheet only (the open plates keep the extension over the template face:
+            # lenhart2015 medial tibial min SJ 0.303 -> 0.082 with the sheet's own deep surface)
+            use = SHEET_DEEP_EXTENSION and t.kind == "sheet"
+            self.sheet = tgt if use else None
+            self.sheet_deep = sheet_deep_points(tgt, bone)[0] if use else None
             top_s = tgt
             if rim_thickness > 0:
-                # leave out the rim sliver thinner than rim_thickness (sheet-to-bone distance)
-                th = bone.closest(tgt.centroid)[1]
+                # leave out the rim sliver thinner than rim_thickness (sheet-to-bone distance;
+                # femoral sheet: the thickness down to the sheet's deep surface, see
+                # SHEET_TRIM_DEEP)
+                if use and SHEET_TRIM_DEEP:
+                    th = np.linalg.norm(tgt.v - self.sheet_deep, axis=1)[tgt.f].mean(1)
+                else:
+                    th = bone.closest(tgt.centroid)[1]
                 keep = th >= rim_thickness
                 if keep.sum() > 0.5 * len(keep):
                     top_s = _largest_piece(tgt.subset(keep))
             if t.kind == "sheet" and SHEET_OPENING_RADIUS > 0:
                 top_s = sheet_opening(top_s, SHEET_OPENING_RADIUS)
             self.top_surf = top_s
-            # the femoral sheet only (the open plates keep the extension over the template face:
-            # lenhart2015 medial tibial min SJ 0.303 -> 0.082 with the sheet's own deep surface)
-            use = SHEET_DEEP_EXTENSION and t.kind == "sheet"
-            self.sheet = tgt if use else None
-            self.sheet_deep = sheet_deep_points(tgt, bone)[0] if use else None
             be = top_s.boundary_edges()
             self.top_rim = Polyline(top_s.v[be[:, 0]], top_s.v[be[:, 1]])
             self.bot_surf = bone
