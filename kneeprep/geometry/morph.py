@@ -1692,9 +1692,9 @@ def _barycentric(q, a, b, c):
 #: open articular sheet (disk map; every column ends on the sheet's deep surface, which is the
 #: deep part where the sheet's normals meet it), the face fit against the whole closed target;
 #: distances and volume are measured against the closed target.  Off: pyMSKT femoral min SJ
-#: 0.000 -> 0.042, 1st percentile 0.041 -> 0.159, AR 215 -> 41, but max distance 3.33 -> 3.35 mm,
-#: volume -0.1 -> -0.8 %, mean distance 0.070 -> 0.098 mm: the same four targets missed (see
-#: docs/meshing.md, session 4).
+#: 0.000 -> 0.100, 1st percentile 0.041 -> 0.158, AR 215 -> 43, but max distance 3.33 -> 3.35 mm
+#: (the mesh bridges the bay inside the target's trochlear hook), mean distance 0.070 -> 0.094
+#: mm, volume -0.1 -> -0.3 %: the same four targets missed (docs/meshing.md, session 4).
 CLOSED_SHEET_CUT = False
 
 
@@ -1970,6 +1970,8 @@ class _ColumnFit:
                                                                     1e-300)
         cov = (d < 1e-6) | (cosb > 0.9)
         self.uncovered = ~cov
+        if self.sheet_deep_all and self.sheet is not None:
+            return _sheet_deep_at(self.sheet, self.sheet_deep, P)
         if cov.all():
             return q
         if not cov.any():
@@ -1979,8 +1981,6 @@ class _ColumnFit:
             # the deep point of the sheet under the node (sheet_deep_points: the thickness
             # extended over the sheet from where its normals meet the bone): the same deep
             # surface the target volume (sheet_volume) is measured to
-            if self.sheet_deep_all:
-                return _sheet_deep_at(self.sheet, self.sheet_deep, P)
             out = q.copy()
             out[~cov] = _sheet_deep_at(self.sheet, self.sheet_deep, P[~cov])
             return out
