@@ -1544,7 +1544,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
             fs = [(topo.faces["articular"], tgt.closest)]
             dq = topo.faces["deep"]
             if method == "columns":
-                dq = dq[cf.deep_covered_quads()]
+                dq = dq[cf.deep_covered_quads(X)]
             fs.append((dq, bsurf.closest))
         else:
             fs = [(topo.bquads, tgt.closest)]
@@ -1554,7 +1554,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     t5 = time.perf_counter()
     q = hex_metrics(X, t.elements)
     sjv = q["scaled_jacobian"]
-    deep_mask = cf.deep_covered_quads() if (method == "columns" and open_sheet) else None
+    deep_mask = cf.deep_covered_quads(X) if (method == "columns" and open_sheet) else None
     if closed_tgt is not None:  # cut closed target: measured against the whole closed surface
         dist = boundary_distances(X, topo, closed_tgt, None, False)
         dist["closed_target_cut"] = dict(sheet_faces=int(len(tgt.f)), deep_faces=int(len(bsurf.f)),
@@ -1663,6 +1663,9 @@ SHEET_DEEP_EXTENSION = True
 #: point: past the end of a bone sheet that distance is to the bone's edge, which cut false thin
 #: bays into the lenhart2015 sheet (upper trochlea, medial and lateral, and a hole in the groove).
 SHEET_TRIM_DEEP = True
+SHEET_COLUMNS_FOLLOW = True
+SHEET_RIM_BLEND = 0.0
+SHEET_CORNER_ANCHORS = False
 
 
 def _sheet_deep_at(sheet: Surface, deep: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -1921,8 +1924,10 @@ class _ColumnFit:
             # open sheet: top face placed by a disk parametrisation of the sheet
             from kneeprep.geometry.param2d import map_face_onto_sheet
             top = TOP_BOTTOM[self.t.kind][0]
-            Y, self.map_info = map_face_onto_sheet(self.top_surf.v, self.top_surf.f, X,
-                                                   self.topo.faces[top])
+            Y, self.map_info = map_face_onto_sheet(
+                self.top_surf.v, self.top_surf.f, X, self.topo.faces[top],
+                rim_blend=SHEET_RIM_BLEND if self.t.kind == "sheet" else 0.0,
+                corner_anchors=SHEET_CORNER_ANCHORS and self.t.kind == "sheet")
             P = Y[T]
         else:
             P = self._slide(X[T], self.top_surf, self.top_rim.closest, n_smooth, omega)
@@ -1945,10 +1950,19 @@ class _ColumnFit:
         self._X_fit = X.copy()
         return X
 
-    def deep_covered_quads(self) -> np.ndarray:
-        """(k,) bool per bottom-face quad: all its nodes have the bone under them."""
+    def _follow(self) -> bool:
+        """Every column's deep node follows its top node (femoral sheet, SHEET_COLUMNS_FOLLOW)."""
+        return bool(SHEET_COLUMNS_FOLLOW and getattr(self, "sheet", None) is not None
+                    and self.bot_rim is None and self.cols.shape[1] > 2)
+
+    def deep_covered_quads(self, X=None) -> np.ndarray:
+        """(k,) bool per bottom-face quad: all its nodes have the bone under them (their top
+        nodes at the fit; when every column follows its top node, at the positions X)."""
         bot = TOP_BOTTOM[self.t.kind][1]
-        un = np.zeros(self.topo.n, bool); un[self.cols[self.uncovered, 0]] = True
+        unc = self.uncovered
+        if X is not None and self._follow():
+            unc = ~sheet_coverage(self.sheet, self.bot_surf, X[self.cols[:, -1]])[0]
+        un = np.zeros(self.topo.n, bool); un[self.cols[unc, 0]] = True
         return ~un[self.topo.faces[bot]].any(1)
 
     def _deep_open(self, X, P):
@@ -1970,7 +1984,7 @@ class _ColumnFit:
                                                                     1e-300)
         cov = (d < 1e-6) | (cosb > 0.9)
         self.uncovered = ~cov
-        if self.sheet_deep_all and self.sheet is not None:
+        if (self.sheet_deep_all or self._follow()) and self.sheet is not None:
             return _sheet_deep_at(self.sheet, self.sheet_deep, P)
         if cov.all():
             return q
@@ -2018,11 +2032,18 @@ class _ColumnFit:
         pr.topo = self.topo; pr.groups = g; pr.open_sheet = self.bot_rim is None
         if "side" not in g and self.cols.shape[1] > 2:
             # side nodes stay on the straight line between their rim column's ends
-            rc = self.cols[rim]
+            follow = self._follow()
+            rc = self.cols if follow else self.cols[rim]
             nl = rc.shape[1] - 1
             fr = (np.arange(1, nl) / nl)[None, :, None]
 
-            if self.bot_rim is None:
+            if follow:
+                # femoral sheet: every column's deep node is the sheet's deep point under its
+                # top node (SHEET_COLUMNS_FOLLOW)
+                g.pop("bottom"); g.pop("bottom_rim")
+                sh, dp = self.sheet, self.sheet_deep
+                fns = [(np.arange(len(rc)), lambda x: (_sheet_deep_at(sh, dp, x),))]
+            elif self.bot_rim is None:
                 # open sheet: a rim column's deep node stays under its top node (on the bone,
                 # or on the joined deep face past the bone's end), so the side faces do not
                 # lean in as the deep rim would shrink under smoothing

@@ -144,11 +144,18 @@ def _lis(seq: np.ndarray) -> np.ndarray:
     return np.array(out[::-1], np.int64)
 
 
-def rim_correspondence(rim_pts: np.ndarray, loop_pts: np.ndarray) -> tuple[np.ndarray, dict]:
+def rim_correspondence(rim_pts: np.ndarray, loop_pts: np.ndarray, blend: float = 0.0,
+                       allowed: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     """Loop parameter (k,) in [0, 1) of each template rim point (ordered loop (k, 3)) on the
     target boundary loop (ordered (l, 3)): anchors = rim points whose closest loop points keep
     the cyclic order (longest increasing run, either orientation), the rest by template arc
-    length between anchors."""
+    length between anchors.  ``blend`` in [0, 1] mixes that with the rim's plain arc length
+    (the template's rim spacing carried over whole, with the offset that matches the anchored
+    map on average): 0 = anchored, 1 = arc length; any mix keeps the cyclic order.
+    ``allowed`` (k,) bool: only these rim points may be anchors (e.g. the template's corners;
+    all when fewer than three of them are in the increasing run)."""
+    if not 0.0 <= blend <= 1.0:
+        raise ValueError(f"rim_correspondence: blend={blend}, expected 0..1")
     s_loop = _cum_length(loop_pts)
     tree = cKDTree(loop_pts)
     # closest loop vertex parameter (a dense loop: vertex spacing << rim spacing)
@@ -166,12 +173,19 @@ def rim_correspondence(rim_pts: np.ndarray, loop_pts: np.ndarray) -> tuple[np.nd
             if best is None or len(keep) > len(best[3]):
                 best = (sign, start, order, keep, q, sq)
     sign, start, order, keep, q, sq = best
+    if allowed is not None:
+        k2 = keep[np.asarray(allowed, bool)[order[keep]]]
+        if len(k2) >= 3:
+            keep = k2
     t_rim = _cum_length(rim_pts)
     ta = (t_rim[order[keep]] - t_rim[start]) % 1.0
     qa = q[keep]
     xp = np.r_[ta[-1] - 1.0, ta, ta[0] + 1.0]
     fp = np.r_[qa[-1] - 1.0, qa, qa[0] + 1.0]
-    out = np.interp((t_rim - t_rim[start]) % 1.0, xp, fp)
+    tr = (t_rim - t_rim[start]) % 1.0
+    out = np.interp(tr, xp, fp)
+    if blend > 0:  # both increasing in tr (lifted), so is their mix
+        out = (1.0 - blend) * out + blend * (tr + np.mean(out - tr))
     s_final = (s[0] + sign * (out + sq[start])) % 1.0
     return s_final, dict(n_anchors=int(len(keep)), n_rim=int(n), reversed=bool(sign < 0))
 
@@ -203,14 +217,21 @@ def locate(uv: np.ndarray, f: np.ndarray, q: np.ndarray, k: int = 24):
 
 
 def map_face_onto_sheet(sheet_v: np.ndarray, sheet_f: np.ndarray, X: np.ndarray,
-                        quads: np.ndarray) -> tuple[np.ndarray, dict]:
+                        quads: np.ndarray, rim_blend: float = 0.0,
+                        corner_anchors: bool = False) -> tuple[np.ndarray, dict]:
     """New positions (n, 3) of the nodes of a quad face (``quads`` (q, 4) into X (n, 3), a disk)
     on the open sheet (``sheet_v`` (nv, 3) mm, ``sheet_f`` (m, 3)); rows of nodes not in
-    ``quads`` are returned unchanged.  Returns (positions, info)."""
+    ``quads`` are returned unchanged; ``rim_blend``: see :func:`rim_correspondence`;
+    ``corner_anchors``: only the face's corner nodes (rim nodes in one or three quads) anchor
+    the rim correspondence.  Returns (positions, info)."""
     sheet_v, sheet_f, n_holes = fill_holes_fan(sheet_v, sheet_f)
     loop_t = boundary_loop(sheet_f, sheet_v)
     rim = boundary_loop(quads, X)
-    s_rim, info = rim_correspondence(X[rim], sheet_v[loop_t])
+    allowed = None
+    if corner_anchors:
+        cnt = np.bincount(quads.ravel(), minlength=len(X))
+        allowed = cnt[rim] != 2
+    s_rim, info = rim_correspondence(X[rim], sheet_v[loop_t], blend=rim_blend, allowed=allowed)
     uv_t = disk_map(sheet_v, sheet_f, loop_t, _cum_length(sheet_v[loop_t]))
     tri = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
     uv_q = disk_map(X, tri, rim, s_rim)
