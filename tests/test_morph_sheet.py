@@ -183,3 +183,34 @@ def test_ring_sheet_bad_parameters():
         T.sheet_template("f", **RING, n_ring=1, ring_width=2.0, trochlea_taper_ml=5.0)
     with pytest.raises(MeshError, match="leaves no core"):
         T.sheet_template("f", **RING, n_ring=1, ring_width=20.0)
+
+
+def _square_rim(n_side, size=10.0):
+    """Ordered rim points of a square (counter-clockwise), n_side points per side."""
+    t = np.arange(n_side) / n_side * size
+    z = np.zeros(n_side)
+    sides = [np.column_stack([t, z, z]), np.column_stack([z + size, t, z]),
+             np.column_stack([size - t, z + size, z]), np.column_stack([z, size - t, z])]
+    return np.concatenate(sides)
+
+
+def test_rim_correspondence_blend_and_corner_anchors():
+    """A square rim (5 points per side) onto a circle loop around it.  blend = 1: the loop
+    parameters are spaced like the rim's arc length (steps 1/20).  Corner anchors only: each
+    corner goes to its closest loop point (on the diagonals: parameters k/4, the loop starting
+    toward the corner (0, 0)), the side points evenly between them."""
+    from kneeprep.geometry import param2d as P2
+    rim = _square_rim(5)
+    a = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    loop = np.column_stack([5 + 8 * np.cos(a - 3 * np.pi / 4), 5 + 8 * np.sin(a - 3 * np.pi / 4),
+                            np.zeros_like(a)])    # loop parameter 0 at the corner (0, 0)
+    s1, _ = P2.rim_correspondence(rim, loop, blend=1.0)
+    steps = np.diff(np.unwrap(2 * np.pi * s1)) / (2 * np.pi)
+    assert np.allclose(steps, 1 / 20, atol=1e-9)
+    corner = np.zeros(len(rim), bool); corner[::5] = True
+    s2, info = P2.rim_correspondence(rim, loop, allowed=corner)
+    assert np.allclose(np.sort(s2[corner]), np.arange(4) / 4, atol=1.5 / 400)
+    steps2 = np.diff(np.unwrap(2 * np.pi * np.r_[s2, s2[0]])) / (2 * np.pi)
+    assert np.allclose(steps2, 1 / 20, atol=1.5 / 400)
+    with pytest.raises(ValueError, match="blend"):
+        P2.rim_correspondence(rim, loop, blend=1.5)

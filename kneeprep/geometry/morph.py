@@ -1138,7 +1138,8 @@ def _element_score(X, elements, ar_scale: float = 5.0):
 from kneeprep.geometry.untangle import _greedy_sets  # noqa: E402
 
 
-def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_iter: int = 12):
+def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_iter: int = 12,
+                     ar_scale: float = 5.0):
     """Local quality optimisation (untangling included): nodes of elements whose scaled Jacobian
     is below ``target`` try trial moves (14 directions x 2 step sizes, plus the Laplacian
     position); a boundary node's trial is re-projected onto its target part first.  Each node
@@ -1159,7 +1160,7 @@ def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_ite
     nel = footprints(elements, n, getattr(proj, "coupled", None))
     deg = np.maximum(np.asarray(topo.adj.sum(1)).ravel(), 1)
     for _ in range(n_iter):
-        sj = _element_score(X, elements)
+        sj = _element_score(X, elements, ar_scale)
         bad = np.flatnonzero(sj < target)
         if len(bad) == 0:
             break
@@ -1178,11 +1179,11 @@ def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_ite
             sub = elements[allel]
 
             def score(Xt):
-                v = _element_score(Xt, sub)
+                v = _element_score(Xt, sub, ar_scale)
                 return np.where(li >= 0, v[np.maximum(li, 0)], np.inf).min(1)
 
             def n_inv(Xt):  # inverted elements around each node (score <= 0 <=> SJ <= 0)
-                v = _element_score(Xt, sub)
+                v = _element_score(Xt, sub, ar_scale)
                 return ((li >= 0) & (v[np.maximum(li, 0)] <= 0)).sum(1)
             best_val = score(X)
             best_inv = n_inv(X)
@@ -1519,7 +1520,8 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     if method == "project":  # a last guarded pass brings held-back nodes onto the target
         X = project_guarded(X, t.elements, topo, proj, n_steps=2)
     X = optimize_quality(X, t.elements, topo, proj, target=p.optimize_target,
-                         n_iter=p.optimize_iterations)
+                         n_iter=p.optimize_iterations,
+                         ar_scale=SHEET_OPT_AR_SCALE if t.kind == "sheet" else 5.0)
     if _n_inverted(X, t.elements):  # the smoothing never inverts; last passes for leftovers
         n_before = _n_inverted(X, t.elements)
         pr = proj
@@ -1666,6 +1668,7 @@ SHEET_TRIM_DEEP = True
 SHEET_COLUMNS_FOLLOW = True
 SHEET_RIM_BLEND = 0.0
 SHEET_CORNER_ANCHORS = False
+SHEET_OPT_AR_SCALE = 5.0
 
 
 def _sheet_deep_at(sheet: Surface, deep: np.ndarray, p: np.ndarray) -> np.ndarray:
