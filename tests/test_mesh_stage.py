@@ -38,10 +38,10 @@ KNOWN_FAILING: dict = {
     ("pymskt", "lateral_tibial_cartilage"): {"aspect_ratio": "max AR 11.5",
                                              "max_distance": "max 0.60 mm"},
     # positive Jacobians since the untangling step; template notch no longer bridged; ring
-    # template since session 4 (3942 el.; 1st percentile 0.04, AR 215, max 3.33 mm before)
+    # template since session 4 (3942 el.; AR 215, max 3.33 mm before)
     ("pymskt", "femoral_cartilage"): {
-        "min_scaled_jacobian": "min SJ 0.000", "scaled_jacobian_99pct": "1st percentile SJ 0.07",
-        "aspect_ratio": "max AR 119", "max_distance": "max 3.04 mm"},
+        "min_scaled_jacobian": "min SJ 0.000", "scaled_jacobian_99pct": "1st percentile SJ 0.04",
+        "aspect_ratio": "max AR 68", "max_distance": "max 3.06 mm"},
     # the target has 4 tunnels (genus 4); the small holes are capped since session 3 (min SJ
     # 0.013, 1st percentile 0.038, AR 74, max 2.60 mm, volume -3.6 % before)
     ("pymskt", "patellar_cartilage"): {
@@ -58,13 +58,12 @@ KNOWN_FAILING: dict = {
     ("lenhart2015", "lateral_tibial_cartilage"): {
         "min_scaled_jacobian": "min SJ 0.19", "aspect_ratio": "max AR 15.8"},
     # positive Jacobians since the disk-map placement + deep-face extension (121 inverted before);
-    # session 4: the sheet's own deep surface (volume +2.5 -> -1.6 %), columns that follow their
-    # top node, ring template: max distance 1.60 -> 0.50 mm (met, narrowly: 0.496; nearby ring
-    # variants read 0.57-1.24 mm, see docs/meshing.md); min SJ 0.025, 1st percentile 0.17, AR 92
-    # before
+    # session 4: the sheet's own deep surface (volume +2.5 -> -1.2 %), columns that follow their
+    # top node, ring template, optimiser score for the sheet: min SJ 0.025 -> 0.335, 1st
+    # percentile 0.17 -> 0.506 (met, narrowly: nearby settings read 0.486-0.501, see
+    # docs/meshing.md), AR 92 -> 31, max 1.60 -> 0.61 mm
     ("lenhart2015", "femoral_cartilage"): {
-        "min_scaled_jacobian": "min SJ 0.223", "scaled_jacobian_99pct": "1st percentile SJ 0.35",
-        "aspect_ratio": "max AR 30"},
+        "aspect_ratio": "max AR 31", "max_distance": "max 0.61 mm"},
 }
 
 

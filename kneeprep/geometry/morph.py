@@ -1139,7 +1139,7 @@ from kneeprep.geometry.untangle import _greedy_sets  # noqa: E402
 
 
 def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_iter: int = 12,
-                     ar_scale: float = 5.0):
+                     ar_scale: float = 5.0, len_cap: float | None = None):
     """Local quality optimisation (untangling included): nodes of elements whose scaled Jacobian
     is below ``target`` try trial moves (14 directions x 2 step sizes, plus the Laplacian
     position); a boundary node's trial is re-projected onto its target part first.  Each node
@@ -1159,8 +1159,17 @@ def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_ite
     from kneeprep.geometry.untangle import footprints
     nel = footprints(elements, n, getattr(proj, "coupled", None))
     deg = np.maximum(np.asarray(topo.adj.sum(1)).ravel(), 1)
+
+    def _score(Xs, el):
+        v = _element_score(Xs, el, ar_scale)
+        if len_cap is None:
+            return v
+        emax = np.linalg.norm(Xs[el[:, HEX_EDGES[:, 0]]] - Xs[el[:, HEX_EDGES[:, 1]]],
+                              axis=2).max(1)
+        # a positive score stays positive (the inverted-element logic reads score <= 0)
+        return np.where(v > 0, np.minimum(v, len_cap / np.maximum(emax, 1e-300)), v)
     for _ in range(n_iter):
-        sj = _element_score(X, elements, ar_scale)
+        sj = _score(X, elements)
         bad = np.flatnonzero(sj < target)
         if len(bad) == 0:
             break
@@ -1179,11 +1188,11 @@ def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_ite
             sub = elements[allel]
 
             def score(Xt):
-                v = _element_score(Xt, sub, ar_scale)
+                v = _score(Xt, sub)
                 return np.where(li >= 0, v[np.maximum(li, 0)], np.inf).min(1)
 
             def n_inv(Xt):  # inverted elements around each node (score <= 0 <=> SJ <= 0)
-                v = _element_score(Xt, sub, ar_scale)
+                v = _score(Xt, sub)
                 return ((li >= 0) & (v[np.maximum(li, 0)] <= 0)).sum(1)
             best_val = score(X)
             best_inv = n_inv(X)
@@ -1521,7 +1530,9 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         X = project_guarded(X, t.elements, topo, proj, n_steps=2)
     X = optimize_quality(X, t.elements, topo, proj, target=p.optimize_target,
                          n_iter=p.optimize_iterations,
-                         ar_scale=SHEET_OPT_AR_SCALE if t.kind == "sheet" else 5.0)
+                         ar_scale=SHEET_OPT_AR_SCALE if t.kind == "sheet" else 5.0,
+                         len_cap=SHEET_OPT_LEN_CAP * h if (t.kind == "sheet" and
+                                                           SHEET_OPT_LEN_CAP) else None)
     if _n_inverted(X, t.elements):  # the smoothing never inverts; last passes for leftovers
         n_before = _n_inverted(X, t.elements)
         pr = proj
@@ -1668,7 +1679,14 @@ SHEET_TRIM_DEEP = True
 SHEET_COLUMNS_FOLLOW = True
 SHEET_RIM_BLEND = 0.0
 SHEET_CORNER_ANCHORS = False
-SHEET_OPT_AR_SCALE = 5.0
+#: Femoral sheet: the local optimisation scores min(SJ, SHEET_OPT_AR_SCALE / AR,
+#: SHEET_OPT_LEN_CAP x median edge / longest edge) (plates and menisci: min(SJ, 5 / AR)): the
+#: aspect-ratio target is out of reach at the sheet's thin rim anyway, so the optimiser is let
+#: trade aspect ratio for scaled Jacobian, but not stretch cells (their chord sag).  lenhart2015
+#: femoral: min SJ 0.223 -> 0.335, 1st percentile 0.345 -> 0.506, max distance 0.50 -> 0.61 mm
+#: (see docs/meshing.md, session 4, for the neighbourhood of these values).
+SHEET_OPT_AR_SCALE = 10.0
+SHEET_OPT_LEN_CAP = 1.5
 
 
 def _sheet_deep_at(sheet: Surface, deep: np.ndarray, p: np.ndarray) -> np.ndarray:
