@@ -214,3 +214,13 @@ def test_rim_correspondence_blend_and_corner_anchors():
     assert np.allclose(steps2, 1 / 20, atol=1.5 / 400)
     with pytest.raises(ValueError, match="blend"):
         P2.rim_correspondence(rim, loop, blend=1.5)
+
+
+def test_max_edge_of_a_box():
+    """Longest edge of a 1 x 2 x 3 box and of a box with one node pulled out."""
+    x = np.array([[0, 0, 0], [1, 0, 0], [1, 2, 0], [0, 2, 0],
+                  [0, 0, 3], [1, 0, 3], [1, 2, 3], [0, 2, 3]], float)
+    el = np.arange(8)[None]
+    assert M._max_edge(x, el)[0] == pytest.approx(3.0)
+    x2 = x.copy(); x2[6] = [1, 2, 7]   # the vertical edge 2-6 becomes 7 long
+    assert M._max_edge(x2, el)[0] == pytest.approx(7.0)

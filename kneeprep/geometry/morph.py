@@ -1137,6 +1137,28 @@ def _element_score(X, elements, ar_scale: float = 5.0):
 
 from kneeprep.geometry.untangle import _greedy_sets  # noqa: E402
 
+_HEX_EDGES_NB = np.ascontiguousarray(HEX_EDGES, dtype=np.int64)
+
+
+@njit(cache=True)
+def _max_edge_nb(X, el, E):
+    out = np.empty(el.shape[0])
+    for i in range(el.shape[0]):
+        m = 0.0
+        for k in range(E.shape[0]):
+            a = el[i, E[k, 0]]; b = el[i, E[k, 1]]
+            d = ((X[a, 0] - X[b, 0]) ** 2 + (X[a, 1] - X[b, 1]) ** 2
+                 + (X[a, 2] - X[b, 2]) ** 2)
+            if d > m:
+                m = d
+        out[i] = np.sqrt(m)
+    return out
+
+
+def _max_edge(X, el):
+    """Longest of the 12 edges of each hex8 element, (m,) mm."""
+    return _max_edge_nb(X, el, _HEX_EDGES_NB)
+
 
 def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_iter: int = 12,
                      ar_scale: float = 5.0, len_cap: float | None = None):
@@ -1164,8 +1186,8 @@ def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_ite
         v = _element_score(Xs, el, ar_scale)
         if len_cap is None:
             return v
-        emax = np.linalg.norm(Xs[el[:, HEX_EDGES[:, 0]]] - Xs[el[:, HEX_EDGES[:, 1]]],
-                              axis=2).max(1)
+        emax = _max_edge(np.ascontiguousarray(Xs, dtype=float),
+                         np.ascontiguousarray(el, dtype=np.int64))
         # a positive score stays positive (the inverted-element logic reads score <= 0)
         return np.where(v > 0, np.minimum(v, len_cap / np.maximum(emax, 1e-300)), v)
     for _ in range(n_iter):
