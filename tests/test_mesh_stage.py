@@ -40,8 +40,8 @@ KNOWN_FAILING: dict = {
     # positive Jacobians since the untangling step; template notch no longer bridged; ring
     # template since session 4 (3942 el.; AR 215, max 3.33 mm before)
     ("pymskt", "femoral_cartilage"): {
-        "min_scaled_jacobian": "min SJ 0.000", "scaled_jacobian_99pct": "1st percentile SJ 0.04",
-        "aspect_ratio": "max AR 68", "max_distance": "max 3.06 mm"},
+        "min_scaled_jacobian": "min SJ 0.000", "scaled_jacobian_99pct": "1st percentile SJ 0.05",
+        "aspect_ratio": "max AR 72", "max_distance": "max 3.03 mm"},
     # the target has 4 tunnels (genus 4); the small holes are capped since session 3 (min SJ
     # 0.013, 1st percentile 0.038, AR 74, max 2.60 mm, volume -3.6 % before)
     ("pymskt", "patellar_cartilage"): {
@@ -59,11 +59,10 @@ KNOWN_FAILING: dict = {
         "min_scaled_jacobian": "min SJ 0.19", "aspect_ratio": "max AR 15.8"},
     # positive Jacobians since the disk-map placement + deep-face extension (121 inverted before);
     # session 4: the sheet's own deep surface (volume +2.5 -> -1.2 %), columns that follow their
-    # top node, ring template, optimiser score for the sheet: min SJ 0.025 -> 0.335, 1st
-    # percentile 0.17 -> 0.506 (met, narrowly: nearby settings read 0.486-0.501, see
-    # docs/meshing.md), AR 92 -> 31, max 1.60 -> 0.61 mm
+    # top node, ring template, optimiser score and sweeps for the sheet: min SJ 0.025 -> 0.417,
+    # 1st percentile 0.17 -> 0.534, AR 92 -> 30, max 1.60 -> 0.61 mm
     ("lenhart2015", "femoral_cartilage"): {
-        "aspect_ratio": "max AR 31", "max_distance": "max 0.61 mm"},
+        "aspect_ratio": "max AR 30", "max_distance": "max 0.61 mm"},
 }
 
 

@@ -1551,7 +1551,8 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     if method == "project":  # a last guarded pass brings held-back nodes onto the target
         X = project_guarded(X, t.elements, topo, proj, n_steps=2)
     X = optimize_quality(X, t.elements, topo, proj, target=p.optimize_target,
-                         n_iter=p.optimize_iterations,
+                         n_iter=p.optimize_iterations * (SHEET_OPT_SWEEPS_FACTOR
+                                                         if t.kind == "sheet" else 1),
                          ar_scale=SHEET_OPT_AR_SCALE if t.kind == "sheet" else 5.0,
                          len_cap=SHEET_OPT_LEN_CAP * h if (t.kind == "sheet" and
                                                            SHEET_OPT_LEN_CAP) else None)
@@ -1709,6 +1710,10 @@ SHEET_CORNER_ANCHORS = False
 #: (see docs/meshing.md, session 4, for the neighbourhood of these values).
 SHEET_OPT_AR_SCALE = 10.0
 SHEET_OPT_LEN_CAP = 1.5
+#: ... and runs this many times ``optimize_iterations`` sweeps (lenhart2015 femoral with 2 x
+#: 12: min SJ 0.335 -> 0.417, 1st percentile 0.506 -> 0.534, and >= 0.505 for length caps
+#: 1.4-2 h: the 1st percentile target no longer hangs on the cap).
+SHEET_OPT_SWEEPS_FACTOR = 2
 
 
 def _sheet_deep_at(sheet: Surface, deep: np.ndarray, p: np.ndarray) -> np.ndarray:
