@@ -37,10 +37,11 @@ KNOWN_FAILING: dict = {
     # plate targets are capped for the fit (session 3)
     ("pymskt", "lateral_tibial_cartilage"): {"aspect_ratio": "max AR 11.5",
                                              "max_distance": "max 0.60 mm"},
-    # positive Jacobians since the untangling step; template notch no longer bridged (3672 el.)
+    # positive Jacobians since the untangling step; template notch no longer bridged; ring
+    # template since session 4 (3942 el.; AR 215, max 3.33 mm before)
     ("pymskt", "femoral_cartilage"): {
-        "min_scaled_jacobian": "min SJ 0.000", "scaled_jacobian_99pct": "1st percentile SJ 0.04",
-        "aspect_ratio": "max AR 215", "max_distance": "max 3.33 mm"},
+        "min_scaled_jacobian": "min SJ 0.000", "scaled_jacobian_99pct": "1st percentile SJ 0.05",
+        "aspect_ratio": "max AR 72", "max_distance": "max 3.03 mm"},
     # the target has 4 tunnels (genus 4); the small holes are capped since session 3 (min SJ
     # 0.013, 1st percentile 0.038, AR 74, max 2.60 mm, volume -3.6 % before)
     ("pymskt", "patellar_cartilage"): {
@@ -57,13 +58,11 @@ KNOWN_FAILING: dict = {
     ("lenhart2015", "lateral_tibial_cartilage"): {
         "min_scaled_jacobian": "min SJ 0.19", "aspect_ratio": "max AR 15.8"},
     # positive Jacobians since the disk-map placement + deep-face extension (121 inverted before);
-    # volume: +2.5 % since the face fit (the articular face no longer sits 0.06 mm inside the
-    # sheet, the deep face is still 0.04 mm into the bone on average; +0.6 % before, by the two
-    # chord errors cancelling)
+    # session 4: the sheet's own deep surface (volume +2.5 -> -1.2 %), columns that follow their
+    # top node, ring template, optimiser score and sweeps for the sheet: min SJ 0.025 -> 0.417,
+    # 1st percentile 0.17 -> 0.534, AR 92 -> 30, max 1.60 -> 0.61 mm
     ("lenhart2015", "femoral_cartilage"): {
-        "min_scaled_jacobian": "min SJ 0.025", "scaled_jacobian_99pct": "1st percentile SJ 0.17",
-        "aspect_ratio": "max AR 92", "max_distance": "max 1.60 mm",
-        "volume": "volume error +2.5 %"},
+        "aspect_ratio": "max AR 30", "max_distance": "max 0.61 mm"},
 }
 
 

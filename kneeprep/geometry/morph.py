@@ -1145,8 +1145,31 @@ def _element_score(X, elements, ar_scale: float = 5.0):
 
 from kneeprep.geometry.untangle import _greedy_sets  # noqa: E402
 
+_HEX_EDGES_NB = np.ascontiguousarray(HEX_EDGES, dtype=np.int64)
 
-def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_iter: int = 12):
+
+@njit(cache=True)
+def _max_edge_nb(X, el, E):
+    out = np.empty(el.shape[0])
+    for i in range(el.shape[0]):
+        m = 0.0
+        for k in range(E.shape[0]):
+            a = el[i, E[k, 0]]; b = el[i, E[k, 1]]
+            d = ((X[a, 0] - X[b, 0]) ** 2 + (X[a, 1] - X[b, 1]) ** 2
+                 + (X[a, 2] - X[b, 2]) ** 2)
+            if d > m:
+                m = d
+        out[i] = np.sqrt(m)
+    return out
+
+
+def _max_edge(X, el):
+    """Longest of the 12 edges of each hex8 element, (m,) mm."""
+    return _max_edge_nb(X, el, _HEX_EDGES_NB)
+
+
+def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_iter: int = 12,
+                     ar_scale: float = 5.0, len_cap: float | None = None):
     """Local quality optimisation (untangling included): nodes of elements whose scaled Jacobian
     is below ``target`` try trial moves (14 directions x 2 step sizes, plus the Laplacian
     position); a boundary node's trial is re-projected onto its target part first.  Each node
@@ -1166,8 +1189,17 @@ def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_ite
     from kneeprep.geometry.untangle import footprints
     nel = footprints(elements, n, getattr(proj, "coupled", None))
     deg = np.maximum(np.asarray(topo.adj.sum(1)).ravel(), 1)
+
+    def _score(Xs, el):
+        v = _element_score(Xs, el, ar_scale)
+        if len_cap is None:
+            return v
+        emax = _max_edge(np.ascontiguousarray(Xs, dtype=float),
+                         np.ascontiguousarray(el, dtype=np.int64))
+        # a positive score stays positive (the inverted-element logic reads score <= 0)
+        return np.where(v > 0, np.minimum(v, len_cap / np.maximum(emax, 1e-300)), v)
     for _ in range(n_iter):
-        sj = _element_score(X, elements)
+        sj = _score(X, elements)
         bad = np.flatnonzero(sj < target)
         if len(bad) == 0:
             break
@@ -1186,11 +1218,11 @@ def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_ite
             sub = elements[allel]
 
             def score(Xt):
-                v = _element_score(Xt, sub)
+                v = _score(Xt, sub)
                 return np.where(li >= 0, v[np.maximum(li, 0)], np.inf).min(1)
 
             def n_inv(Xt):  # inverted elements around each node (score <= 0 <=> SJ <= 0)
-                v = _element_score(Xt, sub)
+                v = _score(Xt, sub)
                 return ((li >= 0) & (v[np.maximum(li, 0)] <= 0)).sum(1)
             best_val = score(X)
             best_inv = n_inv(X)
@@ -1343,14 +1375,15 @@ def _ray_hits(bone: Surface, o: np.ndarray, d: np.ndarray, d_closest: np.ndarray
     return o[ray] + t[ray, None] * d[ray], ray
 
 
-def sheet_volume(sheet: Surface, bone: Surface) -> float:
-    """Volume [mm^3] between an open articular sheet and the bone: prisms from each sheet
-    triangle to the points where the vertex normals (pointing to the bone) meet the bone
-    Where the ray misses the bone, or the sheet overhangs the end of the bone sheet (no bone
-    under the vertex, :func:`sheet_coverage`), the deep point is the vertex moved down its
-    normal by the thickness extended harmonically from the vertices with a hit (the rule the
-    mesh's deep face follows there)."""
-    import trimesh
+def sheet_deep_points(sheet: Surface, bone: Surface):
+    """The deep point under every vertex of an open articular sheet: where its normal (pointing
+    to the bone) meets the bone; where the ray misses the bone, or the sheet overhangs the end
+    of the bone sheet (no bone under the vertex, :func:`sheet_coverage`), the vertex moved down
+    its normal by the thickness extended harmonically from the vertices with a hit.
+
+    Returns (deep points (nv, 3) mm, hit (nv,) bool: the point is on the bone).  The sheet's
+    triangles over these points are the deep surface that :func:`sheet_volume` measures to and
+    that an open sheet's mesh follows where there is no bone."""
     vn = vertex_normals(sheet.v, sheet.f)
     cov, q, dq = sheet_coverage(sheet, bone)
     if np.mean(((q - sheet.v) * vn).sum(1)) < 0:
@@ -1365,6 +1398,14 @@ def sheet_volume(sheet: Surface, bone: Surface) -> float:
         th = np.zeros(len(sheet.v)); th[ray[ok]] = dist[ok]
         t = _harmonic_extend(_vertex_adjacency(sheet.f, len(sheet.v)), th, known)
         hit[~known] = sheet.v[~known] + t[~known, None] * vn[~known]
+    return hit, known
+
+
+def sheet_volume(sheet: Surface, bone: Surface) -> float:
+    """Volume [mm^3] between an open articular sheet and the bone: prisms from each sheet
+    triangle to its vertices' deep points (:func:`sheet_deep_points`: where the vertex normals
+    meet the bone, else the extended thickness; the rule the mesh's deep face follows there)."""
+    hit, _ = sheet_deep_points(sheet, bone)
     a, b, c = (sheet.v[sheet.f[:, k]] for k in range(3))
     A, B, C = (hit[sheet.f[:, k]] for k in range(3))
     tet = lambda p, q_, r, s: np.einsum("ij,ij->i", q_ - p, np.cross(r - p, s - p)) / 6.0  # noqa
@@ -1471,6 +1512,15 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                 f"{rms_m:.2f} mm against {align_info['rms_mm']:.2f} mm): the template is for "
                 f"the other knee side, or mesh.side ({p.side}) is wrong")
     X = t.nodes @ L.T + tr
+    closed_tgt = None
+    if CLOSED_SHEET_CUT and t.kind == "sheet" and not open_sheet and bsurf is not None:
+        # closed target of the sheet template: mesh its articular part as an open sheet over
+        # its deep part (aligned on the whole closed target above)
+        fl0 = label_target_parts(tgt, X, topo, bsurf, t.kind, p.bone_distance)
+        closed_tgt = tgt
+        tgt, bsurf = cut_closed_sheet(tgt, fl0, topo.parts)
+        open_sheet = True
+        src_mask = topo.member[:, topo.parts.index("articular")]
     times["align_s"] = time.perf_counter() - t1
     h = float(np.median(np.linalg.norm(X[topo.edges[:, 0]] - X[topo.edges[:, 1]], axis=1)))
     # ---- non-rigid
@@ -1495,7 +1545,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     method = p.method if p.method != "auto" else ("project" if t.kind == "meniscus" else "columns")
     if method == "columns":
         cf = _ColumnFit(t, topo, tgt, face_lab, bsurf, open_sheet, p.rim_thickness,
-                        hole_perimeter=HOLE_PERIMETER_H * h)
+                        hole_perimeter=HOLE_PERIMETER_H * h, sheet_deep_all=closed_tgt is not None)
         X = cf.fit(X, n_smooth=p.smooth_iterations, sheet_map=p.sheet_placement == "disk_map" or (
             p.sheet_placement == "auto" and t.kind == "sheet"))
         proj = cf.projector()
@@ -1521,7 +1571,11 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     if method == "project":  # a last guarded pass brings held-back nodes onto the target
         X = project_guarded(X, t.elements, topo, proj, n_steps=2)
     X = optimize_quality(X, t.elements, topo, proj, target=p.optimize_target,
-                         n_iter=p.optimize_iterations)
+                         n_iter=p.optimize_iterations * (SHEET_OPT_SWEEPS_FACTOR
+                                                         if t.kind == "sheet" else 1),
+                         ar_scale=SHEET_OPT_AR_SCALE if t.kind == "sheet" else 5.0,
+                         len_cap=SHEET_OPT_LEN_CAP * h if (t.kind == "sheet" and
+                                                           SHEET_OPT_LEN_CAP) else None)
     if _n_inverted(X, t.elements):  # the smoothing never inverts; last passes for leftovers
         n_before = _n_inverted(X, t.elements)
         pr = proj
@@ -1540,11 +1594,13 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         unt["n_inverted_final_pass_before"] = n_before
         unt["n_inverted_final_pass_after"] = _n_inverted(X, t.elements)
     if p.face_fit_iterations:
-        if open_sheet:
+        if closed_tgt is not None:
+            fs = [(topo.bquads, closed_tgt.closest)]
+        elif open_sheet:
             fs = [(topo.faces["articular"], tgt.closest)]
             dq = topo.faces["deep"]
             if method == "columns":
-                dq = dq[cf.deep_covered_quads()]
+                dq = dq[cf.deep_covered_quads(X)]
             fs.append((dq, bsurf.closest))
         else:
             fs = [(topo.bquads, tgt.closest)]
@@ -1554,9 +1610,14 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     t5 = time.perf_counter()
     q = hex_metrics(X, t.elements)
     sjv = q["scaled_jacobian"]
-    deep_mask = cf.deep_covered_quads() if (method == "columns" and open_sheet) else None
-    dist = boundary_distances(X, topo, tgt, bsurf, open_sheet, deep_mask=deep_mask)
-    if deep_mask is not None and not deep_mask.all():
+    deep_mask = cf.deep_covered_quads(X) if (method == "columns" and open_sheet) else None
+    if closed_tgt is not None:  # cut closed target: measured against the whole closed surface
+        dist = boundary_distances(X, topo, closed_tgt, None, False)
+        dist["closed_target_cut"] = dict(sheet_faces=int(len(tgt.f)), deep_faces=int(len(bsurf.f)),
+                                         deep_faces_extrapolated=int((~deep_mask).sum()))
+    else:
+        dist = boundary_distances(X, topo, tgt, bsurf, open_sheet, deep_mask=deep_mask)
+    if deep_mask is not None and not deep_mask.all() and closed_tgt is None:
         cov_t = sheet_coverage(tgt, bsurf, tgt.centroid)[0]
         tri_a = 0.5 * np.linalg.norm(face_normals(tgt.v, tgt.f, unit=False), axis=1)
         frac = float(tri_a[~cov_t].sum() / tri_a.sum())
@@ -1567,7 +1628,10 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                         f"elements there follows the thickness extended from where the bone "
                         f"is (not measured against the bone)")
     vol_mesh = float(q["volume"].sum())
-    vol_tgt = sheet_volume(tgt, bsurf) if open_sheet else signed_volume(tgt.v, tgt.f)
+    if closed_tgt is not None:
+        vol_tgt = signed_volume(closed_tgt.v, closed_tgt.f)
+    else:
+        vol_tgt = sheet_volume(tgt, bsurf) if open_sheet else signed_volume(tgt.v, tgt.f)
     n_inv = int((q["jacobian"] <= 0).sum())
     quality = dict(
         n_elements=int(len(t.elements)), n_nodes=int(len(X)),
@@ -1598,6 +1662,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     quality["untangle"] = unt
     report = dict(structure=name, template=t.name, method=method, template_side=template.side,
                   mirrored=mirrored, kind=t.kind, target_open_sheet=open_sheet,
+                  closed_target_cut=closed_tgt is not None,
                   target_faces=int(len(tgt.f)), bone_used=bsurf is not None,
                   target_part_area_mm2=part_area, alignment=align_info,
                   sheet_map=getattr(cf, "map_info", None) if method == "columns" else None,
@@ -1645,6 +1710,124 @@ def _morphed_axes(t: HexTemplate, X: np.ndarray) -> np.ndarray:
 #: mean distance over 0.1 mm).  Not for the femoral sheet (1st percentile 0.041 -> 0.027).
 HOLE_PERIMETER_H = 8.0
 PIN_CORNERS = True
+#: Open sheets: a column whose top node has no bone under it ends on the sheet's own deep
+#: surface (sheet_deep_points: the sheet moved down its vertex normals by the thickness
+#: extended over the sheet), the surface the target volume is measured to.  Before (False):
+#: the thickness extended over the template face from the covered columns, down the smoothed
+#: articular normal; lenhart2015 femoral cartilage: those columns were 0.34 mm thicker on
+#: average than the reference there (1202 against 743 mm^3 over the 12.7 % of the sheet with
+#: no bone under it: most of the +2.5 % volume error).  Femoral sheet template only.
+SHEET_DEEP_EXTENSION = True
+#: Femoral sheet: the rim sliver left out (thinner than rim_thickness) is judged by the thickness
+#: down to the sheet's deep surface (sheet_deep_points), not by the distance to the closest bone
+#: point: past the end of a bone sheet that distance is to the bone's edge, which cut false thin
+#: bays into the lenhart2015 sheet (upper trochlea, medial and lateral, and a hole in the groove).
+SHEET_TRIM_DEEP = True
+SHEET_COLUMNS_FOLLOW = True
+SHEET_RIM_BLEND = 0.0
+SHEET_CORNER_ANCHORS = False
+#: Femoral sheet: the local optimisation scores min(SJ, SHEET_OPT_AR_SCALE / AR,
+#: SHEET_OPT_LEN_CAP x median edge / longest edge) (plates and menisci: min(SJ, 5 / AR)): the
+#: aspect-ratio target is out of reach at the sheet's thin rim anyway, so the optimiser is let
+#: trade aspect ratio for scaled Jacobian, but not stretch cells (their chord sag).  lenhart2015
+#: femoral: min SJ 0.223 -> 0.335, 1st percentile 0.345 -> 0.506, max distance 0.50 -> 0.61 mm
+#: (see docs/meshing.md, session 4, for the neighbourhood of these values).
+SHEET_OPT_AR_SCALE = 10.0
+SHEET_OPT_LEN_CAP = 1.5
+#: ... and runs this many times ``optimize_iterations`` sweeps (lenhart2015 femoral with 2 x
+#: 12: min SJ 0.335 -> 0.417, 1st percentile 0.506 -> 0.534, and >= 0.505 for length caps
+#: 1.4-2 h: the 1st percentile target no longer hangs on the cap).
+SHEET_OPT_SWEEPS_FACTOR = 2
+
+
+def _sheet_deep_at(sheet: Surface, deep: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Points (k, 3) of the deep surface (the sheet's triangles over ``deep`` (nv, 3)) under the
+    points p (k, 3): the closest sheet point's barycentric coordinates applied to the deep
+    vertices."""
+    q, _, fi = sheet.closest(p)
+    a, b, c = (sheet.v[sheet.f[fi, k]] for k in range(3))
+    lam = _barycentric(q, a, b, c)
+    return np.einsum("pk,pkd->pd", lam, deep[sheet.f[fi]])
+
+
+def _barycentric(q, a, b, c):
+    """(k, 3) barycentric coordinates of points q in triangles (a, b, c) (each (k, 3)),
+    clamped to the triangle."""
+    v0, v1, v2 = b - a, c - a, q - a
+    d00 = (v0 * v0).sum(1); d01 = (v0 * v1).sum(1); d11 = (v1 * v1).sum(1)
+    d20 = (v2 * v0).sum(1); d21 = (v2 * v1).sum(1)
+    den = np.where(np.abs(d00 * d11 - d01 ** 2) > 1e-300, d00 * d11 - d01 ** 2, 1e-300)
+    l1 = (d11 * d20 - d01 * d21) / den; l2 = (d00 * d21 - d01 * d20) / den
+    lam = np.clip(np.column_stack([1 - l1 - l2, l1, l2]), 0.0, None)
+    return lam / np.maximum(lam.sum(1, keepdims=True), 1e-300)
+
+
+#: A closed target of the femoral sheet template (a label map's cartilage) is cut into its
+#: articular part (the sheet) and its deep part (in place of the bone) and then meshed like an
+#: open articular sheet (disk map; every column ends on the sheet's deep surface, which is the
+#: deep part where the sheet's normals meet it), the face fit against the whole closed target;
+#: distances and volume are measured against the closed target.  Off: pyMSKT femoral min SJ
+#: 0.000 -> 0.100, 1st percentile 0.041 -> 0.158, AR 215 -> 43, but max distance 3.33 -> 3.35 mm
+#: (the mesh bridges the bay inside the target's trochlear hook), mean distance 0.070 -> 0.094
+#: mm, volume -0.1 -> -0.3 %: the same four targets missed (docs/meshing.md, session 4).
+CLOSED_SHEET_CUT = False
+
+
+def _clean_sheet(s: Surface, n_iter: int = 10) -> Surface:
+    """The largest edge-connected piece of a triangle sheet without bow-tie vertices (a vertex
+    on more than two boundary edges, where two parts of a label map's face touch at a point):
+    faces at such vertices are dropped (few) until none is left."""
+    for _ in range(n_iter):
+        s = _largest_piece(s)
+        be = s.boundary_edges()
+        deg = np.bincount(be.ravel(), minlength=len(s.v))
+        bad = deg > 2
+        if not bad.any():
+            break
+        s = s.subset(~bad[s.f].any(1))
+    return s
+
+
+#: Femoral sheet: the part of the (trimmed) articular sheet the top face is mapped onto is its
+#: morphological opening with this radius [mm] (0 = off): peninsulas narrower than 2 x radius
+#: (a label map's hooks and tongues at the trochlea) are left out, bays are kept, so the
+#: structured rim follows a smoother outline.
+SHEET_OPENING_RADIUS = 0.0
+
+
+def sheet_opening(s: Surface, radius: float) -> Surface:
+    """Morphological opening of a triangle sheet (faces by centroid, Euclidean distances): the
+    faces within ``radius`` [mm] of a face at least ``radius`` from the sheet's boundary; the
+    largest clean piece of it (:func:`_clean_sheet`).  Returns the sheet unchanged when the
+    opening would keep less than half of its faces."""
+    if radius <= 0:
+        return s
+    be = s.boundary_edges()
+    rim = Polyline(s.v[be[:, 0]], s.v[be[:, 1]])
+    d = rim.closest(s.centroid)[1]
+    core = d >= radius
+    if core.sum() < 0.5 * len(s.f):
+        return s
+    dk = cKDTree(s.centroid[core]).query(s.centroid, distance_upper_bound=radius * 1.0001)[0]
+    keep = np.isfinite(dk)
+    out = _clean_sheet(s.subset(keep))
+    return out if len(out.f) >= 0.5 * len(s.f) else s
+
+
+def cut_closed_sheet(tgt: Surface, face_lab: np.ndarray, parts) -> tuple[Surface, Surface]:
+    """The articular sheet and the deep surface of a closed cartilage target whose faces are
+    labelled (``face_lab`` (m,) index into ``parts``: articular / deep / side): the articular
+    faces' largest clean piece (:func:`_clean_sheet`) and the deep faces' largest piece.
+    Raises MeshError when either is too small (fewer than 20 faces)."""
+    ia, idp = parts.index("articular"), parts.index("deep")
+    if (face_lab == ia).sum() < 20 or (face_lab == idp).sum() < 20:
+        raise MeshError("closed sheet target: articular or deep part not found (fewer than 20 "
+                        "faces)")
+    sheet = _clean_sheet(tgt.subset(face_lab == ia))
+    deep = _largest_piece(tgt.subset(face_lab == idp))
+    if len(sheet.f) < 20:
+        raise MeshError("closed sheet target: the articular part has no clean piece")
+    return sheet, deep
 TOP_BOTTOM = {"plate": ("articular", "deep"), "sheet": ("articular", "deep"),
               "meniscus": ("superior", "inferior")}
 
@@ -1674,8 +1857,10 @@ class _ColumnFit:
     below each top node, inner layers by linear interpolation, side nodes on the side parts."""
 
     def __init__(self, t: HexTemplate, topo: _Topo, tgt: Surface, face_lab, bone, open_sheet,
-                 rim_thickness: float = 0.0, hole_perimeter: float = 0.0):  # noqa: C901
+                 rim_thickness: float = 0.0, hole_perimeter: float = 0.0,
+                 sheet_deep_all: bool = False):  # noqa: C901
         self.t = t; self.topo = topo
+        self.sheet_deep_all = sheet_deep_all  # open sheets: every column on the sheet's deep surface
         top, bot = TOP_BOTTOM[t.kind]
         P = topo.parts
         it, ib = P.index(top), P.index(bot)
@@ -1720,13 +1905,25 @@ class _ColumnFit:
         self.pinned = rim & (nq == 1) & PIN_CORNERS
         self.top_surf = tgt.subset(face_lab == it) if (face_lab == it).any() else tgt
         if open_sheet:
+            # the femoral sheet only (the open plates keep the extension over the template face:
+            # lenhart2015 medial tibial min SJ 0.303 -> 0.082 with the sheet's own deep surface)
+            use = SHEET_DEEP_EXTENSION and t.kind == "sheet"
+            self.sheet = tgt if use else None
+            self.sheet_deep = sheet_deep_points(tgt, bone)[0] if use else None
             top_s = tgt
             if rim_thickness > 0:
-                # leave out the rim sliver thinner than rim_thickness (sheet-to-bone distance)
-                th = bone.closest(tgt.centroid)[1]
+                # leave out the rim sliver thinner than rim_thickness (sheet-to-bone distance;
+                # femoral sheet: the thickness down to the sheet's deep surface, see
+                # SHEET_TRIM_DEEP)
+                if use and SHEET_TRIM_DEEP:
+                    th = np.linalg.norm(tgt.v - self.sheet_deep, axis=1)[tgt.f].mean(1)
+                else:
+                    th = bone.closest(tgt.centroid)[1]
                 keep = th >= rim_thickness
                 if keep.sum() > 0.5 * len(keep):
                     top_s = _largest_piece(tgt.subset(keep))
+            if t.kind == "sheet" and SHEET_OPENING_RADIUS > 0:
+                top_s = sheet_opening(top_s, SHEET_OPENING_RADIUS)
             self.top_surf = top_s
             be = top_s.boundary_edges()
             self.top_rim = Polyline(top_s.v[be[:, 0]], top_s.v[be[:, 1]])
@@ -1734,6 +1931,7 @@ class _ColumnFit:
             self.bot_rim = None
             self.side_surf = None
         else:
+            self.sheet = None
             ee, fa, fb = _face_edges(tgt.f)
             la, lb = face_lab[fa], face_lab[fb]
             sideset = np.isin(la, side), np.isin(lb, side)
@@ -1798,8 +1996,10 @@ class _ColumnFit:
             # open sheet: top face placed by a disk parametrisation of the sheet
             from kneeprep.geometry.param2d import map_face_onto_sheet
             top = TOP_BOTTOM[self.t.kind][0]
-            Y, self.map_info = map_face_onto_sheet(self.top_surf.v, self.top_surf.f, X,
-                                                   self.topo.faces[top])
+            Y, self.map_info = map_face_onto_sheet(
+                self.top_surf.v, self.top_surf.f, X, self.topo.faces[top],
+                rim_blend=SHEET_RIM_BLEND if self.t.kind == "sheet" else 0.0,
+                corner_anchors=SHEET_CORNER_ANCHORS and self.t.kind == "sheet")
             P = Y[T]
         else:
             P = self._slide(X[T], self.top_surf, self.top_rim.closest, n_smooth, omega)
@@ -1822,10 +2022,19 @@ class _ColumnFit:
         self._X_fit = X.copy()
         return X
 
-    def deep_covered_quads(self) -> np.ndarray:
-        """(k,) bool per bottom-face quad: all its nodes have the bone under them."""
+    def _follow(self) -> bool:
+        """Every column's deep node follows its top node (femoral sheet, SHEET_COLUMNS_FOLLOW)."""
+        return bool(SHEET_COLUMNS_FOLLOW and getattr(self, "sheet", None) is not None
+                    and self.bot_rim is None and self.cols.shape[1] > 2)
+
+    def deep_covered_quads(self, X=None) -> np.ndarray:
+        """(k,) bool per bottom-face quad: all its nodes have the bone under them (their top
+        nodes at the fit; when every column follows its top node, at the positions X)."""
         bot = TOP_BOTTOM[self.t.kind][1]
-        un = np.zeros(self.topo.n, bool); un[self.cols[self.uncovered, 0]] = True
+        unc = self.uncovered
+        if X is not None and self._follow():
+            unc = ~sheet_coverage(self.sheet, self.bot_surf, X[self.cols[:, -1]])[0]
+        un = np.zeros(self.topo.n, bool); un[self.cols[unc, 0]] = True
         return ~un[self.topo.faces[bot]].any(1)
 
     def _deep_open(self, X, P):
@@ -1847,11 +2056,20 @@ class _ColumnFit:
                                                                     1e-300)
         cov = (d < 1e-6) | (cosb > 0.9)
         self.uncovered = ~cov
+        if (self.sheet_deep_all or self._follow()) and self.sheet is not None:
+            return _sheet_deep_at(self.sheet, self.sheet_deep, P)
         if cov.all():
             return q
         if not cov.any():
             raise MeshError(f"{self.t.name}: the bone surface lies under none of the articular "
                             f"sheet's nodes (wrong bone surface?)")
+        if SHEET_DEEP_EXTENSION and self.sheet is not None:
+            # the deep point of the sheet under the node (sheet_deep_points: the thickness
+            # extended over the sheet from where its normals meet the bone): the same deep
+            # surface the target volume (sheet_volume) is measured to
+            out = q.copy()
+            out[~cov] = _sheet_deep_at(self.sheet, self.sheet_deep, P[~cov])
+            return out
         t = _harmonic_extend(self.A_top, d, cov)
         return np.where(cov[:, None], q, P - t[:, None] * nn)
 
@@ -1876,17 +2094,28 @@ class _ColumnFit:
             joined = Surface(V, F)
             g["bottom"] = (B[~rim], joined.closest)
             g["bottom_rim"] = (B[rim], joined.closest)
+        if self.sheet_deep_all and self.sheet is not None:
+            ds_ = Surface(self.sheet_deep, self.sheet.f)
+            g["bottom"] = (B[~rim], ds_.closest)
+            g["bottom_rim"] = (B[rim], ds_.closest)
         if self.side_surf is not None and self.project_side and self.cols.shape[1] > 2:
             g["side"] = (self.cols[rim, 1:-1].ravel(), self.side_surf.closest)
         pr = _Projector.__new__(_Projector)
         pr.topo = self.topo; pr.groups = g; pr.open_sheet = self.bot_rim is None
         if "side" not in g and self.cols.shape[1] > 2:
             # side nodes stay on the straight line between their rim column's ends
-            rc = self.cols[rim]
+            follow = self._follow()
+            rc = self.cols if follow else self.cols[rim]
             nl = rc.shape[1] - 1
             fr = (np.arange(1, nl) / nl)[None, :, None]
 
-            if self.bot_rim is None:
+            if follow:
+                # femoral sheet: every column's deep node is the sheet's deep point under its
+                # top node (SHEET_COLUMNS_FOLLOW)
+                g.pop("bottom"); g.pop("bottom_rim")
+                sh, dp = self.sheet, self.sheet_deep
+                fns = [(np.arange(len(rc)), lambda x: (_sheet_deep_at(sh, dp, x),))]
+            elif self.bot_rim is None:
                 # open sheet: a rim column's deep node stays under its top node (on the bone,
                 # or on the joined deep face past the bone's end), so the side faces do not
                 # lean in as the deep rim would shrink under smoothing
