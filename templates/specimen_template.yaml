@@ -330,6 +330,26 @@ mesh:
   # How far [mm] a tunnel's plug reaches past its edge into the full-thickness plate.
   tunnel_margin: 1.0
 
+  # Closed plate targets: the rim nodes of the articular and deep faces are placed on a clean rim
+  # curve (the part boundary's longest closed walk, necks narrower than rim_neck cut, zigzag
+  # smoothed over rim_sigma) by an order-keeping arc-length correspondence
+  # (kneeprep.geometry.rimline), instead of closest-point sliding along the raw rim line;
+  # 'rim_line' in the report gives the rim line left uncovered either way.
+  rim_follow: false
+
+  # rim_follow: where the rim curve comes back within this distance [mm] of itself after more than
+  # 3 x as much arc (a crack, a pinched hole, a lobe narrower than this), the detour is cut off; 0
+  # = no cut.
+  rim_neck: 1.0
+
+  # rim_follow: Gaussian smoothing width [mm of arc] of the rim curve (the label zigzag); 0 =
+  # none.
+  rim_sigma: 0.5
+
+  # rim_follow: sweeps of 1-D diffusion of the rim nodes' arc-length parameters toward even
+  # spacing along the curve (0 = order-keeping correspondence only).
+  rim_even: 20
+
   # Quality target: min scaled Jacobian.
   min_scaled_jacobian: 0.3
 

@@ -104,6 +104,22 @@ class MeshParams(BaseModel):
                                    "plate target for the fit).")
     tunnel_margin: float = Field(1.0, ge=0, description="How far [mm] a tunnel's plug reaches "
                                  "past its edge into the full-thickness plate.")
+    rim_follow: bool = Field(False, description="Closed plate targets: the rim nodes of the "
+                             "articular and deep faces are placed on a clean rim curve (the "
+                             "part boundary's longest closed walk, necks narrower than rim_neck "
+                             "cut, zigzag smoothed over rim_sigma) by an order-keeping "
+                             "arc-length correspondence (kneeprep.geometry.rimline), instead of "
+                             "closest-point sliding along the raw rim line; 'rim_line' in the "
+                             "report gives the rim line left uncovered either way.")
+    rim_neck: float = Field(1.0, ge=0, description="rim_follow: where the rim curve comes back "
+                            "within this distance [mm] of itself after more than 3 x as much "
+                            "arc (a crack, a pinched hole, a lobe narrower than this), the "
+                            "detour is cut off; 0 = no cut.")
+    rim_sigma: float = Field(0.5, ge=0, description="rim_follow: Gaussian smoothing width [mm of "
+                             "arc] of the rim curve (the label zigzag); 0 = none.")
+    rim_even: int = Field(20, ge=0, description="rim_follow: sweeps of 1-D diffusion of the rim "
+                          "nodes' arc-length parameters toward even spacing along the curve "
+                          "(0 = order-keeping correspondence only).")
     min_scaled_jacobian: float = Field(0.3, description="Quality target: min scaled Jacobian.")
     scaled_jacobian_p1: float = Field(0.5, description="Quality target: scaled Jacobian of 99 % "
                                       "of the elements.")

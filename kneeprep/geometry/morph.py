@@ -1487,7 +1487,9 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     method = p.method if p.method != "auto" else ("project" if t.kind == "meniscus" else "columns")
     if method == "columns":
         cf = _ColumnFit(t, topo, tgt, face_lab, bsurf, open_sheet, p.rim_thickness,
-                        hole_perimeter=HOLE_PERIMETER_H * h)
+                        hole_perimeter=HOLE_PERIMETER_H * h,
+                        rim_follow=dict(neck=p.rim_neck, sigma=p.rim_sigma, n_even=p.rim_even)
+                        if p.rim_follow else None)
         X = cf.fit(X, n_smooth=p.smooth_iterations, sheet_map=p.sheet_placement == "disk_map" or (
             p.sheet_placement == "auto" and t.kind == "sheet"))
         proj = cf.projector()
@@ -1591,6 +1593,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                   holes_capped=dict(getattr(cf, "holes_capped", {})) if method == "columns"
                   else {},
                   target_repair=repair.info if repair is not None else None,
+                  rim_line=cf.rim_report(X) if method == "columns" else None,
                   quality=quality,
                   distance_mm=dist, volume_mesh_mm3=vol_mesh, volume_target_mm3=vol_tgt,
                   volume_error=vol_mesh / vol_tgt - 1, checks=checks,
@@ -1661,8 +1664,10 @@ class _ColumnFit:
     below each top node, inner layers by linear interpolation, side nodes on the side parts."""
 
     def __init__(self, t: HexTemplate, topo: _Topo, tgt: Surface, face_lab, bone, open_sheet,
-                 rim_thickness: float = 0.0, hole_perimeter: float = 0.0):  # noqa: C901
+                 rim_thickness: float = 0.0, hole_perimeter: float = 0.0,
+                 rim_follow: dict | None = None):  # noqa: C901
         self.t = t; self.topo = topo
+        self.rim_loops = {}; self.rim_edges = {}; self.rim_info = None
         top, bot = TOP_BOTTOM[t.kind]
         P = topo.parts
         it, ib = P.index(top), P.index(bot)
@@ -1752,13 +1757,52 @@ class _ColumnFit:
                     self.bot_surf, self.bot_rim = capped, rim_pl
             ms = np.isin(face_lab, side)
             self.side_surf = tgt.subset(ms) if ms.sum() >= 3 else None
+            if t.kind == "plate":  # raw rim lines (report); clean rim curves (rim_follow)
+                self.rim_edges = {"top": ee[mt], "bottom": ee[mb]}
+                self.tgt_v = tgt.v
+                if rim_follow is not None:
+                    self._rim_follow(tgt, tq, pos, rim_follow)
 
-    def _slide(self, P, surf, rim_fn, n_smooth, omega):
-        """Project a face's nodes (rim nodes onto rim_fn) and smooth them on the surface."""
+    def _rim_follow(self, tgt, tq, pos, opts):
+        """Clean rim curves of a closed plate (kneeprep.geometry.rimline) become the rim
+        projectors; the rim nodes' cyclic order is kept for their placement in fit()."""
+        from kneeprep.geometry.param2d import boundary_loop
+        from kneeprep.geometry.rimline import plate_rim_loops
+        order = pos[boundary_loop(tq, self.topo.X0)]
+        if len(order) != self.rim_col.sum() or not self.rim_col[order].all():
+            return  # rim columns are not the top face's boundary loop: keep the sliding
+        self.rim_order = order
+        self.rim_n_even = int(opts.get("n_even", 0))
+        self.rim_loops, info = plate_rim_loops(tgt, self.rim_edges, opts["neck"], opts["sigma"])
+        self.top_rim, self.bot_rim = self.rim_loops["top"], self.rim_loops["bottom"]
+        self.rim_info = dict(loops=info)
+
+    def rim_report(self, X) -> dict | None:
+        """Raw rim line lengths and the part more than 2 mm from every rim node (closed plates)."""
+        if not self.rim_edges:
+            return None
+        from kneeprep.geometry.rimline import rim_line_report
+        rim = self.rim_col
+        out = rim_line_report(self.tgt_v, self.rim_edges, {"top": X[self.cols[rim, -1]],
+                                                           "bottom": X[self.cols[rim, 0]]})
+        if self.rim_info is not None:
+            out["rim_follow"] = self.rim_info
+        return out
+
+    def _slide(self, P, surf, rim_fn, n_smooth, omega, loop=None):
+        """Project a face's nodes (rim nodes onto rim_fn) and smooth them on the surface
+        (``loop``: rim nodes placed on that RimLoop in their cyclic order, then held)."""
         rim = self.rim_col
         P = P.copy()
         P[~rim] = surf.closest(P[~rim])[0]
-        if rim_fn is None:  # rim nodes stay where they are
+        if loop is not None:
+            from kneeprep.geometry.rimline import place_on_loop
+            o = self.rim_order
+            P[o], _, inf = place_on_loop(P[o], loop, self.rim_n_even)
+            self.rim_info.setdefault("placement", []).append(inf)
+            rim_fn = lambda x: (x,)  # noqa: E731  (held: only the face nodes slide)
+            move = ~rim
+        elif rim_fn is None:  # rim nodes stay where they are
             move = ~rim
             rim_fn = lambda x: (x,)  # noqa: E731
         else:
@@ -1789,14 +1833,16 @@ class _ColumnFit:
                                                    self.topo.faces[top])
             P = Y[T]
         else:
-            P = self._slide(X[T], self.top_surf, self.top_rim.closest, n_smooth, omega)
+            P = self._slide(X[T], self.top_surf, self.top_rim.closest, n_smooth, omega,
+                            loop=self.rim_loops.get("top"))
         X[T] = P
         B = self.cols[:, 0]
         # start each bottom node below its top node, then smooth it on the bottom surface
         B0 = self.bot_surf.closest(P)[0]
         self.uncovered = np.zeros(len(T), bool)
         if self.bot_rim is not None:
-            Bp = self._slide(B0, self.bot_surf, self.bot_rim.closest, max(5, n_smooth // 2), omega)
+            Bp = self._slide(B0, self.bot_surf, self.bot_rim.closest, max(5, n_smooth // 2), omega,
+                             loop=self.rim_loops.get("bottom"))
         else:  # bone under an open sheet: every column drops onto the bone where there is bone
             Bp = self._deep_open(X, P)
         X[B] = Bp
