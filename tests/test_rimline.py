@@ -128,3 +128,42 @@ def test_rim_miss_straight_line():
     nodes = np.array([[0.0, 0, 0], [10.0, 0, 0]])
     assert rim_miss(a, b, nodes, dist=2.0, ds=0.01) == pytest.approx(6.0, abs=0.02)
     assert rim_miss(a, b, np.array([[5.0, 0, 0]]), dist=6.0) == 0.0
+
+
+
+def _template_plate():
+    """The medial tibial template's own boundary as a closed target (mm, template frame)."""
+    from kneeprep.geometry.templates import face_nodes, load_template
+    t = load_template("medial_tibial_cartilage")
+    q = np.concatenate([face_nodes(t.elements, t.surfaces[p]) for p in t.face_parts])
+    f = np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+    used, inv = np.unique(f, return_inverse=True)
+    v = t.nodes[used]; f = inv.reshape(-1, 3)
+    if np.einsum("ij,ij->i", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum() < 0:
+        f = f[:, ::-1]
+    return t, v, f
+
+
+@pytest.mark.slow
+def test_rim_follow_on_the_template_plate():
+    """``rim_follow`` on a plate target that is the template's own shape: the rim curves are
+    the rim (no neck cut; the clean curve as long as the raw rim within the smoothing's chord
+    loss), every top rim node is an anchor of the correspondence, no rim line is left more
+    than 2 mm from the rim nodes, nothing inverts, and the mesh boundary is within the issue's distance targets."""
+    from kneeprep.geometry.mesh_params import MeshParams
+    from kneeprep.geometry.morph import morph_template
+    from kneeprep.model.model import TriSurface
+    t, v, f = _template_plate()
+    res = morph_template(t, TriSurface(v, f), None, MeshParams(frame="opensim", rim_follow=True))
+    r = res.report
+    rl = r["rim_line"]
+    assert r["quality"]["n_inverted"] == 0
+    for face in ("top", "bottom"):
+        lp = rl["rim_follow"]["loops"][face]
+        assert lp["cut_mm"] == []
+        assert lp["length_mm"] == pytest.approx(lp["raw_length_mm"], rel=0.03)
+        assert rl[face]["missed_mm"] == 0.0
+    top = rl["rim_follow"]["placement"][0]
+    assert top["n_anchors"] == top["n_rim"] == 72
+    dm = r["distance_mm"]["mesh_to_target"]
+    assert dm["mean"] <= 0.1 and dm["max"] <= 0.5, dm

@@ -1773,6 +1773,10 @@ class _ColumnFit:
             return  # rim columns are not the top face's boundary loop: keep the sliding
         self.rim_order = order
         self.rim_n_even = int(opts.get("n_even", 0))
+        # deep rim nodes: the correspondence of the top rim nodes' closest deep points only, so
+        # each rim column stays under its top node (evening the deep loop apart from the top
+        # one leans the columns)
+        self.rim_n_even_bottom = int(opts.get("n_even_bottom", 0))
         self.rim_loops, info = plate_rim_loops(tgt, self.rim_edges, opts["neck"], opts["sigma"])
         self.top_rim, self.bot_rim = self.rim_loops["top"], self.rim_loops["bottom"]
         self.rim_info = dict(loops=info)
@@ -1789,16 +1793,17 @@ class _ColumnFit:
             out["rim_follow"] = self.rim_info
         return out
 
-    def _slide(self, P, surf, rim_fn, n_smooth, omega, loop=None):
+    def _slide(self, P, surf, rim_fn, n_smooth, omega, loop=None, n_even=0):
         """Project a face's nodes (rim nodes onto rim_fn) and smooth them on the surface
-        (``loop``: rim nodes placed on that RimLoop in their cyclic order, then held)."""
+        (``loop``: rim nodes placed on that RimLoop in their cyclic order, ``n_even`` sweeps of
+        arc-length evening, then held)."""
         rim = self.rim_col
         P = P.copy()
         P[~rim] = surf.closest(P[~rim])[0]
         if loop is not None:
             from kneeprep.geometry.rimline import place_on_loop
             o = self.rim_order
-            P[o], _, inf = place_on_loop(P[o], loop, self.rim_n_even)
+            P[o], _, inf = place_on_loop(P[o], loop, n_even)
             self.rim_info.setdefault("placement", []).append(inf)
             rim_fn = lambda x: (x,)  # noqa: E731  (held: only the face nodes slide)
             move = ~rim
@@ -1834,7 +1839,7 @@ class _ColumnFit:
             P = Y[T]
         else:
             P = self._slide(X[T], self.top_surf, self.top_rim.closest, n_smooth, omega,
-                            loop=self.rim_loops.get("top"))
+                            loop=self.rim_loops.get("top"), n_even=getattr(self, "rim_n_even", 0))
         X[T] = P
         B = self.cols[:, 0]
         # start each bottom node below its top node, then smooth it on the bottom surface
@@ -1842,7 +1847,8 @@ class _ColumnFit:
         self.uncovered = np.zeros(len(T), bool)
         if self.bot_rim is not None:
             Bp = self._slide(B0, self.bot_surf, self.bot_rim.closest, max(5, n_smooth // 2), omega,
-                             loop=self.rim_loops.get("bottom"))
+                             loop=self.rim_loops.get("bottom"),
+                             n_even=getattr(self, "rim_n_even_bottom", 0))
         else:  # bone under an open sheet: every column drops onto the bone where there is bone
             Bp = self._deep_open(X, P)
         X[B] = Bp
