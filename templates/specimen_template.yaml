@@ -334,7 +334,9 @@ mesh:
   # curve (the part boundary's longest closed walk, necks narrower than rim_neck cut, zigzag
   # smoothed over rim_sigma) by an order-keeping arc-length correspondence
   # (kneeprep.geometry.rimline), instead of closest-point sliding along the raw rim line;
-  # 'rim_line' in the report gives the rim line left uncovered either way.
+  # 'rim_line' in the report gives the rim line left uncovered either way.  Off: on the seven
+  # closed plate meshes measured it covers more rim but meets fewer targets and inverts sample
+  # patellar elements (docs/meshing.md).
   rim_follow: false
 
   # rim_follow: where the rim curve comes back within this distance [mm] of itself after more than

@@ -110,7 +110,10 @@ class MeshParams(BaseModel):
                              "cut, zigzag smoothed over rim_sigma) by an order-keeping "
                              "arc-length correspondence (kneeprep.geometry.rimline), instead of "
                              "closest-point sliding along the raw rim line; 'rim_line' in the "
-                             "report gives the rim line left uncovered either way.")
+                             "report gives the rim line left uncovered either way.  Off: on the "
+                             "seven closed plate meshes measured it covers more rim but meets "
+                             "fewer targets and inverts sample patellar elements "
+                             "(docs/meshing.md).")
     rim_neck: float = Field(1.0, ge=0, description="rim_follow: where the rim curve comes back "
                             "within this distance [mm] of itself after more than 3 x as much "
                             "arc (a crack, a pinched hole, a lobe narrower than this), the "
