@@ -34,9 +34,9 @@ KNOWN_FAILING: dict = {
     # volume -3.4 % before)
     ("pymskt", "medial_meniscus"): {"aspect_ratio": "max AR 10.2", "max_distance": "max 0.91 mm"},
     # min SJ 0.298 -> 0.314 and 1st percentile 0.454 -> 0.503 since the small holes of closed
-    # plate targets are capped for the fit (session 3)
-    ("pymskt", "lateral_tibial_cartilage"): {"aspect_ratio": "max AR 11.5",
-                                             "max_distance": "max 0.60 mm"},
+    # plate targets are capped for the fit (session 3); AR 11.5 -> 7.8 (met), max 0.60 ->
+    # 0.53 mm since the articular rim nodes follow the rim curve (rim_follow auto, session 4)
+    ("pymskt", "lateral_tibial_cartilage"): {"max_distance": "max 0.53 mm"},
     # positive Jacobians since the untangling step; template notch no longer bridged (3672 el.)
     ("pymskt", "femoral_cartilage"): {
         "min_scaled_jacobian": "min SJ 0.000", "scaled_jacobian_99pct": "1st percentile SJ 0.04",

@@ -154,14 +154,16 @@ def test_rim_follow_on_the_template_plate():
     from kneeprep.geometry.morph import morph_template
     from kneeprep.model.model import TriSurface
     t, v, f = _template_plate()
-    res = morph_template(t, TriSurface(v, f), None, MeshParams(frame="opensim", rim_follow=True))
+    res = morph_template(t, TriSurface(v, f), None,
+                         MeshParams(frame="opensim", rim_follow="always"))
     r = res.report
     rl = r["rim_line"]
     assert r["quality"]["n_inverted"] == 0
+    assert list(rl["rim_follow"]["loops"]) == ["top"]  # the deep rim slides (rim_follow_deep)
+    lp = rl["rim_follow"]["loops"]["top"]
+    assert lp["cut_mm"] == []
+    assert lp["length_mm"] == pytest.approx(lp["raw_length_mm"], rel=0.03)
     for face in ("top", "bottom"):
-        lp = rl["rim_follow"]["loops"][face]
-        assert lp["cut_mm"] == []
-        assert lp["length_mm"] == pytest.approx(lp["raw_length_mm"], rel=0.03)
         assert rl[face]["missed_mm"] == 0.0
     top = rl["rim_follow"]["placement"][0]
     assert top["n_anchors"] == top["n_rim"] == 72

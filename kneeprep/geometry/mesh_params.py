@@ -104,16 +104,18 @@ class MeshParams(BaseModel):
                                    "plate target for the fit).")
     tunnel_margin: float = Field(1.0, ge=0, description="How far [mm] a tunnel's plug reaches "
                                  "past its edge into the full-thickness plate.")
-    rim_follow: bool = Field(False, description="Closed plate targets: the rim nodes of the "
-                             "articular and deep faces are placed on a clean rim curve (the "
-                             "part boundary's longest closed walk, necks narrower than rim_neck "
-                             "cut, zigzag smoothed over rim_sigma) by an order-keeping "
-                             "arc-length correspondence (kneeprep.geometry.rimline), instead of "
-                             "closest-point sliding along the raw rim line; 'rim_line' in the "
-                             "report gives the rim line left uncovered either way.  Off: on the "
-                             "seven closed plate meshes measured it covers more rim but meets "
-                             "fewer targets and inverts sample patellar elements "
-                             "(docs/meshing.md).")
+    rim_follow: Literal["auto", "always", "never"] = Field(
+        "auto", description="Closed plate targets: the articular rim nodes are placed on a clean "
+        "rim curve (the articular/side boundary's longest closed walk, necks narrower than "
+        "rim_neck cut, zigzag smoothed over rim_sigma) by an order-keeping arc-length "
+        "correspondence (kneeprep.geometry.rimline) instead of closest-point sliding along the "
+        "raw rim line, so they reach the rim's lobes; 'auto' = only when every hole of the "
+        "articular and deep faces is capped (a target whose tunnels the mesh follows got "
+        "inverted elements with it), 'always', 'never'.  'rim_line' in the report gives the "
+        "rim line left more than 2 mm from every rim node (docs/meshing.md).")
+    rim_follow_deep: bool = Field(False, description="rim_follow: the deep rim nodes follow the "
+                                  "deep rim curve the same way (off: measured worse; they slide "
+                                  "on the raw deep rim line).")
     rim_neck: float = Field(1.0, ge=0, description="rim_follow: where the rim curve comes back "
                             "within this distance [mm] of itself after more than 3 x as much "
                             "arc (a crack, a pinched hole, a lobe narrower than this), the "

@@ -1488,8 +1488,9 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     if method == "columns":
         cf = _ColumnFit(t, topo, tgt, face_lab, bsurf, open_sheet, p.rim_thickness,
                         hole_perimeter=HOLE_PERIMETER_H * h,
-                        rim_follow=dict(neck=p.rim_neck, sigma=p.rim_sigma, n_even=p.rim_even)
-                        if p.rim_follow else None)
+                        rim_follow=dict(mode=p.rim_follow, neck=p.rim_neck, sigma=p.rim_sigma,
+                                        n_even=p.rim_even, deep=p.rim_follow_deep)
+                        if p.rim_follow != "never" else None)
         X = cf.fit(X, n_smooth=p.smooth_iterations, sheet_map=p.sheet_placement == "disk_map" or (
             p.sheet_placement == "auto" and t.kind == "sheet"))
         proj = cf.projector()
@@ -1761,7 +1762,19 @@ class _ColumnFit:
                 self.rim_edges = {"top": ee[mt], "bottom": ee[mb]}
                 self.tgt_v = tgt.v
                 if rim_follow is not None:
-                    self._rim_follow(tgt, tq, pos, rim_follow)
+                    # "auto": only where every hole of the articular / deep part is capped
+                    # (tunnels the mesh follows pull the ring between their edges and the rim:
+                    # inverted elements on the sample patellar cartilage, docs/meshing.md)
+                    n_open = 0
+                    if rim_follow.get("mode") == "auto":
+                        for key, part in (("top", it), ("bottom", ib)):
+                            n_open += (part_holes(tgt, face_lab, part, side)[2]
+                                       - self.holes_capped.get(key, 0))
+                    if n_open == 0:
+                        self._rim_follow(tgt, tq, pos, rim_follow)
+                    else:
+                        self.rim_info = dict(skipped=f"{n_open} hole(s) of the articular / deep "
+                                                     f"faces are followed (not capped)")
 
     def _rim_follow(self, tgt, tq, pos, opts):
         """Clean rim curves of a closed plate (kneeprep.geometry.rimline) become the rim
@@ -1777,8 +1790,11 @@ class _ColumnFit:
         # each rim column stays under its top node (evening the deep loop apart from the top
         # one leans the columns)
         self.rim_n_even_bottom = int(opts.get("n_even_bottom", 0))
-        self.rim_loops, info = plate_rim_loops(tgt, self.rim_edges, opts["neck"], opts["sigma"])
-        self.top_rim, self.bot_rim = self.rim_loops["top"], self.rim_loops["bottom"]
+        faces = ("top", "bottom") if opts.get("deep") else ("top",)
+        self.rim_loops, info = plate_rim_loops(tgt, {k: self.rim_edges[k] for k in faces},
+                                               opts["neck"], opts["sigma"])
+        self.top_rim = self.rim_loops.get("top", self.top_rim)
+        self.bot_rim = self.rim_loops.get("bottom", self.bot_rim)
         self.rim_info = dict(loops=info)
 
     def rim_report(self, X) -> dict | None:
