@@ -20,6 +20,10 @@ nodes:
 3. :func:`place_on_loop`: loop parameters of the ordered rim nodes (anchors that keep the cyclic
    order, the rest by template arc length: :func:`kneeprep.geometry.param2d.rim_correspondence`),
    then ``n_even`` sweeps of 1-D diffusion of the parameters toward even arc-length spacing.
+
+Used by the column fit of :mod:`kneeprep.geometry.morph` under ``MeshParams.rim_follow``
+(default ``auto``: the articular rim of closed plate targets none of whose face holes is
+followed; docs/meshing.md has the figures).
 """
 from __future__ import annotations
 
