@@ -149,7 +149,8 @@ def test_rim_follow_on_the_template_plate():
     """``rim_follow`` on a plate target that is the template's own shape: the rim curves are
     the rim (no neck cut; the clean curve as long as the raw rim within the smoothing's chord
     loss), every top rim node is an anchor of the correspondence, no rim line is left more
-    than 2 mm from the rim nodes, nothing inverts, and the mesh boundary is within the issue's distance targets."""
+    than 2 mm from the rim nodes, nothing inverts, and the mesh boundary is within the issue's
+    distance targets."""
     from kneeprep.geometry.mesh_params import MeshParams
     from kneeprep.geometry.morph import morph_template
     from kneeprep.model.model import TriSurface

@@ -226,7 +226,8 @@ def rim_loop_points(v: np.ndarray, edges: np.ndarray, ds: float, neck: float, si
     return pts, info, w
 
 
-def place_on_loop(rim_pts: np.ndarray, loop: RimLoop, n_even: int = 0) -> tuple[np.ndarray, np.ndarray, dict]:
+def place_on_loop(rim_pts: np.ndarray, loop: RimLoop,
+                  n_even: int = 0) -> tuple[np.ndarray, np.ndarray, dict]:
     """Place ordered rim nodes on a rim loop by an order-keeping correspondence.
 
     Parameters
