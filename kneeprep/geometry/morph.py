@@ -1783,7 +1783,8 @@ class _ColumnFit:
         from kneeprep.geometry.rimline import plate_rim_loops
         order = pos[boundary_loop(tq, self.topo.X0)]
         if len(order) != self.rim_col.sum() or not self.rim_col[order].all():
-            return  # rim columns are not the top face's boundary loop: keep the sliding
+            self.rim_info = dict(skipped="rim columns are not the top face's boundary loop")
+            return  # keep the sliding
         self.rim_order = order
         self.rim_n_even = int(opts.get("n_even", 0))
         # deep rim nodes: the correspondence of the top rim nodes' closest deep points only, so
@@ -1791,8 +1792,13 @@ class _ColumnFit:
         # one leans the columns)
         self.rim_n_even_bottom = int(opts.get("n_even_bottom", 0))
         faces = ("top", "bottom") if opts.get("deep") else ("top",)
-        self.rim_loops, info = plate_rim_loops(tgt, {k: self.rim_edges[k] for k in faces},
-                                               opts["neck"], opts["sigma"])
+        try:
+            self.rim_loops, info = plate_rim_loops(tgt, {k: self.rim_edges[k] for k in faces},
+                                                   opts["neck"], opts["sigma"])
+        except ValueError as e:  # no usable rim curve (e.g. collapsed by the neck cuts)
+            self.rim_loops = {}
+            self.rim_info = dict(skipped=f"no rim curve: {e}")
+            return
         self.top_rim = self.rim_loops.get("top", self.top_rim)
         self.bot_rim = self.rim_loops.get("bottom", self.bot_rim)
         self.rim_info = dict(loops=info)
