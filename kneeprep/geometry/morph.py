@@ -1545,7 +1545,10 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     method = p.method if p.method != "auto" else ("project" if t.kind == "meniscus" else "columns")
     if method == "columns":
         cf = _ColumnFit(t, topo, tgt, face_lab, bsurf, open_sheet, p.rim_thickness,
-                        hole_perimeter=HOLE_PERIMETER_H * h, sheet_deep_all=closed_tgt is not None)
+                        hole_perimeter=HOLE_PERIMETER_H * h, sheet_deep_all=closed_tgt is not None,
+                        rim_follow=dict(mode=p.rim_follow, neck=p.rim_neck, sigma=p.rim_sigma,
+                                        n_even=p.rim_even, deep=p.rim_follow_deep)
+                        if p.rim_follow != "never" else None)
         X = cf.fit(X, n_smooth=p.smooth_iterations, sheet_map=p.sheet_placement == "disk_map" or (
             p.sheet_placement == "auto" and t.kind == "sheet"))
         proj = cf.projector()
@@ -1669,6 +1672,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                   holes_capped=dict(getattr(cf, "holes_capped", {})) if method == "columns"
                   else {},
                   target_repair=repair.info if repair is not None else None,
+                  rim_line=cf.rim_report(X) if method == "columns" else None,
                   quality=quality,
                   distance_mm=dist, volume_mesh_mm3=vol_mesh, volume_target_mm3=vol_tgt,
                   volume_error=vol_mesh / vol_tgt - 1, checks=checks,
@@ -1858,9 +1862,10 @@ class _ColumnFit:
 
     def __init__(self, t: HexTemplate, topo: _Topo, tgt: Surface, face_lab, bone, open_sheet,
                  rim_thickness: float = 0.0, hole_perimeter: float = 0.0,
-                 sheet_deep_all: bool = False):  # noqa: C901
+                 sheet_deep_all: bool = False, rim_follow: dict | None = None):  # noqa: C901
         self.t = t; self.topo = topo
         self.sheet_deep_all = sheet_deep_all  # open sheets: every column on the sheet's deep surface
+        self.rim_loops = {}; self.rim_edges = {}; self.rim_info = None
         top, bot = TOP_BOTTOM[t.kind]
         P = topo.parts
         it, ib = P.index(top), P.index(bot)
@@ -1963,13 +1968,78 @@ class _ColumnFit:
                     self.bot_surf, self.bot_rim = capped, rim_pl
             ms = np.isin(face_lab, side)
             self.side_surf = tgt.subset(ms) if ms.sum() >= 3 else None
+            if t.kind == "plate":  # raw rim lines (report); clean rim curves (rim_follow)
+                self.rim_edges = {"top": ee[mt], "bottom": ee[mb]}
+                self.tgt_v = tgt.v
+                if rim_follow is not None:
+                    # "auto": only where every hole of the articular / deep part is capped
+                    # (tunnels the mesh follows pull the ring between their edges and the rim:
+                    # inverted elements on the sample patellar cartilage, docs/meshing.md)
+                    n_open = 0
+                    if rim_follow.get("mode") == "auto":
+                        for key, part in (("top", it), ("bottom", ib)):
+                            n_open += (part_holes(tgt, face_lab, part, side)[2]
+                                       - self.holes_capped.get(key, 0))
+                    if n_open == 0:
+                        self._rim_follow(tgt, tq, pos, rim_follow)
+                    else:
+                        self.rim_info = dict(skipped=f"{n_open} hole(s) of the articular / deep "
+                                                     f"faces are followed (not capped)")
 
-    def _slide(self, P, surf, rim_fn, n_smooth, omega):
-        """Project a face's nodes (rim nodes onto rim_fn) and smooth them on the surface."""
+    def _rim_follow(self, tgt, tq, pos, opts):
+        """Clean rim curves of a closed plate (kneeprep.geometry.rimline) become the rim
+        projectors; the rim nodes' cyclic order is kept for their placement in fit()."""
+        from kneeprep.geometry.param2d import boundary_loop
+        from kneeprep.geometry.rimline import plate_rim_loops
+        order = pos[boundary_loop(tq, self.topo.X0)]
+        if len(order) != self.rim_col.sum() or not self.rim_col[order].all():
+            self.rim_info = dict(skipped="rim columns are not the top face's boundary loop")
+            return  # keep the sliding
+        self.rim_order = order
+        self.rim_n_even = int(opts.get("n_even", 0))
+        # deep rim nodes: the correspondence of the top rim nodes' closest deep points only, so
+        # each rim column stays under its top node (evening the deep loop apart from the top
+        # one leans the columns)
+        self.rim_n_even_bottom = int(opts.get("n_even_bottom", 0))
+        faces = ("top", "bottom") if opts.get("deep") else ("top",)
+        try:
+            self.rim_loops, info = plate_rim_loops(tgt, {k: self.rim_edges[k] for k in faces},
+                                                   opts["neck"], opts["sigma"])
+        except ValueError as e:  # no usable rim curve (e.g. collapsed by the neck cuts)
+            self.rim_loops = {}
+            self.rim_info = dict(skipped=f"no rim curve: {e}")
+            return
+        self.top_rim = self.rim_loops.get("top", self.top_rim)
+        self.bot_rim = self.rim_loops.get("bottom", self.bot_rim)
+        self.rim_info = dict(loops=info)
+
+    def rim_report(self, X) -> dict | None:
+        """Raw rim line lengths and the part more than 2 mm from every rim node (closed plates)."""
+        if not self.rim_edges:
+            return None
+        from kneeprep.geometry.rimline import rim_line_report
+        rim = self.rim_col
+        out = rim_line_report(self.tgt_v, self.rim_edges, {"top": X[self.cols[rim, -1]],
+                                                           "bottom": X[self.cols[rim, 0]]})
+        if self.rim_info is not None:
+            out["rim_follow"] = self.rim_info
+        return out
+
+    def _slide(self, P, surf, rim_fn, n_smooth, omega, loop=None, n_even=0):
+        """Project a face's nodes (rim nodes onto rim_fn) and smooth them on the surface
+        (``loop``: rim nodes placed on that RimLoop in their cyclic order, ``n_even`` sweeps of
+        arc-length evening, then held)."""
         rim = self.rim_col
         P = P.copy()
         P[~rim] = surf.closest(P[~rim])[0]
-        if rim_fn is None:  # rim nodes stay where they are
+        if loop is not None:
+            from kneeprep.geometry.rimline import place_on_loop
+            o = self.rim_order
+            P[o], _, inf = place_on_loop(P[o], loop, n_even)
+            self.rim_info.setdefault("placement", []).append(inf)
+            rim_fn = lambda x: (x,)  # noqa: E731  (held: only the face nodes slide)
+            move = ~rim
+        elif rim_fn is None:  # rim nodes stay where they are
             move = ~rim
             rim_fn = lambda x: (x,)  # noqa: E731
         else:
@@ -2002,14 +2072,17 @@ class _ColumnFit:
                 corner_anchors=SHEET_CORNER_ANCHORS and self.t.kind == "sheet")
             P = Y[T]
         else:
-            P = self._slide(X[T], self.top_surf, self.top_rim.closest, n_smooth, omega)
+            P = self._slide(X[T], self.top_surf, self.top_rim.closest, n_smooth, omega,
+                            loop=self.rim_loops.get("top"), n_even=getattr(self, "rim_n_even", 0))
         X[T] = P
         B = self.cols[:, 0]
         # start each bottom node below its top node, then smooth it on the bottom surface
         B0 = self.bot_surf.closest(P)[0]
         self.uncovered = np.zeros(len(T), bool)
         if self.bot_rim is not None:
-            Bp = self._slide(B0, self.bot_surf, self.bot_rim.closest, max(5, n_smooth // 2), omega)
+            Bp = self._slide(B0, self.bot_surf, self.bot_rim.closest, max(5, n_smooth // 2), omega,
+                             loop=self.rim_loops.get("bottom"),
+                             n_even=getattr(self, "rim_n_even_bottom", 0))
         else:  # bone under an open sheet: every column drops onto the bone where there is bone
             Bp = self._deep_open(X, P)
         X[B] = Bp
