@@ -179,3 +179,83 @@ def test_horn_taper():
     assert hex_quality(t1.nodes, t1.elements)["scaled_jacobian"].min() > 0.5
     for k in ("superior", "inferior", "periphery", "inner_rim", "anterior_horn_end"):
         assert np.array_equal(t1.node_sets[k], t0.node_sets[k])
+
+
+def test_rung_planes_on_concentric_arcs_are_radial():
+    # inner / outer rims on circles r = 8 / 14 about the y axis, sampled unevenly in angle: the
+    # re-spaced rungs are the radial half-planes at even angles (they contain y and the radius)
+    m = 61
+    ang_even = np.linspace(0.2, 4.4, m)
+    ang_uneven = 0.2 + 4.2 * np.linspace(0, 1, m) ** 1.7
+    def circ(r, a):
+        return np.column_stack([r * np.cos(a), np.full_like(a, 1.5), r * np.sin(a)])
+    C, N = MF.rung_planes(circ(8.0, ang_uneven), circ(14.0, ang_even), np.array([0, 1.0, 0]))
+    # even arc-length spacing of a polyline through points on the circle: chord-even, so the
+    # angles are even up to the chord/arc difference of the coarse sampling
+    assert np.allclose(C, circ(11.0, ang_even), atol=0.01)
+    tang = np.column_stack([-np.sin(ang_even), np.zeros(m), np.cos(ang_even)])
+    assert np.allclose(N, tang, atol=0.01)  # normal = circumferential tangent (along the arc)
+    assert np.abs(N[:, 1]).max() < 1e-12  # every plane contains the up direction
+
+
+def test_rung_planes_fan_out_where_the_inner_rim_is_short():
+    # a U: semicircle plus straight legs; inner rim 2 mm from the centre, outer at 8 mm: the
+    # rungs are evenly spaced on both rims, so in the bend they fan (not converge on the
+    # centre), and in the legs they are parallel
+    def u_curve(r, n, leg=10.0):
+        s = np.linspace(0, 2 * leg + np.pi * r, n)
+        pts = []
+        for x in s:
+            if x < leg:
+                pts.append((r, 0.0, leg - x))
+            elif x < leg + np.pi * r:
+                a = (x - leg) / r
+                pts.append((r * np.cos(a), 0.0, -r * np.sin(a)))
+            else:
+                pts.append((-r, 0.0, x - leg - np.pi * r))
+        return np.array(pts)
+    m = 41
+    I = u_curve(2.0, 400)[np.linspace(0, 399, m).astype(int)]
+    O = u_curve(8.0, 400)[np.linspace(0, 399, m).astype(int)]
+    C, N = MF.rung_planes(I, O, np.array([0, 1.0, 0]))
+    assert np.allclose(C[0], (5.0, 0, 10.0)) and np.allclose(C[-1], (-5.0, 0, 10.0))
+    assert np.allclose(N[0], (0, 0, -1.0)) and np.allclose(N[-1], (0, 0, 1.0))
+    Ie = MF.even_polyline(I); Oe = MF.even_polyline(O)
+    # every plane passes through its inner and outer points
+    assert np.abs(((Ie - C) * N).sum(1)).max() < 1e-9
+    assert np.abs(((Oe - C) * N).sum(1)).max() < 1e-9
+    with pytest.raises(ValueError, match="must both be"):
+        MF.rung_planes(I[:5], O, np.array([0, 1.0, 0]))
+
+
+def test_horn_straight_template_has_straight_legs():
+    kw = dict(radius_outer=16.0, width=6.5, height_outer=6.0, height_inner=1.2, arc_deg=180.0,
+              n_circ=40, n_radial=8, n_height=4, posterior_widening=0.0)
+    hs = 10.0
+    t = T.meniscus_template("m", **kw, horn_straight=hs)
+    G = MF.meniscus_grid(t)
+    r_mid = 16.0 - 3.25
+    L = np.pi * r_mid + 2 * hs
+    mid = t.nodes[G[0, 4]]  # inferior face, mid-width line (j = 4 of 8), per station
+    d = np.linalg.norm(np.diff(mid, axis=0), axis=1)
+    assert d.sum() == pytest.approx(L, rel=2e-3)  # arc (chords) plus the two legs
+    nleg = int(np.floor(hs / (L / 40)))  # stations k * L / 40 <= hs are in the legs
+    assert np.allclose(d[:nleg], L / 40) and np.allclose(d[-nleg:], L / 40)  # even spacing
+    # the leg stations are parallel cross-sections
+    for i in list(range(nleg + 1)) + list(range(40 - nleg, 41)):
+        P = t.nodes[G[:, :, i].ravel()]
+        n = np.linalg.svd(P - P.mean(0))[2][-1]
+        assert abs(abs(n @ np.array([0, 0, 1.0])) - 1) < 1e-9  # legs run toward the opening
+    # fibre axis (axis 3) along the leg in the legs
+    e = np.arange(len(t.elements)).reshape(4, 8, 40)
+    a3 = t.element_axes[e[:, :, :nleg].ravel(), 2]
+    assert np.allclose(np.abs(a3[:, 2]), 1.0)
+    from kneeprep.geometry.quality import hex_quality
+    q = hex_quality(t.nodes, t.elements)
+    assert q["scaled_jacobian"].min() > 0.5 and q["aspect_ratio"].max() < 6
+    assert t.params["horn_straight"] == hs
+    # without legs: the stored circular template
+    t0 = T.meniscus_template("m", **kw)
+    assert "horn_straight" not in t0.params
+    with pytest.raises(MeshError, match="horn_straight"):
+        T.meniscus_template("m", **kw, horn_straight=-1.0)

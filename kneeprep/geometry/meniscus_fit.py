@@ -444,6 +444,56 @@ def _station_planes(X, G, loops, axis, n_end, n_blend=0, end_normals=None,
     return C, tan
 
 
+def rung_planes(inner: np.ndarray, outer: np.ndarray, up: np.ndarray, n_smooth: int = 0):
+    """Station planes as rungs between the inner-rim and periphery curves.
+
+    Both curves are re-parametrised by arc length (:func:`even_polyline`, after ``n_smooth``
+    Laplacian sweeps with the ends fixed); station i is the plane through the i-th evenly
+    spaced inner point I_i and outer point O_i that contains the direction ``up``.  Where the
+    horn curls, the inner rim is shorter than the periphery: the rungs then fan out at the
+    periphery and stay evenly spaced along both rims, instead of converging at the inner
+    edge as the radial planes of the template do.
+
+    Parameters
+    ----------
+    inner, outer : ndarray, shape (m, 3)
+        Points along the inner rim and the periphery, one per station, in arc order (mm).
+    up : ndarray, shape (3,)
+        Direction every plane contains (the superior axis).
+    n_smooth : int
+        Laplacian sweeps of both curves before the re-spacing.
+
+    Returns
+    -------
+    C : ndarray, shape (m, 3)
+        Rung mid-points 0.5 (I_i + O_i) (mm).
+    N : ndarray, shape (m, 3)
+        Unit plane normals, oriented along the arc (N_i . (C_{i+1} - C_{i-1}) > 0).
+
+    Raises
+    ------
+    ValueError
+        Shapes differ, fewer than 3 stations, or a rung parallel to ``up``.
+    """
+    I = np.array(inner, float); O = np.array(outer, float)
+    if I.shape != O.shape or I.ndim != 2 or I.shape[1] != 3 or len(I) < 3:
+        raise ValueError(f"rung_planes: inner {I.shape} and outer {O.shape} must both be (m >= 3, 3)")
+    d = np.asarray(up, float); d = d / np.linalg.norm(d)
+    for P in (I, O):
+        for _ in range(n_smooth):
+            P[1:-1] = 0.5 * P[1:-1] + 0.25 * (P[:-2] + P[2:])
+    I = even_polyline(I); O = even_polyline(O)
+    C = 0.5 * (I + O)
+    N = np.cross(d[None, :], O - I)
+    nn = np.linalg.norm(N, axis=1)
+    if (nn <= 1e-12 * np.maximum(np.linalg.norm(O - I, axis=1), 1e-300)).any():
+        raise ValueError("rung_planes: a rung is parallel to the up direction")
+    N /= nn[:, None]
+    tg = np.zeros_like(C); tg[1:-1] = C[2:] - C[:-2]; tg[0] = C[1] - C[0]; tg[-1] = C[-1] - C[-2]
+    N *= np.where((N * tg).sum(1) < 0, -1.0, 1.0)[:, None]
+    return C, N
+
+
 def _layer_elements(G, i):
     """Hex8 connectivity (n_height * n_radial, 8) of the element layer between stations i and
     i + 1 (the template's node order)."""
@@ -494,7 +544,7 @@ def place_sections(X: np.ndarray, G: np.ndarray, proj, tgt, axis=None, h_cut: fl
                    max_width_ratio: float = 1.6, min_section_sj: float = 0.3,
                    end_mode: str = "cap", end_caps: bool = False, principal: bool = False,
                    spacing: str = "arc", corner_scale: bool = True, n_smooth2d: int = 0,
-                   guard: bool = False):
+                   guard: bool = False, rungs: int = 0, rung_smooth: int = 0):
     """Each inner station's nodes re-built on the target's cross-section in its plane.
 
     Station i (n_end <= i <= n_circ - n_end) gets the plane through its (smoothed, evenly
@@ -534,6 +584,11 @@ def place_sections(X: np.ndarray, G: np.ndarray, proj, tgt, axis=None, h_cut: fl
     guard : bool
         Instead of the ramp: all re-built stations in, then the stations next to an element
         layer whose minimum scaled Jacobian fell below min(before, 0.5) go back, until none.
+    rungs, rung_smooth : int
+        Over the last ``rungs`` stations at each end (-1: every station) the planes are the
+        rungs between the evenly re-spaced inner-rim and periphery lines
+        (:func:`rung_planes`, curves smoothed ``rung_smooth`` times), blended linearly
+        into the other planes over those stations; needs ``axis``.
 
     Returns
     -------
@@ -552,6 +607,14 @@ def place_sections(X: np.ndarray, G: np.ndarray, proj, tgt, axis=None, h_cut: fl
     loops = [np.concatenate([G[0, :, i], G[1:, -1, i], G[-1, -2::-1, i], G[-2:0:-1, 0, i]])
              for i in range(nc1)]
     C, tan = _station_planes(X, G, loops, axis, n_end, n_blend, _end_normals(proj), end_mode)
+    if rungs and axis is not None:
+        Cr, Nr = rung_planes(X[G[:, 0, :]].mean(0), X[G[:, -1, :]].mean(0), axis[1], rung_smooth)
+        idx = np.arange(nc1)
+        de = np.minimum(idx, nc1 - 1 - idx).astype(float)
+        wr = np.ones(nc1) if rungs < 0 else np.clip(1.0 - de / rungs, 0.0, 1.0)
+        C = (1 - wr)[:, None] * C + wr[:, None] * Cr
+        tan = (1 - wr)[:, None] * tan + wr[:, None] * Nr
+        tan /= np.linalg.norm(tan, axis=1, keepdims=True)
     placed = np.zeros(nc1, bool)
     Xnew = X.copy()
     for i in range(n_end, nc1 - n_end):

@@ -299,7 +299,7 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
                       height_inner: float, arc_deg: float, n_circ: int, n_radial: int,
                       n_height: int, opening_dir=(0.0, 0.0, 1.0), horn_fraction: float = 0.15,
                       posterior_widening: float = 0.3, horn_taper: float = 1.0,
-                      horn_taper_fraction: float = 0.0) -> HexTemplate:
+                      horn_taper_fraction: float = 0.0, horn_straight: float = 0.0) -> HexTemplate:
     """C-shaped meniscus: a trapezoidal wedge (outer wall ``height_outer``, inner edge
     ``height_inner``, flat inferior face at y = 0, superior face sloping down inward) swept
     around the superior (y) axis through ``arc_deg`` degrees.
@@ -315,6 +315,12 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
     wall height shrinks smoothly (cosine ramp) to ``horn_taper`` x ``height_outer`` at the end
     caps (not below ``height_inner``; the inner edge keeps its height, so the horn elements
     keep their aspect ratio): meniscal horns thin toward their insertions; 1 = no taper.
+    ``horn_straight`` > 0 [mm]: each end of the arc continues straight along the arc's
+    tangent for this length (measured at mid-width), so the horns run out like the legs of a
+    U instead of curling on around the circle; the stations are spread evenly along the
+    whole mid-width centreline (arc plus legs), the leg stations are parallel cross-sections.
+    The element axes and face labels then use the frame of the nearest station; 0 = the
+    circular arc only (the default, unchanged).
     """
     if min(n_circ, n_radial, n_height) < 2:
         raise MeshError(f"template {name}: need >= 2 elements in every direction")
@@ -332,9 +338,21 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
         dist_end = np.minimum(sarc, 1 - sarc) / horn_taper_fraction  # 0 at an end cap
         ramp = 0.5 * (1 - np.cos(np.pi * np.clip(dist_end, 0, 1)))  # 0 at the end, 1 inside
         taper = horn_taper + (1 - horn_taper) * ramp
+    if horn_straight < 0:
+        raise MeshError(f"template {name}: horn_straight={horn_straight}, expected >= 0 mm")
+    leg = np.zeros(n_circ + 1)  # offset along the end tangent (mm), legs only
+    if horn_straight > 0:
+        r_mid = radius_outer - 0.5 * width
+        la = r_mid * 2 * half
+        sk = np.linspace(0.0, la + 2 * horn_straight, n_circ + 1)
+        phis = np.pi + np.clip(-half + (sk - horn_straight) / r_mid, -half, half)
+        leg = np.where(sk < horn_straight, sk - horn_straight,
+                       np.maximum(sk - horn_straight - la, 0.0))
+    st_er = np.empty((n_circ + 1, 3)); st_c = np.empty((n_circ + 1, 3))
     for k, phi in enumerate(phis):
         ang = base + phi
         e_r = np.array([np.sin(ang), 0.0, np.cos(ang)])
+        e_t = np.array([np.cos(ang), 0.0, -np.sin(ang)])  # d e_r / d ang
         # posterior (x < 0) part wider: s in [0,1] along arc; width grows toward the posterior
         post = max(0.0, -e_r[0])
         w = width * (1 + posterior_widening * post)
@@ -342,10 +360,22 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
         h_out = max(height_inner, height_outer * taper[k])
         hmax = height_inner + (h_out - height_inner) * ai
         for j, h in enumerate(hj):
-            pts[j, :, k] = r[:, None] * e_r[None, :] + (h * hmax)[:, None] * np.array([0, 1.0, 0])
+            pts[j, :, k] = (r[:, None] * e_r[None, :] + leg[k] * e_t[None, :]
+                            + (h * hmax)[:, None] * np.array([0, 1.0, 0]))
+        st_er[k] = e_r; st_c[k] = pts[:, :, k].reshape(-1, 3).mean(0) * np.array([1.0, 0, 1.0])
     # make sure the arc runs anterior -> posterior
     if pts[0, -1, 0, 0] < pts[0, -1, -1, 0]:
-        pts = pts[:, :, ::-1]
+        pts = pts[:, :, ::-1]; st_er = st_er[::-1]; st_c = st_c[::-1]
+
+    def radial_at(c, unit=True):
+        """Horizontal outward radial direction (m, 3) at points c (m, 3): from the arc
+        centre (unit length if ``unit``), or with legs the nearest station's (unit)."""
+        if horn_straight <= 0:
+            rad = c - centre_xz; rad[:, 1] = 0
+            return rad / np.linalg.norm(rad, axis=1, keepdims=True) if unit else rad
+        cc = c * np.array([1.0, 0, 1.0])
+        k = np.argmin(((cc[:, None, :] - st_c[None, :, :]) ** 2).sum(-1), axis=1)
+        return st_er[k].copy()
     # grid index i = circumferential (fastest), j = radial, k = height
     nodes = pts.reshape(-1, 3)
     elements = _grid_elements((n_circ, n_radial, n_height))
@@ -355,8 +385,7 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
     centre_xz = np.zeros(3)
 
     def classify(c, n):
-        rad = c - centre_xz; rad[:, 1] = 0
-        rad /= np.linalg.norm(rad, axis=1, keepdims=True)
+        rad = radial_at(c)
         # circumferential tangent at the face centre
         tan = np.cross(np.array([0, 1.0, 0])[None, :], rad)
         lab = np.full(len(c), "superior", dtype=object)
@@ -372,7 +401,7 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
     def axes_fn(nd, el):
         # axis 3 = circumferential (tangent of the arc, horizontal), axis 2 = superior,
         # axis 1 = axis 2 x axis 3 (radial)
-        c = nd[el].mean(1); rad = c - centre_xz; rad[:, 1] = 0
+        c = nd[el].mean(1); rad = radial_at(c, unit=False)
         a3 = np.cross(np.array([0, 1.0, 0])[None, :], rad)
         return _frame_axes(a3, np.tile([0, 1.0, 0], (len(el), 1)))
 
@@ -382,6 +411,8 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
                   horn_fraction=horn_fraction, posterior_widening=posterior_widening)
     if horn_taper < 1.0 and horn_taper_fraction > 0:
         params.update(horn_taper=horn_taper, horn_taper_fraction=horn_taper_fraction)
+    if horn_straight > 0:
+        params.update(horn_straight=float(horn_straight))
     t = _finish(name, "meniscus", nodes, elements, axes_fn, classify, params,
                 extra_esets={"anterior_horn": ant, "posterior_horn": post})
     t.node_sets["anterior_horn_end"] = t.node_sets.pop("anterior_end")
