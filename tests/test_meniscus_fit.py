@@ -259,3 +259,23 @@ def test_horn_straight_template_has_straight_legs():
     assert "horn_straight" not in t0.params
     with pytest.raises(MeshError, match="horn_straight"):
         T.meniscus_template("m", **kw, horn_straight=-1.0)
+
+
+def test_horn_narrow():
+    kw = dict(radius_outer=16.0, width=6.5, height_outer=6.0, height_inner=1.2, arc_deg=270.0,
+              n_circ=40, n_radial=8, n_height=4, posterior_widening=0.0)
+    t0 = T.meniscus_template("m", **kw)
+    t1 = T.meniscus_template("m", **kw, horn_narrow=0.6, horn_taper_fraction=0.25)
+    G = MF.meniscus_grid(t0)
+
+    def width(t):  # inner rim to periphery, inferior face, per station
+        return np.linalg.norm(t.nodes[G[0, -1]] - t.nodes[G[0, 0]], axis=1)
+    w0, w1 = width(t0), width(t1)
+    assert w1[0] == pytest.approx(0.6 * w0[0]) and w1[-1] == pytest.approx(0.6 * w0[-1])
+    assert np.allclose(w1[10:31], w0[10:31])  # untouched past 25 % of the arc
+    assert np.all(np.diff(w1[:11]) > 0)  # smooth ramp
+    assert np.allclose(t1.nodes[G[:, -1]], t0.nodes[G[:, -1]])  # periphery kept
+    assert np.allclose(t1.nodes[G[-1, :, 0], 1], t0.nodes[G[-1, :, 0], 1])  # heights kept
+    assert t1.params["horn_narrow"] == 0.6 and "horn_narrow" not in t0.params
+    with pytest.raises(MeshError, match="horn_narrow"):
+        T.meniscus_template("m", **kw, horn_narrow=0.0, horn_taper_fraction=0.25)

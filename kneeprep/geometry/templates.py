@@ -299,7 +299,8 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
                       height_inner: float, arc_deg: float, n_circ: int, n_radial: int,
                       n_height: int, opening_dir=(0.0, 0.0, 1.0), horn_fraction: float = 0.15,
                       posterior_widening: float = 0.3, horn_taper: float = 1.0,
-                      horn_taper_fraction: float = 0.0, horn_straight: float = 0.0) -> HexTemplate:
+                      horn_taper_fraction: float = 0.0, horn_straight: float = 0.0,
+                      horn_narrow: float = 1.0) -> HexTemplate:
     """C-shaped meniscus: a trapezoidal wedge (outer wall ``height_outer``, inner edge
     ``height_inner``, flat inferior face at y = 0, superior face sloping down inward) swept
     around the superior (y) axis through ``arc_deg`` degrees.
@@ -320,7 +321,9 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
     U instead of curling on around the circle; the stations are spread evenly along the
     whole mid-width centreline (arc plus legs), the leg stations are parallel cross-sections.
     The element axes and face labels then use the frame of the nearest station; 0 = the
-    circular arc only (the default, unchanged).
+    circular arc only (the default, unchanged).  ``horn_narrow`` < 1: over the same
+    ``horn_taper_fraction`` the width shrinks by the same cosine ramp to ``horn_narrow`` x
+    its value at the end caps (periphery kept, the inner rim moves out); 1 = no narrowing.
     """
     if min(n_circ, n_radial, n_height) < 2:
         raise MeshError(f"template {name}: need >= 2 elements in every direction")
@@ -334,10 +337,14 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
     pts = np.empty((n_height + 1, n_radial + 1, n_circ + 1, 3))
     sarc = np.linspace(0, 1, n_circ + 1)
     taper = np.ones(n_circ + 1)
-    if horn_taper < 1.0 and horn_taper_fraction > 0:
+    narrow = np.ones(n_circ + 1)
+    if not 0.0 < horn_narrow <= 1.0:
+        raise MeshError(f"template {name}: horn_narrow={horn_narrow}, expected 0 < value <= 1")
+    if (horn_taper < 1.0 or horn_narrow < 1.0) and horn_taper_fraction > 0:
         dist_end = np.minimum(sarc, 1 - sarc) / horn_taper_fraction  # 0 at an end cap
         ramp = 0.5 * (1 - np.cos(np.pi * np.clip(dist_end, 0, 1)))  # 0 at the end, 1 inside
         taper = horn_taper + (1 - horn_taper) * ramp
+        narrow = horn_narrow + (1 - horn_narrow) * ramp
     if horn_straight < 0:
         raise MeshError(f"template {name}: horn_straight={horn_straight}, expected >= 0 mm")
     leg = np.zeros(n_circ + 1)  # offset along the end tangent (mm), legs only
@@ -355,7 +362,7 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
         e_t = np.array([np.cos(ang), 0.0, -np.sin(ang)])  # d e_r / d ang
         # posterior (x < 0) part wider: s in [0,1] along arc; width grows toward the posterior
         post = max(0.0, -e_r[0])
-        w = width * (1 + posterior_widening * post)
+        w = width * (1 + posterior_widening * post) * narrow[k]
         r = radius_outer - w * (1 - ai)
         h_out = max(height_inner, height_outer * taper[k])
         hmax = height_inner + (h_out - height_inner) * ai
@@ -413,6 +420,8 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
         params.update(horn_taper=horn_taper, horn_taper_fraction=horn_taper_fraction)
     if horn_straight > 0:
         params.update(horn_straight=float(horn_straight))
+    if horn_narrow < 1.0 and horn_taper_fraction > 0:
+        params.update(horn_narrow=float(horn_narrow), horn_taper_fraction=horn_taper_fraction)
     t = _finish(name, "meniscus", nodes, elements, axes_fn, classify, params,
                 extra_esets={"anterior_horn": ant, "posterior_horn": post})
     t.node_sets["anterior_horn_end"] = t.node_sets.pop("anterior_end")
