@@ -48,10 +48,12 @@ KNOWN_FAILING: dict = {
         "aspect_ratio": "max AR 77", "max_distance": "max 2.85 mm",
         "volume": "volume error -2.9 %"},
     ("lenhart2015", "patellar_cartilage"): {"aspect_ratio": "max AR 17.1"},
+    # volume met since the lateral template has straight horn legs (arc 210 deg + 10 mm legs
+    # instead of a 300 deg arc; session 4, -2.1 % before; min SJ 0.27, p1 0.30, AR 12.5,
+    # max 0.68 mm before)
     ("lenhart2015", "lateral_meniscus"): {
-        "min_scaled_jacobian": "min SJ 0.27", "scaled_jacobian_99pct": "1st percentile SJ 0.30",
-        "aspect_ratio": "max AR 12.5", "max_distance": "max 0.68 mm",
-        "volume": "volume error -2.1 %"},
+        "min_scaled_jacobian": "min SJ 0.284", "scaled_jacobian_99pct": "1st percentile SJ 0.31",
+        "aspect_ratio": "max AR 17.7", "max_distance": "max 0.62 mm"},
     # positive Jacobians since the deep face past the end of the subchondral-bone sheet follows
     # the extended thickness (3 inverted elements before)
     ("lenhart2015", "lateral_tibial_cartilage"): {

@@ -61,7 +61,18 @@ def test_element_axes(tpl):
         c = tpl.nodes[tpl.elements].mean(1)
         radial = c * np.array([1, 0, 1.0]); radial /= np.linalg.norm(radial, axis=1, keepdims=True)
         a3 = ax[:, 2]
-        assert np.abs((a3 * radial).sum(1)).max() < 0.15      # circumferential: not radial
+        if "horn_straight" not in tpl.params:  # circular arc: circumferential, not radial
+            assert np.abs((a3 * radial).sum(1)).max() < 0.15
+        # along the arc (legs included): the mean of the element's four circumferential
+        # edges, station i -> i + 1 of the structured block (the posterior widening tilts
+        # them up to ~25 deg off the tangent)
+        from kneeprep.geometry.meniscus_fit import meniscus_grid
+        G = meniscus_grid(tpl); nh, nr, nc = (s - 1 for s in G.shape)
+        k, j, i = np.unravel_index(np.arange(len(tpl.elements)), (nh, nr, nc))
+        e = sum(tpl.nodes[G[k + a, j + b, i + 1]] - tpl.nodes[G[k + a, j + b, i]]
+                for a in (0, 1) for b in (0, 1))
+        e /= np.linalg.norm(e, axis=1, keepdims=True)
+        assert np.abs((a3 * e).sum(1)).min() > 0.85
         assert np.abs(a3[:, 1]).max() < 1e-9                  # and horizontal
         assert np.allclose(ax[:, 1], [0, 1, 0])                # axis 2 superior
 
