@@ -1,7 +1,8 @@
 """Where the meniscus meshes lose quality: scaled Jacobian after each step of morph_template
 (alignment, non-rigid registration, guarded projection, final), how far each station's border
 nodes are from a plane after the projection, and where the poor elements of the final mesh
-are (horns = first / last 15 % of the stations, inner-rim column j = 0).
+are (horns = first / last 15 % of the stations, inner-rim column j = 0), and the station
+spacing along the inner rim against the periphery.
 
     python bench/meniscus_diag.py [--data pymskt,lenhart2015] [--structures a,b]
                                   [--sections '{"n_end": 1, ...}']
@@ -90,6 +91,15 @@ def run(ds: str, s: str, sections: dict | None):
           f"({horn.sum()} of {nc} stations), middle {bad[:, :, ~horn].sum()}; inner-rim column "
           f"j=0 {bad[:, 0].sum()}; min SJ horns {sj[:, :, horn].min():.3f}, middle "
           f"{sj[:, :, ~horn].min():.3f}")
+    # station spacing along the inner rim against the periphery (mid-height lines) over the
+    # horns: a fan converging at the inner edge (template end caps short of the target's horn
+    # tips, session 4) shows as inner / outer ratios far below the middle of the arc's
+    X = r.nodes
+    si = np.linalg.norm(np.diff(X[G[:, 0]].mean(0), axis=0), axis=1)
+    so = np.linalg.norm(np.diff(X[G[:, -1]].mean(0), axis=0), axis=1)
+    ratio = si / np.maximum(so, 1e-12)
+    print(f"  inner-rim / periphery station spacing: horns min {ratio[horn].min():.2f} median "
+          f"{np.median(ratio[horn]):.2f}, middle median {np.median(ratio[~horn]):.2f}")
     rep = r.report
     print(f"  report: min SJ {rep['quality']['scaled_jacobian_min']:.3f}, p1 "
           f"{rep['quality']['scaled_jacobian_p1']:.3f}, AR {rep['quality']['aspect_ratio_max']:.1f}, "
