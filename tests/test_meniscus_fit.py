@@ -279,3 +279,25 @@ def test_horn_narrow():
     assert t1.params["horn_narrow"] == 0.6 and "horn_narrow" not in t0.params
     with pytest.raises(MeshError, match="horn_narrow"):
         T.meniscus_template("m", **kw, horn_narrow=0.0, horn_taper_fraction=0.25)
+
+
+def test_horn_straight_posterior_leg_length():
+    kw = dict(radius_outer=15.0, width=7.0, height_outer=6.0, height_inner=1.2, arc_deg=210.0,
+              n_circ=48, n_radial=8, n_height=4, opening_dir=(0.0, 0.0, -1.0))
+    t = T.meniscus_template("m", **kw, horn_straight=4.0, horn_straight_posterior=12.0)
+    G = MF.meniscus_grid(t)
+    mid = t.nodes[G[0, 4]]
+    d = np.linalg.norm(np.diff(mid, axis=0), axis=1)
+    step = d[0]
+    # straight stretch at each end: consecutive sections parallel (same horizontal normal)
+    def nrm(i):
+        P = t.nodes[G[:, :, i].ravel()]
+        return np.linalg.svd(P - P.mean(0))[2][-1]
+    par = [abs(nrm(i) @ nrm(i + 1)) > 1 - 1e-12 for i in range(48)]
+    n_ant = par.index(False); n_post = par[::-1].index(False)
+    # anterior horn (station 0, x > 0) has the short leg, the posterior one the long leg
+    assert t.nodes[G[:, :, 0]].mean((0, 1))[0] > 0 > t.nodes[G[:, :, -1]].mean((0, 1))[0]
+    assert n_ant == int(4.0 // step) and n_post == int(12.0 // step)
+    assert t.params["horn_straight_posterior"] == 12.0
+    with pytest.raises(MeshError, match="horn_straight"):
+        T.meniscus_template("m", **kw, horn_straight=4.0, horn_straight_posterior=-1.0)

@@ -300,7 +300,8 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
                       n_height: int, opening_dir=(0.0, 0.0, 1.0), horn_fraction: float = 0.15,
                       posterior_widening: float = 0.3, horn_taper: float = 1.0,
                       horn_taper_fraction: float = 0.0, horn_straight: float = 0.0,
-                      horn_narrow: float = 1.0) -> HexTemplate:
+                      horn_narrow: float = 1.0,
+                      horn_straight_posterior: float | None = None) -> HexTemplate:
     """C-shaped meniscus: a trapezoidal wedge (outer wall ``height_outer``, inner edge
     ``height_inner``, flat inferior face at y = 0, superior face sloping down inward) swept
     around the superior (y) axis through ``arc_deg`` degrees.
@@ -321,9 +322,11 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
     U instead of curling on around the circle; the stations are spread evenly along the
     whole mid-width centreline (arc plus legs), the leg stations are parallel cross-sections.
     The element axes and face labels then use the frame of the nearest station; 0 = the
-    circular arc only (the default, unchanged).  ``horn_narrow`` < 1: over the same
-    ``horn_taper_fraction`` the width shrinks by the same cosine ramp to ``horn_narrow`` x
-    its value at the end caps (periphery kept, the inner rim moves out); 1 = no narrowing.
+    circular arc only (the default, unchanged).  ``horn_straight_posterior`` [mm]: the
+    posterior leg's length when it differs from the anterior one (None: ``horn_straight``).
+    ``horn_narrow`` < 1: over the same ``horn_taper_fraction`` the width shrinks by the same
+    cosine ramp to ``horn_narrow`` x its value at the end caps (periphery kept, the inner rim
+    moves out); 1 = no narrowing.
     """
     if min(n_circ, n_radial, n_height) < 2:
         raise MeshError(f"template {name}: need >= 2 elements in every direction")
@@ -345,16 +348,22 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
         ramp = 0.5 * (1 - np.cos(np.pi * np.clip(dist_end, 0, 1)))  # 0 at the end, 1 inside
         taper = horn_taper + (1 - horn_taper) * ramp
         narrow = horn_narrow + (1 - horn_narrow) * ramp
-    if horn_straight < 0:
-        raise MeshError(f"template {name}: horn_straight={horn_straight}, expected >= 0 mm")
+    hs_post = horn_straight if horn_straight_posterior is None else float(horn_straight_posterior)
+    if horn_straight < 0 or hs_post < 0:
+        raise MeshError(f"template {name}: horn_straight={horn_straight}, "
+                        f"horn_straight_posterior={horn_straight_posterior}, expected >= 0 mm")
+    legs = horn_straight > 0 or hs_post > 0
     leg = np.zeros(n_circ + 1)  # offset along the end tangent (mm), legs only
-    if horn_straight > 0:
+    if legs:
+        # which end of the arc (angle -half or +half) becomes the anterior horn (x > 0; the
+        # arc is re-ordered anterior -> posterior below)
+        x0, x1 = np.sin(base + np.pi - half), np.sin(base + np.pi + half)
+        l0, l1 = (horn_straight, hs_post) if x0 >= x1 else (hs_post, horn_straight)
         r_mid = radius_outer - 0.5 * width
         la = r_mid * 2 * half
-        sk = np.linspace(0.0, la + 2 * horn_straight, n_circ + 1)
-        phis = np.pi + np.clip(-half + (sk - horn_straight) / r_mid, -half, half)
-        leg = np.where(sk < horn_straight, sk - horn_straight,
-                       np.maximum(sk - horn_straight - la, 0.0))
+        sk = np.linspace(0.0, l0 + la + l1, n_circ + 1)
+        phis = np.pi + np.clip(-half + (sk - l0) / r_mid, -half, half)
+        leg = np.where(sk < l0, sk - l0, np.maximum(sk - l0 - la, 0.0))
     st_er = np.empty((n_circ + 1, 3)); st_c = np.empty((n_circ + 1, 3))
     for k, phi in enumerate(phis):
         ang = base + phi
@@ -377,7 +386,7 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
     def radial_at(c, unit=True):
         """Horizontal outward radial direction (m, 3) at points c (m, 3): from the arc
         centre (unit length if ``unit``), or with legs the nearest station's (unit)."""
-        if horn_straight <= 0:
+        if not legs:
             rad = c - centre_xz; rad[:, 1] = 0
             return rad / np.linalg.norm(rad, axis=1, keepdims=True) if unit else rad
         cc = c * np.array([1.0, 0, 1.0])
@@ -418,8 +427,10 @@ def meniscus_template(name: str, radius_outer: float, width: float, height_outer
                   horn_fraction=horn_fraction, posterior_widening=posterior_widening)
     if horn_taper < 1.0 and horn_taper_fraction > 0:
         params.update(horn_taper=horn_taper, horn_taper_fraction=horn_taper_fraction)
-    if horn_straight > 0:
+    if legs:
         params.update(horn_straight=float(horn_straight))
+        if horn_straight_posterior is not None and hs_post != horn_straight:
+            params.update(horn_straight_posterior=hs_post)
     if horn_narrow < 1.0 and horn_taper_fraction > 0:
         params.update(horn_narrow=float(horn_narrow), horn_taper_fraction=horn_taper_fraction)
     t = _finish(name, "meniscus", nodes, elements, axes_fn, classify, params,
