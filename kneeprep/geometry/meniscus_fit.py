@@ -28,6 +28,10 @@ sliver a few tenths of a mm high at the wedge tip.
    2-D grid are rejected; accepted stations are blended into kept ones over ``n_ramp``
    stations.
 
+:func:`rung_planes` (``place_sections(..., rungs=n)``) is another choice of the planes:
+rungs between the inner-rim and periphery lines re-spaced evenly by arc length (session 4,
+horns; measured, not better).
+
 It is OFF in the morph (``kneeprep.geometry.morph.MENISCUS_STATIONS``): it makes the middle of
 the arc clean (no element below scaled Jacobian 0.5 between the horns on the lenhart2015
 menisci, against 60-70 before), but no variant tried handled the horns, which set the
