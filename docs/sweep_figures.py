@@ -5,7 +5,8 @@ of axes beside the second study's figures: the sensitivity figure of docs/experi
 
 Each DIR holds a ``gait_sweeps_summary.json``; the label defaults to its ``base_changes`` (or
 "lenhart2015 as built").  Subluxed runs (tibia > 10 mm along the superior axis) are drawn as red
-crosses: they are not a displacement effect.  Prints the plotted numbers.
+crosses: they are not a displacement effect; failed conditions (no result) are left out.  Prints
+the plotted numbers.
 """
 import json
 import sys
@@ -24,7 +25,7 @@ def main(argv) -> int:
     plt = pyplot()
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.2))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    alone_drawn = False
+    alone_drawn = any_bad = False
     for n, spec in enumerate(specs):
         color = colors[n % len(colors)]
         d, _, label = spec.partition("=")
@@ -35,12 +36,14 @@ def main(argv) -> int:
             if not rows:
                 continue
             x = np.array([r["value"] for r in rows]) * 100
-            y = sign * np.array([r[key] for r in rows])
+            y = sign * np.array([np.nan if r[key] is None else r[key] for r in rows], float)  # failed: None
             ref_bad = any(r.get("subluxed") for r in rows if r["value"] == 1.0)   # summaries before the flag
             bad = np.array([bool(r.get("subluxed") or r.get("reference_subluxed") or ref_bad) for r in rows])
+            bad &= np.isfinite(y)
             o = np.argsort(x)
             ax.plot(x[o][~bad[o]], y[o][~bad[o]], "o-", color=color, label=label)
             if bad.any():
+                any_bad = True
                 ax.plot(x[bad], y[bad], "x", color="red", ms=10, mew=2)
             print(f"{label:<45} " + " ".join(f"{xv:g}%:{yv:+.2f}{'(SUBLUXED)' if b else ''}"
                                               for xv, yv, b in zip(x[o], y[o], bad[o])))
@@ -57,7 +60,8 @@ def main(argv) -> int:
         ax.plot(np.array(list(study)) * 100, list(study.values()), "s--", color="0.3", label="second study")
         ax.invert_xaxis()
         ax.grid(alpha=0.3)
-    a1.plot([], [], "x", color="red", ms=10, mew=2, label="subluxed (not a displacement)")
+    if any_bad:
+        a1.plot([], [], "x", color="red", ms=10, mew=2, label="subluxed (not a displacement)")
     a1.set_xlabel("PCL residual stiffness [%]")
     a1.set_ylabel("posterior tibial displacement increase\nvs PCL 100 %, gait 76-100 % mean [mm]")
     a2.set_xlabel("hamstring force at PCL 15 % [%]")
