@@ -212,15 +212,15 @@ def test_window_means_needs_frames():
 
 def test_window_means_flag_subluxation():
     pct = np.linspace(0.0, 100.0, 11)
-    t = {"tf_anterior_mm": -np.arange(11.0), "tf_superior_mm": np.full(11, 1.0),
+    t = {"tf_anterior_mm": -np.arange(11.0), "tf_superior_mm": np.full(11, -30.0) + np.r_[0.0, np.full(10, 1.0)],
          "tf_medial_contact_N": np.full(11, 100.0), "tf_lateral_contact_N": np.full(11, 50.0)}
     m = window_means(t, pct, (75.0, 100.0))           # frames at 80, 90, 100 %
     assert m["frames"] == 3 and m["tf_anterior_mm"] == pytest.approx(-9.0) and m["tf_contact_N"] == 150.0
     assert m["max_separation_mm"] == 1.0 and m["subluxed"] is False
-    t["tf_superior_mm"][3] = -24.0                     # the joint came apart outside the window too
+    t["tf_superior_mm"][3] = -54.0                     # the joint came apart outside the window too
     m = window_means(t, pct, (75.0, 100.0))
     assert m["max_separation_mm"] == 24.0 and m["subluxed"] is True
-    t["tf_superior_mm"][3] = 9.9
+    t["tf_superior_mm"][3] = -20.1                     # origins 30 mm apart: separation is from frame 0
     ok = window_means(t, pct, (75.0, 100.0))
     assert ok["subluxed"] is False
     rows = {r["condition"]: r for r in sweep_effects({"ref": m, "b": ok}, {"ref": 1.0, "b": 0.5}, "ref")}

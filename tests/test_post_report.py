@@ -149,7 +149,7 @@ def test_html_numbers_equal_csv(report):
     rec = dict(zip(hdr, row))
     assert float(rec["anterior_max_mm"]) == pytest.approx(kin["tf_anterior_mm"].max(), abs=0.005)
     assert float(rec["quadriceps_max_N"]) == pytest.approx(kin["quadriceps_N"].max(), abs=0.005)
-    sep = np.abs(kin["tf_superior_mm"]).max()
+    sep = np.abs(kin["tf_superior_mm"] - kin["tf_superior_mm"][0]).max()
     assert float(rec["separation_max_mm"]) == pytest.approx(sep, abs=0.005)
     assert rec["subluxed"] == ("yes" if sep > 10.0 else "no")
     assert float(dict(zip(p.tables["surface_report"][0], p.tables["surface_report"][1]))["area_mm2"]) == 12345.68

@@ -171,9 +171,16 @@ def _figure(envs: list[dict], lit_rows: list[dict], path: Path) -> Path:
 
 
 def joint_separation(table: dict[str, np.ndarray]) -> float:
-    """Largest |tf_superior_mm| of a run [mm]: the distraction of the tibia from its reference
-    pose; tens of mm means the joint came apart (subluxation), not a laxity."""
-    return float(np.nanmax(np.abs(table["tf_superior_mm"])))
+    """Largest change of tf_superior_mm from the run's first (reference-pose) frame [mm]: the
+    distraction of the tibia from its reference pose; tens of mm means the joint came apart
+    (subluxation), not a laxity.  Measured from the first frame, not from zero: the Grood-Suntay
+    origins of a specimen need not coincide (the sample knee's sit 31 mm apart along the
+    superior axis)."""
+    s = np.asarray(table["tf_superior_mm"], float)
+    fin = np.flatnonzero(np.isfinite(s))
+    if not fin.size:
+        return float("nan")
+    return float(np.nanmax(np.abs(s - s[fin[0]])))
 
 
 def run_laxity(base, out_dir, *, dofs=("ap", "vv", "ie"), flexion_deg=DEFAULT_FLEXION,

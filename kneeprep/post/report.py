@@ -38,6 +38,8 @@ SUMMARY_COLUMNS = ("condition", "case", "frames", "flexion_min_deg", "flexion_ma
                    "anterior_max_mm", "valgus_min_deg", "valgus_max_deg", "external_min_deg", "external_max_deg",
                    "quadriceps_max_N", "tf_contact_max_N", "pf_contact_max_N", "lig_total_max_N",
                    "separation_max_mm", "subluxed")
+#: separation_max_mm: largest change of tf_superior_mm from the case's first frame (the reference
+#: pose) [mm]
 #: a case whose tibia moved more than this along the superior axis [mm] came apart (subluxation):
 #: flagged in the summary (the laxity and sweep experiments use the same limit)
 MAX_SEPARATION_MM = 10.0
@@ -383,6 +385,14 @@ def _fig_laxity(plt, envelopes, colours, literature, path, dpi) -> bool:
 
 
 # ------------------------------------------------------------ tables ----
+def _lax_sep(superior_mm) -> float:
+    """Largest change of tf_superior_mm from the first frame [mm] (NaN if none is finite); the
+    same measure as kneeprep.experiments.laxity.joint_separation."""
+    s = np.asarray(superior_mm, float)
+    fin = np.flatnonzero(np.isfinite(s))
+    return float(np.nanmax(np.abs(s - s[fin[0]]))) if fin.size else float("nan")
+
+
 def _summary_rows(cases) -> list[list[str]]:
     rows = []
     for (cond, case), e in sorted(cases.items(), key=lambda kv: (_natural_key(kv[0][1]), _cond_key(kv[0][0]))):
@@ -391,8 +401,7 @@ def _summary_rows(cases) -> list[list[str]]:
         fl, ap = _rng(get(k, "tf_flexion_deg")), _rng(get(k, "tf_anterior_mm"))
         vv, ie = _rng(get(k, "tf_valgus_deg")), _rng(get(k, "tf_external_deg"))
         tf = np.asarray(f.get("tf_contact_N", np.array([np.nan])))
-        si = np.abs(np.asarray(get(k, "tf_superior_mm"), float))
-        sep = float(np.nanmax(si)) if np.isfinite(si).any() else float("nan")
+        sep = _lax_sep(get(k, "tf_superior_mm"))
         rows.append([cond, case, str(len(k["time_s"])), _num(fl[0]), _num(fl[1]), _num(ap[0]), _num(ap[1]),
                      _num(vv[0]), _num(vv[1]), _num(ie[0]), _num(ie[1]),
                      _num(_rng(get(k, "quadriceps_N"))[1]), _num(_rng(tf)[1]),
@@ -501,7 +510,9 @@ def write_report(source, out_dir, *, measured: dict | None = None, title: str | 
     _write_rows_csv(out / "summary.csv", SUMMARY_COLUMNS, srows)
     tables.append("summary.csv")
     sections.append("<h2>Summary</h2><p>Ranges over each case's output frames (Grood-Suntay, tibia relative to "
-                    "femur; <a href=\"summary.csv\">summary.csv</a>).</p>"
+                    "femur; <a href=\"summary.csv\">summary.csv</a>). separation_max_mm: the largest change of the "
+                    "tibia's superior coordinate from the case's first frame; subluxed: more than "
+                    f"{MAX_SEPARATION_MM:g} mm, the joint came apart (its figures are not a laxity).</p>"
                     + _html_table(SUMMARY_COLUMNS, srows, table_id="summary"))
     # per-case figures
     for case, entries in by_case.items():
