@@ -15,7 +15,7 @@ import numpy as np
 
 from ..errors import KneeprepError
 from ..model.params import ConditionParams, LaxityCase
-from ..post.laxity import DOFS, laxity_envelope, read_literature
+from ..post.laxity import DOFS, MAX_SEPARATION_MM, joint_separation, laxity_envelope, read_literature
 from .runner import FAST_TIMING, pyplot, read_table, run_many, savefig, write_rows, write_summary
 
 DEFAULT_FLEXION = (0.0, 30.0, 60.0, 90.0)
@@ -170,23 +170,10 @@ def _figure(envs: list[dict], lit_rows: list[dict], path: Path) -> Path:
     return savefig(fig, path)
 
 
-def joint_separation(table: dict[str, np.ndarray]) -> float:
-    """Largest change of tf_superior_mm from the run's first (reference-pose) frame [mm]: the
-    distraction of the tibia from its reference pose; tens of mm means the joint came apart
-    (subluxation), not a laxity.  Measured from the first frame, not from zero: the Grood-Suntay
-    origins of a specimen need not coincide (the sample knee's sit 31 mm apart along the
-    superior axis)."""
-    s = np.asarray(table["tf_superior_mm"], float)
-    fin = np.flatnonzero(np.isfinite(s))
-    if not fin.size:
-        return float("nan")
-    return float(np.nanmax(np.abs(s - s[fin[0]])))
-
-
 def run_laxity(base, out_dir, *, dofs=("ap", "vv", "ie"), flexion_deg=DEFAULT_FLEXION,
                conditions=DEFAULT_CONDITIONS, timing: str | dict = "full", magnitude: dict | None = None,
                solver_options: dict | None = None, jobs: int = 1, literature=None, reuse: bool = False,
-               max_separation_mm: float = 10.0) -> dict:
+               max_separation_mm: float = MAX_SEPARATION_MM) -> dict:
     """Laxity envelopes for each condition x dof, with the literature comparison.
 
     Parameters

@@ -39,10 +39,6 @@ STUDY_PCL_POSTERIOR_MM = {0.5: 1.3, 0.4: 1.5, 0.3: 3.6, 0.2: 8.0, 0.15: 10.0}
 STUDY_PCL_CONTACT_N = {0.5: 70.0, 0.4: 90.0, 0.3: 190.0, 0.2: 500.0, 0.15: 500.0}
 STUDY_HAMSTRING_REDUCTION_MM = {0.9: 2.5, 0.8: 3.5, 0.7: 7.3, 0.6: 7.6}
 STUDY_WINDOW_PCT = (76.0, 100.0)
-#: a sweep run whose tibia moved more than this along the superior axis [mm] came apart
-#: (subluxation): its window means are flagged ``subluxed`` and are not a displacement effect
-#: (the same limit as the laxity runs', :func:`kneeprep.experiments.laxity.run_laxity`)
-MAX_SEPARATION_MM = 10.0
 
 
 def sweep_conditions(kind: str, values=None, pcl_residual: float = 0.15) -> list[ConditionParams]:
@@ -154,9 +150,10 @@ class SwingPhaseCase:
 def window_means(table: dict[str, np.ndarray], percent: np.ndarray, window=STUDY_WINDOW_PCT) -> dict[str, float]:
     """Means over the gait-cycle window [%] of tf_anterior_mm, the TF contact force (medial +
     lateral) and the PCL force (PCLal_N + PCLpm_N where present); ``max_separation_mm``: the
-    largest |tf_superior_mm| of the whole run (:func:`~kneeprep.experiments.laxity.joint_separation`)
-    and ``subluxed`` (it exceeds :data:`MAX_SEPARATION_MM`)."""
-    from .laxity import joint_separation
+    largest change of tf_superior_mm over the whole run (:func:`kneeprep.post.laxity.joint_separation`)
+    and ``subluxed`` (it exceeds :data:`kneeprep.post.laxity.MAX_SEPARATION_MM`): such a run came
+    apart and its window means are not a displacement effect."""
+    from ..post.laxity import MAX_SEPARATION_MM, joint_separation
     w = (percent >= window[0]) & (percent <= window[1])
     if w.sum() < 2:
         raise KneeprepError(f"gait window {window} %: fewer than 2 output frames inside (run too short?)")

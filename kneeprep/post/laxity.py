@@ -91,6 +91,24 @@ def laxity_envelope(table: dict[str, np.ndarray], dof: str, bin_deg: float = 5.0
     return {k: np.asarray(v, float) for k, v in rows.items()}
 
 
+#: a run whose tibia moves more than this along the superior axis [mm] came apart (subluxation):
+#: the laxity runs, the gait sweeps and the report summary all flag it with this limit
+MAX_SEPARATION_MM = 10.0
+
+
+def joint_separation(table: dict[str, np.ndarray]) -> float:
+    """Largest change of tf_superior_mm from the run's first (reference-pose) frame [mm] (NaN if
+    no value is finite): the distraction of the tibia from its reference pose; tens of mm means
+    the joint came apart (subluxation), not a laxity.  Measured from the first frame, not from
+    zero: the Grood-Suntay origins of a specimen need not coincide (the sample knee's sit 31 mm
+    apart along the superior axis)."""
+    s = np.asarray(table["tf_superior_mm"], float)
+    fin = np.flatnonzero(np.isfinite(s))
+    if not fin.size:
+        return float("nan")
+    return float(np.nanmax(np.abs(s - s[fin[0]])))
+
+
 def merge_tables(tables: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     """Concatenate tables row-wise on their common columns (several laxity cases of one condition)."""
     if not tables:

@@ -39,10 +39,7 @@ SUMMARY_COLUMNS = ("condition", "case", "frames", "flexion_min_deg", "flexion_ma
                    "quadriceps_max_N", "tf_contact_max_N", "pf_contact_max_N", "lig_total_max_N",
                    "separation_max_mm", "subluxed")
 #: separation_max_mm: largest change of tf_superior_mm from the case's first frame (the reference
-#: pose) [mm]
-#: a case whose tibia moved more than this along the superior axis [mm] came apart (subluxation):
-#: flagged in the summary (the laxity and sweep experiments use the same limit)
-MAX_SEPARATION_MM = 10.0
+#: pose) [mm], kneeprep.post.laxity.joint_separation; subluxed: above its MAX_SEPARATION_MM
 _PALETTE = ["#c0392b", "#e67e22", "#2e8b57", "#8e44ad", "#17a2b8", "#7f6000", "#d63384", "#555555"]
 _INTACT = "#1f3b73"
 
@@ -385,14 +382,6 @@ def _fig_laxity(plt, envelopes, colours, literature, path, dpi) -> bool:
 
 
 # ------------------------------------------------------------ tables ----
-def _lax_sep(superior_mm) -> float:
-    """Largest change of tf_superior_mm from the first frame [mm] (NaN if none is finite); the
-    same measure as kneeprep.experiments.laxity.joint_separation."""
-    s = np.asarray(superior_mm, float)
-    fin = np.flatnonzero(np.isfinite(s))
-    return float(np.nanmax(np.abs(s - s[fin[0]]))) if fin.size else float("nan")
-
-
 def _summary_rows(cases) -> list[list[str]]:
     rows = []
     for (cond, case), e in sorted(cases.items(), key=lambda kv: (_natural_key(kv[0][1]), _cond_key(kv[0][0]))):
@@ -401,12 +390,12 @@ def _summary_rows(cases) -> list[list[str]]:
         fl, ap = _rng(get(k, "tf_flexion_deg")), _rng(get(k, "tf_anterior_mm"))
         vv, ie = _rng(get(k, "tf_valgus_deg")), _rng(get(k, "tf_external_deg"))
         tf = np.asarray(f.get("tf_contact_N", np.array([np.nan])))
-        sep = _lax_sep(get(k, "tf_superior_mm"))
+        sep = _lax.joint_separation({"tf_superior_mm": get(k, "tf_superior_mm")})
         rows.append([cond, case, str(len(k["time_s"])), _num(fl[0]), _num(fl[1]), _num(ap[0]), _num(ap[1]),
                      _num(vv[0]), _num(vv[1]), _num(ie[0]), _num(ie[1]),
                      _num(_rng(get(k, "quadriceps_N"))[1]), _num(_rng(tf)[1]),
                      _num(_rng(get(k, "pf_contact_N"))[1]), _num(_rng(f.get("lig_total_N", [np.nan]))[1]),
-                     _num(sep), "" if not np.isfinite(sep) else ("yes" if sep > MAX_SEPARATION_MM else "no")])
+                     _num(sep), "" if not np.isfinite(sep) else ("yes" if sep > _lax.MAX_SEPARATION_MM else "no")])
     return rows
 
 
@@ -512,7 +501,7 @@ def write_report(source, out_dir, *, measured: dict | None = None, title: str | 
     sections.append("<h2>Summary</h2><p>Ranges over each case's output frames (Grood-Suntay, tibia relative to "
                     "femur; <a href=\"summary.csv\">summary.csv</a>). separation_max_mm: the largest change of the "
                     "tibia's superior coordinate from the case's first frame; subluxed: more than "
-                    f"{MAX_SEPARATION_MM:g} mm, the joint came apart (its figures are not a laxity).</p>"
+                    f"{_lax.MAX_SEPARATION_MM:g} mm, the joint came apart (its figures are not a laxity).</p>"
                     + _html_table(SUMMARY_COLUMNS, srows, table_id="summary"))
     # per-case figures
     for case, entries in by_case.items():
