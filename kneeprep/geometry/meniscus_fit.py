@@ -182,29 +182,12 @@ def _span_at(S: np.ndarray, a: float):
 def _chain_loops(S: np.ndarray, tol: float = 1e-6):
     """Closed (or open) polylines from unordered segments S (m, 2, d) whose end points match
     (within ``tol``).  Returns a list of (k, d) point arrays (a closed loop repeats no point)."""
-    from scipy.spatial import cKDTree
+    from kneeprep.geometry.templates import coincident_roots
     m = len(S)
     if m == 0:
         return []
     P = S.reshape(-1, S.shape[-1])
-    tree = cKDTree(P)
-    pairs = tree.query_pairs(tol, output_type="ndarray")
-    # endpoint id: union of coincident end points
-    parent = np.arange(len(P))
-    for a, b in pairs:
-        ra, rb = a, b
-        while parent[ra] != ra:
-            ra = parent[ra]
-        while parent[rb] != rb:
-            rb = parent[rb]
-        if ra != rb:
-            parent[max(ra, rb)] = min(ra, rb)
-    for i in range(len(P)):
-        r = i
-        while parent[r] != r:
-            r = parent[r]
-        parent[i] = r
-    ends = parent.reshape(m, 2)
+    ends = coincident_roots(P, tol).reshape(m, 2)      # endpoint id: coincident end points united
     nbr: dict = {}
     for s, (u, v) in enumerate(ends):
         if u == v:

@@ -84,14 +84,14 @@ def _grid_elements(shape: tuple[int, int, int], offset: int = 0) -> np.ndarray:
     return el + offset
 
 
-def _merge_nodes(nodes: np.ndarray, elements: np.ndarray, tol: float = 1e-7):
-    """Merge coincident nodes (block interfaces); returns (nodes, elements)."""
+def coincident_roots(points: np.ndarray, tol: float) -> np.ndarray:
+    """Cluster label (n,) of points (n, d) chained by distances <= ``tol``: the smallest index of
+    each cluster (union-find over the close pairs; the order of the pairs does not matter)."""
     from scipy.spatial import cKDTree
-    tree = cKDTree(nodes)
-    pairs = tree.query_pairs(tol, output_type="ndarray")
-    parent = np.arange(len(nodes))
-    for a, b in sorted(map(tuple, pairs), key=lambda p: -p[1]):
-        ra, rb = parent[a], parent[b]
+    pairs = cKDTree(points).query_pairs(tol, output_type="ndarray")
+    parent = np.arange(len(points))
+    for a, b in pairs:
+        ra, rb = a, b
         while parent[ra] != ra:
             ra = parent[ra]
         while parent[rb] != rb:
@@ -103,7 +103,12 @@ def _merge_nodes(nodes: np.ndarray, elements: np.ndarray, tol: float = 1e-7):
         while parent[r] != r:
             r = parent[r]
         parent[i] = r
-    keep, inv = np.unique(parent, return_inverse=True)
+    return parent
+
+
+def _merge_nodes(nodes: np.ndarray, elements: np.ndarray, tol: float = 1e-7):
+    """Merge coincident nodes (block interfaces); returns (nodes, elements)."""
+    keep, inv = np.unique(coincident_roots(nodes, tol), return_inverse=True)
     return nodes[keep], inv[elements]
 
 

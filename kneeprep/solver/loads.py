@@ -357,6 +357,18 @@ def _solve_block(l0, k, t_next, dt, body, rel, loc_a, loc_b, axis, magnitude, am
 
 
 @njit(cache=True)
+def _drop_row(K, rhs, ok, q):
+    """Take row q out of the system K lam = rhs (row and column zeroed, unit diagonal, rhs 0:
+    its impulse is 0) and mark it not ok."""
+    for j in range(K.shape[0]):
+        K[q, j] = 0.0
+        K[j, q] = 0.0
+    K[q, q] = 1.0
+    rhs[q] = 0.0
+    ok[q] = False
+
+
+@njit(cache=True)
 def _solve_all(t_next, dt, kind, body, rel, loc_a, loc_b, axis, magnitude, amp, active, ref_len,
                amp_off, amp_t, amp_v, c, Rp, v, pi, inv_m, Ip, Q, out_force, last_want):
     """All active controls solved together, exactly: K lam = want - J v with K = J M^-1 J^T over
@@ -448,12 +460,7 @@ def _solve_all(t_next, dt, kind, body, rel, loc_a, loc_b, axis, magnitude, amp, 
     tr = 0.0
     for i in range(k):
         if not ok[i] or K[i, i] <= 0.0:
-            for j in range(k):
-                K[i, j] = 0.0
-                K[j, i] = 0.0
-            K[i, i] = 1.0
-            rhs[i] = 0.0
-            ok[i] = False
+            _drop_row(K, rhs, ok, i)
         tr = max(tr, K[i, i])
     for i in range(k):
         K[i, i] += 1e-12 * tr       # redundant rows: a near least-norm split
@@ -464,12 +471,7 @@ def _solve_all(t_next, dt, kind, body, rel, loc_a, loc_b, axis, magnitude, amp, 
         released = False
         for q in range(k):
             if ok[q] and kind[idx[q]] == 4 and lam[q] < 0.0:
-                for j in range(k):
-                    K[q, j] = 0.0
-                    K[j, q] = 0.0
-                K[q, q] = 1.0
-                rhs[q] = 0.0
-                ok[q] = False
+                _drop_row(K, rhs, ok, q)
                 released = True
         if not released:
             break
