@@ -1,10 +1,16 @@
 """Tests of kneeprep.geometry.repair: genus of closed surfaces and the tunnel repair of closed
 plate targets, on solids whose topology and volumes are known exactly (manifold3d booleans)."""
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from kneeprep.errors import MeshError
 from kneeprep.geometry.repair import close_plate_tunnels, surface_genus
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_rimline import _template_plate  # noqa: E402
 
 m3 = pytest.importorskip("manifold3d")
 trimesh = pytest.importorskip("trimesh")
@@ -141,14 +147,7 @@ def test_open_target_is_refused():
 def _template_plate_with_tunnel(radius=2.5):
     """The medial tibial template's own boundary as a closed target, with a vertical
     cylindrical tunnel (thickness axis y) cut through its middle."""
-    from kneeprep.geometry.templates import face_nodes, load_template
-    t = load_template("medial_tibial_cartilage")
-    q = np.concatenate([face_nodes(t.elements, t.surfaces[p]) for p in t.face_parts])
-    f = np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
-    used, inv = np.unique(f, return_inverse=True)
-    v = t.nodes[used]; f = inv.reshape(-1, 3)
-    if np.einsum("ij,ij->i", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum() < 0:
-        f = f[:, ::-1]
+    t, v, f = _template_plate()
     plate = m3.Manifold(m3.Mesh64(vert_properties=np.ascontiguousarray(v),
                                   tri_verts=np.ascontiguousarray(f, np.uint64)))
     cyl = m3.Manifold.cylinder(40.0, radius, radius, 48, center=True).rotate((90, 0, 0))

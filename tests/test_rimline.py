@@ -1,6 +1,12 @@
 """Rim curves of closed plate targets (kneeprep.geometry.rimline): analytic cases."""
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_morph import _boundary_surface  # noqa: E402
 
 from kneeprep.geometry.rimline import (RimLoop, _euler_circuits, cut_necks, place_on_loop,
                                        rim_loop_points, rim_miss, smooth_closed)
@@ -132,13 +138,11 @@ def test_rim_miss_straight_line():
 
 
 def _template_plate():
-    """The medial tibial template's own boundary as a closed target (mm, template frame)."""
-    from kneeprep.geometry.templates import face_nodes, load_template
+    """The medial tibial template's own boundary as a closed target (mm, template frame),
+    triangles outward (also used by tests/test_repair.py)."""
+    from kneeprep.geometry.templates import load_template
     t = load_template("medial_tibial_cartilage")
-    q = np.concatenate([face_nodes(t.elements, t.surfaces[p]) for p in t.face_parts])
-    f = np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
-    used, inv = np.unique(f, return_inverse=True)
-    v = t.nodes[used]; f = inv.reshape(-1, 3)
+    v, f = _boundary_surface(t)
     if np.einsum("ij,ij->i", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum() < 0:
         f = f[:, ::-1]
     return t, v, f
