@@ -288,7 +288,7 @@ def pcl_alone_rows(model: Model, results, mask, fractions, pulls=ALONE_PULLS_N, 
     own = ref[:, 0]
     rows = []
     for r in fractions:
-        cur = posterior_support_curve(model, results, frames, shifts, structures, factor=float(r))
+        cur = float(r) * ref          # the law is linear in the stiffness: same geometry, scaled push
         for P in ("intact", *pulls):
             F = own if P == "intact" else np.full(len(frames), float(P))
             inc = shift_for(cur, F) - shift_for(ref, F)
