@@ -161,45 +161,53 @@ def window_budget(budget: dict, mask) -> dict[str, dict[str, float]]:
 
 
 def _budget_one(args):
-    base, cond, case, side, window, solver_options = args
+    base, cond, case, side, window, solver_options, alone = args
     from ..errors import SolverError
     from ..model.conditions import apply_condition
     try:
         m = case.build(apply_condition(base, cond), side)
         res, reac, _ = run_with_reactions(m, **(solver_options or {}))
     except SolverError:            # the condition's calibration or run stopped: no budget for it
-        return None, False
+        return None, False, None
     pct = case.percent(res.time)
     mask = (pct >= window[0]) & (pct <= window[1])
     if mask.sum() < 2:
         raise ValueError(f"force budget of {cond.name}: fewer than 2 frames in the window {window} %")
-    return window_budget(tibial_force_budget(m, res, reac), mask), bool(res.complete)
+    rows = pcl_alone_rows(m, res, mask, alone) if alone else None
+    return window_budget(tibial_force_budget(m, res, reac), mask), bool(res.complete), rows
 
 
-def run_budgets(base: Model, conditions, case, out_dir, window, *, solver_options=None, jobs: int = 1) -> dict:
+def run_budgets(base: Model, conditions, case, out_dir, window, *, solver_options=None, jobs: int = 1,
+                alone: dict | None = None) -> dict:
     """Window-mean force budget of the tibia (:func:`tibial_force_budget`) for each expanded
     condition, the case built per condition (e.g. the calibrated rig gait) and run once more with
     the rig joints' reactions recorded.  Writes ``out_dir/force_budget.csv`` (condition, source,
     anterior_N, superior_N, magnitude_N; window means, tibial frame, force on the tibia).
+    ``alone``: condition name -> PCL residual fractions; on that condition's run also
+    :func:`pcl_alone_rows` (the model needs PCL bundles).
 
     Returns
     -------
-    dict condition name -> {"complete": bool, "sources": {source: {component: N}}}
+    dict condition name -> {"complete": bool, "sources": {source: {component: N}}}, plus
+    ``"pcl_alone"`` (rows, or None if its run stopped) for the conditions named in ``alone``
     """
     from concurrent.futures import ProcessPoolExecutor
     from pathlib import Path
 
     from .runner import _one_thread, write_rows
     side = base.meta.get("side", "right")
-    work = [(base, c, case, side, tuple(window), solver_options) for c in conditions]
+    alone = alone or {}
+    work = [(base, c, case, side, tuple(window), solver_options, alone.get(c.name)) for c in conditions]
     if jobs <= 1 or len(work) <= 1:
         outs = [_budget_one(w) for w in work]
     else:
         with ProcessPoolExecutor(max_workers=min(jobs, len(work)), initializer=_one_thread) as ex:
             outs = list(ex.map(_budget_one, work))
     result, rows = {}, []
-    for c, (wb, complete) in zip(conditions, outs):
+    for c, (wb, complete, alone_rows) in zip(conditions, outs):
         result[c.name] = {"complete": complete, "sources": wb or {}}
+        if c.name in alone:
+            result[c.name]["pcl_alone"] = alone_rows
         for src, v in sorted((wb or {}).items(), key=lambda kv: kv[1]["anterior_N"]):
             rows.append([c.name, src, v["anterior_N"], v["superior_N"], v["magnitude_N"]])
     write_rows(Path(out_dir) / "force_budget.csv", ["condition", "source", "anterior_N", "superior_N", "magnitude_N"],

@@ -185,7 +185,7 @@ def sweep_effects(means: dict[str, dict], values: dict[str, float], reference: s
     return rows
 
 
-#: pulls of the "PCL alone" curves drawn on the sweep figure (see :func:`_pcl_alone`)
+#: pulls of the "PCL alone" curves drawn on the sweep figure (:func:`kneeprep.experiments.budget.pcl_alone_rows`)
 FIGURE_ALONE_PULLS = ("intact", 150.0)
 
 
@@ -359,27 +359,6 @@ def rig_gait_case(base, side: str | None = None, *, solver_options=None, iterati
                               name="gait"), cal
 
 
-def _pcl_alone(base, intact, case, window, fractions, solver_options):
-    """:func:`kneeprep.experiments.budget.pcl_alone_rows` on one more run of the reference
-    condition (None if the model has no PCL bundles or the run has no frame in the window)."""
-    from ..model.conditions import apply_condition
-    from ..solver.run import run_model
-    from .budget import pcl_alone_rows
-    if not fractions or not any(s.structure in ("PCLal", "PCLpm") for s in base.springs):
-        return None
-    from ..errors import SolverError
-    try:
-        m = case.build(apply_condition(base, intact), base.meta.get("side", "right"))
-        res = run_model(m, progress=False, **(solver_options or {}))
-    except SolverError:
-        return None
-    pct = case.percent(res.time)
-    mask = (pct >= window[0]) & (pct <= window[1])
-    if mask.sum() < 2:
-        return None
-    return pcl_alone_rows(m, res, mask, fractions)
-
-
 def run_gait_sweeps(base, out_dir, *, pcl_values=PCL_VALUES, hamstring_values=HAMSTRING_VALUES,
                     pcl_residual: float = 0.15, case=None, window=STUDY_WINDOW_PCT,
                     solver_options=None, jobs: int = 1, reuse: bool = False, budget: bool = True) -> dict:
@@ -402,7 +381,7 @@ def run_gait_sweeps(base, out_dir, *, pcl_values=PCL_VALUES, hamstring_values=HA
         case built once more per condition and run with the ankle lock's reaction recorded), and
         ``pcl_alone.csv``: the posterior displacement increase each PCL residual would give if the
         PCL alone carried its intact load, or a fixed pull (:func:`kneeprep.experiments.budget.pcl_alone_rows`,
-        quasi-static on one more run of PCL 100 %)
+        quasi-static, on the budget run of PCL 100 %)
 
     Returns
     -------
@@ -465,11 +444,14 @@ def run_gait_sweeps(base, out_dir, *, pcl_values=PCL_VALUES, hamstring_values=HA
     if budget:
         from .budget import run_budgets
         pick = [c for c in pcl if round(sweep_value(c), 4) in (1.0, round(float(pcl_residual), 4))]
-        budgets = run_budgets(base, pick, case, out, window, solver_options=solver_options, jobs=jobs)
+        # the PCL-alone estimate on the reference condition's budget run (same poses, no extra run)
+        fractions = sorted({round(sweep_value(c), 4) for c in pcl[1:]}, reverse=True)
+        want = ({pcl[0].name: fractions}
+                if fractions and any(s.structure in ("PCLal", "PCLpm") for s in base.springs) else None)
+        budgets = run_budgets(base, pick, case, out, window, solver_options=solver_options, jobs=jobs, alone=want)
+        alone = budgets[pcl[0].name].pop("pcl_alone", None)
         files.append(str(out / "force_budget.csv"))
         files.append(str(_budget_figure(budgets, window, out / "gait_sweeps_budget.png")))
-        alone = _pcl_alone(base, pcl[0], case, window, sorted({round(sweep_value(c), 4) for c in pcl[1:]}, reverse=True),
-                           solver_options)
         if alone is not None:
             hdr = list(alone[0])
             files.append(str(write_rows(out / "pcl_alone.csv", hdr, [[r[k] for k in hdr] for r in alone])))
