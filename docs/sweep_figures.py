@@ -21,7 +21,8 @@ def main(argv) -> int:
         return 2
     out, specs = Path(argv[0]), argv[1:]
     from kneeprep.experiments.runner import pyplot, savefig
-    from kneeprep.experiments.sweeps import STUDY_HAMSTRING_REDUCTION_MM, STUDY_PCL_POSTERIOR_MM
+    from kneeprep.experiments.sweeps import (FIGURE_ALONE_PULLS, STUDY_HAMSTRING_REDUCTION_MM,
+                                             STUDY_PCL_POSTERIOR_MM, alone_curve)
     plt = pyplot()
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.2))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
@@ -49,13 +50,12 @@ def main(argv) -> int:
                                               for xv, yv, b in zip(x[o], y[o], bad[o])))
         if s.get("pcl_alone") and not alone_drawn:      # the quasi-static "PCL alone" curves of the first
             alone_drawn = True                             # sweep that has them
-            for P, ls in (("intact", ":"), (150.0, "-.")):
-                pts = sorted(((r["fraction"] * 100, r["increase_mm"]) for r in s["pcl_alone"] if r["pull"] == P),
-                             reverse=True)
+            for P, ls in zip(FIGURE_ALONE_PULLS, (":", "-.")):
+                xa, ya = alone_curve(s["pcl_alone"], P)
                 lab = (f"PCL alone, its intact load ({label}; quasi-static)" if P == "intact"
                        else f"PCL alone, {P:g} N pull ({label}; quasi-static)")
-                a1.plot([100.0] + [p[0] for p in pts], [0.0] + [p[1] for p in pts], ls, color="0.5", label=lab)
-                print(f"{lab:<45} " + " ".join(f"{xv:g}%:{yv:+.2f}" for xv, yv in pts))
+                a1.plot(xa, ya, ls, color="0.5", label=lab)
+                print(f"{lab:<45} " + " ".join(f"{xv:g}%:{yv:+.2f}" for xv, yv in zip(xa[1:], ya[1:])))
     for ax, study in ((a1, STUDY_PCL_POSTERIOR_MM), (a2, STUDY_HAMSTRING_REDUCTION_MM)):
         ax.plot(np.array(list(study)) * 100, list(study.values()), "s--", color="0.3", label="second study")
         ax.invert_xaxis()

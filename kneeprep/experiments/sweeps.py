@@ -189,6 +189,13 @@ def sweep_effects(means: dict[str, dict], values: dict[str, float], reference: s
 FIGURE_ALONE_PULLS = ("intact", 150.0)
 
 
+def alone_curve(alone: list[dict], pull) -> tuple[list[float], list[float]]:
+    """The PCL-alone rows (:func:`kneeprep.experiments.budget.pcl_alone_rows`) of one ``pull`` as a
+    curve: residual [%] from 100 down, posterior increase [mm] (0 at 100 %)."""
+    pts = sorted(((r["fraction"] * 100, r["increase_mm"]) for r in alone if r["pull"] == pull), reverse=True)
+    return [100.0] + [p[0] for p in pts], [0.0] + [p[1] for p in pts]
+
+
 def _figure(rows_pcl, rows_ham, path: Path, alone=None) -> Path:
     plt = pyplot()
     panels = [(rows_pcl, "PCL residual stiffness [%]", STUDY_PCL_POSTERIOR_MM, STUDY_PCL_CONTACT_N),
@@ -216,12 +223,11 @@ def _figure(rows_pcl, rows_ham, path: Path, alone=None) -> Path:
         ax2[0].plot(np.array(list(sy)) * 100, list(sy.values()), "s--", color="0.4", label="second study")
         if s_post is not None and alone:
             for P, ls in zip(FIGURE_ALONE_PULLS, (":", "-.")):
-                pts = sorted(((r["fraction"] * 100, r["increase_mm"]) for r in alone if r["pull"] == P), reverse=True)
-                if pts:
+                xa, ya = alone_curve(alone, P)
+                if len(xa) > 1:
                     lab = ("PCL alone, its intact load (quasi-static)" if P == "intact"
                            else f"PCL alone, {P:g} N pull (quasi-static)")
-                    ax2[0].plot([100.0] + [p[0] for p in pts], [0.0] + [p[1] for p in pts],
-                                ls, color="0.55", label=lab)
+                    ax2[0].plot(xa, ya, ls, color="0.55", label=lab)
         ax2[1].plot(x[o], con[o], "o-", label="kneeprep (lenhart2015)")
         if s_con:
             ax2[1].plot(np.array(list(s_con)) * 100, list(s_con.values()), "s--", color="0.4", label="second study")
