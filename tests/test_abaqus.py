@@ -168,7 +168,6 @@ def test_materials_and_orientation(deck):
 
 def test_contact_amplitude_steps_loads(deck):
     p, _, parsed = deck
-    m = tiny_model()
     beh = {k["params"]["PRESSURE-OVERCLOSURE"]: k["data"] for k in find_keywords(parsed, "SURFACE BEHAVIOR")}
     assert beh["LINEAR"] == [[50.0]]
     assert beh["EXPONENTIAL"] == [[0.1, 10.0]]                      # c0, p0

@@ -1,7 +1,6 @@
 """The Snakemake pipeline: a dry run over two specimens, and a real run on the sample."""
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path

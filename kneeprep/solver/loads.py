@@ -110,7 +110,6 @@ def load_forces(t, kind, body, rel, frame, vec, loc_a, loc_b, axis, magnitude, a
     Writes the applied value of every load (controls: their target)."""
     xn = np.zeros((0, 3))
     ft = np.empty(3)
-    Rrel = np.empty((3, 3))
     for l in range(kind.shape[0]):
         val = magnitude[l] * amp_eval(amp_off, amp_t, amp_v, amp[l], t)
         out_value[l] = val
@@ -120,7 +119,6 @@ def load_forces(t, kind, body, rel, frame, vec, loc_a, loc_b, axis, magnitude, a
         if not active[l]:
             continue
         b = body[l]
-        r_ = rel[l]
         k = kind[l]
         if k == 0 or k == 1:
             w = _rot_world(Rp, Q, frame[l], vec[l])
