@@ -357,6 +357,36 @@ mesh:
   # spacing along the curve (0 = order-keeping correspondence only).
   rim_even: 20
 
+  # Tibial / patellar plates on an OPEN articular sheet: the articular face is laid out again on
+  # the sheet (kneeprep.geometry.plate_relax): rim nodes placed by arc length on the trimmed
+  # sheet's clean rim curve, interior nodes by a harmonic map with the template's mean value
+  # weights in the sheet's mean plane, lifted onto the sheet; then the columns are rebuilt.  False
+  # = closest-point sliding.
+  open_plate_relax: true
+
+  # open_plate_relax: necks of the rim curve narrower than this [mm] are cut (a narrow bay of the
+  # trimmed sheet is bridged); 0 = none.
+  open_plate_neck: 2.0
+
+  # open_plate_relax: Gaussian smoothing width [mm of arc] of the rim curve.
+  open_plate_sigma: 0.5
+
+  # open_plate_relax: sweeps of arc-length evening of the rim nodes along the rim curve.
+  open_plate_even: 20
+
+  # open_plate_relax: width of the rim cells across the rim in the reference layout of the
+  # harmonic map, as a fraction of the template's.
+  open_plate_rim_cell: 1.0
+
+  # open_plate_relax: rounds of re-weighting the plane map's edges by their squared plane-to-sheet
+  # stretch (edges even on the sheet rather than in the plane); 0 = none.
+  open_plate_metric: 3
+
+  # open_plate_relax: the rim sliver is cut at the thickness k x layers x rim spacing /
+  # max_aspect_ratio (k = this factor) when that is below rim_thickness (less volume left out); 0
+  # = at rim_thickness.
+  open_plate_trim_factor: 0.0
+
   # Quality target: min scaled Jacobian.
   min_scaled_jacobian: 0.3
 

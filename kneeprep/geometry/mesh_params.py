@@ -125,6 +125,31 @@ class MeshParams(BaseModel):
     rim_even: int = Field(20, ge=0, description="rim_follow: sweeps of 1-D diffusion of the rim "
                           "nodes' arc-length parameters toward even spacing along the curve "
                           "(0 = order-keeping correspondence only).")
+    open_plate_relax: bool = Field(True, description="Tibial / patellar plates on an OPEN "
+                                   "articular sheet: the articular face is laid out again on the "
+                                   "sheet (kneeprep.geometry.plate_relax): rim nodes placed by arc "
+                                   "length on the trimmed sheet's clean rim curve, interior nodes "
+                                   "by a harmonic map with the template's mean value weights in "
+                                   "the sheet's mean plane, lifted onto the sheet; then the "
+                                   "columns are rebuilt.  False = closest-point sliding.")
+    open_plate_neck: float = Field(2.0, ge=0, description="open_plate_relax: necks of the rim "
+                                   "curve narrower than this [mm] are cut (a narrow bay of the "
+                                   "trimmed sheet is bridged); 0 = none.")
+    open_plate_sigma: float = Field(0.5, ge=0, description="open_plate_relax: Gaussian smoothing "
+                                    "width [mm of arc] of the rim curve.")
+    open_plate_even: int = Field(20, ge=0, description="open_plate_relax: sweeps of arc-length "
+                                 "evening of the rim nodes along the rim curve.")
+    open_plate_rim_cell: float = Field(1.0, gt=0, le=1, description="open_plate_relax: width "
+                                       "of the rim cells across the rim in the reference layout "
+                                       "of the harmonic map, as a fraction of the template's.")
+    open_plate_metric: int = Field(3, ge=0, description="open_plate_relax: rounds of re-weighting "
+                                   "the plane map's edges by their squared plane-to-sheet stretch "
+                                   "(edges even on the sheet rather than in the plane); 0 = none.")
+    open_plate_trim_factor: float = Field(0.0, ge=0, description="open_plate_relax: the rim "
+                                          "sliver is cut at the thickness k x layers x rim "
+                                          "spacing / max_aspect_ratio (k = this factor) when that "
+                                          "is below rim_thickness (less volume left out); 0 = "
+                                          "at rim_thickness.")
     min_scaled_jacobian: float = Field(0.3, description="Quality target: min scaled Jacobian.")
     scaled_jacobian_p1: float = Field(0.5, description="Quality target: scaled Jacobian of 99 % "
                                       "of the elements.")

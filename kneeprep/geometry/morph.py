@@ -1548,7 +1548,13 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                         hole_perimeter=HOLE_PERIMETER_H * h, sheet_deep_all=closed_tgt is not None,
                         rim_follow=dict(mode=p.rim_follow, neck=p.rim_neck, sigma=p.rim_sigma,
                                         n_even=p.rim_even, deep=p.rim_follow_deep)
-                        if p.rim_follow != "never" else None)
+                        if p.rim_follow != "never" else None,
+                        open_relax=dict(neck=p.open_plate_neck, sigma=p.open_plate_sigma,
+                                        n_even=p.open_plate_even, rim_cell=p.open_plate_rim_cell,
+                                        n_metric=p.open_plate_metric,
+                                        trim_factor=p.open_plate_trim_factor,
+                                        max_aspect_ratio=p.max_aspect_ratio)
+                        if p.open_plate_relax else None)
         X = cf.fit(X, n_smooth=p.smooth_iterations, sheet_map=p.sheet_placement == "disk_map" or (
             p.sheet_placement == "auto" and t.kind == "sheet"))
         proj = cf.projector()
@@ -1673,6 +1679,8 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                   else {},
                   target_repair=repair.info if repair is not None else None,
                   rim_line=cf.rim_report(X) if method == "columns" else None,
+                  open_plate_relax=getattr(cf, "relax_info", None) if method == "columns"
+                  else None,
                   quality=quality,
                   distance_mm=dist, volume_mesh_mm3=vol_mesh, volume_target_mm3=vol_tgt,
                   volume_error=vol_mesh / vol_tgt - 1, checks=checks,
@@ -1862,7 +1870,8 @@ class _ColumnFit:
 
     def __init__(self, t: HexTemplate, topo: _Topo, tgt: Surface, face_lab, bone, open_sheet,
                  rim_thickness: float = 0.0, hole_perimeter: float = 0.0,
-                 sheet_deep_all: bool = False, rim_follow: dict | None = None):  # noqa: C901
+                 sheet_deep_all: bool = False, rim_follow: dict | None = None,
+                 open_relax: dict | None = None):  # noqa: C901
         self.t = t; self.topo = topo
         self.sheet_deep_all = sheet_deep_all  # open sheets: every column on the sheet's deep surface
         self.rim_loops = {}; self.rim_edges = {}; self.rim_info = None
@@ -1935,6 +1944,10 @@ class _ColumnFit:
             self.bot_surf = bone
             self.bot_rim = None
             self.side_surf = None
+            if open_relax is not None and t.kind == "plate":  # kneeprep.geometry.plate_relax
+                from kneeprep.geometry.plate_relax import setup_open_plate
+                setup_open_plate(self, tgt, top_s, tq, pos,
+                                 dict(open_relax, rim_thickness=rim_thickness), bone)
         else:
             self.sheet = None
             ee, fa, fb = _face_edges(tgt.f)
@@ -2072,8 +2085,14 @@ class _ColumnFit:
                 corner_anchors=SHEET_CORNER_ANCHORS and self.t.kind == "sheet")
             P = Y[T]
         else:
-            P = self._slide(X[T], self.top_surf, self.top_rim.closest, n_smooth, omega,
-                            loop=self.rim_loops.get("top"), n_even=getattr(self, "rim_n_even", 0))
+            P = None
+            if getattr(self, "relax", None) is not None:  # open plate: in-plane relaxation
+                from kneeprep.geometry.plate_relax import place_open_plate
+                P = place_open_plate(self, X)
+            if P is None:
+                P = self._slide(X[T], self.top_surf, self.top_rim.closest, n_smooth, omega,
+                                loop=self.rim_loops.get("top"),
+                                n_even=getattr(self, "rim_n_even", 0))
         X[T] = P
         B = self.cols[:, 0]
         # start each bottom node below its top node, then smooth it on the bottom surface
