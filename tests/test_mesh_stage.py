@@ -48,17 +48,18 @@ KNOWN_FAILING: dict = {
         "min_scaled_jacobian": "min SJ 0.026", "scaled_jacobian_99pct": "1st percentile SJ 0.08",
         "aspect_ratio": "max AR 77", "max_distance": "max 2.85 mm",
         "volume": "volume error -2.9 %"},
-    ("lenhart2015", "patellar_cartilage"): {"aspect_ratio": "max AR 17.1"},
+    # AR 17.1 -> 11.3 since the articular face of open plates is laid out again on the sheet
+    # (kneeprep.geometry.plate_relax, session 5): the rim columns are 0.6 mm over 3 layers
+    # next to rim cells 2.0 mm long on average (129 mm of rim curve / 64 rim cells)
+    ("lenhart2015", "patellar_cartilage"): {"aspect_ratio": "max AR 11.3"},
     # volume met since the lateral template has straight horn legs (arc 210 deg + 10 mm legs
     # instead of a 300 deg arc; session 4, -2.1 % before; min SJ 0.27, p1 0.30, AR 12.5,
     # max 0.68 mm before)
     ("lenhart2015", "lateral_meniscus"): {
         "min_scaled_jacobian": "min SJ 0.284", "scaled_jacobian_99pct": "1st percentile SJ 0.31",
         "aspect_ratio": "max AR 17.7", "max_distance": "max 0.62 mm"},
-    # positive Jacobians since the deep face past the end of the subchondral-bone sheet follows
-    # the extended thickness (3 inverted elements before)
-    ("lenhart2015", "lateral_tibial_cartilage"): {
-        "min_scaled_jacobian": "min SJ 0.19", "aspect_ratio": "max AR 15.8"},
+    # lenhart2015 lateral tibial cartilage meets every target since the articular face of open
+    # plates is laid out again on the sheet (plate_relax, session 5; min SJ 0.19, AR 15.8 before)
     # positive Jacobians since the disk-map placement + deep-face extension (121 inverted before);
     # session 4: the sheet's own deep surface (volume +2.5 -> -1.2 %), columns that follow their
     # top node, ring template, optimiser score and sweeps for the sheet: min SJ 0.025 -> 0.417,
