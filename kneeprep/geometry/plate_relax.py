@@ -12,14 +12,19 @@ again on the sheet:
    ``neck`` cut, the zigzag smoothed (:mod:`kneeprep.geometry.rimline`), put back on the whole
    sheet (a bay whose mouth is cut is bridged on the sheet itself);
 2. the rim nodes are placed on that curve in their cyclic order by an order-keeping
-   correspondence evened out to arc-length spacing (:func:`kneeprep.geometry.rimline.place_on_loop`);
-3. the sheet is a height field over its mean plane (checked: every face's normal within
-   ``max_tilt_deg`` of the plane normal), so that plane is a one-to-one 2D parametrisation of
-   it; the interior nodes' plane coordinates are the discrete harmonic map with the rim nodes
-   fixed, with mean value weights of the template's own face layout (Floater 2003, Comput. Aided
-   Geom. Des. 20:19-27: positive, and they reproduce linear maps, so a target outline that is
-   an affine image of the template outline gives the affine image of the template's layout;
-   :func:`mean_value_weights`, :func:`harmonic_fill`);
+   correspondence evened out toward arc-length spacing
+   (:func:`kneeprep.geometry.rimline.place_on_loop`);
+3. the sheet is a height field over its mean plane (checked: every face normal farther than
+   ``rim_band`` from the rim within ``max_tilt`` of the plane normal; a rim that curls over
+   may fold), so that plane is a one-to-one 2D parametrisation of it; the interior nodes'
+   plane coordinates are the discrete harmonic map with the rim nodes fixed, with mean value
+   weights of the template's own face layout (Floater 2003, Comput. Aided Geom. Des. 20:19-27:
+   positive, and they reproduce linear maps, so a target outline that is an affine image of
+   the template outline gives the affine image of the template's layout;
+   :func:`mean_value_weights`, :func:`harmonic_fill`); optionally re-weighted a few rounds by
+   the squared plane-to-sheet stretch of the edges stretched more than
+   :data:`METRIC_MIN_STRETCH` (a curled rim: the edges come out even on the sheet, not in the
+   plane);
 4. each node goes back onto the sheet along the plane normal (:func:`lift_to_sheet`).
 
 The columns (deep nodes on the bone, inner layers) are then rebuilt by the column fit of
