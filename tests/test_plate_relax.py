@@ -209,3 +209,23 @@ def test_bad_parameters_are_refused(bad):
     from kneeprep.geometry.mesh_params import MeshParams
     with pytest.raises(ValidationError):
         MeshParams(**bad)
+
+
+def test_face_region_and_inside_polygon():
+    """The sheet faces inside a rim curve: a square curve of side 10 inside a disk of radius 12
+    keeps the faces whose centroids are in the square (area 100 up to the cells along the
+    square's sides: within 2 mm^2); points inside / outside an L-shaped polygon."""
+    L = np.array([[0, 0], [4, 0], [4, 1], [1, 1], [1, 3], [0, 3]], float)
+    p = np.array([[0.5, 0.5], [3.5, 0.5], [0.5, 2.5], [2.0, 2.0], [5.0, 0.5], [-0.1, 1.0]])
+    assert R._inside_polygon(p, L, chunk=2).tolist() == [True, True, True, False, False, False]
+    s = _disk_sheet(radius=12.0)
+    from kneeprep.geometry.rimline import RimLoop
+    t = np.linspace(0, 4, 400, endpoint=False)
+    side = np.floor(t).astype(int); u = t - side
+    corners = np.array([[-5, -5], [5, -5], [5, 5], [-5, 5], [-5, -5]], float)
+    sq = corners[side] + u[:, None] * (corners[side + 1] - corners[side])
+    loop = RimLoop(np.column_stack([sq, np.zeros(len(sq))]))
+    reg = R.face_region(s, loop)
+    c = reg.centroid
+    assert (np.abs(c[:, :2]) <= 5.0 + 1e-9).all()
+    assert abs(reg.area - 100.0) < 2.0  # cells of ~0.5 x 0.4 mm along 40 mm of sides

@@ -228,15 +228,19 @@ def sheet_rim_loop(sheet, neck: float, sigma: float, onto=None, ds: float = 0.1)
     return RimLoop(pts), info
 
 
-def _inside_polygon(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    """(k,) bool: points p (k, 2) inside the closed polygon poly (m, 2) (even-odd rule)."""
-    x, y = p[:, 0][:, None], p[:, 1][:, None]
+def _inside_polygon(p: np.ndarray, poly: np.ndarray, chunk: int = 256) -> np.ndarray:
+    """(k,) bool: points p (k, 2) inside the closed polygon poly (m, 2) (even-odd rule; points
+    in chunks so the (chunk, m) work arrays stay small)."""
     x1, y1 = poly[:, 0][None, :], poly[:, 1][None, :]
     x2, y2 = np.roll(poly[:, 0], -1)[None, :], np.roll(poly[:, 1], -1)[None, :]
-    cross = ((y1 > y) != (y2 > y))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        xi = x1 + (y - y1) * (x2 - x1) / np.where(y2 != y1, y2 - y1, 1e-300)
-    return (cross & (x < xi)).sum(1) % 2 == 1
+    dy = np.where(y2 != y1, y2 - y1, 1e-300)
+    out = np.zeros(len(p), bool)
+    for i in range(0, len(p), chunk):
+        x, y = p[i:i + chunk, 0][:, None], p[i:i + chunk, 1][:, None]
+        cross = (y1 > y) != (y2 > y)
+        xi = x1 + (y - y1) * (x2 - x1) / dy
+        out[i:i + chunk] = (cross & (x < xi)).sum(1) % 2 == 1
+    return out
 
 
 def _grade_rim_row(uv0: np.ndarray, edges: np.ndarray, rim: np.ndarray,
