@@ -975,18 +975,11 @@ SMOOTH_TEMPLATE_WEIGHTS = False
 #: session 4); kept for experiments.
 MENISCUS_STATIONS = False
 MENISCUS_STATIONS_OPTS: dict = {}
-#: Meniscus templates: inner rim on a wall where the target is this thick (mm; 0 = off, the
-#: rim follows the wedge tip), rungs bulging MENISCUS_RIM_BULGE x toward the tip
-#: (kneeprep.geometry.meniscus_rim.cut_inner_rim).
-MENISCUS_RIM_CUT = 0.0
-MENISCUS_RIM_BULGE = 0.0
-#: Meniscus templates: after the guarded projection the inner-rim column is moved outward to
-#: where the mesh is this thick (mm; 0 = off; kneeprep.geometry.meniscus_rim.lift_inner_rim).
-MENISCUS_RIM_LIFT = 0.0
-MENISCUS_RIM_LIFT_FRAC = 0.5
-MENISCUS_END_LIFT = False
-MENISCUS_RIM_RESPACE = False
-MENISCUS_RIM_GUARD = None
+#: Meniscus inner rim (MeshParams.meniscus_rim_height > 0; kneeprep.geometry.meniscus_rim):
+#: largest shift of the inner rim in radial columns, and the scaled-Jacobian guard of a
+#: station's re-spacing (docs/meshing.md, "Session 5, menisci").
+MENISCUS_RIM_MAX_SHIFT = 1.0
+MENISCUS_RIM_GUARD = 0.5
 
 
 def smooth(X, elements, topo: _Topo, proj: _Projector, n_iter: int, guard: float = 0.5,
@@ -1555,7 +1548,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     part_area = {topo.parts[k]: float(tgt.subset(face_lab == k).area) if (face_lab == k).any()
                  else 0.0 for k in range(len(topo.parts))}
     method = p.method if p.method != "auto" else ("project" if t.kind == "meniscus" else "columns")
-    rim_cut = None  # meniscus inner rim on a wall inside the target (MENISCUS_RIM_CUT)
+    rim_cut = None  # meniscus inner rim moved inside the target (meniscus_rim_height)
     if method == "columns":
         cf = _ColumnFit(t, topo, tgt, face_lab, bsurf, open_sheet, p.rim_thickness,
                         hole_perimeter=HOLE_PERIMETER_H * h, sheet_deep_all=closed_tgt is not None,
@@ -1571,22 +1564,13 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                             f"rim_thickness); the mesh bridges them (capped for the fit)")
     else:
         proj = _Projector(topo, tgt, face_lab, bsurf, open_sheet)
-        if t.kind == "meniscus" and MENISCUS_RIM_CUT > 0:
-            from kneeprep.geometry.meniscus_rim import cut_inner_rim
-            proj, rim_cut = cut_inner_rim(proj, tgt, face_lab, topo.parts, MENISCUS_RIM_CUT,
-                                          MENISCUS_RIM_BULGE)
         X = project_guarded(X, t.elements, topo, proj)
-        if t.kind == "meniscus" and MENISCUS_RIM_LIFT > 0:
+        if t.kind == "meniscus" and p.meniscus_rim_height > 0:
             from kneeprep.geometry.meniscus_fit import meniscus_grid
             from kneeprep.geometry.meniscus_rim import lift_inner_rim
-            if MENISCUS_END_LIFT:
-                from kneeprep.geometry.meniscus_rim import lift_rim_and_ends
-                X, proj, rim_cut = lift_rim_and_ends(X, meniscus_grid(t), proj,
-                                                     MENISCUS_RIM_LIFT, MENISCUS_RIM_LIFT_FRAC)
-            else:
-                X, proj, rim_cut = lift_inner_rim(X, meniscus_grid(t), proj, MENISCUS_RIM_LIFT,
-                                                  MENISCUS_RIM_LIFT_FRAC, MENISCUS_RIM_RESPACE,
-                                                  t.elements, MENISCUS_RIM_GUARD)
+            X, proj, rim_cut = lift_inner_rim(X, meniscus_grid(t), proj, t.elements,
+                                              p.meniscus_rim_height, MENISCUS_RIM_MAX_SHIFT,
+                                              MENISCUS_RIM_GUARD)
         if t.kind == "meniscus" and MENISCUS_STATIONS:
             from kneeprep.geometry import meniscus_fit
             X, proj, _ = meniscus_fit.place_sections(
@@ -1705,6 +1689,9 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                   else {},
                   target_repair=repair.info if repair is not None else None,
                   rim_line=cf.rim_report(X) if method == "columns" else None,
+                  meniscus_rim={k: v for k, v in rim_cut.items() if k in (
+                      "h_rim_mm", "stations_moved", "stations_guarded_back")}
+                  if rim_cut is not None else None,
                   quality=quality,
                   distance_mm=dist, volume_mesh_mm3=vol_mesh, volume_target_mm3=vol_tgt,
                   volume_error=vol_mesh / vol_tgt - 1, checks=checks,
