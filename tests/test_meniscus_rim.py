@@ -93,9 +93,20 @@ def test_lift_inner_rim_on_a_thin_template():
 def test_lift_inner_rim_leaves_a_high_rim_alone():
     t = meniscus_template("m", radius_outer=16.0, width=6.5, height_outer=6.0, height_inner=1.2,
                           arc_deg=270.0, n_circ=20, n_radial=8, n_height=4)
-    X, _, info = lift_inner_rim(t.nodes, meniscus_grid(t), _Proj(t), t.elements, h_rim=0.6)
+    G = meniscus_grid(t)
+    X, pr, info = lift_inner_rim(t.nodes, G, _Proj(t), t.elements, h_rim=0.6)
     assert info["stations_moved"] == 0
     np.testing.assert_array_equal(X, t.nodes)
+    # the inner rim is still re-targeted onto its own face: points pushed 0.5 mm toward the arc
+    # centre (off the rim, into the opening) come back onto the rim face (the stand-in
+    # projector was the identity)
+    idx, fn = pr.groups["inner_rim"]
+    inward = -X[idx]; inward[:, 1] = 0
+    inward /= np.linalg.norm(inward, axis=1, keepdims=True)
+    pushed = X[idx] + 0.5 * inward
+    q = fn(pushed)[0]
+    assert info["face_surfaces"]["inner_rim"].closest(q, exact=True)[1].max() < 1e-9
+    assert np.linalg.norm(q - pushed, axis=1).min() > 0.3
 
 
 def test_lift_inner_rim_guard_puts_a_spoiling_station_back():

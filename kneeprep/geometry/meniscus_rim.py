@@ -1,4 +1,4 @@
-"""Inner rim of a meniscus mesh moved to where the mesh is one element layer thick (session 5).
+"""Meniscus inner rim: kept on its projected face, lifted where it is thin (session 5).
 
 The segmented meniscus ends at its inner edge in a thin wedge tip (lenhart2015 medial: 0.45 mm
 thick 0.35 mm from the tip).  With the "project" fit the template's inner-rim column (radial
@@ -20,6 +20,11 @@ slide on the mesh's own moved inner face (a wall inside the target) and the inne
 nodes on the polylines through the moved top / bottom rim nodes; every other node still goes
 onto the target.  The wedge tip beyond the wall is left out of the mesh: distances and
 volumes are still measured against the whole target.
+
+Measured (docs/meshing.md): on the four test meshes and the sample specimen the re-targeting
+does the work -- after the guarded projection few inner columns are thin (0-8 stations moved
+at 0.6 mm); the thin columns of the meshes without this step appeared later, when the
+smoothing and optimisation slid the inner-rim nodes down the target's inner-rim sliver.
 """
 from __future__ import annotations
 
