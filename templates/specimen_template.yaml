@@ -305,12 +305,12 @@ mesh:
   rim_thickness: 0.6
 
   # Menisci: after the projection onto the target the inner-rim nodes slide on the mesh's own
-  # inner face (no longer on the target's inner-rim part, the sliver at the thin wedge tip, down
-  # which the later steps dragged them), and where the inner-rim column is lower than this [mm]
-  # each cross-section's radial columns are first re-spaced so the inner rim sits where the mesh
-  # is this high (at most one column in); a tip left outside counts as volume error.  0 = off (the
-  # inner rim follows the target's inner-rim part; kneeprep.geometry.meniscus_rim,
-  # docs/meshing.md).
+  # inner face (no longer on the target's inner-rim part, the jagged sliver at the thin wedge tip,
+  # on which the later steps bunched them at one end of their column), and where the inner-rim
+  # column is lower than this [mm] each cross-section's radial columns are first re-spaced so the
+  # inner rim sits where the mesh is this high (at most one column in); a tip left outside counts
+  # as volume error.  0 = off (the inner rim follows the target's inner-rim part;
+  # kneeprep.geometry.meniscus_rim, docs/meshing.md).
   meniscus_rim_height: 0.6
 
   # Repair small holes / flipped normals of targets (with a warning in the report) instead of

@@ -22,9 +22,10 @@ onto the target.  The wedge tip beyond the wall is left out of the mesh: distanc
 volumes are still measured against the whole target.
 
 Measured (docs/meshing.md): on the four test meshes and the sample specimen the re-targeting
-does the work -- after the guarded projection few inner columns are thin (0-8 stations moved
-at 0.6 mm); the thin columns of the meshes without this step appeared later, when the
-smoothing and optimisation slid the inner-rim nodes down the target's inner-rim sliver.
+does the work -- after the guarded projection few inner columns are lower than 0.6 mm (0-8
+stations moved), but without this step the smoothing and optimisation, sliding the inner-rim
+nodes on the target's jagged inner-rim sliver, bunched them at one end of their column
+(vertical edges 0.38 / 0.17 / 0.12 / 0.08 mm); on the mesh's own projected face they stay even.
 """
 from __future__ import annotations
 
