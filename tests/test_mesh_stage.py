@@ -32,8 +32,8 @@ CHECKS = ["positive_jacobian", "min_scaled_jacobian", "scaled_jacobian_99pct", "
 KNOWN_FAILING: dict = {
     # pymskt medial tibial cartilage meets every target since the face fit (max 0.60 mm,
     # volume -3.4 % before)
-    # AR 10.2 -> 9.8 (met) since the inner rim sits where the mesh is 0.6 mm high
-    # (meniscus_rim_height, session 5)
+    # AR 10.2 -> 9.8 (met) since the inner rim slides on its own projected face and is lifted
+    # to 0.6 mm where lower (meniscus_rim_height, session 5)
     ("pymskt", "medial_meniscus"): {"max_distance": "max 0.92 mm"},
     # min SJ 0.298 -> 0.314 and 1st percentile 0.454 -> 0.503 since the small holes of closed
     # plate targets are capped for the fit (session 3); AR 11.5 -> 7.8 (met), max 0.60 ->
@@ -53,7 +53,7 @@ KNOWN_FAILING: dict = {
     ("lenhart2015", "patellar_cartilage"): {"aspect_ratio": "max AR 17.1"},
     # volume met since the lateral template has straight horn legs (arc 210 deg + 10 mm legs
     # instead of a 300 deg arc; session 4, -2.1 % before; min SJ 0.27, p1 0.30, AR 12.5,
-    # max 0.68 mm before); inner rim at 0.6 mm mesh height (session 5): min SJ 0.284 -> 0.258,
+    # max 0.68 mm before); meniscus_rim_height 0.6 (session 5): min SJ 0.284 -> 0.258,
     # p1 0.313 -> 0.307, AR 17.7 -> 15.9
     ("lenhart2015", "lateral_meniscus"): {
         "min_scaled_jacobian": "min SJ 0.258", "scaled_jacobian_99pct": "1st percentile SJ 0.31",
