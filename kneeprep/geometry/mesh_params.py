@@ -82,6 +82,18 @@ class MeshParams(BaseModel):
                                  "is thinner than this [mm] the sliver is left out of the mesh so "
                                  "rim elements keep a usable height (reported as volume and "
                                  "target-to-mesh distance).")
+    meniscus_rim_height: float = Field(0.6, ge=0, description="Menisci: after the projection "
+                                       "onto the target the inner-rim nodes slide on the mesh's "
+                                       "own inner face (no longer on the target's inner-rim "
+                                       "part, the jagged sliver at the thin wedge tip, on which "
+                                       "the later steps bunched them at one end of their "
+                                       "column), and where the inner-rim "
+                                       "column is lower than this [mm] each cross-section's "
+                                       "radial columns are first re-spaced so the inner rim "
+                                       "sits where the mesh is this high (at most one column "
+                                       "in); a tip left outside counts as volume error.  0 = "
+                                       "off (the inner rim follows the target's inner-rim part; "
+                                       "kneeprep.geometry.meniscus_rim, docs/meshing.md).")
     repair: bool = Field(True, description="Repair small holes / flipped normals of targets (with "
                          "a warning in the report) instead of raising MeshError.")
     close_tunnels: bool = Field(False, description="Closed plate targets (tibial, patellar "

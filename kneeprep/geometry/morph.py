@@ -975,6 +975,11 @@ SMOOTH_TEMPLATE_WEIGHTS = False
 #: session 4); kept for experiments.
 MENISCUS_STATIONS = False
 MENISCUS_STATIONS_OPTS: dict = {}
+#: Meniscus inner rim (MeshParams.meniscus_rim_height > 0; kneeprep.geometry.meniscus_rim):
+#: largest shift of the inner rim in radial columns, and the scaled-Jacobian guard of a
+#: station's re-spacing (docs/meshing.md, "Session 5, menisci").
+MENISCUS_RIM_MAX_SHIFT = 1.0
+MENISCUS_RIM_GUARD = 0.5
 
 
 def smooth(X, elements, topo: _Topo, proj: _Projector, n_iter: int, guard: float = 0.5,
@@ -1543,6 +1548,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     part_area = {topo.parts[k]: float(tgt.subset(face_lab == k).area) if (face_lab == k).any()
                  else 0.0 for k in range(len(topo.parts))}
     method = p.method if p.method != "auto" else ("project" if t.kind == "meniscus" else "columns")
+    rim_cut = None  # meniscus inner rim moved inside the target (meniscus_rim_height)
     if method == "columns":
         cf = _ColumnFit(t, topo, tgt, face_lab, bsurf, open_sheet, p.rim_thickness,
                         hole_perimeter=HOLE_PERIMETER_H * h, sheet_deep_all=closed_tgt is not None,
@@ -1565,6 +1571,12 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     else:
         proj = _Projector(topo, tgt, face_lab, bsurf, open_sheet)
         X = project_guarded(X, t.elements, topo, proj)
+        if t.kind == "meniscus" and p.meniscus_rim_height > 0:
+            from kneeprep.geometry.meniscus_fit import meniscus_grid
+            from kneeprep.geometry.meniscus_rim import lift_inner_rim
+            X, proj, rim_cut = lift_inner_rim(X, meniscus_grid(t), proj, t.elements,
+                                              p.meniscus_rim_height, MENISCUS_RIM_MAX_SHIFT,
+                                              MENISCUS_RIM_GUARD)
         if t.kind == "meniscus" and MENISCUS_STATIONS:
             from kneeprep.geometry import meniscus_fit
             X, proj, _ = meniscus_fit.place_sections(
@@ -1611,6 +1623,10 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
             if method == "columns":
                 dq = dq[cf.deep_covered_quads(X)]
             fs.append((dq, bsurf.closest))
+        elif rim_cut is not None and rim_cut.get("face_surfaces"):  # meniscus: moved faces
+            fsu = rim_cut["face_surfaces"]
+            fs = [(np.concatenate([topo.faces[k] for k in topo.parts if k not in fsu]),
+                   tgt.closest)] + [(topo.faces[k], fsu[k].closest) for k in fsu]
         else:
             fs = [(topo.bquads, tgt.closest)]
         X = fit_faces(X, t.elements, fs, n_iter=p.face_fit_iterations)
@@ -1681,6 +1697,9 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                   rim_line=cf.rim_report(X) if method == "columns" else None,
                   open_plate_relax=getattr(cf, "relax_info", None) if method == "columns"
                   else None,
+                  meniscus_rim={k: v for k, v in rim_cut.items() if k in (
+                      "h_rim_mm", "stations_moved", "stations_guarded_back")}
+                  if rim_cut is not None else None,
                   quality=quality,
                   distance_mm=dist, volume_mesh_mm3=vol_mesh, volume_target_mm3=vol_tgt,
                   volume_error=vol_mesh / vol_tgt - 1, checks=checks,

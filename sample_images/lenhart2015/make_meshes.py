@@ -9,7 +9,7 @@ Usage::
 (it must see the morph output, not fitted meshes: a second fit would move the medial anterior
 horn again).
 
-Runs :func:`kneeprep.geometry.mesh_stage.run_mesh` (default :class:`MeshParams`, frame "opensim":
+Runs :func:`kneeprep.geometry.mesh_stage.run_mesh` (:class:`MeshParams` defaults but meniscus_rim_height 0, frame "opensim":
 +x anterior, +y superior, +z lateral of this right knee) on ``surfaces/medial_meniscus.stl`` and
 ``surfaces/lateral_meniscus.stl`` (model frame, mm) and writes ``meshes/{medial,lateral}_meniscus.vtu``
 (binary, zlib-compressed VTU with the stage's cell/point data) plus ``meshes/mesh_quality.json``.
@@ -149,7 +149,11 @@ def main(out_dir: Path = HERE / "meshes") -> int:
         src.mkdir()
         for m in MENISCI:
             shutil.copy(HERE / "surfaces" / f"{m}.stl", src / f"{m}.stl")
-        run_mesh(src, list(MENISCI), MeshParams(frame="opensim", side="right"), out_dir)
+        # meniscus_rim_height=0: the inner-rim step of session 5 moves the worst body fibre of
+        # the medial meniscus from |cos| 0.709 to 0.698, below this script's 0.7 check
+        # (docs/meshing.md, "Session 5, menisci"); the shipped meshes predate that step.
+        run_mesh(src, list(MENISCI), MeshParams(frame="opensim", side="right",
+                                                meniscus_rim_height=0.0), out_dir)
     return fit_only(out_dir)
 
 
