@@ -978,9 +978,10 @@ MENISCUS_STATIONS_OPTS: dict = {}
 
 
 def smooth(X, elements, topo: _Topo, proj: _Projector, n_iter: int, guard: float = 0.5,
-           omega: float = 0.5):
-    """Quality-guarded Laplacian smoothing with boundary nodes sliding on the target."""
-    M, movable = _smoothing_operators(topo, proj)
+           omega: float = 0.5, operators=None):
+    """Quality-guarded Laplacian smoothing with boundary nodes sliding on the target
+    (``operators``: (averaging matrix, movable mask) in place of :func:`_smoothing_operators`)."""
+    M, movable = _smoothing_operators(topo, proj) if operators is None else operators
     sj = _scaled_jacobian(X, elements)
     for _ in range(n_iter):
         Xn = X.copy()
@@ -1570,7 +1571,11 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     X, unt = _untangle(X, t.elements, proj, p)
     times["untangle_s"] = time.perf_counter() - t4
     t4b = time.perf_counter()
-    X = smooth(X, t.elements, topo, proj, p.smooth_iterations // 2)
+    if t.kind == "sheet" and open_sheet and SHEET_SMOOTH_RIM_SEEN and method == "columns":
+        X = smooth(X, t.elements, topo, proj, p.smooth_iterations // 2,
+                   operators=_sheet_smoothing_operators(topo, proj))
+    else:
+        X = smooth(X, t.elements, topo, proj, p.smooth_iterations // 2)
     if method == "project":  # a last guarded pass brings held-back nodes onto the target
         X = project_guarded(X, t.elements, topo, proj, n_steps=2)
     X = optimize_quality(X, t.elements, topo, proj, target=p.optimize_target,
@@ -1742,6 +1747,52 @@ SHEET_OPT_LEN_CAP = 1.5
 #: 12: min SJ 0.335 -> 0.417, 1st percentile 0.506 -> 0.534, and >= 0.505 for length caps
 #: 1.4-2 h: the 1st percentile target no longer hangs on the cap).
 SHEET_OPT_SWEEPS_FACTOR = 2
+#: Open femoral sheet (disk map): the rim correspondence's spacing ratio (sheet loop length per
+#: template rim length) is smoothed over this many rim segments (Gaussian sigma;
+#: param2d.smooth_density; 0 = off), so anchors that crowd do not bunch rim nodes next to
+#: stretched ones; and the face's disk positions are re-solved this many times with the
+#: sheet's metric (param2d.metric_relax; 0 = off), so the face's 3D edge lengths are even
+#: where the harmonic maps of the sheet and the template crowd differently (condyle lobes,
+#: trochlea).  lenhart2015 femoral (docs/meshing.md, session 5): articular quads with an edge
+#: > 4 mm after the fit 145 -> 46, with an edge < 0.7 mm 118 -> 17.
+SHEET_RIM_DENSITY_SIGMA = 4.0
+SHEET_METRIC_ITERATIONS = 3
+#: Open femoral sheet: in the guarded smoothing the articular face nodes next to the rim also
+#: average their rim neighbours (:func:`_sheet_smoothing_operators`).  Without it the 20 sweeps
+#: pull the first face row away from the rim (lenhart2015: articular quads with an edge > 4 mm
+#: 46 -> 192 over the smoothing, with the metric re-solve; 46 -> 30 with this).  Closed
+#: targets of the sheet template keep the shared operators.
+SHEET_SMOOTH_RIM_SEEN = True
+
+
+def _sheet_smoothing_operators(topo: _Topo, proj: _Projector):
+    """The smoothing operators of :func:`_smoothing_operators`, except that the articular face
+    nodes next to the rim also average their rim neighbours (there they see only face nodes, so
+    every sweep pulls the first row of face nodes away from the rim and stretches the rim row
+    of cells across)."""
+    M, movable = _smoothing_operators(topo, proj)
+    g = proj.groups
+    if "top" not in g or "top_rim" not in g:
+        return M, movable
+    n = topo.n
+    is_top = np.zeros(n, bool); is_top[g["top"][0]] = True
+    is_rim = np.zeros(n, bool); is_rim[g["top_rim"][0]] = True
+    be = topo.bedges
+    rows, cols = [], []
+    for a, b in ((be[:, 0], be[:, 1]), (be[:, 1], be[:, 0])):
+        m = is_top[a] & is_rim[b]
+        rows.append(a[m]); cols.append(b[m])
+    rows = np.concatenate(rows); cols = np.concatenate(cols)
+    if not len(rows):
+        return M, movable
+    # rebuild the rows of those face nodes: uniform weights over their face + rim neighbours
+    A = (M != 0).astype(float).tolil()
+    for r, c in zip(rows, cols):
+        A[r, c] = 1.0
+    A = A.tocsr()
+    wsum = np.asarray(A.sum(1)).ravel()
+    inv = np.where(wsum > 0, 1.0 / np.maximum(wsum, 1e-300), 0.0)
+    return sp.diags(inv) @ A, movable
 
 
 def _sheet_deep_at(sheet: Surface, deep: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -2069,7 +2120,9 @@ class _ColumnFit:
             Y, self.map_info = map_face_onto_sheet(
                 self.top_surf.v, self.top_surf.f, X, self.topo.faces[top],
                 rim_blend=SHEET_RIM_BLEND if self.t.kind == "sheet" else 0.0,
-                corner_anchors=SHEET_CORNER_ANCHORS and self.t.kind == "sheet")
+                corner_anchors=SHEET_CORNER_ANCHORS and self.t.kind == "sheet",
+                density_sigma=SHEET_RIM_DENSITY_SIGMA if self.t.kind == "sheet" else 0.0,
+                metric_iterations=SHEET_METRIC_ITERATIONS if self.t.kind == "sheet" else 0)
             P = Y[T]
         else:
             P = self._slide(X[T], self.top_surf, self.top_rim.closest, n_smooth, omega,

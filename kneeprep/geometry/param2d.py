@@ -144,8 +144,35 @@ def _lis(seq: np.ndarray) -> np.ndarray:
     return np.array(out[::-1], np.int64)
 
 
+def smooth_density(s: np.ndarray, t: np.ndarray, sigma: float) -> np.ndarray:
+    """Re-spaced cyclic correspondence: ``s`` (k,) loop parameters in [0, 1) of the points of a
+    closed polyline whose own arc-length parameters are ``t`` (k,) (both increasing cyclically
+    in the same sense, s lifted by the caller's orientation).  The spacing ratio ds / dt of each
+    segment is smoothed by a circular Gaussian of ``sigma`` segments (weighted by dt), the new
+    increments are ratio x dt scaled to sum 1, and the result is offset to keep the mean of
+    s - t; the cyclic order is kept (all increments stay positive).  sigma <= 0: s unchanged."""
+    if sigma <= 0:
+        return s
+    k = len(s)
+    ds = np.diff(np.r_[s, s[0] + 1.0]) % 1.0
+    dt = np.diff(np.r_[t, t[0] + 1.0]) % 1.0
+    dt = np.maximum(dt, 1e-12)
+    off = np.arange(-int(np.ceil(4 * sigma)), int(np.ceil(4 * sigma)) + 1)
+    g = np.exp(-0.5 * (off / sigma) ** 2)
+    num = np.zeros(k); den = np.zeros(k)
+    for o, w in zip(off, g):
+        num += w * np.roll(ds, -o); den += w * np.roll(dt, -o)
+    inc = (num / den) * dt
+    inc /= inc.sum()
+    out = np.r_[0.0, np.cumsum(inc)[:-1]]
+    lift = np.unwrap(2 * np.pi * s) / (2 * np.pi)
+    out += np.mean(lift - out)
+    return out % 1.0
+
+
 def rim_correspondence(rim_pts: np.ndarray, loop_pts: np.ndarray, blend: float = 0.0,
-                       allowed: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+                       allowed: np.ndarray | None = None,
+                       density_sigma: float = 0.0) -> tuple[np.ndarray, dict]:
     """Loop parameter (k,) in [0, 1) of each template rim point (ordered loop (k, 3)) on the
     target boundary loop (ordered (l, 3)): anchors = rim points whose closest loop points keep
     the cyclic order (longest increasing run, either orientation), the rest by template arc
@@ -153,7 +180,8 @@ def rim_correspondence(rim_pts: np.ndarray, loop_pts: np.ndarray, blend: float =
     (the template's rim spacing carried over whole, with the offset that matches the anchored
     map on average): 0 = anchored, 1 = arc length; any mix keeps the cyclic order.
     ``allowed`` (k,) bool: only these rim points may be anchors (e.g. the template's corners;
-    all when fewer than three of them are in the increasing run)."""
+    all when fewer than three of them are in the increasing run).  ``density_sigma`` > 0: the
+    rim spacing ratio is smoothed over that many rim segments (:func:`smooth_density`)."""
     if not 0.0 <= blend <= 1.0:
         raise ValueError(f"rim_correspondence: blend={blend}, expected 0..1")
     s_loop = _cum_length(loop_pts)
@@ -186,6 +214,9 @@ def rim_correspondence(rim_pts: np.ndarray, loop_pts: np.ndarray, blend: float =
     out = np.interp(tr, xp, fp)
     if blend > 0:  # both increasing in tr (lifted), so is their mix
         out = (1.0 - blend) * out + blend * (tr + np.mean(out - tr))
+    if density_sigma > 0:  # out is increasing in tr from the start point (lifted)
+        out = smooth_density(out % 1.0, tr, density_sigma)
+        out = np.unwrap(2 * np.pi * out) / (2 * np.pi)
     s_final = (s[0] + sign * (out + sq[start])) % 1.0
     return s_final, dict(n_anchors=int(len(keep)), n_rim=int(n), reversed=bool(sign < 0))
 
@@ -216,14 +247,52 @@ def locate(uv: np.ndarray, f: np.ndarray, q: np.ndarray, k: int = 24):
     return idx[r, j], bary, score[r, j]
 
 
+def metric_relax(uv_t: np.ndarray, sheet_v: np.ndarray, sheet_f: np.ndarray, uv_q: np.ndarray,
+                 edges: np.ndarray, fixed: np.ndarray, n_iter: int) -> np.ndarray:
+    """Re-solve the free points of a graph embedded in the sheet's disk map so that their 3D
+    edge lengths on the sheet become even: ``n_iter`` times, each edge (e (k, 2) into uv_q
+    (n, 2)) gets the weight of the sheet map's scale factor at its midpoint (3D length per
+    disk length: sqrt(3D area / disk area) of the sheet triangle there; a heavier edge is
+    pulled shorter in the disk, so edges where the map shrinks the sheet get short in the disk
+    and about as long as the rest on the sheet), and the free points (not ``fixed`` (n,) bool)
+    are the weighted harmonic solution with the fixed ones held.  The map stays one-to-one on a
+    disk with a convex fixed boundary (positive weights, Tutte/Floater).  Returns uv (n, 2)."""
+    from scipy.sparse.linalg import spsolve
+    tri2 = uv_t[sheet_f]
+    a2 = 0.5 * np.abs((tri2[:, 1, 0] - tri2[:, 0, 0]) * (tri2[:, 2, 1] - tri2[:, 0, 1])
+                      - (tri2[:, 2, 0] - tri2[:, 0, 0]) * (tri2[:, 1, 1] - tri2[:, 0, 1]))
+    t3 = sheet_v[sheet_f]
+    a3 = 0.5 * np.linalg.norm(np.cross(t3[:, 1] - t3[:, 0], t3[:, 2] - t3[:, 0]), axis=1)
+    lam_f = np.sqrt(a3 / np.maximum(a2, 1e-300 + 1e-12 * a2.max()))
+    n = len(uv_q)
+    uv = uv_q.copy()
+    free = np.flatnonzero(~fixed)
+    fx = np.flatnonzero(fixed)
+    for _ in range(int(n_iter)):
+        mid = 0.5 * (uv[edges[:, 0]] + uv[edges[:, 1]])
+        fi, _, _ = locate(uv_t, sheet_f, mid)
+        w = lam_f[fi]
+        W = sp.coo_matrix((np.r_[w, w], (np.r_[edges[:, 0], edges[:, 1]],
+                                         np.r_[edges[:, 1], edges[:, 0]])), shape=(n, n)).tocsr()
+        L = (sp.diags(np.asarray(W.sum(1)).ravel()) - W).tocsr()
+        Lff = L[free][:, free].tocsc()
+        rhs = -(L[free][:, fx] @ uv[fx])
+        uv[free] = np.column_stack([spsolve(Lff, rhs[:, 0]), spsolve(Lff, rhs[:, 1])])
+    return uv
+
+
 def map_face_onto_sheet(sheet_v: np.ndarray, sheet_f: np.ndarray, X: np.ndarray,
                         quads: np.ndarray, rim_blend: float = 0.0,
-                        corner_anchors: bool = False) -> tuple[np.ndarray, dict]:
+                        corner_anchors: bool = False, density_sigma: float = 0.0,
+                        metric_iterations: int = 0
+                        ) -> tuple[np.ndarray, dict]:
     """New positions (n, 3) of the nodes of a quad face (``quads`` (q, 4) into X (n, 3), a disk)
     on the open sheet (``sheet_v`` (nv, 3) mm, ``sheet_f`` (m, 3)); rows of nodes not in
     ``quads`` are returned unchanged; ``rim_blend``: see :func:`rim_correspondence`;
     ``corner_anchors``: only the face's corner nodes (rim nodes in one or three quads) anchor
-    the rim correspondence.  Returns (positions, info)."""
+    the rim correspondence; ``density_sigma``: see :func:`rim_correspondence`; ``metric_iterations`` > 0: the face's
+    disk positions are re-solved that many times with the sheet's metric
+    (:func:`metric_relax`), rim held.  Returns (positions, info)."""
     sheet_v, sheet_f, n_holes = fill_holes_fan(sheet_v, sheet_f)
     loop_t = boundary_loop(sheet_f, sheet_v)
     rim = boundary_loop(quads, X)
@@ -231,11 +300,17 @@ def map_face_onto_sheet(sheet_v: np.ndarray, sheet_f: np.ndarray, X: np.ndarray,
     if corner_anchors:
         cnt = np.bincount(quads.ravel(), minlength=len(X))
         allowed = cnt[rim] != 2
-    s_rim, info = rim_correspondence(X[rim], sheet_v[loop_t], blend=rim_blend, allowed=allowed)
+    s_rim, info = rim_correspondence(X[rim], sheet_v[loop_t], blend=rim_blend, allowed=allowed,
+                                     density_sigma=density_sigma)
     uv_t = disk_map(sheet_v, sheet_f, loop_t, _cum_length(sheet_v[loop_t]))
     tri = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
     uv_q = disk_map(X, tri, rim, s_rim)
     nodes = np.unique(quads)
+    if metric_iterations > 0:
+        e = np.concatenate([quads[:, [k, (k + 1) % 4]] for k in range(4)])
+        e = np.unique(np.sort(e, axis=1), axis=0)
+        fixed = np.ones(len(X), bool); fixed[nodes] = False; fixed[rim] = True
+        uv_q = metric_relax(uv_t, sheet_v, sheet_f, uv_q, e, fixed, metric_iterations)
     fi, bary, score = locate(uv_t, sheet_f, uv_q[nodes])
     out = X.copy()
     out[nodes] = np.einsum("pk,pkd->pd", bary, sheet_v[sheet_f[fi]])
