@@ -100,3 +100,64 @@ def test_sheet_volume_and_coverage_with_extrapolated_thickness():
     assert cov[sheet.v[:, 0] <= 5.0].all() and not cov[sheet.v[:, 0] > 6.0].any()
     assert np.allclose(d[sheet.v[:, 0] <= 5.0], 2.0)
     assert abs(M.sheet_volume(sheet, bone) - 200.0) < 1e-6
+
+
+def test_smooth_density_keeps_an_even_correspondence_and_evens_an_alternating_one():
+    k = 60
+    t = np.arange(k) / k
+    # an even correspondence (constant spacing ratio) is returned as it is, offset included
+    s = (t + 0.3) % 1.0
+    assert np.allclose(P.smooth_density(s, t, 4.0), s, atol=1e-12)
+    assert np.array_equal(P.smooth_density(s, t, 0.0), s)
+    # alternating spacing ratios 0.5 / 1.5: over a Gaussian of 4 segments the local mean ratio is
+    # 1 (to the weight of the Gaussian's odd terms), so the spacing comes out nearly even
+    inc = np.where(np.arange(k) % 2 == 0, 0.5, 1.5) / k
+    s2 = (0.1 + np.r_[0.0, np.cumsum(inc)[:-1]]) % 1.0
+    out = P.smooth_density(s2, t, 4.0)
+    d = np.diff(np.r_[out, out[0] + 1.0]) % 1.0
+    assert np.all(d > 0) and np.isclose(d.sum(), 1.0)
+    assert np.abs(d * k - 1.0).max() < 1e-3
+    # the mean offset s - t is kept: the result does not turn the loop
+    lift = lambda x: np.unwrap(2 * np.pi * x) / (2 * np.pi)  # noqa: E731
+    assert abs(np.mean(lift(out) - t) - np.mean(lift(s2) - t)) < 1e-12
+
+
+def test_smooth_density_keeps_the_cyclic_order_of_a_random_correspondence():
+    rng = np.random.default_rng(3)
+    k = 80
+    t = np.cumsum(rng.uniform(0.2, 1.0, k)); t = (t - t[0]) / (t[-1] + 0.5)
+    s = np.cumsum(rng.uniform(0.01, 1.0, k)); s = (s / (s[-1] + 0.3) + 0.7) % 1.0
+    out = P.smooth_density(s, t, 3.0)
+    d = np.diff(np.r_[out, out[0] + 1.0]) % 1.0
+    assert np.all(d > 0) and np.isclose(d.sum(), 1.0)
+
+
+def test_metric_relax_evens_the_3d_lengths_of_a_chain_on_a_conformal_sheet():
+    """The sheet is the conformal image w = exp(z) of a strip (scale factor e^x): a chain of
+    points along y = 0 between fixed ends, evenly spaced in the map, has 3D spacings growing
+    like e^x; the metric re-solve gives the map spacing ~ e^-x, i.e. even 3D spacings
+    (e^x_i evenly spaced between e^-1 and e)."""
+    nx, ny = 200, 10
+    x = np.linspace(-1.0, 1.0, nx + 1); y = np.linspace(-0.2, 0.2, ny + 1)
+    Xg, Yg = np.meshgrid(x, y)
+    uv_t = np.column_stack([Xg.ravel(), Yg.ravel()])
+    i = np.arange(uv_t.shape[0]).reshape(ny + 1, nx + 1)
+    f = np.concatenate([np.stack([i[:-1, :-1], i[:-1, 1:], i[1:, 1:]], -1).reshape(-1, 3),
+                        np.stack([i[:-1, :-1], i[1:, 1:], i[1:, :-1]], -1).reshape(-1, 3)])
+    e = np.exp(uv_t[:, 0])
+    sheet_v = np.column_stack([e * np.cos(uv_t[:, 1]), e * np.sin(uv_t[:, 1]),
+                               np.zeros(len(uv_t))])
+    m = 20
+    uv_q = np.column_stack([np.linspace(-0.999, 0.999, m + 1), np.zeros(m + 1)])
+    edges = np.column_stack([np.arange(m), np.arange(1, m + 1)])
+    fixed = np.zeros(m + 1, bool); fixed[[0, -1]] = True
+    L0 = np.diff(np.exp(uv_q[:, 0]))
+    assert L0.max() / L0.min() > 6.0  # e^(2 x 0.999 x 20 / 21)
+    out = P.metric_relax(uv_t, sheet_v, f, uv_q, edges, fixed, 10)
+    assert np.allclose(out[fixed], uv_q[fixed]) and np.allclose(out[:, 1], 0.0, atol=1e-12)
+    L = np.diff(np.exp(out[:, 0]))
+    assert np.all(L > 0)
+    # even to the discretisation: the scale factor is constant per sheet triangle (dx = 0.01)
+    assert L.max() / L.min() < 1.02
+    # no iterations: unchanged
+    assert np.array_equal(P.metric_relax(uv_t, sheet_v, f, uv_q, edges, fixed, 0), uv_q)
