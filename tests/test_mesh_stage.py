@@ -62,10 +62,11 @@ KNOWN_FAILING: dict = {
     # positive Jacobians since the disk-map placement + deep-face extension (121 inverted before);
     # session 4: the sheet's own deep surface (volume +2.5 -> -1.2 %), columns that follow their
     # top node, ring template, optimiser score and sweeps for the sheet: min SJ 0.025 -> 0.417,
-    # 1st percentile 0.17 -> 0.534, AR 92 -> 30, max 1.60 -> 0.61 mm; session 5: 2-layer 50 x 30
-    # template, metric re-solve of the disk map, smoothed rim spacing, face rows that see the
-    # rim in the smoothing: min SJ 0.509, p1 0.555, AR 30 -> 16.5, max 0.61 -> 0.43 mm (met)
-    ("lenhart2015", "femoral_cartilage"): {"aspect_ratio": "max AR 16.5"},
+    # 1st percentile 0.17 -> 0.534, AR 92 -> 30, max 1.60 -> 0.61 mm; session 5 (S5-H4): 2-layer
+    # 50 x 30 template, metric re-solve of the disk map, rim spacing by the template's arc
+    # length and smoothed, face rows that see the rim in the smoothing, covered columns ending
+    # on the bone: min SJ 0.503, p1 0.569, AR 30 -> 16.7, max 0.61 -> 0.41 mm (met), -1.1 %
+    ("lenhart2015", "femoral_cartilage"): {"aspect_ratio": "max AR 16.7"},
 }
 
 

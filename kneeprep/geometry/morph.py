@@ -1376,11 +1376,16 @@ def _ray_hits(bone: Surface, o: np.ndarray, d: np.ndarray, d_closest: np.ndarray
     return o[ray] + t[ray, None] * d[ray], ray
 
 
-def sheet_deep_points(sheet: Surface, bone: Surface):
+def sheet_deep_points(sheet: Surface, bone: Surface, snap_covered: bool = False):
     """The deep point under every vertex of an open articular sheet: where its normal (pointing
     to the bone) meets the bone; where the ray misses the bone, or the sheet overhangs the end
     of the bone sheet (no bone under the vertex, :func:`sheet_coverage`), the vertex moved down
     its normal by the thickness extended harmonically from the vertices with a hit.
+
+    ``snap_covered``: a vertex with bone under it (:func:`sheet_coverage`) whose normal ray
+    misses the bone (or meets it too far away: the ends of a bone sheet, steep notch walls)
+    gets the bone point closest to its extended-thickness deep point, so the deep surface is on
+    the bone wherever the bone is under the sheet.
 
     Returns (deep points (nv, 3) mm, hit (nv,) bool: the point is on the bone).  The sheet's
     triangles over these points are the deep surface that :func:`sheet_volume` measures to and
@@ -1399,14 +1404,19 @@ def sheet_deep_points(sheet: Surface, bone: Surface):
         th = np.zeros(len(sheet.v)); th[ray[ok]] = dist[ok]
         t = _harmonic_extend(_vertex_adjacency(sheet.f, len(sheet.v)), th, known)
         hit[~known] = sheet.v[~known] + t[~known, None] * vn[~known]
+        if snap_covered and (cov & ~known).any():
+            snap = cov & ~known
+            hit[snap] = bone.closest(hit[snap])[0]
+            known = known | snap
     return hit, known
 
 
-def sheet_volume(sheet: Surface, bone: Surface) -> float:
+def sheet_volume(sheet: Surface, bone: Surface, snap_covered: bool = False) -> float:
     """Volume [mm^3] between an open articular sheet and the bone: prisms from each sheet
-    triangle to its vertices' deep points (:func:`sheet_deep_points`: where the vertex normals
-    meet the bone, else the extended thickness; the rule the mesh's deep face follows there)."""
-    hit, _ = sheet_deep_points(sheet, bone)
+    triangle to its vertices' deep points (:func:`sheet_deep_points` (``snap_covered`` passed
+    on): where the vertex normals meet the bone, else the extended thickness; the rule the
+    mesh's deep face follows there)."""
+    hit, _ = sheet_deep_points(sheet, bone, snap_covered)
     a, b, c = (sheet.v[sheet.f[:, k]] for k in range(3))
     A, B, C = (hit[sheet.f[:, k]] for k in range(3))
     tet = lambda p, q_, r, s: np.einsum("ij,ij->i", q_ - p, np.cross(r - p, s - p)) / 6.0  # noqa
@@ -1639,7 +1649,8 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     if closed_tgt is not None:
         vol_tgt = signed_volume(closed_tgt.v, closed_tgt.f)
     else:
-        vol_tgt = sheet_volume(tgt, bsurf) if open_sheet else signed_volume(tgt.v, tgt.f)
+        vol_tgt = (sheet_volume(tgt, bsurf, snap_covered=SHEET_DEEP_SNAP and t.kind == "sheet")
+                   if open_sheet else signed_volume(tgt.v, tgt.f))
     n_inv = int((q["jacobian"] <= 0).sum())
     quality = dict(
         n_elements=int(len(t.elements)), n_nodes=int(len(X)),
@@ -1757,12 +1768,28 @@ SHEET_OPT_SWEEPS_FACTOR = 2
 #: > 4 mm after the fit 145 -> 46, with an edge < 0.7 mm 118 -> 17.
 SHEET_RIM_DENSITY_SIGMA = 4.0
 SHEET_METRIC_ITERATIONS = 3
+#: Open femoral sheet: the rim correspondence spaces the rim nodes between anchors (and blends,
+#: smooths) by the undeformed template's rim arc length (param2d.rim_correspondence rim_ref),
+#: not by the registered rim's, whose squeezes (the template's trochlear end pressed onto the
+#: narrower sheet top: 0.45 mm spacings against 2.1 in the template) were carried over.
+SHEET_RIM_TEMPLATE_SPACING = True
 #: Open femoral sheet: in the guarded smoothing the articular face nodes next to the rim also
 #: average their rim neighbours (:func:`_sheet_smoothing_operators`).  Without it the 20 sweeps
 #: pull the first face row away from the rim (lenhart2015: articular quads with an edge > 4 mm
 #: 46 -> 192 over the smoothing, with the metric re-solve; 46 -> 30 with this).  Closed
 #: targets of the sheet template keep the shared operators.
 SHEET_SMOOTH_RIM_SEEN = True
+#: Open femoral sheet: where the bone is under a sheet vertex but its normal ray misses it, the
+#: extended-thickness deep point (mesh and reference volume alike) is moved onto the bone
+#: (sheet_deep_points(snap_covered)); lenhart2015: 138 of 5371 covered vertices, whose extended
+#: deep points lay 0.36 mm (median; max 1.35 mm) off the bone, under measured deep quads.
+SHEET_DEEP_SNAP = True
+#: Open femoral sheet: a column whose top node has the bone under it ends on the bone (the
+#: sheet's deep-surface point under it moved to its closest bone point, _ColumnFit._deep_of_top):
+#: at the edge of the covered part the deep surface is interpolated from extended-thickness
+#: vertices (lenhart2015: a measured deep corner 1.0-1.3 mm off the bone at the posterior
+#: lateral condyle, the maximum distance of most variants tried).
+SHEET_DEEP_ON_BONE = True
 
 
 def _sheet_smoothing_operators(topo: _Topo, proj: _Projector):
@@ -1965,7 +1992,7 @@ class _ColumnFit:
             # lenhart2015 medial tibial min SJ 0.303 -> 0.082 with the sheet's own deep surface)
             use = SHEET_DEEP_EXTENSION and t.kind == "sheet"
             self.sheet = tgt if use else None
-            self.sheet_deep = sheet_deep_points(tgt, bone)[0] if use else None
+            self.sheet_deep = sheet_deep_points(tgt, bone, SHEET_DEEP_SNAP)[0] if use else None
             top_s = tgt
             if rim_thickness > 0:
                 # leave out the rim sliver thinner than rim_thickness (sheet-to-bone distance;
@@ -2122,7 +2149,9 @@ class _ColumnFit:
                 rim_blend=SHEET_RIM_BLEND if self.t.kind == "sheet" else 0.0,
                 corner_anchors=SHEET_CORNER_ANCHORS and self.t.kind == "sheet",
                 density_sigma=SHEET_RIM_DENSITY_SIGMA if self.t.kind == "sheet" else 0.0,
-                metric_iterations=SHEET_METRIC_ITERATIONS if self.t.kind == "sheet" else 0)
+                metric_iterations=SHEET_METRIC_ITERATIONS if self.t.kind == "sheet" else 0,
+                X_ref=self.topo.X0 if (SHEET_RIM_TEMPLATE_SPACING and self.t.kind == "sheet")
+                else None)
             P = Y[T]
         else:
             P = self._slide(X[T], self.top_surf, self.top_rim.closest, n_smooth, omega,
@@ -2152,6 +2181,19 @@ class _ColumnFit:
         """Every column's deep node follows its top node (femoral sheet, SHEET_COLUMNS_FOLLOW)."""
         return bool(SHEET_COLUMNS_FOLLOW and getattr(self, "sheet", None) is not None
                     and self.bot_rim is None and self.cols.shape[1] > 2)
+
+    def _deep_of_top(self, P):
+        """Deep points (k, 3) under top nodes P (k, 3) of an open femoral sheet: the sheet's deep
+        surface (:func:`_sheet_deep_at`); with SHEET_DEEP_ON_BONE, where the bone is under the
+        node (:func:`sheet_coverage`) that point moved onto the bone (its closest bone point),
+        so a column at the edge of the covered part does not end on a deep triangle
+        interpolated from an extended-thickness vertex."""
+        D = _sheet_deep_at(self.sheet, self.sheet_deep, P)
+        if SHEET_DEEP_ON_BONE:
+            cov = sheet_coverage(self.sheet, self.bot_surf, P)[0]
+            if cov.any():
+                D[cov] = self.bot_surf.closest(D[cov])[0]
+        return D
 
     def deep_covered_quads(self, X=None) -> np.ndarray:
         """(k,) bool per bottom-face quad: all its nodes have the bone under them (their top
@@ -2183,7 +2225,7 @@ class _ColumnFit:
         cov = (d < 1e-6) | (cosb > 0.9)
         self.uncovered = ~cov
         if (self.sheet_deep_all or self._follow()) and self.sheet is not None:
-            return _sheet_deep_at(self.sheet, self.sheet_deep, P)
+            return self._deep_of_top(P)
         if cov.all():
             return q
         if not cov.any():
@@ -2239,8 +2281,7 @@ class _ColumnFit:
                 # femoral sheet: every column's deep node is the sheet's deep point under its
                 # top node (SHEET_COLUMNS_FOLLOW)
                 g.pop("bottom"); g.pop("bottom_rim")
-                sh, dp = self.sheet, self.sheet_deep
-                fns = [(np.arange(len(rc)), lambda x: (_sheet_deep_at(sh, dp, x),))]
+                fns = [(np.arange(len(rc)), lambda x: (self._deep_of_top(x),))]
             elif self.bot_rim is None:
                 # open sheet: a rim column's deep node stays under its top node (on the bone,
                 # or on the joined deep face past the bone's end), so the side faces do not

@@ -171,8 +171,8 @@ def smooth_density(s: np.ndarray, t: np.ndarray, sigma: float) -> np.ndarray:
 
 
 def rim_correspondence(rim_pts: np.ndarray, loop_pts: np.ndarray, blend: float = 0.0,
-                       allowed: np.ndarray | None = None,
-                       density_sigma: float = 0.0) -> tuple[np.ndarray, dict]:
+                       allowed: np.ndarray | None = None, density_sigma: float = 0.0,
+                       rim_ref: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     """Loop parameter (k,) in [0, 1) of each template rim point (ordered loop (k, 3)) on the
     target boundary loop (ordered (l, 3)): anchors = rim points whose closest loop points keep
     the cyclic order (longest increasing run, either orientation), the rest by template arc
@@ -181,7 +181,10 @@ def rim_correspondence(rim_pts: np.ndarray, loop_pts: np.ndarray, blend: float =
     map on average): 0 = anchored, 1 = arc length; any mix keeps the cyclic order.
     ``allowed`` (k,) bool: only these rim points may be anchors (e.g. the template's corners;
     all when fewer than three of them are in the increasing run).  ``density_sigma`` > 0: the
-    rim spacing ratio is smoothed over that many rim segments (:func:`smooth_density`)."""
+    rim spacing ratio is smoothed over that many rim segments (:func:`smooth_density`).
+    ``rim_ref`` (k, 3): the rim points' positions whose arc length is "the rim's arc length"
+    above (e.g. the undeformed template's; default ``rim_pts``: the registration's squeezes and
+    stretches of the rim are then carried over)."""
     if not 0.0 <= blend <= 1.0:
         raise ValueError(f"rim_correspondence: blend={blend}, expected 0..1")
     s_loop = _cum_length(loop_pts)
@@ -205,7 +208,7 @@ def rim_correspondence(rim_pts: np.ndarray, loop_pts: np.ndarray, blend: float =
         k2 = keep[np.asarray(allowed, bool)[order[keep]]]
         if len(k2) >= 3:
             keep = k2
-    t_rim = _cum_length(rim_pts)
+    t_rim = _cum_length(rim_pts if rim_ref is None else np.asarray(rim_ref, float))
     ta = (t_rim[order[keep]] - t_rim[start]) % 1.0
     qa = q[keep]
     xp = np.r_[ta[-1] - 1.0, ta, ta[0] + 1.0]
@@ -284,15 +287,17 @@ def metric_relax(uv_t: np.ndarray, sheet_v: np.ndarray, sheet_f: np.ndarray, uv_
 def map_face_onto_sheet(sheet_v: np.ndarray, sheet_f: np.ndarray, X: np.ndarray,
                         quads: np.ndarray, rim_blend: float = 0.0,
                         corner_anchors: bool = False, density_sigma: float = 0.0,
-                        metric_iterations: int = 0
+                        metric_iterations: int = 0, X_ref: np.ndarray | None = None
                         ) -> tuple[np.ndarray, dict]:
     """New positions (n, 3) of the nodes of a quad face (``quads`` (q, 4) into X (n, 3), a disk)
     on the open sheet (``sheet_v`` (nv, 3) mm, ``sheet_f`` (m, 3)); rows of nodes not in
     ``quads`` are returned unchanged; ``rim_blend``: see :func:`rim_correspondence`;
     ``corner_anchors``: only the face's corner nodes (rim nodes in one or three quads) anchor
-    the rim correspondence; ``density_sigma``: see :func:`rim_correspondence`; ``metric_iterations`` > 0: the face's
-    disk positions are re-solved that many times with the sheet's metric
-    (:func:`metric_relax`), rim held.  Returns (positions, info)."""
+    the rim correspondence; ``density_sigma``: see :func:`rim_correspondence`;
+    ``metric_iterations`` > 0: the face's disk positions are re-solved that many times with
+    the sheet's metric (:func:`metric_relax`), rim held; ``X_ref`` (n, 3): reference positions
+    of the face's nodes (e.g. the undeformed template) whose rim arc length the correspondence
+    uses (``rim_ref`` of :func:`rim_correspondence`).  Returns (positions, info)."""
     sheet_v, sheet_f, n_holes = fill_holes_fan(sheet_v, sheet_f)
     loop_t = boundary_loop(sheet_f, sheet_v)
     rim = boundary_loop(quads, X)
@@ -301,7 +306,8 @@ def map_face_onto_sheet(sheet_v: np.ndarray, sheet_f: np.ndarray, X: np.ndarray,
         cnt = np.bincount(quads.ravel(), minlength=len(X))
         allowed = cnt[rim] != 2
     s_rim, info = rim_correspondence(X[rim], sheet_v[loop_t], blend=rim_blend, allowed=allowed,
-                                     density_sigma=density_sigma)
+                                     density_sigma=density_sigma,
+                                     rim_ref=None if X_ref is None else X_ref[rim])
     uv_t = disk_map(sheet_v, sheet_f, loop_t, _cum_length(sheet_v[loop_t]))
     tri = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
     uv_q = disk_map(X, tri, rim, s_rim)
