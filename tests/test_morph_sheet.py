@@ -224,3 +224,30 @@ def test_max_edge_of_a_box():
     assert M._max_edge(x, el)[0] == pytest.approx(3.0)
     x2 = x.copy(); x2[6] = [1, 2, 7]   # the vertical edge 2-6 becomes 7 long
     assert M._max_edge(x2, el)[0] == pytest.approx(7.0)
+
+
+def test_sheet_deep_points_snap_covered_puts_covered_vertices_on_the_bone():
+    """Bone = the plate z = 0, 0 <= x, y <= 12; sheet = z = 1 for x <= 7 rising at slope 6
+    (80.5 deg) to x = 8.5: the steep part's vertex normals point past the bone's end, so their
+    rays miss it although the bone lies under them (closest point straight below: a foot
+    point).  Without snapping their deep points follow the extended thickness (off the bone);
+    with ``snap_covered`` every covered vertex's deep point is on the bone (z = 0), and the
+    flat part is unchanged (there the rays meet the bone straight below, 1 mm down)."""
+    bv, bq = _grid(24, 24, 0.5, 0.5)
+    bone = M.Surface(bv, _tris(bq))
+    sv, sq = _grid(30, 28, 0.25, 0.25)
+    sv = sv + np.array([1.0, 1.0, 0.0])
+    sv[:, 2] = 1.0 + 6.0 * np.clip(sv[:, 0] - 7.0, 0.0, None)
+    sheet = M.Surface(sv, _tris(sq)[:, ::-1])  # normals up (away from the bone)
+    cov = M.sheet_coverage(sheet, bone)[0]
+    steep = sv[:, 0] > 7.3
+    assert cov[steep].all()
+    d0, k0 = M.sheet_deep_points(sheet, bone)
+    d1, k1 = M.sheet_deep_points(sheet, bone, snap_covered=True)
+    assert np.abs(d0[steep, 2]).max() > 0.5  # extended thickness: off the bone
+    assert np.allclose(d1[cov, 2], 0.0, atol=1e-9) and k1[cov].all()
+    flat = sv[:, 0] < 6.5
+    assert np.allclose(d1[flat], d0[flat]) and np.allclose(d1[flat, 2], 0.0, atol=1e-9)
+    # the reference volume follows the same deep points (the flat part: 1 mm x 6 x 7 mm^2 at
+    # least; the snapped steep part only adds)
+    assert M.sheet_volume(sheet, bone, snap_covered=True) > 6.0 * 7.0 * 1.0
