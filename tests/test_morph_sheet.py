@@ -251,3 +251,36 @@ def test_sheet_deep_points_snap_covered_puts_covered_vertices_on_the_bone():
     # the reference volume follows the same deep points (the flat part: 1 mm x 6 x 7 mm^2 at
     # least; the snapped steep part only adds)
     assert M.sheet_volume(sheet, bone, snap_covered=True) > 6.0 * 7.0 * 1.0
+
+
+def test_sheet_smoothing_operators_let_the_first_face_row_see_the_rim():
+    """The shared smoothing operators give an articular face node next to the rim only its face
+    neighbours, so one averaging sweep pulls the first row away from the rim; the sheet's
+    operators add its rim neighbours (rows still averages: sum 1), leave every other row and
+    the movable mask as they were, and on the template (even cells) the first row then barely
+    moves."""
+    t = T.sheet_template("f", **dict(RING, n_arc=20, n_ml=12), n_ring=2, ring_width=3.0)
+    topo = M._Topo(t)
+    ia, isd = topo.parts.index("articular"), topo.parts.index("side")
+    art = topo.member[:, ia]; side = topo.member[:, isd]
+    pr = M._Projector.__new__(M._Projector)
+    ident = lambda x: (x,)  # noqa: E731
+    pr.groups = {"top": (np.flatnonzero(art & ~side), ident),
+                 "top_rim": (np.flatnonzero(art & side), ident)}
+    M0, mv0 = M._smoothing_operators(topo, pr)
+    M1, mv1 = M._sheet_smoothing_operators(topo, pr)
+    assert np.array_equal(mv0, mv1)
+    be = topo.bedges
+    rimn = art & side; topn = art & ~side
+    first = np.unique(np.r_[be[topn[be[:, 0]] & rimn[be[:, 1]], 0],
+                            be[topn[be[:, 1]] & rimn[be[:, 0]], 1]])
+    assert len(first) > 20
+    A0, A1 = M0.toarray(), M1.toarray()
+    assert np.allclose(A1[first].sum(1), 1.0)
+    assert (A0[first][:, rimn] == 0).all() and (A1[first][:, rimn] > 0).any(1).all()
+    other = np.setdiff1d(np.arange(topo.n), first)
+    assert np.allclose(A0[other], A1[other])
+    X = t.nodes
+    d0 = np.linalg.norm(M0 @ X - X, axis=1)[first]
+    d1 = np.linalg.norm(M1 @ X - X, axis=1)[first]
+    assert d1.mean() < 0.5 * d0.mean()
