@@ -188,6 +188,41 @@ def test_relax_refuses_a_sheet_that_is_not_a_height_field():
     assert out is None and "not a height field" in info["skipped"]
 
 
+def _ramp_sheet(deg, rise=0.8):
+    """Flat sheet (y = 2.5, x -20..20, z -16..16 mm) with a straight step of ``rise`` mm whose
+    faces are tilted ``deg`` from +y across x = 0 (well inside the rim)."""
+    run = rise / np.tan(np.radians(deg))
+    xs = np.unique(np.r_[np.linspace(-20, 20, 81), run])
+    zs = np.linspace(-16, 16, 65)
+    X, Z = np.meshgrid(xs, zs, indexing="ij")
+    v = np.column_stack([X.ravel(), (2.5 + rise * np.clip(X / run, 0.0, 1.0)).ravel(), Z.ravel()])
+    i = np.arange(len(v)).reshape(X.shape)
+    f = np.concatenate([np.stack([i[:-1, :-1], i[:-1, 1:], i[1:, 1:]], -1).reshape(-1, 3),
+                        np.stack([i[:-1, :-1], i[1:, 1:], i[1:, :-1]], -1).reshape(-1, 3)])
+    return M.Surface(v, f)
+
+
+def test_relax_fold_tilt_is_the_height_field_test():
+    """A steep step well inside the rim: its faces tilted 84 deg from the step's plane (82.9
+    deg from the sheet's mean normal) are still a height field, so the face is laid out (no quad
+    folded, every node on the sheet) although they are beyond ``max_tilt`` (80 deg: left out
+    of the lift); with ``fold_tilt`` below their tilt, or a step of 87 deg (85.9 > 85), the
+    sheet is refused."""
+    X0, e, q, order = _template_face()
+    s = _ramp_sheet(84.0)
+    loop, _ = R.sheet_rim_loop(s, neck=0.0, sigma=0.0)
+    out, info = R.relax_face_on_sheet(X0, order, X0, e, q, s, loop)
+    assert 82.0 < info["tilt_deg"] < 84.0 and info["n_faces_tilted"] > 0
+    assert out is not None and info["n_folded"] == 0
+    assert s.closest(out, exact=True)[1].max() < 1e-6
+    out, info = R.relax_face_on_sheet(X0, order, X0, e, q, s, loop, fold_tilt=82.0)
+    assert out is None and "not a height field" in info["skipped"]
+    s = _ramp_sheet(87.0)
+    loop, _ = R.sheet_rim_loop(s, neck=0.0, sigma=0.0)
+    out, info = R.relax_face_on_sheet(X0, order, X0, e, q, s, loop)
+    assert out is None and info["tilt_deg"] > 85.0
+
+
 def test_grade_rim_row_moves_the_first_row_only():
     uv, q, e, inner = _irregular_grid(m=6)
     i = np.arange(49).reshape(7, 7)

@@ -15,7 +15,7 @@ again on the sheet:
    correspondence evened out toward arc-length spacing
    (:func:`kneeprep.geometry.rimline.place_on_loop`);
 3. the sheet is a height field over its mean plane (checked: every face normal farther than
-   ``rim_band`` from the rim within ``max_tilt`` of the plane normal; a rim that curls over
+   ``rim_band`` from the rim within ``fold_tilt`` of the plane normal; a rim that curls over
    may fold), so that plane is a one-to-one 2D parametrisation of it; the interior nodes'
    plane coordinates are the discrete harmonic map with the rim nodes fixed, with mean value
    weights of the template's own face layout (Floater 2003, Comput. Aided Geom. Des. 20:19-27:
@@ -276,8 +276,8 @@ def quad_orientation(uv: np.ndarray, quads: np.ndarray) -> np.ndarray:
 def relax_face_on_sheet(P: np.ndarray, rim_order: np.ndarray, X0: np.ndarray,
                         edges: np.ndarray, quads: np.ndarray, sheet, loop, n_even: int = 20,
                         max_tilt: float = 80.0, rim_band: float = 1.5,
-                        rim_cell: float = 1.0,
-                        n_metric: int = 0) -> tuple[np.ndarray | None, dict]:
+                        rim_cell: float = 1.0, n_metric: int = 0,
+                        fold_tilt: float = 85.0) -> tuple[np.ndarray | None, dict]:
     """Lay a plate's top face out again on an open sheet (module docstring, steps 2-4).
 
     Parameters
@@ -300,10 +300,15 @@ def relax_face_on_sheet(P: np.ndarray, rim_order: np.ndarray, X0: np.ndarray,
         Arc-length evening sweeps of the rim placement (:func:`kneeprep.geometry.rimline.
         place_on_loop`).
     max_tilt : float
-        Largest angle [deg] between a sheet face normal and the sheet's mean normal farther
-        than ``rim_band`` from the rim curve; beyond it the sheet is not used as a height field
-        and None is returned.  Faces tilted more (a rim curling over) are left out of the
-        lift (nodes above them go to the closest sheet point).
+        Sheet faces tilted more than this [deg] from the sheet's mean normal (a rim curling
+        over) are left out of the lift (nodes above them go to the closest sheet point).
+    fold_tilt : float
+        Largest tilt [deg] of a sheet face farther than ``rim_band`` from the rim curve; beyond
+        it the sheet is not used as a height field and None is returned.  A face folds over
+        in the plane at 90 deg; the margin below 90 is kept apart from ``max_tilt`` so that a
+        sheet whose steepest inner face is near ``max_tilt`` (lenhart2015 patellar cartilage:
+        79.8 deg, 80.1 deg with 1e-3 mm vertex noise) is not switched to the old sliding by
+        noise.
     rim_band : float
         Width [mm] of the band along the rim curve where the sheet may fold.
     rim_cell : float
@@ -328,10 +333,10 @@ def relax_face_on_sheet(P: np.ndarray, rim_order: np.ndarray, X0: np.ndarray,
     inner = loop.closest(sheet.centroid)[1] > rim_band
     tilt = max_tilt_deg(sheet.v, sheet.f[inner], nrm) if inner.any() else 180.0
     info = dict(tilt_deg=round(tilt, 1))
-    if tilt > max_tilt:
+    if tilt > fold_tilt:
         info["skipped"] = f"the sheet is not a height field over its mean plane (a face " \
-                          f"{rim_band} mm or more inside the rim tilted {tilt:.0f} deg > " \
-                          f"{max_tilt:.0f} deg)"
+                          f"{rim_band} mm or more inside the rim tilted {tilt:.1f} deg > " \
+                          f"{fold_tilt:.1f} deg)"
         return None, info
     fn = np.cross(sheet.v[sheet.f[:, 1]] - sheet.v[sheet.f[:, 0]],
                   sheet.v[sheet.f[:, 2]] - sheet.v[sheet.f[:, 0]])
@@ -442,6 +447,7 @@ def setup_open_plate(cf, tgt, top_s, tq, pos, opts: dict, bone=None) -> None:
                     n_even=int(opts["n_even"]), max_tilt=float(opts.get("max_tilt", 80.0)),
                     rim_cell=float(opts.get("rim_cell", 1.0)),
                     n_metric=int(opts.get("n_metric", 0)),
+                    fold_tilt=float(opts.get("fold_tilt", 85.0)),
                     region=region, rim_old=cf.top_rim, surf_old=cf.top_surf)
     cf.top_rim = loop
     cf.top_surf = region
@@ -457,7 +463,8 @@ def place_open_plate(cf, X: np.ndarray) -> np.ndarray | None:
     T = cf.cols[:, -1]
     P, info = relax_face_on_sheet(X[T], r["order"], cf.topo.X0[T], r["edges"], r["quads"],
                                   r["region"], r["loop"], r["n_even"], r["max_tilt"],
-                                  rim_cell=r["rim_cell"], n_metric=r["n_metric"])
+                                  rim_cell=r["rim_cell"], n_metric=r["n_metric"],
+                                  fold_tilt=r["fold_tilt"])
     cf.relax_info.update(info)
     if P is None:
         cf.top_rim, cf.top_surf = r["rim_old"], r["surf_old"]
