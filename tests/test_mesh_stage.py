@@ -43,15 +43,15 @@ KNOWN_FAILING: dict = {
         "min_scaled_jacobian": "min SJ 0.000", "scaled_jacobian_99pct": "1st percentile SJ 0.05",
         "aspect_ratio": "max AR 72", "max_distance": "max 3.03 mm"},
     # the target has 4 tunnels (genus 4); the small holes are capped since session 3 (min SJ
-    # 0.013, 1st percentile 0.038, AR 74, max 2.60 mm, volume -3.6 % before)
+    # 0.013, 1st percentile 0.038, AR 74, max 2.60 mm, volume -3.6 % before); 2-layer patellar
+    # template since session 5 (3 layers: min SJ 0.026, p1 0.08, AR 77, max 2.85, -2.9 %)
     ("pymskt", "patellar_cartilage"): {
-        "min_scaled_jacobian": "min SJ 0.026", "scaled_jacobian_99pct": "1st percentile SJ 0.08",
-        "aspect_ratio": "max AR 77", "max_distance": "max 2.85 mm",
-        "volume": "volume error -2.9 %"},
-    # AR 17.1 -> 11.3 since the articular face of open plates is laid out again on the sheet
-    # (kneeprep.geometry.plate_relax, session 5): the rim columns are 0.6 mm over 3 layers
-    # next to rim cells 2.0 mm long on average (129 mm of rim curve / 64 rim cells)
-    ("lenhart2015", "patellar_cartilage"): {"aspect_ratio": "max AR 11.3"},
+        "min_scaled_jacobian": "min SJ 0.007", "scaled_jacobian_99pct": "1st percentile SJ 0.15",
+        "aspect_ratio": "max AR 32", "max_distance": "max 2.89 mm",
+        "volume": "volume error -4.0 %"},
+    # lenhart2015 patellar cartilage meets every target since the patellar template has 2
+    # layers (session 5: rim columns 0.6 mm over 2 layers next to 2.0 mm rim cells; AR 11.3
+    # with 3 layers; 17.1 before plate_relax)
     # volume met since the lateral template has straight horn legs (arc 210 deg + 10 mm legs
     # instead of a 300 deg arc; session 4, -2.1 % before; min SJ 0.27, p1 0.30, AR 12.5,
     # max 0.68 mm before)
@@ -173,14 +173,27 @@ def test_sample_knee_patellar_cartilage_has_no_inverted_element(tmp_path):
     surface from the bundled sample build) used to keep one inverted element: an element at a
     rim column leaning along a slanted side wall, which the untangling could not fix while the
     rim nodes stayed on their rim line.  Now every corner Jacobian is positive; the last
-    untangling round relaxed the rim nodes of the element, and the small holes were capped."""
-    out = tmp_path / "mesh"
-    with pytest.warns(UserWarning, match="hole"):
-        res = run_mesh(DATA / "sample_knee", ["patellar_cartilage"], MeshParams(frame="LPS"), out)
-    rep = json.loads(Path(res["quality"]).read_text())["structures"]["patellar_cartilage"]
-    q = rep["quality"]
-    assert q["n_inverted"] == 0 and rep["checks"]["positive_jacobian"]
-    assert q["untangle"]["n_inverted_final_pass_before"] >= 1
-    assert q["untangle"]["rim_nodes_relaxed"] >= 1
-    assert sum(rep["holes_capped"].values()) >= 1
-    assert not any("INVERTED" in w for w in rep["warnings"])
+    untangling round relaxed the rim nodes of the element, and the small holes were capped.
+    That element came with the 3-layer patellar template (sessions 1-4), which is rebuilt here
+    so the last round stays tested; the shipped 2-layer template (session 5) has no inverted
+    element left after the first untangling pass on this target."""
+    from kneeprep.geometry import templates as T
+    gen = json.loads((Path(__file__).resolve().parents[1] / "templates"
+                      / "template_params.json").read_text())["templates"]["patellar_cartilage"]
+    gen = {k: v for k, v in gen.items() if k != "kind"}
+    tdir = tmp_path / "templates3"; tdir.mkdir()
+    T.write_template(T.plate_template("patellar_cartilage", **{**gen, "n_layers": 3}),
+                     tdir / "patellar_cartilage.vtu")
+    for tpl_dir in (tdir, None):
+        out = tmp_path / ("mesh3" if tpl_dir else "mesh")
+        with pytest.warns(UserWarning, match="hole"):
+            res = run_mesh(DATA / "sample_knee", ["patellar_cartilage"],
+                           MeshParams(frame="LPS", templates_dir=tpl_dir and str(tpl_dir)), out)
+        rep = json.loads(Path(res["quality"]).read_text())["structures"]["patellar_cartilage"]
+        q = rep["quality"]
+        assert q["n_inverted"] == 0 and rep["checks"]["positive_jacobian"]
+        if tpl_dir:
+            assert q["untangle"]["n_inverted_final_pass_before"] >= 1
+            assert q["untangle"]["rim_nodes_relaxed"] >= 1
+        assert sum(rep["holes_capped"].values()) >= 1
+        assert not any("INVERTED" in w for w in rep["warnings"])

@@ -165,3 +165,34 @@ def test_trochlea_taper_narrows_the_trochlear_end():
     assert (q["jacobian"] > 0).all() and q["scaled_jacobian"].min() > 0.5
     with pytest.raises(Exception, match="trochlea_taper_ml"):
         T.sheet_template("c", **p, trochlea_taper_ml=40.0)
+
+
+def test_rim_refine_transition_is_conforming():
+    """rim_refine 3: the outer ring row has 3 x the cells around (12 n_core rim cells, one per
+    side face of each layer), joined to the coarse ring by 1:3 transition cells: every face is
+    shared by two elements or on the boundary (closed boundary, volume by the divergence theorem
+    = element volumes), every corner Jacobian positive, and the element count is the O-grid's
+    plus the 4 transition quads and 3 fine quads per coarse outer cell."""
+    p = dict(semi_ap=19.0, semi_ml=13.0, thickness=2.5, n_core=18, n_ring=6, n_layers=2,
+             dome=-0.5, ring_grading=0.85)
+    t = T.plate_template("a", **p, rim_refine=3, rim_fine_rows=1)
+    n_core, n_ring, n_l = 18, 6, 2
+    per_layer = n_core ** 2 + 4 * n_core * (n_ring - 2) + 4 * n_core * (4 + 3)
+    assert len(t.elements) == n_l * per_layer
+    assert len(t.surfaces["side"]) == n_l * 12 * n_core
+    q = hex_quality(t.nodes, t.elements)
+    assert (q["jacobian"] > 0).all() and q["scaled_jacobian"].min() > 0.5
+    q4 = np.concatenate([T.face_nodes(t.elements, t.surfaces[k]) for k in t.face_parts])
+    assert len(q4) == len(T.boundary_faces(t.elements))
+    x = t.nodes
+    vol = sum(np.einsum("ij,ij->i", x[q4[:, 0]], np.cross(x[q4[:, a]], x[q4[:, b]])).sum() / 6
+              for a, b in ((1, 2), (2, 3)))
+    assert vol == pytest.approx(q["volume"].sum(), rel=1e-9)
+    # same outline and area as the plain O-grid of the same parameters (the rim polygon has 3 x
+    # the vertices on the same ellipse, so its area is a little closer to pi a b)
+    plain = T.plate_template("b", **p)
+    assert q["volume"].sum() == pytest.approx(hex_quality(plain.nodes, plain.elements)
+                                              ["volume"].sum(), rel=2e-3)
+    for bad in (dict(rim_refine=2), dict(rim_refine=3, rim_fine_rows=5)):
+        with pytest.raises(Exception, match="rim_"):
+            T.plate_template("c", **p, **bad)

@@ -191,21 +191,84 @@ def _frame_axes(a3: np.ndarray, a2_hint: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- plate (O-grid)
-def _ogrid_disk(n_core: int, n_ring: int, core_frac: float = 0.55, grading: float = 1.0):
+def _ring_t(n_ring: int, grading: float = 1.0) -> np.ndarray:
+    """Radial blend parameters (n_ring + 1,) of the O-grid ring rows, 0 (core) .. 1 (rim)."""
+    if grading == 1.0:
+        return np.linspace(0, 1, n_ring + 1)
+    w = float(grading) ** np.arange(n_ring)
+    return np.r_[0.0, np.cumsum(w)] / w.sum()
+
+
+def _ring_point(side: int, u: np.ndarray, t: np.ndarray, core_frac: float = 0.55) -> np.ndarray:
+    """Points (k, 2) of the O-grid ring of side ``side`` (0..3, counter-clockwise) at edge
+    parameter u (-1..1 along the core square's edge) and radial blend t (0 core .. 1 circle)."""
+    s = core_frac / np.sqrt(2.0)
+    a = side * np.pi / 2
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    sq = np.stack([np.ones_like(u) * s, u * s], -1) @ rot.T
+    circ = sq / np.linalg.norm(sq, axis=1, keepdims=True)
+    return sq * (1 - t)[:, None] + circ * t[:, None]
+
+
+def _refined_rim_quads(n_core: int, n_ring: int, fine_rows: int, grading: float = 1.0,
+                       scale=(1.0, 1.0)):
+    """Outer part of an O-grid ring with 3 x the cells around: one row of 1:3 transition cells
+    (each coarse cell -> 4 quads: a bottom trapezoid under 3 top quads) and ``fine_rows`` rows of
+    fine cells out to the rim.  Returns (points (k, 2), quads (q, 4) counter-clockwise); points
+    shared between sides and with the coarse ring are duplicated (merged later).
+
+    The two inner nodes of a transition cell sit at the height w / 3 above its coarse edge
+    (w = coarse edge length after scaling the disk by ``scale`` = the plate's semi-axes), so
+    the trapezoid and the two outer top quads meet at 45 / 135 deg corners (scaled Jacobian
+    ~0.7) whatever the row height; clipped to 20-80 % of the row."""
+    t = _ring_t(n_ring, grading)
+    j0 = n_ring - fine_rows - 1            # coarse row index where the transition starts
+    ta, tb = t[j0], t[j0 + 1]
+    sc = np.asarray(scale, float)
+    pts, quads = [], []
+    n = 0
+    for side in range(4):
+        uc = np.linspace(-1, 1, n_core + 1)
+        uf = np.linspace(-1, 1, 3 * n_core + 1)
+        A = _ring_point(side, uc, np.full_like(uc, ta))                 # coarse nodes, bottom
+        uh = 0.5 * (uc[:-1] + uc[1:])
+        h = np.linalg.norm((_ring_point(side, uh, np.full_like(uh, tb))
+                            - _ring_point(side, uh, np.full_like(uh, ta))) * sc, axis=1)
+        w = np.linalg.norm((A[1:] - A[:-1]) * sc, axis=1)
+        frac = np.clip(w / (3.0 * h), 0.2, 0.8)                        # per coarse cell
+        um = uf[np.arange(3 * n_core + 1) % 3 != 0]                     # 2 per coarse cell
+        M = _ring_point(side, um, ta + (tb - ta) * np.repeat(frac, 2))
+        rows = [_ring_point(side, uf, np.full_like(uf, tv)) for tv in t[j0 + 1:]]
+        iA = n + np.arange(len(A)); n += len(A)
+        iM = n + np.arange(len(M)).reshape(n_core, 2); n += len(M)
+        iR = [n + k * len(uf) + np.arange(len(uf)) for k in range(len(rows))]
+        n += len(rows) * len(uf)
+        pts += [A, M] + rows
+        T0 = iR[0]
+        for i in range(n_core):
+            a, b = iA[i], iA[i + 1]
+            p1, p2 = iM[i]
+            t0, t1, t2, t3 = T0[3 * i:3 * i + 4]
+            quads += [[a, b, p2, p1], [a, p1, t1, t0], [p1, p2, t2, t1], [p2, b, t3, t2]]
+        for k in range(fine_rows):
+            lo, hi = iR[k], iR[k + 1]
+            quads += np.column_stack([lo[:-1], lo[1:], hi[1:], hi[:-1]]).tolist()
+    return np.concatenate(pts), np.asarray(quads, dtype=np.int64)
+
+
+def _ogrid_disk(n_core: int, n_ring: int, core_frac: float = 0.55, grading: float = 1.0,
+                t_of_rows: np.ndarray | None = None):
     """2D O-grid of the unit disk: list of (ni+1, nj+1, 2) point blocks.  ``grading``: ratio of
     the radial widths of successive ring cells going out (1 = even; < 1 = narrower toward the
-    rim, geometric)."""
+    rim, geometric).  ``t_of_rows`` (n_ring + 1,): explicit radial blend parameters of the ring
+    rows instead (a ring that stops short of the rim)."""
     s = core_frac / np.sqrt(2.0)
     u = np.linspace(-1, 1, n_core + 1)
     blocks = []
     U, V = np.meshgrid(u, u, indexing="xy")
     cx, cy = U * s, V * s
     blocks.append(np.stack([cx, cy], -1))
-    if grading == 1.0:
-        t = np.linspace(0, 1, n_ring + 1)
-    else:
-        w = float(grading) ** np.arange(n_ring)
-        t = np.r_[0.0, np.cumsum(w)] / w.sum()
+    t = _ring_t(n_ring, grading) if t_of_rows is None else np.asarray(t_of_rows, float)
     for side in range(4):
         # edge of the core square from corner to corner (counter-clockwise)
         edge_u = np.linspace(-1, 1, n_core + 1)
@@ -222,7 +285,8 @@ def _ogrid_disk(n_core: int, n_ring: int, core_frac: float = 0.55, grading: floa
 
 def plate_template(name: str, semi_ap: float, semi_ml: float, thickness: float, n_core: int,
                    n_ring: int, n_layers: int, dome: float = 0.0, tilt_normal=(0.0, 1.0, 0.0),
-                   ring_grading: float = 1.0) -> HexTemplate:
+                   ring_grading: float = 1.0, rim_refine: int = 1,
+                   rim_fine_rows: int = 1) -> HexTemplate:
     """Elliptical cartilage plate (O-grid) with ``n_layers`` elements through the thickness.
 
     Parameters
@@ -244,14 +308,43 @@ def plate_template(name: str, semi_ap: float, semi_ml: float, thickness: float, 
         Ratio of the radial widths of successive ring cells outward (geometric; 1 = even,
         < 1 = narrower toward the rim, where real cartilage thins out, so the rim elements'
         in-plane size follows their height).
+    rim_refine : int
+        1 (plain O-grid) or 3: the outer ``rim_fine_rows`` ring rows have 3 x as many cells
+        around the plate (12 ``n_core`` rim cells instead of 4 ``n_core``), joined to the
+        coarse ring by one row of conforming 1:3 transition cells (4 quads per coarse cell,
+        extruded through the thickness like the rest).  Shorter rim edges let a thin rim
+        column keep its aspect ratio (rim edge s, rim height h over n layers: AR >= s n / h).
+    rim_fine_rows : int
+        Ring rows outside the transition row (>= 1; with ``rim_refine`` 3, ``n_ring`` must be
+        >= ``rim_fine_rows`` + 2).
     """
     if not 0.2 <= ring_grading <= 5.0:
         raise MeshError(f"template {name}: ring_grading={ring_grading}, expected 0.2..5")
     if n_layers < 2:
         raise MeshError(f"template {name}: n_layers={n_layers}, expected >= 2")
-    blocks2d = _ogrid_disk(n_core, n_ring, grading=ring_grading)
+    if rim_refine not in (1, 3):
+        raise MeshError(f"template {name}: rim_refine={rim_refine}, expected 1 or 3")
+    if rim_refine == 3 and not (rim_fine_rows >= 1 and n_ring >= rim_fine_rows + 2):
+        raise MeshError(f"template {name}: rim_fine_rows={rim_fine_rows} with n_ring={n_ring},"
+                        " expected 1 <= rim_fine_rows <= n_ring - 2")
     all_nodes, all_el, off = [], [], 0
     zs = np.linspace(0.0, 1.0, n_layers + 1)
+    if rim_refine == 1:
+        blocks2d = _ogrid_disk(n_core, n_ring, grading=ring_grading)
+    else:
+        blocks2d = _ogrid_disk(n_core, n_ring - rim_fine_rows - 1, grading=ring_grading,
+                               t_of_rows=_ring_t(n_ring, ring_grading)[:n_ring - rim_fine_rows])
+        xy, quads = _refined_rim_quads(n_core, n_ring, rim_fine_rows, ring_grading,
+                                       scale=(semi_ap, semi_ml))
+        r2 = xy[:, 0] ** 2 + xy[:, 1] ** 2
+        x = xy[:, 0] * semi_ap
+        z = xy[:, 1] * semi_ml
+        layers = [np.column_stack([x, dome * (1 - r2) + thickness * w, z]) for w in zs]
+        all_nodes.append(np.concatenate(layers))
+        nq = len(xy)
+        all_el.append(np.concatenate([np.column_stack([quads + k * nq, quads + (k + 1) * nq])
+                                      for k in range(n_layers)]) + off)
+        off += len(layers) * nq
     for b in blocks2d:
         nj1, ni1 = b.shape[:2]
         xy = b.reshape(-1, 2)
@@ -280,6 +373,8 @@ def plate_template(name: str, semi_ap: float, semi_ml: float, thickness: float, 
     params = dict(semi_ap=semi_ap, semi_ml=semi_ml, thickness=thickness, n_core=n_core,
                   n_ring=n_ring, n_layers=n_layers, dome=dome, tilt_normal=list(map(float, n_t)),
                   ring_grading=float(ring_grading))
+    if rim_refine != 1:
+        params.update(rim_refine=int(rim_refine), rim_fine_rows=int(rim_fine_rows))
     t = _finish(name, "plate", nodes, elements, axes_fn, classify, params)
     t.params["thickness_axis"] = list(map(float, n_t))
     return t
