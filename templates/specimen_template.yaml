@@ -313,6 +313,23 @@ mesh:
   # kneeprep.geometry.meniscus_rim, docs/meshing.md).
   meniscus_rim_height: 0.6
 
+  # Menisci: after the projection the last this many stations of the posterior horn are laid out
+  # again along the horn inside the projected mesh (inner rim and periphery evenly by arc length
+  # up to a cap across the horn short of its tip; the tip beyond the cap is left out and the cap
+  # nodes slide on the mesh's own cap); kept only where it removes at least meniscus_horn_min_gain
+  # of the horn's elements below scaled Jacobian 0.5 (a horn fanned out by the registration).  0 =
+  # off, the default: on the lenhart2015 medial meniscus 8 met its minimum scaled Jacobian but not
+  # under 1e-3 mm noise on the target (kneeprep.geometry.meniscus_horn, docs/meshing.md).
+  meniscus_horn_stations: 0
+
+  # Menisci: length of the posterior-horn tip piece left out (along the horn's mid-height
+  # outline), as a fraction of the width of the last kept station.
+  meniscus_horn_cap: 0.4
+
+  # Menisci: the horn re-placement is kept only if it removes at least this fraction of the horn's
+  # elements below scaled Jacobian 0.5 (and inverts none).
+  meniscus_horn_min_gain: 0.5
+
   # Repair small holes / flipped normals of targets (with a warning in the report) instead of
   # raising MeshError.
   repair: true

@@ -94,6 +94,27 @@ class MeshParams(BaseModel):
                                        "in); a tip left outside counts as volume error.  0 = "
                                        "off (the inner rim follows the target's inner-rim part; "
                                        "kneeprep.geometry.meniscus_rim, docs/meshing.md).")
+    meniscus_horn_stations: int = Field(0, ge=0, description="Menisci: after the projection "
+                                        "the last this many stations of the posterior horn are "
+                                        "laid out again along the horn inside the projected "
+                                        "mesh (inner rim and periphery evenly by arc length up "
+                                        "to a cap across the horn short of its tip; the tip "
+                                        "beyond the cap is left out and the cap nodes slide on "
+                                        "the mesh's own cap); kept only where it removes at "
+                                        "least meniscus_horn_min_gain of the horn's elements "
+                                        "below scaled Jacobian 0.5 (a horn fanned out by the "
+                                        "registration).  0 = off, the default: on the "
+                                        "lenhart2015 medial meniscus 8 met its minimum scaled "
+                                        "Jacobian but not under 1e-3 mm noise on the target "
+                                        "(kneeprep.geometry.meniscus_horn, docs/meshing.md).")
+    meniscus_horn_cap: float = Field(0.4, gt=0, le=2, description="Menisci: length of the "
+                                     "posterior-horn tip piece left out (along the horn's "
+                                     "mid-height outline), as a fraction of the width of the "
+                                     "last kept station.")
+    meniscus_horn_min_gain: float = Field(0.5, ge=0, le=1, description="Menisci: the horn "
+                                          "re-placement is kept only if it removes at least this "
+                                          "fraction of the horn's elements below scaled Jacobian "
+                                          "0.5 (and inverts none).")
     repair: bool = Field(True, description="Repair small holes / flipped normals of targets (with "
                          "a warning in the report) instead of raising MeshError.")
     close_tunnels: bool = Field(False, description="Closed plate targets (tibial, patellar "

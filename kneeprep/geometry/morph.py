@@ -1560,6 +1560,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                  else 0.0 for k in range(len(topo.parts))}
     method = p.method if p.method != "auto" else ("project" if t.kind == "meniscus" else "columns")
     rim_cut = None  # meniscus inner rim moved inside the target (meniscus_rim_height)
+    horn_info = None  # meniscus posterior horn laid out again (meniscus_horn_stations)
     if method == "columns":
         cf = _ColumnFit(t, topo, tgt, face_lab, bsurf, open_sheet, p.rim_thickness,
                         hole_perimeter=HOLE_PERIMETER_H * h, sheet_deep_all=closed_tgt is not None,
@@ -1582,6 +1583,15 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     else:
         proj = _Projector(topo, tgt, face_lab, bsurf, open_sheet)
         X = project_guarded(X, t.elements, topo, proj)
+        if t.kind == "meniscus" and p.meniscus_horn_stations > 0:
+            from kneeprep.geometry.meniscus_fit import meniscus_grid
+            from kneeprep.geometry.meniscus_horn import cap_retarget, reparam_horns
+            X, horn_info = reparam_horns(X, t, (0, p.meniscus_horn_stations),
+                                         p.meniscus_horn_cap, p.meniscus_horn_min_gain, cut=True)
+            if horn_info["ends_moved"]:  # target parts again from the moved horns
+                face_lab = label_target_parts(tgt, X, topo, None, t.kind, p.bone_distance)
+                proj = _Projector(topo, tgt, face_lab, bsurf if is_cart else None, open_sheet)
+                proj = cap_retarget(X, meniscus_grid(t), proj, horn_info["ends_moved"])
         if t.kind == "meniscus" and p.meniscus_rim_height > 0:
             from kneeprep.geometry.meniscus_fit import meniscus_grid
             from kneeprep.geometry.meniscus_rim import lift_inner_rim
@@ -1713,6 +1723,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                   rim_line=cf.rim_report(X) if method == "columns" else None,
                   open_plate_relax=getattr(cf, "relax_info", None) if method == "columns"
                   else None,
+                  meniscus_horn=horn_info,
                   meniscus_rim={k: v for k, v in rim_cut.items() if k in (
                       "h_rim_mm", "stations_moved", "stations_guarded_back")}
                   if rim_cut is not None else None,

@@ -1,0 +1,279 @@
+"""Meniscus horns: the last stations laid out again along the horn, end cap on the tip (session 5).
+
+On the lenhart2015 menisci the registration leaves the template's end caps lying along the
+*inner side* of the curled horns, short of their tips; the last 6-8 stations fan out from the
+inner rim across the horn (inner-rim station spacing 0.5 mm against 2.3 mm at the periphery)
+and hold most of the elements below scaled Jacobian 0.5 (docs/meshing.md, "Session 5, meniscus
+horn tips (S5-H6)").
+
+:func:`reparam_horn` re-parametrises the last ``n_stations`` stations of one end of the
+structured block *inside the mesh itself*.  In the block's parameter plane (u = station index
+i0..nc, v = radial index 0..nr) the boundary path B runs along the inner rim (v = 0) to the
+end cap, across the cap (u = nc) and back along the periphery (v = nr).  Its 3-D arc length
+is measured on the mid-height layer.  The horn tip is the point of B farthest from the kept
+station i0 = nc - n_stations; the new end cap is the piece of B of length ``cap_fraction`` x
+the width of station i0 centred on the tip; the new inner rim is B from its start to the cap,
+the new periphery B from its end back to the cap, each with the stations spread evenly by
+arc length.  Interior parameters solve the uniform graph Laplacian with that boundary
+(a convex domain with a monotone boundary: one-to-one by Tutte's theorem), and every node
+(all height layers) takes the old mesh's bilinear position at its new (u, v) in its layer.
+So the nodes stay inside / on the old mesh (on the target where its faces were), and only
+their distribution along the horn changes.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from kneeprep.errors import MeshError
+
+
+def _param_boundary(nc: int, nr: int, i0: int):
+    """Integer (u, v) vertices of the boundary path B: inner rim -> cap -> periphery."""
+    inner = [(u, 0) for u in range(i0, nc + 1)]
+    cap = [(nc, v) for v in range(1, nr + 1)]
+    outer = [(u, nr) for u in range(nc - 1, i0 - 1, -1)]
+    return np.array(inner + cap + outer, float)
+
+
+def _interp_path(s_nodes, uv, s):
+    """(u, v) at arc lengths s along a path with vertices uv at arc lengths s_nodes."""
+    return np.stack([np.interp(s, s_nodes, uv[:, 0]), np.interp(s, s_nodes, uv[:, 1])], -1)
+
+
+def tutte_grid(boundary_uv: dict, n_u: int, n_v: int) -> np.ndarray:
+    """Interior of a structured 2-D grid by the uniform graph Laplacian.
+
+    Parameters
+    ----------
+    boundary_uv : dict
+        "u0", "u1" : (n_v + 1, 2) the grid lines a = 0 and a = n_u; "v0", "v1" : (n_u + 1, 2)
+        the lines b = 0 and b = n_v (corners must agree).
+    n_u, n_v : int
+        Cells in a and b.
+
+    Returns
+    -------
+    ndarray, shape (n_u + 1, n_v + 1, 2)
+        Grid points; interior points are the average of their 4 neighbours.
+    """
+    P = np.zeros((n_u + 1, n_v + 1, 2))
+    P[0] = boundary_uv["u0"]; P[-1] = boundary_uv["u1"]
+    P[:, 0] = boundary_uv["v0"]; P[:, -1] = boundary_uv["v1"]
+    if n_u < 2 or n_v < 2:
+        return P
+    ni, nj = n_u - 1, n_v - 1
+    idx = np.arange(ni * nj).reshape(ni, nj)
+    rows, cols, vals = [], [], []
+    rhs = np.zeros((ni * nj, 2))
+    for a in range(1, n_u):
+        for b in range(1, n_v):
+            r = idx[a - 1, b - 1]
+            rows.append(r); cols.append(r); vals.append(4.0)
+            for da, db in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+                aa, bb = a + da, b + db
+                if 1 <= aa < n_u and 1 <= bb < n_v:
+                    rows.append(r); cols.append(idx[aa - 1, bb - 1]); vals.append(-1.0)
+                else:
+                    rhs[r] += P[aa, bb]
+    A = sp.csc_matrix((vals, (rows, cols)), shape=(ni * nj, ni * nj))
+    sol = spla.splu(A).solve(rhs)
+    P[1:-1, 1:-1] = sol.reshape(ni, nj, 2)
+    return P
+
+
+def sample_layer(Xl: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear position of parameter points in one height layer of the block.
+
+    Parameters
+    ----------
+    Xl : ndarray, shape (nr + 1, nc + 1, 3)
+        Layer nodes, [v, u] (radial, station).
+    uv : ndarray, shape (..., 2)
+        Parameters (u station, v radial), within [0, nc] x [0, nr].
+
+    Returns
+    -------
+    ndarray, shape (..., 3)
+    """
+    nr, nc = Xl.shape[0] - 1, Xl.shape[1] - 1
+    u = np.clip(uv[..., 0], 0, nc); v = np.clip(uv[..., 1], 0, nr)
+    iu = np.clip(np.floor(u).astype(int), 0, nc - 1); jv = np.clip(np.floor(v).astype(int), 0, nr - 1)
+    a = (u - iu)[..., None]; b = (v - jv)[..., None]
+    return ((1 - a) * (1 - b) * Xl[jv, iu] + a * (1 - b) * Xl[jv, iu + 1]
+            + a * b * Xl[jv + 1, iu + 1] + (1 - a) * b * Xl[jv + 1, iu])
+
+
+def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: float = 0.5,
+                 end: str = "posterior", cut: bool = False):
+    """Lay the last ``n_stations`` stations of one end of a meniscus block out again along
+    the horn, with the end cap on the horn's tip.
+
+    Parameters
+    ----------
+    X : ndarray, shape (n, 3)
+        Nodes (mm).
+    G : ndarray, int, shape (nh + 1, nr + 1, nc + 1)
+        Node grid (:func:`kneeprep.geometry.meniscus_fit.meniscus_grid`); station nc is the
+        posterior end cap, station 0 the anterior one.
+    n_stations : int
+        Stations re-placed (1 <= value < nc); station nc - n_stations is kept.
+    cap_fraction : float
+        Width of the new end cap (mid-height, along the old boundary) as a fraction of the
+        kept station's mid-height width (0 < value <= 2).
+    end : {"posterior", "anterior"}
+    cut : bool
+        False: the new cap follows B across the tip; True: the cap is the straight line (in
+        the parameter plane) between its two corners on B, so the tip beyond it is left out.
+
+    Returns
+    -------
+    X : ndarray, shape (n, 3)
+        Moved nodes (the stations beyond the kept one; others unchanged).
+    info : dict
+        ``tip_s`` / ``path_mm`` (arc length of the tip on B and B's length, mm),
+        ``cap_mm`` (new cap width along B), ``inner_mm`` / ``outer_mm`` (new inner-rim and
+        periphery lengths), ``uv`` ((n_stations + 1, nr + 1, 2) new parameters).
+    """
+    nh, nr, nc = G.shape[0] - 1, G.shape[1] - 1, G.shape[2] - 1
+    if not 1 <= n_stations < nc:
+        raise ValueError(f"reparam_horn: n_stations={n_stations} (expected 1 <= value < {nc})")
+    if not 0 < cap_fraction <= 2:
+        raise ValueError(f"reparam_horn: cap_fraction={cap_fraction} (expected 0 < value <= 2)")
+    if end not in ("posterior", "anterior"):
+        raise ValueError(f"reparam_horn: end={end!r} (expected 'posterior' or 'anterior')")
+    Gs = G if end == "posterior" else G[:, :, ::-1]
+    X = np.array(X, float)
+    i0 = nc - n_stations
+    km = nh // 2
+    B = _param_boundary(nc, nr, i0)
+    Pm = X[Gs[km, B[:, 1].astype(int), B[:, 0].astype(int)]]
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(Pm, axis=0), axis=1))])
+    S = s[-1]
+    c0 = X[Gs[:, :, i0].ravel()].mean(0)
+    # tip: farthest point of B from the kept station (linear in between vertices: check the
+    # vertices, then refine on the two neighbouring segments)
+    kt = int(np.argmax(np.linalg.norm(Pm - c0, axis=1)))
+    s_tip = s[kt]
+    width = float(np.linalg.norm(X[Gs[km, nr, i0]] - X[Gs[km, 0, i0]]))
+    w = min(cap_fraction * width, 0.8 * S)
+    s_a = s_tip - 0.5 * w; s_b = s_tip + 0.5 * w
+    lo, hi = 0.1 * S, 0.9 * S  # the new inner rim / periphery keep some length
+    if s_a < lo:
+        s_b += lo - s_a; s_a = lo
+    if s_b > hi:
+        s_a -= s_b - hi; s_b = hi
+    s_a = max(s_a, lo)
+    t = np.arange(n_stations + 1) / n_stations
+    inner = _interp_path(s, B, s_a * t)
+    outer = _interp_path(s, B, S - (S - s_b) * t)
+    if cut:  # the cap on the straight chord (in parameters) between its corners: the tip
+        # piece of B between them is left out of the mesh
+        ca, cb = _interp_path(s, B, np.array([s_a, s_b]))
+        cap = ca + (cb - ca) * (np.arange(nr + 1) / nr)[:, None]
+    else:
+        cap = _interp_path(s, B, s_a + (s_b - s_a) * np.arange(nr + 1) / nr)
+    kept = np.stack([np.full(nr + 1, float(i0)), np.arange(nr + 1, dtype=float)], -1)
+    uv = tutte_grid(dict(u0=kept, u1=cap, v0=inner, v1=outer), n_stations, nr)
+    for k in range(nh + 1):
+        Xl = X[Gs[k]]  # (nr + 1, nc + 1, 3)
+        new = sample_layer(Xl, uv)  # (n_stations + 1, nr + 1, 3)
+        X[Gs[k, :, i0:].T] = new
+    info = dict(end=end, tip_s=float(s_tip), path_mm=float(S), cap_mm=float(s_b - s_a),
+                inner_mm=float(s_a), outer_mm=float(S - s_b), uv=uv)
+    return X, info
+
+
+def reparam_horns(X: np.ndarray, template, n_stations=(0, 0), cap_fraction: float = 0.4,
+                  min_gain: float | None = 0.5, cut: bool = True):
+    """:func:`reparam_horn` at both ends of a meniscus mesh, each end kept only if it helps.
+
+    Parameters
+    ----------
+    X : ndarray, shape (n, 3)
+        Nodes (mm) of the projected mesh.
+    template : HexTemplate
+        The meniscus template (structured block, :func:`meniscus_grid`).
+    n_stations : (int, int)
+        Stations re-placed at the (anterior, posterior) end; 0 = that end untouched.
+    cap_fraction, cut : see :func:`reparam_horn`.
+    min_gain : float or None
+        An end is kept only if none of its re-placed stations' elements is inverted and the
+        number of them below scaled Jacobian 0.5 falls to at most (1 - ``min_gain``) x its
+        number before; None = kept unless inverted.
+
+    Returns
+    -------
+    X : ndarray, shape (n, 3)
+    info : dict
+        ``ends_moved`` (list of "anterior" / "posterior"), per end ``sj_before`` /
+        ``sj_after`` (minimum scaled Jacobian of its stations' elements),
+        ``below_0_5_before`` / ``below_0_5_after``, ``kept`` and the :func:`reparam_horn`
+        figures (without ``uv``).
+    """
+    from kneeprep.geometry.meniscus_fit import meniscus_grid
+    from kneeprep.geometry.meniscus_rim import station_of_elements
+    from kneeprep.geometry.morph import _scaled_jacobian
+    if min_gain is not None and not 0 <= min_gain <= 1:
+        raise ValueError(f"reparam_horns: min_gain={min_gain} (expected 0..1 or None)")
+    G = meniscus_grid(template)
+    nc = G.shape[2] - 1
+    el = template.elements
+    st = station_of_elements(G, len(el))
+    info = dict(ends_moved=[])
+    for end, n in zip(("anterior", "posterior"), n_stations):
+        if not n:
+            continue
+        Y, inf = reparam_horn(X, G, int(n), cap_fraction, end, cut)
+        inf.pop("uv")
+        blk = st >= nc - n if end == "posterior" else st < n
+        s0 = _scaled_jacobian(X, el[blk]); s1 = _scaled_jacobian(Y, el[blk])
+        b0, b1 = int((s0 < 0.5).sum()), int((s1 < 0.5).sum())
+        inf.update(sj_before=float(s0.min()), sj_after=float(s1.min()),
+                   below_0_5_before=b0, below_0_5_after=b1)
+        ok = s1.min() > 0 and (min_gain is None or (b0 > 0 and b1 <= (1 - min_gain) * b0))
+        inf["kept"] = bool(ok)
+        if ok:
+            X = Y; info["ends_moved"].append(end)
+        info[end] = inf
+    return X, info
+
+
+def cap_retarget(X: np.ndarray, G: np.ndarray, proj, ends):
+    """Let the end-cap nodes of the moved ends slide on the mesh's own cap (a cut face
+    inside the target) instead of the target's end-cap part.
+
+    Parameters
+    ----------
+    X : ndarray, shape (n, 3)
+        Nodes after :func:`reparam_horns`.
+    G : ndarray, int, shape (nh + 1, nr + 1, nc + 1)
+    proj : kneeprep.geometry.morph._Projector
+        Groups keyed by "+"-joined part names ("posterior_horn_end", ...).
+    ends : list of str
+        "anterior" / "posterior".
+
+    Returns
+    -------
+    _Projector
+        Shallow copy; groups with the ends' "<end>_horn_end" part slide on the cap face (face
+        nodes) or on the cap's border line shared with their other part (edge / corner nodes).
+    """
+    import copy
+    from kneeprep.geometry.meniscus_rim import _grid_surface, _polyline
+    nh, nr, nc = G.shape[0] - 1, G.shape[1] - 1, G.shape[2] - 1
+    pr = copy.copy(proj); pr.groups = dict(proj.groups)
+    for end in ends:
+        gi = G[:, :, nc] if end == "posterior" else G[:, :, 0]  # (nh + 1, nr + 1)
+        face = _grid_surface(X, gi)
+        lines = dict(superior=_polyline(X[gi[nh]]), inferior=_polyline(X[gi[0]]),
+                     inner_rim=_polyline(X[gi[:, 0]]), periphery=_polyline(X[gi[:, nr]]))
+        part = f"{end}_horn_end"
+        for key, (idx, fn) in proj.groups.items():
+            ks = key.split("+")
+            if part not in ks:
+                continue
+            other = [k for k in ks if k in lines]
+            pr.groups[key] = (idx, lines[other[0]].closest if other else face.closest)
+    return pr

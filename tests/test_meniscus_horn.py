@@ -1,0 +1,141 @@
+"""Posterior-horn re-placement of meniscus meshes (kneeprep.geometry.meniscus_horn)."""
+import numpy as np
+import pytest
+
+from kneeprep.geometry.meniscus_horn import (cap_retarget, reparam_horn, reparam_horns,
+                                             sample_layer, tutte_grid)
+
+
+def _box(nc=12, nr=4, nh=2, dx=1.0, dz=0.5, dy=0.25):
+    """Straight structured block: station i at x = i dx, radial j at z = j dz, height k at y."""
+    G = np.arange((nh + 1) * (nr + 1) * (nc + 1)).reshape(nh + 1, nr + 1, nc + 1)
+    k, j, i = np.meshgrid(np.arange(nh + 1), np.arange(nr + 1), np.arange(nc + 1), indexing="ij")
+    X = np.zeros((G.size, 3))
+    X[G.ravel(), 0] = (i * dx).ravel(); X[G.ravel(), 1] = (k * dy).ravel()
+    X[G.ravel(), 2] = (j * dz).ravel()
+    return X, G
+
+
+def _hex(G):
+    nh, nr, nc = G.shape[0] - 1, G.shape[1] - 1, G.shape[2] - 1
+    el = []
+    for k in range(nh):
+        for j in range(nr):
+            for i in range(nc):
+                el.append([G[k, j, i], G[k, j + 1, i], G[k, j + 1, i + 1], G[k, j, i + 1],
+                           G[k + 1, j, i], G[k + 1, j + 1, i], G[k + 1, j + 1, i + 1],
+                           G[k + 1, j, i + 1]])
+    return np.array(el)
+
+
+def test_tutte_grid_reproduces_affine_grid():
+    nu, nv = 5, 3
+    A = np.array([[1.0, 0.3], [-0.2, 0.8]]); b = np.array([2.0, -1.0])
+    a, c = np.meshgrid(np.arange(nu + 1), np.arange(nv + 1), indexing="ij")
+    P = np.stack([a, c], -1) @ A.T + b
+    Q = tutte_grid(dict(u0=P[0], u1=P[-1], v0=P[:, 0], v1=P[:, -1]), nu, nv)
+    assert np.allclose(Q, P, atol=1e-12)
+
+
+def test_sample_layer_bilinear_exact():
+    X, G = _box()
+    Xl = X[G[1]]  # (nr + 1, nc + 1, 3)
+    uv = np.array([[0.0, 0.0], [3.25, 1.5], [12.0, 4.0], [7.9, 0.1]])
+    P = sample_layer(Xl, uv)
+    assert np.allclose(P[:, 0], uv[:, 0]) and np.allclose(P[:, 2], 0.5 * uv[:, 1])
+    assert np.allclose(P[:, 1], 0.25)
+
+
+def test_reparam_horn_straight_block_even_lines_and_cut_cap():
+    X, G = _box()
+    nh, nr, nc = 2, 4, 12
+    K, f = 6, 0.5
+    Y, info = reparam_horn(X, G, K, cap_fraction=f, end="posterior", cut=True)
+    i0 = nc - K
+    # kept station and the stations before it untouched
+    keep = G[:, :, :i0 + 1].ravel()
+    assert np.array_equal(Y[keep], X[keep])
+    # boundary path: inner line 6 mm, cap 2 mm, outer 6 mm; tip = the farthest point from the
+    # kept station's centroid (x 6, z 1): both cap corners are at the same distance, the first
+    # (inner corner, s = 6) is taken; cap = f x width 2 mm = 1 mm centred on it
+    assert info["path_mm"] == pytest.approx(14.0)
+    assert info["tip_s"] == pytest.approx(6.0)
+    assert info["cap_mm"] == pytest.approx(1.0)
+    s_a = info["inner_mm"]; assert s_a == pytest.approx(5.5)
+    t = np.arange(K + 1) / K
+    for k in range(nh + 1):
+        inner = Y[G[k, 0, i0:]]
+        assert np.allclose(inner[:, 0], 6.0 + s_a * t) and np.allclose(inner[:, 2], 0.0)
+        assert np.allclose(inner[:, 1], 0.25 * k)
+    # the outer line runs back from its end at the kept station to s_b = 6.5 (the cap edge at
+    # x = 12, z = 0.5): its stations evenly by arc length along the periphery + cap
+    sb = s_a + info["cap_mm"]
+    assert info["outer_mm"] == pytest.approx(14.0 - sb)
+    # the cap is the straight chord between (12, 0) - 0.5 mm along the inner line and 0.5 mm
+    # up the old cap: x = 11.5 .. 12, z = 0 .. 0.5
+    cap = Y[G[0, :, nc]]
+    assert np.allclose(cap[0, [0, 2]], [11.5, 0.0]) and np.allclose(cap[-1, [0, 2]], [12.0, 0.5])
+    d = np.diff(cap, axis=0)
+    assert np.allclose(d, d[0])  # even along the chord
+    # every node stays inside the old block, elements stay right-handed
+    assert (Y[:, 0] <= 12 + 1e-12).all() and (Y[:, 2] >= -1e-12).all() and (Y[:, 2] <= 2 + 1e-12).all()
+    from kneeprep.geometry.morph import _scaled_jacobian
+    assert _scaled_jacobian(X, _hex(G)).min() == pytest.approx(1.0)
+    assert _scaled_jacobian(Y, _hex(G)).min() > 0
+
+
+def test_reparam_horn_anterior_is_mirror_of_posterior():
+    X, G = _box()
+    Y, _ = reparam_horn(X, G, 5, 0.4, end="posterior", cut=True)
+    Xm = X.copy(); Xm[:, 0] = 12.0 - Xm[:, 0]
+    Gm = G[:, :, ::-1]  # station order reversed: the same block seen from the other end
+    Ym, _ = reparam_horn(Xm, Gm, 5, 0.4, end="anterior", cut=True)
+    Ym[:, 0] = 12.0 - Ym[:, 0]
+    assert np.allclose(Ym, Y, atol=1e-12)
+
+
+def test_reparam_horn_uncut_cap_follows_path():
+    X, G = _box()
+    Y, info = reparam_horn(X, G, 6, cap_fraction=0.5, end="posterior", cut=False)
+    cap = Y[G[1, :, 12]]
+    # cap from s 5.5 (inner line, x 11.5) to 6.5 (old cap, z 0.5): through the corner (12, 0)
+    assert np.allclose(cap[0, [0, 2]], [11.5, 0.0]) and np.allclose(cap[-1, [0, 2]], [12.0, 0.5])
+    assert np.allclose(cap[2, [0, 2]], [12.0, 0.0])
+
+
+def test_reparam_horns_guard_and_bad_input():
+    from kneeprep.geometry.templates import load_template
+    t = load_template("medial_meniscus")
+    X = t.nodes.copy()
+    # the template's own horn has no element below 0.5: nothing to gain, left as it is
+    Y, info = reparam_horns(X, t, (0, 8), 0.4, min_gain=0.5)
+    assert info["ends_moved"] == [] and np.array_equal(Y, X)
+    assert info["posterior"]["below_0_5_before"] == 0 and not info["posterior"]["kept"]
+    Y, info = reparam_horns(X, t, (0, 8), 0.4, min_gain=None)
+    assert info["ends_moved"] == ["posterior"] and not np.array_equal(Y, X)
+    assert info["posterior"]["sj_after"] > 0
+    with pytest.raises(ValueError):
+        reparam_horns(X, t, (0, 8), 0.4, min_gain=1.5)
+    Xb, G = _box()
+    for kw in (dict(n_stations=0), dict(n_stations=12), dict(n_stations=4, cap_fraction=0.0),
+               dict(n_stations=4, end="middle")):
+        with pytest.raises(ValueError):
+            reparam_horn(Xb, G, **kw)
+
+
+def test_cap_retarget_slides_on_own_cap():
+    X, G = _box()
+    Y, _ = reparam_horn(X, G, 6, 0.5, "posterior", cut=True)
+
+    class P:
+        groups = {"posterior_horn_end": (np.array([G[1, 2, 12]]), None),
+                  "posterior_horn_end+superior": (np.array([G[2, 2, 12]]), None),
+                  "superior": (np.array([G[2, 2, 5]]), "keep")}
+    pr = cap_retarget(Y, G, P(), ["posterior"])
+    assert pr.groups["superior"][1] == "keep"
+    q = np.array([[13.0, 0.2, 0.2]])  # beyond the cut cap
+    c = pr.groups["posterior_horn_end"][1](q)[0][0]
+    # on the cap plane through (11.5, *, 0) and (12, *, 0.5): x - z = 11.5
+    assert c[0] - c[2] == pytest.approx(11.5, abs=1e-9)
+    e = pr.groups["posterior_horn_end+superior"][1](q)[0][0]
+    assert e[1] == pytest.approx(0.5) and e[0] - e[2] == pytest.approx(11.5, abs=1e-9)
