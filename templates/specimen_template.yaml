@@ -315,16 +315,32 @@ mesh:
 
   # Menisci: after the projection the last this many stations of the posterior horn are laid out
   # again along the horn inside the projected mesh (inner rim and periphery evenly by arc length
-  # up to a cap across the horn short of its tip; the tip beyond the cap is left out and the cap
-  # nodes slide on the mesh's own cap); kept only where it removes at least meniscus_horn_min_gain
-  # of the horn's elements below scaled Jacobian 0.5 (a horn fanned out by the registration).  0 =
-  # off, the default: on the lenhart2015 medial meniscus 8 met its minimum scaled Jacobian but not
-  # under 1e-3 mm noise on the target (kneeprep.geometry.meniscus_horn, docs/meshing.md).
+  # up to a cap across the horn a little short of its tip; the tip beyond the cap is left out and
+  # the cap nodes slide on the mesh's own cap); kept only where it removes at least
+  # meniscus_horn_min_gain of the horn's elements below scaled Jacobian 0.5 (a horn fanned out by
+  # the registration).  0 = off, the default (8 measured: lenhart2015 medial min SJ met, also
+  # under 1e-3 mm noise, but its max distance lost: no more targets met on the exact targets;
+  # kneeprep.geometry.meniscus_horn, docs/meshing.md).
   meniscus_horn_stations: 0
 
-  # Menisci: length of the posterior-horn tip piece left out (along the horn's mid-height
-  # outline), as a fraction of the width of the last kept station.
+  # Menisci: depth of the posterior-horn tip left out, as a fraction of half the width of the last
+  # kept station (cap_mode 'axis'; 'path': the cap's length along the horn's outline as a fraction
+  # of the width).
   meniscus_horn_cap: 0.4
+
+  # Menisci: the horn cap runs across the horn axis ('axis') or is centred on the tip along the
+  # horn's outline ('path').
+  meniscus_horn_cap_mode: "axis"
+
+  # Menisci: the re-placed horn stations' columns are set upright along the horn (the registration
+  # leaves them leaning 40-60 deg on lenhart2015), fully from this many stations past the kept one
+  # on; 0 = as sampled.
+  meniscus_horn_upright: 3
+
+  # Menisci: the horn re-placement is tried only where at least this fraction of the horn's
+  # elements are below scaled Jacobian 0.5 after the projection (a horn fanned out by the
+  # registration: lenhart2015 42-69 %, pyMSKT and the sample specimen 3-11 %).
+  meniscus_horn_min_poor: 0.25
 
   # Menisci: the horn re-placement is kept only if it removes at least this fraction of the horn's
   # elements below scaled Jacobian 0.5 (and inverts none).

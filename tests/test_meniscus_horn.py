@@ -139,3 +139,46 @@ def test_cap_retarget_slides_on_own_cap():
     assert c[0] - c[2] == pytest.approx(11.5, abs=1e-9)
     e = pr.groups["posterior_horn_end+superior"][1](q)[0][0]
     assert e[1] == pytest.approx(0.5) and e[0] - e[2] == pytest.approx(11.5, abs=1e-9)
+
+
+def test_reparam_horn_axis_cap_runs_across_the_horn():
+    X, G = _box()
+    # kept station 6 (centroid x 6, z 1); the tip = the first farthest point of B, the inner
+    # cap corner (12, 0): axis ~ (6, 0, -1) / |.|.  Cut depth cap_fraction x width / 2 = 0.5 mm
+    Y, info = reparam_horn(X, G, 6, cap_fraction=0.5, end="posterior", cut=True, cap_mode="axis")
+    ax = np.array([6.0, 0.0, -1.0]); ax /= np.linalg.norm(ax)
+    cap = Y[G[1, :, 12]]
+    c0 = np.array([6.0, 0.25, 1.0])
+    t = (cap - c0) @ ax
+    t_tip = (np.array([12.0, 0.25, 0.0]) - c0) @ ax
+    # both cap corners at the cut depth (within the 4001-point search resolution)
+    assert t[0] == pytest.approx(t_tip - 0.5, abs=0.01) and t[-1] == pytest.approx(t_tip - 0.5, abs=0.01)
+    with pytest.raises(ValueError):
+        reparam_horn(X, G, 6, 0.5, cap_mode="round")
+
+
+def test_reparam_horn_upright_removes_lean_along_the_horn():
+    X, G = _box()
+    X[:, 0] += 2.0 * X[:, 1]  # every column leans along the block: 0.5 mm over its 0.25 mm
+    K = 6
+    Y, _ = reparam_horn(X, G, K, cap_fraction=0.5, end="posterior", cut=True, upright=2,
+                        up=(0.0, 1.0, 0.0))
+    nc = 12
+    lean = Y[G[-1]] - Y[G[0]]  # (nr + 1, nc + 1, 3) top - bottom
+    # stations up to the kept one keep their lean; from 2 past it on the columns are upright
+    # along the horn (x), ramping in between (w = 1/2 at the first re-placed station)
+    assert np.allclose(lean[:, :nc - K + 1, 0], 1.0)
+    assert np.allclose(lean[:, nc - K + 1, 0], 0.5, atol=1e-9)
+    assert np.allclose(lean[:, nc - K + 2:, 0], 0.0, atol=1e-9)
+    # heights unchanged
+    assert np.allclose(lean[..., 1], 0.5)
+
+
+def test_reparam_horns_min_poor():
+    from kneeprep.geometry.templates import load_template
+    t = load_template("medial_meniscus")
+    X = t.nodes.copy()
+    _, info = reparam_horns(X, t, (0, 8), 0.4, min_gain=None, min_poor=0.25)
+    assert info["ends_moved"] == []  # no poor element in the template's horn: not tried
+    with pytest.raises(ValueError):
+        reparam_horns(X, t, (0, 8), 0.4, min_poor=2.0)

@@ -28,6 +28,11 @@ import scipy.sparse.linalg as spla
 
 from kneeprep.errors import MeshError
 
+#: cap_retarget: the moved cap's top / bottom edge nodes slide on the target's superior /
+#: inferior part (True) or on the cap's own top / bottom line (False)
+CAP_EDGES_ON_TARGET = False
+
+
 
 def _param_boundary(nc: int, nr: int, i0: int):
     """Integer (u, v) vertices of the boundary path B: inner rim -> cap -> periphery."""
@@ -106,7 +111,8 @@ def sample_layer(Xl: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 
 def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: float = 0.5,
-                 end: str = "posterior", cut: bool = False):
+                 end: str = "posterior", cut: bool = False, upright: int = 0,
+                 cap_mode: str = "path", up=None):
     """Lay the last ``n_stations`` stations of one end of a meniscus block out again along
     the horn, with the end cap on the horn's tip.
 
@@ -126,6 +132,20 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
     cut : bool
         False: the new cap follows B across the tip; True: the cap is the straight line (in
         the parameter plane) between its two corners on B, so the tip beyond it is left out.
+    up : array_like, shape (3,), optional
+        Superior direction for ``upright`` (morph: the aligned template's superior axis);
+        default the normal of the block's best-fit plane, pointing from bottom to top layer.
+    cap_mode : {"path", "axis"}
+        "path": the cap corners are ``cap_fraction`` x width apart along B, centred on the
+        tip; "axis": B is cut across the horn axis (kept station's centroid -> tip) at the
+        depth ``cap_fraction`` x width / 2 from the tip (corners where B first and last
+        reaches that depth), so the cap runs across the horn.
+    upright : int
+        0: every layer takes the same (u, v).  n > 0: the columns are set upright along the
+        horn: in each layer but the mid-height one the node moves along the horn (the mid
+        layer's tangent normal to ``up``) by w x its offset from the mid-layer node, w
+        ramping 0 -> 1 over the first n re-placed stations (the registration leaves the stations leaning along
+        the arc: lenhart2015 medial cap columns 1.3-2.0 mm over 1.3-1.7 mm height).
 
     Returns
     -------
@@ -141,6 +161,8 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
         raise ValueError(f"reparam_horn: n_stations={n_stations} (expected 1 <= value < {nc})")
     if not 0 < cap_fraction <= 2:
         raise ValueError(f"reparam_horn: cap_fraction={cap_fraction} (expected 0 < value <= 2)")
+    if cap_mode not in ("path", "axis"):
+        raise ValueError(f"reparam_horn: cap_mode={cap_mode!r} (expected 'path' or 'axis')")
     if end not in ("posterior", "anterior"):
         raise ValueError(f"reparam_horn: end={end!r} (expected 'posterior' or 'anterior')")
     Gs = G if end == "posterior" else G[:, :, ::-1]
@@ -157,14 +179,25 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
     kt = int(np.argmax(np.linalg.norm(Pm - c0, axis=1)))
     s_tip = s[kt]
     width = float(np.linalg.norm(X[Gs[km, nr, i0]] - X[Gs[km, 0, i0]]))
-    w = min(cap_fraction * width, 0.8 * S)
-    s_a = s_tip - 0.5 * w; s_b = s_tip + 0.5 * w
     lo, hi = 0.1 * S, 0.9 * S  # the new inner rim / periphery keep some length
-    if s_a < lo:
-        s_b += lo - s_a; s_a = lo
-    if s_b > hi:
-        s_a -= s_b - hi; s_b = hi
-    s_a = max(s_a, lo)
+    if cap_mode == "axis":
+        # cut across the horn axis (kept station's centroid -> tip) at depth
+        # cap_fraction x width / 2 from the tip: cap corners where B first / last reaches it
+        ax = Pm[kt] - c0; ax /= max(np.linalg.norm(ax), 1e-12)
+        ss = np.linspace(0, S, 4001)
+        tt = (np.stack([np.interp(ss, s, Pm[:, c]) for c in range(3)], -1) - c0) @ ax
+        t_cut = tt.max() - 0.5 * cap_fraction * width
+        reach = np.flatnonzero(tt >= t_cut)
+        s_a, s_b = float(ss[reach[0]]), float(ss[reach[-1]])
+        s_a = min(max(s_a, lo), hi - 1e-6); s_b = max(min(s_b, hi), s_a + 1e-6)
+    else:
+        w = min(cap_fraction * width, 0.8 * S)
+        s_a = s_tip - 0.5 * w; s_b = s_tip + 0.5 * w
+        if s_a < lo:
+            s_b += lo - s_a; s_a = lo
+        if s_b > hi:
+            s_a -= s_b - hi; s_b = hi
+        s_a = max(s_a, lo)
     t = np.arange(n_stations + 1) / n_stations
     inner = _interp_path(s, B, s_a * t)
     outer = _interp_path(s, B, S - (S - s_b) * t)
@@ -176,9 +209,28 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
         cap = _interp_path(s, B, s_a + (s_b - s_a) * np.arange(nr + 1) / nr)
     kept = np.stack([np.full(nr + 1, float(i0)), np.arange(nr + 1, dtype=float)], -1)
     uv = tutte_grid(dict(u0=kept, u1=cap, v0=inner, v1=outer), n_stations, nr)
+    layers = [X[Gs[k]] for k in range(nh + 1)]  # (nr + 1, nc + 1, 3) each
+    mid = sample_layer(layers[km], uv)
+    if upright:
+        if up is None:  # normal of the block's best-fit plane (a meniscus is flat), upward
+            Q = X[G.ravel()] - X[G.ravel()].mean(0)
+            up = np.linalg.svd(Q, full_matrices=False)[2][-1]
+            if ((X[Gs[nh]] - X[Gs[0]]).reshape(-1, 3) @ up).sum() < 0:
+                up = -up
+        up = np.asarray(up, float) / np.linalg.norm(up)
+        du = np.zeros_like(uv); du[..., 0] = 1e-3
+        tan = sample_layer(layers[km], np.clip(uv + du, 0, [nc, nr])) - sample_layer(
+            layers[km], np.clip(uv - du, 0, [nc, nr]))
+        tan -= (tan @ up)[..., None] * up
+        tan /= np.maximum(np.linalg.norm(tan, axis=-1, keepdims=True), 1e-12)
+        w = np.clip(np.arange(n_stations + 1) / upright, 0, 1)[:, None]
     for k in range(nh + 1):
-        Xl = X[Gs[k]]  # (nr + 1, nc + 1, 3)
-        new = sample_layer(Xl, uv)  # (n_stations + 1, nr + 1, 3)
+        new = sample_layer(layers[k], uv)  # (n_stations + 1, nr + 1, 3)
+        if upright and k != km:
+            # the column leans along the horn: this layer's node moves along the horn (the
+            # mid layer's horizontal tangent) by w x its offset from the mid-layer node; the
+            # later projections put it back onto the target
+            new = new - w[..., None] * (((new - mid) * tan).sum(-1))[..., None] * tan
         X[Gs[k, :, i0:].T] = new
     info = dict(end=end, tip_s=float(s_tip), path_mm=float(S), cap_mm=float(s_b - s_a),
                 inner_mm=float(s_a), outer_mm=float(S - s_b), uv=uv)
@@ -186,7 +238,8 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
 
 
 def reparam_horns(X: np.ndarray, template, n_stations=(0, 0), cap_fraction: float = 0.4,
-                  min_gain: float | None = 0.5, cut: bool = True):
+                  min_gain: float | None = 0.5, cut: bool = True, upright: int = 0,
+                  cap_mode: str = "path", min_poor: float = 0.0, up=None):
     """:func:`reparam_horn` at both ends of a meniscus mesh, each end kept only if it helps.
 
     Parameters
@@ -197,11 +250,14 @@ def reparam_horns(X: np.ndarray, template, n_stations=(0, 0), cap_fraction: floa
         The meniscus template (structured block, :func:`meniscus_grid`).
     n_stations : (int, int)
         Stations re-placed at the (anterior, posterior) end; 0 = that end untouched.
-    cap_fraction, cut : see :func:`reparam_horn`.
+    cap_fraction, cut, upright, cap_mode, up : see :func:`reparam_horn`.
     min_gain : float or None
         An end is kept only if none of its re-placed stations' elements is inverted and the
         number of them below scaled Jacobian 0.5 falls to at most (1 - ``min_gain``) x its
         number before; None = kept unless inverted.
+    min_poor : float
+        An end is only tried if at least this fraction of its stations' elements are below
+        scaled Jacobian 0.5 (a fanned horn; 0 = always).
 
     Returns
     -------
@@ -217,6 +273,8 @@ def reparam_horns(X: np.ndarray, template, n_stations=(0, 0), cap_fraction: floa
     from kneeprep.geometry.morph import _scaled_jacobian
     if min_gain is not None and not 0 <= min_gain <= 1:
         raise ValueError(f"reparam_horns: min_gain={min_gain} (expected 0..1 or None)")
+    if not 0 <= min_poor <= 1:
+        raise ValueError(f"reparam_horns: min_poor={min_poor} (expected 0..1)")
     G = meniscus_grid(template)
     nc = G.shape[2] - 1
     el = template.elements
@@ -225,14 +283,15 @@ def reparam_horns(X: np.ndarray, template, n_stations=(0, 0), cap_fraction: floa
     for end, n in zip(("anterior", "posterior"), n_stations):
         if not n:
             continue
-        Y, inf = reparam_horn(X, G, int(n), cap_fraction, end, cut)
+        Y, inf = reparam_horn(X, G, int(n), cap_fraction, end, cut, upright, cap_mode, up)
         inf.pop("uv")
         blk = st >= nc - n if end == "posterior" else st < n
         s0 = _scaled_jacobian(X, el[blk]); s1 = _scaled_jacobian(Y, el[blk])
         b0, b1 = int((s0 < 0.5).sum()), int((s1 < 0.5).sum())
         inf.update(sj_before=float(s0.min()), sj_after=float(s1.min()),
                    below_0_5_before=b0, below_0_5_after=b1)
-        ok = s1.min() > 0 and (min_gain is None or (b0 > 0 and b1 <= (1 - min_gain) * b0))
+        ok = (s1.min() > 0 and b0 >= min_poor * len(s0)
+              and (min_gain is None or (b0 > 0 and b1 <= (1 - min_gain) * b0)))
         inf["kept"] = bool(ok)
         if ok:
             X = Y; info["ends_moved"].append(end)
@@ -258,7 +317,9 @@ def cap_retarget(X: np.ndarray, G: np.ndarray, proj, ends):
     -------
     _Projector
         Shallow copy; groups with the ends' "<end>_horn_end" part slide on the cap face (face
-        nodes) or on the cap's border line shared with their other part (edge / corner nodes).
+        nodes) or on the cap's border line shared with their other part (edge / corner nodes;
+        the top / bottom edges on the target's superior / inferior part when
+        ``CAP_EDGES_ON_TARGET`` and the projector has them).
     """
     import copy
     from kneeprep.geometry.meniscus_rim import _grid_surface, _polyline
@@ -275,5 +336,12 @@ def cap_retarget(X: np.ndarray, G: np.ndarray, proj, ends):
             if part not in ks:
                 continue
             other = [k for k in ks if k in lines]
-            pr.groups[key] = (idx, lines[other[0]].closest if other else face.closest)
+            fn = lines[other[0]].closest if other else face.closest
+            if CAP_EDGES_ON_TARGET and other and other[0] in ("superior", "inferior"):
+                # the cap's top / bottom edge stays on the target's superior / inferior part
+                parts = getattr(getattr(proj, "topo", None), "parts", None)
+                ps = getattr(proj, "part_surf", {})
+                if parts is not None and parts.index(other[0]) in ps:
+                    fn = ps[parts.index(other[0])].closest
+            pr.groups[key] = (idx, fn)
     return pr

@@ -980,6 +980,9 @@ MENISCUS_STATIONS_OPTS: dict = {}
 #: station's re-spacing (docs/meshing.md, "Session 5, menisci").
 MENISCUS_RIM_MAX_SHIFT = 1.0
 MENISCUS_RIM_GUARD = 0.5
+#: Meniscus horns (MeshParams.meniscus_horn_stations): the moved end cap slides on its own
+#: face (True) or goes onto the target's relabelled end-cap part, the cut-off tip (False)
+MENISCUS_HORN_CAP_OWN = True
 
 
 def smooth(X, elements, topo: _Topo, proj: _Projector, n_iter: int, guard: float = 0.5,
@@ -1587,11 +1590,16 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
             from kneeprep.geometry.meniscus_fit import meniscus_grid
             from kneeprep.geometry.meniscus_horn import cap_retarget, reparam_horns
             X, horn_info = reparam_horns(X, t, (0, p.meniscus_horn_stations),
-                                         p.meniscus_horn_cap, p.meniscus_horn_min_gain, cut=True)
+                                         p.meniscus_horn_cap, p.meniscus_horn_min_gain, cut=True,
+                                         upright=p.meniscus_horn_upright,
+                                         cap_mode=p.meniscus_horn_cap_mode,
+                                         min_poor=p.meniscus_horn_min_poor,
+                                         up=L @ np.array([0.0, 1.0, 0.0]))
             if horn_info["ends_moved"]:  # target parts again from the moved horns
                 face_lab = label_target_parts(tgt, X, topo, None, t.kind, p.bone_distance)
                 proj = _Projector(topo, tgt, face_lab, bsurf if is_cart else None, open_sheet)
-                proj = cap_retarget(X, meniscus_grid(t), proj, horn_info["ends_moved"])
+                if MENISCUS_HORN_CAP_OWN:  # the cap slides on itself, not on the cut-off tip
+                    proj = cap_retarget(X, meniscus_grid(t), proj, horn_info["ends_moved"])
         if t.kind == "meniscus" and p.meniscus_rim_height > 0:
             from kneeprep.geometry.meniscus_fit import meniscus_grid
             from kneeprep.geometry.meniscus_rim import lift_inner_rim
