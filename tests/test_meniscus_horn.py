@@ -182,3 +182,24 @@ def test_reparam_horns_min_poor():
     assert info["ends_moved"] == []  # no poor element in the template's horn: not tried
     with pytest.raises(ValueError):
         reparam_horns(X, t, (0, 8), 0.4, min_poor=2.0)
+
+
+@pytest.mark.slow
+def test_morph_hook_on_lenhart2015_medial():
+    """The MeshParams hook end to end on the fanned lenhart2015 medial horn (docs/meshing.md)."""
+    import warnings
+    from pathlib import Path
+    from kneeprep.geometry.mesh_params import MeshParams
+    from kneeprep.geometry.mesh_stage import _read_stl
+    from kneeprep.geometry.morph import morph_template
+    from kneeprep.geometry.templates import load_template
+    tgt = _read_stl(Path(__file__).parent / "data/meshing/lenhart2015/medial_meniscus.stl")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = morph_template(load_template("medial_meniscus"), tgt, None,
+                           MeshParams(frame="opensim", meniscus_horn_stations=8), "medial_meniscus")
+    h = r.report["meniscus_horn"]
+    assert h["ends_moved"] == ["posterior"]
+    ph = h["posterior"]
+    assert ph["below_0_5_after"] <= 0.5 * ph["below_0_5_before"] and ph["sj_after"] > 0
+    assert r.report["quality"]["n_inverted"] == 0
