@@ -141,12 +141,9 @@ def test_unknown_structure(tmp_path):
         run_mesh(DATA / "pymskt", ["tibia"], MeshParams(), tmp_path / "out")
 
 
-def test_inverted_elements_are_reported(tmp_path):
-    """A target the mesh cannot follow without inverting (the articular face dented 4 mm deep
-    through a 2.5 mm plate) with untangling / smoothing / optimisation switched off: the mesh is
-    written, and the inverted elements are said in a warning, in mesh_quality.json and in the
-    VTU's cell data."""
-    import meshio
+def _dented_plate(src: Path) -> Path:
+    """src/medial_tibial_cartilage.stl: the template plate's boundary with its articular face
+    dented 4 mm deep over a 5 mm radius (through the 2.5 mm plate)."""
     import trimesh
 
     from kneeprep.geometry.templates import face_nodes, load_template
@@ -159,8 +156,34 @@ def test_inverted_elements_are_reported(tmp_path):
     r = np.linalg.norm(v[:, [0, 2]], axis=1)
     m = art[used] & (r < 5.0)
     v[m, 1] -= 4.0 * (1 - r[m] / 5.0)
-    src = tmp_path / "surf"; src.mkdir()
+    src.mkdir()
     trimesh.Trimesh(v, f, process=False).export(src / "medial_tibial_cartilage.stl")
+    return src
+
+
+def test_developer_switches_are_recorded(tmp_path, monkeypatch):
+    """mesh_quality.json records the morph's module switches as they were for the run (a switch
+    changed in a session shows up there, so a mesh says which algorithm variant made it)."""
+    from kneeprep.geometry import morph
+    from kneeprep.geometry.mesh_stage import developer_switches
+    monkeypatch.setattr(morph, "SHEET_RIM_BLEND", 0.25)   # a sheet switch: no effect on plates
+    src = _dented_plate(tmp_path / "surf")
+    p = MeshParams(frame="opensim", untangle_iterations=0, optimize_iterations=0,
+                   smooth_iterations=0, max_fit_rms=0.5)
+    with pytest.warns(UserWarning):
+        res = run_mesh(src, ["medial_tibial_cartilage"], p, tmp_path / "mesh")
+    rec = json.loads(Path(res["quality"]).read_text())["developer_switches"]
+    assert rec == developer_switches() and rec["morph.SHEET_RIM_BLEND"] == 0.25
+    assert rec["morph.SHEET_DEEP_SNAP"] is True and rec["plate_relax.METRIC_MIN_STRETCH"] == 1.5
+
+
+def test_inverted_elements_are_reported(tmp_path):
+    """A target the mesh cannot follow without inverting (the articular face dented 4 mm deep
+    through a 2.5 mm plate) with untangling / smoothing / optimisation switched off: the mesh is
+    written, and the inverted elements are said in a warning, in mesh_quality.json and in the
+    VTU's cell data."""
+    import meshio
+    src = _dented_plate(tmp_path / "surf")
     p = MeshParams(frame="opensim", untangle_iterations=0, optimize_iterations=0,
                    smooth_iterations=0, max_fit_rms=0.5)
     with pytest.warns(UserWarning, match="INVERTED"):

@@ -53,6 +53,27 @@ def write_hex_vtu(result, path: Path) -> None:
     write_quality_vtu(result.nodes, result.elements, q, path, extra_cell_data=cd, point_data=pd)
 
 
+#: Modules whose upper-case bool / int / float constants are algorithm switches of the morph
+#: (measured variants, docs/meshing.md "Developer switches"); not MeshParams fields.
+SWITCH_MODULES = ("kneeprep.geometry.morph", "kneeprep.geometry.plate_relax",
+                  "kneeprep.geometry.meniscus_horn", "kneeprep.geometry.rimline",
+                  "kneeprep.geometry.repair")
+
+
+def developer_switches() -> dict[str, bool | int | float]:
+    """The values of the morph's developer switches (module constants of SWITCH_MODULES that are
+    bool, int or float; ``{"module.NAME": value}``), recorded in mesh_quality.json so a mesh
+    says which algorithm variants made it, also when someone changed one in a session."""
+    import importlib
+    out = {}
+    for mod in SWITCH_MODULES:
+        m = importlib.import_module(mod)
+        for k, v in sorted(vars(m).items()):
+            if k.isupper() and not k.startswith("_") and isinstance(v, (bool, int, float)):
+                out[f"{mod.rsplit('.', 1)[1]}.{k}"] = v
+    return out
+
+
 def run_mesh(surfaces_dir, structures, params: MeshParams | None, out_dir) -> dict:
     """Mesh the given structures.
 
@@ -116,7 +137,8 @@ def run_mesh(surfaces_dir, structures, params: MeshParams | None, out_dir) -> di
                    for s, r in report.items()}
         write_json_atomic(tmp / "mesh_quality.json", dict(
             units="mm", frame="specimen frame (surfaces' frame)", params=p.model_dump(),
-            summary=summary, structures=report, total_s=time.perf_counter() - t0))
+            developer_switches=developer_switches(), summary=summary, structures=report,
+            total_s=time.perf_counter() - t0))
         if out_dir.exists():
             old = out_dir.with_name(out_dir.name + ".old")
             if old.exists():
