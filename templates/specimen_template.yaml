@@ -278,6 +278,11 @@ mesh:
   # inside it); 0 = nodes stay exactly on the target.
   face_fit_iterations: 3
 
+  # After the least-squares face fit: sweeps of a worst-sample (L_p, p = 8) fit of the nodes whose
+  # faces have a sample farther than 0.6 x max_max_distance from the target (features narrower
+  # than an element); a move is kept only if no face's largest distance grows; 0 = off.
+  face_fit_max_iterations: 0
+
   # Elements below this scaled Jacobian get their nodes optimised.
   optimize_target: 0.55
 

@@ -1629,6 +1629,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                 unt["rim_nodes_relaxed"] = n_rel
         unt["n_inverted_final_pass_before"] = n_before
         unt["n_inverted_final_pass_after"] = _n_inverted(X, t.elements)
+    ffm_info = None
     if p.face_fit_iterations:
         if closed_tgt is not None:
             fs = [(topo.bquads, closed_tgt.closest)]
@@ -1645,6 +1646,11 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         else:
             fs = [(topo.bquads, tgt.closest)]
         X = fit_faces(X, t.elements, fs, n_iter=p.face_fit_iterations)
+        if p.face_fit_max_iterations:  # worst samples (features narrower than an element)
+            from kneeprep.geometry import face_fit_max as ffm
+            X, ffm_info = ffm.fit_faces_max(X, t.elements, fs, n_iter=p.face_fit_max_iterations,
+                                            d_from=ffm.FACE_FIT_MAX_FROM * p.max_max_distance,
+                                            guard=ffm.FACE_FIT_MAX_GUARD)
     times["smooth_s"] = time.perf_counter() - t4b
     # ---- report
     t5 = time.perf_counter()
@@ -1716,6 +1722,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                   meniscus_rim={k: v for k, v in rim_cut.items() if k in (
                       "h_rim_mm", "stations_moved", "stations_guarded_back")}
                   if rim_cut is not None else None,
+                  face_fit_max=ffm_info,
                   quality=quality,
                   distance_mm=dist, volume_mesh_mm3=vol_mesh, volume_target_mm3=vol_tgt,
                   volume_error=vol_mesh / vol_tgt - 1, checks=checks,

@@ -1,0 +1,98 @@
+"""Worst-sample face fit (kneeprep.geometry.face_fit_max)."""
+import numpy as np
+import pytest
+
+from kneeprep.geometry.face_fit_max import face_samples_weights, fit_faces_max
+
+
+def _block(nx=3, ny=3):
+    """nx x ny x 1 unit hexes, z = 0..1; returns nodes, elements, top quads (outward +z)."""
+    g = np.stack(np.meshgrid(np.arange(nx + 1.0), np.arange(ny + 1.0), [0.0, 1.0],
+                             indexing="ij"), -1)
+    idx = np.arange(g[..., 0].size).reshape(g.shape[:3])
+    X = g.reshape(-1, 3)
+    el, top = [], []
+    for i in range(nx):
+        for j in range(ny):
+            b = [idx[i, j, 0], idx[i + 1, j, 0], idx[i + 1, j + 1, 0], idx[i, j + 1, 0]]
+            t = [idx[i, j, 1], idx[i + 1, j, 1], idx[i + 1, j + 1, 1], idx[i, j + 1, 1]]
+            el.append(b + t); top.append(t)
+    return X, np.array(el), np.array(top), idx
+
+
+def _plane(z0):
+    return lambda P: (np.column_stack([P[:, 0], P[:, 1], np.full(len(P), z0)]),)
+
+
+def test_sample_weights_are_bilinear():
+    N = face_samples_weights(5)
+    assert N.shape == (25, 4)
+    np.testing.assert_allclose(N.sum(1), 1.0)
+    corners = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0.0]])
+    # parameters (u, v) reproduced by the weights (linear precision)
+    s = np.linspace(0, 1, 5); u, v = (a.ravel() for a in np.meshgrid(s, s))
+    np.testing.assert_allclose(N @ corners, np.column_stack([u, v, 0 * u]), atol=1e-15)
+    with pytest.raises(ValueError):
+        face_samples_weights(1)
+
+
+def test_raised_node_comes_back_onto_a_plane():
+    """One top node 0.45 mm above the plane target z = 1: its faces' worst sample (the node
+    itself) is 0.45 mm off; the fit moves it back (0.1 mm per sweep); its neighbours (whose
+    faces hold the bad samples too) move a little and end on the plane as well."""
+    X, el, top, idx = _block()
+    k = idx[1, 1, 1]
+    X[k, 2] += 0.45
+    Y, info = fit_faces_max(X, el, [(top, _plane(1.0))], n_iter=10, d_from=0.05, guard=0.0)
+    assert info["max_before"] == pytest.approx(0.45)
+    assert info["max_after"] < 0.06
+    assert abs(Y[k, 2] - 1.0) < 0.06
+    other = np.setdiff1d(np.arange(len(X)), [k])
+    assert np.abs(Y[other] - X[other]).max() < 0.1
+    topn = np.unique(top)
+    assert np.abs(Y[topn, 2] - 1.0).max() < 0.06
+    np.testing.assert_array_equal(Y[np.setdiff1d(np.arange(len(X)), topn)],
+                                  X[np.setdiff1d(np.arange(len(X)), topn)])
+
+
+def test_nothing_moves_below_d_from_or_when_guarded():
+    X, el, top, idx = _block()
+    k = idx[1, 1, 1]
+    X[k, 2] += 0.2
+    Y, info = fit_faces_max(X, el, [(top, _plane(1.0))], n_iter=5, d_from=0.3)
+    np.testing.assert_array_equal(Y, X)
+    assert info["nodes_moved"] == 0
+    # a target far below: reaching it would flatten the unit cube to 0.02 mm (aspect-ratio
+    # guard 2: the cube may not get thinner than 0.5 mm)
+    X2, el2, top2, _ = _block(1, 1)
+    Y2, info2 = fit_faces_max(X2, el2, [(top2, _plane(0.02))], n_iter=20, d_from=0.0,
+                              max_step=0.5, ar_guard=2.0)
+    assert Y2[np.unique(top2), 2].min() >= 0.5 - 1e-12
+    assert info2["max_after"] >= 0.48 - 1e-12
+
+
+def test_no_face_gets_worse_past_d_from():
+    """A step target (z = 1 for x < 1.5, z = 0.4 beyond): the nodes over the step edge cannot
+    lower the far side's distance without raising the near side's; every face's worst sample
+    ends no larger than before (or below d_from)."""
+    X, el, top, _ = _block()
+    fn = lambda P: (np.column_stack([P[:, 0], P[:, 1], np.where(P[:, 0] < 1.5, 1.0, 0.4)]),)  # noqa
+    N = face_samples_weights(5)
+
+    def qmax(Y):
+        P = np.einsum("sc,qcd->qsd", N, Y[top])
+        return np.linalg.norm(P - fn(P.reshape(-1, 3))[0].reshape(P.shape), axis=2).max(1)
+    before = qmax(X)
+    Y, info = fit_faces_max(X, el, [(top, fn)], n_iter=20, d_from=0.1, guard=0.0,
+                            ar_guard=1e9)
+    after = qmax(Y)
+    assert np.all((after <= before + 1e-9) | (after <= 0.1))
+    assert info["max_after"] < info["max_before"]
+
+
+def test_bad_parameters():
+    X, el, top, _ = _block(1, 1)
+    with pytest.raises(ValueError, match="p >= 2"):
+        fit_faces_max(X, el, [(top, _plane(1.0))], p=1.0)
+    with pytest.raises(ValueError):
+        fit_faces_max(X, el, [(top, _plane(1.0))], max_step=0.0)
