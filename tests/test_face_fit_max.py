@@ -96,3 +96,88 @@ def test_bad_parameters():
         fit_faces_max(X, el, [(top, _plane(1.0))], p=1.0)
     with pytest.raises(ValueError):
         fit_faces_max(X, el, [(top, _plane(1.0))], max_step=0.0)
+
+
+# ------------------------------------------------------------------ refine_max_distance
+from kneeprep.geometry.face_fit_max import refine_max_distance, refine_max_distance_of  # noqa: E402
+
+
+def _grid_surface(f, lo=-2.0, hi=5.0, n=71):
+    """Triangulated height field z = f(x, y) on [lo, hi]^2 (a morph.Surface)."""
+    from kneeprep.geometry.morph import Surface
+    s = np.linspace(lo, hi, n)
+    x, y = np.meshgrid(s, s, indexing="ij")
+    v = np.column_stack([x.ravel(), y.ravel(), f(x.ravel(), y.ravel())])
+    i = np.arange(n * n).reshape(n, n)
+    a, b, c, d = i[:-1, :-1].ravel(), i[1:, :-1].ravel(), i[1:, 1:].ravel(), i[:-1, 1:].ravel()
+    return Surface(v, np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, d])]))
+
+
+def _measure(Y, quads, surf, n=5):
+    N = face_samples_weights(n)
+    P = np.einsum("sc,qcd->qsd", N, Y[quads]).reshape(-1, 3)
+    return surf.closest(P, exact=True)[1].max()
+
+
+def test_refine_takes_a_raised_node_back_and_keeps_quality():
+    from kneeprep.geometry.morph import _scaled_jacobian
+    X, el, top, idx = _block()
+    k = idx[1, 1, 1]
+    X[k, 2] += 0.45
+    plane = _grid_surface(lambda x, y: np.ones_like(x))
+    fn = lambda P: plane.closest(P, exact=True)  # noqa: E731
+    sj0 = _scaled_jacobian(X, el)
+    Y, info = refine_max_distance(X, el, [(top, fn)], n_iter=10, d_from=0.05)
+    assert info["max_before"] == pytest.approx(0.45, abs=1e-9)
+    assert info["max_after"] <= 0.05 + 1e-9
+    assert _measure(Y, top, plane) == pytest.approx(info["max_after"], abs=1e-9)
+    sj = _scaled_jacobian(Y, el)
+    assert np.all((sj >= np.minimum(sj0, 0.5) - 1e-12) | (sj >= sj0 - 1e-9))
+    bottom = np.setdiff1d(np.arange(len(X)), np.unique(top))
+    np.testing.assert_array_equal(Y[bottom], X[bottom])  # only boundary nodes of the set move
+
+
+def test_refine_reaches_a_lip_narrower_than_a_face():
+    """A ridge z = 1 + 0.45 exp(-((x - 1.5) / 0.25)^2) across the middle of a 3 x 3 top face of
+    unit cells: the faces over the ridge cannot bend; nodes move so that the largest distance
+    falls, never rises, and every element keeps its guard."""
+    from kneeprep.geometry.morph import _scaled_jacobian
+    X, el, top, _ = _block()
+    ridge = _grid_surface(lambda x, y: 1 + 0.45 * np.exp(-((x - 1.5) / 0.25) ** 2),
+                           lo=-0.5, hi=3.5, n=81)
+    fn = lambda P: ridge.closest(P, exact=True)  # noqa: E731
+    before = _measure(X, top, ridge)
+    Y, info = refine_max_distance(X, el, [(top, fn)], n_iter=10, d_from=0.1)
+    after = _measure(Y, top, ridge)
+    assert before == pytest.approx(info["max_before"])
+    assert after == pytest.approx(info["max_after"])
+    assert after < 0.8 * before
+    sj0, sj = _scaled_jacobian(X, el), _scaled_jacobian(Y, el)
+    assert np.all((sj >= np.minimum(sj0, 0.5) - 1e-12) | (sj >= sj0 - 1e-9))
+    assert sj.min() > 0
+
+
+def test_refine_of_skips_far_meshes_and_close_ones():
+    from kneeprep.geometry.mesh_params import MeshParams
+    X, el, top, idx = _block()
+    plane = _grid_surface(lambda x, y: np.ones_like(x))
+    p = MeshParams()
+    Xf = X.copy(); Xf[idx[1, 1, 1], 2] += 1.5  # 1.5 mm > 2 x 0.5 mm: not this step's case
+    Y, info = refine_max_distance_of(Xf, el, [(top, plane)], p)
+    np.testing.assert_array_equal(Y, Xf)
+    assert "max_max_distance" in info["skipped"]
+    Xc = X.copy(); Xc[idx[1, 1, 1], 2] += 0.3  # below 0.8 x 0.5 mm: nothing to do
+    Y, info = refine_max_distance_of(Xc, el, [(top, plane)], p)
+    np.testing.assert_array_equal(Y, Xc)
+    assert info["skipped"]
+    Xm = X.copy(); Xm[idx[1, 1, 1], 2] += 0.6
+    Y, info = refine_max_distance_of(Xm, el, [(top, plane)], p)
+    assert info["skipped"] is None and info["max_after"] <= 0.4 + 1e-9
+
+
+def test_refine_bad_parameters():
+    X, el, top, _ = _block(1, 1)
+    with pytest.raises(ValueError):
+        refine_max_distance(X, el, [(top, _plane(1.0))], steps=())
+    with pytest.raises(ValueError):
+        refine_max_distance(X, el, [(top, _plane(1.0))], d_from=-1)

@@ -34,11 +34,13 @@ KNOWN_FAILING: dict = {
     # volume -3.4 % before)
     # AR 10.2 -> 9.8 (met) since the inner rim slides on its own projected face and is lifted
     # to 0.6 mm where lower (meniscus_rim_height, session 5)
-    ("pymskt", "medial_meniscus"): {"max_distance": "max 0.92 mm"},
-    # min SJ 0.298 -> 0.314 and 1st percentile 0.454 -> 0.503 since the small holes of closed
-    # plate targets are capped for the fit (session 3); AR 11.5 -> 7.8 (met), max 0.60 ->
-    # 0.53 mm since the articular rim nodes follow the rim curve (rim_follow auto, session 4)
-    ("pymskt", "lateral_tibial_cartilage"): {"max_distance": "max 0.53 mm"},
+    # max 0.92 -> 0.66 mm since the worst samples are refined (max_fit_iterations, session 5:
+    # an edge over a 1-2 mm notch of the target's inferior-outer corner at the anterior horn)
+    ("pymskt", "medial_meniscus"): {"max_distance": "max 0.66 mm"},
+    # pymskt lateral tibial cartilage meets every target since the worst samples are refined
+    # (max_fit_iterations, session 5: max 0.53 -> 0.39 mm, a lip of the target under the deep
+    # rim-row quads); min SJ 0.298 -> 0.314, p1 0.454 -> 0.503 since the holes are capped
+    # (session 3); AR 11.5 -> 7.8, max 0.60 -> 0.53 mm since rim_follow (session 4)
     # positive Jacobians since the untangling step; template notch no longer bridged; ring
     # template since session 4 (3942 el.; AR 215, max 3.33 mm before)
     ("pymskt", "femoral_cartilage"): {

@@ -13,12 +13,14 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["face_samples_weights", "fit_faces_max", "FACE_FIT_MAX_FROM"]
+__all__ = ["face_samples_weights", "fit_faces_max", "refine_max_distance",
+           "refine_max_distance_of"]
 
-# nodes move when their faces have a sample farther than this fraction of max_max_distance
-FACE_FIT_MAX_FROM = 0.6
-# quality guard of the moves: scaled Jacobian not below min(its value, this)
-FACE_FIT_MAX_GUARD = 0.5
+# refine_max_distance_of: nodes move while their faces have a sample farther than
+# MAX_FIT_FROM x max_max_distance; skipped when the mesh is farther than MAX_FIT_UPTO x
+# max_max_distance somewhere (mm-size misses: tunnels, notches; not features of one element)
+MAX_FIT_FROM = 0.8
+MAX_FIT_UPTO = 2.0
 
 
 def face_samples_weights(n: int = 5) -> np.ndarray:
@@ -45,7 +47,8 @@ def _aspect(Y, elements):
 
 def fit_faces_max(X, elements, face_sets, n_iter: int = 10, p: float = 8.0, d_from: float = 0.3,
                   omega: float = 0.7, max_step: float = 0.1, guard: float = 0.5,
-                  ar_guard: float = 10.0, n_samples: int = 5):
+                  ar_guard: float = 10.0, n_samples: int = 5,
+                  grow_to: float = 0.0):
     """Move boundary nodes along their normals to lower the largest face-to-target distances.
 
     Parameters
@@ -72,6 +75,9 @@ def fit_faces_max(X, elements, face_sets, n_iter: int = 10, p: float = 8.0, d_fr
         ``guard``) or raises its aspect ratio above max(its value, ``ar_guard``).
     n_samples : int
         Samples per face side (n x n, corners and edges included).
+    grow_to : float
+        A face's largest sample distance may grow up to max(``d_from``, ``grow_to`` x the
+        current largest of all); 0 = only up to ``d_from``.
 
     Returns
     -------
@@ -147,8 +153,10 @@ def fit_faces_max(X, elements, face_sets, n_iter: int = 10, p: float = 8.0, d_fr
             back = np.unique(elements[bad]) if bad.any() else np.zeros(0, np.int64)
             resn = residuals(Xn)
             qmn = quad_max(resn)
-            # a quad whose largest sample distance grows past d_from: its moved nodes go back
-            worse = [quads[(qn > qo + 1e-9) & (qn > d_from)].ravel()
+            # a quad whose largest sample distance grows past max(d_from, grow_to x the
+            # current worst): its moved nodes go back (the worst distance cannot grow)
+            tau = max(d_from, grow_to * float(nm.max()))
+            worse = [quads[(qn > qo + 1e-9) & (qn > tau)].ravel()
                      for (quads, _), qo, qn in zip(sets, qm, qmn)]
             back = np.union1d(back, np.concatenate(worse + [np.zeros(0, np.int64)]))
             back = back[(Xn[back] != X[back]).any(1)]
@@ -163,3 +171,206 @@ def fit_faces_max(X, elements, face_sets, n_iter: int = 10, p: float = 8.0, d_fr
         nm = node_max(qm)
     return X, dict(max_before=max_before, max_after=float(nm.max()) if n else 0.0,
                    nodes_moved=int(moved.sum()))
+
+
+def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float = 0.3,
+                        steps=(0.12, 0.04), guard: float = 0.5, ar_guard: float = 10.0,
+                        n_samples: int = 5, n_check: int = 3):
+    """Node-by-node pattern search that lowers the largest face-to-target distance locally.
+
+    Every boundary node whose faces have a sample farther than ``d_from`` (mm) from the target
+    tries moves (worst nodes first, Gauss-Seidel): along its normal both ways, toward the
+    closest target point of its worst sample, and along the two tangent directions (toward /
+    across that sample), each at the lengths ``steps`` (mm).  The best trial is kept if it
+    lowers the largest sample distance over the node's faces and no element around the node
+    drops below min(its scaled Jacobian, ``guard``) or rises above max(its aspect ratio,
+    ``ar_guard``).  So the largest distance of the whole boundary never grows, the minimum and
+    the 1st percentile of the scaled Jacobian never fall and no element is inverted by it.
+
+    Parameters
+    ----------
+    X : ndarray, shape (n, 3)
+        Node positions (mm).
+    elements : ndarray, shape (m, 8)
+        Hex8 connectivity.
+    face_sets : list of (quads (k, 4) int, closest-point function[, exact function])
+        As for ``morph.fit_faces``; an optional third item is an exact closest-point function
+        (e.g. ``Surface.closest(p, exact=True)``): the trials are then ranked with the fast one
+        and the move is decided with the exact one (the measure's distances).
+    n_iter : int
+        Sweeps over the nodes.
+    d_from : float
+        Nodes move only while a sample of their faces is farther than this (mm).
+    steps : sequence of float
+        Trial move lengths (mm).
+    guard, ar_guard : float
+        Element quality guards (see above).
+    n_samples : int
+        Samples per face side (n x n, corners and edges included).
+    n_check : int
+        Best-ranked trials checked with the exact function per node.
+
+    Returns
+    -------
+    X : ndarray, shape (n, 3)
+    info : dict
+        ``max_before`` / ``max_after`` (mm, over these samples), ``moves`` accepted,
+        ``nodes_moved``.
+    """
+    from kneeprep.geometry.morph import _scaled_jacobian
+    if n_iter < 0 or d_from < 0 or not len(steps) or min(steps) <= 0:
+        raise ValueError(f"refine_max_distance: need n_iter >= 0, d_from >= 0 and positive "
+                         f"steps (got {n_iter}, {d_from}, {steps})")
+    X = np.asarray(X, float).copy()
+    elements = np.asarray(elements, np.int64)
+    n = len(X)
+    N = face_samples_weights(n_samples)
+    S = len(N)
+    sets = [(np.asarray(fs[0], np.int64), fs[1]) for fs in face_sets if len(fs[0])]
+    exact = [(np.asarray(fs[0], np.int64), fs[2] if len(fs) > 2 else fs[1])
+             for fs in face_sets if len(fs[0])]
+    has_exact = any(len(fs) > 2 for fs in face_sets)
+    if not sets:
+        return X, dict(max_before=0.0, max_after=0.0, moves=0, nodes_moved=0)
+    # all boundary quads in one array, with the set each belongs to
+    Q = np.concatenate([q for q, _ in sets])
+    qset = np.concatenate([np.full(len(q), k) for k, (q, _) in enumerate(sets)])
+    node_quads = [[] for _ in range(n)]
+    for j, q in enumerate(Q):
+        for c in q:
+            node_quads[c].append(j)
+    node_el = [[] for _ in range(n)]
+    for e, h in enumerate(elements):
+        for c in h:
+            node_el[c].append(e)
+
+    def qdist(Y, qi):
+        """Sample distances of quads qi (exact function), samples and closest points."""
+        P = np.einsum("sc,qcd->qsd", N, Y[Q[qi]])
+        cp = np.empty_like(P)
+        for k, (_, fn) in enumerate(exact):
+            m = qset[qi] == k
+            if m.any():
+                cp[m] = fn(P[m].reshape(-1, 3))[0].reshape(-1, S, 3)
+        d = np.linalg.norm(P - cp, axis=2)
+        return d, P, cp
+
+    d_all, _, _ = qdist(X, np.arange(len(Q)))
+    qmax = d_all.max(1)
+    max_before = float(qmax.max())
+    sj = _scaled_jacobian(X, elements)
+    ar = _aspect(X, elements)
+    moves = 0
+    moved = np.zeros(n, bool)
+    stale = np.zeros(n, bool)
+    st = np.asarray(steps, float)
+    for _ in range(n_iter):
+        nmax = np.zeros(n)
+        for c in range(4):
+            np.maximum.at(nmax, Q[:, c], qmax)
+        act = np.flatnonzero(nmax > d_from)
+        if len(act) == 0:
+            break
+        n_acc = 0
+        for i in act[np.argsort(-nmax[act])]:
+            if stale[i]:  # tried before and nothing around it has moved since
+                continue
+            qi = np.array(node_quads[i]); ei = np.array(node_el[i])
+            d, P, cp = qdist(X, qi)
+            f0 = d.max()
+            if f0 <= d_from:
+                continue
+            a = X[Q[qi]]
+            fn_ = np.cross(a[:, 2] - a[:, 0], a[:, 3] - a[:, 1])
+            nrm = fn_.sum(0); nrm /= max(np.linalg.norm(nrm), 1e-300)
+            w = np.unravel_index(d.argmax(), d.shape)
+            tow = cp[w] - P[w]; tow /= max(np.linalg.norm(tow), 1e-300)
+            t1 = P[w] - X[i]; t1 -= nrm * (t1 @ nrm)
+            if np.linalg.norm(t1) < 1e-9:
+                t1 = np.cross(nrm, [1.0, 0, 0]) if abs(nrm[0]) < 0.9 else np.cross(nrm, [0, 1.0, 0])
+            t1 /= np.linalg.norm(t1); t2 = np.cross(nrm, t1)
+            dirs = np.stack([nrm, -nrm, tow, t1, -t1, t2, -t2])
+            trials = X[i] + (st[:, None, None] * dirs[None]).reshape(-1, 3)
+            # evaluate every trial's faces at once
+            T = len(trials)
+            A = np.repeat(a[None], T, 0)  # (T, q, 4, 3)
+            pos = Q[qi] == i  # (q, 4)
+            A[:, pos] = trials[:, None, :]
+            PT = np.einsum("sc,tqcd->tqsd", N, A)
+            cpT = np.empty_like(PT)
+            for k, (_, fn) in enumerate(sets):
+                m = qset[qi] == k
+                if m.any():
+                    cpT[:, m] = fn(PT[:, m].reshape(-1, 3))[0].reshape(T, -1, S, 3)
+            dT = np.linalg.norm(PT - cpT, axis=3).reshape(T, -1)
+            fT = dT.max(1)
+            eT = (np.maximum(dT - d_from, 0.0) ** 2).sum(1)
+            e0 = float((np.maximum(d - d_from, 0.0) ** 2).sum())
+            # lexicographic: the largest distance first, then the squared excess over d_from
+            # (moves on a plateau of equal worst samples)
+            ok = (fT <= f0 + 1e-12) & ((fT < f0 - 1e-6) | (eT < e0 * (1 - 1e-3)))
+            accepted = False
+            for t in np.lexsort((eT, fT))[:n_check]:
+                if not ok[t]:
+                    break
+                Xt = X.copy(); Xt[i] = trials[t]
+                if has_exact:
+                    dx = qdist(Xt, qi)[0]
+                    if not (dx.max() <= f0 + 1e-12 and (dx.max() < f0 - 1e-6 or float(
+                            (np.maximum(dx - d_from, 0.0) ** 2).sum()) < e0 * (1 - 1e-3))):
+                        continue
+                sjt = _scaled_jacobian(Xt, elements[ei]); art = _aspect(Xt, elements[ei])
+                if np.any((sjt < np.minimum(sj[ei], guard)) & (sjt < sj[ei] - 1e-9)) or \
+                        np.any((art > np.maximum(ar[ei], ar_guard)) & (art > ar[ei] + 1e-9)):
+                    continue
+                X[i] = trials[t]; sj[ei] = sjt; ar[ei] = art
+                qmax[qi] = qdist(X, qi)[0].max(1)
+                moves += 1; n_acc += 1; moved[i] = True
+                accepted = True
+                break
+            if accepted:  # the faces around it changed: their nodes may try again
+                stale[np.unique(Q[qi])] = False
+            else:
+                stale[i] = True
+        if n_acc == 0:
+            break
+    return X, dict(max_before=max_before, max_after=float(qmax.max()), moves=moves,
+                   nodes_moved=int(moved.sum()))
+
+
+def refine_max_distance_of(X, elements, measured, params):
+    """``refine_max_distance`` on the faces as the report measures them.
+
+    Parameters
+    ----------
+    X : ndarray, shape (n, 3)
+        Node positions (mm).
+    elements : ndarray, shape (m, 8)
+    measured : list of (quads (k, 4), Surface)
+        The boundary quads and the surface each is measured against.
+    params : MeshParams
+        ``max_fit_iterations``, ``max_max_distance``, ``min_scaled_jacobian`` (not used: the
+        guard is 0.5 as in the face fit), ``max_aspect_ratio``.
+
+    Returns
+    -------
+    X, info : as ``refine_max_distance``; ``info["skipped"]`` says why nothing was done.
+    """
+    d_max = float(params.max_max_distance)
+    sets = [(q, s.closest, (lambda s_: lambda P: s_.closest(P, exact=True))(s))
+            for q, s in measured if len(q)]
+    if not sets:
+        return X, dict(skipped="no measured faces")
+    N = face_samples_weights(3)
+    worst = max(float(s.closest(np.einsum("sc,qcd->qsd", N, X[q]).reshape(-1, 3),
+                                exact=True)[1].max()) for q, s in measured if len(q))
+    if worst > MAX_FIT_UPTO * d_max:
+        return X, dict(skipped=f"largest distance {worst:.2f} mm > {MAX_FIT_UPTO} x "
+                               f"max_max_distance", max_before=worst)
+    if worst <= MAX_FIT_FROM * d_max:
+        return X, dict(skipped="no sample farther than the threshold", max_before=worst)
+    X, info = refine_max_distance(X, elements, [(q, f2) for q, _, f2 in sets],
+                                  n_iter=params.max_fit_iterations, d_from=MAX_FIT_FROM * d_max,
+                                  ar_guard=params.max_aspect_ratio)
+    info["skipped"] = None
+    return X, info

@@ -65,12 +65,13 @@ class MeshParams(BaseModel):
                                      "move along their normals so the faces straddle a curved "
                                      "target instead of cutting chords inside it); 0 = nodes stay "
                                      "exactly on the target.")
-    face_fit_max_iterations: int = Field(0, ge=0, description="After the least-squares face "
-                                         "fit: sweeps of a worst-sample (L_p, p = 8) fit of the "
-                                         "nodes whose faces have a sample farther than 0.6 x "
-                                         "max_max_distance from the target (features narrower "
-                                         "than an element); a move is kept only if no face's "
-                                         "largest distance grows; 0 = off.")
+    max_fit_iterations: int = Field(6, ge=0, description="After the face fit: sweeps of a "
+                                    "node-by-node search that lowers the largest mesh-to-target "
+                                    "distance where a boundary sample is farther than 0.8 x "
+                                    "max_max_distance (target features narrower than an "
+                                    "element: rounded edges, label-map steps, a rim lip); moves "
+                                    "keep every element's quality guard; skipped when the mesh "
+                                    "is more than 2 x max_max_distance off somewhere; 0 = off.")
     optimize_target: float = Field(0.55, description="Elements below this scaled Jacobian get "
                                    "their nodes optimised.")
     max_rotation_deg: float = Field(45.0, gt=0, description="Largest rotation [deg] the alignment "

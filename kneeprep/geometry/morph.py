@@ -1646,11 +1646,18 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         else:
             fs = [(topo.bquads, tgt.closest)]
         X = fit_faces(X, t.elements, fs, n_iter=p.face_fit_iterations)
-        if p.face_fit_max_iterations:  # worst samples (features narrower than an element)
-            from kneeprep.geometry import face_fit_max as ffm
-            X, ffm_info = ffm.fit_faces_max(X, t.elements, fs, n_iter=p.face_fit_max_iterations,
-                                            d_from=ffm.FACE_FIT_MAX_FROM * p.max_max_distance,
-                                            guard=ffm.FACE_FIT_MAX_GUARD)
+    if p.max_fit_iterations:  # worst samples: features narrower than an element
+        from kneeprep.geometry import face_fit_max as ffm
+        if closed_tgt is not None:
+            ms = [(topo.bquads, closed_tgt)]
+        elif open_sheet:
+            dq = topo.faces["deep"]
+            if method == "columns":
+                dq = dq[cf.deep_covered_quads(X)]
+            ms = [(topo.faces["articular"], tgt), (dq, bsurf)]
+        else:  # the whole target, as measured (also where the meniscus rim slides on its own face)
+            ms = [(topo.bquads, tgt)]
+        X, ffm_info = ffm.refine_max_distance_of(X, t.elements, ms, p)
     times["smooth_s"] = time.perf_counter() - t4b
     # ---- report
     t5 = time.perf_counter()
@@ -1722,7 +1729,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                   meniscus_rim={k: v for k, v in rim_cut.items() if k in (
                       "h_rim_mm", "stations_moved", "stations_guarded_back")}
                   if rim_cut is not None else None,
-                  face_fit_max=ffm_info,
+                  max_fit=ffm_info,
                   quality=quality,
                   distance_mm=dist, volume_mesh_mm3=vol_mesh, volume_target_mm3=vol_tgt,
                   volume_error=vol_mesh / vol_tgt - 1, checks=checks,
