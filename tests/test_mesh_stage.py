@@ -34,9 +34,9 @@ KNOWN_FAILING: dict = {
     # volume -3.4 % before)
     # AR 10.2 -> 9.8 (met) since the inner rim slides on its own projected face and is lifted
     # to 0.6 mm where lower (meniscus_rim_height, session 5)
-    # max 0.92 -> 0.66 mm since the worst samples are refined (max_fit_iterations, session 5:
+    # max 0.92 -> 0.63 mm since the worst samples are refined (max_fit_iterations, session 5:
     # an edge over a 1-2 mm notch of the target's inferior-outer corner at the anterior horn)
-    ("pymskt", "medial_meniscus"): {"max_distance": "max 0.66 mm"},
+    ("pymskt", "medial_meniscus"): {"max_distance": "max 0.63 mm"},
     # pymskt lateral tibial cartilage meets every target since the worst samples are refined
     # (max_fit_iterations, session 5: max 0.53 -> 0.39 mm, a lip of the target under the deep
     # rim-row quads); min SJ 0.298 -> 0.314, p1 0.454 -> 0.503 since the holes are capped

@@ -293,13 +293,20 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
             trials = X[i] + (st[:, None, None] * dirs[None]).reshape(-1, 3)
             # evaluate every trial's faces at once
             T = len(trials)
-            A = np.repeat(a[None], T, 0)  # (T, q, 4, 3)
-            pos = Q[qi] == i  # (q, 4)
+            # the trials are ranked on the faces with a sample beyond d_from only (the others
+            # add nothing to the excess now, and can only raise a trial's maximum); the best
+            # ones are then checked on all the node's faces
+            wq = qmax[qi] > d_from
+            if not wq.any():
+                wq[:] = True
+            qw = qi[wq]
+            A = np.repeat(a[wq][None], T, 0)  # (T, q, 4, 3)
+            pos = Q[qw] == i  # (q, 4)
             A[:, pos] = trials[:, None, :]
             PT = np.einsum("sc,tqcd->tqsd", N, A)
             cpT = np.empty_like(PT)
             for k, (_, fn) in enumerate(sets):
-                m = qset[qi] == k
+                m = qset[qw] == k
                 if m.any():
                     cpT[:, m] = fn(PT[:, m].reshape(-1, 3))[0].reshape(T, -1, S, 3)
             dT = np.linalg.norm(PT - cpT, axis=3).reshape(T, -1)
@@ -314,7 +321,7 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
                 if not ok[t]:
                     break
                 Xt = X.copy(); Xt[i] = trials[t]
-                if has_exact:
+                if has_exact or not wq.all():
                     dx = qdist(Xt, qi)[0]
                     if not (dx.max() <= f0 + 1e-12 and (dx.max() < f0 - 1e-6 or float(
                             (np.maximum(dx - d_from, 0.0) ** 2).sum()) < e0 * (1 - 1e-3))):
