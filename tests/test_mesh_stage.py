@@ -177,6 +177,7 @@ def test_developer_switches_are_recorded(tmp_path, monkeypatch):
     rec = json.loads(Path(res["quality"]).read_text())["developer_switches"]
     assert rec == developer_switches() and rec["morph.SHEET_RIM_BLEND"] == 0.25
     assert rec["morph.SHEET_DEEP_SNAP"] is True and rec["plate_relax.METRIC_MIN_STRETCH"] == 1.5
+    assert rec["face_fit_max.MAX_FIT_FROM"] == 0.8
 
 
 def test_inverted_elements_are_reported(tmp_path):
