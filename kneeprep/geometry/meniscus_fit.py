@@ -588,7 +588,8 @@ def place_sections(X: np.ndarray, G: np.ndarray, proj, tgt, axis=None, h_cut: fl
         ``stations_placed``, ``stations_kept`` (failed sections keep their nodes).
     """
     import copy
-    from kneeprep.geometry.morph import Polyline, Surface
+
+    from kneeprep.geometry.morph import Polyline, Surface, _scaled_jacobian
     X = np.array(X, float)
     nh1, nr1, nc1 = G.shape
     loops = [np.concatenate([G[0, :, i], G[1:, -1, i], G[-1, -2::-1, i], G[-2:0:-1, 0, i]])
@@ -657,7 +658,6 @@ def place_sections(X: np.ndarray, G: np.ndarray, proj, tgt, axis=None, h_cut: fl
         # greedy, station by station: a re-built station is taken only if the elements of
         # its two layers do not get a lower minimum scaled Jacobian (so nothing gets worse
         # locally); the transitions need no ramp then
-        from kneeprep.geometry.morph import _scaled_jacobian
         lay = [_layer_elements(G, i) for i in range(nc1 - 1)]
         if np.median(_scaled_jacobian(X, lay[nc1 // 2])) < 0:
             lay = [el[:, [0, 3, 2, 1, 4, 7, 6, 5]] for el in lay]
@@ -695,7 +695,6 @@ def place_sections(X: np.ndarray, G: np.ndarray, proj, tgt, axis=None, h_cut: fl
             Y = X[Gi[nb]] + (X[Gi[e]].mean(0) - X[Gi[nb]].mean(0))
             Y = tgt.closest(Y)[0]
             Xc = X.copy(); Xc[Gi[e]] = Y
-            from kneeprep.geometry.morph import _scaled_jacobian
             el = _layer_elements(G, min(e, nb))
             if np.median(_scaled_jacobian(X, el)) < 0:  # mirrored template: other node order
                 el = el[:, [0, 3, 2, 1, 4, 7, 6, 5]]

@@ -26,7 +26,6 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from kneeprep.errors import MeshError
 
 #: cap_retarget: the moved cap's top / bottom edge nodes slide on the target's superior /
 #: inferior part (True) or on the cap's own top / bottom line (False)

@@ -33,7 +33,7 @@ from scipy.spatial import cKDTree
 
 from kneeprep.errors import MeshError
 from kneeprep.geometry.mesh_params import FRAME_AXES, MeshParams
-from kneeprep.geometry.templates import HEX_FACES, HexTemplate, face_nodes
+from kneeprep.geometry.templates import HexTemplate, face_nodes
 from kneeprep.model.model import TriSurface
 
 HEX_EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4],
@@ -1296,7 +1296,6 @@ def boundary_distances(X, topo: _Topo, tgt: Surface, bone: Surface | None, open_
     target_to_mesh: target vertices to the mesh boundary (open sheet: sheet vertices to the
     articular face).
     """
-    parts = topo.parts
     if open_sheet:
         art = topo.faces["articular"]; deep = topo.faces["deep"]
         if deep_mask is not None:
