@@ -13,6 +13,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from kneeprep.geometry.morph import _quad_samples
+from kneeprep.geometry.morph import aspect_ratios as _aspect
+from kneeprep.geometry.morph import face_samples_weights  # public here too
+
 __all__ = ["face_samples_weights", "fit_faces_max", "refine_max_distance",
            "refine_max_distance_of"]
 
@@ -21,28 +25,6 @@ __all__ = ["face_samples_weights", "fit_faces_max", "refine_max_distance",
 # max_max_distance somewhere (mm-size misses: tunnels, notches; not features of one element)
 MAX_FIT_FROM = 0.8
 MAX_FIT_UPTO = 2.0
-
-
-def face_samples_weights(n: int = 5) -> np.ndarray:
-    """Bilinear shape functions at an n x n grid of face parameters, corners and edges included.
-
-    Returns
-    -------
-    ndarray, shape (n * n, 4)
-        N[s, c] for sample s and face corner c (corner order 0, 1, 2, 3 counter-clockwise);
-        each row sums to 1.
-    """
-    if n < 2:
-        raise ValueError(f"face_samples_weights: n must be >= 2, got {n}")
-    s = np.linspace(0.0, 1.0, n)
-    u, v = (a.ravel() for a in np.meshgrid(s, s))
-    return np.stack([(1 - u) * (1 - v), u * (1 - v), u * v, (1 - u) * v], 1)
-
-
-def _aspect(Y, elements):
-    from kneeprep.geometry.morph import HEX_EDGES
-    L = np.linalg.norm(Y[elements[:, HEX_EDGES[:, 1]]] - Y[elements[:, HEX_EDGES[:, 0]]], axis=2)
-    return L.max(1) / np.maximum(L.min(1), 1e-300)
 
 
 def fit_faces_max(X, elements, face_sets, n_iter: int = 10, p: float = 8.0, d_from: float = 0.3,
@@ -368,9 +350,8 @@ def refine_max_distance_of(X, elements, measured, params):
             for q, s in measured if len(q)]
     if not sets:
         return X, dict(skipped="no measured faces")
-    N = face_samples_weights(3)
-    worst = max(float(s.closest(np.einsum("sc,qcd->qsd", N, X[q]).reshape(-1, 3),
-                                exact=True)[1].max()) for q, s in measured if len(q))
+    worst = max(float(s.closest(_quad_samples(X, q), exact=True)[1].max())
+                for q, s in measured if len(q))
     if worst > MAX_FIT_UPTO * d_max:
         return X, dict(skipped=f"largest distance {worst:.2f} mm > {MAX_FIT_UPTO} x "
                                f"max_max_distance", max_before=worst)

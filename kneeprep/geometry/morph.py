@@ -1038,6 +1038,13 @@ def project_guarded(X, elements, topo: _Topo, proj, n_steps: int = 6, guard: flo
     return X
 
 
+def aspect_ratios(Y: np.ndarray, elements: np.ndarray) -> np.ndarray:
+    """Longest / shortest edge (m,) of hex8 elements (m, 8) at node positions Y (n, 3) (the
+    quality report's aspect ratio, without its 0/0 handling; the face fits' AR guard)."""
+    L = np.linalg.norm(Y[elements[:, HEX_EDGES[:, 1]]] - Y[elements[:, HEX_EDGES[:, 0]]], axis=2)
+    return L.max(1) / np.maximum(L.min(1), 1e-300)
+
+
 def fit_faces(X, elements, face_sets, n_iter: int = 3, omega: float = 0.4, guard: float = 0.5,
               max_step: float = 0.1, ar_guard: float = 10.0):
     """Least-squares fit of the bilinear boundary faces to their target surfaces.
@@ -1058,9 +1065,7 @@ def fit_faces(X, elements, face_sets, n_iter: int = 3, omega: float = 0.4, guard
     u, v = (a.ravel() for a in np.meshgrid(s, s))
     N = np.stack([(1 - u) * (1 - v), u * (1 - v), u * v, (1 - u) * v], 1)  # (9, 4)
     def aspect(Y):
-        L = np.linalg.norm(Y[elements[:, HEX_EDGES[:, 1]]] - Y[elements[:, HEX_EDGES[:, 0]]],
-                           axis=2)
-        return L.max(1) / np.maximum(L.min(1), 1e-300)
+        return aspect_ratios(Y, elements)
     sj = _scaled_jacobian(X, elements)
     ar = aspect(X)
     for _ in range(n_iter):
@@ -1266,14 +1271,25 @@ def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_ite
 
 
 # =========================================================================== measures
+def face_samples_weights(n: int = 5) -> np.ndarray:
+    """Bilinear shape functions at an n x n grid of face parameters, corners and edges included.
+
+    Returns
+    -------
+    ndarray, shape (n * n, 4)
+        N[s, c] for sample s and face corner c (corner order 0, 1, 2, 3 counter-clockwise);
+        each row sums to 1.
+    """
+    if n < 2:
+        raise ValueError(f"face_samples_weights: n must be >= 2, got {n}")
+    s = np.linspace(0.0, 1.0, n)
+    u, v = (a.ravel() for a in np.meshgrid(s, s))
+    return np.stack([(1 - u) * (1 - v), u * (1 - v), u * v, (1 - u) * v], 1)
+
+
 def _quad_samples(X, quads, n=3):
-    """Points on bilinear quads at an n x n grid of parameters (incl. corners)."""
-    s = np.linspace(0, 1, n)
-    u, v = np.meshgrid(s, s)
-    u = u.ravel(); v = v.ravel()
-    a = X[quads]
-    w = np.stack([(1 - u) * (1 - v), u * (1 - v), u * v, (1 - u) * v], 1)  # (k, 4)
-    return np.einsum("sk,qkd->qsd", w, a).reshape(-1, 3)
+    """Points (k n^2, 3) on bilinear quads at an n x n grid of parameters (incl. corners)."""
+    return np.einsum("sk,qkd->qsd", face_samples_weights(n), X[quads]).reshape(-1, 3)
 
 
 def _quads_to_tris(X, quads):
@@ -1646,35 +1662,31 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                 unt["rim_nodes_relaxed"] = n_rel
         unt["n_inverted_final_pass_before"] = n_before
         unt["n_inverted_final_pass_after"] = _n_inverted(X, t.elements)
-    ffm_info = None
-    if p.face_fit_iterations:
+    def measured_faces(X):
+        """[(quads, Surface)]: the boundary faces and the surfaces the report's mesh -> target
+        distance measures them against, at node positions X."""
         if closed_tgt is not None:
-            fs = [(topo.bquads, closed_tgt.closest)]
-        elif open_sheet:
-            fs = [(topo.faces["articular"], tgt.closest)]
+            return [(topo.bquads, closed_tgt)]
+        if open_sheet:
             dq = topo.faces["deep"]
             if method == "columns":
                 dq = dq[cf.deep_covered_quads(X)]
-            fs.append((dq, bsurf.closest))
-        elif rim_cut is not None and rim_cut.get("face_surfaces"):  # meniscus: moved faces
+            return [(topo.faces["articular"], tgt), (dq, bsurf)]
+        # the whole target (also where the meniscus rim slides on its own face)
+        return [(topo.bquads, tgt)]
+    ffm_info = None
+    if p.face_fit_iterations:
+        if closed_tgt is None and not open_sheet and rim_cut is not None \
+                and rim_cut.get("face_surfaces"):  # meniscus: the moved faces on their own
             fsu = rim_cut["face_surfaces"]
             fs = [(np.concatenate([topo.faces[k] for k in topo.parts if k not in fsu]),
                    tgt.closest)] + [(topo.faces[k], fsu[k].closest) for k in fsu]
         else:
-            fs = [(topo.bquads, tgt.closest)]
+            fs = [(q, srf.closest) for q, srf in measured_faces(X)]
         X = fit_faces(X, t.elements, fs, n_iter=p.face_fit_iterations)
     if p.max_fit_iterations:  # worst samples: features narrower than an element
         from kneeprep.geometry import face_fit_max as ffm
-        if closed_tgt is not None:
-            ms = [(topo.bquads, closed_tgt)]
-        elif open_sheet:
-            dq = topo.faces["deep"]
-            if method == "columns":
-                dq = dq[cf.deep_covered_quads(X)]
-            ms = [(topo.faces["articular"], tgt), (dq, bsurf)]
-        else:  # the whole target, as measured (also where the meniscus rim slides on its own face)
-            ms = [(topo.bquads, tgt)]
-        X, ffm_info = ffm.refine_max_distance_of(X, t.elements, ms, p)
+        X, ffm_info = ffm.refine_max_distance_of(X, t.elements, measured_faces(X), p)
     times["smooth_s"] = time.perf_counter() - t4b
     # ---- report
     t5 = time.perf_counter()
