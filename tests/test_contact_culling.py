@@ -11,11 +11,11 @@ from test_solver_deformable import _block  # noqa: E402
 from test_solver_models import icosphere, slab  # noqa: E402
 
 from kneeprep.model.model import ContactPair, Load, Material, Model, RigidBody, Step, TriSurface  # noqa: E402
-from kneeprep.solver.contact import _cull_radius, contact_forces  # noqa: E402
+from kneeprep.solver.contact import _cull_radius  # noqa: E402
 from kneeprep.solver.integrate import compute_forces  # noqa: E402
 from kneeprep.solver.params import SolverParams  # noqa: E402
 from kneeprep.solver.run import run_model  # noqa: E402
-from kneeprep.solver.sdf import box_distance_transform, build_sdf, cell_gradient_max, cull_fields, sdf_query_many  # noqa: E402
+from kneeprep.solver.sdf import box_distance_transform, cell_gradient_max, cull_fields, sdf_query_many  # noqa: E402
 from kneeprep.solver.state import compile_model  # noqa: E402
 
 R = 10.0

@@ -97,7 +97,7 @@ def test_base_changes_parse_and_apply(tf_model):
 
 def _synthetic_laxity(compliance, offset, angles=(0.0, 30.0), peak=80.0):
     """Flexion held at each angle; load 0 -> +peak -> -peak -> 0; displacement = offset + c * load."""
-    t, f, load = [], [], []
+    f, load = [], []
     s = np.linspace(0, 1, 11)   # first loaded frame at 10 % of the peak (above the 5 % unloaded limit)
     for a in angles:
         seg = np.concatenate([np.zeros(5), peak * s, peak * (1 - 2 * s), -peak * (1 - s)])

@@ -155,7 +155,7 @@ def test_run_images_ct_only(tmp_path):
     from kneeprep.imaging.stage import run_images
     ct, _ = _phantom_ct(np.random.default_rng(8))
     p = write_image(ct, tmp_path / "ct.nrrd")
-    rep = run_images(p, None, None, tmp_path / "images")
+    run_images(p, None, None, tmp_path / "images")
     assert (tmp_path / "images" / "ct.nii.gz").exists() and not (tmp_path / "images" / "mr.nii.gz").exists()
     assert json.loads((tmp_path / "images" / "registration.json").read_text())["mr_to_ct"] is None
     with pytest.raises(ImageError, match="missing.nii.gz: file not found"):

@@ -27,7 +27,6 @@ def make_case(side="right", n=31, flex_max=90.0, acl=True, seed=0, anterior_per_
     The model frame is deliberately not aligned with the anatomy (femoral frame rotated), and the tibial
     anatomical frame is not the identity, so frame composition is exercised. Returns (model, results,
     truth) with truth = the GS coordinates used."""
-    rng = np.random.default_rng(seed)
     Rf = Rot.from_rotvec([0.2, -0.3, 0.1]).as_matrix()
     A_fem = _frame(Rf, [5.0, -3.0, 2.0])
     # tibial anatomical frame at the reference pose: 2 deg flexion, 1 mm anterior of the femoral frame

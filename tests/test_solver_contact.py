@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_solver_models import ball, ground, icosphere, slab  # noqa: E402
+from test_solver_models import icosphere, slab  # noqa: E402
 
 from kneeprep.errors import SolverError  # noqa: E402
 from kneeprep.model.model import Amplitude, ContactPair, Load, Model, RigidBody, Step  # noqa: E402

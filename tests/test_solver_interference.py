@@ -11,7 +11,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from test_solver_deformable import _block  # noqa: E402
 from test_solver_models import slab  # noqa: E402
 
-from kneeprep.model.model import ContactPair, Endpoint, Load, Material, Model, RigidBody, Spring, Step  # noqa: E402
+from kneeprep.model.model import ContactPair, Endpoint, Material, Model, RigidBody, Spring, Step  # noqa: E402
 from kneeprep.solver.run import run_model  # noqa: E402
 
 K = 200.0       # MPa/mm, linear pressure-overclosure slope

@@ -3,8 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from kneeprep.model.model import (Amplitude, ContactPair, Endpoint, Load, Model, RigidBody, Spring, Step,
-                                  TriSurface)
+from kneeprep.model.model import Endpoint, Model, RigidBody, Spring, Step, TriSurface
 
 
 def ground(name="ground", com=(0.0, 0.0, 0.0)):
