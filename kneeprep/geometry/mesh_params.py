@@ -206,6 +206,23 @@ class MeshParams(BaseModel):
                                           "spacing / max_aspect_ratio (k = this factor) when that "
                                           "is below rim_thickness (less volume left out); 0 = "
                                           "at rim_thickness.")
+    open_plate_template: bool = Field(True, description="Plates on an OPEN articular sheet use "
+                                      "the template '<structure>_open' of the templates folder "
+                                      "when there is one (templates/: medial tibial cartilage, "
+                                      "a finer O-grid: 96 rim cells instead of 72, so the rim "
+                                      "sliver can be trimmed thinner at the same aspect ratio; "
+                                      "docs/meshing.md); closed targets always use the "
+                                      "structure's own template.  False = the own template "
+                                      "everywhere.")
+    open_template_trim_factor: float = Field(1.5, ge=0, description="open_plate_template: "
+                                             "open_plate_trim_factor used with the open-sheet "
+                                             "template (rim sliver cut at k x layers x rim "
+                                             "spacing / max_aspect_ratio when thinner than "
+                                             "rim_thickness).")
+    open_template_rim_cell: float = Field(0.6, gt=0, le=1, description="open_plate_template: "
+                                          "open_plate_rim_cell used with the open-sheet "
+                                          "template (width of the rim cells across the rim in "
+                                          "the reference layout, fraction of the template's).")
     min_scaled_jacobian: float = Field(0.3, description="Quality target: min scaled Jacobian.")
     scaled_jacobian_p1: float = Field(0.5, description="Quality target: scaled Jacobian of 99 % "
                                       "of the elements.")

@@ -99,7 +99,7 @@ def run_mesh(surfaces_dir, structures, params: MeshParams | None, out_dir) -> di
         Missing surface, unusable surface, template that does not fit.
     """
     from kneeprep.geometry.morph import morph_template
-    from kneeprep.geometry.templates import load_template
+    from kneeprep.geometry.templates import load_open_template, load_template
     p = params or MeshParams()
     surfaces_dir = Path(surfaces_dir); out_dir = Path(out_dir)
     structures = list(structures) if structures is not None else list(p.structures)
@@ -125,7 +125,9 @@ def run_mesh(surfaces_dir, structures, params: MeshParams | None, out_dir) -> di
             target = _read_stl(surfaces_dir / f"{s}.stl")
             bone = bones.get(UNDERLYING_BONE[s]) if s in CARTILAGES else None
             tpl = load_template(s, p.templates_dir)
-            res = morph_template(tpl, target, bone, p, name=s)
+            otpl = (load_open_template(s, p.templates_dir)
+                    if p.open_plate_template and s in CARTILAGES else None)
+            res = morph_template(tpl, target, bone, p, name=s, open_template=otpl)
             write_hex_vtu(res, tmp / f"{s}.vtu")
             report[s] = res.report
             outputs[s] = str(out_dir / f"{s}.vtu")

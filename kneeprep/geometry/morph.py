@@ -1453,7 +1453,8 @@ def hex_volume(X, elements) -> float:
 
 # =========================================================================== main entry
 def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface | None = None,
-                   params: MeshParams | None = None, name: str | None = None) -> MorphResult:
+                   params: MeshParams | None = None, name: str | None = None,
+                   open_template: HexTemplate | None = None) -> MorphResult:
     """Morph a hex template onto a target surface.
 
     Parameters
@@ -1469,6 +1470,12 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         Morphing parameters (orientation frame, iterations, checks).
     name : str
         Name used in messages (default: the template's).
+    open_template : HexTemplate or None
+        Plate template used instead of ``template`` when ``template`` is a plate and the
+        target turns out to be an OPEN articular sheet (right knee, mirrored like
+        ``template``; :func:`kneeprep.geometry.templates.load_open_template`); its rim is
+        trimmed with ``params.open_template_trim_factor`` and laid out with
+        ``params.open_template_rim_cell``.  Closed targets ignore it.
 
     Returns
     -------
@@ -1492,6 +1499,14 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         t = t.mirrored(); mirrored = True
     is_cart = t.kind in ("plate", "sheet")
     tgt, open_sheet = prepare_target(target, name, allow_open=is_cart, params=p, warnings=warnings)
+    open_tpl = None  # the open-sheet plate template used instead of ``template``
+    if open_sheet and open_template is not None and t.kind == "plate":
+        if open_template.kind != "plate":
+            raise MeshError(f"{name}: open-sheet template {open_template.name!r} is a "
+                            f"{open_template.kind} template, expected a plate")
+        t = open_template; mirrored = False; open_tpl = open_template.name
+        if t.side != p.side:
+            t = t.mirrored(); mirrored = True
     repair = None
     if t.kind == "plate" and not open_sheet and p.close_tunnels:  # tunnels -> plugged (genus 0)
         from kneeprep.geometry.repair import repair_plate_target
@@ -1586,9 +1601,12 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                                         n_even=p.rim_even, deep=p.rim_follow_deep)
                         if p.rim_follow != "never" else None,
                         open_relax=dict(neck=p.open_plate_neck, sigma=p.open_plate_sigma,
-                                        n_even=p.open_plate_even, rim_cell=p.open_plate_rim_cell,
+                                        n_even=p.open_plate_even,
+                                        rim_cell=p.open_template_rim_cell if open_tpl
+                                        else p.open_plate_rim_cell,
                                         n_metric=p.open_plate_metric,
-                                        trim_factor=p.open_plate_trim_factor,
+                                        trim_factor=p.open_template_trim_factor if open_tpl
+                                        else p.open_plate_trim_factor,
                                         max_aspect_ratio=p.max_aspect_ratio)
                         if p.open_plate_relax else None)
         X = cf.fit(X, n_smooth=p.smooth_iterations, sheet_map=p.sheet_placement == "disk_map" or (
@@ -1743,7 +1761,8 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     times["report_s"] = time.perf_counter() - t5
     times["total_s"] = time.perf_counter() - t0
     quality["untangle"] = unt
-    report = dict(structure=name, template=t.name, method=method, template_side=template.side,
+    report = dict(structure=name, template=t.name, open_template=open_tpl, method=method,
+                  template_side=template.side,
                   mirrored=mirrored, kind=t.kind, target_open_sheet=open_sheet,
                   closed_target_cut=closed_tgt is not None,
                   target_faces=int(len(tgt.f)), bone_used=bsurf is not None,

@@ -850,3 +850,21 @@ def load_template(structure: str, directory: str | Path | None = None) -> HexTem
         raise MeshError(f"no template for structure {structure!r}: {p} does not exist "
                         f"(run templates/generate_templates.py)")
     return read_template(p)
+
+
+#: Suffix of a plate template made for OPEN articular sheets (a finer rim ring for the thinner
+#: rim trim an open sheet allows; ``morph_template(..., open_template=)``).
+OPEN_SUFFIX = "_open"
+
+
+def load_open_template(structure: str, directory: str | Path | None = None) -> HexTemplate | None:
+    """The stored open-sheet variant ``<structure>_open`` of a plate template, or None when the
+    templates folder has none (the structure's own template is then used on open sheets too)."""
+    d = Path(directory) if directory is not None else templates_dir()
+    p = d / f"{structure}{OPEN_SUFFIX}.vtu"
+    if not p.exists():
+        return None
+    t = read_template(p)
+    if t.kind != "plate":
+        raise MeshError(f"{p}: an open-sheet template must be a plate template, got {t.kind!r}")
+    return t
