@@ -436,6 +436,20 @@ mesh:
   # = at rim_thickness.
   open_plate_trim_factor: 0.0
 
+  # Plates on an OPEN articular sheet use the template '<structure>_open' of the templates folder
+  # when there is one (templates/: medial tibial cartilage, a finer O-grid: 96 rim cells instead
+  # of 72, so the rim sliver can be trimmed thinner at the same aspect ratio; docs/meshing.md);
+  # closed targets always use the structure's own template.  False = the own template everywhere.
+  open_plate_template: true
+
+  # open_plate_template: open_plate_trim_factor used with the open-sheet template (rim sliver cut
+  # at k x layers x rim spacing / max_aspect_ratio when thinner than rim_thickness).
+  open_template_trim_factor: 1.5
+
+  # open_plate_template: open_plate_rim_cell used with the open-sheet template (width of the rim
+  # cells across the rim in the reference layout, fraction of the template's).
+  open_template_rim_cell: 0.6
+
   # Quality target: min scaled Jacobian.
   min_scaled_jacobian: 0.3
 
