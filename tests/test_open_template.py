@@ -100,3 +100,24 @@ def test_open_template_must_be_a_plate(plate_sheet):
     with pytest.raises(MeshError, match="expected a plate"):
         M.morph_template(t, sheet, bone, MeshParams(frame="opensim"),
                          open_template=load_template("femoral_cartilage"))
+
+
+@pytest.mark.slow
+def test_lenhart2015_medial_tibial_cartilage_meets_every_target(tmp_path):
+    """The lenhart2015 medial tibial sheet (27.6 % of its area thinner than 0.6 mm, 6.9 % of its
+    volume): with the open template the sliver is trimmed at ~0.32 mm and the volume target is
+    met with the others (-6.6 % with the shared 72-rim-cell template and the 0.6 mm trim)."""
+    import json
+    import warnings
+    from pathlib import Path
+
+    from kneeprep.geometry.mesh_stage import run_mesh
+    data = Path(__file__).resolve().parent / "data" / "meshing" / "lenhart2015"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = run_mesh(data, ["medial_tibial_cartilage"], MeshParams(frame="opensim"),
+                       tmp_path / "mesh")
+    rep = json.loads(Path(res["quality"]).read_text())["structures"]["medial_tibial_cartilage"]
+    assert rep["open_template"] == "medial_tibial_cartilage_open"
+    assert rep["open_plate_relax"]["trim"]["rim_thickness_mm"] < 0.4
+    assert all(rep["checks"].values()), (rep["checks"], rep["quality"], rep["volume_error"])

@@ -264,3 +264,36 @@ def test_face_region_and_inside_polygon():
     c = reg.centroid
     assert (np.abs(c[:, :2]) <= 5.0 + 1e-9).all()
     assert abs(reg.area - 100.0) < 2.0  # cells of ~0.5 x 0.4 mm along 40 mm of sides
+
+
+def test_thicken_loop_moves_the_curve_off_a_thin_spot():
+    """A circular rim curve (r = 11 mm) on a flat disk sheet whose cartilage is 0.1 mm thick in
+    a wedge |angle| < 0.3 rad beyond r = 10 mm (1 mm elsewhere): with t_min 0.5 the points over
+    the wedge move inward to r just inside 10 mm (0.1 mm steps), the rest of the curve keeps its
+    place exactly beyond the spreading window (+-0.5 mm running maximum, Gaussian truncated at
+    4 sigma = 2 mm of arc), and no point is left thinner than t_min."""
+    from kneeprep.geometry.rimline import RimLoop
+    sheet = _disk_sheet(radius=12.0)
+
+    def thickness(p):
+        r = np.hypot(p[:, 0], p[:, 1]); a = np.arctan2(p[:, 1], p[:, 0])
+        return np.where((r > 10.0) & (np.abs(a) < 0.3), 0.1, 1.0)
+    n = int(round(2 * np.pi * 11.0 / 0.1))
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    loop = RimLoop(np.column_stack([11.0 * np.cos(ang), 11.0 * np.sin(ang), np.zeros(n)]))
+    out, info = R.thicken_loop(loop, sheet, thickness, 0.5)
+    a = np.arctan2(loop.pts[:, 1], loop.pts[:, 0])
+    r_new = np.hypot(out.pts[:, 0], out.pts[:, 1])
+    wedge = np.abs(a) < 0.3
+    assert info["n_thin"] == int(wedge.sum()) and info["n_unresolved"] == 0
+    assert info["max_shift_mm"] == pytest.approx(1.1, abs=0.05)
+    assert np.all((r_new[wedge] > 9.85) & (r_new[wedge] <= 10.0 + 1e-9))
+    assert thickness(out.pts).min() >= 0.5
+    far = np.abs(a) > 0.3 + 2.6 / 11.0
+    assert np.array_equal(out.pts[far], loop.pts[far])
+    assert np.allclose(out.pts[:, 2], 0.0)  # on the sheet
+    # nothing thin: the same curve back
+    same, info2 = R.thicken_loop(loop, sheet, lambda p: np.ones(len(p)), 0.5)
+    assert same is loop and info2["n_thin"] == 0
+    with pytest.raises(ValueError, match="t_min"):
+        R.thicken_loop(loop, sheet, thickness, 0.0)

@@ -40,6 +40,13 @@ import scipy.sparse as sp
 #: the plane to the sheet (a rim curling over); flatter edges keep their weights.
 METRIC_MIN_STRETCH = 1.5
 
+#: The rim curve is moved inward where the sheet under it is thinner than this fraction of the
+#: trim thickness (:func:`thicken_loop`): a neck cut bridges a bay across thin cartilage
+#: (lenhart2015 medial tibial: 0.07 mm at the mouth of its posterior-medial slit with the trim at
+#: 0.32 mm; a rim node that lands there makes a 0.18 mm rim column, AR 17; 0.8 measured: the
+#: same quality, 0.1-0.2 points of volume less); 0 = off.
+RIM_MIN_THICKNESS_FRAC = 0.6
+
 
 def plane_frame(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mean plane of a triangle sheet.
@@ -226,6 +233,79 @@ def sheet_rim_loop(sheet, neck: float, sigma: float, onto=None, ds: float = 0.1)
     pts, info, _ = rim_loop_points(sheet.v, be, ds, neck, sigma,
                                    onto=onto if onto is not None else sheet.closest)
     return RimLoop(pts), info
+
+
+def thicken_loop(loop, sheet, thickness, t_min: float, max_shift: float = 3.0,
+                 step: float = 0.1, sigma: float = 0.5):
+    """The rim curve moved inward where the sheet under it is thinner than ``t_min``.
+
+    Parameters
+    ----------
+    loop : kneeprep.geometry.rimline.RimLoop
+        The rim curve (on the sheet, sampled finely), mm.
+    sheet : kneeprep.geometry.morph.Surface
+        The sheet the curve lies on (its mean plane gives the inward direction; moved points
+        are put back on it by closest points), mm.
+    thickness : callable
+        ``thickness(p (k, 3)) -> (k,)`` cartilage thickness [mm] at sheet points (e.g. the
+        distance to the bone).
+    t_min : float
+        Thickness [mm] the curve must have under it.
+    max_shift, step : float
+        Largest inward shift and its increment [mm]; a point not thick enough within
+        ``max_shift`` keeps its place (counted in ``n_unresolved``).
+    sigma : float
+        The shifts are spread along the curve (running maximum over +-``sigma`` of arc, then
+        a Gaussian of ``sigma``), so the curve stays smooth.
+
+    Returns
+    -------
+    loop : RimLoop
+        The moved curve (the input itself when no point is thinner than ``t_min``).
+    info : dict
+        ``n_thin`` points thinner than ``t_min``, ``min_thickness_mm`` before and after,
+        ``max_shift_mm``, ``n_unresolved``.
+    """
+    from scipy.ndimage import gaussian_filter1d, maximum_filter1d
+
+    from kneeprep.geometry.rimline import RimLoop
+    if t_min <= 0 or step <= 0 or max_shift < step or sigma < 0:
+        raise ValueError(f"thicken_loop: t_min={t_min}, step={step}, max_shift={max_shift}, "
+                         f"sigma={sigma}; expected t_min > 0, 0 < step <= max_shift, sigma >= 0")
+    P = loop.pts
+    th = np.asarray(thickness(P), float)
+    thin = th < t_min
+    info = dict(n_thin=int(thin.sum()), min_thickness_mm=round(float(th.min()), 3))
+    if not thin.any():
+        return loop, info
+    c, B, _ = plane_frame(sheet.v, sheet.f)
+    uv = (P - c) @ B.T
+    area = 0.5 * np.sum(uv[:, 0] * np.roll(uv[:, 1], -1) - np.roll(uv[:, 0], -1) * uv[:, 1])
+    tan = np.roll(uv, -1, axis=0) - np.roll(uv, 1, axis=0)
+    tan /= np.maximum(np.linalg.norm(tan, axis=1, keepdims=True), 1e-300)
+    # the left normal of a counter-clockwise polygon points inside
+    inward = (np.stack([-tan[:, 1], tan[:, 0]], axis=1) * np.sign(area)) @ B
+    shift = np.zeros(len(P))
+    todo = np.flatnonzero(thin)
+    for sh in np.arange(step, max_shift + 1e-9, step):
+        if not len(todo):
+            break
+        q = sheet.closest(P[todo] + sh * inward[todo])[0]
+        ok = np.asarray(thickness(q), float) >= t_min
+        shift[todo[ok]] = sh
+        todo = todo[~ok]
+    ds = loop.length / len(P)
+    w = max(1, int(round(sigma / ds)))
+    spread = maximum_filter1d(shift, size=2 * w + 1, mode="wrap")
+    if sigma > 0:
+        spread = gaussian_filter1d(spread, sigma / ds, mode="wrap")
+    spread = np.maximum(spread, shift)
+    out = P.copy()
+    mv = spread > 0
+    out[mv] = sheet.closest(P[mv] + spread[mv, None] * inward[mv])[0]
+    info.update(max_shift_mm=round(float(spread.max()), 3), n_unresolved=int(len(todo)),
+                min_thickness_after_mm=round(float(np.asarray(thickness(out), float).min()), 3))
+    return RimLoop(out), info
 
 
 def _inside_polygon(p: np.ndarray, poly: np.ndarray, chunk: int = 256) -> np.ndarray:
@@ -437,6 +517,11 @@ def setup_open_plate(cf, tgt, top_s, tq, pos, opts: dict, bone=None) -> None:
         cf.relax_info["skipped"] = f"no rim curve: {e}"
         return
     cf.relax_info["loop"] = linfo
+    t_trim = cf.relax_info.get("trim", {}).get("rim_thickness_mm", opts.get("rim_thickness", 0.0))
+    if RIM_MIN_THICKNESS_FRAC > 0 and bone is not None and t_trim > 0:
+        # a bridged bay (neck cut) can run over thin cartilage: move the curve inward there
+        loop, cf.relax_info["loop_thickened"] = thicken_loop(
+            loop, tgt, lambda p: bone.closest(p)[1], RIM_MIN_THICKNESS_FRAC * t_trim)
     region = face_region(tgt, loop)
     if len(region.f) < 20:
         cf.relax_info["skipped"] = "no sheet inside the rim curve"
@@ -471,3 +556,4 @@ def place_open_plate(cf, X: np.ndarray) -> np.ndarray | None:
         cf.relax = None
         return None
     return P
+
