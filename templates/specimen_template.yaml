@@ -437,9 +437,10 @@ mesh:
   open_plate_trim_factor: 0.0
 
   # Plates on an OPEN articular sheet use the template '<structure>_open' of the templates folder
-  # when there is one (templates/: medial tibial cartilage, a finer O-grid: 96 rim cells instead
-  # of 72, so the rim sliver can be trimmed thinner at the same aspect ratio; docs/meshing.md);
-  # closed targets always use the structure's own template.  False = the own template everywhere.
+  # when there is one (templates/: medial and lateral tibial cartilage, a finer O-grid: 96 rim
+  # cells instead of 72, so the rim sliver can be trimmed thinner at the same aspect ratio;
+  # docs/meshing.md); closed targets always use the structure's own template.  False = the own
+  # template everywhere.
   open_plate_template: true
 
   # open_plate_template: open_plate_trim_factor used with the open-sheet template (rim sliver cut

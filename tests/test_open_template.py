@@ -121,3 +121,19 @@ def test_lenhart2015_medial_tibial_cartilage_meets_every_target(tmp_path):
     assert rep["open_template"] == "medial_tibial_cartilage_open"
     assert rep["open_plate_relax"]["trim"]["rim_thickness_mm"] < 0.4
     assert all(rep["checks"].values()), (rep["checks"], rep["quality"], rep["volume_error"])
+
+
+def test_left_knee_open_sheet_mirrors_the_open_template(plate_sheet):
+    """The mirror image of the open-sheet test case (z -> -z) with side 'left': the open
+    template is mirrored like the structure's own, 0 inverted, the plate's volume."""
+    t, sheet, bone = plate_sheet
+    mz = np.array([1.0, 1.0, -1.0])
+    sh = TriSurface(np.asarray(sheet.vertices) * mz, np.asarray(sheet.faces)[:, ::-1])
+    bo = TriSurface(np.asarray(bone.vertices) * mz, np.asarray(bone.faces)[:, ::-1])
+    ot = load_open_template("medial_tibial_cartilage")
+    res = M.morph_template(t, sh, bo, MeshParams(frame="opensim", side="left"),
+                           open_template=ot)
+    rep = res.report
+    assert rep["open_template"] == ot.name and rep["mirrored"]
+    assert rep["quality"]["n_inverted"] == 0 and len(res.elements) == len(ot.elements)
+    assert rep["volume_mesh_mm3"] == pytest.approx(M.hex_volume(t.nodes, t.elements), rel=0.02)

@@ -208,10 +208,11 @@ class MeshParams(BaseModel):
                                           "at rim_thickness.")
     open_plate_template: bool = Field(True, description="Plates on an OPEN articular sheet use "
                                       "the template '<structure>_open' of the templates folder "
-                                      "when there is one (templates/: medial tibial cartilage, "
-                                      "a finer O-grid: 96 rim cells instead of 72, so the rim "
-                                      "sliver can be trimmed thinner at the same aspect ratio; "
-                                      "docs/meshing.md); closed targets always use the "
+                                      "when there is one (templates/: medial and lateral tibial "
+                                      "cartilage, a finer O-grid: 96 rim cells instead of 72, "
+                                      "so the rim sliver can be trimmed thinner at the same "
+                                      "aspect ratio; docs/meshing.md); closed targets always "
+                                      "use the "
                                       "structure's own template.  False = the own template "
                                       "everywhere.")
     open_template_trim_factor: float = Field(1.5, ge=0, description="open_plate_template: "
