@@ -56,6 +56,21 @@ class SurfaceParams(BaseModel):
     fill_holes: bool = Field(
         True, description="Fill enclosed cavities of the label before meshing (a closed "
                           "structure gets one outer surface).")
+    topology_repair: Literal["none", "fill_tunnels"] = Field(
+        "none",
+        description="Repair of a structure whose extracted surface has handles (genus > 0, e.g. "
+                    "thin segmented cartilage with pinholes and diagonal gaps through a "
+                    "one-voxel sheet): 'fill_tunnels' adds to the label mask the smallest "
+                    "plugs (one-voxel membranes where each tunnel is narrowest, found by "
+                    "topology-preserving thinning of the box around it, 6-connected "
+                    "foreground) that make it genus 0, then extracts again; structures of "
+                    "genus 0 are not touched. 'none' keeps the label's topology. The report's "
+                    "`topology` entry gives genus before / after, voxels and volume added.")
+    topology_max_added_fraction: float = Field(
+        0.02, gt=0.0, lt=1.0,
+        description="With topology_repair: plugs are added smallest first while their total "
+                    "volume stays within this fraction of the label's voxel volume; tunnels "
+                    "whose plugs would exceed it are left (and reported).")
     max_volume_change: float = Field(
         0.02, gt=0.0, lt=1.0,
         description="Largest allowed relative change of enclosed volume caused by smoothing "

@@ -440,6 +440,18 @@ def _label_to_surface(label_img, label_value, params, name):
     A, o = _index_to_physical(label_img)
     n_vox = int(np.count_nonzero(sub))
     sub = _clean_mask(sub, p.keep_largest_component, p.fill_holes)
+    surf, info = _extract(sub, off, A, o, step, p, what, n_vox)
+    if p.topology_repair != "none":
+        from kneeprep.geometry.label_topology import repair_label_topology
+
+        surf, info = repair_label_topology(sub, surf, info, label_img.GetSpacing(), p,
+                                           lambda m: _extract(m, off, A, o, step, p, what,
+                                                              n_vox))
+    return surf, info
+
+
+def _extract(sub, off, A, o, step, p, what, n_vox):
+    """Steps 3-9 of the pipeline on the cleaned, cropped mask ``sub``: (TriSurface, info)."""
     v_ref, f_ref = _marching_cubes(sub, off, A, o, 0.0)
     target_volume = mesh_volume(v_ref, f_ref)
     level, change_at_half = 0.5, 0.0

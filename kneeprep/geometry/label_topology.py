@@ -1,0 +1,108 @@
+"""Topology repair of a label mask whose extracted surface has handles (surface stage,
+``SurfaceParams.topology_repair``).
+
+The surface is extracted first; only when it has genus > 0 are the tunnels of the mask
+filled (:func:`kneeprep.geometry.mask_topology.fill_tunnels`, 6-connected foreground /
+26-connected background: the Gaussian presmoothing opens a gap between two voxels that
+share only an edge or a corner, so such a gap is a tunnel of the extracted surface) and the
+surface extracted again.  Plugs are accepted smallest first within a volume budget
+(``topology_max_added_fraction`` of the label's voxels); the rest of the tunnels are kept and
+reported.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["surface_genus_components", "plan_plugs", "repair_label_topology"]
+
+
+def surface_genus_components(faces: np.ndarray) -> tuple[int, int]:
+    """(genus, components) of a closed triangulated surface (m, 3): with chi = V - E + F
+    summed over its c components, genus = (2 c - chi) / 2."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from kneeprep.geometry.surfaces import _unique_edges
+
+    f = np.asarray(faces, np.int64)
+    e = _unique_edges(f)
+    used = np.unique(f)
+    n = int(f.max()) + 1
+    g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    _, lab = connected_components(g, directed=False)
+    c = len(np.unique(lab[used]))
+    chi = len(used) - len(e) + len(f)
+    return int((2 * c - chi) // 2), int(c)
+
+
+def plan_plugs(mask: np.ndarray, spacing, max_added_voxels: float):
+    """Tunnel plugs of ``mask`` (bool (nx, ny, nz), spacing (3,) mm in the same order).
+
+    Returns
+    -------
+    added : (nx, ny, nz) bool, the accepted plug voxels (smallest plugs first, total at most
+        ``max_added_voxels``)
+    sizes_added, sizes_left : lists of plug sizes [voxels] (plugs = 26-connected components of
+        the voxels :func:`fill_tunnels` adds)
+    """
+    from scipy import ndimage
+
+    from kneeprep.geometry.mask_topology import fill_tunnels
+
+    filled = fill_tunnels(mask, spacing, fg26=False)
+    plugs = filled & ~mask
+    lab, n = ndimage.label(plugs, structure=np.ones((3, 3, 3), bool))
+    if n == 0:
+        return np.zeros_like(mask), [], []
+    sizes = np.bincount(lab.ravel())[1:]
+    order = np.argsort(sizes, kind="stable")
+    cum = np.cumsum(sizes[order])
+    ok = order[cum <= max_added_voxels]
+    keep = np.zeros(n + 1, bool)
+    keep[ok + 1] = True
+    left = np.setdiff1d(np.arange(n), ok)
+    return keep[lab], sorted(int(x) for x in sizes[ok]), sorted((int(x) for x in sizes[left]),
+                                                                reverse=True)
+
+
+def repair_label_topology(sub: np.ndarray, surf, info: dict, spacing, params, extract):
+    """Fill the tunnels of the cleaned, cropped mask ``sub`` when ``surf`` has genus > 0.
+
+    Parameters
+    ----------
+    sub : (nx, ny, nz) bool, ITK index order; spacing : (3,) mm in the same order
+    surf, info : the surface extracted from ``sub`` and its diagnostics
+    params : SurfaceParams (``topology_repair``, ``topology_max_added_fraction``)
+    extract : callable mask -> (TriSurface, info), the stage's extraction
+
+    Returns
+    -------
+    (TriSurface, info) with ``info["topology"]``: ``genus_before`` / ``genus_after``,
+    ``components_before`` / ``components_after``, ``tunnel_plugs_found``, ``plugs_added`` (sizes
+    in voxels), ``plugs_left`` (sizes), ``voxels_added``, ``volume_added_mm3``,
+    ``added_fraction`` (of the mask's voxels), ``changed``.
+    """
+    g0, c0 = surface_genus_components(surf.faces)
+    rec = {"method": params.topology_repair, "genus_before": g0, "components_before": c0}
+    if g0 == 0:
+        rec.update(changed=False, genus_after=g0, components_after=c0)
+        info = dict(info, topology=rec)
+        return surf, info
+    nvox = int(np.count_nonzero(sub))
+    added, sz_add, sz_left = plan_plugs(sub, spacing, params.topology_max_added_fraction * nvox)
+    n_add = int(np.count_nonzero(added))
+    rec.update(tunnel_plugs_found=len(sz_add) + len(sz_left), plugs_added=sz_add,
+               plugs_left=sz_left, voxels_added=n_add,
+               volume_added_mm3=float(n_add * np.prod(np.asarray(spacing, float))),
+               added_fraction=n_add / nvox)
+    if n_add == 0:
+        rec.update(changed=False, genus_after=g0, components_after=c0)
+        return surf, dict(info, topology=rec)
+    surf2, info2 = extract(sub | added)
+    g1, c1 = surface_genus_components(surf2.faces)
+    rec.update(genus_after=g1, components_after=c1)
+    if g1 >= g0:  # nothing gained: keep the label's own surface
+        rec.update(changed=False, genus_after=g0, components_after=c0, genus_if_filled=g1)
+        return surf, dict(info, topology=rec)
+    rec["changed"] = True
+    return surf2, dict(info2, topology=rec)
