@@ -178,3 +178,30 @@ def test_surface_topology_repair_leaves_genus_zero_alone():
                                 "components_after": 1}
     np.testing.assert_array_equal(s1.vertices, s0.vertices)
     np.testing.assert_array_equal(s1.faces, s0.faces)
+
+
+def test_plugs_avoid_other_labels():
+    """A 2 x 2 hole through a two-voxel cartilage sheet filled by the bone label below it (the
+    bone pokes through to the joint side): by default the plug caps the hole on the joint side
+    with background voxels; with topology_plugs_avoid_labels off it takes the bone voxels."""
+    lab = np.zeros((30, 26, 14), np.uint8)
+    lab[3:27, 3:23, 2:6] = 2                     # bone
+    lab[5:25, 5:21, 6:8] = 1                     # cartilage sheet on it, two voxels thick
+    lab[14:16, 12:14, 6:8] = 2                   # the bone through the sheet
+    img = _image(lab)
+    out = {}
+    for avoid in (True, False):
+        p = SurfaceParams(topology_repair="fill_tunnels", topology_plugs_avoid_labels=avoid,
+                          topology_max_added_fraction=0.1)
+        surf, info = S._label_to_surface(img, 1, p, "cartilage")
+        t = info["topology"]
+        assert t["changed"] and t["genus_before"] == 1 and t["genus_after"] == 0
+        out[avoid] = t
+    assert out[False]["voxels_added"] == 4 and out[False]["voxels_added_from_other_labels"] == 4
+    assert out[True]["voxels_added_from_other_labels"] == 0
+    # the cap lies on the sheet's joint side (z = 8) over the hole and the sheet around it
+    sub = lab == 1
+    add, _, _ = plan_plugs(sub, SPACING, 1e9, avoid=(lab != 0) & ~sub)
+    assert add.sum() == out[True]["voxels_added"] == 16  # 4 x 4: the hole and its rim
+    assert np.all(np.argwhere(add)[:, 2] == 8)
+    assert T.mask_genus(sub | add, fg26=False) == 0

@@ -35,8 +35,14 @@ def surface_genus_components(faces: np.ndarray) -> tuple[int, int]:
     return int((2 * c - chi) // 2), int(c)
 
 
-def plan_plugs(mask: np.ndarray, spacing, max_added_voxels: float):
+def plan_plugs(mask: np.ndarray, spacing, max_added_voxels: float,
+               avoid: np.ndarray | None = None):
     """Tunnel plugs of ``mask`` (bool (nx, ny, nz), spacing (3,) mm in the same order).
+
+    ``avoid`` (bool, same shape): voxels the plugs should not take (other structures' labels):
+    they are thinned away first, so a plug runs through them only where a tunnel cannot be
+    closed otherwise (e.g. a hole in a cartilage sheet filled by the bone label is capped on
+    the joint side instead of being plugged with bone voxels).
 
     Returns
     -------
@@ -49,7 +55,8 @@ def plan_plugs(mask: np.ndarray, spacing, max_added_voxels: float):
 
     from kneeprep.geometry.mask_topology import fill_tunnels
 
-    filled = fill_tunnels(mask, spacing, fg26=False)
+    filled = fill_tunnels(mask, spacing, fg26=False,
+                          allowed=None if avoid is None else ~np.asarray(avoid, bool))
     plugs = filled & ~mask
     lab, n = ndimage.label(plugs, structure=np.ones((3, 3, 3), bool))
     if n == 0:
@@ -65,7 +72,8 @@ def plan_plugs(mask: np.ndarray, spacing, max_added_voxels: float):
                                                                 reverse=True)
 
 
-def repair_label_topology(sub: np.ndarray, surf, info: dict, spacing, params, extract):
+def repair_label_topology(sub: np.ndarray, surf, info: dict, spacing, params, extract,
+                          others: np.ndarray | None = None):
     """Fill the tunnels of the cleaned, cropped mask ``sub`` when ``surf`` has genus > 0.
 
     Parameters
@@ -74,6 +82,8 @@ def repair_label_topology(sub: np.ndarray, surf, info: dict, spacing, params, ex
     surf, info : the surface extracted from ``sub`` and its diagnostics
     params : SurfaceParams (``topology_repair``, ``topology_max_added_fraction``)
     extract : callable mask -> (TriSurface, info), the stage's extraction
+    others : (nx, ny, nz) bool, voxels of other labels; avoided by the plugs when
+        ``params.topology_plugs_avoid_labels``
 
     Returns
     -------
@@ -89,12 +99,16 @@ def repair_label_topology(sub: np.ndarray, surf, info: dict, spacing, params, ex
         info = dict(info, topology=rec)
         return surf, info
     nvox = int(np.count_nonzero(sub))
-    added, sz_add, sz_left = plan_plugs(sub, spacing, params.topology_max_added_fraction * nvox)
+    avoid = others if params.topology_plugs_avoid_labels else None
+    added, sz_add, sz_left = plan_plugs(sub, spacing, params.topology_max_added_fraction * nvox,
+                                        avoid)
     n_add = int(np.count_nonzero(added))
     rec.update(tunnel_plugs_found=len(sz_add) + len(sz_left), plugs_added=sz_add,
                plugs_left=sz_left, voxels_added=n_add,
                volume_added_mm3=float(n_add * np.prod(np.asarray(spacing, float))),
-               added_fraction=n_add / nvox)
+               added_fraction=n_add / nvox,
+               voxels_added_from_other_labels=0 if others is None else int(
+                   np.count_nonzero(added & others)))
     if n_add == 0:
         rec.update(changed=False, genus_after=g0, components_after=c0)
         return surf, dict(info, topology=rec)

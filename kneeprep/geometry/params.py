@@ -71,6 +71,11 @@ class SurfaceParams(BaseModel):
         description="With topology_repair: plugs are added smallest first while their total "
                     "volume stays within this fraction of the label's voxel volume; tunnels "
                     "whose plugs would exceed it are left (and reported).")
+    topology_plugs_avoid_labels: bool = Field(
+        True,
+        description="With topology_repair: plugs avoid voxels of other labels (thinned away "
+                    "first), so a hole in a cartilage sheet that the bone label fills is capped "
+                    "on the joint side instead of being filled with bone voxels.")
     max_volume_change: float = Field(
         0.02, gt=0.0, lt=1.0,
         description="Largest allowed relative change of enclosed volume caused by smoothing "

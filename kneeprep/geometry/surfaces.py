@@ -444,10 +444,28 @@ def _label_to_surface(label_img, label_value, params, name):
     if p.topology_repair != "none":
         from kneeprep.geometry.label_topology import repair_label_topology
 
-        surf, info = repair_label_topology(sub, surf, info, label_img.GetSpacing(), p,
-                                           lambda m: _extract(m, off, A, o, step, p, what,
-                                                              n_vox))
+        surf, info = repair_label_topology(
+            sub, surf, info, label_img.GetSpacing(), p,
+            lambda m: _extract(m, off, A, o, step, p, what, n_vox),
+            others=_other_labels(label_img, label_value, off, sub.shape))
     return surf, info
+
+
+def _other_labels(label_img, label_value, off, shape) -> np.ndarray:
+    """Boolean (shape, ITK order) crop starting at full-image index ``off`` (may reach past
+    the image, padded with 0): voxels with a label other than 0 and ``label_value``."""
+    import SimpleITK as sitk
+
+    a = sitk.GetArrayViewFromImage(label_img)  # (k, j, i)
+    size = np.array(a.shape[::-1])
+    lo = np.maximum(off, 0)
+    hi = np.minimum(np.asarray(off) + np.asarray(shape), size)
+    out = np.zeros(shape, bool)
+    if np.all(hi > lo):
+        box = a[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]].transpose(2, 1, 0)
+        out[tuple(slice(l - q, h - q) for l, h, q in zip(lo, hi, off))] = (
+            (box != 0) & (box != label_value))
+    return out
 
 
 def _extract(sub, off, A, o, step, p, what, n_vox):
