@@ -194,6 +194,25 @@ surfaces:
     # surface).
     fill_holes: true
 
+    # Repair of a structure whose extracted surface has handles (genus > 0, e.g. thin segmented
+    # cartilage with pinholes and diagonal gaps through a one-voxel sheet): 'fill_tunnels' adds to
+    # the label mask the smallest plugs (one-voxel membranes where each tunnel is narrowest, found
+    # by topology-preserving thinning of the box around it, 6-connected foreground) that make it
+    # genus 0, then extracts again; structures of genus 0 are not touched. 'none' keeps the
+    # label's topology. The report's `topology` entry gives genus before / after, voxels and
+    # volume added.
+    topology_repair: "none"
+
+    # With topology_repair: plugs are added smallest first while their total volume stays within
+    # this fraction of the label's voxel volume; tunnels whose plugs would exceed it are left (and
+    # reported).
+    topology_max_added_fraction: 0.02
+
+    # With topology_repair: plugs avoid voxels of other labels (thinned away first), so a hole in
+    # a cartilage sheet that the bone label fills is capped on the joint side instead of being
+    # filled with bone voxels.
+    topology_plugs_avoid_labels: true
+
     # Largest allowed relative change of enclosed volume caused by smoothing and decimation
     # (measured against the marching-cubes surface of the unsmoothed binary, before the final
     # volume restoration); exceeding it raises MeshError.
