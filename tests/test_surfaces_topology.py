@@ -205,3 +205,27 @@ def test_plugs_avoid_other_labels():
     assert add.sum() == out[True]["voxels_added"] == 16  # 4 x 4: the hole and its rim
     assert np.all(np.argwhere(add)[:, 2] == 8)
     assert T.mask_genus(sub | add, fg26=False) == 0
+
+
+@pytest.mark.slow
+def test_real_knee_medial_tibial_cartilage_repaired():
+    """The shipped pyMSKT label map's medial tibial cartilage has two tunnels (surface genus
+    2); the repair closes them with 5 voxels, and the surface keeps the issue's distance
+    targets against the label's own voxel boundary and its volume within 0.1 %."""
+    import SimpleITK as sitk
+    from pathlib import Path
+
+    img = sitk.ReadImage(str(Path(__file__).parent / "data" / "surfaces"
+                             / "SAG_3D_DESS_RIGHT_bones_cart_men_fib-label.nrrd"))
+    s0 = S.label_to_surface(img, 2, SurfaceParams())
+    assert surface_genus_components(s0.faces) == (2, 1)
+    surf, info = S._label_to_surface(img, 2, SurfaceParams(topology_repair="fill_tunnels"),
+                                     "medial_tibial_cartilage")
+    t = info["topology"]
+    assert t["changed"] and (t["genus_before"], t["genus_after"]) == (2, 0)
+    assert surface_genus_components(surf.faces) == (0, 1)
+    assert info["n_voxels_meshed"] == info["n_voxels"] + t["voxels_added"]
+    assert t["volume_added_mm3"] == pytest.approx(t["voxels_added"] * np.prod(img.GetSpacing()))
+    rep = S.surface_report(surf, img, 2)
+    assert rep["distance_mean_mm"] <= 0.25 and rep["distance_p95_mm"] <= 1.0
+    assert abs(rep["relative_volume_change"]) < 0.001
