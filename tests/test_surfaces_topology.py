@@ -160,7 +160,8 @@ def test_surface_topology_repair_sheet():
     assert rep["relative_volume_change"] == pytest.approx(5 / nvox, abs=0.01)
     # a budget below one plug leaves every tunnel (reported), surface unchanged
     p = SurfaceParams(topology_repair="fill_tunnels", topology_max_added_fraction=0.5 / nvox)
-    surf2, info2 = S._label_to_surface(img, 1, p, "sheet")
+    with pytest.warns(RuntimeWarning, match="'sheet'.*genus 4 kept"):
+        surf2, info2 = S._label_to_surface(img, 1, p, "sheet")
     assert not info2["topology"]["changed"] and info2["topology"]["plugs_left"] == [2, 1, 1, 1]
     np.testing.assert_array_equal(surf2.vertices, surf0.vertices)
 
@@ -229,3 +230,16 @@ def test_real_knee_medial_tibial_cartilage_repaired():
     rep = S.surface_report(surf, img, 2)
     assert rep["distance_mean_mm"] <= 0.25 and rep["distance_p95_mm"] <= 1.0
     assert abs(rep["relative_volume_change"]) < 0.001
+
+
+def test_surface_topology_repair_partial_budget_warns():
+    """A budget of 3.5 voxels takes the three pinholes' plugs and leaves the slit's (2 voxels):
+    genus 4 -> 1, with a warning naming the structure and the plug left."""
+    img = _image(_thin_sheet())
+    nvox = 40 * 30 - 5
+    p = SurfaceParams(topology_repair="fill_tunnels", topology_max_added_fraction=3.5 / nvox)
+    with pytest.warns(RuntimeWarning, match="'sheet'.*genus 4 -> 1: 1 tunnel plug"):
+        surf, info = S._label_to_surface(img, 1, p, "sheet")
+    t = info["topology"]
+    assert t["changed"] and t["plugs_added"] == [1, 1, 1] and t["plugs_left"] == [2]
+    assert surface_genus_components(surf.faces) == (1, 1) and t["genus_after"] == 1

@@ -73,7 +73,7 @@ def plan_plugs(mask: np.ndarray, spacing, max_added_voxels: float,
 
 
 def repair_label_topology(sub: np.ndarray, surf, info: dict, spacing, params, extract,
-                          others: np.ndarray | None = None):
+                          others: np.ndarray | None = None, what: str = "label"):
     """Fill the tunnels of the cleaned, cropped mask ``sub`` when ``surf`` has genus > 0.
 
     Parameters
@@ -84,6 +84,7 @@ def repair_label_topology(sub: np.ndarray, surf, info: dict, spacing, params, ex
     extract : callable mask -> (TriSurface, info), the stage's extraction
     others : (nx, ny, nz) bool, voxels of other labels; avoided by the plugs when
         ``params.topology_plugs_avoid_labels``
+    what : the structure's name in the RuntimeWarning given when handles are left
 
     Returns
     -------
@@ -110,7 +111,12 @@ def repair_label_topology(sub: np.ndarray, surf, info: dict, spacing, params, ex
                voxels_added_from_other_labels=0 if others is None else int(
                    np.count_nonzero(added & others)))
     if n_add == 0:
-        rec.update(changed=False, genus_after=g0, components_after=c0)
+        rec.update(changed=False, genus_after=g0, components_after=c0,
+                   warning=f"genus {g0} kept: every tunnel plug exceeds "
+                           f"topology_max_added_fraction {params.topology_max_added_fraction}")
+        import warnings
+
+        warnings.warn(f"{what}: {rec['warning']}", RuntimeWarning, stacklevel=4)
         return surf, dict(info, topology=rec)
     surf2, info2 = extract(sub | added)
     g1, c1 = surface_genus_components(surf2.faces)
@@ -119,4 +125,12 @@ def repair_label_topology(sub: np.ndarray, surf, info: dict, spacing, params, ex
         rec.update(changed=False, genus_after=g0, components_after=c0, genus_if_filled=g1)
         return surf, dict(info, topology=rec)
     rec["changed"] = True
+    if g1 > 0:
+        import warnings
+
+        rec["warning"] = (f"genus {g0} -> {g1}: {len(sz_left)} tunnel plug(s) of "
+                          f"{sum(sz_left)} voxels exceed topology_max_added_fraction "
+                          f"{params.topology_max_added_fraction}" if sz_left else
+                          f"genus {g0} -> {g1}: handles left that no plug closes")
+        warnings.warn(f"{what}: {rec['warning']}", RuntimeWarning, stacklevel=4)
     return surf2, dict(info2, topology=rec)

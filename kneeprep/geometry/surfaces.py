@@ -447,7 +447,7 @@ def _label_to_surface(label_img, label_value, params, name):
         surf, info = repair_label_topology(
             sub, surf, info, label_img.GetSpacing(), p,
             lambda m: _extract(m, off, A, o, step, p, what, n_vox),
-            others=_other_labels(label_img, label_value, off, sub.shape))
+            others=_other_labels(label_img, label_value, off, sub.shape), what=what)
     return surf, info
 
 
