@@ -243,3 +243,14 @@ def test_surface_topology_repair_partial_budget_warns():
     t = info["topology"]
     assert t["changed"] and t["plugs_added"] == [1, 1, 1] and t["plugs_left"] == [2]
     assert surface_genus_components(surf.faces) == (1, 1) and t["genus_after"] == 1
+
+
+def test_plan_plugs_keeps_pieces_apart():
+    """Two separate rings: each gets its own 4 x 4 membrane and nothing joins them."""
+    a = _ring(12, 4, 3)
+    two = np.concatenate([a, np.zeros((3,) + a.shape[1:], bool), a], axis=0)
+    add, sa, sl = plan_plugs(two, SPACING, 1e9)
+    assert sa == [16, 16] and sl == []
+    from scipy import ndimage
+
+    assert ndimage.label(two | add, structure=np.ones((3, 3, 3)))[1] == 2

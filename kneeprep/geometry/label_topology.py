@@ -55,9 +55,17 @@ def plan_plugs(mask: np.ndarray, spacing, max_added_voxels: float,
 
     from kneeprep.geometry.mask_topology import fill_tunnels
 
-    filled = fill_tunnels(mask, spacing, fg26=False,
-                          allowed=None if avoid is None else ~np.asarray(avoid, bool))
-    plugs = filled & ~mask
+    # each 26-connected piece on its own box: thinning the box around several pieces would
+    # join them (the result is one component)
+    comp, ncomp = ndimage.label(mask, structure=np.ones((3, 3, 3), bool))
+    plugs = np.zeros_like(mask)
+    for c, sl in enumerate(ndimage.find_objects(comp), start=1):
+        box = tuple(slice(max(0, q.start - 2), min(n, q.stop + 2))
+                    for q, n in zip(sl, mask.shape))
+        piece = comp[box] == c
+        allowed = None if avoid is None else ~np.asarray(avoid, bool)[box]
+        filled = fill_tunnels(piece, spacing, fg26=False, allowed=allowed)
+        plugs[box] |= filled & ~mask[box]
     lab, n = ndimage.label(plugs, structure=np.ones((3, 3, 3), bool))
     if n == 0:
         return np.zeros_like(mask), [], []
