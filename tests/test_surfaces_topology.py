@@ -254,3 +254,23 @@ def test_plan_plugs_keeps_pieces_apart():
     from scipy import ndimage
 
     assert ndimage.label(two | add, structure=np.ones((3, 3, 3)))[1] == 2
+
+
+@pytest.mark.parametrize("hole", [4, 12])
+def test_fill_tunnels_band_start_matches_box(hole):
+    """Starting the thinning from the 4 mm band around the mask (a ball when the hole is
+    narrower than 8 mm) or from the whole box (the band is a solid torus around a 12 mm hole:
+    fallback) gives the same membrane."""
+    ring = _ring(hole + 10, hole, 3)
+    a = T.fill_tunnels(ring, (1.0, 1.0, 1.0), fg26=False, band_mm=4.0)
+    b = T.fill_tunnels(ring, (1.0, 1.0, 1.0), fg26=False, band_mm=None)
+    np.testing.assert_array_equal(a, b)
+    assert (a & ~ring).sum() == hole * hole and T.mask_genus(a, fg26=False) == 0
+    band = np.pad(ring, 1)
+    from scipy import ndimage
+
+    band = ndimage.distance_transform_edt(~band) <= 4.0
+    band[[0, -1]] = False
+    band[:, [0, -1]] = False
+    band[:, :, [0, -1]] = False
+    assert T._is_ball(band, False) == (hole < 8)
