@@ -436,6 +436,12 @@ mesh:
   # = at rim_thickness.
   open_plate_trim_factor: 0.0
 
+  # CLOSED plate targets: the articular and / or deep face cut out of the target by its face
+  # labels is laid out again like an open sheet (kneeprep.geometry.closed_relax, with the
+  # open_plate_* options) instead of sliding; 'off' (measured, no target gained: docs/meshing.md,
+  # session 6 closed patellar cartilage).
+  closed_plate_relax: "off"
+
   # Quality target: min scaled Jacobian.
   min_scaled_jacobian: 0.3
 

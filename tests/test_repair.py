@@ -246,3 +246,30 @@ def test_strict_counts_the_small_tunnels_left_on_purpose():
         close_plate_tunnels(v, f, min_area=2.0, strict=True)
     rep = close_plate_tunnels(v, f, min_area=2.0, strict=False)
     assert rep.info["tunnels_closed"] == 1 and rep.info["genus_after"] == 2
+
+
+def test_volume_split_of_a_plugged_box():
+    """volume_split on exactly known solids in a generic frame: original = a 30 x 20 x 3 mm
+    box with a cylindrical tunnel (r 3 mm) through its thickness, repaired = the box, 'mesh' =
+    the box with a 2 mm strip cut off one end: plug = pi r^2 3, all of it in the mesh; the
+    mesh misses the strip (2 x 20 x 3 mm^3), all of it in the 3 mm rim band; nothing extra."""
+    from kneeprep.geometry.morph import Surface
+    from kneeprep.geometry.repair import TunnelRepair, volume_split
+    R, t = _rotation(), (5.0, -3.0, 12.0)
+    box = m3.Manifold.cube((30.0, 20.0, 3.0), center=True)
+    cyl = m3.Manifold.cylinder(10.0, 3.0, 3.0, 128, center=True)
+    ov, of = _arrays(box - cyl.translate((4.0, 1.0, 0.0)), R, t)
+    bv, bf = _arrays(box, R, t)
+    mv, mf = _arrays(m3.Manifold.cube((28.0, 20.0, 3.0), center=True).translate((1.0, 0, 0)), R, t)
+    rep = TunnelRepair(bv, bf, {}, original=Surface(ov, of))
+    s = volume_split(mv, mf, rep, voxel=0.1, rim_band=3.0)
+    plug = np.pi * 9.0 * 3.0 * (128 / (2 * np.pi)) * np.sin(2 * np.pi / 128)  # 128-gon
+    assert s["plug"] == pytest.approx(plug, rel=0.03)
+    assert s["plug_in_mesh"] == pytest.approx(s["plug"], abs=0.5)
+    assert s["missed_plug"] < 0.5
+    assert s["repaired"] == pytest.approx(1800.0, rel=0.01)
+    assert s["missed"] == pytest.approx(120.0, rel=0.03)
+    assert s["missed_rim"] == pytest.approx(s["missed"], abs=0.5)
+    assert s["extra"] < 0.5
+    with pytest.raises(ValueError):
+        volume_split(mv, mf, rep, voxel=0.0)

@@ -206,6 +206,11 @@ class MeshParams(BaseModel):
                                           "spacing / max_aspect_ratio (k = this factor) when that "
                                           "is below rim_thickness (less volume left out); 0 = "
                                           "at rim_thickness.")
+    closed_plate_relax: Literal["off", "articular", "deep", "both"] = Field(
+        "off", description="CLOSED plate targets: the articular and / or deep face cut out of the "
+        "target by its face labels is laid out again like an open sheet (kneeprep.geometry."
+        "closed_relax, with the open_plate_* options) instead of sliding; 'off' (measured, no "
+        "target gained: docs/meshing.md, session 6 closed patellar cartilage).")
     min_scaled_jacobian: float = Field(0.3, description="Quality target: min scaled Jacobian.")
     scaled_jacobian_p1: float = Field(0.5, description="Quality target: scaled Jacobian of 99 % "
                                       "of the elements.")

@@ -1590,7 +1590,13 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                                         n_metric=p.open_plate_metric,
                                         trim_factor=p.open_plate_trim_factor,
                                         max_aspect_ratio=p.max_aspect_ratio)
-                        if p.open_plate_relax else None)
+                        if p.open_plate_relax else None,
+                        closed_relax=dict(faces=p.closed_plate_relax, neck=p.rim_neck,
+                                          sigma=p.rim_sigma, n_even=p.rim_even,
+                                          rim_cell=p.open_plate_rim_cell,
+                                          n_metric=p.open_plate_metric,
+                                          fold_tilt=CLOSED_RELAX_FOLD_TILT)
+                        if p.closed_plate_relax != "off" and t.kind == "plate" else None)
         X = cf.fit(X, n_smooth=p.smooth_iterations, sheet_map=p.sheet_placement == "disk_map" or (
             p.sheet_placement == "auto" and t.kind == "sheet"))
         proj = cf.projector()
@@ -1755,6 +1761,8 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                   rim_line=cf.rim_report(X) if method == "columns" else None,
                   open_plate_relax=getattr(cf, "relax_info", None) if method == "columns"
                   else None,
+                  closed_plate_relax=getattr(cf, "closed_relax_info", None)
+                  if method == "columns" else None,
                   meniscus_horn=horn_info,
                   meniscus_rim={k: v for k, v in rim_cut.items() if k in (
                       "h_rim_mm", "stations_moved", "stations_guarded_back")}
@@ -1800,6 +1808,11 @@ def _morphed_axes(t: HexTemplate, X: np.ndarray) -> np.ndarray:
 #: 0.076 (4 x: fewer holes capped, less gain; unlimited: the caps over 16-42 mm holes put the
 #: mean distance over 0.1 mm).  Not for the femoral sheet (1st percentile 0.041 -> 0.027).
 HOLE_PERIMETER_H = 8.0
+#: closed_plate_relax: largest tilt [deg] of a face of the cut-out articular / deep part (1.5 mm
+#: or more inside its rim) from the part's mean normal for which it is laid out as a height
+#: field (the open plates use 85; the label-map patellar parts have stair-step faces turned
+#: over, 167-176 deg, so 85 refuses every one of them)
+CLOSED_RELAX_FOLD_TILT = 85.0
 PIN_CORNERS = True
 #: Open sheets: a column whose top node has no bone under it ends on the sheet's own deep
 #: surface (sheet_deep_points: the sheet moved down its vertex normals by the thickness
@@ -2012,7 +2025,8 @@ class _ColumnFit:
     def __init__(self, t: HexTemplate, topo: _Topo, tgt: Surface, face_lab, bone, open_sheet,
                  rim_thickness: float = 0.0, hole_perimeter: float = 0.0,
                  sheet_deep_all: bool = False, rim_follow: dict | None = None,
-                 open_relax: dict | None = None):  # noqa: C901
+                 open_relax: dict | None = None,
+                 closed_relax: dict | None = None):  # noqa: C901
         self.t = t; self.topo = topo
         self.sheet_deep_all = sheet_deep_all  # open sheets: every column on the sheet's deep surface
         self.rim_loops = {}; self.rim_edges = {}; self.rim_info = None
@@ -2139,6 +2153,9 @@ class _ColumnFit:
                     else:
                         self.rim_info = dict(skipped=f"{n_open} hole(s) of the articular / deep "
                                                      f"faces are followed (not capped)")
+                if closed_relax is not None:  # kneeprep.geometry.closed_relax (option, off)
+                    from kneeprep.geometry.closed_relax import setup_closed_plate
+                    setup_closed_plate(self, tq, pos, closed_relax, closed_relax["faces"])
 
     def _rim_follow(self, tgt, tq, pos, opts):
         """Clean rim curves of a closed plate (kneeprep.geometry.rimline) become the rim
@@ -2244,9 +2261,14 @@ class _ColumnFit:
         B0 = self.bot_surf.closest(P)[0]
         self.uncovered = np.zeros(len(T), bool)
         if self.bot_rim is not None:
-            Bp = self._slide(B0, self.bot_surf, self.bot_rim.closest, max(5, n_smooth // 2), omega,
-                             loop=self.rim_loops.get("bottom"),
-                             n_even=getattr(self, "rim_n_even_bottom", 0))
+            Bp = None
+            if getattr(self, "relax_bottom", None) is not None:  # closed plate: deep re-layout
+                from kneeprep.geometry.closed_relax import place_closed_deep
+                Bp = place_closed_deep(self, B0)
+            if Bp is None:
+                Bp = self._slide(B0, self.bot_surf, self.bot_rim.closest, max(5, n_smooth // 2),
+                                 omega, loop=self.rim_loops.get("bottom"),
+                                 n_even=getattr(self, "rim_n_even_bottom", 0))
         else:  # bone under an open sheet: every column drops onto the bone where there is bone
             Bp = self._deep_open(X, P)
         X[B] = Bp

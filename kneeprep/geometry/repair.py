@@ -533,7 +533,9 @@ def against_original(X, bquads, rep: TunnelRepair, repaired, vol_mesh: float, pa
         (samples whose closest repaired-target point is on the original surface, i.e. not on
         a plug), ``original_to_mesh`` (original vertices to the mesh boundary), each
         {mean, p99, max} mm; ``fraction_samples_on_plugs``; ``volume_error_original``;
-        ``checks_against_original`` (mean / max distance on the real samples, volume).
+        ``checks_against_original`` (mean / max distance on the real samples, volume);
+        ``volume_split_mm3`` (:func:`volume_split`: the plug volume the mesh holds, the
+        volume it misses / adds in the rim band and in all).
     """
     from kneeprep.geometry.morph import Surface, _quad_samples, _quads_to_tris
     s = _quad_samples(X, bquads)
@@ -553,4 +555,76 @@ def against_original(X, bquads, rep: TunnelRepair, repaired, vol_mesh: float, pa
         mean_distance=bool(dr is not None and dr["mean"] <= params.max_mean_distance),
         max_distance=bool(dr is not None and dr["max"] <= params.max_max_distance),
         volume=bool(abs(out["volume_error_original"]) <= params.max_volume_error))
+    # where the volume differs: plugs held by the mesh or not, rim band, elsewhere
+    out["volume_split_mm3"] = volume_split(V, F, rep)
     return out
+
+
+def _inside_grid(Y, f, o, h, n):
+    """(n0, n1, n2) bool: grid points o + h (i, j, k) inside the closed surface (Y, f) (frame of
+    the grid), by the parity of exact column hits below each point."""
+    flips = np.zeros(n, np.uint8)
+    count = np.zeros(n[:2], np.int64)
+    zlo = np.full(n[:2], np.inf); zhi = np.full(n[:2], -np.inf)
+    _column_hits(np.ascontiguousarray(Y, float), np.ascontiguousarray(f, np.int64), o[0], o[1],
+                 o[2], h, int(n[0]), int(n[1]), int(n[2]), flips, count, zlo, zhi)
+    return np.bitwise_xor.accumulate(flips, axis=2).astype(bool)
+
+
+def volume_split(mesh_v: np.ndarray, mesh_f: np.ndarray, rep: TunnelRepair, voxel: float = 0.2,
+                 rim_band: float = 3.0) -> dict:
+    """Where the volume of a mesh made on a repaired target differs from that target: in the
+    plugs, near the plate's rim, or elsewhere.
+
+    The original, the repaired target and the mesh's boundary (closed triangle surface) are
+    sampled on one grid in the original's principal frame (``voxel`` mm, inside = parity of
+    exact column hits), so every figure is a voxel count x voxel^3 (error of the order of
+    area x voxel / 2 for each surface).
+
+    Parameters
+    ----------
+    mesh_v : (n, 3) float
+        Vertices of the mesh's closed boundary surface (mm, target frame).
+    mesh_f : (m, 3) int
+        Its triangles (e.g. the boundary quads split in two).
+    rep : TunnelRepair
+        With ``original`` (Surface) set (:func:`repair_plate_target`); ``rep.vertices`` /
+        ``rep.faces`` the repaired target.
+    voxel : float
+        Grid spacing [mm].
+    rim_band : float
+        Columns within this distance [mm] (in the plate's plane) of the repaired target's
+        footprint outline count as the rim band.
+
+    Returns
+    -------
+    dict
+        mm^3: ``plug`` (repaired minus original), ``plug_in_mesh``, ``missed`` (repaired, not
+        in the mesh), ``extra`` (mesh, not in the repaired target), ``missed_rim`` /
+        ``extra_rim`` (the same within the rim band), ``missed_plug`` (plug not in the mesh);
+        ``repaired`` and ``mesh`` volumes; ``voxel_mm``, ``rim_band_mm``.
+    """
+    from scipy import ndimage as ndi
+    h = float(voxel)
+    if h <= 0 or rim_band < 0:
+        raise ValueError(f"volume_split: voxel must be > 0 and rim_band >= 0, got {voxel}, "
+                         f"{rim_band}")
+    ov, of = rep.original.v, rep.original.f
+    c, R = _principal_frame(ov, of)
+    Ys = [(np.asarray(a, float) - c) @ R for a in (ov, rep.vertices, mesh_v)]
+    lo = np.min([y.min(0) for y in Ys], axis=0) - 2 * h
+    hi = np.max([y.max(0) for y in Ys], axis=0) + 2 * h
+    n = np.ceil((hi - lo) / h).astype(np.int64) + 1
+    o = lo + h * np.array([1e-3 * np.pi, 1e-3 * np.e, 1e-3 * np.sqrt(2)])
+    I0, I1, IM = (_inside_grid(y, ff, o, h, n)
+                  for y, ff in zip(Ys, (of, rep.faces, mesh_f)))
+    dv = h ** 3
+    foot = I1.any(2)
+    rim = (ndi.distance_transform_edt(foot) * h <= rim_band)[:, :, None]
+    plug = I1 & ~I0
+    miss, extra = I1 & ~IM, IM & ~I1
+    vol = lambda a: float(a.sum() * dv)  # noqa: E731
+    return dict(repaired=vol(I1), mesh=vol(IM), plug=vol(plug), plug_in_mesh=vol(plug & IM),
+                missed_plug=vol(plug & ~IM), missed=vol(miss), extra=vol(extra),
+                missed_rim=vol(miss & rim), extra_rim=vol(extra & rim), voxel_mm=h,
+                rim_band_mm=float(rim_band))
