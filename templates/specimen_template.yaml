@@ -379,6 +379,10 @@ mesh:
   # How far [mm] a tunnel's plug reaches past its edge into the full-thickness plate.
   tunnel_margin: 1.0
 
+  # close_tunnels: also fill the bays of the plate's outline (cracks, notches running in from the
+  # rim) narrower than this [mm], plugged like the tunnels (kneeprep.geometry.repair); 0 = none.
+  tunnel_bay_width: 0.0
+
   # Closed plate targets: the articular rim nodes are placed on a clean rim curve (the
   # articular/side boundary's longest closed walk, necks narrower than rim_neck cut, zigzag
   # smoothed over rim_sigma) by an order-keeping arc-length correspondence

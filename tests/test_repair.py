@@ -273,3 +273,30 @@ def test_volume_split_of_a_plugged_box():
     assert s["extra"] < 0.5
     with pytest.raises(ValueError):
         volume_split(mv, mf, rep, voxel=0.0)
+
+
+def test_bay_of_the_outline_is_filled():
+    """bay_width: a 30 x 20 x 3 mm plate (generic frame, genus 0) with a notch 3 mm wide and
+    6 mm deep cut in from one long edge is repaired with bay_width 5 mm: one bay of footprint
+    ~18 mm^2 filled, the volume added between 0.8 and 1 x the notch's 54 mm^3 (the plug keeps
+    its inset and dives where it meets the notch's walls, but stands full height at the
+    mouth), genus 0, the original vertices away from the notch kept; a narrower bay_width
+    (2 mm) leaves the target alone (None), as does bay_width 0."""
+    from kneeprep.geometry.morph import Surface
+    R, t = _rotation(), (5.0, -3.0, 12.0)
+    plate = m3.Manifold.cube((30.0, 20.0, 3.0), center=True)
+    notch = m3.Manifold.cube((3.0, 6.0, 10.0), center=True).translate((2.0, -7.0, 0.0))
+    v, f = _arrays(plate - notch, R, t)
+    assert surface_genus(v, f) == 0
+    assert close_plate_tunnels(v, f, voxel=0.2) is None
+    assert close_plate_tunnels(v, f, voxel=0.2, bay_width=2.0) is None
+    rep = close_plate_tunnels(v, f, voxel=0.2, bay_width=5.0)
+    i = rep.info
+    assert i["bays_closed"] == 1 and i["tunnels_closed"] == 0 and i["genus_after"] == 0
+    assert i["bay_area_mm2"][0] == pytest.approx(18.0, rel=0.1)
+    assert 0.8 * 54.0 < i["volume_added_mm3"] < 54.0
+    # original vertices farther than 3 mm from the notch are on the repaired surface
+    nc = np.array([2.0, -7.0, 0.0]) @ R.T + t
+    far = np.linalg.norm(v - nc, axis=1) > 3.0 + 5.0
+    d = Surface(rep.vertices, rep.faces).closest(v[far], exact=True)[1]
+    assert d.max() < 1e-9

@@ -160,6 +160,10 @@ class MeshParams(BaseModel):
                                    "plate target for the fit).")
     tunnel_margin: float = Field(1.0, ge=0, description="How far [mm] a tunnel's plug reaches "
                                  "past its edge into the full-thickness plate.")
+    tunnel_bay_width: float = Field(0.0, ge=0, description="close_tunnels: also fill the bays "
+                                    "of the plate's outline (cracks, notches running in from "
+                                    "the rim) narrower than this [mm], plugged like the tunnels "
+                                    "(kneeprep.geometry.repair); 0 = none.")
     rim_follow: Literal["auto", "always", "never"] = Field(
         "auto", description="Closed plate targets: the articular rim nodes are placed on a clean "
         "rim curve (the articular/side boundary's longest closed walk, necks narrower than "

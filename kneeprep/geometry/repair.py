@@ -196,7 +196,7 @@ def close_plate_tunnels(vertices: np.ndarray, faces: np.ndarray, voxel: float = 
                         margin: float = 1.0, name: str = "target",
                         max_faces: int | None = None, method: str = "union",
                         inset: float = 0.05, strict: bool = True,
-                        min_area: float = 0.0) -> TunnelRepair | None:
+                        min_area: float = 0.0, bay_width: float = 0.0) -> TunnelRepair | None:
     """Close the tunnels through a closed plate-like surface (see the module docstring).
 
     Parameters
@@ -226,6 +226,16 @@ def close_plate_tunnels(vertices: np.ndarray, faces: np.ndarray, voxel: float = 
     min_area : float
         Tunnels whose footprint (cross-section along the thickness axis) is smaller than this
         [mm^2] are left open.
+    bay_width : float
+        Also fill the footprint's bays narrower than this [mm] (0 = none): the parts added by
+        a 2-D morphological closing of the footprint with a disk of this diameter whose area
+        is at least ``max(min_area, voxel^2)`` and that reach at least ``min(bay_width / 4, 1)`` mm from
+        their own edge (not the slivers a closing adds along any concave outline) are plugged
+        like tunnels (plate heights extended over them; the plug does not dive where it
+        meets no plate, so its wall at the bay's mouth is full height).  A label map's crack
+        or notch running into the plate from its rim (the pyMSKT / sample patellar cartilage:
+        a 3-4 mm wide inferior notch) is thereby filled; a genus-0 target with such a bay is
+        repaired too.
     strict : bool
         Raise MeshError when more handles are left after the repair than the tunnels left on
         purpose (under ``min_area``); else they are returned in ``info["genus_after"]`` (with
@@ -248,7 +258,7 @@ def close_plate_tunnels(vertices: np.ndarray, faces: np.ndarray, voxel: float = 
         g0 = surface_genus(v, f)
     except MeshError as e:
         raise MeshError(f"{name}: cannot repair the target's topology: {e}") from e
-    if g0 == 0:
+    if g0 == 0 and bay_width <= 0:
         return None
     h = float(voxel)
     c, R = _principal_frame(v, f)
@@ -278,9 +288,14 @@ def close_plate_tunnels(vertices: np.ndarray, faces: np.ndarray, voxel: float = 
     n_holes = len(big)
     hole_area = [float(a) for a in area_all[big - 1]]
     small_area = [float(a) for a in area_all[area_all < min_area]]
+    bays, bay_area = _footprint_bays(filled, h, bay_width, min_area)
+    n_bays = len(bay_area)
+    if n_bays:
+        holes = holes | bays
+        filled = filled | bays
     r = max(1, int(round(margin / h)))
     disk = np.add.outer(np.arange(-r, r + 1) ** 2, np.arange(-r, r + 1) ** 2) <= r * r
-    U = ndi.binary_dilation(holes, disk) & filled if n_holes else np.zeros_like(foot)
+    U = ndi.binary_dilation(holes, disk) & filled if n_holes + n_bays else np.zeros_like(foot)
     K = foot & ~U
     zt = _harmonic_fill(K, np.where(foot, zhi, 0.0), U)
     zb = _harmonic_fill(K, np.where(foot, zlo, 0.0), U)
@@ -288,10 +303,13 @@ def close_plate_tunnels(vertices: np.ndarray, faces: np.ndarray, voxel: float = 
         raise MeshError(f"{name}: cannot repair the target's topology: a tunnel has no "
                         f"full-thickness plate around it")
     nf_mc = 0
-    if n_holes == 0:  # no tunnel through the thickness: nothing to plug
+    if n_holes + n_bays == 0:  # no tunnel through the thickness: nothing to plug
+        if g0 == 0:
+            return None
         Yn, mf = Y, f
     elif method == "union":
-        Yn, mf = _union_plugs(Y, f, U, zt, zb, o, h, n, inset, margin)
+        Yn, mf = _union_plugs(Y, f, U, zt, zb, o, h, n, inset, margin,
+                              plate=K if n_bays else None)
     elif method == "resample":
         Yn, mf = _resample_union(Y, f, inside, U, zt, zb, o, h, n, margin)
         nf_mc = len(mf)
@@ -323,6 +341,7 @@ def close_plate_tunnels(vertices: np.ndarray, faces: np.ndarray, voxel: float = 
     vol0, vol1 = _signed_volume(v, f), _signed_volume(Xn, mf)
     info = dict(genus_before=int(g0), genus_after=int(g1), tunnels_closed=int(n_holes),
                 tunnel_footprint_area_mm2=hole_area, tunnels_left_footprint_mm2=small_area,
+                bays_closed=int(n_bays), bay_area_mm2=bay_area, bay_width_mm=float(bay_width),
                 min_area_mm2=float(min_area), voxel_mm=h, margin_mm=float(margin),
                 volume_before_mm3=vol0, volume_after_mm3=vol1,
                 volume_added_mm3=vol1 - vol0, volume_added_fraction=vol1 / vol0 - 1,
@@ -332,14 +351,40 @@ def close_plate_tunnels(vertices: np.ndarray, faces: np.ndarray, voxel: float = 
     return TunnelRepair(Xn, mf, info)
 
 
-def _plug_sdf(U, zt, zb, o, h, n, inset, margin):
+def _footprint_bays(filled, h, bay_width, min_area):
+    """(mask, areas mm^2) of the bays of a footprint (holes already filled) narrower than
+    bay_width: components of its 2-D closing by a disk of that diameter, minus the footprint,
+    with an area >= max(min_area, h^2) and reaching >= min(bay_width / 4, 1 mm) from their
+    own edge."""
+    from scipy import ndimage as ndi
+    if bay_width <= 0:
+        return np.zeros_like(filled), []
+    rb = max(1, int(round(0.5 * bay_width / h)))
+    dk = np.add.outer(np.arange(-rb, rb + 1) ** 2, np.arange(-rb, rb + 1) ** 2) <= rb * rb
+    pad = rb + 1
+    closed = ndi.binary_closing(np.pad(filled, pad), dk)[pad:-pad, pad:-pad] & ~filled
+    lab, nb = ndi.label(closed)
+    keep = np.zeros_like(filled); areas = []
+    depth = ndi.distance_transform_edt(closed) * h
+    for k, sl in enumerate(ndi.find_objects(lab), start=1):
+        comp = lab[sl] == k
+        a = float(comp.sum() * h * h)
+        if a >= max(min_area, h * h) and depth[sl][comp].max() >= min(0.25 * bay_width, 1.0):
+            keep[sl] |= comp; areas.append(a)
+    return keep, areas
+
+
+def _plug_sdf(U, zt, zb, o, h, n, inset, margin, plate=None):
     """Signed distance (approximate off the top / bottom: vertical and lateral distances) of
     the plugs over the grid columns U, between zb + e and zt - e: e = inset over the tunnel,
     growing to inset + 0.3 x the thickness at U's edge (over its outer margin / 2), so the
-    plug's edge stays buried in the plate and only its middle fills the tunnel."""
+    plug's edge stays buried in the plate and only its middle fills the tunnel.  ``plate``
+    (bool grid, optional): the dive is measured from the plate's columns only, so a plug
+    that reaches past the plate (a bay's mouth) keeps its full height there."""
     from scipy import ndimage as ndi
     zk = o[2] + h * np.arange(n[2])
-    din = ndi.distance_transform_edt(U) * h
+    din = (ndi.distance_transform_edt(U) if plate is None else
+           np.where(U, ndi.distance_transform_edt(~plate), 0.0)) * h
     lat = np.where(U, -din, ndi.distance_transform_edt(~U) * h)
     rho = np.clip(din / max(PLUG_DIVE * margin, h), 0.0, 1.0)
     e = inset + 0.3 * np.where(U, zt - zb, 0.0) * (1.0 - rho)
@@ -357,7 +402,7 @@ def _marching(sdf, o, h):
     return mv, mf
 
 
-def _union_plugs(Y, f, U, zt, zb, o, h, n, inset, margin):
+def _union_plugs(Y, f, U, zt, zb, o, h, n, inset, margin, plate=None):
     """Original surface united with the plugs by manifold3d's exact boolean (float64)."""
     tri_area = float(np.median(0.5 * np.linalg.norm(np.cross(Y[f[:, 1]] - Y[f[:, 0]],
                                                              Y[f[:, 2]] - Y[f[:, 0]]), axis=1)))
@@ -374,7 +419,7 @@ def _union_plugs(Y, f, U, zt, zb, o, h, n, inset, margin):
         Uk = np.zeros_like(U); Uk[sl] = (lab == k)[sl]
         sub = _plug_sdf(Uk[sl], zt[sl], zb[sl], o + h * np.array([sl[0].start, sl[1].start, 0]),
                         h, (sl[0].stop - sl[0].start, sl[1].stop - sl[1].start, n[2]), inset,
-                        margin)
+                        margin, plate=None if plate is None else plate[sl])
         sub = np.pad(sub, 1, constant_values=h)
         pv, pf = _marching(sub, o + h * np.array([sl[0].start - 1, sl[1].start - 1, -1]), h)
         # as coarse as the original's triangles: the morph's alignment and registration sample
@@ -472,7 +517,8 @@ def repair_plate_target(tgt, name: str, params, warnings: list):
         rep = close_plate_tunnels(tgt.v, tgt.f, voxel=params.tunnel_voxel,
                                   margin=params.tunnel_margin, name=name,
                                   strict=params.tunnel_strict,
-                                  min_area=params.tunnel_min_area)
+                                  min_area=params.tunnel_min_area,
+                                  bay_width=params.tunnel_bay_width)
     except MeshError:
         raise
     except Exception as e:  # noqa: BLE001 - a library failure of the repair, named
@@ -485,7 +531,7 @@ def repair_plate_target(tgt, name: str, params, warnings: list):
             f"{i['min_area_mm2']} mm^2: {len(i['tunnels_left_footprint_mm2'])}, or handles that "
             f"do not run through the plate's thickness or are narrower than the "
             f"{i['voxel_mm']} mm columns), meshed as it is" if i["genus_after"] else "")
-    if i["tunnels_closed"] == 0:
+    if i["tunnels_closed"] + i["bays_closed"] == 0:
         warnings.append(f"{name}: the target surface has genus {i['genus_before']} but no "
                         f"tunnel through the plate's thickness was found{left}")
         return tgt, None
@@ -501,6 +547,9 @@ def repair_plate_target(tgt, name: str, params, warnings: list):
         f"{name}: the target surface has genus {i['genus_before']} (tunnels through the "
         f"segmented plate); closed {i['tunnels_closed']} tunnel(s) of footprint "
         + ", ".join(f"{a:.1f}" for a in i["tunnel_footprint_area_mm2"])
+        + (f" mm^2 and filled {i['bays_closed']} bay(s) of the rim narrower than "
+           f"{i['bay_width_mm']} mm (" + ", ".join(f"{a:.1f}" for a in i["bay_area_mm2"])
+           + ")" if i["bays_closed"] else "")
         + f" mm^2: volume {i['volume_added_mm3']:+.1f} mm^3 "
         f"({100 * i['volume_added_fraction']:+.1f} %), plug faces {i['area_plugged_mm2']:.1f} "
         f"mm^2{left}; the mesh is made and checked against the repaired target, "
