@@ -1810,9 +1810,17 @@ def _morphed_axes(t: HexTemplate, X: np.ndarray) -> np.ndarray:
 HOLE_PERIMETER_H = 8.0
 #: closed_plate_relax: largest tilt [deg] of a face of the cut-out articular / deep part (1.5 mm
 #: or more inside its rim) from the part's mean normal for which it is laid out as a height
-#: field (the open plates use 85; the label-map patellar parts have stair-step faces turned
-#: over, 167-176 deg, so 85 refuses every one of them)
+#: field (as the open plates: 85).  The label-map patellar parts have faces turned over
+#: (pyMSKT articular 78.7 / 176.4 deg without / with the tunnel repair, deep 91.8 / 167.0;
+#: sample build 165.7 / 171.1 and 78.1 / 176.4), so 85 refuses most; measured with 180:
+#: 2-42 inverted elements (docs/meshing.md, session 6 closed patellar cartilage)
 CLOSED_RELAX_FOLD_TILT = 85.0
+#: Closed plates: the deep rim nodes start at the deep rim line's closest points to their top
+#: rim nodes and are held there during the deep face's sliding (instead of the 1-D chain
+#: smoothing along the raw deep rim line).  Off: pyMSKT / sample patellar 5 / 4 unmet as
+#: before, volume -4.0 -> -5.3 % / -0.1 -> -0.9 % (with the tunnel repair -7.8 -> -9.3 % /
+#: -6.2 -> -6.4 %); the deep rim line's hump at the lateral lobe still gets no rim node
+CLOSED_DEEP_RIM_UNDER = False
 PIN_CORNERS = True
 #: Open sheets: a column whose top node has no bone under it ends on the sheet's own deep
 #: surface (sheet_deep_points: the sheet moved down its vertex normals by the thickness
@@ -2265,6 +2273,15 @@ class _ColumnFit:
             if getattr(self, "relax_bottom", None) is not None:  # closed plate: deep re-layout
                 from kneeprep.geometry.closed_relax import place_closed_deep
                 Bp = place_closed_deep(self, B0)
+                if Bp is None:  # refused: the deep part as it was (not the re-layout's region)
+                    B0 = self.bot_surf.closest(P)[0]
+            if Bp is None and CLOSED_DEEP_RIM_UNDER and self.t.kind == "plate" \
+                    and "bottom" not in self.rim_loops:
+                # deep rim nodes at the deep rim line's closest points to their top rim nodes,
+                # held there while the deep face slides (no 1-D chain smoothing along the line)
+                B0 = B0.copy()
+                B0[rim] = self.bot_rim.closest(P[rim])[0]
+                Bp = self._slide(B0, self.bot_surf, None, max(5, n_smooth // 2), omega)
             if Bp is None:
                 Bp = self._slide(B0, self.bot_surf, self.bot_rim.closest, max(5, n_smooth // 2),
                                  omega, loop=self.rim_loops.get("bottom"),
