@@ -49,7 +49,9 @@ KNOWN_FAILING: dict = {
         "aspect_ratio": "max AR 179", "max_distance": "max 3.34 mm"},
     # the target has 4 tunnels (genus 4); the small holes are capped since session 3 (min SJ
     # 0.013, 1st percentile 0.038, AR 74, max 2.60 mm, volume -3.6 % before); 2-layer patellar
-    # template since session 5 (3 layers: min SJ 0.026, p1 0.08, AR 77, max 2.85, -2.9 %)
+    # template since session 5 (3 layers: min SJ 0.026, p1 0.08, AR 77, max 2.85, -2.9 %);
+    # session 6: with close_tunnels the same 5 unmet (the max at the inferior notch, 5 % of the
+    # volume missed at the lateral lobe; docs/meshing.md, S6-H3)
     ("pymskt", "patellar_cartilage"): {
         "min_scaled_jacobian": "min SJ 0.007", "scaled_jacobian_99pct": "1st percentile SJ 0.15",
         "aspect_ratio": "max AR 32", "max_distance": "max 2.89 mm",
