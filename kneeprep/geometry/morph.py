@@ -1821,6 +1821,11 @@ CLOSED_RELAX_FOLD_TILT = 85.0
 #: before, volume -4.0 -> -5.3 % / -0.1 -> -0.9 % (with the tunnel repair -7.8 -> -9.3 % /
 #: -6.2 -> -6.4 %); the deep rim line's hump at the lateral lobe still gets no rim node
 CLOSED_DEEP_RIM_UNDER = False
+#: Closed plates: as CLOSED_DEEP_RIM_UNDER at the fit, and afterwards each deep rim node stays
+#: the deep rim line's closest point to its top rim node (re-projected when the top node moves,
+#: as under an open sheet), so the rim columns cannot lean along the rim.  Off: pyMSKT 5 unmet
+#: as before (-4.5 %), the sample patellar cartilage 2 inverted (1 with close_tunnels)
+CLOSED_DEEP_RIM_COUPLED = False
 PIN_CORNERS = True
 #: Open sheets: a column whose top node has no bone under it ends on the sheet's own deep
 #: surface (sheet_deep_points: the sheet moved down its vertex normals by the thickness
@@ -2275,7 +2280,8 @@ class _ColumnFit:
                 Bp = place_closed_deep(self, B0)
                 if Bp is None:  # refused: the deep part as it was (not the re-layout's region)
                     B0 = self.bot_surf.closest(P)[0]
-            if Bp is None and CLOSED_DEEP_RIM_UNDER and self.t.kind == "plate" \
+            if Bp is None and (CLOSED_DEEP_RIM_UNDER or CLOSED_DEEP_RIM_COUPLED) \
+                    and self.t.kind == "plate" \
                     and "bottom" not in self.rim_loops:
                 # deep rim nodes at the deep rim line's closest points to their top rim nodes,
                 # held there while the deep face slides (no 1-D chain smoothing along the line)
@@ -2407,6 +2413,11 @@ class _ColumnFit:
                 # open sheet: a rim column's deep node stays under its top node (on the bone,
                 # or on the joined deep face past the bone's end), so the side faces do not
                 # lean in as the deep rim would shrink under smoothing
+                fns = [(np.arange(len(rc)), g.pop("bottom_rim")[1])]
+            elif CLOSED_DEEP_RIM_COUPLED and self.t.kind == "plate" \
+                    and "bottom" not in self.rim_loops:
+                # closed plate: a rim column's deep node is the deep rim line's closest point to
+                # its top node, re-projected whenever the top node moves
                 fns = [(np.arange(len(rc)), g.pop("bottom_rim")[1])]
             else:
                 fns = []
