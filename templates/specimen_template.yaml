@@ -398,6 +398,10 @@ mesh:
   # How far [mm] a tunnel's plug reaches past its edge into the full-thickness plate.
   tunnel_margin: 1.0
 
+  # close_tunnels: also fill the bays of the plate's outline (cracks, notches running in from the
+  # rim) narrower than this [mm], plugged like the tunnels (kneeprep.geometry.repair); 0 = none.
+  tunnel_bay_width: 0.0
+
   # Closed plate targets: the articular rim nodes are placed on a clean rim curve (the
   # articular/side boundary's longest closed walk, necks narrower than rim_neck cut, zigzag
   # smoothed over rim_sigma) by an order-keeping arc-length correspondence
@@ -469,6 +473,12 @@ mesh:
   # open_plate_template: open_plate_rim_cell used with the open-sheet template (width of the rim
   # cells across the rim in the reference layout, fraction of the template's).
   open_template_rim_cell: 0.6
+
+  # CLOSED plate targets: the articular and / or deep face cut out of the target by its face
+  # labels is laid out again like an open sheet (kneeprep.geometry.closed_relax, with the
+  # open_plate_* options) instead of sliding; 'off' (measured, no target gained: docs/meshing.md,
+  # session 6 closed patellar cartilage).
+  closed_plate_relax: "off"
 
   # Quality target: min scaled Jacobian.
   min_scaled_jacobian: 0.3

@@ -160,6 +160,10 @@ class MeshParams(BaseModel):
                                    "plate target for the fit).")
     tunnel_margin: float = Field(1.0, ge=0, description="How far [mm] a tunnel's plug reaches "
                                  "past its edge into the full-thickness plate.")
+    tunnel_bay_width: float = Field(0.0, ge=0, description="close_tunnels: also fill the bays "
+                                    "of the plate's outline (cracks, notches running in from "
+                                    "the rim) narrower than this [mm], plugged like the tunnels "
+                                    "(kneeprep.geometry.repair); 0 = none.")
     rim_follow: Literal["auto", "always", "never"] = Field(
         "auto", description="Closed plate targets: the articular rim nodes are placed on a clean "
         "rim curve (the articular/side boundary's longest closed walk, necks narrower than "
@@ -224,6 +228,11 @@ class MeshParams(BaseModel):
                                           "open_plate_rim_cell used with the open-sheet "
                                           "template (width of the rim cells across the rim in "
                                           "the reference layout, fraction of the template's).")
+    closed_plate_relax: Literal["off", "articular", "deep", "both"] = Field(
+        "off", description="CLOSED plate targets: the articular and / or deep face cut out of the "
+        "target by its face labels is laid out again like an open sheet (kneeprep.geometry."
+        "closed_relax, with the open_plate_* options) instead of sliding; 'off' (measured, no "
+        "target gained: docs/meshing.md, session 6 closed patellar cartilage).")
     min_scaled_jacobian: float = Field(0.3, description="Quality target: min scaled Jacobian.")
     scaled_jacobian_p1: float = Field(0.5, description="Quality target: scaled Jacobian of 99 % "
                                       "of the elements.")

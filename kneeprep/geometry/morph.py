@@ -1608,7 +1608,13 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                                         trim_factor=p.open_template_trim_factor if open_tpl
                                         else p.open_plate_trim_factor,
                                         max_aspect_ratio=p.max_aspect_ratio)
-                        if p.open_plate_relax else None)
+                        if p.open_plate_relax else None,
+                        closed_relax=dict(faces=p.closed_plate_relax, neck=p.rim_neck,
+                                          sigma=p.rim_sigma, n_even=p.rim_even,
+                                          rim_cell=p.open_plate_rim_cell,
+                                          n_metric=p.open_plate_metric,
+                                          fold_tilt=CLOSED_RELAX_FOLD_TILT)
+                        if p.closed_plate_relax != "off" and t.kind == "plate" else None)
         X = cf.fit(X, n_smooth=p.smooth_iterations, sheet_map=p.sheet_placement == "disk_map" or (
             p.sheet_placement == "auto" and t.kind == "sheet"))
         proj = cf.projector()
@@ -1774,6 +1780,8 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                   rim_line=cf.rim_report(X) if method == "columns" else None,
                   open_plate_relax=getattr(cf, "relax_info", None) if method == "columns"
                   else None,
+                  closed_plate_relax=getattr(cf, "closed_relax_info", None)
+                  if method == "columns" else None,
                   meniscus_horn=horn_info,
                   meniscus_rim={k: v for k, v in rim_cut.items() if k in (
                       "h_rim_mm", "stations_moved", "stations_guarded_back")}
@@ -1819,6 +1827,24 @@ def _morphed_axes(t: HexTemplate, X: np.ndarray) -> np.ndarray:
 #: 0.076 (4 x: fewer holes capped, less gain; unlimited: the caps over 16-42 mm holes put the
 #: mean distance over 0.1 mm).  Not for the femoral sheet (1st percentile 0.041 -> 0.027).
 HOLE_PERIMETER_H = 8.0
+#: closed_plate_relax: largest tilt [deg] of a face of the cut-out articular / deep part (1.5 mm
+#: or more inside its rim) from the part's mean normal for which it is laid out as a height
+#: field (as the open plates: 85).  The label-map patellar parts have faces turned over
+#: (pyMSKT articular 78.7 / 176.4 deg without / with the tunnel repair, deep 91.8 / 167.0;
+#: sample build 165.7 / 171.1 and 78.1 / 176.4), so 85 refuses most; measured with 180:
+#: 2-42 inverted elements (docs/meshing.md, session 6 closed patellar cartilage)
+CLOSED_RELAX_FOLD_TILT = 85.0
+#: Closed plates: the deep rim nodes start at the deep rim line's closest points to their top
+#: rim nodes and are held there during the deep face's sliding (instead of the 1-D chain
+#: smoothing along the raw deep rim line).  Off: pyMSKT / sample patellar 5 / 4 unmet as
+#: before, volume -4.0 -> -5.3 % / -0.1 -> -0.9 % (with the tunnel repair -7.8 -> -9.3 % /
+#: -6.2 -> -6.4 %); the deep rim line's hump at the lateral lobe still gets no rim node
+CLOSED_DEEP_RIM_UNDER = False
+#: Closed plates: as CLOSED_DEEP_RIM_UNDER at the fit, and afterwards each deep rim node stays
+#: the deep rim line's closest point to its top rim node (re-projected when the top node moves,
+#: as under an open sheet), so the rim columns cannot lean along the rim.  Off: pyMSKT 5 unmet
+#: as before (-4.5 %), the sample patellar cartilage 2 inverted (1 with close_tunnels)
+CLOSED_DEEP_RIM_COUPLED = False
 PIN_CORNERS = True
 #: Open sheets: a column whose top node has no bone under it ends on the sheet's own deep
 #: surface (sheet_deep_points: the sheet moved down its vertex normals by the thickness
@@ -2031,7 +2057,8 @@ class _ColumnFit:
     def __init__(self, t: HexTemplate, topo: _Topo, tgt: Surface, face_lab, bone, open_sheet,
                  rim_thickness: float = 0.0, hole_perimeter: float = 0.0,
                  sheet_deep_all: bool = False, rim_follow: dict | None = None,
-                 open_relax: dict | None = None):  # noqa: C901
+                 open_relax: dict | None = None,
+                 closed_relax: dict | None = None):  # noqa: C901
         self.t = t; self.topo = topo
         self.sheet_deep_all = sheet_deep_all  # open sheets: every column on the sheet's deep surface
         self.rim_loops = {}; self.rim_edges = {}; self.rim_info = None
@@ -2158,6 +2185,9 @@ class _ColumnFit:
                     else:
                         self.rim_info = dict(skipped=f"{n_open} hole(s) of the articular / deep "
                                                      f"faces are followed (not capped)")
+                if closed_relax is not None:  # kneeprep.geometry.closed_relax (option, off)
+                    from kneeprep.geometry.closed_relax import setup_closed_plate
+                    setup_closed_plate(self, tq, pos, closed_relax, closed_relax["faces"])
 
     def _rim_follow(self, tgt, tq, pos, opts):
         """Clean rim curves of a closed plate (kneeprep.geometry.rimline) become the rim
@@ -2263,9 +2293,24 @@ class _ColumnFit:
         B0 = self.bot_surf.closest(P)[0]
         self.uncovered = np.zeros(len(T), bool)
         if self.bot_rim is not None:
-            Bp = self._slide(B0, self.bot_surf, self.bot_rim.closest, max(5, n_smooth // 2), omega,
-                             loop=self.rim_loops.get("bottom"),
-                             n_even=getattr(self, "rim_n_even_bottom", 0))
+            Bp = None
+            if getattr(self, "relax_bottom", None) is not None:  # closed plate: deep re-layout
+                from kneeprep.geometry.closed_relax import place_closed_deep
+                Bp = place_closed_deep(self, B0)
+                if Bp is None:  # refused: the deep part as it was (not the re-layout's region)
+                    B0 = self.bot_surf.closest(P)[0]
+            if Bp is None and (CLOSED_DEEP_RIM_UNDER or CLOSED_DEEP_RIM_COUPLED) \
+                    and self.t.kind == "plate" \
+                    and "bottom" not in self.rim_loops:
+                # deep rim nodes at the deep rim line's closest points to their top rim nodes,
+                # held there while the deep face slides (no 1-D chain smoothing along the line)
+                B0 = B0.copy()
+                B0[rim] = self.bot_rim.closest(P[rim])[0]
+                Bp = self._slide(B0, self.bot_surf, None, max(5, n_smooth // 2), omega)
+            if Bp is None:
+                Bp = self._slide(B0, self.bot_surf, self.bot_rim.closest, max(5, n_smooth // 2),
+                                 omega, loop=self.rim_loops.get("bottom"),
+                                 n_even=getattr(self, "rim_n_even_bottom", 0))
         else:  # bone under an open sheet: every column drops onto the bone where there is bone
             Bp = self._deep_open(X, P)
         X[B] = Bp
@@ -2387,6 +2432,11 @@ class _ColumnFit:
                 # open sheet: a rim column's deep node stays under its top node (on the bone,
                 # or on the joined deep face past the bone's end), so the side faces do not
                 # lean in as the deep rim would shrink under smoothing
+                fns = [(np.arange(len(rc)), g.pop("bottom_rim")[1])]
+            elif CLOSED_DEEP_RIM_COUPLED and self.t.kind == "plate" \
+                    and "bottom" not in self.rim_loops:
+                # closed plate: a rim column's deep node is the deep rim line's closest point to
+                # its top node, re-projected whenever the top node moves
                 fns = [(np.arange(len(rc)), g.pop("bottom_rim")[1])]
             else:
                 fns = []

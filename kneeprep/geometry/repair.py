@@ -196,7 +196,7 @@ def close_plate_tunnels(vertices: np.ndarray, faces: np.ndarray, voxel: float = 
                         margin: float = 1.0, name: str = "target",
                         max_faces: int | None = None, method: str = "union",
                         inset: float = 0.05, strict: bool = True,
-                        min_area: float = 0.0) -> TunnelRepair | None:
+                        min_area: float = 0.0, bay_width: float = 0.0) -> TunnelRepair | None:
     """Close the tunnels through a closed plate-like surface (see the module docstring).
 
     Parameters
@@ -226,6 +226,16 @@ def close_plate_tunnels(vertices: np.ndarray, faces: np.ndarray, voxel: float = 
     min_area : float
         Tunnels whose footprint (cross-section along the thickness axis) is smaller than this
         [mm^2] are left open.
+    bay_width : float
+        Also fill the footprint's bays narrower than this [mm] (0 = none): the parts added by
+        a 2-D morphological closing of the footprint with a disk of this diameter whose area
+        is at least ``max(min_area, voxel^2)`` and that reach at least ``min(bay_width / 4, 1)`` mm from
+        their own edge (not the slivers a closing adds along any concave outline) are plugged
+        like tunnels (plate heights extended over them; the plug does not dive where it
+        meets no plate, so its wall at the bay's mouth is full height).  A label map's crack
+        or notch running into the plate from its rim (the pyMSKT / sample patellar cartilage:
+        a 3-4 mm wide inferior notch) is thereby filled; a genus-0 target with such a bay is
+        repaired too.
     strict : bool
         Raise MeshError when more handles are left after the repair than the tunnels left on
         purpose (under ``min_area``); else they are returned in ``info["genus_after"]`` (with
@@ -248,7 +258,7 @@ def close_plate_tunnels(vertices: np.ndarray, faces: np.ndarray, voxel: float = 
         g0 = surface_genus(v, f)
     except MeshError as e:
         raise MeshError(f"{name}: cannot repair the target's topology: {e}") from e
-    if g0 == 0:
+    if g0 == 0 and bay_width <= 0:
         return None
     h = float(voxel)
     c, R = _principal_frame(v, f)
@@ -278,9 +288,14 @@ def close_plate_tunnels(vertices: np.ndarray, faces: np.ndarray, voxel: float = 
     n_holes = len(big)
     hole_area = [float(a) for a in area_all[big - 1]]
     small_area = [float(a) for a in area_all[area_all < min_area]]
+    bays, bay_area = _footprint_bays(filled, h, bay_width, min_area)
+    n_bays = len(bay_area)
+    if n_bays:
+        holes = holes | bays
+        filled = filled | bays
     r = max(1, int(round(margin / h)))
     disk = np.add.outer(np.arange(-r, r + 1) ** 2, np.arange(-r, r + 1) ** 2) <= r * r
-    U = ndi.binary_dilation(holes, disk) & filled if n_holes else np.zeros_like(foot)
+    U = ndi.binary_dilation(holes, disk) & filled if n_holes + n_bays else np.zeros_like(foot)
     K = foot & ~U
     zt = _harmonic_fill(K, np.where(foot, zhi, 0.0), U)
     zb = _harmonic_fill(K, np.where(foot, zlo, 0.0), U)
@@ -288,10 +303,13 @@ def close_plate_tunnels(vertices: np.ndarray, faces: np.ndarray, voxel: float = 
         raise MeshError(f"{name}: cannot repair the target's topology: a tunnel has no "
                         f"full-thickness plate around it")
     nf_mc = 0
-    if n_holes == 0:  # no tunnel through the thickness: nothing to plug
+    if n_holes + n_bays == 0:  # no tunnel through the thickness: nothing to plug
+        if g0 == 0:
+            return None
         Yn, mf = Y, f
     elif method == "union":
-        Yn, mf = _union_plugs(Y, f, U, zt, zb, o, h, n, inset, margin)
+        Yn, mf = _union_plugs(Y, f, U, zt, zb, o, h, n, inset, margin,
+                              plate=K if n_bays else None)
     elif method == "resample":
         Yn, mf = _resample_union(Y, f, inside, U, zt, zb, o, h, n, margin)
         nf_mc = len(mf)
@@ -323,6 +341,7 @@ def close_plate_tunnels(vertices: np.ndarray, faces: np.ndarray, voxel: float = 
     vol0, vol1 = _signed_volume(v, f), _signed_volume(Xn, mf)
     info = dict(genus_before=int(g0), genus_after=int(g1), tunnels_closed=int(n_holes),
                 tunnel_footprint_area_mm2=hole_area, tunnels_left_footprint_mm2=small_area,
+                bays_closed=int(n_bays), bay_area_mm2=bay_area, bay_width_mm=float(bay_width),
                 min_area_mm2=float(min_area), voxel_mm=h, margin_mm=float(margin),
                 volume_before_mm3=vol0, volume_after_mm3=vol1,
                 volume_added_mm3=vol1 - vol0, volume_added_fraction=vol1 / vol0 - 1,
@@ -332,14 +351,40 @@ def close_plate_tunnels(vertices: np.ndarray, faces: np.ndarray, voxel: float = 
     return TunnelRepair(Xn, mf, info)
 
 
-def _plug_sdf(U, zt, zb, o, h, n, inset, margin):
+def _footprint_bays(filled, h, bay_width, min_area):
+    """(mask, areas mm^2) of the bays of a footprint (holes already filled) narrower than
+    bay_width: components of its 2-D closing by a disk of that diameter, minus the footprint,
+    with an area >= max(min_area, h^2) and reaching >= min(bay_width / 4, 1 mm) from their
+    own edge."""
+    from scipy import ndimage as ndi
+    if bay_width <= 0:
+        return np.zeros_like(filled), []
+    rb = max(1, int(round(0.5 * bay_width / h)))
+    dk = np.add.outer(np.arange(-rb, rb + 1) ** 2, np.arange(-rb, rb + 1) ** 2) <= rb * rb
+    pad = rb + 1
+    closed = ndi.binary_closing(np.pad(filled, pad), dk)[pad:-pad, pad:-pad] & ~filled
+    lab, nb = ndi.label(closed)
+    keep = np.zeros_like(filled); areas = []
+    depth = ndi.distance_transform_edt(closed) * h
+    for k, sl in enumerate(ndi.find_objects(lab), start=1):
+        comp = lab[sl] == k
+        a = float(comp.sum() * h * h)
+        if a >= max(min_area, h * h) and depth[sl][comp].max() >= min(0.25 * bay_width, 1.0):
+            keep[sl] |= comp; areas.append(a)
+    return keep, areas
+
+
+def _plug_sdf(U, zt, zb, o, h, n, inset, margin, plate=None):
     """Signed distance (approximate off the top / bottom: vertical and lateral distances) of
     the plugs over the grid columns U, between zb + e and zt - e: e = inset over the tunnel,
     growing to inset + 0.3 x the thickness at U's edge (over its outer margin / 2), so the
-    plug's edge stays buried in the plate and only its middle fills the tunnel."""
+    plug's edge stays buried in the plate and only its middle fills the tunnel.  ``plate``
+    (bool grid, optional): the dive is measured from the plate's columns only, so a plug
+    that reaches past the plate (a bay's mouth) keeps its full height there."""
     from scipy import ndimage as ndi
     zk = o[2] + h * np.arange(n[2])
-    din = ndi.distance_transform_edt(U) * h
+    din = (ndi.distance_transform_edt(U) if plate is None else
+           np.where(U, ndi.distance_transform_edt(~plate), 0.0)) * h
     lat = np.where(U, -din, ndi.distance_transform_edt(~U) * h)
     rho = np.clip(din / max(PLUG_DIVE * margin, h), 0.0, 1.0)
     e = inset + 0.3 * np.where(U, zt - zb, 0.0) * (1.0 - rho)
@@ -357,7 +402,7 @@ def _marching(sdf, o, h):
     return mv, mf
 
 
-def _union_plugs(Y, f, U, zt, zb, o, h, n, inset, margin):
+def _union_plugs(Y, f, U, zt, zb, o, h, n, inset, margin, plate=None):
     """Original surface united with the plugs by manifold3d's exact boolean (float64)."""
     tri_area = float(np.median(0.5 * np.linalg.norm(np.cross(Y[f[:, 1]] - Y[f[:, 0]],
                                                              Y[f[:, 2]] - Y[f[:, 0]]), axis=1)))
@@ -374,7 +419,7 @@ def _union_plugs(Y, f, U, zt, zb, o, h, n, inset, margin):
         Uk = np.zeros_like(U); Uk[sl] = (lab == k)[sl]
         sub = _plug_sdf(Uk[sl], zt[sl], zb[sl], o + h * np.array([sl[0].start, sl[1].start, 0]),
                         h, (sl[0].stop - sl[0].start, sl[1].stop - sl[1].start, n[2]), inset,
-                        margin)
+                        margin, plate=None if plate is None else plate[sl])
         sub = np.pad(sub, 1, constant_values=h)
         pv, pf = _marching(sub, o + h * np.array([sl[0].start - 1, sl[1].start - 1, -1]), h)
         # as coarse as the original's triangles: the morph's alignment and registration sample
@@ -472,7 +517,8 @@ def repair_plate_target(tgt, name: str, params, warnings: list):
         rep = close_plate_tunnels(tgt.v, tgt.f, voxel=params.tunnel_voxel,
                                   margin=params.tunnel_margin, name=name,
                                   strict=params.tunnel_strict,
-                                  min_area=params.tunnel_min_area)
+                                  min_area=params.tunnel_min_area,
+                                  bay_width=params.tunnel_bay_width)
     except MeshError:
         raise
     except Exception as e:  # noqa: BLE001 - a library failure of the repair, named
@@ -485,7 +531,7 @@ def repair_plate_target(tgt, name: str, params, warnings: list):
             f"{i['min_area_mm2']} mm^2: {len(i['tunnels_left_footprint_mm2'])}, or handles that "
             f"do not run through the plate's thickness or are narrower than the "
             f"{i['voxel_mm']} mm columns), meshed as it is" if i["genus_after"] else "")
-    if i["tunnels_closed"] == 0:
+    if i["tunnels_closed"] + i["bays_closed"] == 0:
         warnings.append(f"{name}: the target surface has genus {i['genus_before']} but no "
                         f"tunnel through the plate's thickness was found{left}")
         return tgt, None
@@ -501,6 +547,9 @@ def repair_plate_target(tgt, name: str, params, warnings: list):
         f"{name}: the target surface has genus {i['genus_before']} (tunnels through the "
         f"segmented plate); closed {i['tunnels_closed']} tunnel(s) of footprint "
         + ", ".join(f"{a:.1f}" for a in i["tunnel_footprint_area_mm2"])
+        + (f" mm^2 and filled {i['bays_closed']} bay(s) of the rim narrower than "
+           f"{i['bay_width_mm']} mm (" + ", ".join(f"{a:.1f}" for a in i["bay_area_mm2"])
+           + ")" if i["bays_closed"] else "")
         + f" mm^2: volume {i['volume_added_mm3']:+.1f} mm^3 "
         f"({100 * i['volume_added_fraction']:+.1f} %), plug faces {i['area_plugged_mm2']:.1f} "
         f"mm^2{left}; the mesh is made and checked against the repaired target, "
@@ -533,7 +582,9 @@ def against_original(X, bquads, rep: TunnelRepair, repaired, vol_mesh: float, pa
         (samples whose closest repaired-target point is on the original surface, i.e. not on
         a plug), ``original_to_mesh`` (original vertices to the mesh boundary), each
         {mean, p99, max} mm; ``fraction_samples_on_plugs``; ``volume_error_original``;
-        ``checks_against_original`` (mean / max distance on the real samples, volume).
+        ``checks_against_original`` (mean / max distance on the real samples, volume);
+        ``volume_split_mm3`` (:func:`volume_split`: the plug volume the mesh holds, the
+        volume it misses / adds in the rim band and in all).
     """
     from kneeprep.geometry.morph import Surface, _quad_samples, _quads_to_tris
     s = _quad_samples(X, bquads)
@@ -553,4 +604,76 @@ def against_original(X, bquads, rep: TunnelRepair, repaired, vol_mesh: float, pa
         mean_distance=bool(dr is not None and dr["mean"] <= params.max_mean_distance),
         max_distance=bool(dr is not None and dr["max"] <= params.max_max_distance),
         volume=bool(abs(out["volume_error_original"]) <= params.max_volume_error))
+    # where the volume differs: plugs held by the mesh or not, rim band, elsewhere
+    out["volume_split_mm3"] = volume_split(V, F, rep)
     return out
+
+
+def _inside_grid(Y, f, o, h, n):
+    """(n0, n1, n2) bool: grid points o + h (i, j, k) inside the closed surface (Y, f) (frame of
+    the grid), by the parity of exact column hits below each point."""
+    flips = np.zeros(n, np.uint8)
+    count = np.zeros(n[:2], np.int64)
+    zlo = np.full(n[:2], np.inf); zhi = np.full(n[:2], -np.inf)
+    _column_hits(np.ascontiguousarray(Y, float), np.ascontiguousarray(f, np.int64), o[0], o[1],
+                 o[2], h, int(n[0]), int(n[1]), int(n[2]), flips, count, zlo, zhi)
+    return np.bitwise_xor.accumulate(flips, axis=2).astype(bool)
+
+
+def volume_split(mesh_v: np.ndarray, mesh_f: np.ndarray, rep: TunnelRepair, voxel: float = 0.2,
+                 rim_band: float = 3.0) -> dict:
+    """Where the volume of a mesh made on a repaired target differs from that target: in the
+    plugs, near the plate's rim, or elsewhere.
+
+    The original, the repaired target and the mesh's boundary (closed triangle surface) are
+    sampled on one grid in the original's principal frame (``voxel`` mm, inside = parity of
+    exact column hits), so every figure is a voxel count x voxel^3 (error of the order of
+    area x voxel / 2 for each surface).
+
+    Parameters
+    ----------
+    mesh_v : (n, 3) float
+        Vertices of the mesh's closed boundary surface (mm, target frame).
+    mesh_f : (m, 3) int
+        Its triangles (e.g. the boundary quads split in two).
+    rep : TunnelRepair
+        With ``original`` (Surface) set (:func:`repair_plate_target`); ``rep.vertices`` /
+        ``rep.faces`` the repaired target.
+    voxel : float
+        Grid spacing [mm].
+    rim_band : float
+        Columns within this distance [mm] (in the plate's plane) of the repaired target's
+        footprint outline count as the rim band.
+
+    Returns
+    -------
+    dict
+        mm^3: ``plug`` (repaired minus original), ``plug_in_mesh``, ``missed`` (repaired, not
+        in the mesh), ``extra`` (mesh, not in the repaired target), ``missed_rim`` /
+        ``extra_rim`` (the same within the rim band), ``missed_plug`` (plug not in the mesh);
+        ``repaired`` and ``mesh`` volumes; ``voxel_mm``, ``rim_band_mm``.
+    """
+    from scipy import ndimage as ndi
+    h = float(voxel)
+    if h <= 0 or rim_band < 0:
+        raise ValueError(f"volume_split: voxel must be > 0 and rim_band >= 0, got {voxel}, "
+                         f"{rim_band}")
+    ov, of = rep.original.v, rep.original.f
+    c, R = _principal_frame(ov, of)
+    Ys = [(np.asarray(a, float) - c) @ R for a in (ov, rep.vertices, mesh_v)]
+    lo = np.min([y.min(0) for y in Ys], axis=0) - 2 * h
+    hi = np.max([y.max(0) for y in Ys], axis=0) + 2 * h
+    n = np.ceil((hi - lo) / h).astype(np.int64) + 1
+    o = lo + h * np.array([1e-3 * np.pi, 1e-3 * np.e, 1e-3 * np.sqrt(2)])
+    I0, I1, IM = (_inside_grid(y, ff, o, h, n)
+                  for y, ff in zip(Ys, (of, rep.faces, mesh_f)))
+    dv = h ** 3
+    foot = I1.any(2)
+    rim = (ndi.distance_transform_edt(foot) * h <= rim_band)[:, :, None]
+    plug = I1 & ~I0
+    miss, extra = I1 & ~IM, IM & ~I1
+    vol = lambda a: float(a.sum() * dv)  # noqa: E731
+    return dict(repaired=vol(I1), mesh=vol(IM), plug=vol(plug), plug_in_mesh=vol(plug & IM),
+                missed_plug=vol(plug & ~IM), missed=vol(miss), extra=vol(extra),
+                missed_rim=vol(miss & rim), extra_rim=vol(extra & rim), voxel_mm=h,
+                rim_band_mm=float(rim_band))
