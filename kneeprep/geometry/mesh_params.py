@@ -206,6 +206,11 @@ class MeshParams(BaseModel):
                                           "spacing / max_aspect_ratio (k = this factor) when that "
                                           "is below rim_thickness (less volume left out); 0 = "
                                           "at rim_thickness.")
+    closed_sheet_relayout: bool = Field(True, description="Femoral cartilage on a CLOSED "
+                                        "target: the articular face is laid out on the target's "
+                                        "articular part cut out as a sheet, by the disk map of the "
+                                        "open femoral sheet (kneeprep.geometry.closed_femoral), "
+                                        "instead of closest-point sliding.  False = sliding.")
     min_scaled_jacobian: float = Field(0.3, description="Quality target: min scaled Jacobian.")
     scaled_jacobian_p1: float = Field(0.5, description="Quality target: scaled Jacobian of 99 % "
                                       "of the elements.")

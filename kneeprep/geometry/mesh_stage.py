@@ -57,7 +57,8 @@ def write_hex_vtu(result, path: Path) -> None:
 #: (measured variants, docs/meshing.md "Developer switches"); not MeshParams fields.
 SWITCH_MODULES = ("kneeprep.geometry.morph", "kneeprep.geometry.plate_relax",
                   "kneeprep.geometry.meniscus_horn", "kneeprep.geometry.rimline",
-                  "kneeprep.geometry.repair", "kneeprep.geometry.face_fit_max")
+                  "kneeprep.geometry.repair", "kneeprep.geometry.face_fit_max",
+                  "kneeprep.geometry.closed_femoral")
 
 
 def developer_switches() -> dict[str, bool | int | float]:

@@ -1579,6 +1579,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     method = p.method if p.method != "auto" else ("project" if t.kind == "meniscus" else "columns")
     rim_cut = None  # meniscus inner rim moved inside the target (meniscus_rim_height)
     horn_info = None  # meniscus posterior horn laid out again (meniscus_horn_stations)
+    closed_relay = False  # femoral sheet on a closed target laid out (closed_femoral)
     if method == "columns":
         cf = _ColumnFit(t, topo, tgt, face_lab, bsurf, open_sheet, p.rim_thickness,
                         hole_perimeter=HOLE_PERIMETER_H * h, sheet_deep_all=closed_tgt is not None,
@@ -1591,6 +1592,9 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                                         trim_factor=p.open_plate_trim_factor,
                                         max_aspect_ratio=p.max_aspect_ratio)
                         if p.open_plate_relax else None)
+        if t.kind == "sheet" and not open_sheet and p.closed_sheet_relayout:
+            cf.closed_relayout = {}  # top face by a disk map of the articular part (closed_femoral)
+            closed_relay = True
         X = cf.fit(X, n_smooth=p.smooth_iterations, sheet_map=p.sheet_placement == "disk_map" or (
             p.sheet_placement == "auto" and t.kind == "sheet"))
         proj = cf.projector()
@@ -1642,7 +1646,9 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     X = optimize_quality(X, t.elements, topo, proj, target=p.optimize_target,
                          n_iter=p.optimize_iterations * (SHEET_OPT_SWEEPS_FACTOR
                                                          if t.kind == "sheet" else 1),
-                         ar_scale=SHEET_OPT_AR_SCALE if t.kind == "sheet" else 5.0,
+                         ar_scale=(_closed_opt_ar_scale() if closed_relay
+                                   else SHEET_OPT_AR_SCALE)
+                         if t.kind == "sheet" else 5.0,
                          len_cap=SHEET_OPT_LEN_CAP * h if (t.kind == "sheet" and
                                                            SHEET_OPT_LEN_CAP) else None)
     if _n_inverted(X, t.elements):  # the smoothing never inverts; last passes for leftovers
@@ -1769,6 +1775,11 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     return MorphResult(X, t.elements.copy(), axes, {k: v.copy() for k, v in t.node_sets.items()},
                        {k: v.copy() for k, v in t.element_sets.items()},
                        {k: v.copy() for k, v in t.surfaces.items()}, report)
+
+
+def _closed_opt_ar_scale() -> float:
+    from kneeprep.geometry.closed_femoral import CLOSED_OPT_AR_SCALE
+    return CLOSED_OPT_AR_SCALE
 
 
 def _morphed_axes(t: HexTemplate, X: np.ndarray) -> np.ndarray:
@@ -2231,7 +2242,10 @@ class _ColumnFit:
             P = Y[T]
         else:
             P = None
-            if getattr(self, "relax", None) is not None:  # open plate: in-plane relaxation
+            if getattr(self, "closed_relayout", None) is not None:  # closed femoral target
+                from kneeprep.geometry.closed_femoral import fit_top_closed
+                P = fit_top_closed(self, X)
+            if P is None and getattr(self, "relax", None) is not None:  # open plate relaxation
                 from kneeprep.geometry.plate_relax import place_open_plate
                 P = place_open_plate(self, X)
             if P is None:
@@ -2243,7 +2257,13 @@ class _ColumnFit:
         # start each bottom node below its top node, then smooth it on the bottom surface
         B0 = self.bot_surf.closest(P)[0]
         self.uncovered = np.zeros(len(T), bool)
-        if self.bot_rim is not None:
+        Bp = None
+        if self.bot_rim is not None and getattr(self, "closed_relayout", None) is not None:
+            from kneeprep.geometry.closed_femoral import fit_bottom_closed
+            Bp = fit_bottom_closed(self, X, P)
+        if Bp is not None:
+            pass
+        elif self.bot_rim is not None:
             Bp = self._slide(B0, self.bot_surf, self.bot_rim.closest, max(5, n_smooth // 2), omega,
                              loop=self.rim_loops.get("bottom"),
                              n_even=getattr(self, "rim_n_even_bottom", 0))
