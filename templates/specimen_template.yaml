@@ -436,6 +436,11 @@ mesh:
   # = at rim_thickness.
   open_plate_trim_factor: 0.0
 
+  # Femoral cartilage on a CLOSED target: the articular face is laid out on the target's articular
+  # part cut out as a sheet, by the disk map of the open femoral sheet
+  # (kneeprep.geometry.closed_femoral), instead of closest-point sliding.  False = sliding.
+  closed_sheet_relayout: true
+
   # Quality target: min scaled Jacobian.
   min_scaled_jacobian: 0.3
 
