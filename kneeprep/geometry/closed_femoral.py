@@ -55,7 +55,7 @@ def fit_top_closed(cf, X: np.ndarray):
     T = cf.cols[:, -1]
     Y, info = place_top_on_part(X, cf.topo.faces[top], cf.top_surf,
                                 cf.topo.X0 if M.SHEET_RIM_TEMPLATE_SPACING else None,
-                                M.SHEET_RIM_DENSITY_SIGMA, M.SHEET_METRIC_ITERATIONS)
+                                CLOSED_DENSITY_SIGMA, CLOSED_METRIC_ITERATIONS)
     cf.closed_relayout.update(info)
     cf.map_info = cf.closed_relayout  # reported as the morph's sheet_map
     if Y is None:
@@ -70,6 +70,11 @@ def fit_top_closed(cf, X: np.ndarray):
 #: (with the articular face mapped: sample min SJ 0.010, p1 0.069, 2 deep edges < 0.2 mm right
 #: after the fit, 2 elements still inverted after the first untangling).
 CLOSED_DEEP_MAP = True
+#: Rim spacing-ratio smoothing [rim segments] and metric re-solves of both faces' disk maps
+#: (param2d.rim_correspondence / metric_relax), as the open sheet's morph.SHEET_RIM_DENSITY_SIGMA
+#: and SHEET_METRIC_ITERATIONS.
+CLOSED_DENSITY_SIGMA = 4.0
+CLOSED_METRIC_ITERATIONS = 3
 #: Aspect-ratio scale a of the local optimisation's score min(SJ, a / AR, 1.5 h / longest edge)
 #: for the femoral sheet on a closed target (the open sheet uses morph.SHEET_OPT_AR_SCALE, 10):
 #: with both faces mapped, a = 5 / 10 / 20: pyMSKT min SJ 0.179 / 0.007 / 0.007, AR 27 / 40 /
@@ -92,6 +97,6 @@ def fit_bottom_closed(cf, X: np.ndarray, P: np.ndarray):
     Xd[B] = cf.bot_surf.closest(P)[0]
     Y, info = place_top_on_part(Xd, cf.topo.faces[bot], cf.bot_surf,
                                 cf.topo.X0 if M.SHEET_RIM_TEMPLATE_SPACING else None,
-                                M.SHEET_RIM_DENSITY_SIGMA, M.SHEET_METRIC_ITERATIONS)
+                                CLOSED_DENSITY_SIGMA, CLOSED_METRIC_ITERATIONS)
     cf.closed_relayout["deep"] = info
     return None if Y is None else Y[B]
