@@ -3,7 +3,7 @@ target's part by the disk map instead of closest-point sliding."""
 import numpy as np
 import pytest
 
-from kneeprep.geometry.closed_femoral import articular_sheet, place_top_on_part
+from kneeprep.geometry.closed_femoral import articular_sheet, place_face_on_part
 from kneeprep.geometry.morph import Polyline, Surface
 
 
@@ -61,7 +61,7 @@ def test_closest_point_collapses_but_disk_map_does_not():
     # the settings of the femoral sheet (morph.SHEET_RIM_DENSITY_SIGMA 4, 3 metric re-solves);
     # without the density smoothing the square corners take 0.46 mm edges (rounded outlines
     # of cartilage parts do not have such corners)
-    Y, info = place_top_on_part(X, quads, part, X0, density_sigma=4.0, metric_iterations=3)
+    Y, info = place_face_on_part(X, quads, part, X0, density_sigma=4.0, metric_iterations=3)
     assert Y is not None
     L = np.linalg.norm(Y[e[:, 0]] - Y[e[:, 1]], axis=1)
     # even layout of a 12 x 10 grid over a 20.9 x 30 mm patch: cells ~1.75 x 3 mm
@@ -114,12 +114,12 @@ def test_articular_sheet_drops_bow_tie_and_small_pieces():
     assert articular_sheet(Surface(v3, f3)) is None
 
 
-def test_place_top_on_part_refuses_part_without_sheet():
+def test_place_face_on_part_refuses_part_without_sheet():
     # a closed tetrahedron-like surface has no boundary: no sheet, the caller keeps sliding
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
     f = np.array([[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]], np.int64)
     X, quads, X0 = _template_face(nu=2, nv=2)
-    Y, info = place_top_on_part(X, quads, Surface(v, f), X0, 0.0, 0)
+    Y, info = place_face_on_part(X, quads, Surface(v, f), X0, 0.0, 0)
     assert Y is None and "skipped" in info
 
 
