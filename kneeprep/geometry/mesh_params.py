@@ -233,6 +233,11 @@ class MeshParams(BaseModel):
         "target by its face labels is laid out again like an open sheet (kneeprep.geometry."
         "closed_relax, with the open_plate_* options) instead of sliding; 'off' (measured, no "
         "target gained: docs/meshing.md, session 6 closed patellar cartilage).")
+    closed_sheet_relayout: bool = Field(True, description="Femoral cartilage on a CLOSED "
+                                        "target: the articular face is laid out on the target's "
+                                        "articular part cut out as a sheet, by the disk map of the "
+                                        "open femoral sheet (kneeprep.geometry.closed_femoral), "
+                                        "instead of closest-point sliding.  False = sliding.")
     min_scaled_jacobian: float = Field(0.3, description="Quality target: min scaled Jacobian.")
     scaled_jacobian_p1: float = Field(0.5, description="Quality target: scaled Jacobian of 99 % "
                                       "of the elements.")
