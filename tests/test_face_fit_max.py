@@ -181,3 +181,65 @@ def test_refine_bad_parameters():
         refine_max_distance(X, el, [(top, _plane(1.0))], steps=())
     with pytest.raises(ValueError):
         refine_max_distance(X, el, [(top, _plane(1.0))], d_from=-1)
+
+
+# ------------------------------------------------------------------ per-node candidate sets
+from kneeprep.geometry.face_fit_max import closest_among, local_candidates  # noqa: E402
+
+
+def _uneven_sphere():
+    """A unit-radius-10 icosphere with one corner of it coarsened: triangles of very different
+    sizes (the case where a fixed nearest-centroid count is not exact)."""
+    import trimesh
+    from kneeprep.geometry.morph import Surface
+    m = trimesh.creation.icosphere(subdivisions=3, radius=10.0)
+    keep = m.triangles_center[:, 2] < 6.0
+    top = trimesh.creation.icosphere(subdivisions=1, radius=10.0)
+    v = np.concatenate([m.vertices, top.vertices])
+    f = np.concatenate([m.faces[keep], top.faces[top.triangles_center[:, 2] >= 6.0] + len(m.vertices)])
+    return Surface(v, f)
+
+
+def _brute(surf, P):
+    """Closest distances over every triangle (independent of any candidate search)."""
+    return closest_among(surf, np.arange(len(surf.f)), P)[1]
+
+
+def test_local_candidates_give_the_exact_closest_points():
+    surf = _uneven_sphere()
+    rng = np.random.default_rng(3)
+    for centre in ([0.0, 0.0, 10.5], [0.0, 9.0, 5.5], [7.0, 7.0, 0.0], [0.0, 0.0, 0.0]):
+        pts = np.asarray(centre) + rng.uniform(-1.5, 1.5, (6, 3))
+        cand, c, R = local_candidates(surf, pts)
+        assert len(cand) < len(surf.f) or np.allclose(centre, 0)
+        lo, hi = pts.min(0), pts.max(0)
+        P = lo + rng.uniform(0, 1, (400, 3)) * (hi - lo)  # anywhere in the bounding box
+        d_loc = closest_among(surf, cand, P)[1]
+        np.testing.assert_allclose(d_loc, _brute(surf, P), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(d_loc, surf.closest(P, exact=True)[1], rtol=0, atol=1e-12)
+        # the ball holds the box: every corner of it within R of c
+        corners = np.array([[a, b, e] for a in (lo[0], hi[0]) for b in (lo[1], hi[1])
+                            for e in (lo[2], hi[2])])
+        assert np.linalg.norm(corners - c, axis=1).max() <= R + 1e-12
+
+
+def test_closest_among_on_a_known_triangle():
+    from kneeprep.geometry.morph import Surface
+    s = Surface(np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]), np.array([[0, 1, 2]]))
+    P = np.array([[0.2, 0.2, 0.5], [2.0, 0.0, 0.0], [-1.0, -1.0, 0.0]])
+    q, d, f = closest_among(s, np.array([0]), P)
+    np.testing.assert_allclose(q, [[0.2, 0.2, 0.0], [1.0, 0, 0], [0, 0, 0]], atol=1e-15)
+    np.testing.assert_allclose(d, [0.5, 1.0, np.sqrt(2.0)], atol=1e-15)
+    # no candidates: nothing found (infinite distance)
+    assert np.isinf(closest_among(s, np.zeros(0, np.int64), P)[1]).all()
+
+
+def test_refine_with_a_surface_moves_exactly_as_with_its_exact_function():
+    X, el, top, _ = _block()
+    ridge = _grid_surface(lambda x, y: 1 + 0.45 * np.exp(-((x - 1.5) / 0.25) ** 2),
+                           lo=-0.5, hi=3.5, n=81)
+    fn = lambda P: ridge.closest(P, exact=True)  # noqa: E731
+    Y1, i1 = refine_max_distance(X, el, [(top, fn)], n_iter=10, d_from=0.1)
+    Y2, i2 = refine_max_distance(X, el, [(top, ridge)], n_iter=10, d_from=0.1)
+    np.testing.assert_array_equal(Y1, Y2)
+    assert i1 == i2 and i2["moves"] > 0

@@ -12,8 +12,9 @@ quality guard is broken (the same guards as the least-squares fit).
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
-from kneeprep.geometry.morph import _quad_samples
+from kneeprep.geometry.morph import _closest_pt_tri
 from kneeprep.geometry.morph import aspect_ratios as _aspect
 from kneeprep.geometry.morph import face_samples_weights  # public here too
 
@@ -25,6 +26,83 @@ __all__ = ["face_samples_weights", "fit_faces_max", "refine_max_distance",
 # max_max_distance somewhere (mm-size misses: tunnels, notches; not features of one element)
 MAX_FIT_FROM = 0.8
 MAX_FIT_UPTO = 2.0
+# refine_max_distance_of: elements may cross below SJ 0.5 while the 1st-percentile target
+# still holds (at most p1_allowance(m) - MAX_FIT_P1_SPARE elements below 0.5, none below
+# max(min_scaled_jacobian, the mesh's minimum)); off = no element crosses 0.5 (session 5)
+MAX_FIT_P1_BUDGET = False
+MAX_FIT_P1_SPARE = 0
+
+
+def p1_allowance(m: int, q: float = 0.01) -> int:
+    """How many of m values may lie below a threshold t with ``np.quantile(values, q)`` (linear
+    interpolation) still >= t: floor(q (m - 1)) (the quantile interpolates between the sorted
+    values at floor and ceil of q (m - 1), 0-based)."""
+    return int(np.floor(q * (m - 1) + 1e-9)) if m > 0 else 0
+
+
+def local_candidates(surf, pts):
+    """Triangles of ``surf`` that can hold the closest point of any point in the ball around
+    ``pts``.
+
+    For the ball (centre c, radius R) bounding ``pts`` (k, 3) (mm), every point p in it is at
+    most D = d(c) + R from the surface, so its closest point q lies within D + R of c, and the
+    triangle holding q has its centroid within D + R + (its radius) of c.  The closest point
+    of any point in the ball, taken over these triangles only, is therefore the exact one
+    (``Surface.closest(..., exact=True)``), whatever the triangle sizes.
+
+    Parameters
+    ----------
+    surf : kneeprep.geometry.morph.Surface
+    pts : ndarray, shape (k, 3)
+
+    Returns
+    -------
+    cand : ndarray of int64, shape (c,)
+        Triangle indices.
+    centre, radius : ndarray (3,), float
+        The ball (mm).
+    """
+    pts = np.asarray(pts, float).reshape(-1, 3)
+    lo, hi = pts.min(0), pts.max(0)
+    c = 0.5 * (lo + hi)
+    R = 0.5 * float(np.linalg.norm(hi - lo))  # the ball holds the whole bounding box
+    d_c = float(surf.closest(c[None], exact=True)[1][0])
+    reach = d_c + 2.0 * R
+    gap = np.linalg.norm(surf.centroid - c, axis=1) - surf.radius
+    cand = np.flatnonzero(gap <= reach * (1 + 1e-9) + 1e-9).astype(np.int64)
+    return cand, c, R
+
+
+def closest_among(surf, cand, P):
+    """Closest points (k, 3), distances (k,) and triangles (k,) of the points P (k, 3) over the
+    triangles ``cand`` of ``surf`` only (exact when ``cand`` is ``local_candidates`` of a set of
+    points whose bounding box holds P)."""
+    P = np.ascontiguousarray(np.asarray(P, float).reshape(-1, 3))
+    n = len(P)
+    best_d = np.full(n, np.inf); best_p = np.zeros_like(P); best_f = np.zeros(n, np.int64)
+    if n and len(cand):
+        _closest_in(P, surf.v, surf.f, np.ascontiguousarray(cand, dtype=np.int64),
+                    surf.centroid, surf.radius, best_p, best_d, best_f)
+    return best_p, np.sqrt(best_d), best_f
+
+
+@njit(cache=True)
+def _closest_in(p, v, f, cand, cen, rad, best_p, best_d, best_f):
+    """Closest points of p (n, 3) over the triangles cand (c,) (first minimum wins); a
+    triangle whose bounding sphere (centre cen, radius rad) is farther than the best distance
+    so far cannot hold a closer point and is skipped."""
+    tmp = np.empty(3)
+    for i in range(p.shape[0]):
+        for j in range(cand.shape[0]):
+            t = cand[j]
+            dx = p[i, 0] - cen[t, 0]; dy = p[i, 1] - cen[t, 1]; dz = p[i, 2] - cen[t, 2]
+            g = np.sqrt(dx * dx + dy * dy + dz * dz) - rad[t]
+            if g > 0.0 and g * g > best_d[i]:
+                continue
+            d2 = _closest_pt_tri(p[i], v[f[t, 0]], v[f[t, 1]], v[f[t, 2]], tmp)
+            if d2 < best_d[i]:
+                best_d[i] = d2; best_f[i] = t
+                best_p[i, 0] = tmp[0]; best_p[i, 1] = tmp[1]; best_p[i, 2] = tmp[2]
 
 
 def fit_faces_max(X, elements, face_sets, n_iter: int = 10, p: float = 8.0, d_from: float = 0.3,
@@ -155,9 +233,15 @@ def fit_faces_max(X, elements, face_sets, n_iter: int = 10, p: float = 8.0, d_fr
                    nodes_moved=int(moved.sum()))
 
 
+def _is_surface(o) -> bool:
+    """A kneeprep.geometry.morph.Surface (or alike: v, f, centroid, radius, closest)."""
+    return all(hasattr(o, a) for a in ("v", "f", "centroid", "radius", "closest"))
+
+
 def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float = 0.3,
                         steps=(0.12, 0.04), guard: float = 0.5, ar_guard: float = 10.0,
-                        n_samples: int = 5, n_check: int = 3):
+                        n_samples: int = 5, n_check: int = 3, below_max: int | None = None,
+                        sj_floor: float | None = None, _d0=None):
     """Node-by-node pattern search that lowers the largest face-to-target distance locally.
 
     Every boundary node whose faces have a sample farther than ``d_from`` (mm) from the target
@@ -175,10 +259,14 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
         Node positions (mm).
     elements : ndarray, shape (m, 8)
         Hex8 connectivity.
-    face_sets : list of (quads (k, 4) int, closest-point function[, exact function])
+    face_sets : list of (quads (k, 4) int, closest-point function or Surface[, exact function])
         As for ``morph.fit_faces``; an optional third item is an exact closest-point function
         (e.g. ``Surface.closest(p, exact=True)``): the trials are then ranked with the fast one
-        and the move is decided with the exact one (the measure's distances).
+        and the move is decided with the exact one (the measure's distances).  A
+        ``morph.Surface`` as the second item (and no third item in any set): exact closest
+        points everywhere, searched per node over the triangles that can hold them
+        (``local_candidates``' bound per quad): the same points as
+        ``Surface.closest(p, exact=True)``, several times faster.
     n_iter : int
         Sweeps over the nodes.
     d_from : float
@@ -191,6 +279,16 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
         Samples per face side (n x n, corners and edges included).
     n_check : int
         Best-ranked trials checked with the exact function per node.
+    below_max : int or None
+        None: no element may drop below min(its scaled Jacobian, ``guard``).  An int: an
+        element at or above ``guard`` may drop below it (to ``sj_floor`` at the lowest) as long
+        as at most ``below_max`` elements of the mesh are below ``guard`` (e.g. the number the
+        1st-percentile target allows); elements below ``guard`` still never get worse.
+    sj_floor : float or None
+        The lowest scaled Jacobian such a crossing may reach.
+    _d0 : ndarray, shape (k, n_samples^2), optional
+        The exact sample distances of all quads (sets concatenated) at X, if the caller has
+        them (``refine_max_distance_of``).
 
     Returns
     -------
@@ -208,10 +306,17 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
     n = len(X)
     N = face_samples_weights(n_samples)
     S = len(N)
-    sets = [(np.asarray(fs[0], np.int64), fs[1]) for fs in face_sets if len(fs[0])]
-    exact = [(np.asarray(fs[0], np.int64), fs[2] if len(fs) > 2 else fs[1])
-             for fs in face_sets if len(fs[0])]
+    face_sets = [fs for fs in face_sets if len(fs[0])]
+    # a Surface instead of a function: exact closest points, from a per-node candidate set
+    # (local_candidates) inside the node loop: the same points, fewer triangles to search
+    surfs = [fs[1] if _is_surface(fs[1]) else None for fs in face_sets]
+    fns = [(lambda s_: lambda P: s_.closest(P, exact=True))(sf) if sf is not None else fs[1]
+           for sf, fs in zip(surfs, face_sets)]
+    sets = [(np.asarray(fs[0], np.int64), fn) for fs, fn in zip(face_sets, fns)]
+    exact = [(np.asarray(fs[0], np.int64), fs[2] if len(fs) > 2 else fn)
+             for fs, fn in zip(face_sets, fns)]
     has_exact = any(len(fs) > 2 for fs in face_sets)
+    local = all(sf is not None for sf in surfs) and not has_exact
     if not sets:
         return X, dict(max_before=0.0, max_after=0.0, moves=0, nodes_moved=0)
     # all boundary quads in one array, with the set each belongs to
@@ -226,10 +331,15 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
         for c in h:
             node_el[c].append(e)
 
-    def qdist(Y, qi):
-        """Sample distances of quads qi (exact function), samples and closest points."""
+    def qdist(Y, qi, fx=None):
+        """Sample distances of quads qi (exact function), samples and closest points (fx: per
+        quad of qi, (surface, candidate triangles) for closest_among)."""
         P = np.einsum("sc,qcd->qsd", N, Y[Q[qi]])
         cp = np.empty_like(P)
+        if fx is not None:
+            for j, (sf, cand) in enumerate(fx):
+                cp[j] = closest_among(sf, cand, P[j])[0]
+            return np.linalg.norm(P - cp, axis=2), P, cp
         for k, (_, fn) in enumerate(exact):
             m = qset[qi] == k
             if m.any():
@@ -237,11 +347,16 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
         d = np.linalg.norm(P - cp, axis=2)
         return d, P, cp
 
-    d_all, _, _ = qdist(X, np.arange(len(Q)))
+    if _d0 is not None and np.shape(_d0) == (len(Q), S):  # the caller's exact distances
+        d_all = np.asarray(_d0, float)
+    else:
+        d_all, _, _ = qdist(X, np.arange(len(Q)))
     qmax = d_all.max(1)
     max_before = float(qmax.max())
     sj = _scaled_jacobian(X, elements)
     ar = _aspect(X, elements)
+    n_below = int((sj < guard).sum())
+    sj_floor = -np.inf if sj_floor is None else float(sj_floor)
     moves = 0
     moved = np.zeros(n, bool)
     stale = np.zeros(n, bool)
@@ -258,7 +373,24 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
             if stale[i]:  # tried before and nothing around it has moved since
                 continue
             qi = np.array(node_quads[i]); ei = np.array(node_el[i])
-            d, P, cp = qdist(X, qi)
+            fx = None
+            if local:
+                # per quad, the triangles that can hold the closest point of any sample of it
+                # with node i anywhere in the trial cube: a sample moves at most st.max(), so
+                # it stays within (the quad's largest distance now) + st.max() of the target
+                dq0 = qmax[qi]  # kept up to date: the exact largest distance of each quad
+                cube = X[i] + st.max() * np.array([[1.0, 1, 1], [-1, -1, -1]])
+                fx = []
+                for j, q in enumerate(qi):
+                    bx = np.concatenate([X[Q[q]], cube])
+                    lo, hi = bx.min(0), bx.max(0)
+                    c = 0.5 * (lo + hi); R = 0.5 * float(np.linalg.norm(hi - lo))
+                    sf = surfs[qset[q]]
+                    gap = np.linalg.norm(sf.centroid - c, axis=1) - sf.radius
+                    reach = R + dq0[j] + st.max()
+                    cand = np.flatnonzero(gap <= reach * (1 + 1e-9) + 1e-9)
+                    fx.append((sf, cand[np.argsort(gap[cand], kind="stable")]))
+            d, P, cp = qdist(X, qi, fx)
             f0 = d.max()
             if f0 <= d_from:
                 continue
@@ -287,7 +419,12 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
             A[:, pos] = trials[:, None, :]
             PT = np.einsum("sc,tqcd->tqsd", N, A)
             cpT = np.empty_like(PT)
-            for k, (_, fn) in enumerate(sets):
+            if fx is not None:
+                for jj, j in enumerate(np.flatnonzero(wq)):
+                    sf, cand = fx[j]
+                    cpT[:, jj] = closest_among(sf, cand, PT[:, jj].reshape(-1, 3))[0].reshape(
+                        T, S, 3)
+            for k, (_, fn) in enumerate(sets if fx is None else []):
                 m = qset[qw] == k
                 if m.any():
                     cpT[:, m] = fn(PT[:, m].reshape(-1, 3))[0].reshape(T, -1, S, 3)
@@ -303,17 +440,29 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
                 if not ok[t]:
                     break
                 Xt = X.copy(); Xt[i] = trials[t]
+                f_new = fT[t]  # the trial's largest distance over the node's faces
                 if has_exact or not wq.all():
-                    dx = qdist(Xt, qi)[0]
+                    dx = qdist(Xt, qi, fx)[0]
+                    f_new = dx.max()
                     if not (dx.max() <= f0 + 1e-12 and (dx.max() < f0 - 1e-6 or float(
                             (np.maximum(dx - d_from, 0.0) ** 2).sum()) < e0 * (1 - 1e-3))):
                         continue
                 sjt = _scaled_jacobian(Xt, elements[ei]); art = _aspect(Xt, elements[ei])
-                if np.any((sjt < np.minimum(sj[ei], guard)) & (sjt < sj[ei] - 1e-9)) or \
-                        np.any((art > np.maximum(ar[ei], ar_guard)) & (art > ar[ei] + 1e-9)):
+                if np.any((art > np.maximum(ar[ei], ar_guard)) & (art > ar[ei] + 1e-9)):
                     continue
+                viol = (sjt < np.minimum(sj[ei], guard)) & (sjt < sj[ei] - 1e-9)
+                if viol.any():
+                    # allowed only as crossings of elements from >= guard to >= sj_floor,
+                    # while at most below_max elements are below the guard
+                    n_new = n_below + int((sjt < guard).sum() - (sj[ei] < guard).sum())
+                    # and only for a move that lowers the mesh's largest distance
+                    if below_max is None or n_new > below_max or np.any(
+                            viol & ((sj[ei] < guard) | (sjt < sj_floor))) or \
+                            f0 < float(qmax.max()) - 1e-12 or not f_new < f0 - 1e-6:
+                        continue
+                n_below += int((sjt < guard).sum() - (sj[ei] < guard).sum())
                 X[i] = trials[t]; sj[ei] = sjt; ar[ei] = art
-                qmax[qi] = qdist(X, qi)[0].max(1)
+                qmax[qi] = qdist(X, qi, fx)[0].max(1)
                 moves += 1; n_acc += 1; moved[i] = True
                 accepted = True
                 break
@@ -324,7 +473,7 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
         if n_acc == 0:
             break
     return X, dict(max_before=max_before, max_after=float(qmax.max()), moves=moves,
-                   nodes_moved=int(moved.sum()))
+                   nodes_moved=int(moved.sum()), n_below_guard=n_below)
 
 
 def refine_max_distance_of(X, elements, measured, params):
@@ -346,19 +495,32 @@ def refine_max_distance_of(X, elements, measured, params):
     X, info : as ``refine_max_distance``; ``info["skipped"]`` says why nothing was done.
     """
     d_max = float(params.max_max_distance)
-    sets = [(q, s.closest, (lambda s_: lambda P: s_.closest(P, exact=True))(s))
-            for q, s in measured if len(q)]
-    if not sets:
+    if not any(len(q) for q, _ in measured):
         return X, dict(skipped="no measured faces")
-    worst = max(float(s.closest(_quad_samples(X, q), exact=True)[1].max())
-                for q, s in measured if len(q))
+    # the 5 x 5 samples the refinement works on, once; the report's 3 x 3 are among them
+    # (parameters 0, 1/2, 1), so the largest of those decides whether to refine
+    N5 = face_samples_weights(5)
+    meas = [(np.asarray(q, np.int64), s) for q, s in measured if len(q)]
+    d5 = [s.closest(np.einsum("sk,qkd->qsd", N5, X[q]).reshape(-1, 3), exact=True)[1].reshape(
+        len(q), -1) for q, s in meas]
+    sub3 = np.array([r * 5 + c for r in (0, 2, 4) for c in (0, 2, 4)])
+    worst = max(float(d[:, sub3].max()) for d in d5)
     if worst > MAX_FIT_UPTO * d_max:
         return X, dict(skipped=f"largest distance {worst:.2f} mm > {MAX_FIT_UPTO} x "
                                f"max_max_distance", max_before=worst)
     if worst <= MAX_FIT_FROM * d_max:
         return X, dict(skipped="no sample farther than the threshold", max_before=worst)
-    X, info = refine_max_distance(X, elements, [(q, f2) for q, _, f2 in sets],
-                                  n_iter=params.max_fit_iterations, d_from=MAX_FIT_FROM * d_max,
-                                  ar_guard=params.max_aspect_ratio)
+    below_max = sj_floor = None
+    if MAX_FIT_P1_BUDGET and params.scaled_jacobian_p1 <= 0.5:
+        from kneeprep.geometry.morph import _scaled_jacobian
+        sj = _scaled_jacobian(X, elements)
+        allow = p1_allowance(len(sj)) - MAX_FIT_P1_SPARE
+        if (sj < 0.5).sum() <= allow:  # the target holds now: it may be used, not lost
+            below_max = allow
+            sj_floor = max(float(params.min_scaled_jacobian), float(sj.min()))
+    X, info = refine_max_distance(X, elements, meas, n_iter=params.max_fit_iterations,
+                                  d_from=MAX_FIT_FROM * d_max, ar_guard=params.max_aspect_ratio,
+                                  below_max=below_max, sj_floor=sj_floor,
+                                  _d0=np.concatenate(d5))
     info["skipped"] = None
     return X, info
