@@ -243,3 +243,46 @@ def test_refine_with_a_surface_moves_exactly_as_with_its_exact_function():
     Y2, i2 = refine_max_distance(X, el, [(top, ridge)], n_iter=10, d_from=0.1)
     np.testing.assert_array_equal(Y1, Y2)
     assert i1 == i2 and i2["moves"] > 0
+
+
+# ------------------------------------------------------------------ 1st-percentile budget
+from kneeprep.geometry.face_fit_max import p1_allowance  # noqa: E402
+
+
+@pytest.mark.parametrize("m", [1, 50, 100, 101, 150, 1152, 1408, 1512, 1536, 3160])
+def test_p1_allowance_is_what_the_quantile_allows(m):
+    """p1_allowance(m) is the largest count c of values below t = 0.5 for which
+    np.quantile(., 0.01) (the report's 1st percentile, linear interpolation) is >= t whatever
+    the values: with c values far below (0) and the rest at t exactly, it is >= t for
+    c <= p1_allowance(m) and < t for one more."""
+    a = p1_allowance(m)
+    for c in range(0, min(m, a + 1) + 1):
+        v = np.r_[np.zeros(c), np.full(m - c, 0.5)]
+        assert (np.quantile(v, 0.01) >= 0.5) == (c <= a), (m, c, a)
+        rng = np.random.default_rng(c)  # any values: still >= t up to the allowance
+        w = np.r_[rng.uniform(0, 0.5, c), rng.uniform(0.5, 1, m - c)]
+        if c <= a:
+            assert np.quantile(w, 0.01) >= 0.5
+    assert p1_allowance(1408) == 14 and p1_allowance(1536) == 15
+
+
+def test_refine_budget_lets_elements_cross_the_guard_within_the_count_and_floor():
+    """Guard 0.95 binds on the ridge case: with no budget no element goes below 0.95; with
+    below_max = 0 the same moves (nothing starts below); with 4 at most 4 elements end below
+    0.95, none below the floor 0.9, and the largest distance still never grows."""
+    from kneeprep.geometry.morph import _scaled_jacobian
+    X, el, top, _ = _block()
+    ridge = _grid_surface(lambda x, y: 1 + 0.45 * np.exp(-((x - 1.5) / 0.25) ** 2),
+                           lo=-0.5, hi=3.5, n=81)
+    Y0, i0 = refine_max_distance(X, el, [(top, ridge)], n_iter=10, d_from=0.1, guard=0.95)
+    assert _scaled_jacobian(Y0, el).min() >= 0.95 - 1e-12
+    Yz, iz = refine_max_distance(X, el, [(top, ridge)], n_iter=10, d_from=0.1, guard=0.95,
+                                 below_max=0, sj_floor=0.9)
+    np.testing.assert_array_equal(Yz, Y0)
+    Y4, i4 = refine_max_distance(X, el, [(top, ridge)], n_iter=10, d_from=0.1, guard=0.95,
+                                 below_max=4, sj_floor=0.9)
+    sj = _scaled_jacobian(Y4, el)
+    assert 0 < (sj < 0.95).sum() <= 4 and i4["n_below_guard"] == (sj < 0.95).sum()
+    assert sj.min() >= 0.9 - 1e-12
+    assert i4["max_after"] < i4["max_before"]
+    assert _measure(Y4, top, ridge) == pytest.approx(i4["max_after"], abs=1e-12)

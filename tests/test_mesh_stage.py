@@ -35,8 +35,9 @@ KNOWN_FAILING: dict = {
     # AR 10.2 -> 9.8 (met) since the inner rim slides on its own projected face and is lifted
     # to 0.6 mm where lower (meniscus_rim_height, session 5)
     # max 0.92 -> 0.63 mm since the worst samples are refined (max_fit_iterations, session 5:
-    # an edge over a 1-2 mm notch of the target's inferior-outer corner at the anterior horn)
-    ("pymskt", "medial_meniscus"): {"max_distance": "max 0.63 mm"},
+    # an edge over a 1-2 mm notch of the target's inferior-outer corner at the anterior horn);
+    # every target met since the refinement may let elements cross below SJ 0.5 while the
+    # 1st-percentile target holds (session 6, MAX_FIT_P1_BUDGET: max 0.63 -> 0.46 mm, p1 0.502)
     # pymskt lateral tibial cartilage meets every target since the worst samples are refined
     # (max_fit_iterations, session 5: max 0.53 -> 0.39 mm, a lip of the target under the deep
     # rim-row quads); min SJ 0.298 -> 0.314, p1 0.454 -> 0.503 since the holes are capped

@@ -29,7 +29,7 @@ MAX_FIT_UPTO = 2.0
 # refine_max_distance_of: elements may cross below SJ 0.5 while the 1st-percentile target
 # still holds (at most p1_allowance(m) - MAX_FIT_P1_SPARE elements below 0.5, none below
 # max(min_scaled_jacobian, the mesh's minimum)); off = no element crosses 0.5 (session 5)
-MAX_FIT_P1_BUDGET = False
+MAX_FIT_P1_BUDGET = True
 MAX_FIT_P1_SPARE = 0
 
 
