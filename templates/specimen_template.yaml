@@ -285,6 +285,17 @@ mesh:
   # somewhere; 0 = off.
   max_fit_iterations: 6
 
+  # After the face fit, before the worst-sample refinement: sweeps of a node-by-node search that
+  # raises the scaled Jacobian of the elements below 0.5; boundary nodes may leave the target as
+  # long as each of their faces stays within quality_fit_distance of it (where the target's shape
+  # caps a corner angle, e.g. a rounded edge between two target parts); no element drops below
+  # min(its value, 0.5), no AR above max(its value, max_aspect_ratio); 0 = off.
+  quality_fit_iterations: 4
+
+  # mm; the largest face-to-target distance (5 x 5 samples per face) the quality search may leave
+  # a face at (a face already farther may not get farther).
+  quality_fit_distance: 0.4
+
   # Elements below this scaled Jacobian get their nodes optimised.
   optimize_target: 0.55
 

@@ -286,3 +286,59 @@ def test_refine_budget_lets_elements_cross_the_guard_within_the_count_and_floor(
     assert sj.min() >= 0.9 - 1e-12
     assert i4["max_after"] < i4["max_before"]
     assert _measure(Y4, top, ridge) == pytest.approx(i4["max_after"], abs=1e-12)
+
+
+# ------------------------------------------------------------------ refine_quality
+from kneeprep.geometry.face_fit_max import refine_quality  # noqa: E402
+
+
+def _face_max(Y, quads, surf, n=5):
+    N = face_samples_weights(n)
+    P = np.einsum("sc,qcd->qsd", N, Y[quads])
+    return surf.closest(P.reshape(-1, 3), exact=True)[1].reshape(len(quads), -1).max(1)
+
+
+def test_refine_quality_unshears_a_cube_within_the_distance_cap():
+    """A unit cube whose top corner is slid 0.8 along x and y on the top plane z = 1 (SJ below
+    0.5) gets its quality back; the top face stays within d_cap of the plane."""
+    from kneeprep.geometry.morph import _scaled_jacobian
+    X, el, top, idx = _block(1, 1)
+    k = idx[1, 1, 1]
+    X[k, 0] += 0.8; X[k, 1] += 0.8
+    plane = _grid_surface(lambda x, y: np.ones_like(x), lo=-1.0, hi=3.0, n=41)
+    sj0 = _scaled_jacobian(X, el)
+    assert sj0[0] < 0.5
+    Y, info = refine_quality(X, el, [(top, plane)], d_cap=0.05, n_iter=20)
+    sj = _scaled_jacobian(Y, el)
+    assert sj[0] > 0.5 and info["below_after"] == 0 and info["below_before"] == 1
+    assert info["sj_min_after"] == pytest.approx(sj.min())
+    assert _face_max(Y, top, plane).max() <= 0.05 + 1e-12
+
+
+def test_refine_quality_keeps_its_guards():
+    """A 3 x 3 block with jittered nodes, its top faces measured against z = 1: the minimum
+    never falls, no element at >= 0.5 drops below 0.5, none below 0.5 gets worse, no face
+    ends farther than max(d_cap, its distance before), no aspect ratio passes max(its, 10)."""
+    from kneeprep.geometry.morph import _scaled_jacobian, aspect_ratios
+    X, el, top, idx = _block()
+    rng = np.random.default_rng(7)
+    X = X + rng.normal(0, 0.3, X.shape)
+    plane = _grid_surface(lambda x, y: np.ones_like(x), lo=-1.5, hi=4.5, n=61)
+    sj0, ar0 = _scaled_jacobian(X, el), aspect_ratios(X, el)
+    f0 = _face_max(X, top, plane)
+    assert (sj0 < 0.5).any()
+    Y, info = refine_quality(X, el, [(top, plane)], d_cap=0.3, n_iter=6)
+    sj, ar = _scaled_jacobian(Y, el), aspect_ratios(Y, el)
+    assert info["moves"] > 0 and sj.min() > sj0.min()
+    assert np.all((sj >= np.minimum(sj0, 0.5) - 1e-12))
+    assert (sj < 0.5).sum() <= (sj0 < 0.5).sum()
+    assert np.all(_face_max(Y, top, plane) <= np.maximum(0.3, f0) + 1e-12)
+    assert np.all((ar <= np.maximum(ar0, 10.0) + 1e-9))
+
+
+def test_refine_quality_bad_parameters():
+    X, el, top, _ = _block(1, 1)
+    with pytest.raises(ValueError):
+        refine_quality(X, el, [], h_steps=())
+    with pytest.raises(ValueError):
+        refine_quality(X, el, [], d_cap=-0.1)

@@ -64,7 +64,7 @@ KNOWN_FAILING: dict = {
     # p1 0.313 -> 0.307, AR 17.7 -> 15.9; max 0.62 -> 0.59 mm by the worst-sample refinement
     ("lenhart2015", "lateral_meniscus"): {
         "min_scaled_jacobian": "min SJ 0.258", "scaled_jacobian_99pct": "1st percentile SJ 0.31",
-        "aspect_ratio": "max AR 15.9", "max_distance": "max 0.59 mm"},
+        "aspect_ratio": "max AR 15.9", "max_distance": "max 0.52 mm"},
     # lenhart2015 lateral tibial cartilage meets every target since the articular face of open
     # plates is laid out again on the sheet (plate_relax, session 5; min SJ 0.19, AR 15.8 before)
     # positive Jacobians since the disk-map placement + deep-face extension (121 inverted before);

@@ -28,9 +28,12 @@ MAX_FIT_FROM = 0.8
 MAX_FIT_UPTO = 2.0
 # refine_max_distance_of: elements may cross below SJ 0.5 while the 1st-percentile target
 # still holds (at most p1_allowance(m) - MAX_FIT_P1_SPARE elements below 0.5, none below
-# max(min_scaled_jacobian, the mesh's minimum)); off = no element crosses 0.5 (session 5)
+# max(min_scaled_jacobian, MAX_FIT_SJ_FLOOR)), only for moves that lower the mesh's largest
+# distance; off = no element crosses 0.5 (session 5)
 MAX_FIT_P1_BUDGET = True
 MAX_FIT_P1_SPARE = 0
+# the lowest scaled Jacobian such a crossing may reach (with min_scaled_jacobian, the larger)
+MAX_FIT_SJ_FLOOR = 0.4
 
 
 def p1_allowance(m: int, q: float = 0.01) -> int:
@@ -517,10 +520,136 @@ def refine_max_distance_of(X, elements, measured, params):
         allow = p1_allowance(len(sj)) - MAX_FIT_P1_SPARE
         if (sj < 0.5).sum() <= allow:  # the target holds now: it may be used, not lost
             below_max = allow
-            sj_floor = max(float(params.min_scaled_jacobian), float(sj.min()))
+            sj_floor = max(float(params.min_scaled_jacobian), MAX_FIT_SJ_FLOOR)
     X, info = refine_max_distance(X, elements, meas, n_iter=params.max_fit_iterations,
                                   d_from=MAX_FIT_FROM * d_max, ar_guard=params.max_aspect_ratio,
                                   below_max=below_max, sj_floor=sj_floor,
                                   _d0=np.concatenate(d5))
     info["skipped"] = None
     return X, info
+
+
+def refine_quality(X, elements, measured, guard: float = 0.5, d_cap: float = 0.4,
+                   h_steps=(0.1, 0.03), n_iter: int = 4, ar_guard: float = 10.0,
+                   n_samples: int = 5, n_check: int = 3):
+    """Raise the scaled Jacobian of the elements below ``guard`` by moving their nodes, the
+    boundary ones allowed off the target while their faces stay within ``d_cap`` of it.
+
+    ``morph.optimize_quality`` keeps boundary nodes on the target; where the target's shape
+    fixes a corner angle (a rounded edge between two target parts: the element's two faces
+    there nearly coplanar) that caps the element's scaled Jacobian.  Here every node of an
+    element below ``guard`` tries 14 directions (the axes and the diagonals) x ``h_steps``
+    (fractions of its mean edge length), worst elements first (Gauss-Seidel); the trial that
+    most raises the lowest scaled Jacobian of the node's elements is kept if no element there
+    drops below min(its value, ``guard``), no aspect ratio rises above max(its value,
+    ``ar_guard``), and (boundary nodes) the largest sample distance of each face of the node
+    stays within max(``d_cap``, its value now) mm (n x n samples per face, exact closest
+    points).  So the minimum scaled Jacobian never falls, no element newly drops below
+    ``guard``, and no face moves farther than ``d_cap`` from the target.
+
+    Parameters
+    ----------
+    X : ndarray, shape (n, 3)
+        Node positions (mm).
+    elements : ndarray, shape (m, 8)
+    measured : list of (quads (k, 4), Surface)
+        Boundary quads and the surface each is measured against.
+    guard, d_cap, ar_guard : float
+        See above (SJ, mm, AR).
+    h_steps : sequence of float
+        Trial lengths as fractions of the node's mean edge length.
+    n_iter : int
+        Sweeps.
+    n_samples, n_check : int
+        Samples per face side; best trials checked against the distance cap per node.
+
+    Returns
+    -------
+    X : ndarray, shape (n, 3)
+    info : dict
+        ``below_before`` / ``below_after`` (elements below ``guard``), ``sj_min_before`` /
+        ``sj_min_after``, ``moves``.
+    """
+    from kneeprep.geometry.morph import HEX_EDGES, _scaled_jacobian
+    if n_iter < 0 or d_cap < 0 or not len(h_steps) or min(h_steps) <= 0:
+        raise ValueError(f"refine_quality: need n_iter >= 0, d_cap >= 0 and positive h_steps "
+                         f"(got {n_iter}, {d_cap}, {h_steps})")
+    X = np.asarray(X, float).copy()
+    elements = np.asarray(elements, np.int64)
+    n = len(X)
+    N = face_samples_weights(n_samples)
+    meas = [(np.asarray(q, np.int64), s) for q, s in measured if len(q)]
+    Q = np.concatenate([q for q, _ in meas]) if meas else np.zeros((0, 4), np.int64)
+    qset = np.concatenate([np.full(len(q), k) for k, (q, _) in enumerate(meas)]) if meas \
+        else np.zeros(0, np.int64)
+    node_quads = [[] for _ in range(n)]
+    for j, q in enumerate(Q):
+        for c in q:
+            node_quads[c].append(j)
+    node_el = [[] for _ in range(n)]
+    for e, hx in enumerate(elements):
+        for c in hx:
+            node_el[c].append(e)
+    dirs = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
+                     if abs(a) + abs(b) + abs(c) in (1, 3)], float)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    sj = _scaled_jacobian(X, elements)
+    ar = _aspect(X, elements)
+    below0, min0 = int((sj < guard).sum()), float(sj.min()) if len(sj) else 0.0
+    moves = 0
+
+    def qmax_local(Y, qi, fx):
+        P = np.einsum("sc,qcd->qsd", N, Y[Q[qi]])
+        return np.array([closest_among(sf, cand, P[j])[1].max()
+                         for j, (sf, cand) in enumerate(fx)])
+
+    for _ in range(n_iter):
+        bad = np.flatnonzero(sj < guard)
+        if len(bad) == 0:
+            break
+        order = np.argsort(sj[bad], kind="stable")
+        nodes = list(dict.fromkeys(int(c) for e in bad[order] for c in elements[e]))
+        n_acc = 0
+        for i in nodes:
+            ei = np.array(node_el[i])
+            s0 = sj[ei]
+            if s0.min() >= guard:
+                continue
+            L = np.linalg.norm(X[elements[ei][:, HEX_EDGES[:, 1]]]
+                               - X[elements[ei][:, HEX_EDGES[:, 0]]], axis=2)
+            h = float(np.median(L))
+            trials = X[i] + (np.asarray(h_steps, float)[:, None, None] * h * dirs[None]).reshape(
+                -1, 3)
+            vals = np.empty(len(trials)); okq = np.zeros(len(trials), bool)
+            for t, p in enumerate(trials):
+                Xt = X.copy(); Xt[i] = p
+                sjt = _scaled_jacobian(Xt, elements[ei]); art = _aspect(Xt, elements[ei])
+                okq[t] = not (np.any((sjt < np.minimum(s0, guard)) & (sjt < s0 - 1e-9)) or
+                              np.any((art > np.maximum(ar[ei], ar_guard)) &
+                                     (art > ar[ei] + 1e-9)))
+                vals[t] = sjt.min()
+            cand_t = [t for t in np.argsort(-vals, kind="stable")[:n_check]
+                      if okq[t] and vals[t] > s0.min() + 1e-6]
+            if not cand_t:
+                continue
+            qi = np.array(node_quads[i], np.int64)
+            fx = None
+            if len(qi):
+                # every sample of these faces, at any trial, lies in this box
+                box = np.concatenate([X[Q[qi]].reshape(-1, 3), trials])
+                cands = {k: local_candidates(meas[k][1], box)[0] for k in np.unique(qset[qi])}
+                fx = [(meas[qset[q]][1], cands[qset[q]]) for q in qi]
+                cap = np.maximum(d_cap, qmax_local(X, qi, fx))
+            for t in cand_t:
+                Xt = X.copy(); Xt[i] = trials[t]
+                if fx is not None and np.any(qmax_local(Xt, qi, fx) > cap + 1e-12):
+                    continue
+                X[i] = trials[t]
+                sj[ei] = _scaled_jacobian(X, elements[ei]); ar[ei] = _aspect(X, elements[ei])
+                moves += 1; n_acc += 1
+                break
+        if n_acc == 0:
+            break
+    return X, dict(below_before=below0, below_after=int((sj < guard).sum()),
+                   sj_min_before=min0, sj_min_after=float(sj.min()) if len(sj) else 0.0,
+                   moves=moves)

@@ -72,6 +72,19 @@ class MeshParams(BaseModel):
                                     "element: rounded edges, label-map steps, a rim lip); moves "
                                     "keep every element's quality guard; skipped when the mesh "
                                     "is more than 2 x max_max_distance off somewhere; 0 = off.")
+    quality_fit_iterations: int = Field(4, ge=0, description="After the face fit, before the "
+                                        "worst-sample refinement: sweeps of a node-by-node search "
+                                        "that raises the scaled Jacobian of the elements below 0.5; "
+                                        "boundary nodes may leave the target as long as each of "
+                                        "their faces stays within quality_fit_distance of it (where "
+                                        "the target's shape caps a corner angle, e.g. a rounded "
+                                        "edge between two target parts); no element drops below "
+                                        "min(its value, 0.5), no AR above max(its value, "
+                                        "max_aspect_ratio); 0 = off.")
+    quality_fit_distance: float = Field(0.4, ge=0, description="mm; the largest face-to-target "
+                                        "distance (5 x 5 samples per face) the quality search may "
+                                        "leave a face at (a face already farther may not get "
+                                        "farther).")
     optimize_target: float = Field(0.55, description="Elements below this scaled Jacobian get "
                                    "their nodes optimised.")
     max_rotation_deg: float = Field(45.0, gt=0, description="Largest rotation [deg] the alignment "

@@ -1684,6 +1684,13 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         else:
             fs = [(q, srf.closest) for q, srf in measured_faces(X)]
         X = fit_faces(X, t.elements, fs, n_iter=p.face_fit_iterations)
+    qfit_info = None
+    if p.quality_fit_iterations:  # elements below SJ 0.5 (boundary nodes within a distance cap)
+        from kneeprep.geometry import face_fit_max as ffm
+        X, qfit_info = ffm.refine_quality(X, t.elements, measured_faces(X),
+                                          d_cap=p.quality_fit_distance,
+                                          n_iter=p.quality_fit_iterations,
+                                          ar_guard=p.max_aspect_ratio)
     if p.max_fit_iterations:  # worst samples: features narrower than an element
         from kneeprep.geometry import face_fit_max as ffm
         X, ffm_info = ffm.refine_max_distance_of(X, t.elements, measured_faces(X), p)
@@ -1760,6 +1767,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                       "h_rim_mm", "stations_moved", "stations_guarded_back")}
                   if rim_cut is not None else None,
                   max_fit=ffm_info,
+                  quality_fit=qfit_info,
                   quality=quality,
                   distance_mm=dist, volume_mesh_mm3=vol_mesh, volume_target_mm3=vol_tgt,
                   volume_error=vol_mesh / vol_tgt - 1, checks=checks,
