@@ -33,7 +33,7 @@ MAX_FIT_UPTO = 2.0
 MAX_FIT_P1_BUDGET = True
 MAX_FIT_P1_SPARE = 0
 # the lowest scaled Jacobian such a crossing may reach (with min_scaled_jacobian, the larger)
-MAX_FIT_SJ_FLOOR = 0.4
+MAX_FIT_SJ_FLOOR = 0.35
 
 
 def p1_allowance(m: int, q: float = 0.01) -> int:
@@ -253,8 +253,9 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
     across that sample), each at the lengths ``steps`` (mm).  The best trial is kept if it
     lowers the largest sample distance over the node's faces and no element around the node
     drops below min(its scaled Jacobian, ``guard``) or rises above max(its aspect ratio,
-    ``ar_guard``).  So the largest distance of the whole boundary never grows, the minimum and
-    the 1st percentile of the scaled Jacobian never fall and no element is inverted by it.
+    ``ar_guard``) (see ``below_max`` for the one exception).  So the largest distance of the
+    whole boundary never grows and no element is inverted by it; with ``below_max`` None the
+    minimum and the 1st percentile of the scaled Jacobian never fall.
 
     Parameters
     ----------
@@ -283,10 +284,11 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
     n_check : int
         Best-ranked trials checked with the exact function per node.
     below_max : int or None
-        None: no element may drop below min(its scaled Jacobian, ``guard``).  An int: an
-        element at or above ``guard`` may drop below it (to ``sj_floor`` at the lowest) as long
-        as at most ``below_max`` elements of the mesh are below ``guard`` (e.g. the number the
-        1st-percentile target allows); elements below ``guard`` still never get worse.
+        None: no element may drop below min(its scaled Jacobian, ``guard``).  An int: for a
+        move that lowers the mesh's largest distance, elements may drop below ``guard`` (to
+        ``sj_floor`` at the lowest; one below ``guard`` may drop further, also to ``sj_floor``)
+        as long as at most ``below_max`` elements of the mesh are below ``guard`` (e.g. the
+        number the 1st-percentile target allows).
     sj_floor : float or None
         The lowest scaled Jacobian such a crossing may reach.
     _d0 : ndarray, shape (k, n_samples^2), optional
@@ -455,12 +457,12 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
                     continue
                 viol = (sjt < np.minimum(sj[ei], guard)) & (sjt < sj[ei] - 1e-9)
                 if viol.any():
-                    # allowed only as crossings of elements from >= guard to >= sj_floor,
-                    # while at most below_max elements are below the guard
+                    # allowed only down to sj_floor, while at most below_max elements are
+                    # below the guard
                     n_new = n_below + int((sjt < guard).sum() - (sj[ei] < guard).sum())
                     # and only for a move that lowers the mesh's largest distance
                     if below_max is None or n_new > below_max or np.any(
-                            viol & ((sj[ei] < guard) | (sjt < sj_floor))) or \
+                            viol & (sjt < sj_floor)) or \
                             f0 < float(qmax.max()) - 1e-12 or not f_new < f0 - 1e-6:
                         continue
                 n_below += int((sjt < guard).sum() - (sj[ei] < guard).sum())
@@ -620,14 +622,19 @@ def refine_quality(X, elements, measured, guard: float = 0.5, d_cap: float = 0.4
             h = float(np.median(L))
             trials = X[i] + (np.asarray(h_steps, float)[:, None, None] * h * dirs[None]).reshape(
                 -1, 3)
-            vals = np.empty(len(trials)); okq = np.zeros(len(trials), bool)
-            for t, p in enumerate(trials):
-                Xt = X.copy(); Xt[i] = p
-                sjt = _scaled_jacobian(Xt, elements[ei]); art = _aspect(Xt, elements[ei])
-                okq[t] = not (np.any((sjt < np.minimum(s0, guard)) & (sjt < s0 - 1e-9)) or
-                              np.any((art > np.maximum(ar[ei], ar_guard)) &
-                                     (art > ar[ei] + 1e-9)))
-                vals[t] = sjt.min()
+            # all trials at once: the node's elements on local copies of their nodes
+            T = len(trials)
+            un, loc = np.unique(elements[ei], return_inverse=True)
+            loc = loc.reshape(len(ei), 8)
+            XL = np.repeat(X[un][None], T, 0)
+            XL[:, np.searchsorted(un, i)] = trials
+            elT = (loc[None] + (np.arange(T) * len(un))[:, None, None]).reshape(-1, 8)
+            XL = XL.reshape(-1, 3)
+            sjT = _scaled_jacobian(XL, elT).reshape(T, -1)
+            arT = _aspect(XL, elT).reshape(T, -1)
+            okq = ~(np.any((sjT < np.minimum(s0, guard)) & (sjT < s0 - 1e-9), axis=1) |
+                    np.any((arT > np.maximum(ar[ei], ar_guard)) & (arT > ar[ei] + 1e-9), axis=1))
+            vals = sjT.min(1)
             cand_t = [t for t in np.argsort(-vals, kind="stable")[:n_check]
                       if okq[t] and vals[t] > s0.min() + 1e-6]
             if not cand_t:
@@ -641,11 +648,14 @@ def refine_quality(X, elements, measured, guard: float = 0.5, d_cap: float = 0.4
                 fx = [(meas[qset[q]][1], cands[qset[q]]) for q in qi]
                 cap = np.maximum(d_cap, qmax_local(X, qi, fx))
             for t in cand_t:
-                Xt = X.copy(); Xt[i] = trials[t]
-                if fx is not None and np.any(qmax_local(Xt, qi, fx) > cap + 1e-12):
-                    continue
+                if fx is not None:
+                    xi = X[i].copy(); X[i] = trials[t]
+                    far = np.any(qmax_local(X, qi, fx) > cap + 1e-12)
+                    X[i] = xi
+                    if far:
+                        continue
                 X[i] = trials[t]
-                sj[ei] = _scaled_jacobian(X, elements[ei]); ar[ei] = _aspect(X, elements[ei])
+                sj[ei] = sjT[t]; ar[ei] = arT[t]
                 moves += 1; n_acc += 1
                 break
         if n_acc == 0:
