@@ -289,7 +289,8 @@ mesh:
   # raises the scaled Jacobian of the elements below 0.5; boundary nodes may leave the target as
   # long as each of their faces stays within quality_fit_distance of it (where the target's shape
   # caps a corner angle, e.g. a rounded edge between two target parts); no element drops below
-  # min(its value, 0.5), no AR above max(its value, max_aspect_ratio); 0 = off.
+  # min(its value, 0.5), no AR above max(its value, max_aspect_ratio); skipped when the mesh is
+  # more than 2 x max_max_distance off somewhere; 0 = off.
   quality_fit_iterations: 4
 
   # mm; the largest face-to-target distance (5 x 5 samples per face) the quality search may leave

@@ -18,8 +18,9 @@ from kneeprep.geometry.morph import _closest_pt_tri
 from kneeprep.geometry.morph import aspect_ratios as _aspect
 from kneeprep.geometry.morph import face_samples_weights  # public here too
 
-__all__ = ["face_samples_weights", "fit_faces_max", "refine_max_distance",
-           "refine_max_distance_of"]
+__all__ = ["closest_among", "face_samples_weights", "fit_faces_max", "local_candidates",
+           "p1_allowance", "refine_max_distance", "refine_max_distance_of", "refine_quality",
+           "refine_quality_of"]
 
 # refine_max_distance_of: nodes move while their faces have a sample farther than
 # MAX_FIT_FROM x max_max_distance; skipped when the mesh is farther than MAX_FIT_UPTO x
@@ -663,3 +664,39 @@ def refine_quality(X, elements, measured, guard: float = 0.5, d_cap: float = 0.4
     return X, dict(below_before=below0, below_after=int((sj < guard).sum()),
                    sj_min_before=min0, sj_min_after=float(sj.min()) if len(sj) else 0.0,
                    moves=moves)
+
+
+def refine_quality_of(X, elements, measured, params):
+    """``refine_quality`` with the mesh stage's parameters, skipped like the worst-sample
+    refinement when the mesh is more than ``MAX_FIT_UPTO`` x ``max_max_distance`` off the
+    target somewhere (mm-size misses such as tunnels or notches: the mesh is not at the stage
+    of fine tuning, and there hundreds of elements below 0.5 made the search cost 20-30 s).
+
+    Parameters
+    ----------
+    X : ndarray, shape (n, 3)
+    elements : ndarray, shape (m, 8)
+    measured : list of (quads (k, 4), Surface)
+    params : MeshParams
+        ``quality_fit_iterations``, ``quality_fit_distance``, ``max_max_distance``,
+        ``max_aspect_ratio``.
+
+    Returns
+    -------
+    X, info : as ``refine_quality``; ``info["skipped"]`` says why nothing was done.
+    """
+    meas = [(np.asarray(q, np.int64), s) for q, s in measured if len(q)]
+    if not meas:
+        return X, dict(skipped="no measured faces")
+    N3 = face_samples_weights(3)
+    worst = max(float(s.closest(np.einsum("sk,qkd->qsd", N3, X[q]).reshape(-1, 3),
+                                exact=True)[1].max()) for q, s in meas)
+    d_max = float(params.max_max_distance)
+    if worst > MAX_FIT_UPTO * d_max:
+        return X, dict(skipped=f"largest distance {worst:.2f} mm > {MAX_FIT_UPTO} x "
+                               f"max_max_distance")
+    X, info = refine_quality(X, elements, meas, d_cap=params.quality_fit_distance,
+                             n_iter=params.quality_fit_iterations,
+                             ar_guard=params.max_aspect_ratio)
+    info["skipped"] = None
+    return X, info

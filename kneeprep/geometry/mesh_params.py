@@ -80,7 +80,8 @@ class MeshParams(BaseModel):
                                         "the target's shape caps a corner angle, e.g. a rounded "
                                         "edge between two target parts); no element drops below "
                                         "min(its value, 0.5), no AR above max(its value, "
-                                        "max_aspect_ratio); 0 = off.")
+                                        "max_aspect_ratio); skipped when the mesh is more than 2 "
+                                        "x max_max_distance off somewhere; 0 = off.")
     quality_fit_distance: float = Field(0.4, ge=0, description="mm; the largest face-to-target "
                                         "distance (5 x 5 samples per face) the quality search may "
                                         "leave a face at (a face already farther may not get "

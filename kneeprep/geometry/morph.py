@@ -1687,10 +1687,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     qfit_info = None
     if p.quality_fit_iterations:  # elements below SJ 0.5 (boundary nodes within a distance cap)
         from kneeprep.geometry import face_fit_max as ffm
-        X, qfit_info = ffm.refine_quality(X, t.elements, measured_faces(X),
-                                          d_cap=p.quality_fit_distance,
-                                          n_iter=p.quality_fit_iterations,
-                                          ar_guard=p.max_aspect_ratio)
+        X, qfit_info = ffm.refine_quality_of(X, t.elements, measured_faces(X), p)
     if p.max_fit_iterations:  # worst samples: features narrower than an element
         from kneeprep.geometry import face_fit_max as ffm
         X, ffm_info = ffm.refine_max_distance_of(X, t.elements, measured_faces(X), p)
