@@ -342,3 +342,18 @@ def test_refine_quality_bad_parameters():
         refine_quality(X, el, [], h_steps=())
     with pytest.raises(ValueError):
         refine_quality(X, el, [], d_cap=-0.1)
+
+
+def test_refine_quality_of_skips_far_meshes():
+    from kneeprep.geometry.face_fit_max import refine_quality_of
+    from kneeprep.geometry.mesh_params import MeshParams
+    X, el, top, idx = _block(1, 1)
+    k = idx[1, 1, 1]
+    X[k, 0] += 0.8; X[k, 1] += 0.8
+    plane = _grid_surface(lambda x, y: np.ones_like(x), lo=-1.0, hi=3.0, n=41)
+    Xf = X.copy(); Xf[:, 2] += 1.2  # the top face 1.2 mm > 2 x 0.5 mm off: skipped
+    Y, info = refine_quality_of(Xf, el, [(top, plane)], MeshParams())
+    np.testing.assert_array_equal(Y, Xf)
+    assert "max_max_distance" in info["skipped"]
+    Y, info = refine_quality_of(X, el, [(top, plane)], MeshParams(quality_fit_distance=0.05))
+    assert info["skipped"] is None and info["below_after"] == 0
