@@ -181,3 +181,179 @@ def test_refine_bad_parameters():
         refine_max_distance(X, el, [(top, _plane(1.0))], steps=())
     with pytest.raises(ValueError):
         refine_max_distance(X, el, [(top, _plane(1.0))], d_from=-1)
+
+
+# ------------------------------------------------------------------ per-node candidate sets
+from kneeprep.geometry.face_fit_max import closest_among, local_candidates  # noqa: E402
+
+
+def _uneven_sphere():
+    """A unit-radius-10 icosphere with one corner of it coarsened: triangles of very different
+    sizes (the case where a fixed nearest-centroid count is not exact)."""
+    import trimesh
+    from kneeprep.geometry.morph import Surface
+    m = trimesh.creation.icosphere(subdivisions=3, radius=10.0)
+    keep = m.triangles_center[:, 2] < 6.0
+    top = trimesh.creation.icosphere(subdivisions=1, radius=10.0)
+    v = np.concatenate([m.vertices, top.vertices])
+    f = np.concatenate([m.faces[keep], top.faces[top.triangles_center[:, 2] >= 6.0] + len(m.vertices)])
+    return Surface(v, f)
+
+
+def _brute(surf, P):
+    """Closest distances over every triangle (independent of any candidate search)."""
+    return closest_among(surf, np.arange(len(surf.f)), P)[1]
+
+
+def test_local_candidates_give_the_exact_closest_points():
+    surf = _uneven_sphere()
+    rng = np.random.default_rng(3)
+    for centre in ([0.0, 0.0, 10.5], [0.0, 9.0, 5.5], [7.0, 7.0, 0.0], [0.0, 0.0, 0.0]):
+        pts = np.asarray(centre) + rng.uniform(-1.5, 1.5, (6, 3))
+        cand, c, R = local_candidates(surf, pts)
+        assert len(cand) < len(surf.f) or np.allclose(centre, 0)
+        lo, hi = pts.min(0), pts.max(0)
+        P = lo + rng.uniform(0, 1, (400, 3)) * (hi - lo)  # anywhere in the bounding box
+        d_loc = closest_among(surf, cand, P)[1]
+        np.testing.assert_allclose(d_loc, _brute(surf, P), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(d_loc, surf.closest(P, exact=True)[1], rtol=0, atol=1e-12)
+        # the ball holds the box: every corner of it within R of c
+        corners = np.array([[a, b, e] for a in (lo[0], hi[0]) for b in (lo[1], hi[1])
+                            for e in (lo[2], hi[2])])
+        assert np.linalg.norm(corners - c, axis=1).max() <= R + 1e-12
+
+
+def test_closest_among_on_a_known_triangle():
+    from kneeprep.geometry.morph import Surface
+    s = Surface(np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]), np.array([[0, 1, 2]]))
+    P = np.array([[0.2, 0.2, 0.5], [2.0, 0.0, 0.0], [-1.0, -1.0, 0.0]])
+    q, d, f = closest_among(s, np.array([0]), P)
+    np.testing.assert_allclose(q, [[0.2, 0.2, 0.0], [1.0, 0, 0], [0, 0, 0]], atol=1e-15)
+    np.testing.assert_allclose(d, [0.5, 1.0, np.sqrt(2.0)], atol=1e-15)
+    # no candidates: nothing found (infinite distance)
+    assert np.isinf(closest_among(s, np.zeros(0, np.int64), P)[1]).all()
+
+
+def test_refine_with_a_surface_moves_exactly_as_with_its_exact_function():
+    X, el, top, _ = _block()
+    ridge = _grid_surface(lambda x, y: 1 + 0.45 * np.exp(-((x - 1.5) / 0.25) ** 2),
+                           lo=-0.5, hi=3.5, n=81)
+    fn = lambda P: ridge.closest(P, exact=True)  # noqa: E731
+    Y1, i1 = refine_max_distance(X, el, [(top, fn)], n_iter=10, d_from=0.1)
+    Y2, i2 = refine_max_distance(X, el, [(top, ridge)], n_iter=10, d_from=0.1)
+    np.testing.assert_array_equal(Y1, Y2)
+    assert i1 == i2 and i2["moves"] > 0
+
+
+# ------------------------------------------------------------------ 1st-percentile budget
+from kneeprep.geometry.face_fit_max import p1_allowance  # noqa: E402
+
+
+@pytest.mark.parametrize("m", [1, 50, 100, 101, 150, 1152, 1408, 1512, 1536, 3160])
+def test_p1_allowance_is_what_the_quantile_allows(m):
+    """p1_allowance(m) is the largest count c of values below t = 0.5 for which
+    np.quantile(., 0.01) (the report's 1st percentile, linear interpolation) is >= t whatever
+    the values: with c values far below (0) and the rest at t exactly, it is >= t for
+    c <= p1_allowance(m) and < t for one more."""
+    a = p1_allowance(m)
+    for c in range(0, min(m, a + 1) + 1):
+        v = np.r_[np.zeros(c), np.full(m - c, 0.5)]
+        assert (np.quantile(v, 0.01) >= 0.5) == (c <= a), (m, c, a)
+        rng = np.random.default_rng(c)  # any values: still >= t up to the allowance
+        w = np.r_[rng.uniform(0, 0.5, c), rng.uniform(0.5, 1, m - c)]
+        if c <= a:
+            assert np.quantile(w, 0.01) >= 0.5
+    assert p1_allowance(1408) == 14 and p1_allowance(1536) == 15
+
+
+def test_refine_budget_lets_elements_cross_the_guard_within_the_count_and_floor():
+    """Guard 0.95 binds on the ridge case: with no budget no element goes below 0.95; with
+    below_max = 0 the same moves (nothing starts below); with 4 at most 4 elements end below
+    0.95, none below the floor 0.9, and the largest distance still never grows."""
+    from kneeprep.geometry.morph import _scaled_jacobian
+    X, el, top, _ = _block()
+    ridge = _grid_surface(lambda x, y: 1 + 0.45 * np.exp(-((x - 1.5) / 0.25) ** 2),
+                           lo=-0.5, hi=3.5, n=81)
+    Y0, i0 = refine_max_distance(X, el, [(top, ridge)], n_iter=10, d_from=0.1, guard=0.95)
+    assert _scaled_jacobian(Y0, el).min() >= 0.95 - 1e-12
+    Yz, iz = refine_max_distance(X, el, [(top, ridge)], n_iter=10, d_from=0.1, guard=0.95,
+                                 below_max=0, sj_floor=0.9)
+    np.testing.assert_array_equal(Yz, Y0)
+    Y4, i4 = refine_max_distance(X, el, [(top, ridge)], n_iter=10, d_from=0.1, guard=0.95,
+                                 below_max=4, sj_floor=0.9)
+    sj = _scaled_jacobian(Y4, el)
+    assert 0 < (sj < 0.95).sum() <= 4 and i4["n_below_guard"] == (sj < 0.95).sum()
+    assert sj.min() >= 0.9 - 1e-12
+    assert i4["max_after"] < i4["max_before"]
+    assert _measure(Y4, top, ridge) == pytest.approx(i4["max_after"], abs=1e-12)
+
+
+# ------------------------------------------------------------------ refine_quality
+from kneeprep.geometry.face_fit_max import refine_quality  # noqa: E402
+
+
+def _face_max(Y, quads, surf, n=5):
+    N = face_samples_weights(n)
+    P = np.einsum("sc,qcd->qsd", N, Y[quads])
+    return surf.closest(P.reshape(-1, 3), exact=True)[1].reshape(len(quads), -1).max(1)
+
+
+def test_refine_quality_unshears_a_cube_within_the_distance_cap():
+    """A unit cube whose top corner is slid 0.8 along x and y on the top plane z = 1 (SJ below
+    0.5) gets its quality back; the top face stays within d_cap of the plane."""
+    from kneeprep.geometry.morph import _scaled_jacobian
+    X, el, top, idx = _block(1, 1)
+    k = idx[1, 1, 1]
+    X[k, 0] += 0.8; X[k, 1] += 0.8
+    plane = _grid_surface(lambda x, y: np.ones_like(x), lo=-1.0, hi=3.0, n=41)
+    sj0 = _scaled_jacobian(X, el)
+    assert sj0[0] < 0.5
+    Y, info = refine_quality(X, el, [(top, plane)], d_cap=0.05, n_iter=20)
+    sj = _scaled_jacobian(Y, el)
+    assert sj[0] > 0.5 and info["below_after"] == 0 and info["below_before"] == 1
+    assert info["sj_min_after"] == pytest.approx(sj.min())
+    assert _face_max(Y, top, plane).max() <= 0.05 + 1e-12
+
+
+def test_refine_quality_keeps_its_guards():
+    """A 3 x 3 block with jittered nodes, its top faces measured against z = 1: the minimum
+    never falls, no element at >= 0.5 drops below 0.5, none below 0.5 gets worse, no face
+    ends farther than max(d_cap, its distance before), no aspect ratio passes max(its, 10)."""
+    from kneeprep.geometry.morph import _scaled_jacobian, aspect_ratios
+    X, el, top, idx = _block()
+    rng = np.random.default_rng(7)
+    X = X + rng.normal(0, 0.3, X.shape)
+    plane = _grid_surface(lambda x, y: np.ones_like(x), lo=-1.5, hi=4.5, n=61)
+    sj0, ar0 = _scaled_jacobian(X, el), aspect_ratios(X, el)
+    f0 = _face_max(X, top, plane)
+    assert (sj0 < 0.5).any()
+    Y, info = refine_quality(X, el, [(top, plane)], d_cap=0.3, n_iter=6)
+    sj, ar = _scaled_jacobian(Y, el), aspect_ratios(Y, el)
+    assert info["moves"] > 0 and sj.min() > sj0.min()
+    assert np.all((sj >= np.minimum(sj0, 0.5) - 1e-12))
+    assert (sj < 0.5).sum() <= (sj0 < 0.5).sum()
+    assert np.all(_face_max(Y, top, plane) <= np.maximum(0.3, f0) + 1e-12)
+    assert np.all((ar <= np.maximum(ar0, 10.0) + 1e-9))
+
+
+def test_refine_quality_bad_parameters():
+    X, el, top, _ = _block(1, 1)
+    with pytest.raises(ValueError):
+        refine_quality(X, el, [], h_steps=())
+    with pytest.raises(ValueError):
+        refine_quality(X, el, [], d_cap=-0.1)
+
+
+def test_refine_quality_of_skips_far_meshes():
+    from kneeprep.geometry.face_fit_max import refine_quality_of
+    from kneeprep.geometry.mesh_params import MeshParams
+    X, el, top, idx = _block(1, 1)
+    k = idx[1, 1, 1]
+    X[k, 0] += 0.8; X[k, 1] += 0.8
+    plane = _grid_surface(lambda x, y: np.ones_like(x), lo=-1.0, hi=3.0, n=41)
+    Xf = X.copy(); Xf[:, 2] += 1.2  # the top face 1.2 mm > 2 x 0.5 mm off: skipped
+    Y, info = refine_quality_of(Xf, el, [(top, plane)], MeshParams())
+    np.testing.assert_array_equal(Y, Xf)
+    assert "max_max_distance" in info["skipped"]
+    Y, info = refine_quality_of(X, el, [(top, plane)], MeshParams(quality_fit_distance=0.05))
+    assert info["skipped"] is None and info["below_after"] == 0

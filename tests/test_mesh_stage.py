@@ -35,8 +35,9 @@ KNOWN_FAILING: dict = {
     # AR 10.2 -> 9.8 (met) since the inner rim slides on its own projected face and is lifted
     # to 0.6 mm where lower (meniscus_rim_height, session 5)
     # max 0.92 -> 0.63 mm since the worst samples are refined (max_fit_iterations, session 5:
-    # an edge over a 1-2 mm notch of the target's inferior-outer corner at the anterior horn)
-    ("pymskt", "medial_meniscus"): {"max_distance": "max 0.63 mm"},
+    # an edge over a 1-2 mm notch of the target's inferior-outer corner at the anterior horn);
+    # every target met since the refinement may let elements cross below SJ 0.5 while the
+    # 1st-percentile target holds (session 6, MAX_FIT_P1_BUDGET: max 0.63 -> 0.46 mm, p1 0.502)
     # pymskt lateral tibial cartilage meets every target since the worst samples are refined
     # (max_fit_iterations, session 5: max 0.53 -> 0.39 mm, a lip of the target under the deep
     # rim-row quads); min SJ 0.298 -> 0.314, p1 0.454 -> 0.503 since the holes are capped
@@ -67,7 +68,7 @@ KNOWN_FAILING: dict = {
     # p1 0.313 -> 0.307, AR 17.7 -> 15.9; max 0.62 -> 0.59 mm by the worst-sample refinement
     ("lenhart2015", "lateral_meniscus"): {
         "min_scaled_jacobian": "min SJ 0.258", "scaled_jacobian_99pct": "1st percentile SJ 0.31",
-        "aspect_ratio": "max AR 15.9", "max_distance": "max 0.59 mm"},
+        "aspect_ratio": "max AR 15.9", "max_distance": "max 0.52 mm"},
     # lenhart2015 lateral tibial cartilage meets every target since the articular face of open
     # plates is laid out again on the sheet (plate_relax, session 5; min SJ 0.19, AR 15.8 before)
     # positive Jacobians since the disk-map placement + deep-face extension (121 inverted before);

@@ -12,19 +12,101 @@ quality guard is broken (the same guards as the least-squares fit).
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
-from kneeprep.geometry.morph import _quad_samples
+from kneeprep.geometry.morph import _closest_pt_tri
 from kneeprep.geometry.morph import aspect_ratios as _aspect
 from kneeprep.geometry.morph import face_samples_weights  # public here too
 
-__all__ = ["face_samples_weights", "fit_faces_max", "refine_max_distance",
-           "refine_max_distance_of"]
+__all__ = ["closest_among", "face_samples_weights", "fit_faces_max", "local_candidates",
+           "p1_allowance", "refine_max_distance", "refine_max_distance_of", "refine_quality",
+           "refine_quality_of"]
 
 # refine_max_distance_of: nodes move while their faces have a sample farther than
 # MAX_FIT_FROM x max_max_distance; skipped when the mesh is farther than MAX_FIT_UPTO x
 # max_max_distance somewhere (mm-size misses: tunnels, notches; not features of one element)
 MAX_FIT_FROM = 0.8
 MAX_FIT_UPTO = 2.0
+# refine_max_distance_of: elements may cross below SJ 0.5 while the 1st-percentile target
+# still holds (at most p1_allowance(m) - MAX_FIT_P1_SPARE elements below 0.5, none below
+# max(min_scaled_jacobian, MAX_FIT_SJ_FLOOR)), only for moves that lower the mesh's largest
+# distance; off = no element crosses 0.5 (session 5)
+MAX_FIT_P1_BUDGET = True
+MAX_FIT_P1_SPARE = 0
+# the lowest scaled Jacobian such a crossing may reach (with min_scaled_jacobian, the larger)
+MAX_FIT_SJ_FLOOR = 0.35
+
+
+def p1_allowance(m: int, q: float = 0.01) -> int:
+    """How many of m values may lie below a threshold t with ``np.quantile(values, q)`` (linear
+    interpolation) still >= t: floor(q (m - 1)) (the quantile interpolates between the sorted
+    values at floor and ceil of q (m - 1), 0-based)."""
+    return int(np.floor(q * (m - 1) + 1e-9)) if m > 0 else 0
+
+
+def local_candidates(surf, pts):
+    """Triangles of ``surf`` that can hold the closest point of any point in the ball around
+    ``pts``.
+
+    For the ball (centre c, radius R) bounding ``pts`` (k, 3) (mm), every point p in it is at
+    most D = d(c) + R from the surface, so its closest point q lies within D + R of c, and the
+    triangle holding q has its centroid within D + R + (its radius) of c.  The closest point
+    of any point in the ball, taken over these triangles only, is therefore the exact one
+    (``Surface.closest(..., exact=True)``), whatever the triangle sizes.
+
+    Parameters
+    ----------
+    surf : kneeprep.geometry.morph.Surface
+    pts : ndarray, shape (k, 3)
+
+    Returns
+    -------
+    cand : ndarray of int64, shape (c,)
+        Triangle indices.
+    centre, radius : ndarray (3,), float
+        The ball (mm).
+    """
+    pts = np.asarray(pts, float).reshape(-1, 3)
+    lo, hi = pts.min(0), pts.max(0)
+    c = 0.5 * (lo + hi)
+    R = 0.5 * float(np.linalg.norm(hi - lo))  # the ball holds the whole bounding box
+    d_c = float(surf.closest(c[None], exact=True)[1][0])
+    reach = d_c + 2.0 * R
+    gap = np.linalg.norm(surf.centroid - c, axis=1) - surf.radius
+    cand = np.flatnonzero(gap <= reach * (1 + 1e-9) + 1e-9).astype(np.int64)
+    return cand, c, R
+
+
+def closest_among(surf, cand, P):
+    """Closest points (k, 3), distances (k,) and triangles (k,) of the points P (k, 3) over the
+    triangles ``cand`` of ``surf`` only (exact when ``cand`` is ``local_candidates`` of a set of
+    points whose bounding box holds P)."""
+    P = np.ascontiguousarray(np.asarray(P, float).reshape(-1, 3))
+    n = len(P)
+    best_d = np.full(n, np.inf); best_p = np.zeros_like(P); best_f = np.zeros(n, np.int64)
+    if n and len(cand):
+        _closest_in(P, surf.v, surf.f, np.ascontiguousarray(cand, dtype=np.int64),
+                    surf.centroid, surf.radius, best_p, best_d, best_f)
+    return best_p, np.sqrt(best_d), best_f
+
+
+@njit(cache=True)
+def _closest_in(p, v, f, cand, cen, rad, best_p, best_d, best_f):
+    """Closest points of p (n, 3) over the triangles cand (c,) (first minimum wins); a
+    triangle whose bounding sphere (centre cen, radius rad) is farther than the best distance
+    so far cannot hold a closer point and is skipped."""
+    tmp = np.empty(3)
+    for i in range(p.shape[0]):
+        for j in range(cand.shape[0]):
+            t = cand[j]
+            dx = p[i, 0] - cen[t, 0]; dy = p[i, 1] - cen[t, 1]; dz = p[i, 2] - cen[t, 2]
+            g = np.sqrt(dx * dx + dy * dy + dz * dz) - rad[t]
+            if g > 0.0 and g * g > best_d[i]:
+                continue
+            d2 = _closest_pt_tri(p[i], v[f[t, 0]], v[f[t, 1]], v[f[t, 2]], tmp)
+            if d2 < best_d[i]:
+                best_d[i] = d2; best_f[i] = t
+                best_p[i, 0] = tmp[0]; best_p[i, 1] = tmp[1]; best_p[i, 2] = tmp[2]
 
 
 def fit_faces_max(X, elements, face_sets, n_iter: int = 10, p: float = 8.0, d_from: float = 0.3,
@@ -155,9 +237,15 @@ def fit_faces_max(X, elements, face_sets, n_iter: int = 10, p: float = 8.0, d_fr
                    nodes_moved=int(moved.sum()))
 
 
+def _is_surface(o) -> bool:
+    """A kneeprep.geometry.morph.Surface (or alike: v, f, centroid, radius, closest)."""
+    return all(hasattr(o, a) for a in ("v", "f", "centroid", "radius", "closest"))
+
+
 def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float = 0.3,
                         steps=(0.12, 0.04), guard: float = 0.5, ar_guard: float = 10.0,
-                        n_samples: int = 5, n_check: int = 3):
+                        n_samples: int = 5, n_check: int = 3, below_max: int | None = None,
+                        sj_floor: float | None = None, _d0=None):
     """Node-by-node pattern search that lowers the largest face-to-target distance locally.
 
     Every boundary node whose faces have a sample farther than ``d_from`` (mm) from the target
@@ -166,8 +254,9 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
     across that sample), each at the lengths ``steps`` (mm).  The best trial is kept if it
     lowers the largest sample distance over the node's faces and no element around the node
     drops below min(its scaled Jacobian, ``guard``) or rises above max(its aspect ratio,
-    ``ar_guard``).  So the largest distance of the whole boundary never grows, the minimum and
-    the 1st percentile of the scaled Jacobian never fall and no element is inverted by it.
+    ``ar_guard``) (see ``below_max`` for the one exception).  So the largest distance of the
+    whole boundary never grows and no element is inverted by it; with ``below_max`` None the
+    minimum and the 1st percentile of the scaled Jacobian never fall.
 
     Parameters
     ----------
@@ -175,10 +264,14 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
         Node positions (mm).
     elements : ndarray, shape (m, 8)
         Hex8 connectivity.
-    face_sets : list of (quads (k, 4) int, closest-point function[, exact function])
+    face_sets : list of (quads (k, 4) int, closest-point function or Surface[, exact function])
         As for ``morph.fit_faces``; an optional third item is an exact closest-point function
         (e.g. ``Surface.closest(p, exact=True)``): the trials are then ranked with the fast one
-        and the move is decided with the exact one (the measure's distances).
+        and the move is decided with the exact one (the measure's distances).  A
+        ``morph.Surface`` as the second item (and no third item in any set): exact closest
+        points everywhere, searched per node over the triangles that can hold them
+        (``local_candidates``' bound per quad): the same points as
+        ``Surface.closest(p, exact=True)``, several times faster.
     n_iter : int
         Sweeps over the nodes.
     d_from : float
@@ -191,6 +284,17 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
         Samples per face side (n x n, corners and edges included).
     n_check : int
         Best-ranked trials checked with the exact function per node.
+    below_max : int or None
+        None: no element may drop below min(its scaled Jacobian, ``guard``).  An int: for a
+        move that lowers the mesh's largest distance, elements may drop below ``guard`` (to
+        ``sj_floor`` at the lowest; one below ``guard`` may drop further, also to ``sj_floor``)
+        as long as at most ``below_max`` elements of the mesh are below ``guard`` (e.g. the
+        number the 1st-percentile target allows).
+    sj_floor : float or None
+        The lowest scaled Jacobian such a crossing may reach.
+    _d0 : ndarray, shape (k, n_samples^2), optional
+        The exact sample distances of all quads (sets concatenated) at X, if the caller has
+        them (``refine_max_distance_of``).
 
     Returns
     -------
@@ -208,10 +312,17 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
     n = len(X)
     N = face_samples_weights(n_samples)
     S = len(N)
-    sets = [(np.asarray(fs[0], np.int64), fs[1]) for fs in face_sets if len(fs[0])]
-    exact = [(np.asarray(fs[0], np.int64), fs[2] if len(fs) > 2 else fs[1])
-             for fs in face_sets if len(fs[0])]
+    face_sets = [fs for fs in face_sets if len(fs[0])]
+    # a Surface instead of a function: exact closest points, from a per-node candidate set
+    # (local_candidates) inside the node loop: the same points, fewer triangles to search
+    surfs = [fs[1] if _is_surface(fs[1]) else None for fs in face_sets]
+    fns = [(lambda s_: lambda P: s_.closest(P, exact=True))(sf) if sf is not None else fs[1]
+           for sf, fs in zip(surfs, face_sets)]
+    sets = [(np.asarray(fs[0], np.int64), fn) for fs, fn in zip(face_sets, fns)]
+    exact = [(np.asarray(fs[0], np.int64), fs[2] if len(fs) > 2 else fn)
+             for fs, fn in zip(face_sets, fns)]
     has_exact = any(len(fs) > 2 for fs in face_sets)
+    local = all(sf is not None for sf in surfs) and not has_exact
     if not sets:
         return X, dict(max_before=0.0, max_after=0.0, moves=0, nodes_moved=0)
     # all boundary quads in one array, with the set each belongs to
@@ -226,10 +337,15 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
         for c in h:
             node_el[c].append(e)
 
-    def qdist(Y, qi):
-        """Sample distances of quads qi (exact function), samples and closest points."""
+    def qdist(Y, qi, fx=None):
+        """Sample distances of quads qi (exact function), samples and closest points (fx: per
+        quad of qi, (surface, candidate triangles) for closest_among)."""
         P = np.einsum("sc,qcd->qsd", N, Y[Q[qi]])
         cp = np.empty_like(P)
+        if fx is not None:
+            for j, (sf, cand) in enumerate(fx):
+                cp[j] = closest_among(sf, cand, P[j])[0]
+            return np.linalg.norm(P - cp, axis=2), P, cp
         for k, (_, fn) in enumerate(exact):
             m = qset[qi] == k
             if m.any():
@@ -237,11 +353,16 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
         d = np.linalg.norm(P - cp, axis=2)
         return d, P, cp
 
-    d_all, _, _ = qdist(X, np.arange(len(Q)))
+    if _d0 is not None and np.shape(_d0) == (len(Q), S):  # the caller's exact distances
+        d_all = np.asarray(_d0, float)
+    else:
+        d_all, _, _ = qdist(X, np.arange(len(Q)))
     qmax = d_all.max(1)
     max_before = float(qmax.max())
     sj = _scaled_jacobian(X, elements)
     ar = _aspect(X, elements)
+    n_below = int((sj < guard).sum())
+    sj_floor = -np.inf if sj_floor is None else float(sj_floor)
     moves = 0
     moved = np.zeros(n, bool)
     stale = np.zeros(n, bool)
@@ -258,7 +379,24 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
             if stale[i]:  # tried before and nothing around it has moved since
                 continue
             qi = np.array(node_quads[i]); ei = np.array(node_el[i])
-            d, P, cp = qdist(X, qi)
+            fx = None
+            if local:
+                # per quad, the triangles that can hold the closest point of any sample of it
+                # with node i anywhere in the trial cube: a sample moves at most st.max(), so
+                # it stays within (the quad's largest distance now) + st.max() of the target
+                dq0 = qmax[qi]  # kept up to date: the exact largest distance of each quad
+                cube = X[i] + st.max() * np.array([[1.0, 1, 1], [-1, -1, -1]])
+                fx = []
+                for j, q in enumerate(qi):
+                    bx = np.concatenate([X[Q[q]], cube])
+                    lo, hi = bx.min(0), bx.max(0)
+                    c = 0.5 * (lo + hi); R = 0.5 * float(np.linalg.norm(hi - lo))
+                    sf = surfs[qset[q]]
+                    gap = np.linalg.norm(sf.centroid - c, axis=1) - sf.radius
+                    reach = R + dq0[j] + st.max()
+                    cand = np.flatnonzero(gap <= reach * (1 + 1e-9) + 1e-9)
+                    fx.append((sf, cand[np.argsort(gap[cand], kind="stable")]))
+            d, P, cp = qdist(X, qi, fx)
             f0 = d.max()
             if f0 <= d_from:
                 continue
@@ -287,7 +425,12 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
             A[:, pos] = trials[:, None, :]
             PT = np.einsum("sc,tqcd->tqsd", N, A)
             cpT = np.empty_like(PT)
-            for k, (_, fn) in enumerate(sets):
+            if fx is not None:
+                for jj, j in enumerate(np.flatnonzero(wq)):
+                    sf, cand = fx[j]
+                    cpT[:, jj] = closest_among(sf, cand, PT[:, jj].reshape(-1, 3))[0].reshape(
+                        T, S, 3)
+            for k, (_, fn) in enumerate(sets if fx is None else []):
                 m = qset[qw] == k
                 if m.any():
                     cpT[:, m] = fn(PT[:, m].reshape(-1, 3))[0].reshape(T, -1, S, 3)
@@ -303,17 +446,29 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
                 if not ok[t]:
                     break
                 Xt = X.copy(); Xt[i] = trials[t]
+                f_new = fT[t]  # the trial's largest distance over the node's faces
                 if has_exact or not wq.all():
-                    dx = qdist(Xt, qi)[0]
+                    dx = qdist(Xt, qi, fx)[0]
+                    f_new = dx.max()
                     if not (dx.max() <= f0 + 1e-12 and (dx.max() < f0 - 1e-6 or float(
                             (np.maximum(dx - d_from, 0.0) ** 2).sum()) < e0 * (1 - 1e-3))):
                         continue
                 sjt = _scaled_jacobian(Xt, elements[ei]); art = _aspect(Xt, elements[ei])
-                if np.any((sjt < np.minimum(sj[ei], guard)) & (sjt < sj[ei] - 1e-9)) or \
-                        np.any((art > np.maximum(ar[ei], ar_guard)) & (art > ar[ei] + 1e-9)):
+                if np.any((art > np.maximum(ar[ei], ar_guard)) & (art > ar[ei] + 1e-9)):
                     continue
+                viol = (sjt < np.minimum(sj[ei], guard)) & (sjt < sj[ei] - 1e-9)
+                if viol.any():
+                    # allowed only down to sj_floor, while at most below_max elements are
+                    # below the guard
+                    n_new = n_below + int((sjt < guard).sum() - (sj[ei] < guard).sum())
+                    # and only for a move that lowers the mesh's largest distance
+                    if below_max is None or n_new > below_max or np.any(
+                            viol & (sjt < sj_floor)) or \
+                            f0 < float(qmax.max()) - 1e-12 or not f_new < f0 - 1e-6:
+                        continue
+                n_below += int((sjt < guard).sum() - (sj[ei] < guard).sum())
                 X[i] = trials[t]; sj[ei] = sjt; ar[ei] = art
-                qmax[qi] = qdist(X, qi)[0].max(1)
+                qmax[qi] = qdist(X, qi, fx)[0].max(1)
                 moves += 1; n_acc += 1; moved[i] = True
                 accepted = True
                 break
@@ -324,7 +479,7 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
         if n_acc == 0:
             break
     return X, dict(max_before=max_before, max_after=float(qmax.max()), moves=moves,
-                   nodes_moved=int(moved.sum()))
+                   nodes_moved=int(moved.sum()), n_below_guard=n_below)
 
 
 def refine_max_distance_of(X, elements, measured, params):
@@ -346,19 +501,202 @@ def refine_max_distance_of(X, elements, measured, params):
     X, info : as ``refine_max_distance``; ``info["skipped"]`` says why nothing was done.
     """
     d_max = float(params.max_max_distance)
-    sets = [(q, s.closest, (lambda s_: lambda P: s_.closest(P, exact=True))(s))
-            for q, s in measured if len(q)]
-    if not sets:
+    if not any(len(q) for q, _ in measured):
         return X, dict(skipped="no measured faces")
-    worst = max(float(s.closest(_quad_samples(X, q), exact=True)[1].max())
-                for q, s in measured if len(q))
+    # the 5 x 5 samples the refinement works on, once; the report's 3 x 3 are among them
+    # (parameters 0, 1/2, 1), so the largest of those decides whether to refine
+    N5 = face_samples_weights(5)
+    meas = [(np.asarray(q, np.int64), s) for q, s in measured if len(q)]
+    d5 = [s.closest(np.einsum("sk,qkd->qsd", N5, X[q]).reshape(-1, 3), exact=True)[1].reshape(
+        len(q), -1) for q, s in meas]
+    sub3 = np.array([r * 5 + c for r in (0, 2, 4) for c in (0, 2, 4)])
+    worst = max(float(d[:, sub3].max()) for d in d5)
     if worst > MAX_FIT_UPTO * d_max:
         return X, dict(skipped=f"largest distance {worst:.2f} mm > {MAX_FIT_UPTO} x "
                                f"max_max_distance", max_before=worst)
     if worst <= MAX_FIT_FROM * d_max:
         return X, dict(skipped="no sample farther than the threshold", max_before=worst)
-    X, info = refine_max_distance(X, elements, [(q, f2) for q, _, f2 in sets],
-                                  n_iter=params.max_fit_iterations, d_from=MAX_FIT_FROM * d_max,
-                                  ar_guard=params.max_aspect_ratio)
+    below_max = sj_floor = None
+    if MAX_FIT_P1_BUDGET and params.scaled_jacobian_p1 <= 0.5:
+        from kneeprep.geometry.morph import _scaled_jacobian
+        sj = _scaled_jacobian(X, elements)
+        allow = p1_allowance(len(sj)) - MAX_FIT_P1_SPARE
+        if (sj < 0.5).sum() <= allow:  # the target holds now: it may be used, not lost
+            below_max = allow
+            sj_floor = max(float(params.min_scaled_jacobian), MAX_FIT_SJ_FLOOR)
+    X, info = refine_max_distance(X, elements, meas, n_iter=params.max_fit_iterations,
+                                  d_from=MAX_FIT_FROM * d_max, ar_guard=params.max_aspect_ratio,
+                                  below_max=below_max, sj_floor=sj_floor,
+                                  _d0=np.concatenate(d5))
+    info["skipped"] = None
+    return X, info
+
+
+def refine_quality(X, elements, measured, guard: float = 0.5, d_cap: float = 0.4,
+                   h_steps=(0.1, 0.03), n_iter: int = 4, ar_guard: float = 10.0,
+                   n_samples: int = 5, n_check: int = 3):
+    """Raise the scaled Jacobian of the elements below ``guard`` by moving their nodes, the
+    boundary ones allowed off the target while their faces stay within ``d_cap`` of it.
+
+    ``morph.optimize_quality`` keeps boundary nodes on the target; where the target's shape
+    fixes a corner angle (a rounded edge between two target parts: the element's two faces
+    there nearly coplanar) that caps the element's scaled Jacobian.  Here every node of an
+    element below ``guard`` tries 14 directions (the axes and the diagonals) x ``h_steps``
+    (fractions of its mean edge length), worst elements first (Gauss-Seidel); the trial that
+    most raises the lowest scaled Jacobian of the node's elements is kept if no element there
+    drops below min(its value, ``guard``), no aspect ratio rises above max(its value,
+    ``ar_guard``), and (boundary nodes) the largest sample distance of each face of the node
+    stays within max(``d_cap``, its value now) mm (n x n samples per face, exact closest
+    points).  So the minimum scaled Jacobian never falls, no element newly drops below
+    ``guard``, and no face moves farther than ``d_cap`` from the target.
+
+    Parameters
+    ----------
+    X : ndarray, shape (n, 3)
+        Node positions (mm).
+    elements : ndarray, shape (m, 8)
+    measured : list of (quads (k, 4), Surface)
+        Boundary quads and the surface each is measured against.
+    guard, d_cap, ar_guard : float
+        See above (SJ, mm, AR).
+    h_steps : sequence of float
+        Trial lengths as fractions of the node's mean edge length.
+    n_iter : int
+        Sweeps.
+    n_samples, n_check : int
+        Samples per face side; best trials checked against the distance cap per node.
+
+    Returns
+    -------
+    X : ndarray, shape (n, 3)
+    info : dict
+        ``below_before`` / ``below_after`` (elements below ``guard``), ``sj_min_before`` /
+        ``sj_min_after``, ``moves``.
+    """
+    from kneeprep.geometry.morph import HEX_EDGES, _scaled_jacobian
+    if n_iter < 0 or d_cap < 0 or not len(h_steps) or min(h_steps) <= 0:
+        raise ValueError(f"refine_quality: need n_iter >= 0, d_cap >= 0 and positive h_steps "
+                         f"(got {n_iter}, {d_cap}, {h_steps})")
+    X = np.asarray(X, float).copy()
+    elements = np.asarray(elements, np.int64)
+    n = len(X)
+    N = face_samples_weights(n_samples)
+    meas = [(np.asarray(q, np.int64), s) for q, s in measured if len(q)]
+    Q = np.concatenate([q for q, _ in meas]) if meas else np.zeros((0, 4), np.int64)
+    qset = np.concatenate([np.full(len(q), k) for k, (q, _) in enumerate(meas)]) if meas \
+        else np.zeros(0, np.int64)
+    node_quads = [[] for _ in range(n)]
+    for j, q in enumerate(Q):
+        for c in q:
+            node_quads[c].append(j)
+    node_el = [[] for _ in range(n)]
+    for e, hx in enumerate(elements):
+        for c in hx:
+            node_el[c].append(e)
+    dirs = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
+                     if abs(a) + abs(b) + abs(c) in (1, 3)], float)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    sj = _scaled_jacobian(X, elements)
+    ar = _aspect(X, elements)
+    below0, min0 = int((sj < guard).sum()), float(sj.min()) if len(sj) else 0.0
+    moves = 0
+
+    def qmax_local(Y, qi, fx):
+        P = np.einsum("sc,qcd->qsd", N, Y[Q[qi]])
+        return np.array([closest_among(sf, cand, P[j])[1].max()
+                         for j, (sf, cand) in enumerate(fx)])
+
+    for _ in range(n_iter):
+        bad = np.flatnonzero(sj < guard)
+        if len(bad) == 0:
+            break
+        order = np.argsort(sj[bad], kind="stable")
+        nodes = list(dict.fromkeys(int(c) for e in bad[order] for c in elements[e]))
+        n_acc = 0
+        for i in nodes:
+            ei = np.array(node_el[i])
+            s0 = sj[ei]
+            if s0.min() >= guard:
+                continue
+            L = np.linalg.norm(X[elements[ei][:, HEX_EDGES[:, 1]]]
+                               - X[elements[ei][:, HEX_EDGES[:, 0]]], axis=2)
+            h = float(np.median(L))
+            trials = X[i] + (np.asarray(h_steps, float)[:, None, None] * h * dirs[None]).reshape(
+                -1, 3)
+            # all trials at once: the node's elements on local copies of their nodes
+            T = len(trials)
+            un, loc = np.unique(elements[ei], return_inverse=True)
+            loc = loc.reshape(len(ei), 8)
+            XL = np.repeat(X[un][None], T, 0)
+            XL[:, np.searchsorted(un, i)] = trials
+            elT = (loc[None] + (np.arange(T) * len(un))[:, None, None]).reshape(-1, 8)
+            XL = XL.reshape(-1, 3)
+            sjT = _scaled_jacobian(XL, elT).reshape(T, -1)
+            arT = _aspect(XL, elT).reshape(T, -1)
+            okq = ~(np.any((sjT < np.minimum(s0, guard)) & (sjT < s0 - 1e-9), axis=1) |
+                    np.any((arT > np.maximum(ar[ei], ar_guard)) & (arT > ar[ei] + 1e-9), axis=1))
+            vals = sjT.min(1)
+            cand_t = [t for t in np.argsort(-vals, kind="stable")[:n_check]
+                      if okq[t] and vals[t] > s0.min() + 1e-6]
+            if not cand_t:
+                continue
+            qi = np.array(node_quads[i], np.int64)
+            fx = None
+            if len(qi):
+                # every sample of these faces, at any trial, lies in this box
+                box = np.concatenate([X[Q[qi]].reshape(-1, 3), trials])
+                cands = {k: local_candidates(meas[k][1], box)[0] for k in np.unique(qset[qi])}
+                fx = [(meas[qset[q]][1], cands[qset[q]]) for q in qi]
+                cap = np.maximum(d_cap, qmax_local(X, qi, fx))
+            for t in cand_t:
+                if fx is not None:
+                    xi = X[i].copy(); X[i] = trials[t]
+                    far = np.any(qmax_local(X, qi, fx) > cap + 1e-12)
+                    X[i] = xi
+                    if far:
+                        continue
+                X[i] = trials[t]
+                sj[ei] = sjT[t]; ar[ei] = arT[t]
+                moves += 1; n_acc += 1
+                break
+        if n_acc == 0:
+            break
+    return X, dict(below_before=below0, below_after=int((sj < guard).sum()),
+                   sj_min_before=min0, sj_min_after=float(sj.min()) if len(sj) else 0.0,
+                   moves=moves)
+
+
+def refine_quality_of(X, elements, measured, params):
+    """``refine_quality`` with the mesh stage's parameters, skipped like the worst-sample
+    refinement when the mesh is more than ``MAX_FIT_UPTO`` x ``max_max_distance`` off the
+    target somewhere (mm-size misses such as tunnels or notches: the mesh is not at the stage
+    of fine tuning, and there hundreds of elements below 0.5 made the search cost 20-30 s).
+
+    Parameters
+    ----------
+    X : ndarray, shape (n, 3)
+    elements : ndarray, shape (m, 8)
+    measured : list of (quads (k, 4), Surface)
+    params : MeshParams
+        ``quality_fit_iterations``, ``quality_fit_distance``, ``max_max_distance``,
+        ``max_aspect_ratio``.
+
+    Returns
+    -------
+    X, info : as ``refine_quality``; ``info["skipped"]`` says why nothing was done.
+    """
+    meas = [(np.asarray(q, np.int64), s) for q, s in measured if len(q)]
+    if not meas:
+        return X, dict(skipped="no measured faces")
+    N3 = face_samples_weights(3)
+    worst = max(float(s.closest(np.einsum("sk,qkd->qsd", N3, X[q]).reshape(-1, 3),
+                                exact=True)[1].max()) for q, s in meas)
+    d_max = float(params.max_max_distance)
+    if worst > MAX_FIT_UPTO * d_max:
+        return X, dict(skipped=f"largest distance {worst:.2f} mm > {MAX_FIT_UPTO} x "
+                               f"max_max_distance")
+    X, info = refine_quality(X, elements, meas, d_cap=params.quality_fit_distance,
+                             n_iter=params.quality_fit_iterations,
+                             ar_guard=params.max_aspect_ratio)
     info["skipped"] = None
     return X, info
