@@ -31,6 +31,11 @@ import scipy.sparse.linalg as spla
 #: inferior part (True) or on the cap's own top / bottom line (False)
 CAP_EDGES_ON_TARGET = False
 
+#: reparam_horn cap_mode "auto": a horn whose old inner rim is shorter than this fraction of
+#: its old periphery (over the re-placed stations) is fanned and gets its cap moved to the tip
+#: (lenhart2015 medial posterior / anterior 0.27 / 0.3, lateral posterior ~1; S6-H4)
+FAN_RATIO = 0.5
+
 
 
 def _param_boundary(nc: int, nr: int, i0: int):
@@ -111,7 +116,7 @@ def sample_layer(Xl: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: float = 0.5,
                  end: str = "posterior", cut: bool = False, upright: int = 0,
-                 cap_mode: str = "path", up=None):
+                 cap_mode: str = "path", up=None, cap_height: float = 0.8, grade: float = 1.0):
     """Lay the last ``n_stations`` stations of one end of a meniscus block out again along
     the horn, with the end cap on the horn's tip.
 
@@ -138,7 +143,22 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
         "path": the cap corners are ``cap_fraction`` x width apart along B, centred on the
         tip; "axis": B is cut across the horn axis (kept station's centroid -> tip) at the
         depth ``cap_fraction`` x width / 2 from the tip (corners where B first and last
-        reaches that depth), so the cap runs across the horn.
+        reaches that depth), so the cap runs across the horn.  "auto": "axis" where the
+        horn is fanned (the old inner rim shorter than ``FAN_RATIO`` x the old periphery over
+        the re-placed stations: the cap lies along the horn's inner side), else "keep".
+        "keep": the old cap (no tip
+        left out, ``cap_fraction`` unused): the stations are only re-spaced evenly along the
+        inner rim and the periphery up to it.  "height": as "axis", but the
+        depth is the smallest one (up to ``cap_fraction`` x width / 2) at which the cap chord
+        is ``cap_height`` high somewhere (the column height |top - bottom| of the projected
+        mesh, bilinear in (u, v)): on a tapering tongue-shaped tip the cut-off piece is then
+        at most about ``cap_height`` / 2 from the cap (S6-H4).
+    cap_height : float
+        mm, for ``cap_mode`` "height" (> 0).
+    grade : float
+        Ratio of the last to the first station spacing along the new inner rim and periphery
+        (geometric; 1 = even).  Below 1 the stations close up toward the cap, whose elements
+        are the lowest (their aspect ratio).
     upright : int
         0: every layer takes the same (u, v).  n > 0: the columns are set upright along the
         horn: in each layer but the mid-height one the node moves along the horn (the mid
@@ -160,8 +180,13 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
         raise ValueError(f"reparam_horn: n_stations={n_stations} (expected 1 <= value < {nc})")
     if not 0 < cap_fraction <= 2:
         raise ValueError(f"reparam_horn: cap_fraction={cap_fraction} (expected 0 < value <= 2)")
-    if cap_mode not in ("path", "axis"):
-        raise ValueError(f"reparam_horn: cap_mode={cap_mode!r} (expected 'path' or 'axis')")
+    if cap_mode not in ("path", "axis", "height", "keep", "auto"):
+        raise ValueError(f"reparam_horn: cap_mode={cap_mode!r} (expected 'path', 'axis', "
+                         f"'height', 'keep' or 'auto')")
+    if not cap_height > 0:
+        raise ValueError(f"reparam_horn: cap_height={cap_height} (expected > 0 mm)")
+    if not 0 < grade <= 10:
+        raise ValueError(f"reparam_horn: grade={grade} (expected 0 < value <= 10)")
     if end not in ("posterior", "anterior"):
         raise ValueError(f"reparam_horn: end={end!r} (expected 'posterior' or 'anterior')")
     Gs = G if end == "posterior" else G[:, :, ::-1]
@@ -179,16 +204,38 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
     s_tip = s[kt]
     width = float(np.linalg.norm(X[Gs[km, nr, i0]] - X[Gs[km, 0, i0]]))
     lo, hi = 0.1 * S, 0.9 * S  # the new inner rim / periphery keep some length
-    if cap_mode == "axis":
+    fan = float(s[n_stations] / max(S - s[n_stations + nr], 1e-12))  # inner / outer length
+    if cap_mode == "auto":  # a fanned horn (cap along its inner side): cut across the tip;
+        # else the cap is on the tip already and only the spacing is re-done
+        cap_mode = "axis" if fan < FAN_RATIO else "keep"
+    cap_depth = None
+    if cap_mode in ("axis", "height"):
         # cut across the horn axis (kept station's centroid -> tip) at depth
         # cap_fraction x width / 2 from the tip: cap corners where B first / last reaches it
         ax = Pm[kt] - c0; ax /= max(np.linalg.norm(ax), 1e-12)
         ss = np.linspace(0, S, 4001)
         tt = (np.stack([np.interp(ss, s, Pm[:, c]) for c in range(3)], -1) - c0) @ ax
-        t_cut = tt.max() - 0.5 * cap_fraction * width
-        reach = np.flatnonzero(tt >= t_cut)
-        s_a, s_b = float(ss[reach[0]]), float(ss[reach[-1]])
-        s_a = min(max(s_a, lo), hi - 1e-6); s_b = max(min(s_b, hi), s_a + 1e-6)
+
+        def corners(depth):
+            reach = np.flatnonzero(tt >= tt.max() - depth)
+            a, b = float(ss[reach[0]]), float(ss[reach[-1]])
+            a = min(max(a, lo), hi - 1e-6)
+            return a, max(min(b, hi), a + 1e-6)
+        d_max = 0.5 * cap_fraction * width
+        s_a, s_b = corners(d_max)
+        cap_depth = d_max
+        if cap_mode == "height":  # the shallowest cut whose chord is cap_height high somewhere
+            top, bot = X[Gs[nh]], X[Gs[0]]
+            for depth in np.linspace(0.02 * d_max, d_max, 50):
+                a, b = corners(depth)
+                ca, cb = _interp_path(s, B, np.array([a, b]))
+                ch = ca + (cb - ca) * np.linspace(0, 1, 33)[:, None]
+                hh = np.linalg.norm(sample_layer(top, ch) - sample_layer(bot, ch), axis=1)
+                if hh.max() >= cap_height:
+                    s_a, s_b, cap_depth = a, b, float(depth)
+                    break
+    elif cap_mode == "keep":  # the old cap: only the stations before it are re-spaced
+        s_a, s_b = float(s[n_stations]), float(s[n_stations + nr])
     else:
         w = min(cap_fraction * width, 0.8 * S)
         s_a = s_tip - 0.5 * w; s_b = s_tip + 0.5 * w
@@ -197,7 +244,12 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
         if s_b > hi:
             s_a -= s_b - hi; s_b = hi
         s_a = max(s_a, lo)
-    t = np.arange(n_stations + 1) / n_stations
+    if grade == 1.0:
+        t = np.arange(n_stations + 1) / n_stations
+    else:  # geometric spacing, last / first = grade
+        r = grade ** (1.0 / max(n_stations - 1, 1))
+        t = np.concatenate([[0.0], np.cumsum(r ** np.arange(n_stations))])
+        t /= t[-1]
     inner = _interp_path(s, B, s_a * t)
     outer = _interp_path(s, B, S - (S - s_b) * t)
     if cut:  # the cap on the straight chord (in parameters) between its corners: the tip
@@ -232,13 +284,16 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
             new = new - w[..., None] * (((new - mid) * tan).sum(-1))[..., None] * tan
         X[Gs[k, :, i0:].T] = new
     info = dict(end=end, tip_s=float(s_tip), path_mm=float(S), cap_mm=float(s_b - s_a),
+                cap_depth_mm=cap_depth, cap_mode=cap_mode, fan_ratio=fan,
                 inner_mm=float(s_a), outer_mm=float(S - s_b), uv=uv)
     return X, info
 
 
 def reparam_horns(X: np.ndarray, template, n_stations=(0, 0), cap_fraction: float = 0.4,
                   min_gain: float | None = 0.5, cut: bool = True, upright: int = 0,
-                  cap_mode: str = "path", min_poor: float = 0.0, up=None):
+                  cap_mode: str = "path", min_poor: float = 0.0, up=None,
+                  cap_height: float = 0.8, grade: float = 1.0, retry_flat: bool = False,
+                  keep_stations=None):
     """:func:`reparam_horn` at both ends of a meniscus mesh, each end kept only if it helps.
 
     Parameters
@@ -249,11 +304,18 @@ def reparam_horns(X: np.ndarray, template, n_stations=(0, 0), cap_fraction: floa
         The meniscus template (structured block, :func:`meniscus_grid`).
     n_stations : (int, int)
         Stations re-placed at the (anterior, posterior) end; 0 = that end untouched.
-    cap_fraction, cut, upright, cap_mode, up : see :func:`reparam_horn`.
+    cap_fraction, cut, upright, cap_mode, up, cap_height, grade : see :func:`reparam_horn`.
     min_gain : float or None
         An end is kept only if none of its re-placed stations' elements is inverted and the
         number of them below scaled Jacobian 0.5 falls to at most (1 - ``min_gain``) x its
         number before; None = kept unless inverted.
+    keep_stations : (int, int), optional
+        ``cap_mode`` "auto": stations re-spaced at the (anterior, posterior) end where the
+        horn is not fanned ("keep"; None = ``n_stations``).  The fan is judged over the
+        ``n_stations`` of the end.
+    retry_flat : bool
+        An end whose upright columns invert an element is laid out once more with
+        ``upright`` 0 (S6-H4; False: that end is left as it was).
     min_poor : float
         An end is only tried if at least this fraction of its stations' elements are below
         scaled Jacobian 0.5 (a fanned horn; 0 = always).
@@ -279,13 +341,26 @@ def reparam_horns(X: np.ndarray, template, n_stations=(0, 0), cap_fraction: floa
     el = template.elements
     st = station_of_elements(G, len(el))
     info = dict(ends_moved=[])
-    for end, n in zip(("anterior", "posterior"), n_stations):
+    for e, (end, n) in enumerate(zip(("anterior", "posterior"), n_stations)):
         if not n:
             continue
-        Y, inf = reparam_horn(X, G, int(n), cap_fraction, end, cut, upright, cap_mode, up)
-        inf.pop("uv")
+        mode = cap_mode
+        if cap_mode == "auto":  # fanned (cut the cap across the tip) or not (keep the cap)?
+            mode = reparam_horn(X, G, int(n), cap_fraction, end, cut, 0, "auto", up)[1][
+                "cap_mode"]
+            if mode == "keep" and keep_stations is not None and keep_stations[e]:
+                n = min(int(keep_stations[e]), nc - 1)
         blk = st >= nc - n if end == "posterior" else st < n
-        s0 = _scaled_jacobian(X, el[blk]); s1 = _scaled_jacobian(Y, el[blk])
+        s0 = _scaled_jacobian(X, el[blk])
+        for upr in ((upright, 0) if upright and retry_flat else (upright,)):
+            # the upright columns can invert an element at the cap corner (lenhart2015
+            # lateral): then once more without
+            Y, inf = reparam_horn(X, G, int(n), cap_fraction, end, cut, upr, mode, up,
+                                  cap_height, grade)
+            s1 = _scaled_jacobian(Y, el[blk])
+            if s1.min() > 0:
+                break
+        inf.pop("uv"); inf["upright"] = int(upr)
         b0, b1 = int((s0 < 0.5).sum()), int((s1 < 0.5).sum())
         inf.update(sj_before=float(s0.min()), sj_after=float(s1.min()),
                    below_0_5_before=b0, below_0_5_after=b1)

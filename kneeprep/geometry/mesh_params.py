@@ -120,9 +120,29 @@ class MeshParams(BaseModel):
                                      "width of the last kept station (cap_mode 'axis'; 'path': "
                                      "the cap's length along the horn's outline as a fraction "
                                      "of the width).")
-    meniscus_horn_cap_mode: Literal["axis", "path"] = Field(
+    meniscus_horn_cap_mode: Literal["axis", "path", "height", "keep", "auto"] = Field(
         "axis", description="Menisci: the horn cap runs across the horn axis ('axis') or is "
-        "centred on the tip along the horn's outline ('path').")
+        "centred on the tip along the horn's outline ('path'); 'height': across the horn axis "
+        "at the shallowest depth (up to meniscus_horn_cap) where the cap is "
+        "meniscus_horn_cap_height high somewhere; 'keep': the old cap, the stations only "
+        "re-spaced evenly along the inner rim and periphery; 'auto': 'axis' for a horn fanned "
+        "out by the registration (its inner rim much shorter than its periphery), else "
+        "'keep'.")
+    meniscus_horn_cap_height: float = Field(0.8, gt=0, description="Menisci: cap_mode "
+                                            "'height': height [mm] the horn cap reaches (the "
+                                            "tip piece left out is about half of it from the "
+                                            "cap on a tapering tip).")
+    meniscus_horn_grade: float = Field(1.0, gt=0, le=10, description="Menisci: ratio of the "
+                                       "last to the first station spacing of the re-placed "
+                                       "horn stations (geometric; 1 = even, < 1 closer "
+                                       "toward the cap).")
+    meniscus_horn_keep_stations: int = Field(16, ge=0, description="Menisci: cap_mode "
+                                             "'auto': stations re-spaced at a horn that is "
+                                             "not fanned (its cap kept); 0 = as "
+                                             "meniscus_horn_stations.")
+    meniscus_horn_stations_anterior: int = Field(0, ge=0, description="Menisci: as "
+                                                 "meniscus_horn_stations, for the anterior "
+                                                 "horn (0 = off, the default).")
     meniscus_horn_upright: int = Field(3, ge=0, description="Menisci: the re-placed horn "
                                        "stations' columns are set upright along the horn "
                                        "(the registration leaves them leaning 40-60 deg on "

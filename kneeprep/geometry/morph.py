@@ -983,6 +983,11 @@ MENISCUS_RIM_GUARD = 0.5
 #: Meniscus horns (MeshParams.meniscus_horn_stations): the moved end cap slides on its own
 #: face (True) or goes onto the target's relabelled end-cap part, the cut-off tip (False)
 MENISCUS_HORN_CAP_OWN = True
+#: Meniscus horns: an end whose upright columns invert an element is laid out once more flat
+#: (meniscus_horn.reparam_horns retry_flat; S6-H4)
+MENISCUS_HORN_RETRY_FLAT = True
+#: Meniscus horns: a guarded projection right after the re-placement (S6-H4)
+MENISCUS_HORN_REPROJECT = False
 
 
 def smooth(X, elements, topo: _Topo, proj: _Projector, n_iter: int, guard: float = 0.5,
@@ -1601,20 +1606,31 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     else:
         proj = _Projector(topo, tgt, face_lab, bsurf, open_sheet)
         X = project_guarded(X, t.elements, topo, proj)
-        if t.kind == "meniscus" and p.meniscus_horn_stations > 0:
+        if t.kind == "meniscus" and (p.meniscus_horn_stations > 0
+                                     or p.meniscus_horn_stations_anterior > 0):
             from kneeprep.geometry.meniscus_fit import meniscus_grid
             from kneeprep.geometry.meniscus_horn import cap_retarget, reparam_horns
-            X, horn_info = reparam_horns(X, t, (0, p.meniscus_horn_stations),
+            X, horn_info = reparam_horns(X, t, (p.meniscus_horn_stations_anterior,
+                                                p.meniscus_horn_stations),
                                          p.meniscus_horn_cap, p.meniscus_horn_min_gain, cut=True,
                                          upright=p.meniscus_horn_upright,
                                          cap_mode=p.meniscus_horn_cap_mode,
                                          min_poor=p.meniscus_horn_min_poor,
-                                         up=L @ np.array([0.0, 1.0, 0.0]))
+                                         up=L @ np.array([0.0, 1.0, 0.0]),
+                                         cap_height=p.meniscus_horn_cap_height,
+                                         grade=p.meniscus_horn_grade,
+                                         retry_flat=MENISCUS_HORN_RETRY_FLAT,
+                                         keep_stations=(p.meniscus_horn_keep_stations,) * 2)
             if horn_info["ends_moved"]:  # target parts again from the moved horns
                 face_lab = label_target_parts(tgt, X, topo, None, t.kind, p.bone_distance)
                 proj = _Projector(topo, tgt, face_lab, bsurf if is_cart else None, open_sheet)
-                if MENISCUS_HORN_CAP_OWN:  # the cap slides on itself, not on the cut-off tip
-                    proj = cap_retarget(X, meniscus_grid(t), proj, horn_info["ends_moved"])
+                cut_ends = [e for e in horn_info["ends_moved"]
+                            if horn_info[e]["cap_mode"] != "keep"]
+                if MENISCUS_HORN_CAP_OWN and cut_ends:
+                    # the cap slides on itself, not on the cut-off tip ("keep": nothing cut)
+                    proj = cap_retarget(X, meniscus_grid(t), proj, cut_ends)
+                if MENISCUS_HORN_REPROJECT:  # the re-spaced nodes (chords of the old faces)
+                    X = project_guarded(X, t.elements, topo, proj)  # back onto the target
         if t.kind == "meniscus" and p.meniscus_rim_height > 0:
             from kneeprep.geometry.meniscus_fit import meniscus_grid
             from kneeprep.geometry.meniscus_rim import lift_inner_rim
