@@ -321,37 +321,50 @@ mesh:
   meniscus_rim_height: 0.6
 
   # Menisci: after the projection the last this many stations of the posterior horn are laid out
-  # again along the horn inside the projected mesh (inner rim and periphery evenly by arc length
-  # up to a cap across the horn a little short of its tip; the tip beyond the cap is left out and
-  # the cap nodes slide on the mesh's own cap); kept only where it removes at least
-  # meniscus_horn_min_gain of the horn's elements below scaled Jacobian 0.5 (a horn fanned out by
-  # the registration).  0 = off, the default (8 measured: lenhart2015 medial min SJ met, also
-  # under 1e-3 mm noise, but its max distance lost: no more targets met on the exact targets;
-  # kneeprep.geometry.meniscus_horn, docs/meshing.md).
-  meniscus_horn_stations: 0
+  # again inside the projected mesh, tried only where at least meniscus_horn_min_poor of them are
+  # below scaled Jacobian 0.5 and kept only where that removes at least meniscus_horn_min_gain of
+  # them and inverts none (horns bent out of shape by the registration: lenhart2015; the pyMSKT
+  # and sample menisci are left as they are).  How (meniscus_horn_cap_mode 'auto'): a fanned horn
+  # (inner rim much shorter than the periphery, the cap lying along the horn's side) gets a cap
+  # across its tip, a little short of it (the tip beyond is left out; the cap nodes slide on the
+  # mesh's own cap); another horn keeps its cap and has its last meniscus_horn_keep_stations
+  # stations spaced evenly along the inner rim and the periphery.  0 = off (session 5 behaviour;
+  # kneeprep.geometry.meniscus_horn, docs/meshing.md, sessions 5 and 6).
+  meniscus_horn_stations: 8
 
-  # Menisci: depth of the posterior-horn tip left out, as a fraction of half the width of the last
-  # kept station (cap_mode 'axis'; 'path': the cap's length along the horn's outline as a fraction
-  # of the width).
+  # Menisci: as meniscus_horn_stations, for the anterior horn (0 = off).
+  meniscus_horn_stations_anterior: 10
+
+  # Menisci: stations re-spaced at a horn that is not fanned (its cap kept; cap_mode 'auto'); 0 =
+  # as many as meniscus_horn_stations(_anterior).
+  meniscus_horn_keep_stations: 16
+
+  # Menisci: depth of the horn tip left out, as a fraction of half the width of the last kept
+  # station (cap_mode 'axis' and a fanned horn under 'auto'; 'path': the cap's length along the
+  # horn's outline as a fraction of the width).
   meniscus_horn_cap: 0.4
 
-  # Menisci: the horn cap runs across the horn axis ('axis') or is centred on the tip along the
-  # horn's outline ('path').
-  meniscus_horn_cap_mode: "axis"
+  # Menisci: 'auto': 'axis' for a horn fanned out by the registration (its old inner rim shorter
+  # than kneeprep.geometry.meniscus_horn.FAN_RATIO x its old periphery over the re-placed
+  # stations), else 'keep'; 'axis': the cap across the horn axis, a little short of the tip;
+  # 'path': the cap centred on the tip along the horn's outline; 'keep': the old cap, the stations
+  # only spaced evenly along the inner rim and the periphery.
+  meniscus_horn_cap_mode: "auto"
 
   # Menisci: the re-placed horn stations' columns are set upright along the horn (the registration
   # leaves them leaning 40-60 deg on lenhart2015), fully from this many stations past the kept one
-  # on; 0 = as sampled.
+  # on; 0 = as sampled (also the fallback where upright columns would invert an element).
   meniscus_horn_upright: 3
 
-  # Menisci: the horn re-placement is tried only where at least this fraction of the horn's
-  # elements are below scaled Jacobian 0.5 after the projection (a horn fanned out by the
-  # registration: lenhart2015 42-69 %, pyMSKT and the sample specimen 3-11 %).
-  meniscus_horn_min_poor: 0.25
+  # Menisci: a horn is re-placed only where at least this fraction of its re-placed stations'
+  # elements are below scaled Jacobian 0.5 after the projection (lenhart2015: posterior 54 / 69 %,
+  # medial anterior 18 %; pyMSKT and the sample 0-11 %, the sample's medial anterior horn 18 %,
+  # which the gain guard keeps as it is).
+  meniscus_horn_min_poor: 0.15
 
-  # Menisci: the horn re-placement is kept only if it removes at least this fraction of the horn's
+  # Menisci: a horn re-placement is kept only if it removes at least this fraction of the horn's
   # elements below scaled Jacobian 0.5 (and inverts none).
-  meniscus_horn_min_gain: 0.5
+  meniscus_horn_min_gain: 0.1
 
   # Repair small holes / flipped normals of targets (with a warning in the report) instead of
   # raising MeshError.

@@ -197,9 +197,94 @@ def test_morph_hook_on_lenhart2015_medial():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         r = morph_template(load_template("medial_meniscus"), tgt, None,
-                           MeshParams(frame="opensim", meniscus_horn_stations=8), "medial_meniscus")
+                           MeshParams(frame="opensim"), "medial_meniscus")
     h = r.report["meniscus_horn"]
-    assert h["ends_moved"] == ["posterior"]
-    ph = h["posterior"]
-    assert ph["below_0_5_after"] <= 0.5 * ph["below_0_5_before"] and ph["sj_after"] > 0
-    assert r.report["quality"]["n_inverted"] == 0
+    # default (session 6): both horns are fanned (inner rim 0.28 / 0.46 x the periphery over
+    # the re-placed stations) and get a cap across the tip
+    assert h["ends_moved"] == ["anterior", "posterior"]
+    for end in ("anterior", "posterior"):
+        e = h[end]
+        assert e["cap_mode"] == "axis" and e["fan_ratio"] < 0.5
+        assert e["below_0_5_after"] <= 0.9 * e["below_0_5_before"] and e["sj_after"] > 0
+    assert h["posterior"]["below_0_5_after"] <= 0.5 * h["posterior"]["below_0_5_before"]
+    q = r.report["quality"]
+    assert q["n_inverted"] == 0
+    # the targets it meets (min SJ 0.264, AR 15.6 with the horn step off): docs/meshing.md
+    assert r.report["checks"]["min_scaled_jacobian"] and r.report["checks"]["aspect_ratio"]
+
+
+def test_reparam_horn_keep_evens_stations_and_keeps_cap():
+    """cap_mode 'keep' (S6-H4): stations crowded toward the kept one are spread evenly along
+    the inner rim and periphery; the cap and the kept stations stay where they were."""
+    X, G = _box()
+    nc, K = 12, 6
+    i0 = nc - K
+    # move the stations beyond the kept one: x = 6 + 6 (u / 6)^2 (crowded at the kept end)
+    u = X[:, 0] - i0
+    m = u > 0
+    X[m, 0] = i0 + K * (u[m] / K) ** 2
+    Y, info = reparam_horn(X, G, K, cap_mode="keep")
+    assert info["cap_mode"] == "keep" and info["cap_depth_mm"] is None
+    assert np.array_equal(Y[G[:, :, :i0 + 1].ravel()], X[G[:, :, :i0 + 1].ravel()])
+    assert np.allclose(Y[G[:, :, nc].ravel()], X[G[:, :, nc].ravel()], atol=1e-12)  # the cap
+    # inner rim and periphery: stations now 1 mm apart (even arc length on straight lines);
+    # the lines between follow the Tutte parameters (monotone along the horn)
+    for k in range(3):
+        for j in (0, 4):
+            assert np.allclose(Y[G[k, j, i0:], 0], np.arange(i0, nc + 1), atol=1e-9)
+        for j in (1, 2, 3):
+            assert (np.diff(Y[G[k, j, i0:], 0]) > 0.3).all()
+    assert info["fan_ratio"] == pytest.approx(1.0)  # inner rim as long as the periphery
+
+
+def _sector(r_in=2.0, r_out=10.0, nc=12, nr=4, nh=2, deg=90.0, dy=0.5):
+    """Annular-sector block: station i at angle i deg / nc, radial j from r_in to r_out."""
+    G = np.arange((nh + 1) * (nr + 1) * (nc + 1)).reshape(nh + 1, nr + 1, nc + 1)
+    k, j, i = np.meshgrid(np.arange(nh + 1), np.arange(nr + 1), np.arange(nc + 1), indexing="ij")
+    a = np.radians(deg) * i / nc; r = r_in + (r_out - r_in) * j / nr
+    X = np.zeros((G.size, 3))
+    X[G.ravel(), 0] = (r * np.cos(a)).ravel(); X[G.ravel(), 2] = (r * np.sin(a)).ravel()
+    X[G.ravel(), 1] = (k * dy).ravel()
+    return X, G
+
+
+def test_reparam_horn_auto_cuts_a_fanned_horn_only():
+    from kneeprep.geometry import meniscus_horn as H
+    # sector: inner / outer arc length = r_in / r_out over any stations
+    X, G = _sector(r_in=2.0, r_out=10.0)
+    _, info = reparam_horn(X, G, 6, 0.4, cut=True, cap_mode="auto")
+    assert info["fan_ratio"] == pytest.approx(0.2, rel=1e-9)
+    assert info["cap_mode"] == "axis" and info["cap_depth_mm"] is not None
+    X2, G2 = _sector(r_in=8.0, r_out=10.0)
+    Y2, info2 = reparam_horn(X2, G2, 6, 0.4, cut=True, cap_mode="auto")
+    assert info2["fan_ratio"] == pytest.approx(0.8, rel=1e-9) and info2["cap_mode"] == "keep"
+    # a sector with even stations is its own even re-spacing (arc length = angle): unchanged
+    assert np.allclose(Y2, X2, atol=1e-9)
+    assert 0.2 < H.FAN_RATIO < 0.8
+
+
+def test_reparam_horns_auto_keep_stations_and_flat_retry():
+    from kneeprep.geometry.templates import load_template
+    t = load_template("lateral_meniscus")
+    X = t.nodes.copy()
+    nc = t.params["n_circ"]
+    # crowd the last 16 stations toward the kept one (a template horn is not fanned: "keep")
+    from kneeprep.geometry.meniscus_fit import meniscus_grid
+    G = meniscus_grid(t)
+    i0 = nc - 16
+    Y = X.copy()
+    for i in range(i0 + 1, nc):
+        w = ((i - i0) / 16) ** 2 * 16 + i0  # new fractional station
+        a = int(np.floor(w)); f = w - a
+        Y[G[:, :, i].ravel()] = (1 - f) * X[G[:, :, a].ravel()] + f * X[G[:, :, a + 1].ravel()]
+    Z, info = reparam_horns(Y, t, (0, 8), 0.4, min_gain=None, cap_mode="auto",
+                            keep_stations=(0, 16), upright=3, retry_flat=True)
+    p = info["posterior"]
+    assert p["cap_mode"] == "keep" and p["kept"] and info["ends_moved"] == ["posterior"]
+    # the 16 stations evened out again along the inner rim: spacing spread back to the
+    # template's (its stations are even along the mid-width line, so within ~25 %)
+    mid = Z[G[2, 0, i0:]]
+    sp = np.linalg.norm(np.diff(mid, axis=0), axis=1)
+    sp0 = np.linalg.norm(np.diff(Y[G[2, 0, i0:]], axis=0), axis=1)
+    assert sp.max() / sp.min() < 1.3 < sp0.max() / sp0.min()
+    assert p["sj_after"] > 0 and p["upright"] in (0, 3)

@@ -116,7 +116,7 @@ def sample_layer(Xl: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: float = 0.5,
                  end: str = "posterior", cut: bool = False, upright: int = 0,
-                 cap_mode: str = "path", up=None, cap_height: float = 0.8, grade: float = 1.0):
+                 cap_mode: str = "path", up=None):
     """Lay the last ``n_stations`` stations of one end of a meniscus block out again along
     the horn, with the end cap on the horn's tip.
 
@@ -148,17 +148,7 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
         the re-placed stations: the cap lies along the horn's inner side), else "keep".
         "keep": the old cap (no tip
         left out, ``cap_fraction`` unused): the stations are only re-spaced evenly along the
-        inner rim and the periphery up to it.  "height": as "axis", but the
-        depth is the smallest one (up to ``cap_fraction`` x width / 2) at which the cap chord
-        is ``cap_height`` high somewhere (the column height |top - bottom| of the projected
-        mesh, bilinear in (u, v)): on a tapering tongue-shaped tip the cut-off piece is then
-        at most about ``cap_height`` / 2 from the cap (S6-H4).
-    cap_height : float
-        mm, for ``cap_mode`` "height" (> 0).
-    grade : float
-        Ratio of the last to the first station spacing along the new inner rim and periphery
-        (geometric; 1 = even).  Below 1 the stations close up toward the cap, whose elements
-        are the lowest (their aspect ratio).
+        inner rim and the periphery up to it.
     upright : int
         0: every layer takes the same (u, v).  n > 0: the columns are set upright along the
         horn: in each layer but the mid-height one the node moves along the horn (the mid
@@ -180,13 +170,9 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
         raise ValueError(f"reparam_horn: n_stations={n_stations} (expected 1 <= value < {nc})")
     if not 0 < cap_fraction <= 2:
         raise ValueError(f"reparam_horn: cap_fraction={cap_fraction} (expected 0 < value <= 2)")
-    if cap_mode not in ("path", "axis", "height", "keep", "auto"):
+    if cap_mode not in ("path", "axis", "keep", "auto"):
         raise ValueError(f"reparam_horn: cap_mode={cap_mode!r} (expected 'path', 'axis', "
-                         f"'height', 'keep' or 'auto')")
-    if not cap_height > 0:
-        raise ValueError(f"reparam_horn: cap_height={cap_height} (expected > 0 mm)")
-    if not 0 < grade <= 10:
-        raise ValueError(f"reparam_horn: grade={grade} (expected 0 < value <= 10)")
+                         f"'keep' or 'auto')")
     if end not in ("posterior", "anterior"):
         raise ValueError(f"reparam_horn: end={end!r} (expected 'posterior' or 'anterior')")
     Gs = G if end == "posterior" else G[:, :, ::-1]
@@ -209,7 +195,7 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
         # else the cap is on the tip already and only the spacing is re-done
         cap_mode = "axis" if fan < FAN_RATIO else "keep"
     cap_depth = None
-    if cap_mode in ("axis", "height"):
+    if cap_mode == "axis":
         # cut across the horn axis (kept station's centroid -> tip) at depth
         # cap_fraction x width / 2 from the tip: cap corners where B first / last reaches it
         ax = Pm[kt] - c0; ax /= max(np.linalg.norm(ax), 1e-12)
@@ -221,19 +207,8 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
             a, b = float(ss[reach[0]]), float(ss[reach[-1]])
             a = min(max(a, lo), hi - 1e-6)
             return a, max(min(b, hi), a + 1e-6)
-        d_max = 0.5 * cap_fraction * width
-        s_a, s_b = corners(d_max)
-        cap_depth = d_max
-        if cap_mode == "height":  # the shallowest cut whose chord is cap_height high somewhere
-            top, bot = X[Gs[nh]], X[Gs[0]]
-            for depth in np.linspace(0.02 * d_max, d_max, 50):
-                a, b = corners(depth)
-                ca, cb = _interp_path(s, B, np.array([a, b]))
-                ch = ca + (cb - ca) * np.linspace(0, 1, 33)[:, None]
-                hh = np.linalg.norm(sample_layer(top, ch) - sample_layer(bot, ch), axis=1)
-                if hh.max() >= cap_height:
-                    s_a, s_b, cap_depth = a, b, float(depth)
-                    break
+        cap_depth = 0.5 * cap_fraction * width
+        s_a, s_b = corners(cap_depth)
     elif cap_mode == "keep":  # the old cap: only the stations before it are re-spaced
         s_a, s_b = float(s[n_stations]), float(s[n_stations + nr])
     else:
@@ -244,12 +219,7 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
         if s_b > hi:
             s_a -= s_b - hi; s_b = hi
         s_a = max(s_a, lo)
-    if grade == 1.0:
-        t = np.arange(n_stations + 1) / n_stations
-    else:  # geometric spacing, last / first = grade
-        r = grade ** (1.0 / max(n_stations - 1, 1))
-        t = np.concatenate([[0.0], np.cumsum(r ** np.arange(n_stations))])
-        t /= t[-1]
+    t = np.arange(n_stations + 1) / n_stations
     inner = _interp_path(s, B, s_a * t)
     outer = _interp_path(s, B, S - (S - s_b) * t)
     if cut:  # the cap on the straight chord (in parameters) between its corners: the tip
@@ -292,8 +262,7 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
 def reparam_horns(X: np.ndarray, template, n_stations=(0, 0), cap_fraction: float = 0.4,
                   min_gain: float | None = 0.5, cut: bool = True, upright: int = 0,
                   cap_mode: str = "path", min_poor: float = 0.0, up=None,
-                  cap_height: float = 0.8, grade: float = 1.0, retry_flat: bool = False,
-                  keep_stations=None):
+                  retry_flat: bool = False, keep_stations=None):
     """:func:`reparam_horn` at both ends of a meniscus mesh, each end kept only if it helps.
 
     Parameters
@@ -304,7 +273,7 @@ def reparam_horns(X: np.ndarray, template, n_stations=(0, 0), cap_fraction: floa
         The meniscus template (structured block, :func:`meniscus_grid`).
     n_stations : (int, int)
         Stations re-placed at the (anterior, posterior) end; 0 = that end untouched.
-    cap_fraction, cut, upright, cap_mode, up, cap_height, grade : see :func:`reparam_horn`.
+    cap_fraction, cut, upright, cap_mode, up : see :func:`reparam_horn`.
     min_gain : float or None
         An end is kept only if none of its re-placed stations' elements is inverted and the
         number of them below scaled Jacobian 0.5 falls to at most (1 - ``min_gain``) x its
@@ -355,8 +324,7 @@ def reparam_horns(X: np.ndarray, template, n_stations=(0, 0), cap_fraction: floa
         for upr in ((upright, 0) if upright and retry_flat else (upright,)):
             # the upright columns can invert an element at the cap corner (lenhart2015
             # lateral): then once more without
-            Y, inf = reparam_horn(X, G, int(n), cap_fraction, end, cut, upr, mode, up,
-                                  cap_height, grade)
+            Y, inf = reparam_horn(X, G, int(n), cap_fraction, end, cut, upr, mode, up)
             s1 = _scaled_jacobian(Y, el[blk])
             if s1.min() > 0:
                 break

@@ -986,8 +986,6 @@ MENISCUS_HORN_CAP_OWN = True
 #: Meniscus horns: an end whose upright columns invert an element is laid out once more flat
 #: (meniscus_horn.reparam_horns retry_flat; S6-H4)
 MENISCUS_HORN_RETRY_FLAT = True
-#: Meniscus horns: a guarded projection right after the re-placement (S6-H4)
-MENISCUS_HORN_REPROJECT = False
 
 
 def smooth(X, elements, topo: _Topo, proj: _Projector, n_iter: int, guard: float = 0.5,
@@ -1617,8 +1615,6 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                                          cap_mode=p.meniscus_horn_cap_mode,
                                          min_poor=p.meniscus_horn_min_poor,
                                          up=L @ np.array([0.0, 1.0, 0.0]),
-                                         cap_height=p.meniscus_horn_cap_height,
-                                         grade=p.meniscus_horn_grade,
                                          retry_flat=MENISCUS_HORN_RETRY_FLAT,
                                          keep_stations=(p.meniscus_horn_keep_stations,) * 2)
             if horn_info["ends_moved"]:  # target parts again from the moved horns
@@ -1629,8 +1625,6 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                 if MENISCUS_HORN_CAP_OWN and cut_ends:
                     # the cap slides on itself, not on the cut-off tip ("keep": nothing cut)
                     proj = cap_retarget(X, meniscus_grid(t), proj, cut_ends)
-                if MENISCUS_HORN_REPROJECT:  # the re-spaced nodes (chords of the old faces)
-                    X = project_guarded(X, t.elements, topo, proj)  # back onto the target
         if t.kind == "meniscus" and p.meniscus_rim_height > 0:
             from kneeprep.geometry.meniscus_fit import meniscus_grid
             from kneeprep.geometry.meniscus_rim import lift_inner_rim

@@ -9,7 +9,7 @@ Usage::
 (it must see the morph output, not fitted meshes: a second fit would move the medial anterior
 horn again).
 
-Runs :func:`kneeprep.geometry.mesh_stage.run_mesh` (:class:`MeshParams` defaults but meniscus_rim_height 0, frame "opensim":
+Runs :func:`kneeprep.geometry.mesh_stage.run_mesh` (:class:`MeshParams` defaults but meniscus_rim_height 0 and meniscus_horn_stations(_anterior) 0, frame "opensim":
 +x anterior, +y superior, +z lateral of this right knee) on ``surfaces/medial_meniscus.stl`` and
 ``surfaces/lateral_meniscus.stl`` (model frame, mm) and writes ``meshes/{medial,lateral}_meniscus.vtu``
 (binary, zlib-compressed VTU with the stage's cell/point data) plus ``meshes/mesh_quality.json``.
@@ -152,8 +152,11 @@ def main(out_dir: Path = HERE / "meshes") -> int:
         # meniscus_rim_height=0: the inner-rim step of session 5 moves the worst body fibre of
         # the medial meniscus from |cos| 0.709 to 0.698, below this script's 0.7 check
         # (docs/meshing.md, "Session 5, menisci"); the shipped meshes predate that step.
+        # meniscus_horn_stations(_anterior)=0: the horn re-placement of session 6 is newer than
+        # the shipped meshes too (it moves the lenhart2015 horns' stations; not re-checked here)
         run_mesh(src, list(MENISCI), MeshParams(frame="opensim", side="right",
-                                                meniscus_rim_height=0.0), out_dir)
+                                                meniscus_rim_height=0.0, meniscus_horn_stations=0,
+                                                meniscus_horn_stations_anterior=0), out_dir)
     return fit_only(out_dir)
 
 
