@@ -19,6 +19,13 @@ arc length.  Interior parameters solve the uniform graph Laplacian with that bou
 (all height layers) takes the old mesh's bilinear position at its new (u, v) in its layer.
 So the nodes stay inside / on the old mesh (on the target where its faces were), and only
 their distribution along the horn changes.
+
+Session 6 (S6-H4; on by default through MeshParams.meniscus_horn_*): cap mode "keep" keeps the
+old cap and only spaces the stations evenly along the inner rim and the periphery (a horn
+whose cap is on its tip already but whose stations are crowded / stretched: lenhart2015
+lateral posterior), and "auto" picks "axis" (cap across the tip) for a fanned horn, whose old
+inner rim is shorter than ``FAN_RATIO`` x its old periphery, else "keep"; both horns can be
+re-placed (docs/meshing.md, "Session 6, meniscus horns (S6-H4)").
 """
 from __future__ import annotations
 
