@@ -288,3 +288,39 @@ def test_reparam_horns_auto_keep_stations_and_flat_retry():
     sp0 = np.linalg.norm(np.diff(Y[G[2, 0, i0:]], axis=0), axis=1)
     assert sp.max() / sp.min() < 1.3 < sp0.max() / sp0.min()
     assert p["sj_after"] > 0 and p["upright"] in (0, 3)
+
+
+def test_onto_layer_along_hits_a_sloping_face():
+    from kneeprep.geometry.meniscus_horn import _onto_layer_along
+    # layer on the plane y = 0.3 x + 0.1 z (a 6 x 4 grid over x 0..6, z 0..4)
+    x, z = np.meshgrid(np.arange(7.0), np.arange(5.0))
+    Xl = np.stack([x, 0.3 * x + 0.1 * z, z], -1)  # (5, 7, 3): [v, u]
+    P = np.array([[2.5, 3.0, 1.5], [4.2, -1.0, 3.3], [9.0, 0.0, 1.0]])
+    Q = _onto_layer_along(Xl, P, (0.0, 1.0, 0.0))
+    # moved straight along y onto the plane (above or below it); the last point's vertical
+    # line misses the layer (x = 9 > 6): unchanged
+    assert np.allclose(Q[:2, [0, 2]], P[:2, [0, 2]])
+    assert np.allclose(Q[:2, 1], 0.3 * P[:2, 0] + 0.1 * P[:2, 2])
+    assert np.array_equal(Q[2], P[2])
+
+
+def test_reparam_horn_keep_upright_top_nodes_stay_on_a_sloping_top():
+    from kneeprep.geometry import meniscus_horn as H
+    X, G = _box()
+    X[:, 1] += 0.2 * X[:, 2]  # top and bottom slope across the horn (z)
+    X[:, 0] += 2.0 * (X[:, 1] - 0.2 * X[:, 2])  # columns lean along the horn
+    X[:, 1] += 0.1 * X[:, 0]  # ... and the faces slope along it: y = 0.1 x + 0.2 z + k dy
+    old = H.UPRIGHT_ON_FACES
+    try:
+        H.UPRIGHT_ON_FACES = True
+        Y, _ = reparam_horn(X, G, 6, cap_mode="keep", upright=2, up=(0.0, 1.0, 0.0))
+        H.UPRIGHT_ON_FACES = False
+        Y0, _ = reparam_horn(X, G, 6, cap_mode="keep", upright=2, up=(0.0, 1.0, 0.0))
+    finally:
+        H.UPRIGHT_ON_FACES = old
+    top = Y[G[2, :, 8:11]].reshape(-1, 3)  # re-placed stations past the ramp (not the cap)
+    # on the old top plane (the top layer's bilinear surface is that plane): y = 0.1 x + 0.2 z + 0.5
+    off = top[:, 1] - (0.1 * top[:, 0] + 0.2 * top[:, 2] + 0.5)
+    assert np.abs(off).max() < 1e-9
+    top0 = Y0[G[2, :, 8:11]].reshape(-1, 3)  # without: shifted along x, off the sloping plane
+    assert np.abs(top0[:, 1] - (0.1 * top0[:, 0] + 0.2 * top0[:, 2] + 0.5)).max() > 0.02

@@ -43,6 +43,52 @@ CAP_EDGES_ON_TARGET = False
 #: (lenhart2015 medial posterior / anterior 0.27 / 0.3, lateral posterior ~1; S6-H4)
 FAN_RATIO = 0.5
 
+#: reparam_horn upright, cap_mode "keep": the top / bottom face nodes, shifted along the horn,
+#: are moved back onto the old top / bottom face along the superior axis (S6-H4).  Off:
+#: lenhart2015 lateral exact p1 0.462 -> 0.502 (met), max 0.95 -> 0.83 mm, but under 1e-3 mm
+#: noise 3 / 3 / 3 -> 3 / 4 / 3 unmet (6 meniscus meshes: exact 8 -> 7, noisy 38 -> 39); with
+#: the cut caps too the lenhart2015 medial mesh lost its p1 and AR again
+UPRIGHT_ON_FACES = False
+
+
+
+def _onto_layer_along(Xl: np.ndarray, P: np.ndarray, d) -> np.ndarray:
+    """Points P moved along the direction d onto the quad surface of a layer grid.
+
+    Parameters
+    ----------
+    Xl : ndarray, shape (nr + 1, nc + 1, 3)
+        Layer nodes (each quad split into two triangles).
+    P : ndarray, shape (..., 3)
+    d : array_like, shape (3,)
+        Unit direction.
+
+    Returns
+    -------
+    ndarray, shape (..., 3)
+        For each point the intersection of the line P + t d with the surface nearest to P
+        (smallest |t|); points whose line misses it stay where they are.
+    """
+    import trimesh
+    nr, nc = Xl.shape[0] - 1, Xl.shape[1] - 1
+    idx = np.arange((nr + 1) * (nc + 1)).reshape(nr + 1, nc + 1)
+    a, b, c, e = idx[:-1, :-1], idx[:-1, 1:], idx[1:, 1:], idx[1:, :-1]
+    tri = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
+                          np.stack([a, c, e], -1).reshape(-1, 3)])
+    m = trimesh.Trimesh(Xl.reshape(-1, 3), tri, process=False)
+    Q = np.asarray(P, float).reshape(-1, 3)
+    d = np.asarray(d, float) / np.linalg.norm(d)
+    out = Q.copy()
+    best = np.full(len(Q), np.inf)
+    for sign in (1.0, -1.0):
+        loc, ri, _ = m.ray.intersects_location(Q, np.tile(sign * d, (len(Q), 1)),
+                                              multiple_hits=True)
+        if len(ri):
+            t = np.abs((loc - Q[ri]) @ d)
+            for r, tt, pt in zip(ri, t, loc):
+                if tt < best[r]:
+                    best[r] = tt; out[r] = pt
+    return out.reshape(np.shape(P))
 
 
 def _param_boundary(nc: int, nr: int, i0: int):
@@ -259,6 +305,10 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
             # mid layer's horizontal tangent) by w x its offset from the mid-layer node; the
             # later projections put it back onto the target
             new = new - w[..., None] * (((new - mid) * tan).sum(-1))[..., None] * tan
+            if UPRIGHT_ON_FACES and cap_mode == "keep" and k in (0, nh):  # top / bottom
+                # face: back onto the old face along `up` (the shift along the horn left it
+                # off a sloping face; with a cut cap measured worse, so "keep" only)
+                new = _onto_layer_along(layers[k], new, up)
         X[Gs[k, :, i0:].T] = new
     info = dict(end=end, tip_s=float(s_tip), path_mm=float(S), cap_mm=float(s_b - s_a),
                 cap_depth_mm=cap_depth, cap_mode=cap_mode, fan_ratio=fan,
