@@ -19,6 +19,13 @@ arc length.  Interior parameters solve the uniform graph Laplacian with that bou
 (all height layers) takes the old mesh's bilinear position at its new (u, v) in its layer.
 So the nodes stay inside / on the old mesh (on the target where its faces were), and only
 their distribution along the horn changes.
+
+Session 6 (S6-H4; on by default through MeshParams.meniscus_horn_*): cap mode "keep" keeps the
+old cap and only spaces the stations evenly along the inner rim and the periphery (a horn
+whose cap is on its tip already but whose stations are crowded / stretched: lenhart2015
+lateral posterior), and "auto" picks "axis" (cap across the tip) for a fanned horn, whose old
+inner rim is shorter than ``FAN_RATIO`` x its old periphery, else "keep"; both horns can be
+re-placed (docs/meshing.md, "Session 6, meniscus horns (S6-H4)").
 """
 from __future__ import annotations
 
@@ -31,6 +38,57 @@ import scipy.sparse.linalg as spla
 #: inferior part (True) or on the cap's own top / bottom line (False)
 CAP_EDGES_ON_TARGET = False
 
+#: reparam_horn cap_mode "auto": a horn whose old inner rim is shorter than this fraction of
+#: its old periphery (over the re-placed stations) is fanned and gets its cap moved to the tip
+#: (lenhart2015 medial posterior / anterior 0.27 / 0.3, lateral posterior ~1; S6-H4)
+FAN_RATIO = 0.5
+
+#: reparam_horn upright, cap_mode "keep": the top / bottom face nodes, shifted along the horn,
+#: are moved back onto the old top / bottom face along the superior axis (S6-H4).  Off:
+#: lenhart2015 lateral exact p1 0.462 -> 0.502 (met), max 0.95 -> 0.83 mm, but under 1e-3 mm
+#: noise 3 / 3 / 3 -> 3 / 4 / 3 unmet (6 meniscus meshes: exact 8 -> 7, noisy 38 -> 39); with
+#: the cut caps too the lenhart2015 medial mesh lost its p1 and AR again
+UPRIGHT_ON_FACES = False
+
+
+
+def _onto_layer_along(Xl: np.ndarray, P: np.ndarray, d) -> np.ndarray:
+    """Points P moved along the direction d onto the quad surface of a layer grid.
+
+    Parameters
+    ----------
+    Xl : ndarray, shape (nr + 1, nc + 1, 3)
+        Layer nodes (each quad split into two triangles).
+    P : ndarray, shape (..., 3)
+    d : array_like, shape (3,)
+        Unit direction.
+
+    Returns
+    -------
+    ndarray, shape (..., 3)
+        For each point the intersection of the line P + t d with the surface nearest to P
+        (smallest |t|); points whose line misses it stay where they are.
+    """
+    import trimesh
+    nr, nc = Xl.shape[0] - 1, Xl.shape[1] - 1
+    idx = np.arange((nr + 1) * (nc + 1)).reshape(nr + 1, nc + 1)
+    a, b, c, e = idx[:-1, :-1], idx[:-1, 1:], idx[1:, 1:], idx[1:, :-1]
+    tri = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
+                          np.stack([a, c, e], -1).reshape(-1, 3)])
+    m = trimesh.Trimesh(Xl.reshape(-1, 3), tri, process=False)
+    Q = np.asarray(P, float).reshape(-1, 3)
+    d = np.asarray(d, float) / np.linalg.norm(d)
+    out = Q.copy()
+    best = np.full(len(Q), np.inf)
+    for sign in (1.0, -1.0):
+        loc, ri, _ = m.ray.intersects_location(Q, np.tile(sign * d, (len(Q), 1)),
+                                              multiple_hits=True)
+        if len(ri):
+            t = np.abs((loc - Q[ri]) @ d)
+            for r, tt, pt in zip(ri, t, loc):
+                if tt < best[r]:
+                    best[r] = tt; out[r] = pt
+    return out.reshape(np.shape(P))
 
 
 def _param_boundary(nc: int, nr: int, i0: int):
@@ -138,7 +196,12 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
         "path": the cap corners are ``cap_fraction`` x width apart along B, centred on the
         tip; "axis": B is cut across the horn axis (kept station's centroid -> tip) at the
         depth ``cap_fraction`` x width / 2 from the tip (corners where B first and last
-        reaches that depth), so the cap runs across the horn.
+        reaches that depth), so the cap runs across the horn.  "auto": "axis" where the
+        horn is fanned (the old inner rim shorter than ``FAN_RATIO`` x the old periphery over
+        the re-placed stations: the cap lies along the horn's inner side), else "keep".
+        "keep": the old cap (no tip
+        left out, ``cap_fraction`` unused): the stations are only re-spaced evenly along the
+        inner rim and the periphery up to it.
     upright : int
         0: every layer takes the same (u, v).  n > 0: the columns are set upright along the
         horn: in each layer but the mid-height one the node moves along the horn (the mid
@@ -160,8 +223,9 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
         raise ValueError(f"reparam_horn: n_stations={n_stations} (expected 1 <= value < {nc})")
     if not 0 < cap_fraction <= 2:
         raise ValueError(f"reparam_horn: cap_fraction={cap_fraction} (expected 0 < value <= 2)")
-    if cap_mode not in ("path", "axis"):
-        raise ValueError(f"reparam_horn: cap_mode={cap_mode!r} (expected 'path' or 'axis')")
+    if cap_mode not in ("path", "axis", "keep", "auto"):
+        raise ValueError(f"reparam_horn: cap_mode={cap_mode!r} (expected 'path', 'axis', "
+                         f"'keep' or 'auto')")
     if end not in ("posterior", "anterior"):
         raise ValueError(f"reparam_horn: end={end!r} (expected 'posterior' or 'anterior')")
     Gs = G if end == "posterior" else G[:, :, ::-1]
@@ -179,16 +243,27 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
     s_tip = s[kt]
     width = float(np.linalg.norm(X[Gs[km, nr, i0]] - X[Gs[km, 0, i0]]))
     lo, hi = 0.1 * S, 0.9 * S  # the new inner rim / periphery keep some length
+    fan = float(s[n_stations] / max(S - s[n_stations + nr], 1e-12))  # inner / outer length
+    if cap_mode == "auto":  # a fanned horn (cap along its inner side): cut across the tip;
+        # else the cap is on the tip already and only the spacing is re-done
+        cap_mode = "axis" if fan < FAN_RATIO else "keep"
+    cap_depth = None
     if cap_mode == "axis":
         # cut across the horn axis (kept station's centroid -> tip) at depth
         # cap_fraction x width / 2 from the tip: cap corners where B first / last reaches it
         ax = Pm[kt] - c0; ax /= max(np.linalg.norm(ax), 1e-12)
         ss = np.linspace(0, S, 4001)
         tt = (np.stack([np.interp(ss, s, Pm[:, c]) for c in range(3)], -1) - c0) @ ax
-        t_cut = tt.max() - 0.5 * cap_fraction * width
-        reach = np.flatnonzero(tt >= t_cut)
-        s_a, s_b = float(ss[reach[0]]), float(ss[reach[-1]])
-        s_a = min(max(s_a, lo), hi - 1e-6); s_b = max(min(s_b, hi), s_a + 1e-6)
+
+        def corners(depth):
+            reach = np.flatnonzero(tt >= tt.max() - depth)
+            a, b = float(ss[reach[0]]), float(ss[reach[-1]])
+            a = min(max(a, lo), hi - 1e-6)
+            return a, max(min(b, hi), a + 1e-6)
+        cap_depth = 0.5 * cap_fraction * width
+        s_a, s_b = corners(cap_depth)
+    elif cap_mode == "keep":  # the old cap: only the stations before it are re-spaced
+        s_a, s_b = float(s[n_stations]), float(s[n_stations + nr])
     else:
         w = min(cap_fraction * width, 0.8 * S)
         s_a = s_tip - 0.5 * w; s_b = s_tip + 0.5 * w
@@ -230,15 +305,21 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
             # mid layer's horizontal tangent) by w x its offset from the mid-layer node; the
             # later projections put it back onto the target
             new = new - w[..., None] * (((new - mid) * tan).sum(-1))[..., None] * tan
+            if UPRIGHT_ON_FACES and cap_mode == "keep" and k in (0, nh):  # top / bottom
+                # face: back onto the old face along `up` (the shift along the horn left it
+                # off a sloping face; with a cut cap measured worse, so "keep" only)
+                new = _onto_layer_along(layers[k], new, up)
         X[Gs[k, :, i0:].T] = new
     info = dict(end=end, tip_s=float(s_tip), path_mm=float(S), cap_mm=float(s_b - s_a),
+                cap_depth_mm=cap_depth, cap_mode=cap_mode, fan_ratio=fan,
                 inner_mm=float(s_a), outer_mm=float(S - s_b), uv=uv)
     return X, info
 
 
 def reparam_horns(X: np.ndarray, template, n_stations=(0, 0), cap_fraction: float = 0.4,
                   min_gain: float | None = 0.5, cut: bool = True, upright: int = 0,
-                  cap_mode: str = "path", min_poor: float = 0.0, up=None):
+                  cap_mode: str = "path", min_poor: float = 0.0, up=None,
+                  retry_flat: bool = False, keep_stations=None):
     """:func:`reparam_horn` at both ends of a meniscus mesh, each end kept only if it helps.
 
     Parameters
@@ -254,6 +335,13 @@ def reparam_horns(X: np.ndarray, template, n_stations=(0, 0), cap_fraction: floa
         An end is kept only if none of its re-placed stations' elements is inverted and the
         number of them below scaled Jacobian 0.5 falls to at most (1 - ``min_gain``) x its
         number before; None = kept unless inverted.
+    keep_stations : (int, int), optional
+        ``cap_mode`` "auto": stations re-spaced at the (anterior, posterior) end where the
+        horn is not fanned ("keep"; None = ``n_stations``).  The fan is judged over the
+        ``n_stations`` of the end.
+    retry_flat : bool
+        An end whose upright columns invert an element is laid out once more with
+        ``upright`` 0 (S6-H4; False: that end is left as it was).
     min_poor : float
         An end is only tried if at least this fraction of its stations' elements are below
         scaled Jacobian 0.5 (a fanned horn; 0 = always).
@@ -279,13 +367,25 @@ def reparam_horns(X: np.ndarray, template, n_stations=(0, 0), cap_fraction: floa
     el = template.elements
     st = station_of_elements(G, len(el))
     info = dict(ends_moved=[])
-    for end, n in zip(("anterior", "posterior"), n_stations):
+    for e, (end, n) in enumerate(zip(("anterior", "posterior"), n_stations)):
         if not n:
             continue
-        Y, inf = reparam_horn(X, G, int(n), cap_fraction, end, cut, upright, cap_mode, up)
-        inf.pop("uv")
+        mode = cap_mode
+        if cap_mode == "auto":  # fanned (cut the cap across the tip) or not (keep the cap)?
+            mode = reparam_horn(X, G, int(n), cap_fraction, end, cut, 0, "auto", up)[1][
+                "cap_mode"]
+            if mode == "keep" and keep_stations is not None and keep_stations[e]:
+                n = min(int(keep_stations[e]), nc - 1)
         blk = st >= nc - n if end == "posterior" else st < n
-        s0 = _scaled_jacobian(X, el[blk]); s1 = _scaled_jacobian(Y, el[blk])
+        s0 = _scaled_jacobian(X, el[blk])
+        for upr in ((upright, 0) if upright and retry_flat else (upright,)):
+            # the upright columns can invert an element at the cap corner (lenhart2015
+            # lateral): then once more without
+            Y, inf = reparam_horn(X, G, int(n), cap_fraction, end, cut, upr, mode, up)
+            s1 = _scaled_jacobian(Y, el[blk])
+            if s1.min() > 0:
+                break
+        inf.pop("uv"); inf["upright"] = int(upr)
         b0, b1 = int((s0 < 0.5).sum()), int((s1 < 0.5).sum())
         inf.update(sj_before=float(s0.min()), sj_after=float(s1.min()),
                    below_0_5_before=b0, below_0_5_after=b1)
