@@ -66,12 +66,12 @@ KNOWN_FAILING: dict = {
     # instead of a 300 deg arc; session 4, -2.1 % before; min SJ 0.27, p1 0.30, AR 12.5,
     # max 0.68 mm before); meniscus_rim_height 0.6 (session 5): min SJ 0.284 -> 0.258,
     # p1 0.313 -> 0.307, AR 17.7 -> 15.9; max 0.62 -> 0.59 mm by the worst-sample refinement;
-    # min SJ 0.258 -> 0.418 and AR 15.9 -> 9.9 (met) since the posterior horn's last 16
-    # stations are spaced evenly along the inner rim and periphery (meniscus_horn_*, session 6:
-    # p1 0.307 -> 0.462, max 0.59 -> 0.95 mm: top-face nodes of stations 42-44 held 0.6-0.95
-    # mm off the target)
-    ("lenhart2015", "lateral_meniscus"): {
-        "scaled_jacobian_99pct": "1st percentile SJ 0.46", "max_distance": "max 0.95 mm"},
+    # session 6: min SJ 0.258 -> 0.435, AR 15.9 -> 9.9 and p1 0.307 -> 0.501 (met) with the
+    # posterior horn's last 16 stations spaced evenly along the inner rim and periphery
+    # (meniscus_horn_*) and the quality search after the face fit (refine_quality); the horn
+    # step alone read p1 0.462 and max 0.95 mm (top-face nodes of stations 42-44 held off the
+    # sloping top face)
+    ("lenhart2015", "lateral_meniscus"): {"max_distance": "max 0.84 mm"},
     # lenhart2015 lateral tibial cartilage meets every target since the articular face of open
     # plates is laid out again on the sheet (plate_relax, session 5; min SJ 0.19, AR 15.8 before)
     # positive Jacobians since the disk-map placement + deep-face extension (121 inverted before);
