@@ -357,3 +357,33 @@ def test_refine_quality_of_skips_far_meshes():
     assert "max_max_distance" in info["skipped"]
     Y, info = refine_quality_of(X, el, [(top, plane)], MeshParams(quality_fit_distance=0.05))
     assert info["skipped"] is None and info["below_after"] == 0
+
+
+def test_meniscus_gate_lets_both_steps_act_on_a_mesh_up_to_1_5_mm_off():
+    """A node 1.2 mm off a plane: skipped with the default 2 x 0.5 mm gate, refined with
+    ``upto`` = MAX_FIT_UPTO_MENISCUS (3 x 0.5 mm; S6-H7), which morph passes for menisci."""
+    from kneeprep.geometry import face_fit_max as ffm
+    from kneeprep.geometry.mesh_params import MeshParams
+    from kneeprep.geometry.morph import _fit_gate
+    X, el, top, idx = _block()
+    plane = _grid_surface(lambda x, y: np.ones_like(x))
+    p = MeshParams()
+    Xf = X.copy(); Xf[idx[1, 1, 1], 2] += 1.2
+    Y, info = refine_max_distance_of(Xf, el, [(top, plane)], p)
+    np.testing.assert_array_equal(Y, Xf)
+    assert "2.0 x max_max_distance" in info["skipped"]
+    Y, info = refine_max_distance_of(Xf, el, [(top, plane)], p, upto=ffm.MAX_FIT_UPTO_MENISCUS)
+    assert info["skipped"] is None and info["max_before"] == pytest.approx(1.2)
+    # 6 sweeps of at most 0.12 + 0.04 mm toward the plane: the raised node comes down
+    assert info["max_after"] < 1.2 - 0.5 and _measure(Y, top, plane) == pytest.approx(
+        info["max_after"])
+    Y, info = ffm.refine_quality_of(Xf, el, [(top, plane)], p, upto=1.0)
+    assert "1.0 x max_max_distance" in info["skipped"]
+    Y, info = ffm.refine_quality_of(Xf, el, [(top, plane)], p, upto=3.0)
+    assert info["skipped"] is None
+    with pytest.raises(ValueError, match="upto"):
+        refine_max_distance_of(Xf, el, [(top, plane)], p, upto=0.0)
+    with pytest.raises(ValueError, match="upto"):
+        ffm.refine_quality_of(Xf, el, [(top, plane)], p, upto=-1.0)
+    assert _fit_gate("meniscus") == ffm.MAX_FIT_UPTO_MENISCUS == 3.0
+    assert _fit_gate("plate") is None and _fit_gate("sheet") is None

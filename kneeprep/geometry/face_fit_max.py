@@ -27,6 +27,11 @@ __all__ = ["closest_among", "face_samples_weights", "fit_faces_max", "local_cand
 # max_max_distance somewhere (mm-size misses: tunnels, notches; not features of one element)
 MAX_FIT_FROM = 0.8
 MAX_FIT_UPTO = 2.0
+# the same gate for meniscus meshes (morph passes it as ``upto``; S6-H7): a meniscus has no
+# tunnels or notches, and its worst samples after the face fit are the horn tips, 0.9-1.1 mm
+# off on the lenhart2015 lateral meniscus under 1e-3 mm noise; with the 1.0 mm gate both the
+# quality search and the refinement were skipped there on 2 of 3 seeds (p1 0.488 / 0.460)
+MAX_FIT_UPTO_MENISCUS = 3.0
 # refine_max_distance_of: elements may cross below SJ 0.5 while the 1st-percentile target
 # still holds (at most p1_allowance(m) - MAX_FIT_P1_SPARE elements below 0.5, none below
 # max(min_scaled_jacobian, MAX_FIT_SJ_FLOOR)), only for moves that lower the mesh's largest
@@ -482,7 +487,7 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
                    nodes_moved=int(moved.sum()), n_below_guard=n_below)
 
 
-def refine_max_distance_of(X, elements, measured, params):
+def refine_max_distance_of(X, elements, measured, params, upto: float | None = None):
     """``refine_max_distance`` on the faces as the report measures them.
 
     Parameters
@@ -495,6 +500,9 @@ def refine_max_distance_of(X, elements, measured, params):
     params : MeshParams
         ``max_fit_iterations``, ``max_max_distance``, ``min_scaled_jacobian`` (not used: the
         guard is 0.5 as in the face fit), ``max_aspect_ratio``.
+    upto : float, optional
+        Skipped when a sample is farther than ``upto`` x ``max_max_distance`` (default
+        ``MAX_FIT_UPTO``; morph passes ``MAX_FIT_UPTO_MENISCUS`` for menisci).
 
     Returns
     -------
@@ -511,8 +519,9 @@ def refine_max_distance_of(X, elements, measured, params):
         len(q), -1) for q, s in meas]
     sub3 = np.array([r * 5 + c for r in (0, 2, 4) for c in (0, 2, 4)])
     worst = max(float(d[:, sub3].max()) for d in d5)
-    if worst > MAX_FIT_UPTO * d_max:
-        return X, dict(skipped=f"largest distance {worst:.2f} mm > {MAX_FIT_UPTO} x "
+    upto = _upto(upto)
+    if worst > upto * d_max:
+        return X, dict(skipped=f"largest distance {worst:.2f} mm > {upto} x "
                                f"max_max_distance", max_before=worst)
     if worst <= MAX_FIT_FROM * d_max:
         return X, dict(skipped="no sample farther than the threshold", max_before=worst)
@@ -666,7 +675,16 @@ def refine_quality(X, elements, measured, guard: float = 0.5, d_cap: float = 0.4
                    moves=moves)
 
 
-def refine_quality_of(X, elements, measured, params):
+def _upto(upto):
+    """The distance gate factor (``MAX_FIT_UPTO`` by default), checked."""
+    upto = MAX_FIT_UPTO if upto is None else float(upto)
+    if not upto > 0:
+        raise ValueError(f"face_fit_max: upto={upto} (expected a positive factor of "
+                         f"max_max_distance)")
+    return upto
+
+
+def refine_quality_of(X, elements, measured, params, upto: float | None = None):
     """``refine_quality`` with the mesh stage's parameters, skipped like the worst-sample
     refinement when the mesh is more than ``MAX_FIT_UPTO`` x ``max_max_distance`` off the
     target somewhere (mm-size misses such as tunnels or notches: the mesh is not at the stage
@@ -680,11 +698,14 @@ def refine_quality_of(X, elements, measured, params):
     params : MeshParams
         ``quality_fit_iterations``, ``quality_fit_distance``, ``max_max_distance``,
         ``max_aspect_ratio``.
+    upto : float, optional
+        The gate factor (default ``MAX_FIT_UPTO``), as in ``refine_max_distance_of``.
 
     Returns
     -------
     X, info : as ``refine_quality``; ``info["skipped"]`` says why nothing was done.
     """
+    upto = _upto(upto)
     meas = [(np.asarray(q, np.int64), s) for q, s in measured if len(q)]
     if not meas:
         return X, dict(skipped="no measured faces")
@@ -692,8 +713,8 @@ def refine_quality_of(X, elements, measured, params):
     worst = max(float(s.closest(np.einsum("sk,qkd->qsd", N3, X[q]).reshape(-1, 3),
                                 exact=True)[1].max()) for q, s in meas)
     d_max = float(params.max_max_distance)
-    if worst > MAX_FIT_UPTO * d_max:
-        return X, dict(skipped=f"largest distance {worst:.2f} mm > {MAX_FIT_UPTO} x "
+    if worst > upto * d_max:
+        return X, dict(skipped=f"largest distance {worst:.2f} mm > {upto} x "
                                f"max_max_distance")
     X, info = refine_quality(X, elements, meas, d_cap=params.quality_fit_distance,
                              n_iter=params.quality_fit_iterations,

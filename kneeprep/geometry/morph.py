@@ -988,6 +988,13 @@ MENISCUS_HORN_CAP_OWN = True
 MENISCUS_HORN_RETRY_FLAT = True
 
 
+def _fit_gate(kind: str):
+    """Distance gate of the quality search and the worst-sample refinement (a factor of
+    max_max_distance): wider for menisci (face_fit_max.MAX_FIT_UPTO_MENISCUS; S6-H7)."""
+    from kneeprep.geometry import face_fit_max as ffm
+    return ffm.MAX_FIT_UPTO_MENISCUS if kind == "meniscus" else None
+
+
 def smooth(X, elements, topo: _Topo, proj: _Projector, n_iter: int, guard: float = 0.5,
            omega: float = 0.5, operators=None):
     """Quality-guarded Laplacian smoothing with boundary nodes sliding on the target
@@ -1727,10 +1734,12 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     qfit_info = None
     if p.quality_fit_iterations:  # elements below SJ 0.5 (boundary nodes within a distance cap)
         from kneeprep.geometry import face_fit_max as ffm
-        X, qfit_info = ffm.refine_quality_of(X, t.elements, measured_faces(X), p)
+        X, qfit_info = ffm.refine_quality_of(X, t.elements, measured_faces(X), p,
+                                             upto=_fit_gate(t.kind))
     if p.max_fit_iterations:  # worst samples: features narrower than an element
         from kneeprep.geometry import face_fit_max as ffm
-        X, ffm_info = ffm.refine_max_distance_of(X, t.elements, measured_faces(X), p)
+        X, ffm_info = ffm.refine_max_distance_of(X, t.elements, measured_faces(X), p,
+                                                 upto=_fit_gate(t.kind))
     times["smooth_s"] = time.perf_counter() - t4b
     # ---- report
     t5 = time.perf_counter()
