@@ -324,3 +324,31 @@ def test_reparam_horn_keep_upright_top_nodes_stay_on_a_sloping_top():
     assert np.abs(off).max() < 1e-9
     top0 = Y0[G[2, :, 8:11]].reshape(-1, 3)  # without: shifted along x, off the sloping plane
     assert np.abs(top0[:, 1] - (0.1 * top0[:, 0] + 0.2 * top0[:, 2] + 0.5)).max() > 0.02
+
+
+def test_reparam_horn_keep_upright_scale_takes_out_that_fraction_of_the_lean():
+    """UPRIGHT_KEEP_SCALE (S6-H7, developer switch, 1 = off): in cap mode "keep" the columns
+    keep (1 - scale) of their lean past the ramp; cut caps ("axis") are not affected."""
+    from kneeprep.geometry import meniscus_horn as H
+    X, G = _box()
+    X[:, 0] += 2.0 * X[:, 1]  # every column leans 0.5 mm along the block over its 0.5 mm height
+    K = 6; nc = 12
+    old = H.UPRIGHT_KEEP_SCALE
+    try:
+        out = {}
+        for sc in (1.0, 0.4, 0.0):
+            H.UPRIGHT_KEEP_SCALE = sc
+            out[sc] = [reparam_horn(X, G, K, cap_mode=m, upright=2, up=(0.0, 1.0, 0.0))[0]
+                       for m in ("keep", "axis")]
+    finally:
+        H.UPRIGHT_KEEP_SCALE = old
+    for sc, (Yk, Ya) in out.items():
+        lean = Yk[G[-1]] - Yk[G[0]]
+        assert np.allclose(lean[:, :nc - K + 1, 0], 1.0)  # kept stations untouched
+        assert np.allclose(lean[:, nc - K + 1, 0], 1.0 - 0.5 * sc, atol=1e-9)  # ramp w = 1/2
+        assert np.allclose(lean[:, nc - K + 2:, 0], 1.0 - sc, atol=1e-9)
+        assert np.allclose(lean[..., 1], 0.5)
+        np.testing.assert_array_equal(Ya, out[1.0][1])  # the cut cap: unchanged
+    # scale 0 is the flat layout
+    Y0, _ = reparam_horn(X, G, K, cap_mode="keep", upright=0)
+    np.testing.assert_allclose(out[0.0][0], Y0, atol=1e-12)

@@ -51,6 +51,12 @@ FAN_RATIO = 0.5
 UPRIGHT_ON_FACES = False
 
 
+#: reparam_horn upright, cap_mode "keep": fraction of the lean taken out of the columns
+#: (1 = set upright, the default; S6-H7).  lenhart2015 lateral, exact: 0.3-0.75 keep p1 and
+#: lower the max 0.84 -> 0.58-0.71 mm (still unmet), 0.1 / 0.25 lose p1 and AR; under 1e-3 mm
+#: noise 0.4 / 0.5: 2 / 2 / 3 and 2 / 3 / 2 unmet against 2 / 3 / 2: no target gained, so off
+UPRIGHT_KEEP_SCALE = 1.0
+
 
 def _onto_layer_along(Xl: np.ndarray, P: np.ndarray, d) -> np.ndarray:
     """Points P moved along the direction d onto the quad surface of a layer grid.
@@ -297,7 +303,10 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
             layers[km], np.clip(uv - du, 0, [nc, nr]))
         tan -= (tan @ up)[..., None] * up
         tan /= np.maximum(np.linalg.norm(tan, axis=-1, keepdims=True), 1e-12)
-        w = np.clip(np.arange(n_stations + 1) / upright, 0, 1)[:, None]
+        w = np.clip(np.arange(n_stations + 1) / upright, 0, 1)
+        if cap_mode == "keep":  # the columns only partly upright
+            w = w * UPRIGHT_KEEP_SCALE
+        w = w[:, None]
     for k in range(nh + 1):
         new = sample_layer(layers[k], uv)  # (n_stations + 1, nr + 1, 3)
         if upright and k != km:
