@@ -2352,7 +2352,7 @@ class _ColumnFit:
                 Bp = self._slide(B0, self.bot_surf, self.bot_rim.closest, max(5, n_smooth // 2),
                                  omega, loop=self.rim_loops.get("bottom"),
                                  n_even=getattr(self, "rim_n_even_bottom", 0))
-        elif Bp is None:  # bone under an open sheet: every column drops onto the bone where there is bone
+        elif Bp is None:  # bone under an open sheet: columns drop onto the bone where there is bone
             Bp = self._deep_open(X, P)
         X[B] = Bp
         nl = self.cols.shape[1] - 1
