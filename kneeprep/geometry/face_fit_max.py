@@ -247,6 +247,20 @@ def _is_surface(o) -> bool:
     return all(hasattr(o, a) for a in ("v", "f", "centroid", "radius", "closest"))
 
 
+
+def _incidence(Q: np.ndarray, elements: np.ndarray, n: int):
+    """Per node of n: the indices of the boundary quads Q (q, 4) and of the elements (m, 8)
+    that use it (two lists of n lists, in increasing index order)."""
+    node_quads = [[] for _ in range(n)]
+    for j, q in enumerate(Q):
+        for c in q:
+            node_quads[c].append(j)
+    node_el = [[] for _ in range(n)]
+    for e, hx in enumerate(elements):
+        for c in hx:
+            node_el[c].append(e)
+    return node_quads, node_el
+
 def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float = 0.3,
                         steps=(0.12, 0.04), guard: float = 0.5, ar_guard: float = 10.0,
                         n_samples: int = 5, n_check: int = 3, below_max: int | None = None,
@@ -333,14 +347,7 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
     # all boundary quads in one array, with the set each belongs to
     Q = np.concatenate([q for q, _ in sets])
     qset = np.concatenate([np.full(len(q), k) for k, (q, _) in enumerate(sets)])
-    node_quads = [[] for _ in range(n)]
-    for j, q in enumerate(Q):
-        for c in q:
-            node_quads[c].append(j)
-    node_el = [[] for _ in range(n)]
-    for e, h in enumerate(elements):
-        for c in h:
-            node_el[c].append(e)
+    node_quads, node_el = _incidence(Q, elements, n)
 
     def qdist(Y, qi, fx=None):
         """Sample distances of quads qi (exact function), samples and closest points (fx: per
@@ -594,14 +601,7 @@ def refine_quality(X, elements, measured, guard: float = 0.5, d_cap: float = 0.4
     Q = np.concatenate([q for q, _ in meas]) if meas else np.zeros((0, 4), np.int64)
     qset = np.concatenate([np.full(len(q), k) for k, (q, _) in enumerate(meas)]) if meas \
         else np.zeros(0, np.int64)
-    node_quads = [[] for _ in range(n)]
-    for j, q in enumerate(Q):
-        for c in q:
-            node_quads[c].append(j)
-    node_el = [[] for _ in range(n)]
-    for e, hx in enumerate(elements):
-        for c in hx:
-            node_el[c].append(e)
+    node_quads, node_el = _incidence(Q, elements, n)
     dirs = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
                      if abs(a) + abs(b) + abs(c) in (1, 3)], float)
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
