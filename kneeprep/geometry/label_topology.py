@@ -19,19 +19,9 @@ __all__ = ["surface_genus_components", "plan_plugs", "repair_label_topology"]
 def surface_genus_components(faces: np.ndarray) -> tuple[int, int]:
     """(genus, components) of a closed triangulated surface (m, 3): with chi = V - E + F
     summed over its c components, genus = (2 c - chi) / 2."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+    from kneeprep.geometry.surfaces import euler_components
 
-    from kneeprep.geometry.surfaces import _unique_edges
-
-    f = np.asarray(faces, np.int64)
-    e = _unique_edges(f)
-    used = np.unique(f)
-    n = int(f.max()) + 1
-    g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-    _, lab = connected_components(g, directed=False)
-    c = len(np.unique(lab[used]))
-    chi = len(used) - len(e) + len(f)
+    chi, c, _ = euler_components(faces)
     return int((2 * c - chi) // 2), int(c)
 
 

@@ -31,7 +31,7 @@ from kneeprep.model.model import TriSurface
 
 __all__ = ["label_to_surface", "voxel_boundary_surface", "surface_report", "surface_distance",
            "read_surface", "write_surface", "run_surfaces", "taubin_smooth",
-           "mesh_volume", "mesh_area", "is_watertight", "folded_edges"]
+           "mesh_volume", "mesh_area", "is_watertight", "folded_edges", "euler_components"]
 
 SURFACE_SUFFIXES = (".stl", ".vtp", ".ply", ".obj", ".vtk")
 
@@ -64,6 +64,22 @@ def _unique_edges(f: np.ndarray) -> np.ndarray:
     if len(key):
         key = key[np.r_[True, key[1:] != key[:-1]]]
     return np.stack([key // n, key % n], axis=1)
+
+
+def euler_components(f: np.ndarray) -> tuple[int, int, int]:
+    """(Euler characteristic V - E + F, connected components, vertices used) of the
+    triangulated surface with faces f (m, 3); only vertices used by a face count, and two faces
+    are connected when they share a vertex (edge graph)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    f = np.asarray(f, np.int64)
+    e = _unique_edges(f)
+    used = np.unique(f)
+    n = int(f.max()) + 1
+    g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    lab = connected_components(g, directed=False)[1]
+    return int(len(used) - len(e) + len(f)), int(len(np.unique(lab[used]))), int(len(used))
 
 
 def mean_edge_length(v: np.ndarray, f: np.ndarray) -> float:
@@ -595,20 +611,13 @@ def surface_report(surf: TriSurface, label_img=None, label_value: int | None = N
     ``distance_to_voxel_boundary`` (the full :func:`surface_distance` dict to the
     marching-cubes surface of the unsmoothed binary at 0.5).
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     from kneeprep.geometry.quality import summarize, tri_quality
 
     v, f = np.asarray(surf.vertices, float), np.asarray(surf.faces, np.int64)
     if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
         raise MeshError(f"surface_report: expected vertices (n, 3) and faces (m, 3), got "
                         f"{v.shape} and {f.shape}")
-    e = _unique_edges(f)
-    used = np.unique(f)
-    g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(v), len(v)))
-    ncomp, lab = connected_components(g, directed=False)
-    ncomp = len(np.unique(lab[used]))
+    chi, ncomp, n_used = euler_components(f)
     tq = tri_quality(v, f)
     rep = {"area_mm2": mesh_area(v, f), "volume_mm3": mesh_volume(v, f),
            "watertight": is_watertight(f), "n_faces": int(len(f))}
@@ -627,8 +636,7 @@ def surface_report(surf: TriSurface, label_img=None, label_value: int | None = N
         rep["distance_p95_mm"] = dist["symmetric"]["p95"]
         rep["distance_max_mm"] = dist["symmetric"]["max"]
         rep["relative_volume_change"] = rep["volume_mm3"] / extra["voxel_boundary"]["volume_mm3"] - 1
-    rep.update({"n_vertices": int(len(used)), "n_components": int(ncomp),
-                "euler_characteristic": int(len(used) - len(e) + len(f)),
+    rep.update({"n_vertices": n_used, "n_components": ncomp, "euler_characteristic": chi,
                 "mean_edge_mm": mean_edge_length(v, f), "n_folded_edges": folded_edges(v, f),
                 "triangle_quality": summarize(tq)["metrics"]})
     rep["triangle_quality"]["fraction_min_angle_below_10deg"] = float(
