@@ -248,9 +248,13 @@ def _is_surface(o) -> bool:
 
 
 
-def _incidence(Q: np.ndarray, elements: np.ndarray, n: int):
-    """Per node of n: the indices of the boundary quads Q (q, 4) and of the elements (m, 8)
-    that use it (two lists of n lists, in increasing index order)."""
+def _incidence(quad_sets, elements: np.ndarray, n: int):
+    """The quads of ``quad_sets`` (list of (quads (k, 4), ...)) in one array Q (q, 4) with the
+    set each belongs to, qset (q,), and per node of n the indices of the quads of Q and of the
+    elements (m, 8) that use it (two lists of n lists, in increasing index order)."""
+    Q = np.concatenate([qs[0] for qs in quad_sets]) if quad_sets else np.zeros((0, 4), np.int64)
+    qset = np.concatenate([np.full(len(qs[0]), k) for k, qs in enumerate(quad_sets)]) \
+        if quad_sets else np.zeros(0, np.int64)
     node_quads = [[] for _ in range(n)]
     for j, q in enumerate(Q):
         for c in q:
@@ -259,7 +263,7 @@ def _incidence(Q: np.ndarray, elements: np.ndarray, n: int):
     for e, hx in enumerate(elements):
         for c in hx:
             node_el[c].append(e)
-    return node_quads, node_el
+    return Q, qset, node_quads, node_el
 
 def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float = 0.3,
                         steps=(0.12, 0.04), guard: float = 0.5, ar_guard: float = 10.0,
@@ -345,9 +349,7 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
     if not sets:
         return X, dict(max_before=0.0, max_after=0.0, moves=0, nodes_moved=0)
     # all boundary quads in one array, with the set each belongs to
-    Q = np.concatenate([q for q, _ in sets])
-    qset = np.concatenate([np.full(len(q), k) for k, (q, _) in enumerate(sets)])
-    node_quads, node_el = _incidence(Q, elements, n)
+    Q, qset, node_quads, node_el = _incidence(sets, elements, n)
 
     def qdist(Y, qi, fx=None):
         """Sample distances of quads qi (exact function), samples and closest points (fx: per
@@ -598,10 +600,7 @@ def refine_quality(X, elements, measured, guard: float = 0.5, d_cap: float = 0.4
     n = len(X)
     N = face_samples_weights(n_samples)
     meas = [(np.asarray(q, np.int64), s) for q, s in measured if len(q)]
-    Q = np.concatenate([q for q, _ in meas]) if meas else np.zeros((0, 4), np.int64)
-    qset = np.concatenate([np.full(len(q), k) for k, (q, _) in enumerate(meas)]) if meas \
-        else np.zeros(0, np.int64)
-    node_quads, node_el = _incidence(Q, elements, n)
+    Q, qset, node_quads, node_el = _incidence(meas, elements, n)
     dirs = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
                      if abs(a) + abs(b) + abs(c) in (1, 3)], float)
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
