@@ -1504,9 +1504,6 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     t0 = time.perf_counter()
     warnings: list[str] = []
     t = template
-    mirrored = False
-    if t.side != p.side:
-        t = t.mirrored(); mirrored = True
     is_cart = t.kind in ("plate", "sheet")
     tgt, open_sheet = prepare_target(target, name, allow_open=is_cart, params=p, warnings=warnings)
     open_tpl = None  # the open-sheet plate template used instead of ``template``
@@ -1514,9 +1511,10 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         if open_template.kind != "plate":
             raise MeshError(f"{name}: open-sheet template {open_template.name!r} is a "
                             f"{open_template.kind} template, expected a plate")
-        t = open_template; mirrored = False; open_tpl = open_template.name
-        if t.side != p.side:
-            t = t.mirrored(); mirrored = True
+        t = open_template; open_tpl = open_template.name
+    mirrored = t.side != p.side  # the template of the other knee: its mirror image
+    if mirrored:
+        t = t.mirrored()
     repair = None
     if t.kind == "plate" and not open_sheet and p.close_tunnels:  # tunnels -> plugged (genus 0)
         from kneeprep.geometry.repair import repair_plate_target
