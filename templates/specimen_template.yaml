@@ -499,6 +499,12 @@ mesh:
   # cells across the rim in the reference layout, fraction of the template's).
   open_template_rim_cell: 0.6
 
+  # open_plate_template: open_plate_even used with the open-sheet template (sweeps of arc-length
+  # evening of the rim nodes; 1000 = nearly even rim spacing, so the layout does not follow which
+  # rim nodes the correspondence anchored: 1e-3 mm vertex noise moved the lenhart2015 medial
+  # tibial volume by 0.4 points with 20).
+  open_template_even: 1000
+
   # CLOSED plate targets: the articular and / or deep face cut out of the target by its face
   # labels is laid out again like an open sheet (kneeprep.geometry.closed_relax, with the
   # open_plate_* options) instead of sliding; 'off' (measured, no target gained: docs/meshing.md,

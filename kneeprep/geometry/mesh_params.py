@@ -259,6 +259,12 @@ class MeshParams(BaseModel):
                                           "open_plate_rim_cell used with the open-sheet "
                                           "template (width of the rim cells across the rim in "
                                           "the reference layout, fraction of the template's).")
+    open_template_even: int = Field(1000, ge=0, description="open_plate_template: "
+                                    "open_plate_even used with the open-sheet template (sweeps "
+                                    "of arc-length evening of the rim nodes; 1000 = nearly even "
+                                    "rim spacing, so the layout does not follow which rim nodes "
+                                    "the correspondence anchored: 1e-3 mm vertex noise moved the "
+                                    "lenhart2015 medial tibial volume by 0.4 points with 20).")
     closed_plate_relax: Literal["off", "articular", "deep", "both"] = Field(
         "off", description="CLOSED plate targets: the articular and / or deep face cut out of the "
         "target by its face labels is laid out again like an open sheet (kneeprep.geometry."

@@ -1610,7 +1610,8 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                                         n_even=p.rim_even, deep=p.rim_follow_deep)
                         if p.rim_follow != "never" else None,
                         open_relax=dict(neck=p.open_plate_neck, sigma=p.open_plate_sigma,
-                                        n_even=p.open_plate_even,
+                                        n_even=p.open_template_even if open_tpl
+                                        else p.open_plate_even,
                                         rim_cell=p.open_template_rim_cell if open_tpl
                                         else p.open_plate_rim_cell,
                                         n_metric=p.open_plate_metric,

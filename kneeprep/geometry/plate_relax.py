@@ -47,6 +47,10 @@ METRIC_MIN_STRETCH = 1.5
 #: same quality, 0.1-0.2 points of volume less); 0 = off.
 RIM_MIN_THICKNESS_FRAC = 0.6
 
+#: Necks of the open-plate rim curve are looked for on the boundary walk smoothed by a Gaussian
+#: of this fraction of ``sigma`` (:func:`sheet_rim_loop`); 0 = on the raw walk (before session 7).
+NECK_PRESMOOTH = 0.5
+
 
 def plane_frame(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mean plane of a triangle sheet.
@@ -226,13 +230,90 @@ def sheet_rim_loop(sheet, neck: float, sigma: float, onto=None, ds: float = 0.1)
     info : dict
         ``rim_loop_points`` info (raw and final length, necks cut).
     """
-    from kneeprep.geometry.rimline import RimLoop, rim_loop_points
+    from kneeprep.geometry.rimline import RimLoop, rim_loop_points, smooth_closed
     be = sheet.boundary_edges()
     if len(be) < 3:
         raise ValueError("sheet_rim_loop: the sheet has no boundary")
-    pts, info, _ = rim_loop_points(sheet.v, be, ds, neck, sigma,
-                                   onto=onto if onto is not None else sheet.closest)
+    onto = onto if onto is not None else sheet.closest
+    pre = NECK_PRESMOOTH * sigma
+    if neck <= 0 or pre <= 0:
+        pts, info, _ = rim_loop_points(sheet.v, be, ds, neck, sigma, onto=onto)
+        return RimLoop(pts), info
+    # the necks of the raw boundary walk, each cut where the walk smoothed by ``pre`` has its
+    # longest detour: on the raw zigzag two cuts a few tenths of a mm of arc apart can both be
+    # the longest detour, and 1e-3 mm of vertex noise picks one or the other
+    raw, info, _ = rim_loop_points(sheet.v, be, ds, 0.0, 0.0)
+    pts, cut = cut_necks_smoothed(raw, neck, pre)  # raw: resampled every ~ds already
+    pts = onto(smooth_closed(_resample(pts, ds), sigma))[0]
+    info.update(cut_mm=[round(c, 2) for c in cut], length_mm=float(RimLoop(pts).length),
+                presmooth_mm=pre)
     return RimLoop(pts), info
+
+
+def cut_necks_smoothed(pts: np.ndarray, neck: float, sigma: float,
+                       max_cuts: int = 200) -> tuple[np.ndarray, list[float]]:
+    """:func:`kneeprep.geometry.rimline.cut_necks` with each cut chosen on a smoothed copy.
+
+    The necks are the same as ``cut_necks`` finds (two points of the curve closer than
+    ``neck`` whose arc distance exceeds ``NECK_ARC * neck``), but among them the cut drops the
+    longest detour as measured on the curve smoothed by a Gaussian of ``sigma`` mm (the same
+    samples), so a zigzag tooth of the raw curve does not decide where the cut goes.
+
+    Parameters
+    ----------
+    pts : (k, 3) float
+        Closed curve, densely and evenly sampled, mm.
+    neck, sigma : float
+        Neck width and smoothing width [mm] (``sigma`` > 0).
+    max_cuts : int
+        At most this many cuts.
+
+    Returns
+    -------
+    pts : (j, 3) float
+        The curve without the detours (raw points).
+    cut : list of float
+        Arc length [mm] of the raw curve dropped at each cut.
+    """
+    from scipy.spatial import cKDTree
+
+    from kneeprep.geometry.rimline import NECK_ARC, _arc, smooth_closed
+    if neck <= 0 or sigma <= 0:
+        raise ValueError(f"cut_necks_smoothed: neck={neck}, sigma={sigma}; expected > 0")
+    pts = np.asarray(pts, float)
+    cuts = []
+    for _ in range(max_cuts):
+        s, L = _arc(pts)
+        pairs = cKDTree(pts).query_pairs(neck, output_type="ndarray")
+        if len(pairs) == 0:
+            break
+        i, j = np.minimum(pairs[:, 0], pairs[:, 1]), np.maximum(pairs[:, 0], pairs[:, 1])
+        d = s[j] - s[i]
+        short = np.minimum(d, L - d)
+        m = short > NECK_ARC * neck
+        if not m.any():
+            break
+        ss, Ls = _arc(smooth_closed(pts, sigma))
+        ds_ = ss[j] - ss[i]
+        short_s = np.minimum(ds_, Ls - ds_)
+        k = int(np.argmax(np.where(m, short_s, -1.0)))
+        a, b = int(i[k]), int(j[k])
+        if d[k] <= L - d[k]:  # drop a+1 .. b-1
+            keep = np.r_[np.arange(0, a + 1), np.arange(b, len(pts))]
+        else:  # drop b+1 .. end and 0 .. a-1
+            keep = np.arange(a, b + 1)
+        cuts.append(float(short[k]))
+        pts = pts[keep]
+        if len(pts) < 8:
+            raise ValueError(f"rim curve collapsed while cutting necks of {neck} mm")
+    return pts, cuts
+
+
+def _resample(pts: np.ndarray, ds: float) -> np.ndarray:
+    """Points of the closed curve ``pts`` (k, 3) evenly every ~``ds`` mm of arc."""
+    from kneeprep.geometry.rimline import RimLoop
+    lp = RimLoop(pts)
+    return lp.point(np.linspace(0.0, 1.0, max(8, int(np.ceil(lp.length / ds))), endpoint=False))
 
 
 def thicken_loop(loop, sheet, thickness, t_min: float, max_shift: float = 3.0,
