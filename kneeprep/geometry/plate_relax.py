@@ -9,8 +9,10 @@ again on the sheet:
 
 1. :func:`sheet_rim_loop`: the sheet's boundary (the rim sliver thinner than ``rim_thickness``
    already cut off) as one clean closed curve: the longest boundary walk, necks narrower than
-   ``neck`` cut, the zigzag smoothed (:mod:`kneeprep.geometry.rimline`), put back on the whole
-   sheet (a bay whose mouth is cut is bridged on the sheet itself);
+   ``neck`` cut (each where the smoothed walk has its longest detour, so vertex noise does not
+   flip the cut between two near-equal candidates: :func:`cut_necks_smoothed`), the zigzag
+   smoothed (:mod:`kneeprep.geometry.rimline`), put back on the whole sheet (a bay whose mouth
+   is cut is bridged on the sheet itself);
 2. the rim nodes are placed on that curve in their cyclic order by an order-keeping
    correspondence evened out toward arc-length spacing
    (:func:`kneeprep.geometry.rimline.place_on_loop`);
@@ -218,7 +220,8 @@ def sheet_rim_loop(sheet, neck: float, sigma: float, onto=None, ds: float = 0.1)
         sliver cut off), mm.
     neck, sigma : float
         Neck width cut and Gaussian smoothing width [mm] (:func:`kneeprep.geometry.rimline.
-        rim_loop_points`).
+        rim_loop_points`); with :data:`NECK_PRESMOOTH` > 0 each neck's cut is chosen on the
+        walk smoothed by ``NECK_PRESMOOTH * sigma`` (:func:`cut_necks_smoothed`).
     onto : callable or None
         Puts the curve's points back on a surface (default: the sheet's ``closest``).
     ds : float
@@ -228,7 +231,7 @@ def sheet_rim_loop(sheet, neck: float, sigma: float, onto=None, ds: float = 0.1)
     -------
     loop : kneeprep.geometry.rimline.RimLoop
     info : dict
-        ``rim_loop_points`` info (raw and final length, necks cut).
+        ``rim_loop_points`` info (raw and final length, necks cut; ``presmooth_mm``).
     """
     from kneeprep.geometry.rimline import RimLoop, rim_loop_points, smooth_closed
     be = sheet.boundary_edges()
