@@ -1939,6 +1939,60 @@ SHEET_DEEP_SNAP = True
 #: vertices (lenhart2015: a measured deep corner 1.0-1.3 mm off the bone at the posterior
 #: lateral condyle, the maximum distance of most variants tried).
 SHEET_DEEP_ON_BONE = True
+#: Open femoral sheet: after the density smoothing, every gap between consecutive rim nodes on
+#: the sheet's boundary loop is limited to this many mean gaps (param2d.cap_gaps; 0 = off).
+SHEET_RIM_GAP_CAP = 0.0
+#: Open femoral sheet: the metric re-solve wants edges clip(thickness / t0, m, 1) as long
+#: where the sheet is thin (SHEET_METRIC_SIZE = (t0, m); None = off).
+SHEET_METRIC_SIZE = None
+#: Open femoral sheet: after the rim sliver is trimmed (triangles by their mean thickness below
+#: rim_thickness), faces touching a boundary vertex thinner than SHEET_TRIM_VERTEX x
+#: rim_thickness are peeled off until none is left (:func:`_peel_thin_rim`; 0 = off).
+SHEET_TRIM_VERTEX = 0.0
+#: Open femoral sheet: thin spots inside the sheet (dropped by the trim but not connected to the
+#: sheet's boundary) are kept (:func:`_restore_inner_spots`).
+SHEET_TRIM_KEEP_HOLES = False
+
+
+def _restore_inner_spots(s: Surface, keep: np.ndarray) -> np.ndarray:
+    """Face mask (m,) bool: ``keep`` (m,) with every connected piece of the dropped faces that
+    does not reach the boundary of ``s`` given back (thin spots inside the sheet are not rim
+    slivers: left out, they are holes the face nodes cannot slide across)."""
+    import scipy.sparse.csgraph as cg
+    drop = np.flatnonzero(~keep)
+    if not len(drop):
+        return keep
+    _, fa, fb = _face_edges(s.f)
+    both = ~keep[fa] & ~keep[fb]
+    pos = -np.ones(len(s.f), np.int64); pos[drop] = np.arange(len(drop))
+    g = sp.coo_matrix((np.ones(int(both.sum())), (pos[fa[both]], pos[fb[both]])),
+                      shape=(len(drop),) * 2)
+    _, lab = cg.connected_components(g, directed=False)
+    bnd = np.zeros(len(s.v), bool); bnd[s.boundary_edges().ravel()] = True
+    reach = np.zeros(lab.max() + 1, bool)
+    reach[lab[bnd[s.f[drop]].any(1)]] = True
+    out = keep.copy(); out[drop[~reach[lab]]] = True
+    return out
+
+
+def _peel_thin_rim(s: Surface, keep: np.ndarray, th_v: np.ndarray, t_min: float,
+                   n_iter: int = 20) -> np.ndarray:
+    """Face mask (m,) bool: ``keep`` (m,) with the faces that touch a boundary vertex of the kept
+    part thinner than ``t_min`` (vertex thickness ``th_v`` (n,) mm) dropped, repeated until the
+    kept part's boundary vertices are all at least ``t_min`` thick (at most ``n_iter`` rounds),
+    so a rim column standing on the boundary keeps that height."""
+    keep = keep.copy()
+    for _ in range(n_iter):
+        f = s.f[keep]
+        e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+        u, c = np.unique(e, axis=0, return_counts=True)
+        bv = np.unique(u[c == 1])
+        thin = bv[th_v[bv] < t_min]
+        if not len(thin):
+            break
+        mark = np.zeros(len(s.v), bool); mark[thin] = True
+        keep &= ~mark[s.f].any(1)
+    return keep
 
 
 def _sheet_smoothing_operators(topo: _Topo, proj: _Projector):
@@ -2154,6 +2208,12 @@ class _ColumnFit:
                 else:
                     th = bone.closest(tgt.centroid)[1]
                 keep = th >= rim_thickness
+                if use and SHEET_TRIM_KEEP_HOLES and keep.sum() > 0.5 * len(keep):
+                    keep = _restore_inner_spots(tgt, keep)
+                if use and SHEET_TRIM_VERTEX > 0 and keep.sum() > 0.5 * len(keep):
+                    keep = _peel_thin_rim(tgt, keep, np.linalg.norm(tgt.v - self.sheet_deep,
+                                                                    axis=1),
+                                          SHEET_TRIM_VERTEX * rim_thickness)
                 if keep.sum() > 0.5 * len(keep):
                     top_s = _largest_piece(tgt.subset(keep))
             if t.kind == "sheet" and SHEET_OPENING_RADIUS > 0:
@@ -2309,7 +2369,9 @@ class _ColumnFit:
                 density_sigma=SHEET_RIM_DENSITY_SIGMA if self.t.kind == "sheet" else 0.0,
                 metric_iterations=SHEET_METRIC_ITERATIONS if self.t.kind == "sheet" else 0,
                 X_ref=self.topo.X0 if (SHEET_RIM_TEMPLATE_SPACING and self.t.kind == "sheet")
-                else None)
+                else None,
+                gap_cap=SHEET_RIM_GAP_CAP if self.t.kind == "sheet" else 0.0,
+                size_v=self._sheet_size_v())
             P = Y[T]
         else:
             P = None
@@ -2361,6 +2423,17 @@ class _ColumnFit:
             X[mid] = self.side_surf.closest(X[mid])[0]
         self._X_fit = X.copy()
         return X
+
+    def _sheet_size_v(self):
+        """Relative edge length wanted per vertex of the trimmed open femoral sheet in the
+        metric re-solve: clip(thickness / t0, m, 1) (SHEET_METRIC_SIZE = (t0, m); None = off)."""
+        if not (SHEET_METRIC_SIZE and self.t.kind == "sheet" and self.sheet is not None):
+            return None
+        t0, m = SHEET_METRIC_SIZE
+        # thickness of the trimmed sheet's vertices: down to the sheet's deep surface
+        d = _sheet_deep_at(self.sheet, self.sheet_deep, self.top_surf.v)
+        th = np.linalg.norm(self.top_surf.v - d, axis=1)
+        return np.clip(th / t0, m, 1.0)
 
     def _follow(self) -> bool:
         """Every column's deep node follows its top node (femoral sheet, SHEET_COLUMNS_FOLLOW)."""

@@ -170,9 +170,42 @@ def smooth_density(s: np.ndarray, t: np.ndarray, sigma: float) -> np.ndarray:
     return out % 1.0
 
 
+def cap_gaps(s: np.ndarray, cap: float, n_iter: int = 50) -> np.ndarray:
+    """Re-spaced cyclic correspondence: ``s`` (k,) loop parameters (increasing cyclically,
+    lifted or not) of k points on a closed loop of parameter length 1; every gap between
+    consecutive points (the last one wraps to the first) is limited to ``cap`` x the mean gap
+    1 / k, the excess of the capped gaps given to the others in proportion to their own
+    length (repeated until no gap exceeds the cap), and the result offset to keep the mean of
+    the lifted parameters.  The cyclic order is kept (all gaps stay positive).  ``cap`` <= 0:
+    s unchanged; ``cap`` must be > 1 otherwise (a cap of 1 would force even gaps, < 1 is
+    impossible).  Returns (k,) parameters in [0, 1)."""
+    if cap <= 0:
+        return s
+    if cap <= 1.0:
+        raise ValueError(f"cap_gaps: cap={cap}, expected > 1 (or <= 0 = off)")
+    k = len(s)
+    lift = np.unwrap(2 * np.pi * np.asarray(s, float)) / (2 * np.pi)
+    g = np.diff(np.r_[lift, lift[0] + 1.0])
+    if (g <= 0).any():
+        raise ValueError("cap_gaps: parameters are not in cyclic order")
+    lim = cap / k
+    for _ in range(n_iter):
+        over = g > lim * (1 + 1e-12)
+        if not over.any():
+            break
+        excess = (g[over] - lim).sum()
+        g[over] = lim
+        free = ~over & (g < lim)
+        g[free] += excess * g[free] / g[free].sum()
+    out = lift[0] + np.r_[0.0, np.cumsum(g)[:-1]]
+    out += np.mean(lift - out)
+    return out % 1.0
+
+
 def rim_correspondence(rim_pts: np.ndarray, loop_pts: np.ndarray, blend: float = 0.0,
                        allowed: np.ndarray | None = None, density_sigma: float = 0.0,
-                       rim_ref: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+                       rim_ref: np.ndarray | None = None,
+                       gap_cap: float = 0.0) -> tuple[np.ndarray, dict]:
     """Loop parameter (k,) in [0, 1) of each template rim point (ordered loop (k, 3)) on the
     target boundary loop (ordered (l, 3)): anchors = rim points whose closest loop points keep
     the cyclic order (longest increasing run, either orientation), the rest by template arc
@@ -184,7 +217,9 @@ def rim_correspondence(rim_pts: np.ndarray, loop_pts: np.ndarray, blend: float =
     rim spacing ratio is smoothed over that many rim segments (:func:`smooth_density`).
     ``rim_ref`` (k, 3): the rim points' positions whose arc length is "the rim's arc length"
     above (e.g. the undeformed template's; default ``rim_pts``: the registration's squeezes and
-    stretches of the rim are then carried over)."""
+    stretches of the rim are then carried over).  ``gap_cap`` > 0: then every gap between
+    consecutive rim points on the loop is limited to that many mean gaps (:func:`cap_gaps`;
+    0 = off)."""
     if not 0.0 <= blend <= 1.0:
         raise ValueError(f"rim_correspondence: blend={blend}, expected 0..1")
     s_loop = _cum_length(loop_pts)
@@ -220,6 +255,10 @@ def rim_correspondence(rim_pts: np.ndarray, loop_pts: np.ndarray, blend: float =
     if density_sigma > 0:  # out is increasing in tr from the start point (lifted)
         out = smooth_density(out % 1.0, tr, density_sigma)
         out = np.unwrap(2 * np.pi * out) / (2 * np.pi)
+    if gap_cap > 0:  # out is increasing from the start point (lifted); the loop's sense is
+        # sign (s_final below), the same gaps either way
+        out = cap_gaps(out % 1.0, gap_cap)
+        out = np.unwrap(2 * np.pi * out) / (2 * np.pi)
     s_final = (s[0] + sign * (out + sq[start])) % 1.0
     return s_final, dict(n_anchors=int(len(keep)), n_rim=int(n), reversed=bool(sign < 0))
 
@@ -251,7 +290,8 @@ def locate(uv: np.ndarray, f: np.ndarray, q: np.ndarray, k: int = 24):
 
 
 def metric_relax(uv_t: np.ndarray, sheet_v: np.ndarray, sheet_f: np.ndarray, uv_q: np.ndarray,
-                 edges: np.ndarray, fixed: np.ndarray, n_iter: int) -> np.ndarray:
+                 edges: np.ndarray, fixed: np.ndarray, n_iter: int,
+                 size_f: np.ndarray | None = None) -> np.ndarray:
     """Re-solve the free points of a graph embedded in the sheet's disk map so that their 3D
     edge lengths on the sheet become even: ``n_iter`` times, each edge (e (k, 2) into uv_q
     (n, 2)) gets the weight of the sheet map's scale factor at its midpoint (3D length per
@@ -259,7 +299,9 @@ def metric_relax(uv_t: np.ndarray, sheet_v: np.ndarray, sheet_f: np.ndarray, uv_
     pulled shorter in the disk, so edges where the map shrinks the sheet get short in the disk
     and about as long as the rest on the sheet), and the free points (not ``fixed`` (n,) bool)
     are the weighted harmonic solution with the fixed ones held.  The map stays one-to-one on a
-    disk with a convex fixed boundary (positive weights, Tutte/Floater).  Returns uv (n, 2)."""
+    disk with a convex fixed boundary (positive weights, Tutte/Floater).  ``size_f`` (m,) > 0
+    per sheet triangle: the relative edge length wanted there (each weight divided by it, so
+    edges get about that much shorter where it is < 1; None = even).  Returns uv (n, 2)."""
     from scipy.sparse.linalg import spsolve
     tri2 = uv_t[sheet_f]
     a2 = 0.5 * np.abs((tri2[:, 1, 0] - tri2[:, 0, 0]) * (tri2[:, 2, 1] - tri2[:, 0, 1])
@@ -267,6 +309,11 @@ def metric_relax(uv_t: np.ndarray, sheet_v: np.ndarray, sheet_f: np.ndarray, uv_
     t3 = sheet_v[sheet_f]
     a3 = 0.5 * np.linalg.norm(np.cross(t3[:, 1] - t3[:, 0], t3[:, 2] - t3[:, 0]), axis=1)
     lam_f = np.sqrt(a3 / np.maximum(a2, 1e-300 + 1e-12 * a2.max()))
+    if size_f is not None:
+        size_f = np.asarray(size_f, float)
+        if size_f.shape != (len(sheet_f),) or not (size_f > 0).all():
+            raise ValueError(f"metric_relax: size_f must be ({len(sheet_f)},) and > 0")
+        lam_f = lam_f / size_f
     n = len(uv_q)
     uv = uv_q.copy()
     free = np.flatnonzero(~fixed)
@@ -287,7 +334,8 @@ def metric_relax(uv_t: np.ndarray, sheet_v: np.ndarray, sheet_f: np.ndarray, uv_
 def map_face_onto_sheet(sheet_v: np.ndarray, sheet_f: np.ndarray, X: np.ndarray,
                         quads: np.ndarray, rim_blend: float = 0.0,
                         corner_anchors: bool = False, density_sigma: float = 0.0,
-                        metric_iterations: int = 0, X_ref: np.ndarray | None = None
+                        metric_iterations: int = 0, X_ref: np.ndarray | None = None,
+                        gap_cap: float = 0.0, size_v: np.ndarray | None = None
                         ) -> tuple[np.ndarray, dict]:
     """New positions (n, 3) of the nodes of a quad face (``quads`` (q, 4) into X (n, 3), a disk)
     on the open sheet (``sheet_v`` (nv, 3) mm, ``sheet_f`` (m, 3)); rows of nodes not in
@@ -297,8 +345,23 @@ def map_face_onto_sheet(sheet_v: np.ndarray, sheet_f: np.ndarray, X: np.ndarray,
     ``metric_iterations`` > 0: the face's disk positions are re-solved that many times with
     the sheet's metric (:func:`metric_relax`), rim held; ``X_ref`` (n, 3): reference positions
     of the face's nodes (e.g. the undeformed template) whose rim arc length the correspondence
-    uses (``rim_ref`` of :func:`rim_correspondence`).  Returns (positions, info)."""
+    uses (``rim_ref`` of :func:`rim_correspondence`); ``gap_cap``: see
+    :func:`rim_correspondence`; ``size_v`` (nv,) > 0 per sheet vertex: the relative edge
+    length wanted there in the metric re-solve (``size_f`` of :func:`metric_relax`, the mean of
+    the triangle's vertices; a hole's fan centre takes the smallest value of its loop).
+    Returns (positions, info)."""
+    nv0 = len(sheet_v)
     sheet_v, sheet_f, n_holes = fill_holes_fan(sheet_v, sheet_f)
+    size_f = None
+    if size_v is not None:
+        size_v = np.asarray(size_v, float)
+        if size_v.shape != (nv0,) or not (size_v > 0).all():
+            raise ValueError(f"map_face_onto_sheet: size_v must be ({nv0},) and > 0")
+        sv = np.r_[size_v, np.full(len(sheet_v) - nv0, np.inf)]
+        for c in range(nv0, len(sheet_v)):  # fan centres: the smallest value of the loop
+            sv[c] = size_v[sheet_f[(sheet_f == c).any(1)].ravel()[
+                sheet_f[(sheet_f == c).any(1)].ravel() < nv0]].min()
+        size_f = sv[sheet_f].mean(1)
     loop_t = boundary_loop(sheet_f, sheet_v)
     rim = boundary_loop(quads, X)
     allowed = None
@@ -307,7 +370,8 @@ def map_face_onto_sheet(sheet_v: np.ndarray, sheet_f: np.ndarray, X: np.ndarray,
         allowed = cnt[rim] != 2
     s_rim, info = rim_correspondence(X[rim], sheet_v[loop_t], blend=rim_blend, allowed=allowed,
                                      density_sigma=density_sigma,
-                                     rim_ref=None if X_ref is None else X_ref[rim])
+                                     rim_ref=None if X_ref is None else X_ref[rim],
+                                     gap_cap=gap_cap)
     uv_t = disk_map(sheet_v, sheet_f, loop_t, _cum_length(sheet_v[loop_t]))
     tri = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
     uv_q = disk_map(X, tri, rim, s_rim)
@@ -316,7 +380,8 @@ def map_face_onto_sheet(sheet_v: np.ndarray, sheet_f: np.ndarray, X: np.ndarray,
         e = np.concatenate([quads[:, [k, (k + 1) % 4]] for k in range(4)])
         e = np.unique(np.sort(e, axis=1), axis=0)
         fixed = np.ones(len(X), bool); fixed[nodes] = False; fixed[rim] = True
-        uv_q = metric_relax(uv_t, sheet_v, sheet_f, uv_q, e, fixed, metric_iterations)
+        uv_q = metric_relax(uv_t, sheet_v, sheet_f, uv_q, e, fixed, metric_iterations,
+                            size_f=size_f)
     fi, bary, score = locate(uv_t, sheet_f, uv_q[nodes])
     out = X.copy()
     out[nodes] = np.einsum("pk,pkd->pd", bary, sheet_v[sheet_f[fi]])
