@@ -1952,6 +1952,10 @@ SHEET_TRIM_VERTEX = 0.0
 #: Open femoral sheet: thin spots inside the sheet (dropped by the trim but not connected to the
 #: sheet's boundary) are kept (:func:`_restore_inner_spots`).
 SHEET_TRIM_KEEP_HOLES = False
+#: Open femoral sheet: (rows, weight): in the metric re-solve the edges of the band of
+#: ``rows`` cell rows along the rim weigh ``weight`` x (param2d.map_face_onto_sheet rim_band;
+#: None = off).
+SHEET_METRIC_RIM_BAND = None
 
 
 def _restore_inner_spots(s: Surface, keep: np.ndarray) -> np.ndarray:
@@ -2371,7 +2375,8 @@ class _ColumnFit:
                 X_ref=self.topo.X0 if (SHEET_RIM_TEMPLATE_SPACING and self.t.kind == "sheet")
                 else None,
                 gap_cap=SHEET_RIM_GAP_CAP if self.t.kind == "sheet" else 0.0,
-                size_v=self._sheet_size_v())
+                size_v=self._sheet_size_v(),
+                rim_band=SHEET_METRIC_RIM_BAND if self.t.kind == "sheet" else None)
             P = Y[T]
         else:
             P = None

@@ -291,7 +291,8 @@ def locate(uv: np.ndarray, f: np.ndarray, q: np.ndarray, k: int = 24):
 
 def metric_relax(uv_t: np.ndarray, sheet_v: np.ndarray, sheet_f: np.ndarray, uv_q: np.ndarray,
                  edges: np.ndarray, fixed: np.ndarray, n_iter: int,
-                 size_f: np.ndarray | None = None) -> np.ndarray:
+                 size_f: np.ndarray | None = None,
+                 edge_w: np.ndarray | None = None) -> np.ndarray:
     """Re-solve the free points of a graph embedded in the sheet's disk map so that their 3D
     edge lengths on the sheet become even: ``n_iter`` times, each edge (e (k, 2) into uv_q
     (n, 2)) gets the weight of the sheet map's scale factor at its midpoint (3D length per
@@ -301,7 +302,9 @@ def metric_relax(uv_t: np.ndarray, sheet_v: np.ndarray, sheet_f: np.ndarray, uv_
     are the weighted harmonic solution with the fixed ones held.  The map stays one-to-one on a
     disk with a convex fixed boundary (positive weights, Tutte/Floater).  ``size_f`` (m,) > 0
     per sheet triangle: the relative edge length wanted there (each weight divided by it, so
-    edges get about that much shorter where it is < 1; None = even).  Returns uv (n, 2)."""
+    edges get about that much shorter where it is < 1; None = even).  ``edge_w`` (k,) > 0: a
+    further factor on each edge's weight (e.g. > 1 on the rim band: those edges pulled
+    shorter; None = 1).  Returns uv (n, 2)."""
     from scipy.sparse.linalg import spsolve
     tri2 = uv_t[sheet_f]
     a2 = 0.5 * np.abs((tri2[:, 1, 0] - tri2[:, 0, 0]) * (tri2[:, 2, 1] - tri2[:, 0, 1])
@@ -321,7 +324,7 @@ def metric_relax(uv_t: np.ndarray, sheet_v: np.ndarray, sheet_f: np.ndarray, uv_
     for _ in range(int(n_iter)):
         mid = 0.5 * (uv[edges[:, 0]] + uv[edges[:, 1]])
         fi, _, _ = locate(uv_t, sheet_f, mid)
-        w = lam_f[fi]
+        w = lam_f[fi] if edge_w is None else lam_f[fi] * edge_w
         W = sp.coo_matrix((np.r_[w, w], (np.r_[edges[:, 0], edges[:, 1]],
                                          np.r_[edges[:, 1], edges[:, 0]])), shape=(n, n)).tocsr()
         L = (sp.diags(np.asarray(W.sum(1)).ravel()) - W).tocsr()
@@ -331,12 +334,29 @@ def metric_relax(uv_t: np.ndarray, sheet_v: np.ndarray, sheet_f: np.ndarray, uv_
     return uv
 
 
+def graph_depth(edges: np.ndarray, n: int, sources: np.ndarray) -> np.ndarray:
+    """(n,) number of edges (``edges`` (k, 2)) from each node to the nearest of ``sources``
+    (breadth first; nodes not connected to a source get a large value)."""
+    A = sp.coo_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]],
+                                                 np.r_[edges[:, 1], edges[:, 0]])),
+                      shape=(n, n)).tocsr()
+    d = np.full(n, 1e9)
+    front = np.zeros(n, bool); front[np.asarray(sources)] = True
+    k = 0
+    while front.any():
+        d[front] = k
+        nxt = (A @ front.astype(float)) > 0
+        front = nxt & (d > k)
+        k += 1
+    return d
+
+
 def map_face_onto_sheet(sheet_v: np.ndarray, sheet_f: np.ndarray, X: np.ndarray,
                         quads: np.ndarray, rim_blend: float = 0.0,
                         corner_anchors: bool = False, density_sigma: float = 0.0,
                         metric_iterations: int = 0, X_ref: np.ndarray | None = None,
-                        gap_cap: float = 0.0, size_v: np.ndarray | None = None
-                        ) -> tuple[np.ndarray, dict]:
+                        gap_cap: float = 0.0, size_v: np.ndarray | None = None,
+                        rim_band: tuple[int, float] | None = None) -> tuple[np.ndarray, dict]:
     """New positions (n, 3) of the nodes of a quad face (``quads`` (q, 4) into X (n, 3), a disk)
     on the open sheet (``sheet_v`` (nv, 3) mm, ``sheet_f`` (m, 3)); rows of nodes not in
     ``quads`` are returned unchanged; ``rim_blend``: see :func:`rim_correspondence`;
@@ -349,7 +369,10 @@ def map_face_onto_sheet(sheet_v: np.ndarray, sheet_f: np.ndarray, X: np.ndarray,
     :func:`rim_correspondence`; ``size_v`` (nv,) > 0 per sheet vertex: the relative edge
     length wanted there in the metric re-solve (``size_f`` of :func:`metric_relax`, the mean of
     the triangle's vertices; a hole's fan centre takes the smallest value of its loop).
-    Returns (positions, info)."""
+    ``rim_band`` = (rows, weight): in the metric re-solve the edges with a node less than
+    ``rows`` edges from the rim get ``weight`` x their weight (``edge_w`` of
+    :func:`metric_relax`; the band of cells along the rim is kept narrow where the sheet map
+    would stretch it across; None = off).  Returns (positions, info)."""
     nv0 = len(sheet_v)
     sheet_v, sheet_f, n_holes = fill_holes_fan(sheet_v, sheet_f)
     size_f = None
@@ -380,8 +403,13 @@ def map_face_onto_sheet(sheet_v: np.ndarray, sheet_f: np.ndarray, X: np.ndarray,
         e = np.concatenate([quads[:, [k, (k + 1) % 4]] for k in range(4)])
         e = np.unique(np.sort(e, axis=1), axis=0)
         fixed = np.ones(len(X), bool); fixed[nodes] = False; fixed[rim] = True
+        edge_w = None
+        if rim_band is not None and rim_band[0] > 0 and rim_band[1] != 1.0:
+            depth = graph_depth(e, len(X), rim)
+            near = np.minimum(depth[e[:, 0]], depth[e[:, 1]]) < int(rim_band[0])
+            edge_w = np.where(near, float(rim_band[1]), 1.0)
         uv_q = metric_relax(uv_t, sheet_v, sheet_f, uv_q, e, fixed, metric_iterations,
-                            size_f=size_f)
+                            size_f=size_f, edge_w=edge_w)
     fi, bary, score = locate(uv_t, sheet_f, uv_q[nodes])
     out = X.copy()
     out[nodes] = np.einsum("pk,pkd->pd", bary, sheet_v[sheet_f[fi]])
