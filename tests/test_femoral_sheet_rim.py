@@ -111,3 +111,76 @@ def test_peel_thin_rim_leaves_no_thin_boundary_vertex():
     assert kept.centroid[:, 0].min() > 4.0 - 1e-9
     assert kept.centroid[:, 0].min() < 5.0
     assert (kept.centroid[:, 0] > 4.0).sum() == len(s.f) - (s.centroid[:, 0] < 4.0).sum()
+
+
+def test_smooth_rim_faces_fills_notches_drops_ears_and_adds_no_vertex():
+    s = _grid_sheet()
+    c = s.centroid
+    keep = c[:, 0] > 5.0
+    # a jagged boundary: the x 5-6 mm column of faces kept in every other row (ears), and a
+    # notch: one face of the x 6-7 mm column taken out
+    col = (c[:, 0] > 4.0) & (c[:, 0] < 5.0)
+    keep |= col & (np.floor(c[:, 1]).astype(int) % 2 == 0)
+    notch = np.flatnonzero((c[:, 0] > 5.0) & (c[:, 0] < 6.0) & (c[:, 1] > 10) & (c[:, 1] < 11))
+    keep[notch[0]] = False
+    out = M._smooth_rim_faces(s, keep)
+    assert out[notch[0]]                                    # the notch filled
+    vk = np.unique(s.f[keep]); vo = np.unique(s.f[out])
+    assert np.isin(vo, vk).all()                            # no new vertex
+    kept = M.Surface(s.v, s.f[out])
+    # no ear left: every kept face has at least two kept neighbours
+    _, fa, fb = M._face_edges(kept.f)
+    nb = np.bincount(np.r_[fa, fb], minlength=len(kept.f))
+    assert (nb >= 2).all()
+    # a straight boundary is left alone but for the ears at the rectangle's corners
+    straight = c[:, 0] > 5.0
+    diff = np.flatnonzero(M._smooth_rim_faces(s, straight) != straight)
+    corners = np.array([[5.0, 0.0], [20.0, 0.0], [5.0, 20.0], [20.0, 20.0]])
+    near = np.min(np.linalg.norm(c[diff, None, :2] - corners[None], axis=2), axis=1)
+    assert len(diff) <= 4 and (near < 1.0).all()
+
+
+def test_graph_depth_of_a_grid_from_its_boundary():
+    n = 6
+    i = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    e = np.concatenate([np.column_stack([i[:, :-1].ravel(), i[:, 1:].ravel()]),
+                        np.column_stack([i[:-1, :].ravel(), i[1:, :].ravel()])])
+    rim = np.unique(np.r_[i[0], i[-1], i[:, 0], i[:, -1]])
+    d = P.graph_depth(e, (n + 1) ** 2, rim)
+    r, cidx = np.divmod(np.arange((n + 1) ** 2), n + 1)
+    want = np.minimum(np.minimum(r, n - r), np.minimum(cidx, n - cidx))
+    assert (d == want).all()
+
+
+def test_metric_relax_rim_band_weight_pulls_the_first_row_to_the_rim():
+    # a square sheet (identity metric) and a quad grid in the same disk map: weighting the
+    # edges next to the rim 4 x moves the first row of free nodes toward the rim; weights of
+    # 1 give the plain solve; bad weights are refused
+    v, f = _grid_sheet(10, 10.0).v, _grid_sheet(10, 10.0).f
+    loop = P.boundary_loop(f, v)
+    uv_t = P.disk_map(v, f, loop, P._cum_length(v[loop]))
+    m = 8
+    w = np.linspace(0.5, 9.5, m + 1)
+    A, B = np.meshgrid(w, w)
+    X = np.column_stack([A.ravel(), B.ravel(), np.zeros(A.size)])
+    i = np.arange((m + 1) ** 2).reshape(m + 1, m + 1)
+    q = np.stack([i[:-1, :-1], i[:-1, 1:], i[1:, 1:], i[1:, :-1]], -1).reshape(-1, 4)
+    rim = P.boundary_loop(q, X)
+    tri = np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+    uv_q = P.disk_map(X, tri, rim, P._cum_length(X[rim]))
+    e = np.unique(np.sort(np.concatenate([q[:, [k, (k + 1) % 4]] for k in range(4)]), axis=1),
+                  axis=0)
+    fixed = np.zeros(len(X), bool); fixed[rim] = True
+    d = P.graph_depth(e, len(X), rim)
+    near = np.minimum(d[e[:, 0]], d[e[:, 1]]) < 1
+    plain = P.metric_relax(uv_t, v, f, uv_q, e, fixed, 2)
+    ones = P.metric_relax(uv_t, v, f, uv_q, e, fixed, 2, edge_w=np.ones(len(e)))
+    assert np.allclose(plain, ones)
+    heavy = P.metric_relax(uv_t, v, f, uv_q, e, fixed, 2, edge_w=np.where(near, 4.0, 1.0))
+    row1 = d == 1
+    # distance in the disk from each first-row node to the nearest rim node
+    def gap(uv):
+        return np.min(np.linalg.norm(uv[row1][:, None] - uv[rim][None], axis=2), axis=1)
+    assert (gap(heavy) < gap(plain) - 1e-6).all()
+    with pytest.raises(ValueError):
+        P.metric_relax(uv_t, v, f, uv_q, e, fixed, 1, edge_w=np.zeros(len(e)))

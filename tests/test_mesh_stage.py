@@ -80,8 +80,10 @@ KNOWN_FAILING: dict = {
     # 1st percentile 0.17 -> 0.534, AR 92 -> 30, max 1.60 -> 0.61 mm; session 5 (S5-H4): 2-layer
     # 50 x 30 template, metric re-solve of the disk map, rim spacing by the template's arc
     # length and smoothed, face rows that see the rim in the smoothing, covered columns ending
-    # on the bone: min SJ 0.503, p1 0.569, AR 30 -> 16.7, max 0.61 -> 0.41 mm (met), -1.1 %
-    ("lenhart2015", "femoral_cartilage"): {"aspect_ratio": "max AR 16.7"},
+    # on the bone: min SJ 0.503, p1 0.569, AR 30 -> 16.7, max 0.61 -> 0.41 mm (met), -1.1 %;
+    # every target met since session 7 (S7-H2): the thin rim peeled to 0.57 mm columns, the
+    # trimmed boundary's notches and ears removed, inner thin spots kept, rim gaps capped, the
+    # rim band weighted in the metric re-solve, optimiser AR scale 4.5: AR 16.7 -> 9.9, -1.85 %
 }
 
 

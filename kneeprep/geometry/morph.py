@@ -1901,7 +1901,11 @@ SHEET_CORNER_ANCHORS = False
 #: trade aspect ratio for scaled Jacobian, but not stretch cells (their chord sag).  lenhart2015
 #: femoral: min SJ 0.223 -> 0.335, 1st percentile 0.345 -> 0.506, max distance 0.50 -> 0.61 mm
 #: (see docs/meshing.md, session 4, for the neighbourhood of these values).
-SHEET_OPT_AR_SCALE = 10.0
+#: Session 7 (S7-H2): 4.5 for the open sheet, so elements above AR 4.5 / optimize_target
+#: (8.2) are worked on: with the thin rim above (rim columns >= 0.57 mm) AR <= 10 is in reach
+#: (10: AR 12-14 left; 5.0: 10.1-11.2 on 2 of 3 noisy runs).  Closed targets of the sheet
+#: template use closed_femoral.CLOSED_OPT_AR_SCALE.
+SHEET_OPT_AR_SCALE = 4.5
 SHEET_OPT_LEN_CAP = 1.5
 #: ... and runs this many times ``optimize_iterations`` sweeps (lenhart2015 femoral with 2 x
 #: 12: min SJ 0.335 -> 0.417, 1st percentile 0.506 -> 0.534, and >= 0.505 for length caps
@@ -1939,23 +1943,31 @@ SHEET_DEEP_SNAP = True
 #: vertices (lenhart2015: a measured deep corner 1.0-1.3 mm off the bone at the posterior
 #: lateral condyle, the maximum distance of most variants tried).
 SHEET_DEEP_ON_BONE = True
-#: Open femoral sheet: after the density smoothing, every gap between consecutive rim nodes on
-#: the sheet's boundary loop is limited to this many mean gaps (param2d.cap_gaps; 0 = off).
-SHEET_RIM_GAP_CAP = 0.0
-#: Open femoral sheet: the metric re-solve wants edges clip(thickness / t0, m, 1) as long
-#: where the sheet is thin (SHEET_METRIC_SIZE = (t0, m); None = off).
-SHEET_METRIC_SIZE = None
-#: Open femoral sheet: after the rim sliver is trimmed (triangles by their mean thickness below
-#: rim_thickness), faces touching a boundary vertex thinner than SHEET_TRIM_VERTEX x
-#: rim_thickness are peeled off until none is left (:func:`_peel_thin_rim`; 0 = off).
-SHEET_TRIM_VERTEX = 0.0
-#: Open femoral sheet: thin spots inside the sheet (dropped by the trim but not connected to the
-#: sheet's boundary) are kept (:func:`_restore_inner_spots`).
-SHEET_TRIM_KEEP_HOLES = False
-#: Open femoral sheet: (rows, weight): in the metric re-solve the edges of the band of
-#: ``rows`` cell rows along the rim weigh ``weight`` x (param2d.map_face_onto_sheet rim_band;
-#: None = off).
-SHEET_METRIC_RIM_BAND = None
+#: Open femoral sheet, the thin rim (session 7, S7-H2; docs/meshing.md "Session 7: lenhart2015
+#: femoral sheet"; lenhart2015 femoral AR 16.7 -> 9.9, volume -1.1 -> -1.85 %, 1e-3 mm noise
+#: seeds 0-3, 6: every target met):
+#: - after the density smoothing, every gap between consecutive rim nodes on the sheet's
+#:   boundary loop is limited to SHEET_RIM_GAP_CAP mean gaps (param2d.cap_gaps; 0 = off): the
+#:   anchors skip the lateral trochlear rim, whose rim cells were 3.8-4.8 mm long;
+SHEET_RIM_GAP_CAP = 1.3
+#: - thin spots inside the sheet dropped by the trim (not connected to the sheet's boundary)
+#:   are kept (:func:`_restore_inner_spots`): left out they were a hole (27 mm around, the
+#:   trochlear groove) that the face nodes could not cross, cells 4.3 mm long over it;
+SHEET_TRIM_KEEP_HOLES = True
+#: - faces touching a boundary vertex thinner than SHEET_TRIM_VERTEX x rim_thickness are
+#:   peeled off until none is left (:func:`_peel_thin_rim`; 0 = off): the trim by the
+#:   triangles' mean thickness left rim columns of 0.38-0.5 mm (0.2-0.25 mm layers);
+SHEET_TRIM_VERTEX = 0.95
+#: - the trimmed boundary (a zigzag of the target's 1-2 mm triangle edges, turns of 100-140
+#:   deg) loses its notches and ears (:func:`_smooth_rim_faces`): rim nodes in the notches made
+#:   concave rim quads, inverted after the fit, and the untangling slid their rim nodes 2 mm
+#:   along the rim (rim edges 4.5 mm next to 0.2 mm ones);
+SHEET_TRIM_CLEAN = True
+#: - in the metric re-solve the edges of the SHEET_METRIC_RIM_ROWS cell rows along the rim
+#:   weigh SHEET_METRIC_RIM_WEIGHT x (param2d.map_face_onto_sheet rim_band; weight 1 = off):
+#:   the ring was stretched across to 3.5-3.8 mm at the lateral trochlear rim.
+SHEET_METRIC_RIM_ROWS = 2
+SHEET_METRIC_RIM_WEIGHT = 2.0
 
 
 def _restore_inner_spots(s: Surface, keep: np.ndarray) -> np.ndarray:
@@ -1977,6 +1989,28 @@ def _restore_inner_spots(s: Surface, keep: np.ndarray) -> np.ndarray:
     reach[lab[bnd[s.f[drop]].any(1)]] = True
     out = keep.copy(); out[drop[~reach[lab]]] = True
     return out
+
+
+def _smooth_rim_faces(s: Surface, keep: np.ndarray, n_iter: int = 20) -> np.ndarray:
+    """Face mask (m,) bool: the boundary of the kept part of ``s`` (``keep`` (m,)) made less
+    jagged without new vertices: dropped faces with two edges on kept faces (notches) are given
+    back and kept faces with two boundary edges (ears) dropped, until neither is left (at most
+    ``n_iter`` rounds).  Every vertex of the result was a vertex of the kept part, and every
+    new boundary vertex was one already, so a rim that was at least so thick stays so."""
+    _, fa, fb = _face_edges(s.f)
+    keep = keep.copy()
+    n = len(s.f)
+    for _ in range(n_iter):
+        nb_kept = np.bincount(np.r_[fa[keep[fb]], fb[keep[fa]]], minlength=n)
+        vk = np.zeros(len(s.v), bool); vk[s.f[keep].ravel()] = True
+        notch = ~keep & (nb_kept >= 2) & vk[s.f].all(1)
+        keep[notch] = True
+        nb_kept = np.bincount(np.r_[fa[keep[fb]], fb[keep[fa]]], minlength=n)
+        ear = keep & (nb_kept <= 1)
+        if not notch.any() and not ear.any():
+            break
+        keep[ear] = False
+    return keep
 
 
 def _peel_thin_rim(s: Surface, keep: np.ndarray, th_v: np.ndarray, t_min: float,
@@ -2218,6 +2252,8 @@ class _ColumnFit:
                     keep = _peel_thin_rim(tgt, keep, np.linalg.norm(tgt.v - self.sheet_deep,
                                                                     axis=1),
                                           SHEET_TRIM_VERTEX * rim_thickness)
+                if use and SHEET_TRIM_CLEAN and keep.sum() > 0.5 * len(keep):
+                    keep = _smooth_rim_faces(tgt, keep)
                 if keep.sum() > 0.5 * len(keep):
                     top_s = _largest_piece(tgt.subset(keep))
             if t.kind == "sheet" and SHEET_OPENING_RADIUS > 0:
@@ -2375,8 +2411,8 @@ class _ColumnFit:
                 X_ref=self.topo.X0 if (SHEET_RIM_TEMPLATE_SPACING and self.t.kind == "sheet")
                 else None,
                 gap_cap=SHEET_RIM_GAP_CAP if self.t.kind == "sheet" else 0.0,
-                size_v=self._sheet_size_v(),
-                rim_band=SHEET_METRIC_RIM_BAND if self.t.kind == "sheet" else None)
+                rim_band=(SHEET_METRIC_RIM_ROWS, SHEET_METRIC_RIM_WEIGHT)
+                if self.t.kind == "sheet" else None)
             P = Y[T]
         else:
             P = None
@@ -2428,17 +2464,6 @@ class _ColumnFit:
             X[mid] = self.side_surf.closest(X[mid])[0]
         self._X_fit = X.copy()
         return X
-
-    def _sheet_size_v(self):
-        """Relative edge length wanted per vertex of the trimmed open femoral sheet in the
-        metric re-solve: clip(thickness / t0, m, 1) (SHEET_METRIC_SIZE = (t0, m); None = off)."""
-        if not (SHEET_METRIC_SIZE and self.t.kind == "sheet" and self.sheet is not None):
-            return None
-        t0, m = SHEET_METRIC_SIZE
-        # thickness of the trimmed sheet's vertices: down to the sheet's deep surface
-        d = _sheet_deep_at(self.sheet, self.sheet_deep, self.top_surf.v)
-        th = np.linalg.norm(self.top_surf.v - d, axis=1)
-        return np.clip(th / t0, m, 1.0)
 
     def _follow(self) -> bool:
         """Every column's deep node follows its top node (femoral sheet, SHEET_COLUMNS_FOLLOW)."""

@@ -291,7 +291,6 @@ def locate(uv: np.ndarray, f: np.ndarray, q: np.ndarray, k: int = 24):
 
 def metric_relax(uv_t: np.ndarray, sheet_v: np.ndarray, sheet_f: np.ndarray, uv_q: np.ndarray,
                  edges: np.ndarray, fixed: np.ndarray, n_iter: int,
-                 size_f: np.ndarray | None = None,
                  edge_w: np.ndarray | None = None) -> np.ndarray:
     """Re-solve the free points of a graph embedded in the sheet's disk map so that their 3D
     edge lengths on the sheet become even: ``n_iter`` times, each edge (e (k, 2) into uv_q
@@ -300,9 +299,7 @@ def metric_relax(uv_t: np.ndarray, sheet_v: np.ndarray, sheet_f: np.ndarray, uv_
     pulled shorter in the disk, so edges where the map shrinks the sheet get short in the disk
     and about as long as the rest on the sheet), and the free points (not ``fixed`` (n,) bool)
     are the weighted harmonic solution with the fixed ones held.  The map stays one-to-one on a
-    disk with a convex fixed boundary (positive weights, Tutte/Floater).  ``size_f`` (m,) > 0
-    per sheet triangle: the relative edge length wanted there (each weight divided by it, so
-    edges get about that much shorter where it is < 1; None = even).  ``edge_w`` (k,) > 0: a
+    disk with a convex fixed boundary (positive weights, Tutte/Floater).  ``edge_w`` (k,) > 0: a
     further factor on each edge's weight (e.g. > 1 on the rim band: those edges pulled
     shorter; None = 1).  Returns uv (n, 2)."""
     from scipy.sparse.linalg import spsolve
@@ -312,11 +309,10 @@ def metric_relax(uv_t: np.ndarray, sheet_v: np.ndarray, sheet_f: np.ndarray, uv_
     t3 = sheet_v[sheet_f]
     a3 = 0.5 * np.linalg.norm(np.cross(t3[:, 1] - t3[:, 0], t3[:, 2] - t3[:, 0]), axis=1)
     lam_f = np.sqrt(a3 / np.maximum(a2, 1e-300 + 1e-12 * a2.max()))
-    if size_f is not None:
-        size_f = np.asarray(size_f, float)
-        if size_f.shape != (len(sheet_f),) or not (size_f > 0).all():
-            raise ValueError(f"metric_relax: size_f must be ({len(sheet_f)},) and > 0")
-        lam_f = lam_f / size_f
+    if edge_w is not None:
+        edge_w = np.asarray(edge_w, float)
+        if edge_w.shape != (len(edges),) or not (edge_w > 0).all():
+            raise ValueError(f"metric_relax: edge_w must be ({len(edges)},) and > 0")
     n = len(uv_q)
     uv = uv_q.copy()
     free = np.flatnonzero(~fixed)
@@ -355,7 +351,7 @@ def map_face_onto_sheet(sheet_v: np.ndarray, sheet_f: np.ndarray, X: np.ndarray,
                         quads: np.ndarray, rim_blend: float = 0.0,
                         corner_anchors: bool = False, density_sigma: float = 0.0,
                         metric_iterations: int = 0, X_ref: np.ndarray | None = None,
-                        gap_cap: float = 0.0, size_v: np.ndarray | None = None,
+                        gap_cap: float = 0.0,
                         rim_band: tuple[int, float] | None = None) -> tuple[np.ndarray, dict]:
     """New positions (n, 3) of the nodes of a quad face (``quads`` (q, 4) into X (n, 3), a disk)
     on the open sheet (``sheet_v`` (nv, 3) mm, ``sheet_f`` (m, 3)); rows of nodes not in
@@ -366,25 +362,11 @@ def map_face_onto_sheet(sheet_v: np.ndarray, sheet_f: np.ndarray, X: np.ndarray,
     the sheet's metric (:func:`metric_relax`), rim held; ``X_ref`` (n, 3): reference positions
     of the face's nodes (e.g. the undeformed template) whose rim arc length the correspondence
     uses (``rim_ref`` of :func:`rim_correspondence`); ``gap_cap``: see
-    :func:`rim_correspondence`; ``size_v`` (nv,) > 0 per sheet vertex: the relative edge
-    length wanted there in the metric re-solve (``size_f`` of :func:`metric_relax`, the mean of
-    the triangle's vertices; a hole's fan centre takes the smallest value of its loop).
-    ``rim_band`` = (rows, weight): in the metric re-solve the edges with a node less than
+    :func:`rim_correspondence`; ``rim_band`` = (rows, weight): in the metric re-solve the edges with a node less than
     ``rows`` edges from the rim get ``weight`` x their weight (``edge_w`` of
     :func:`metric_relax`; the band of cells along the rim is kept narrow where the sheet map
     would stretch it across; None = off).  Returns (positions, info)."""
-    nv0 = len(sheet_v)
     sheet_v, sheet_f, n_holes = fill_holes_fan(sheet_v, sheet_f)
-    size_f = None
-    if size_v is not None:
-        size_v = np.asarray(size_v, float)
-        if size_v.shape != (nv0,) or not (size_v > 0).all():
-            raise ValueError(f"map_face_onto_sheet: size_v must be ({nv0},) and > 0")
-        sv = np.r_[size_v, np.full(len(sheet_v) - nv0, np.inf)]
-        for c in range(nv0, len(sheet_v)):  # fan centres: the smallest value of the loop
-            sv[c] = size_v[sheet_f[(sheet_f == c).any(1)].ravel()[
-                sheet_f[(sheet_f == c).any(1)].ravel() < nv0]].min()
-        size_f = sv[sheet_f].mean(1)
     loop_t = boundary_loop(sheet_f, sheet_v)
     rim = boundary_loop(quads, X)
     allowed = None
@@ -409,7 +391,7 @@ def map_face_onto_sheet(sheet_v: np.ndarray, sheet_f: np.ndarray, X: np.ndarray,
             near = np.minimum(depth[e[:, 0]], depth[e[:, 1]]) < int(rim_band[0])
             edge_w = np.where(near, float(rim_band[1]), 1.0)
         uv_q = metric_relax(uv_t, sheet_v, sheet_f, uv_q, e, fixed, metric_iterations,
-                            size_f=size_f, edge_w=edge_w)
+                            edge_w=edge_w)
     fi, bary, score = locate(uv_t, sheet_f, uv_q[nodes])
     out = X.copy()
     out[nodes] = np.einsum("pk,pkd->pd", bary, sheet_v[sheet_f[fi]])
