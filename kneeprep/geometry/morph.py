@@ -1902,7 +1902,11 @@ SHEET_CORNER_ANCHORS = False
 #: trade aspect ratio for scaled Jacobian, but not stretch cells (their chord sag).  lenhart2015
 #: femoral: min SJ 0.223 -> 0.335, 1st percentile 0.345 -> 0.506, max distance 0.50 -> 0.61 mm
 #: (see docs/meshing.md, session 4, for the neighbourhood of these values).
-SHEET_OPT_AR_SCALE = 10.0
+#: Session 7 (S7-H2): 4.5 for the open sheet, so elements above AR 4.5 / optimize_target
+#: (8.2) are worked on: with the thin rim above (rim columns >= 0.57 mm) AR <= 10 is in reach
+#: (10: AR 12-14 left; 5.0: 10.1-11.2 on 2 of 3 noisy runs).  Closed targets of the sheet
+#: template use closed_femoral.CLOSED_OPT_AR_SCALE.
+SHEET_OPT_AR_SCALE = 4.5
 SHEET_OPT_LEN_CAP = 1.5
 #: ... and runs this many times ``optimize_iterations`` sweeps (lenhart2015 femoral with 2 x
 #: 12: min SJ 0.335 -> 0.417, 1st percentile 0.506 -> 0.534, and >= 0.505 for length caps
@@ -1940,6 +1944,94 @@ SHEET_DEEP_SNAP = True
 #: vertices (lenhart2015: a measured deep corner 1.0-1.3 mm off the bone at the posterior
 #: lateral condyle, the maximum distance of most variants tried).
 SHEET_DEEP_ON_BONE = True
+#: Open femoral sheet, the thin rim (session 7, S7-H2; docs/meshing.md "Session 7: lenhart2015
+#: femoral sheet"; lenhart2015 femoral AR 16.7 -> 9.9, volume -1.1 -> -1.85 %, 1e-3 mm noise
+#: seeds 0-3, 6: every target met):
+#: - after the density smoothing, every gap between consecutive rim nodes on the sheet's
+#:   boundary loop is limited to SHEET_RIM_GAP_CAP mean gaps (param2d.cap_gaps; 0 = off): the
+#:   anchors skip the lateral trochlear rim, whose rim cells were 3.8-4.8 mm long;
+SHEET_RIM_GAP_CAP = 1.3
+#: - thin spots inside the sheet dropped by the trim (not connected to the sheet's boundary)
+#:   are kept (:func:`_restore_inner_spots`): left out they were a hole (27 mm around, the
+#:   trochlear groove) that the face nodes could not cross, cells 4.3 mm long over it;
+SHEET_TRIM_KEEP_HOLES = True
+#: - faces touching a boundary vertex thinner than SHEET_TRIM_VERTEX x rim_thickness are
+#:   peeled off until none is left (:func:`_peel_thin_rim`; 0 = off): the trim by the
+#:   triangles' mean thickness left rim columns of 0.38-0.5 mm (0.2-0.25 mm layers);
+SHEET_TRIM_VERTEX = 0.95
+#: - the trimmed boundary (a zigzag of the target's 1-2 mm triangle edges, turns of 100-140
+#:   deg) loses its notches and ears (:func:`_smooth_rim_faces`): rim nodes in the notches made
+#:   concave rim quads, inverted after the fit, and the untangling slid their rim nodes 2 mm
+#:   along the rim (rim edges 4.5 mm next to 0.2 mm ones);
+SHEET_TRIM_CLEAN = True
+#: - in the metric re-solve the edges of the SHEET_METRIC_RIM_ROWS cell rows along the rim
+#:   weigh SHEET_METRIC_RIM_WEIGHT x (param2d.map_face_onto_sheet rim_band; weight 1 = off):
+#:   the ring was stretched across to 3.5-3.8 mm at the lateral trochlear rim.
+SHEET_METRIC_RIM_ROWS = 2
+SHEET_METRIC_RIM_WEIGHT = 2.0
+
+
+def _restore_inner_spots(s: Surface, keep: np.ndarray) -> np.ndarray:
+    """Face mask (m,) bool: ``keep`` (m,) with every connected piece of the dropped faces that
+    does not reach the boundary of ``s`` given back (thin spots inside the sheet are not rim
+    slivers: left out, they are holes the face nodes cannot slide across)."""
+    import scipy.sparse.csgraph as cg
+    drop = np.flatnonzero(~keep)
+    if not len(drop):
+        return keep
+    _, fa, fb = _face_edges(s.f)
+    both = ~keep[fa] & ~keep[fb]
+    pos = -np.ones(len(s.f), np.int64); pos[drop] = np.arange(len(drop))
+    g = sp.coo_matrix((np.ones(int(both.sum())), (pos[fa[both]], pos[fb[both]])),
+                      shape=(len(drop),) * 2)
+    _, lab = cg.connected_components(g, directed=False)
+    bnd = np.zeros(len(s.v), bool); bnd[s.boundary_edges().ravel()] = True
+    reach = np.zeros(lab.max() + 1, bool)
+    reach[lab[bnd[s.f[drop]].any(1)]] = True
+    out = keep.copy(); out[drop[~reach[lab]]] = True
+    return out
+
+
+def _smooth_rim_faces(s: Surface, keep: np.ndarray, n_iter: int = 20) -> np.ndarray:
+    """Face mask (m,) bool: the boundary of the kept part of ``s`` (``keep`` (m,)) made less
+    jagged without new vertices: dropped faces with two edges on kept faces (notches) are given
+    back and kept faces with two boundary edges (ears) dropped, until neither is left (at most
+    ``n_iter`` rounds).  Every vertex of the result was a vertex of the kept part, and every
+    new boundary vertex was one already, so a rim that was at least so thick stays so."""
+    _, fa, fb = _face_edges(s.f)
+    keep = keep.copy()
+    n = len(s.f)
+    for _ in range(n_iter):
+        nb_kept = np.bincount(np.r_[fa[keep[fb]], fb[keep[fa]]], minlength=n)
+        vk = np.zeros(len(s.v), bool); vk[s.f[keep].ravel()] = True
+        notch = ~keep & (nb_kept >= 2) & vk[s.f].all(1)
+        keep[notch] = True
+        nb_kept = np.bincount(np.r_[fa[keep[fb]], fb[keep[fa]]], minlength=n)
+        ear = keep & (nb_kept <= 1)
+        if not notch.any() and not ear.any():
+            break
+        keep[ear] = False
+    return keep
+
+
+def _peel_thin_rim(s: Surface, keep: np.ndarray, th_v: np.ndarray, t_min: float,
+                   n_iter: int = 20) -> np.ndarray:
+    """Face mask (m,) bool: ``keep`` (m,) with the faces that touch a boundary vertex of the kept
+    part thinner than ``t_min`` (vertex thickness ``th_v`` (n,) mm) dropped, repeated until the
+    kept part's boundary vertices are all at least ``t_min`` thick (at most ``n_iter`` rounds),
+    so a rim column standing on the boundary keeps that height."""
+    keep = keep.copy()
+    for _ in range(n_iter):
+        f = s.f[keep]
+        e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+        u, c = np.unique(e, axis=0, return_counts=True)
+        bv = np.unique(u[c == 1])
+        thin = bv[th_v[bv] < t_min]
+        if not len(thin):
+            break
+        mark = np.zeros(len(s.v), bool); mark[thin] = True
+        keep &= ~mark[s.f].any(1)
+    return keep
 
 
 def _sheet_smoothing_operators(topo: _Topo, proj: _Projector):
@@ -2155,6 +2247,14 @@ class _ColumnFit:
                 else:
                     th = bone.closest(tgt.centroid)[1]
                 keep = th >= rim_thickness
+                if use and SHEET_TRIM_KEEP_HOLES and keep.sum() > 0.5 * len(keep):
+                    keep = _restore_inner_spots(tgt, keep)
+                if use and SHEET_TRIM_VERTEX > 0 and keep.sum() > 0.5 * len(keep):
+                    keep = _peel_thin_rim(tgt, keep, np.linalg.norm(tgt.v - self.sheet_deep,
+                                                                    axis=1),
+                                          SHEET_TRIM_VERTEX * rim_thickness)
+                if use and SHEET_TRIM_CLEAN and keep.sum() > 0.5 * len(keep):
+                    keep = _smooth_rim_faces(tgt, keep)
                 if keep.sum() > 0.5 * len(keep):
                     top_s = _largest_piece(tgt.subset(keep))
             if t.kind == "sheet" and SHEET_OPENING_RADIUS > 0:
@@ -2310,7 +2410,10 @@ class _ColumnFit:
                 density_sigma=SHEET_RIM_DENSITY_SIGMA if self.t.kind == "sheet" else 0.0,
                 metric_iterations=SHEET_METRIC_ITERATIONS if self.t.kind == "sheet" else 0,
                 X_ref=self.topo.X0 if (SHEET_RIM_TEMPLATE_SPACING and self.t.kind == "sheet")
-                else None)
+                else None,
+                gap_cap=SHEET_RIM_GAP_CAP if self.t.kind == "sheet" else 0.0,
+                rim_band=(SHEET_METRIC_RIM_ROWS, SHEET_METRIC_RIM_WEIGHT)
+                if self.t.kind == "sheet" else None)
             P = Y[T]
         else:
             P = None
