@@ -352,3 +352,100 @@ def test_reparam_horn_keep_upright_scale_takes_out_that_fraction_of_the_lean():
     # scale 0 is the flat layout
     Y0, _ = reparam_horn(X, G, K, cap_mode="keep", upright=0)
     np.testing.assert_allclose(out[0.0][0], Y0, atol=1e-12)
+
+
+# ---------------------------------------------------------------- S7-H1: grading, bulge, extension
+def test_station_fractions_geometric():
+    from kneeprep.geometry.meniscus_horn import station_fractions
+    assert np.array_equal(station_fractions(6), np.arange(7) / 6)
+    t = station_fractions(6, 0.4)
+    g = np.diff(t)
+    assert t[0] == 0 and t[-1] == pytest.approx(1.0)
+    assert g[-1] / g[0] == pytest.approx(0.4)
+    assert np.allclose(g[1:] / g[:-1], 0.4 ** 0.2)  # constant ratio between gaps
+    with pytest.raises(ValueError):
+        station_fractions(0)
+
+
+def test_grade_for_last_gap():
+    from kneeprep.geometry.meniscus_horn import grade_for_last_gap, station_fractions
+    g = grade_for_last_gap(10, 14.0, 0.5)
+    assert 0 < g < 1
+    t = station_fractions(10, g) * 14.0
+    assert t[-1] - t[-2] == pytest.approx(0.5, abs=1e-9)
+    assert grade_for_last_gap(10, 14.0, 1.4) == 1.0  # even spacing is already that short
+    with pytest.raises(ValueError):
+        grade_for_last_gap(10, -1.0, 0.5)
+
+
+def test_reparam_horn_keep_graded_stations():
+    """keep mode with grade 0.5 on a straight block: the inner rim and periphery stations at
+    the fractions of station_fractions (1 mm apart on average), the cap where it was."""
+    from kneeprep.geometry.meniscus_horn import station_fractions
+    X, G = _box()
+    nc, K = 12, 6
+    i0 = nc - K
+    Y, info = reparam_horn(X, G, K, cap_mode="keep", grade=0.5)
+    t = station_fractions(K, 0.5)
+    for k in range(3):
+        for j in (0, 4):
+            assert np.allclose(Y[G[k, j, i0:], 0], i0 + K * t, atol=1e-9)
+    assert np.allclose(Y[G[:, :, nc].ravel()], X[G[:, :, nc].ravel()], atol=1e-12)
+    with pytest.raises(ValueError):
+        reparam_horn(X, G, K, cap_mode="keep", grade=0.0)
+
+
+def test_reparam_horn_last_gap_matches_cap_spacing():
+    X, G = _box()
+    nc, K, nr = 12, 6, 4
+    Y, info = reparam_horn(X, G, K, cap_fraction=0.5, cut=True, last_gap=0.5)
+    # cap 1 mm wide (test above) / 4 radial gaps -> 0.25 mm; last gap 0.5 x 0.25 mm, but the
+    # grade is not taken below HORN_GRADE_MIN (0.3): the inner line (5.5 mm) gets that grade
+    from kneeprep.geometry.meniscus_horn import HORN_GRADE_MIN, station_fractions
+    inner = Y[G[0, 0, nc - K:], 0]
+    assert np.allclose(inner, 6.0 + info["inner_mm"] * station_fractions(K, HORN_GRADE_MIN))
+    Y2, info2 = reparam_horn(X, G, K, cap_fraction=0.5, cut=True, last_gap=3.0)
+    inner2 = Y2[G[0, 0, nc - K:], 0]
+    assert inner2[-1] - inner2[-2] == pytest.approx(3.0 * info2["cap_mm"] / nr, abs=1e-6)
+
+
+def test_reparam_horn_bulge_moves_cap_middle_toward_the_path():
+    """Straight block, cap centred on the corner (12, 0) (cap_mode path): the chord runs from
+    (11.5, 0) to (12, 0.5), the path through the corner; bulge b puts the cap's middle node
+    at (1 - b) x the chord's middle + b x the corner (the block is affine in (u, v))."""
+    X, G = _box()
+    for b in (0.0, 0.5):
+        Y, _ = reparam_horn(X, G, 6, cap_fraction=0.5, cut=True, bulge=b)
+        mid = Y[G[1, 2, 12]][[0, 2]]
+        assert np.allclose(mid, (1 - b) * np.array([11.75, 0.25]) + b * np.array([12.0, 0.0]))
+        cap = Y[G[1, :, 12]]
+        assert np.allclose(cap[0, [0, 2]], [11.5, 0.0]) and np.allclose(cap[-1, [0, 2]], [12.0, 0.5])
+    with pytest.raises(ValueError):
+        reparam_horn(X, G, 6, cap_fraction=0.5, cut=True, bulge=1.0)
+
+
+def test_extend_to_tip_carries_cap_to_target_end():
+    """Straight block x 0..12 inside a box target x -1..14: the cap's inner nodes are 2 mm
+    short of the target's end along the horn; fraction 0.5 moves the cap 1 mm, the ramp
+    stations by m / n_ramp of that, the others not at all."""
+    import types
+    import trimesh
+    from kneeprep.geometry.meniscus_horn import extend_to_tip
+    X, G = _box()  # x 0..12, y 0..0.5, z 0..2
+    box = trimesh.creation.box(extents=[15.0, 1.5, 3.0])
+    box.apply_translation([6.5, 0.25, 1.0])
+    tgt = types.SimpleNamespace(v=box.vertices, f=box.faces)
+    Y, info = extend_to_tip(X, G, "posterior", tgt, n_ramp=4, fraction=0.5)
+    assert info["reach_mm"] == pytest.approx(2.0) and info["moved_mm"] == pytest.approx(1.0)
+    assert info["n_inside"] == 3  # layers 1..nh-1 (1) x radial 1..nr-1 (3)
+    d = Y - X
+    assert np.allclose(d[:, 1:], 0)
+    for i in range(13):
+        want = 0.0 if i <= 8 else (i - 8) / 4 * 1.0
+        assert np.allclose(d[G[:, :, i].ravel(), 0], want)
+    # anterior end: the same toward -x (the target's end is 1 mm beyond station 0)
+    Ya, ia = extend_to_tip(X, G, "anterior", tgt, n_ramp=4, fraction=1.0)
+    assert ia["reach_mm"] == pytest.approx(1.0)
+    assert np.allclose(Ya[G[:, :, 0].ravel(), 0], -1.0)
+    with pytest.raises(ValueError):
+        extend_to_tip(X, G, "middle", tgt)

@@ -70,8 +70,11 @@ KNOWN_FAILING: dict = {
     # posterior horn's last 16 stations spaced evenly along the inner rim and periphery
     # (meniscus_horn_*) and the quality search after the face fit (refine_quality); the horn
     # step alone read p1 0.462 and max 0.95 mm (top-face nodes of stations 42-44 held off the
-    # sloping top face)
-    ("lenhart2015", "lateral_meniscus"): {"max_distance": "max 0.84 mm"},
+    # sloping top face); session 7: max 0.84 -> 0.52 mm with the re-spaced posterior horn
+    # graded toward its cap, its columns half upright and its last 8 stations carried 0.3 of
+    # the way on to the target's tip (meniscus_horn.HORN_GRADE_KEEP / UPRIGHT_KEEP_SCALE,
+    # morph.MENISCUS_HORN_EXTEND; the cap's lower edge is left 0.5 mm off the tapering tip)
+    ("lenhart2015", "lateral_meniscus"): {"max_distance": "max 0.52 mm"},
     # lenhart2015 lateral tibial cartilage meets every target since the articular face of open
     # plates is laid out again on the sheet (plate_relax, session 5; min SJ 0.19, AR 15.8 before)
     # positive Jacobians since the disk-map placement + deep-face extension (121 inverted before);

@@ -43,6 +43,10 @@ CAP_EDGES_ON_TARGET = False
 #: (lenhart2015 medial posterior / anterior 0.27 / 0.3, lateral posterior ~1; S6-H4)
 FAN_RATIO = 0.5
 
+#: reparam_horn cap_mode "auto": the layout of a fanned horn ("axis": S6-H4's cut across the
+#: horn axis; "path": the chord cap centred on the tip along the boundary path; S7-H1)
+FANNED_MODE = "axis"
+
 #: reparam_horn upright, cap_mode "keep": the top / bottom face nodes, shifted along the horn,
 #: are moved back onto the old top / bottom face along the superior axis (S6-H4).  Off:
 #: lenhart2015 lateral exact p1 0.462 -> 0.502 (met), max 0.95 -> 0.83 mm, but under 1e-3 mm
@@ -54,8 +58,25 @@ UPRIGHT_ON_FACES = False
 #: reparam_horn upright, cap_mode "keep": fraction of the lean taken out of the columns
 #: (1 = set upright, the default; S6-H7).  lenhart2015 lateral, exact: 0.3-0.75 keep p1 and
 #: lower the max 0.84 -> 0.58-0.71 mm (still unmet), 0.1 / 0.25 lose p1 and AR; under 1e-3 mm
-#: noise 0.4 / 0.5: 2 / 2 / 3 and 2 / 3 / 2 unmet against 2 / 3 / 2: no target gained, so off
-UPRIGHT_KEEP_SCALE = 1.0
+#: noise 0.4 / 0.5: 2 / 2 / 3 and 2 / 3 / 2 unmet against 2 / 3 / 2: no target gained, so off.
+#: 0.5 since S7-H1, together with HORN_GRADE_KEEP 0.7 and morph.MENISCUS_HORN_EXTEND 0.3
+#: (lenhart2015 lateral max 0.84 -> 0.52 mm; 6 noisy seeds 14 -> 10 unmet; docs/meshing.md)
+UPRIGHT_KEEP_SCALE = 0.5
+
+#: reparam_horns: the re-placed stations' gaps along the inner rim and the periphery shrink
+#: geometrically toward the cap, the last gap this fraction of the first (1 = even), for a
+#: "keep" end / a cut ("axis" / "path") end (reparam_horn ``grade``; S7-H1)
+HORN_GRADE_KEEP = 0.7
+HORN_GRADE_CUT = 1.0
+#: reparam_horns, cut ends: the last station gap along each line as this multiple of the new
+#: cap's radial spacing (reparam_horn ``last_gap``; overrides HORN_GRADE_CUT; 0 = unused)
+HORN_LAST_GAP_CUT = 0.0
+#: reparam_horn ``last_gap``: the grade is not taken below this (the first gaps grow)
+HORN_GRADE_MIN = 0.3
+#: reparam_horns, cut ends: the cut cap bulges toward the tip, its parameter line (1 - b) x
+#: the chord + b x the boundary path between the corners (reparam_horn ``bulge``; 0 = the
+#: chord, S6-H4; S7-H1)
+HORN_CAP_BULGE = 0.2
 
 
 def _onto_layer_along(Xl: np.ndarray, P: np.ndarray, d) -> np.ndarray:
@@ -173,9 +194,65 @@ def sample_layer(Xl: np.ndarray, uv: np.ndarray) -> np.ndarray:
             + a * b * Xl[jv + 1, iu + 1] + (1 - a) * b * Xl[jv + 1, iu])
 
 
+def station_fractions(n: int, grade: float = 1.0) -> np.ndarray:
+    """Fractions 0 = t_0 < ... < t_n = 1 of n gaps shrinking geometrically.
+
+    Parameters
+    ----------
+    n : int
+        Number of gaps (>= 1).
+    grade : float
+        Last gap / first gap (> 0; 1 = even spacing).
+
+    Returns
+    -------
+    ndarray, shape (n + 1,)
+    """
+    if n < 1 or not grade > 0:
+        raise ValueError(f"station_fractions: n={n}, grade={grade} (expected n >= 1, grade > 0)")
+    if n == 1 or grade == 1.0:
+        return np.arange(n + 1) / n
+    gaps = grade ** (np.arange(n) / (n - 1))
+    return np.concatenate([[0.0], np.cumsum(gaps) / gaps.sum()])
+
+
+def grade_for_last_gap(n: int, length: float, last: float) -> float:
+    """Grade (last gap / first gap) of n geometric gaps over ``length`` whose last gap is
+    ``last`` (1 when the even gap length / n is already no longer).
+
+    Parameters
+    ----------
+    n : int
+        Gaps (>= 1).
+    length, last : float
+        mm (> 0).
+
+    Returns
+    -------
+    float
+        In (0, 1].
+    """
+    if n < 1 or not length > 0 or not last > 0:
+        raise ValueError(f"grade_for_last_gap: n={n}, length={length}, last={last} (expected "
+                         f"n >= 1 and positive lengths)")
+    if n == 1 or last >= length / n:
+        return 1.0
+
+    def last_of(g):  # last gap of the geometric spacing with grade g (increasing in g)
+        f = station_fractions(n, g)
+        return length * (f[-1] - f[-2])
+
+    lo, hi = 1e-6, 1.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if last_of(mid) < last else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
 def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: float = 0.5,
                  end: str = "posterior", cut: bool = False, upright: int = 0,
-                 cap_mode: str = "path", up=None):
+                 cap_mode: str = "path", up=None, grade: float = 1.0,
+                 last_gap: float | None = None, bulge: float = 0.0):
     """Lay the last ``n_stations`` stations of one end of a meniscus block out again along
     the horn, with the end cap on the horn's tip.
 
@@ -214,6 +291,18 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
         layer's tangent normal to ``up``) by w x its offset from the mid-layer node, w
         ramping 0 -> 1 over the first n re-placed stations (the registration leaves the stations leaning along
         the arc: lenhart2015 medial cap columns 1.3-2.0 mm over 1.3-1.7 mm height).
+    grade : float
+        Station gaps along the new inner rim and periphery: geometric, the last (at the cap)
+        ``grade`` x the first (0 < value <= 1; 1 = evenly spaced by arc length).
+    last_gap : float, optional
+        Instead of ``grade``: the last gap of each of the two lines is at most ``last_gap`` x
+        the new cap's radial spacing (its width along B / nr), geometric grading
+        (:func:`grade_for_last_gap`, grade not below ``HORN_GRADE_MIN``), even where that is
+        not shorter.
+    bulge : float
+        ``cut``: the cap's parameter line is (1 - bulge) x the chord + bulge x the path B
+        between the corners (0 = the chord; 0 <= value < 1), so the cap's middle reaches
+        toward the tip.
 
     Returns
     -------
@@ -234,6 +323,10 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
                          f"'keep' or 'auto')")
     if end not in ("posterior", "anterior"):
         raise ValueError(f"reparam_horn: end={end!r} (expected 'posterior' or 'anterior')")
+    if not 0 <= bulge < 1:
+        raise ValueError(f"reparam_horn: bulge={bulge} (expected 0 <= value < 1)")
+    if not 0 < grade <= 1:
+        raise ValueError(f"reparam_horn: grade={grade} (expected 0 < value <= 1)")
     Gs = G if end == "posterior" else G[:, :, ::-1]
     X = np.array(X, float)
     i0 = nc - n_stations
@@ -252,7 +345,7 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
     fan = float(s[n_stations] / max(S - s[n_stations + nr], 1e-12))  # inner / outer length
     if cap_mode == "auto":  # a fanned horn (cap along its inner side): cut across the tip;
         # else the cap is on the tip already and only the spacing is re-done
-        cap_mode = "axis" if fan < FAN_RATIO else "keep"
+        cap_mode = FANNED_MODE if fan < FAN_RATIO else "keep"
     cap_depth = None
     if cap_mode == "axis":
         # cut across the horn axis (kept station's centroid -> tip) at depth
@@ -278,13 +371,23 @@ def reparam_horn(X: np.ndarray, G: np.ndarray, n_stations: int, cap_fraction: fl
         if s_b > hi:
             s_a -= s_b - hi; s_b = hi
         s_a = max(s_a, lo)
-    t = np.arange(n_stations + 1) / n_stations
-    inner = _interp_path(s, B, s_a * t)
-    outer = _interp_path(s, B, S - (S - s_b) * t)
+    if last_gap is not None:  # grade each line so its last gap matches the cap's spacing
+        lg = last_gap * (s_b - s_a) / nr
+        t_in = station_fractions(n_stations, max(HORN_GRADE_MIN,
+                                                 grade_for_last_gap(n_stations, s_a, lg)))
+        t_out = station_fractions(n_stations, max(HORN_GRADE_MIN,
+                                                  grade_for_last_gap(n_stations, S - s_b, lg)))
+    else:
+        t_in = t_out = station_fractions(n_stations, grade)
+    inner = _interp_path(s, B, s_a * t_in)
+    outer = _interp_path(s, B, S - (S - s_b) * t_out)
     if cut:  # the cap on the straight chord (in parameters) between its corners: the tip
         # piece of B between them is left out of the mesh
         ca, cb = _interp_path(s, B, np.array([s_a, s_b]))
         cap = ca + (cb - ca) * (np.arange(nr + 1) / nr)[:, None]
+        if bulge:  # the middle toward the tip: part of the way to B
+            cap = (1 - bulge) * cap + bulge * _interp_path(
+                s, B, s_a + (s_b - s_a) * np.arange(nr + 1) / nr)
     else:
         cap = _interp_path(s, B, s_a + (s_b - s_a) * np.arange(nr + 1) / nr)
     kept = np.stack([np.full(nr + 1, float(i0)), np.arange(nr + 1, dtype=float)], -1)
@@ -339,7 +442,9 @@ def reparam_horns(X: np.ndarray, template, n_stations=(0, 0), cap_fraction: floa
         The meniscus template (structured block, :func:`meniscus_grid`).
     n_stations : (int, int)
         Stations re-placed at the (anterior, posterior) end; 0 = that end untouched.
-    cap_fraction, cut, upright, cap_mode, up : see :func:`reparam_horn`.
+    cap_fraction : float or (float, float)
+        See :func:`reparam_horn`; a pair gives the (anterior, posterior) values.
+    cut, upright, cap_mode, up : see :func:`reparam_horn`.
     min_gain : float or None
         An end is kept only if none of its re-placed stations' elements is inverted and the
         number of them below scaled Jacobian 0.5 falls to at most (1 - ``min_gain``) x its
@@ -381,16 +486,23 @@ def reparam_horns(X: np.ndarray, template, n_stations=(0, 0), cap_fraction: floa
             continue
         mode = cap_mode
         if cap_mode == "auto":  # fanned (cut the cap across the tip) or not (keep the cap)?
-            mode = reparam_horn(X, G, int(n), cap_fraction, end, cut, 0, "auto", up)[1][
+            mode = reparam_horn(X, G, int(n), cap_fraction[e] if np.ndim(cap_fraction)
+                                else cap_fraction, end, cut, 0, "auto", up)[1][
                 "cap_mode"]
             if mode == "keep" and keep_stations is not None and keep_stations[e]:
                 n = min(int(keep_stations[e]), nc - 1)
         blk = st >= nc - n if end == "posterior" else st < n
         s0 = _scaled_jacobian(X, el[blk])
+        cf = cap_fraction[e] if np.ndim(cap_fraction) else cap_fraction
         for upr in ((upright, 0) if upright and retry_flat else (upright,)):
             # the upright columns can invert an element at the cap corner (lenhart2015
             # lateral): then once more without
-            Y, inf = reparam_horn(X, G, int(n), cap_fraction, end, cut, upr, mode, up)
+            cut_end = mode in ("axis", "path")
+            Y, inf = reparam_horn(X, G, int(n), cf, end, cut, upr, mode, up,
+                                  grade=HORN_GRADE_CUT if cut_end else HORN_GRADE_KEEP,
+                                  last_gap=HORN_LAST_GAP_CUT if cut_end and HORN_LAST_GAP_CUT
+                                  else None,
+                                  bulge=HORN_CAP_BULGE if cut and cut_end else 0.0)
             s1 = _scaled_jacobian(Y, el[blk])
             if s1.min() > 0:
                 break
@@ -453,3 +565,96 @@ def cap_retarget(X: np.ndarray, G: np.ndarray, proj, ends):
                     fn = ps[parts.index(other[0])].closest
             pr.groups[key] = (idx, fn)
     return pr
+
+
+def extend_to_tip(X: np.ndarray, G: np.ndarray, end: str, target, n_ramp: int = 8,
+                  fraction: float = 1.0, max_mm: float = 3.0, along: str = "axis",
+                  per_layer: bool = False):
+    """Carry a horn's last stations out along the horn to the target's tip.
+
+    The horn direction ``a`` is the mid-layer centroid of station nc - 3 -> the cap's (station
+    nc at the posterior end, 0 at the anterior one); the reach is the median, over the cap's
+    inner nodes (height layers 1..nh - 1, radial 1..nr - 1) that lie inside the target, of
+    the distance along ``a`` to where the ray leaves the target.  Station nc - n_ramp + m
+    moves by ``fraction`` x reach x m / n_ramp along ``a`` (m = 0..n_ramp): the kept stations
+    stay, the cap moves the whole reach, the stations in between are stretched evenly.
+
+    Parameters
+    ----------
+    X : ndarray, shape (n, 3)
+        Nodes (mm).
+    G : ndarray, int, shape (nh + 1, nr + 1, nc + 1)
+        Node grid (:func:`kneeprep.geometry.meniscus_fit.meniscus_grid`).
+    end : {"posterior", "anterior"}
+    target : object with ``v`` (m, 3) and ``f`` (k, 3)
+        The closed target surface (mm).
+    n_ramp : int
+        Stations over which the move ramps up (1 <= value < nc).
+    fraction : float
+        Part of the reach moved (0 < value <= 1).
+    max_mm : float
+        Largest move (mm).
+    along : {"axis", "tangent"}
+        "axis": every station moves along ``a``; "tangent": station i along the unit tangent
+        of the mid-layer station centroids there (central differences; one-sided at the cap).
+    per_layer : bool
+        Each height layer k moves by its own reach: the median over its cap nodes (radial
+        1..nr - 1) of the ray distance, 0 for a node outside the target (so a layer whose
+        cap edge already sticks out stays).
+
+    Returns
+    -------
+    X : ndarray, shape (n, 3)
+    info : dict
+        ``reach_mm`` (median reach, mm), ``moved_mm`` (the cap's move), ``n_inside`` (cap
+        nodes used).
+    """
+    import trimesh
+    nh, nr, nc = G.shape[0] - 1, G.shape[1] - 1, G.shape[2] - 1
+    if end not in ("posterior", "anterior"):
+        raise ValueError(f"extend_to_tip: end={end!r} (expected 'posterior' or 'anterior')")
+    if not 1 <= n_ramp < nc or not 0 < fraction <= 1:
+        raise ValueError(f"extend_to_tip: n_ramp={n_ramp}, fraction={fraction} (expected "
+                         f"1 <= n_ramp < {nc}, 0 < fraction <= 1)")
+    Gs = G if end == "posterior" else G[:, :, ::-1]
+    X = np.array(X, float)
+    km = nh // 2
+    c_cap = X[Gs[km, :, nc]].mean(0); c_in = X[Gs[km, :, nc - 3]].mean(0)
+    a = c_cap - c_in; a /= max(np.linalg.norm(a), 1e-12)
+    m = trimesh.Trimesh(np.asarray(target.v, float), np.asarray(target.f), process=False)
+    P = X[Gs[1:nh, 1:nr, nc].ravel()]
+    inside = m.contains(P)
+    reach = []
+    if inside.any():
+        Q = P[inside]
+        loc, ri, _ = m.ray.intersects_location(Q, np.tile(a, (len(Q), 1)), multiple_hits=False)
+        for r, l in zip(ri, loc):
+            tt = float((l - Q[r]) @ a)
+            if tt > 0:
+                reach.append(tt)
+    med = float(np.median(reach)) if reach else 0.0
+    d = min(fraction * med, max_mm)
+    dk = np.full(nh + 1, d)
+    if per_layer:  # every layer by its own reach (outside nodes: 0)
+        R = X[Gs[:, 1:nr, nc]].reshape(-1, 3)
+        ins = m.contains(R)
+        rr = np.zeros(len(R))
+        if ins.any():
+            Q = R[ins]
+            loc, ri, _ = m.ray.intersects_location(Q, np.tile(a, (len(Q), 1)),
+                                                   multiple_hits=False)
+            w = np.zeros(len(Q))
+            for r, l in zip(ri, loc):
+                w[r] = max(float((l - Q[r]) @ a), 0.0)
+            rr[ins] = w
+        dk = np.minimum(fraction * np.median(rr.reshape(nh + 1, nr - 1), axis=1), max_mm)
+    if dk.max() > 0:
+        C = X[Gs[km]].mean(0)  # (nc + 1, 3) mid-layer station centroids
+        Tn = np.gradient(C, axis=0)
+        Tn /= np.maximum(np.linalg.norm(Tn, axis=1, keepdims=True), 1e-12)
+        for mm in range(1, n_ramp + 1):
+            i = nc - n_ramp + mm
+            for k in range(nh + 1):
+                X[Gs[k, :, i]] += (dk[k] * mm / n_ramp) * (a if along == "axis" else Tn[i])
+    return X, dict(end=end, reach_mm=med, moved_mm=d, n_inside=int(inside.sum()),
+                   moved_layers_mm=[float(x) for x in dk])

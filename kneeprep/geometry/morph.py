@@ -986,6 +986,14 @@ MENISCUS_HORN_CAP_OWN = True
 #: Meniscus horns: an end whose upright columns invert an element is laid out once more flat
 #: (meniscus_horn.reparam_horns retry_flat; S6-H4)
 MENISCUS_HORN_RETRY_FLAT = True
+#: Meniscus horns: the re-spaced ("keep") ends are carried out along the horn by this fraction
+#: of the cap's reach to the target's tip, ramped over MENISCUS_HORN_EXTEND_RAMP stations
+#: (meniscus_horn.extend_to_tip; S7-H1); 0 = off.  _CUT: the cut ends too; _PROJECT: a
+#: guarded projection right after it
+MENISCUS_HORN_EXTEND = 0.3
+MENISCUS_HORN_EXTEND_RAMP = 8
+MENISCUS_HORN_EXTEND_CUT = False
+MENISCUS_HORN_EXTEND_PROJECT = False
 
 
 def _fit_gate(kind: str):
@@ -1650,6 +1658,13 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                                          up=L @ np.array([0.0, 1.0, 0.0]),
                                          retry_flat=MENISCUS_HORN_RETRY_FLAT,
                                          keep_stations=(p.meniscus_horn_keep_stations,) * 2)
+            if horn_info["ends_moved"] and MENISCUS_HORN_EXTEND:
+                from kneeprep.geometry.meniscus_horn import extend_to_tip
+                for e in horn_info["ends_moved"]:  # the caps out to the target's tip
+                    if horn_info[e]["cap_mode"] == "keep" or MENISCUS_HORN_EXTEND_CUT:
+                        X, horn_info[e]["extend"] = extend_to_tip(
+                            X, meniscus_grid(t), e, tgt, MENISCUS_HORN_EXTEND_RAMP,
+                            MENISCUS_HORN_EXTEND)
             if horn_info["ends_moved"]:  # target parts again from the moved horns
                 face_lab = label_target_parts(tgt, X, topo, None, t.kind, p.bone_distance)
                 proj = _Projector(topo, tgt, face_lab, bsurf if is_cart else None, open_sheet)
@@ -1658,6 +1673,9 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                 if MENISCUS_HORN_CAP_OWN and cut_ends:
                     # the cap slides on itself, not on the cut-off tip ("keep": nothing cut)
                     proj = cap_retarget(X, meniscus_grid(t), proj, cut_ends)
+                if MENISCUS_HORN_EXTEND_PROJECT and any(
+                        "extend" in horn_info[e] for e in horn_info["ends_moved"]):
+                    X = project_guarded(X, t.elements, topo, proj)
         if t.kind == "meniscus" and p.meniscus_rim_height > 0:
             from kneeprep.geometry.meniscus_fit import meniscus_grid
             from kneeprep.geometry.meniscus_rim import lift_inner_rim
