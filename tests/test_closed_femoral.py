@@ -3,7 +3,9 @@ target's part by the disk map instead of closest-point sliding."""
 import numpy as np
 import pytest
 
-from kneeprep.geometry.closed_femoral import articular_sheet, place_face_on_part
+from kneeprep.geometry.closed_femoral import (articular_sheet, cut_peninsulas, deep_in_top_disk,
+                                              map_face_uv, place_face_on_part)
+from kneeprep.geometry.param2d import map_face_onto_sheet
 from kneeprep.geometry.morph import Polyline, Surface
 
 
@@ -121,6 +123,79 @@ def test_place_face_on_part_refuses_part_without_sheet():
     X, quads, X0 = _template_face(nu=2, nv=2)
     Y, info = place_face_on_part(X, quads, Surface(v, f), X0, 0.0, 0)
     assert Y is None and "skipped" in info
+
+
+def _plane_grid(x0, x1, y0, y1, h, z=0.0):
+    """A triangulated rectangle [x0, x1] x [y0, y1] at height z, cells h mm."""
+    nx = int(round((x1 - x0) / h)); ny = int(round((y1 - y0) / h))
+    xs = np.linspace(x0, x1, nx + 1); ys = np.linspace(y0, y1, ny + 1)
+    v = np.array([[x, y, z] for x in xs for y in ys], float)
+    return v, _grid_tris(nx, ny)
+
+
+def _square_with_peninsula(width, length=10.0, h=0.25):
+    """A 20 x 20 mm square sheet (z = 0) with a strip ``width`` x ``length`` mm attached to the
+    middle of its right edge (vertices shared along the edge)."""
+    v1, f1 = _plane_grid(0.0, 20.0, 0.0, 20.0, h)
+    y0 = 10.0 - width / 2
+    v2, f2 = _plane_grid(20.0, 20.0 + length, y0, y0 + width, h)
+    v = np.concatenate([v1, v2]); f = np.concatenate([f1, f2 + len(v1)])
+    # merge the strip's first column with the square's right edge
+    key = np.round(v / 1e-6).astype(np.int64)
+    _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    return Surface(v[first], inv.ravel()[f])
+
+
+def test_cut_peninsulas_cuts_a_narrow_strip_at_its_neck_only():
+    s = _square_with_peninsula(width=4.0)
+    assert abs(s.area - 440.0) < 1e-6
+    assert len(s.boundary_edges()) > 0
+    # radius 2.5: the 4 mm strip has no face 2.5 mm inside it, so the opening removes it; the
+    # square's four corners lose R^2 (1 - pi / 4) = 1.34 mm^2 each, under the 8 mm^2 minimum,
+    # so they stay
+    out, info = cut_peninsulas(s, 2.5, 8.0)
+    assert info["pieces_cut"] == 1
+    # the opening keeps what lies within R of the core (faces >= R from the rim): the core
+    # reaches x = 20 - 1.5 at the neck (distance sqrt(1.5^2 + 2^2) = R to the neck corners),
+    # so the strip is cut at x = 21 (one 0.25 mm cell of rounding): 36 mm^2 of its 40 go
+    assert 36.0 - 0.5 <= info["area_cut_mm2"] <= 40.0
+    assert out.centroid[:, 0].max() < 21.0 + 0.25
+    assert abs(out.area - (440.0 - info["area_cut_mm2"])) < 1e-6
+    # radius 1.5 (3 mm): the strip's middle is 2 mm from its edges, it is kept (corners too)
+    out2, info2 = cut_peninsulas(s, 1.5, 8.0)
+    assert info2["pieces_cut"] == 0 and len(out2.f) == len(s.f)
+    # a large minimum area keeps the strip; radius 0 is off
+    assert cut_peninsulas(s, 2.5, 50.0)[1]["pieces_cut"] == 0
+    assert cut_peninsulas(s, 0.0, 8.0)[0] is s
+
+
+def test_map_face_uv_is_map_face_onto_sheet_and_deep_shares_its_layout():
+    # top sheet: the plane z = 2 over [0, 20] x [0, 30]; deep part: z = 0 over the same
+    # rectangle; a 10 x 12 quad face registered a little off the top sheet
+    vt, ft = _plane_grid(0.0, 20.0, 0.0, 30.0, 0.5, z=2.0)
+    vd, fd = _plane_grid(0.0, 20.0, 0.0, 30.0, 0.5, z=0.0)
+    vd2, fd2 = _plane_grid(0.0, 20.0, 0.0, 30.0, 0.7, z=0.0)
+    nu, nv = 10, 12
+    S, T = np.meshgrid(np.linspace(-1.0, 21.0, nu + 1), np.linspace(-1.0, 31.0, nv + 1),
+                       indexing="ij")
+    X = np.column_stack([S.ravel(), T.ravel(), np.full(S.size, 2.3)])
+    q = np.array([[i * (nv + 1) + j, (i + 1) * (nv + 1) + j, (i + 1) * (nv + 1) + j + 1,
+                   i * (nv + 1) + j + 1] for i in range(nu) for j in range(nv)], np.int64)
+    Y, info, lay = map_face_uv(vt, ft, X, q, 4.0, 3, X_ref=X)
+    Y2, info2 = map_face_onto_sheet(vt, ft, X, q, density_sigma=4.0, metric_iterations=3,
+                                    X_ref=X)
+    assert np.allclose(Y, Y2) and info == info2
+    D, dinf = deep_in_top_disk(lay, Surface(vd, fd), lay["uv_q"])
+    # the deep point of every node lies straight under it (the planes are parallel and the
+    # deep part's vertices take the disk positions of their feet on the top sheet)
+    assert np.allclose(D[:, 2], 0.0)
+    assert np.abs(D[:, :2] - Y[:, :2]).max() < 1e-6
+    # a deep part triangulated differently: the deep vertices' disk positions are exact, the
+    # deep triangles are linear in the disk between them, so a node lands off its foot by the
+    # map's non-linearity over one 0.7 mm cell only (measured 0.013 mm)
+    D2, _ = deep_in_top_disk(lay, Surface(vd2, fd2), lay["uv_q"])
+    assert np.allclose(D2[:, 2], 0.0)
+    assert np.abs(D2[:, :2] - Y[:, :2]).max() < 0.05
 
 
 if __name__ == "__main__":

@@ -11,6 +11,9 @@ vertices, holes closed by fans) and the top face is placed by the same disk map 
 metric as the open lenhart2015 sheet (:func:`kneeprep.geometry.param2d.map_face_onto_sheet`):
 a one-to-one placement with the rim on the sheet's boundary, so no two nodes share a point.
 The deep face is laid out the same way on the target's deep part (``CLOSED_DEEP_MAP``).
+Narrow peninsulas of both parts (the lateral trochlear hook of a label map's cartilage, which
+the harmonic map squeezes into a fan of poor elements) are cut off at their neck first
+(:func:`cut_peninsulas`, ``CLOSED_PENINSULA_RADIUS``): the mesh leaves them out.
 Switched by ``MeshParams.closed_sheet_relayout``; the hooks are in
 :meth:`kneeprep.geometry.morph._ColumnFit.fit`.
 """
@@ -28,7 +31,11 @@ CLOSED_DEEP_MAP = True
 #: (:func:`deep_in_top_disk`): every deep-part vertex gets the disk position of its closest
 #: point on the articular sheet, and each deep node takes the deep point at its top node's
 #: disk position, so both faces share one parametrisation (no second disk map, columns under
-#: their top nodes).  Takes precedence over CLOSED_DEEP_MAP.
+#: their top nodes).  Takes precedence over CLOSED_DEEP_MAP.  Off: the column lean at the fit
+#: drops from a median 25 / 33 deg to 4 / 6 deg (sample / pyMSKT), but the elements are no
+#: better (SJ < 0.3: 78 -> 78 / 32 -> 56; min SJ 0.110 -> 0.065 / 0.179 -> 0.043, volume
+#: -1.7 -> -2.0 % / -0.7 -> -1.4 %), and with the peninsula cut it is worse (the deep part's
+#: rim line keeps its hook: max 2.8 / 3.3 mm); docs/meshing.md, session 7 (S7-H3).
 CLOSED_DEEP_SHARED = False
 #: With CLOSED_DEEP_SHARED: the deep rim nodes moved onto the deep part's rim line (closest
 #: point of their located deep point).
@@ -41,12 +48,25 @@ CLOSED_METRIC_ITERATIONS = 3
 #: Aspect-ratio scale a of the local optimisation's score min(SJ, a / AR, 1.5 h / longest edge)
 #: for the femoral sheet on a closed target (the open sheet uses morph.SHEET_OPT_AR_SCALE, 10):
 #: with both faces mapped, a = 5 / 10 / 20: pyMSKT min SJ 0.179 / 0.007 / 0.007, AR 27 / 40 /
-#: 64; sample 0.110 / 0.109 / 0.106, AR 42 / 92 / 123.
-CLOSED_OPT_AR_SCALE = 5.0
+#: 64; sample 0.110 / 0.109 / 0.106, AR 42 / 92 / 123 (session 6).  With the peninsula cut
+#: (CLOSED_PENINSULA_RADIUS 2.5; session 7), a = 4 / 5 / 6 / 7 (min SJ / p1 / AR / max mm):
+#: pyMSKT 0.311 / 0.407 / 13.6 / 0.78; 0.260 / 0.354 / 19.7 / 1.02; 0.275 / 0.403 / 19.1 /
+#: 0.74; 0.263 / 0.393 / 23.3 / 0.71; sample 0.241 / 0.374 / 18.4 / 0.58; 0.208 / 0.445 / 25.0
+#: / 0.51; 0.398 / 0.501 / 13.2 / 0.57; 0.326 / 0.489 / 24.4 / 0.58 (unmet 3+4 / 4+4 / 4+2 /
+#: 4+3; under noise, seeds 0-2: a = 5 4 4 3 + 4 4 4, a = 6 4 4 3 + 4 4 4, a = 7 4 4 4 + 4 4 4).
+CLOSED_OPT_AR_SCALE = 6.0
 #: Peninsulas of the articular and deep parts narrower than 2 x this radius [mm] whose area is
 #: at least CLOSED_PENINSULA_MIN_AREA [mm^2] are cut off at their neck before the disk maps
-#: (:func:`cut_peninsulas`; 0 = off): the lateral trochlear hook of the label-map targets.
-CLOSED_PENINSULA_RADIUS = 0.0
+#: (:func:`cut_peninsulas`; 0 = off): the lateral trochlear hook of the label-map targets (3-4
+#: mm wide, ~10 mm long), which the harmonic map squeezed into a fan at the bay beside it (89 /
+#: 100 % of the sample / pyMSKT elements with SJ < 0.3 and the > 1 mm maxima were there).
+#: Radius 0 / 2.0 / 2.25 / 2.5 / 2.75 / 3.0 (min SJ / p1 / AR / max mm): sample 0.110 / 0.196 /
+#: 42 / 1.16; 0.079 / 0.224 / 40 / 1.25 (the deep part's hook not cut); 0.048 / 0.424 / 46 /
+#: 0.66; 0.208 / 0.445 / 25 / 0.51; 0.127 / 0.348 / 21 / 0.68; 0.043 / 0.347 / 69 / 0.76;
+#: pyMSKT 0.179 / 0.303 / 27 / 1.35; -; 0.141 / 0.398 / 14.5 / 0.70; 0.260 / 0.354 / 19.7 / 1.02;
+#: 0.251 / 0.393 / 15.9 / 0.74; 0.204 / 0.352 / 17.0 / 0.78 (docs/meshing.md, S7-H3).  Minimum
+#: area 2 / 4 mm^2 (radius 2.5, sample): min SJ 0.067 / 0.076.
+CLOSED_PENINSULA_RADIUS = 2.5
 CLOSED_PENINSULA_MIN_AREA = 8.0
 
 
