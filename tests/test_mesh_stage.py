@@ -46,10 +46,12 @@ KNOWN_FAILING: dict = {
     # template since session 4 (3942 el.; AR 215, max 3.33 mm before); 2-layer 50 x 30 template
     # and the session-5 sheet changes (3160 el.; min SJ 0.000, p1 0.05, AR 72, max 3.03 mm before);
     # both faces laid out by the disk map on the target's parts since session 6
-    # (closed_sheet_relayout; min SJ 0.016, p1 0.12, AR 179, max 3.34 mm before)
+    # (closed_sheet_relayout; min SJ 0.016, p1 0.12, AR 179, max 3.34 mm before); the lateral
+    # trochlear hook cut at its neck before the maps since session 7 (CLOSED_PENINSULA_RADIUS
+    # 2.5 mm, optimiser AR scale 6; min SJ 0.18, p1 0.30, AR 27, max 1.35 mm before)
     ("pymskt", "femoral_cartilage"): {
-        "min_scaled_jacobian": "min SJ 0.18", "scaled_jacobian_99pct": "1st percentile SJ 0.30",
-        "aspect_ratio": "max AR 27", "max_distance": "max 1.35 mm"},
+        "min_scaled_jacobian": "min SJ 0.275", "scaled_jacobian_99pct": "1st percentile SJ 0.40",
+        "aspect_ratio": "max AR 19", "max_distance": "max 0.74 mm"},
     # the target has 4 tunnels (genus 4); the small holes are capped since session 3 (min SJ
     # 0.013, 1st percentile 0.038, AR 74, max 2.60 mm, volume -3.6 % before); 2-layer patellar
     # template since session 5 (3 layers: min SJ 0.026, p1 0.08, AR 77, max 2.85, -2.9 %);
