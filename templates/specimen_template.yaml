@@ -510,6 +510,19 @@ mesh:
   # (kneeprep.geometry.closed_femoral), instead of closest-point sliding.  False = sliding.
   closed_sheet_relayout: true
 
+  # Patellar cartilage on a CLOSED target (kneeprep.geometry.closed_patellar): tunnels and bays
+  # narrower than closed_patellar_bay_width plugged (as close_tunnels), the rim sliver at
+  # closed_patellar_rim_thickness, both faces laid out on the cut-out parts by the closed femoral
+  # disk map, rim columns' inner nodes on the side wall.  False = the sliding fit
+  # (docs/meshing.md, session 7).
+  closed_patellar_relayout: false
+
+  # closed_patellar_relayout: tunnel_bay_width [mm] used on that path.
+  closed_patellar_bay_width: 5.0
+
+  # closed_patellar_relayout: rim_thickness [mm] used on that path.
+  closed_patellar_rim_thickness: 0.5
+
   # Quality target: min scaled Jacobian.
   min_scaled_jacobian: 0.3
 

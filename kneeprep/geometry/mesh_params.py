@@ -269,6 +269,18 @@ class MeshParams(BaseModel):
                                         "articular part cut out as a sheet, by the disk map of the "
                                         "open femoral sheet (kneeprep.geometry.closed_femoral), "
                                         "instead of closest-point sliding.  False = sliding.")
+    closed_patellar_relayout: bool = Field(False, description="Patellar cartilage on a CLOSED "
+                                           "target (kneeprep.geometry.closed_patellar): tunnels "
+                                           "and bays narrower than closed_patellar_bay_width "
+                                           "plugged (as close_tunnels), the rim sliver at "
+                                           "closed_patellar_rim_thickness, both faces laid out "
+                                           "on the cut-out parts by the closed femoral disk map, "
+                                           "rim columns' inner nodes on the side wall.  False = "
+                                           "the sliding fit (docs/meshing.md, session 7).")
+    closed_patellar_bay_width: float = Field(5.0, ge=0, description="closed_patellar_relayout: "
+                                             "tunnel_bay_width [mm] used on that path.")
+    closed_patellar_rim_thickness: float = Field(0.5, ge=0, description="closed_patellar_"
+                                                 "relayout: rim_thickness [mm] used on that path.")
     min_scaled_jacobian: float = Field(0.3, description="Quality target: min scaled Jacobian.")
     scaled_jacobian_p1: float = Field(0.5, description="Quality target: scaled Jacobian of 99 % "
                                       "of the elements.")

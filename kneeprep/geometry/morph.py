@@ -1516,6 +1516,10 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     if mirrored:
         t = t.mirrored()
     repair = None
+    from kneeprep.geometry import closed_patellar
+    patellar_closed = closed_patellar.applies(t, open_sheet, p)
+    if patellar_closed:  # closed patellar target: its own path (tunnels plugged, faces mapped)
+        p = closed_patellar.effective_params(p)
     if t.kind == "plate" and not open_sheet and p.close_tunnels:  # tunnels -> plugged (genus 0)
         from kneeprep.geometry.repair import repair_plate_target
         tgt, repair = repair_plate_target(tgt, name, p, warnings)
@@ -1627,6 +1631,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         if t.kind == "sheet" and not open_sheet and p.closed_sheet_relayout:
             cf.closed_relayout = {}  # top face by a disk map of the articular part (closed_femoral)
             closed_relay = True
+        patellar_info = closed_patellar.setup_fit(cf) if patellar_closed else None
         X = cf.fit(X, n_smooth=p.smooth_iterations, sheet_map=p.sheet_placement == "disk_map" or (
             p.sheet_placement == "auto" and t.kind == "sheet"))
         proj = cf.projector()
@@ -1809,6 +1814,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                   else None,
                   closed_plate_relax=getattr(cf, "closed_relax_info", None)
                   if method == "columns" else None,
+                  closed_patellar=patellar_info if method == "columns" else None,
                   meniscus_horn=horn_info,
                   meniscus_rim={k: v for k, v in rim_cut.items() if k in (
                       "h_rim_mm", "stations_moved", "stations_guarded_back")}

@@ -1,0 +1,80 @@
+"""Tests of kneeprep.geometry.closed_patellar: the patellar template on a closed target
+(``closed_patellar_relayout``)."""
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_morph import _boundary_surface  # noqa: E402
+
+
+def _patellar_plate():
+    """The patellar template's own boundary as a closed target (mm, template frame),
+    triangles outward."""
+    from kneeprep.geometry.templates import load_template
+    t = load_template("patellar_cartilage")
+    v, f = _boundary_surface(t)
+    c = v.mean(0)
+    if np.einsum("ij,ij->i", v[f[:, 0]] - c, np.cross(v[f[:, 1]] - c, v[f[:, 2]] - c)).sum() < 0:
+        f = f[:, ::-1]
+    return t, v, f
+
+
+def test_applies_only_to_the_closed_patellar_plate():
+    from kneeprep.geometry.closed_patellar import applies, effective_params
+    from kneeprep.geometry.mesh_params import MeshParams
+    from kneeprep.geometry.templates import load_template
+    on = MeshParams(closed_patellar_relayout=True)
+    off = MeshParams(closed_patellar_relayout=False)
+    pat, tib = load_template("patellar_cartilage"), load_template("medial_tibial_cartilage")
+    fem = load_template("femoral_cartilage")
+    assert applies(pat, False, on)
+    assert applies(pat.mirrored(), False, on)
+    assert not applies(pat, True, on)      # an open articular sheet keeps the open-plate path
+    assert not applies(pat, False, off)
+    assert not applies(tib, False, on) and not applies(fem, False, on)
+    q = effective_params(MeshParams(closed_patellar_relayout=True, closed_patellar_bay_width=4.0,
+                                    closed_patellar_rim_thickness=0.45, rim_thickness=0.6,
+                                    close_tunnels=False))
+    assert q.close_tunnels and q.tunnel_bay_width == 4.0 and q.rim_thickness == 0.45
+    # the targets and everything else are the caller's
+    for k in ("min_scaled_jacobian", "scaled_jacobian_p1", "max_aspect_ratio",
+              "max_mean_distance", "max_max_distance", "max_volume_error", "frame",
+              "tunnel_min_area", "face_fit_iterations"):
+        assert getattr(q, k) == getattr(on, k)
+
+
+@pytest.mark.slow
+def test_closed_patellar_path_on_the_template_plate():
+    """On a closed target that is the patellar template's own shape (no tunnel, no bay) the
+    path lays both faces out by the disk map (every template rim node an anchor of the rim
+    correspondence, no node outside the cut-out parts), puts the rim columns' inner nodes on
+    the side wall, and meets every issue-3 target; the sliding fit (option off) is not
+    changed by the option's existence (its report has no closed_patellar entry)."""
+    from kneeprep.geometry.mesh_params import MeshParams
+    from kneeprep.geometry.morph import morph_template
+    from kneeprep.model.model import TriSurface
+    t, v, f = _patellar_plate()
+    res = morph_template(t, TriSurface(v, f), None,
+                         MeshParams(frame="opensim", closed_patellar_relayout=True))
+    r = res.report
+    assert r["closed_patellar"] == dict(faces_mapped=True, rim_columns_on_side=True)
+    sm = r["sheet_map"]
+    n_rim = sm["n_rim"]
+    assert n_rim == 64 and sm["n_anchors"] == n_rim and sm["n_outside"] == 0
+    assert sm["deep"]["n_anchors"] == n_rim and sm["deep"]["n_outside"] == 0
+    assert r["target_repair"] is None  # nothing to plug
+    assert r["quality"]["n_inverted"] == 0
+    assert r["all_checks_pass"], r["checks"]
+    # the rim columns' middle nodes lie on the target's side wall
+    from kneeprep.geometry.morph import Surface, template_columns
+    cols = template_columns(res.elements, len(res.nodes))
+    rim = np.isin(cols[:, -1], res.node_sets["side"])
+    mid = cols[rim, 1]
+    assert len(mid) == n_rim
+    d = Surface(v, f).closest(res.nodes[mid], exact=True)[1]
+    assert d.max() < 0.05, d.max()
+    off = morph_template(t, TriSurface(v, f), None, MeshParams(frame="opensim"))
+    assert off.report.get("closed_patellar") is None
