@@ -199,18 +199,22 @@ def test_morph_hook_on_lenhart2015_medial():
         r = morph_template(load_template("medial_meniscus"), tgt, None,
                            MeshParams(frame="opensim"), "medial_meniscus")
     h = r.report["meniscus_horn"]
-    # default (session 6): both horns are fanned (inner rim 0.28 / 0.46 x the periphery over
-    # the re-placed stations) and get a cap across the tip
-    assert h["ends_moved"] == ["anterior", "posterior"]
+    # both horns are fanned (inner rim 0.28 / 0.46 x the periphery over the re-placed stations)
+    # and a cap across the tip is tried on each; an end is kept only where it gains (session 6:
+    # both kept; session 7, with the cut caps bulged toward the tip, the anterior try lowers
+    # the horn's min SJ 0.246 -> 0.179 with no fewer elements below 0.5 and is dropped)
     for end in ("anterior", "posterior"):
         e = h[end]
         assert e["cap_mode"] == "axis" and e["fan_ratio"] < 0.5
-        assert e["below_0_5_after"] <= 0.9 * e["below_0_5_before"] and e["sj_after"] > 0
+        gained = e["below_0_5_after"] <= 0.9 * e["below_0_5_before"] and e["sj_after"] > 0
+        assert e["kept"] == gained and (end in h["ends_moved"]) == gained
+    assert h["ends_moved"] == ["posterior"]
     assert h["posterior"]["below_0_5_after"] <= 0.5 * h["posterior"]["below_0_5_before"]
     q = r.report["quality"]
     assert q["n_inverted"] == 0
-    # the targets it meets (min SJ 0.264, AR 15.6 with the horn step off): docs/meshing.md
-    assert r.report["checks"]["min_scaled_jacobian"] and r.report["checks"]["aspect_ratio"]
+    # every issue-3 target met since session 7 (min SJ 0.264, AR 15.6 with the horn step off;
+    # max 0.59 mm in session 6): docs/meshing.md
+    assert all(r.report["checks"].values()), r.report["checks"]
 
 
 def test_reparam_horn_keep_evens_stations_and_keeps_cap():
@@ -281,12 +285,16 @@ def test_reparam_horns_auto_keep_stations_and_flat_retry():
                             keep_stations=(0, 16), upright=3, retry_flat=True)
     p = info["posterior"]
     assert p["cap_mode"] == "keep" and p["kept"] and info["ends_moved"] == ["posterior"]
-    # the 16 stations evened out again along the inner rim: spacing spread back to the
-    # template's (its stations are even along the mid-width line, so within ~25 %)
+    # the 16 stations re-spaced along the inner rim: the crowding toward the kept station
+    # undone and the gaps graded geometrically toward the cap, the last HORN_GRADE_KEEP x the
+    # first (session 7; 1 = even, the session-6 layout)
+    from kneeprep.geometry.meniscus_horn import HORN_GRADE_KEEP
     mid = Z[G[2, 0, i0:]]
     sp = np.linalg.norm(np.diff(mid, axis=0), axis=1)
     sp0 = np.linalg.norm(np.diff(Y[G[2, 0, i0:]], axis=0), axis=1)
-    assert sp.max() / sp.min() < 1.3 < sp0.max() / sp0.min()
+    assert sp0[-1] / sp0[0] > 1.3  # the input: gaps growing toward the tip
+    assert np.all(np.diff(sp) < 0)  # now shrinking toward the tip
+    assert sp[-1] / sp[0] == pytest.approx(HORN_GRADE_KEEP, abs=0.05)
     assert p["sj_after"] > 0 and p["upright"] in (0, 3)
 
 
