@@ -200,3 +200,15 @@ def test_map_face_uv_is_map_face_onto_sheet_and_deep_shares_its_layout():
 
 if __name__ == "__main__":
     pytest.main([__file__, "-q"])
+
+
+def test_peninsula_warning_names_what_was_left_out():
+    from kneeprep.geometry.closed_femoral import CLOSED_PENINSULA_RADIUS, peninsula_warning
+    none = dict(radius_mm=2.5, pieces_cut=0, area_cut_mm2=0.0)
+    assert peninsula_warning({"peninsulas": none, "deep": {"peninsulas": none}}, "fc") is None
+    assert peninsula_warning({}, "fc") is None  # the cut switched off: no entry at all
+    msg = peninsula_warning({"peninsulas": dict(none, pieces_cut=3, area_cut_mm2=65.2),
+                             "deep": {"peninsulas": dict(none, pieces_cut=2, area_cut_mm2=71.0)}},
+                            "femoral_cartilage")
+    assert msg.startswith("femoral_cartilage: ") and "3 of the articular part (65 mm^2)" in msg
+    assert "2 of the deep part (71 mm^2)" in msg and f"{CLOSED_PENINSULA_RADIUS:g} mm" in msg

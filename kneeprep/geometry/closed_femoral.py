@@ -120,6 +120,24 @@ def cut_peninsulas(s, radius: float, min_area: float):
     return out, info
 
 
+
+def peninsula_warning(relayout: dict, name: str) -> str | None:
+    """The report warning for the peninsulas :func:`cut_peninsulas` cut off the articular and
+    deep parts (``relayout`` = the fit's ``closed_relayout`` info, the morph's ``sheet_map``),
+    or None when nothing was cut: the mesh leaves that cartilage out."""
+    parts = []
+    for label, info in (("articular", relayout), ("deep", relayout.get("deep") or {})):
+        cut = info.get("peninsulas") or {}
+        if cut.get("pieces_cut"):
+            parts.append(f"{cut['pieces_cut']} of the {label} part ({cut['area_cut_mm2']:.0f} "
+                         f"mm^2)")
+    if not parts:
+        return None
+    return (f"{name}: narrow peninsula(s) of the target left out of the mesh: "
+            f"{' and '.join(parts)}, narrower than 2 x {CLOSED_PENINSULA_RADIUS:g} mm "
+            f"(kneeprep.geometry.closed_femoral.CLOSED_PENINSULA_RADIUS; 0 keeps them, with "
+            f"poorer elements there); the volume is still measured against the whole target")
+
 def articular_sheet(top_surf):
     """The largest clean piece (edge-connected, no bow-tie vertex) of a closed target's
     articular part ``top_surf`` (a :class:`kneeprep.geometry.morph.Surface`); None when it has

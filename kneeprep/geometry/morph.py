@@ -1648,6 +1648,11 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
             warnings.append(f"{name}: the target's {face} face has {nh} hole(s) (tunnels through "
                             f"the segmented structure, or interior spots thinner than "
                             f"rim_thickness); the mesh bridges them (capped for the fit)")
+        if closed_relay:  # pieces of the target left out of the mesh are said
+            from kneeprep.geometry.closed_femoral import peninsula_warning
+            msg = peninsula_warning(cf.closed_relayout, name)
+            if msg:
+                warnings.append(msg)
     else:
         proj = _Projector(topo, tgt, face_lab, bsurf, open_sheet)
         X = project_guarded(X, t.elements, topo, proj)
