@@ -26,6 +26,8 @@ The hooks are in :func:`kneeprep.geometry.morph.morph_template` (:func:`applies`
 """
 from __future__ import annotations
 
+import numpy as np
+
 
 def applies(template, open_sheet: bool, params) -> bool:
     """True when the closed patellar path is used: ``params.closed_patellar_relayout`` on, a
@@ -43,12 +45,106 @@ def effective_params(params):
                                          rim_thickness=params.closed_patellar_rim_thickness))
 
 
+#: Settings of the two disk maps on this path (their own: the closed femoral path's constants
+#: in closed_femoral.py are tuned for the femoral sheet).  Peninsulas of the articular / deep
+#: parts narrower than 2 x PENINSULA_RADIUS [mm] (area >= PENINSULA_MIN_AREA mm^2) are cut off
+#: before the maps (closed_femoral.cut_peninsulas; 0 = off).  Off here: with the femoral 2.5 mm
+#: (what this path inherited from closed_femoral.CLOSED_PENINSULA_RADIUS after session 7) the
+#: patellar rim's spurs are cut: sample 0.025 / 0.285 / 69.5 / 1.10 mm / -7.66 % (5 unmet),
+#: pyMSKT 0.019 / 0.264 / 18.7 / 0.71 mm / -3.40 % (5), against 0.109 / 0.374 / 12.7 / 0.49 mm
+#: / -1.95 % (3) and 0.206 / 0.254 / 19.3 / 0.77 mm / -0.50 % (4) without the cut
+#: (docs/meshing.md, session 8, S8-H3).
+PENINSULA_RADIUS = 0.0
+PENINSULA_MIN_AREA = 8.0
+#: Rim spacing-ratio smoothing [rim segments] and metric re-solves of both maps
+#: (param2d.rim_correspondence density_sigma, param2d.metric_relax), as the femoral path.
+DENSITY_SIGMA = 4.0
+METRIC_ITERATIONS = 3
+#: Every gap between consecutive rim nodes on the part's boundary loop limited to this many
+#: mean gaps (param2d.cap_gaps; 0 = off).
+RIM_GAP_CAP = 0.0
+
+
+def _sheet(cf, key: str):
+    """(sheet, info) of the column fit's articular (``key`` "top") or deep ("bottom") part: its
+    largest clean piece (closed_femoral.articular_sheet), peninsulas cut with PENINSULA_RADIUS
+    (the part and its rim line for the sliding after the fit then replaced by the cut sheet);
+    (None, info) when the part gives no sheet."""
+    from kneeprep.geometry.closed_femoral import articular_sheet, cut_peninsulas
+    from kneeprep.geometry.morph import Polyline
+    part = cf.top_surf if key == "top" else cf.bot_surf
+    s = articular_sheet(part)
+    if s is None:
+        return None, dict(skipped="the part has no clean sheet piece")
+    info = dict(sheet_faces=int(len(s.f)), part_faces=int(len(part.f)))
+    if PENINSULA_RADIUS > 0:
+        s, cut = cut_peninsulas(s, PENINSULA_RADIUS, PENINSULA_MIN_AREA)
+        info["peninsulas"] = cut
+        if cut["pieces_cut"]:
+            be = s.boundary_edges()
+            rim = Polyline(s.v[be[:, 0]], s.v[be[:, 1]])
+            if key == "top":
+                cf.top_surf, cf.top_rim = s, rim
+            else:
+                cf.bot_surf, cf.bot_rim = s, rim
+    return s, info
+
+
+def _map(s, X, quads, X_ref):
+    """Positions (n, 3) of the face ``quads``'s nodes laid out on the sheet ``s`` by the disk
+    map (param2d.map_face_onto_sheet with this module's settings), or None when not finite."""
+    from kneeprep.geometry.param2d import map_face_onto_sheet
+    Y, info = map_face_onto_sheet(s.v, s.f, X, quads, density_sigma=DENSITY_SIGMA,
+                                  metric_iterations=METRIC_ITERATIONS, X_ref=X_ref,
+                                  gap_cap=RIM_GAP_CAP)
+    if not np.isfinite(Y).all():
+        return None, dict(info, skipped="the disk map of the part is not finite")
+    return Y, info
+
+
+def fit_top(cf, X: np.ndarray):
+    """Hook ``cf.fit_top_hook`` of :meth:`kneeprep.geometry.morph._ColumnFit.fit`: the
+    articular nodes (k, 3) in the order of ``cf.cols[:, -1]`` laid out on the target's
+    articular part, rim spaced by the undeformed template's rim; None = keep the sliding."""
+    from kneeprep.geometry import morph as M
+    top = M.TOP_BOTTOM[cf.t.kind][0]
+    s, info = _sheet(cf, "top")
+    Y = None
+    if s is not None:
+        Y, minfo = _map(s, X, cf.topo.faces[top], cf.topo.X0)
+        info.update(minfo)
+    cf.closed_relayout.update(info)
+    cf.map_info = cf.closed_relayout  # reported as the morph's sheet_map
+    return None if Y is None else Y[cf.cols[:, -1]]
+
+
+def fit_bottom(cf, X: np.ndarray, P: np.ndarray):
+    """Hook ``cf.fit_bottom_hook``: the deep nodes (k, 3) in the order of ``cf.cols[:, 0]`` laid
+    out on the target's deep part, each started at the deep point closest to its articular node
+    in P (k, 3); None = keep the sliding."""
+    from kneeprep.geometry import morph as M
+    T = cf.cols[:, -1]; B = cf.cols[:, 0]
+    bot = M.TOP_BOTTOM[cf.t.kind][1]
+    Xd = X.copy(); Xd[T] = P
+    Xd[B] = cf.bot_surf.closest(P)[0]
+    s, info = _sheet(cf, "bottom")
+    Y = None
+    if s is not None:
+        Y, minfo = _map(s, Xd, cf.topo.faces[bot], cf.topo.X0)
+        info.update(minfo)
+    cf.closed_relayout["deep"] = info
+    return None if Y is None else Y[B]
+
+
 def setup_fit(cf) -> dict:
     """Set a :class:`kneeprep.geometry.morph._ColumnFit` for this path: both faces by the disk
-    map (``cf.closed_relayout``, read by ``_ColumnFit.fit``) and the rim columns' inner nodes on
-    the side part (``cf.project_side``; only when the target has a side part).  Returns the
-    report entry (dict)."""
+    map (``cf.closed_relayout`` with this module's :func:`fit_top` / :func:`fit_bottom` as
+    ``cf.fit_top_hook`` / ``cf.fit_bottom_hook``, read by ``_ColumnFit.fit``) and the rim
+    columns' inner nodes on the side part (``cf.project_side``; only when the target has a
+    side part).  Returns the report entry (dict)."""
     cf.closed_relayout = {}
+    cf.fit_top_hook = fit_top
+    cf.fit_bottom_hook = fit_bottom
     side = cf.side_surf is not None and cf.cols.shape[1] > 2
     cf.project_side = side
     return dict(faces_mapped=True, rim_columns_on_side=bool(side))

@@ -2443,7 +2443,7 @@ class _ColumnFit:
             P = None
             if getattr(self, "closed_relayout", None) is not None:  # closed femoral target
                 from kneeprep.geometry.closed_femoral import fit_top_closed
-                P = fit_top_closed(self, X)
+                P = getattr(self, "fit_top_hook", fit_top_closed)(self, X)  # closed_patellar
             if P is None and getattr(self, "relax", None) is not None:  # open plate relaxation
                 from kneeprep.geometry.plate_relax import place_open_plate
                 P = place_open_plate(self, X)
@@ -2459,7 +2459,7 @@ class _ColumnFit:
         Bp = None
         if self.bot_rim is not None and getattr(self, "closed_relayout", None) is not None:
             from kneeprep.geometry.closed_femoral import fit_bottom_closed
-            Bp = fit_bottom_closed(self, X, P)
+            Bp = getattr(self, "fit_bottom_hook", fit_bottom_closed)(self, X, P)
         if Bp is None and self.bot_rim is not None:
             if getattr(self, "relax_bottom", None) is not None:  # closed plate: deep re-layout
                 from kneeprep.geometry.closed_relax import place_closed_deep
