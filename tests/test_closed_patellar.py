@@ -78,3 +78,64 @@ def test_closed_patellar_path_on_the_template_plate():
     assert d.max() < 0.05, d.max()
     off = morph_template(t, TriSurface(v, f), None, MeshParams(frame="opensim"))
     assert off.report.get("closed_patellar") is None
+
+
+def test_under_weights_and_stand_under():
+    """Weights ramp linearly from ``start`` edges in to ``start + ramp`` edges in; on a plane the
+    deep nodes move exactly that fraction of the way to the points under their articular
+    nodes."""
+    from kneeprep.geometry.closed_patellar import stand_under, under_weights
+    w = under_weights(np.array([0, 1, 2, 3, 4, 6, 9]), 2.0, 4.0)
+    assert np.allclose(w, [0, 0, 0, 0.25, 0.5, 1, 1])
+    assert not under_weights(np.arange(5), 1.0, 0.0).any()   # ramp 0 = off
+    rng = np.random.default_rng(0)
+    D = np.c_[rng.uniform(-5, 5, (20, 2)), np.zeros(20)]
+    Q = np.c_[rng.uniform(-5, 5, (20, 2)), np.zeros(20)]
+    wt = rng.uniform(0, 1, 20)
+    plane = lambda x: (np.c_[x[:, :2], np.zeros(len(x))],)  # noqa: E731  (closest point on z = 0)
+    assert np.allclose(stand_under(D, Q, wt, plane), D + wt[:, None] * (Q - D))
+    # off the plane: the moved point is put back on it
+    Q2 = Q + [0, 0, 1.0]
+    assert np.allclose(stand_under(D, Q2, wt, plane)[:, 2], 0.0)
+
+
+def _flat_sheet_with_peninsula():
+    """A flat 20 x 20 mm sheet (0.5 mm grid) with a 3 x 10 mm peninsula on one side
+    (morph.Surface): the cut at radius 2.5 mm takes the peninsula (30 mm^2) off."""
+    from kneeprep.geometry.morph import Surface
+    h = 0.5
+    xs = np.arange(0, 30 + h / 2, h); ys = np.arange(0, 20 + h / 2, h)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    v = np.c_[gx.ravel(), gy.ravel(), np.zeros(gx.size)]
+    nx, ny = len(xs), len(ys)
+    f = []
+    for i in range(nx - 1):
+        for j in range(ny - 1):
+            cx, cy = xs[i] + h / 2, ys[j] + h / 2
+            if cx > 20 and not (8.5 < cy < 11.5):
+                continue
+            a, b, c, d = i * ny + j, (i + 1) * ny + j, (i + 1) * ny + j + 1, i * ny + j + 1
+            f += [[a, b, c], [a, c, d]]
+    f = np.array(f)
+    used = np.unique(f)
+    remap = -np.ones(len(v), int); remap[used] = np.arange(len(used))
+    return Surface(v[used], remap[f])
+
+
+def test_patellar_sheet_keeps_its_peninsulas(monkeypatch):
+    """The patellar path's part sheet uses its own PENINSULA_RADIUS (0: nothing cut), not the
+    closed femoral path's CLOSED_PENINSULA_RADIUS; with a radius of 2.5 mm it cuts the 3 mm wide
+    peninsula (30 mm^2) and replaces the column fit's part and rim line."""
+    from types import SimpleNamespace
+    from kneeprep.geometry import closed_femoral, closed_patellar
+    s = _flat_sheet_with_peninsula()
+    area = s.area
+    monkeypatch.setattr(closed_femoral, "CLOSED_PENINSULA_RADIUS", 2.5)
+    cf = SimpleNamespace(top_surf=s, top_rim=None, bot_surf=s, bot_rim=None)
+    sh, info = closed_patellar._sheet(cf, "top")
+    assert abs(sh.area - area) < 1e-9 and "peninsulas" not in info and cf.top_rim is None
+    monkeypatch.setattr(closed_patellar, "PENINSULA_RADIUS", 2.5)
+    sh, info = closed_patellar._sheet(cf, "top")
+    assert info["peninsulas"]["pieces_cut"] == 1
+    assert 25.0 < area - sh.area < 36.0, area - sh.area
+    assert cf.top_surf is sh and cf.top_rim is not None and cf.bot_surf is s

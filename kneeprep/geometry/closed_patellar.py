@@ -63,6 +63,35 @@ METRIC_ITERATIONS = 3
 #: Every gap between consecutive rim nodes on the part's boundary loop limited to this many
 #: mean gaps (param2d.cap_gaps; 0 = off).
 RIM_GAP_CAP = 0.0
+#: After the deep map, each deep node moved toward the deep part's closest point to its
+#: articular node by the weight clip((d - DEEP_UNDER_FROM) / DEEP_UNDER_RAMP, 0, 1), d = its
+#: face-graph distance [edges] from the rim (:func:`under_weights`, :func:`stand_under`; ramp
+#: 0 = off): the rim rows keep the map's layout, the interior columns stand under their
+#: articular nodes.  The two disk maps lay the faces out differently inside (pyMSKT: deep
+#: nodes a median 2.0 mm, p90 3.9 mm from the deep point under their articular node, the mean
+#: offset 2.0 mm in one direction, i.e. a shift, columns leaning 57 deg; sample 1.1 / 2.2 mm),
+#: so 877 / 459 of the 1152 elements leave the fit below SJ 0.5.  Off: from 2, ramp 4 takes
+#: pyMSKT from 4 to 3 unmet (0.227 / 0.324 / 15.5 / 0.42 mm / -1.0 %) but the sample from 3 to
+#: 5 (-2.5 %, max 0.54 mm); docs/meshing.md, session 8 (S8-H3), with the other ramps.
+DEEP_UNDER_RAMP = 0.0
+DEEP_UNDER_FROM = 2.0
+
+
+def under_weights(depth: np.ndarray, start: float, ramp: float) -> np.ndarray:
+    """(k,) weights clip((depth - start) / ramp, 0, 1) of nodes at graph distances ``depth``
+    (k,) from the rim (0 on the rim and up to ``start`` edges in, 1 from ``start + ramp``
+    edges in); all 0 when ``ramp`` <= 0."""
+    depth = np.asarray(depth, float)
+    if ramp <= 0:
+        return np.zeros(len(depth))
+    return np.clip((depth - start) / ramp, 0.0, 1.0)
+
+
+def stand_under(D: np.ndarray, Q: np.ndarray, w: np.ndarray, project) -> np.ndarray:
+    """Deep nodes D (k, 3) moved the fraction ``w`` (k,) of the way to Q (k, 3) (the deep
+    points under their articular nodes) and put back on the deep part by ``project``
+    (closest-point function returning (points, ...))."""
+    return project(D + np.asarray(w, float)[:, None] * (Q - D))[0]
 
 
 def _sheet(cf, key: str):
@@ -132,6 +161,18 @@ def fit_bottom(cf, X: np.ndarray, P: np.ndarray):
     if s is not None:
         Y, minfo = _map(s, Xd, cf.topo.faces[bot], cf.topo.X0)
         info.update(minfo)
+    if Y is not None and DEEP_UNDER_RAMP > 0:
+        from kneeprep.geometry.param2d import graph_depth
+        q = cf.topo.faces[bot]
+        e = np.unique(np.sort(np.concatenate([q[:, [k, (k + 1) % 4]] for k in range(4)]), 1),
+                      axis=0)
+        w = under_weights(graph_depth(e, len(X), B[cf.rim_col])[B], DEEP_UNDER_FROM,
+                          DEEP_UNDER_RAMP)
+        D = stand_under(Y[B], cf.bot_surf.closest(P)[0], w, cf.bot_surf.closest)
+        D[cf.rim_col] = Y[B[cf.rim_col]]
+        cf.closed_relayout["deep"] = dict(info, under_ramp=float(DEEP_UNDER_RAMP),
+                                          under_from=float(DEEP_UNDER_FROM))
+        return D
     cf.closed_relayout["deep"] = info
     return None if Y is None else Y[B]
 
@@ -148,3 +189,4 @@ def setup_fit(cf) -> dict:
     side = cf.side_surf is not None and cf.cols.shape[1] > 2
     cf.project_side = side
     return dict(faces_mapped=True, rim_columns_on_side=bool(side))
+
