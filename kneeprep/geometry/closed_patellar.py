@@ -13,16 +13,19 @@ template only (a plate template whose name starts with ``patellar``, on a closed
 2. the rim sliver thinner than ``closed_patellar_rim_thickness`` goes to the side (instead of
    ``rim_thickness``);
 3. the articular and the deep face are laid out on the target's articular / deep part, each
-   cut out as a sheet, by the disk map of the closed femoral path
-   (:func:`kneeprep.geometry.closed_femoral.fit_top_closed` / ``fit_bottom_closed``, called,
-   not changed): a one-to-one placement with the rim on the part's boundary, instead of
-   closest-point sliding;
+   cut out as a sheet (:func:`kneeprep.geometry.closed_femoral.articular_sheet`), by the disk
+   map (:func:`kneeprep.geometry.param2d.map_face_onto_sheet`; :func:`fit_top` /
+   :func:`fit_bottom`, with this module's own settings: until session 8 the path called the
+   closed femoral hooks and so inherited their peninsula cut, tuned for the femoral sheet):
+   a one-to-one placement with the rim on the part's boundary, instead of closest-point
+   sliding;
 4. the inner nodes of the rim columns slide on the target's side part (as the menisci's side
    nodes do) instead of staying on the straight line between the column's ends, so the side
    wall can follow a rounded edge.
 
 The hooks are in :func:`kneeprep.geometry.morph.morph_template` (:func:`applies`,
-:func:`effective_params`, :func:`setup_fit`).
+:func:`effective_params`, :func:`setup_fit`) and in ``_ColumnFit.fit`` (``cf.fit_top_hook`` /
+``cf.fit_bottom_hook``, set by :func:`setup_fit`).
 """
 from __future__ import annotations
 
