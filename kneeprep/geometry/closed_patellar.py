@@ -64,7 +64,10 @@ PENINSULA_MIN_AREA = 8.0
 DENSITY_SIGMA = 4.0
 METRIC_ITERATIONS = 3
 #: Every gap between consecutive rim nodes on the part's boundary loop limited to this many
-#: mean gaps (param2d.cap_gaps; 0 = off).
+#: mean gaps (param2d.cap_gaps; 0 = off).  Off: 1.3 / 1.6 give sample 0.078 / 0.340 / 12.4 /
+#: 0.59 mm / -2.55 % (5 unmet) and 0.112 / 0.374 / 12.7 / 0.46 mm / -1.94 % (3), pyMSKT
+#: 0.089 / 0.145 / 35.0 / 0.70 mm (4) and 0.124 / 0.173 / 36.9 / 0.60 mm (4): the lateral
+#: lobe's long edges (4.6-5.0 mm) are the outer ring row's radial edges, not rim gaps.
 RIM_GAP_CAP = 0.0
 #: After the deep map, each deep node moved toward the deep part's closest point to its
 #: articular node by the weight clip((d - DEEP_UNDER_FROM) / DEEP_UNDER_RAMP, 0, 1), d = its
