@@ -994,6 +994,11 @@ MENISCUS_HORN_EXTEND = 0.3
 MENISCUS_HORN_EXTEND_RAMP = 8
 MENISCUS_HORN_EXTEND_CUT = False
 MENISCUS_HORN_EXTEND_PROJECT = False
+#: Meniscus horns: the columns of the last this many stations of a re-placed end fitted to the
+#: target's thickness along themselves (meniscus_tip.fit_tip_columns, options in
+#: meniscus_tip.TIP_OPTS; S8-H1); 0 = off.  _CUT: the cut ends too
+MENISCUS_TIP_COLUMNS = 0
+MENISCUS_TIP_COLUMNS_CUT = False
 
 
 def _fit_gate(kind: str):
@@ -1671,7 +1676,13 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                         X, horn_info[e]["extend"] = extend_to_tip(
                             X, meniscus_grid(t), e, tgt, MENISCUS_HORN_EXTEND_RAMP,
                             MENISCUS_HORN_EXTEND)
-            if horn_info["ends_moved"]:  # target parts again from the moved horns
+            tip_moved = False
+            if MENISCUS_TIP_COLUMNS:  # the last stations' columns onto the target (S8-H1)
+                from kneeprep.geometry.meniscus_tip import fit_tip_columns_of
+                X, tip_moved = fit_tip_columns_of(X, meniscus_grid(t), horn_info, tgt,
+                                                  t.elements, MENISCUS_TIP_COLUMNS,
+                                                  MENISCUS_TIP_COLUMNS_CUT)
+            if horn_info["ends_moved"] or tip_moved:  # target parts again from the moved horns
                 face_lab = label_target_parts(tgt, X, topo, None, t.kind, p.bone_distance)
                 proj = _Projector(topo, tgt, face_lab, bsurf if is_cart else None, open_sheet)
                 cut_ends = [e for e in horn_info["ends_moved"]

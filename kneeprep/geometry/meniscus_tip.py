@@ -1,0 +1,219 @@
+"""Meniscus horn tips: the columns of the last stations fitted to the target's thickness (S8-H1).
+
+After the horn re-layout (:mod:`kneeprep.geometry.meniscus_horn`, "keep" ends: stations
+re-spaced, columns partly upright, carried on toward the tip) the top and bottom nodes of the
+last stations are where the old mesh's layers were, moved along the horn.  The lenhart2015
+lateral posterior horn tapers toward its tip (its underside rises), so the bottom nodes of the
+last stations end up *below* the target: lenhart2015 lateral, exact target, cap bottom edge
+(height layer 0, radial 3-7, last station) 0.40-0.75 mm from its projection target after the
+re-layout.  The guarded projection then leaves them there (moving one node up to the target
+squashes the bottom element of its column), and they set the mesh's maximum distance
+(docs/meshing.md, "Session 8: lenhart2015 menisci (S8-H1)").
+
+:func:`fit_tip_columns` moves whole columns instead: for each station of the horn's last ones
+and each interior radial column, the line through the column's mid-height node along the
+column (bottom -> top node) is cut with the target; the column's bottom and top nodes go to
+the first crossings below / above the mid node and the nodes in between follow linearly
+(node k moves by (1 - k / nh) x the bottom's move + k / nh x the top's), so the column is
+stretched or shortened along itself and its elements keep their shape along the arc.  A
+station is kept only if no element next to it falls below min(its scaled Jacobian before,
+``guard``); otherwise half and a quarter of the move are tried.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def _column_hits(tm, P: np.ndarray, D: np.ndarray):
+    """Distances along +D and -D from P to the first crossing with the mesh tm (inf = none)."""
+    n = len(P)
+    up = np.full(n, np.inf); dn = np.full(n, np.inf)
+    for sign, out in ((1.0, up), (-1.0, dn)):
+        loc, ri, _ = tm.ray.intersects_location(P, sign * D, multiple_hits=True)
+        if len(ri):
+            t = ((loc - P[ri]) * (sign * D[ri])).sum(1)
+            for r, tt in zip(ri, t):
+                if 1e-9 < tt < out[r]:
+                    out[r] = tt
+    return up, dn
+
+
+def column_moves(X: np.ndarray, G: np.ndarray, stations, target, max_mm: float = 1.0,
+                 radial=None):
+    """Bottom / top moves that put columns' end nodes onto the target along the column.
+
+    Parameters
+    ----------
+    X : ndarray, shape (n, 3)
+        Nodes (mm).
+    G : ndarray, int, shape (nh + 1, nr + 1, nc + 1)
+        Node grid (:func:`kneeprep.geometry.meniscus_fit.meniscus_grid`).
+    stations : sequence of int
+        Station indices i.
+    target : object with ``v`` (m, 3) and ``f`` (k, 3), or ``vertices`` / ``faces``
+        Closed target surface (mm).
+    max_mm : float
+        A column end farther than this from its crossing (or with no crossing, or whose mid
+        node is outside the target) is not moved.
+    radial : sequence of int, optional
+        Radial columns j considered (default 1 .. nr - 1: the inner-rim column has its own
+        step, :mod:`kneeprep.geometry.meniscus_rim`, and the peripheral wall runs along the
+        column).
+
+    Returns
+    -------
+    dict
+        (i, j) -> (bottom move (3,), top move (3,)) for the columns that move.
+    """
+    import trimesh
+    nh, nr = G.shape[0] - 1, G.shape[1] - 1
+    v = np.asarray(getattr(target, "v", None) if hasattr(target, "v") else target.vertices,
+                   float)
+    f = np.asarray(getattr(target, "f", None) if hasattr(target, "f") else target.faces)
+    tm = trimesh.Trimesh(v, f, process=False)
+    radial = list(range(1, nr)) if radial is None else list(radial)
+    keys, P, D, B, T = [], [], [], [], []
+    for i in stations:
+        for j in radial:
+            b, t = X[G[0, j, i]], X[G[nh, j, i]]
+            d = t - b
+            h = np.linalg.norm(d)
+            if h < 1e-9:
+                continue
+            keys.append((i, j)); P.append(X[G[nh // 2, j, i]]); D.append(d / h)
+            B.append(b); T.append(t)
+    out = {}
+    if not keys:
+        return out
+    P = np.array(P); D = np.array(D); B = np.array(B); T = np.array(T)
+    inside = tm.contains(P)
+    up, dn = _column_hits(tm, P, D)
+    for n, key in enumerate(keys):
+        if not inside[n] or not np.isfinite(up[n]) or not np.isfinite(dn[n]):
+            continue
+        nb = P[n] - dn[n] * D[n]; nt = P[n] + up[n] * D[n]
+        db, dt = nb - B[n], nt - T[n]
+        if np.linalg.norm(db) > max_mm or np.linalg.norm(dt) > max_mm:
+            continue
+        out[key] = (db, dt)
+    return out
+
+
+def fit_tip_columns(X: np.ndarray, G: np.ndarray, end: str, target, n_stations: int,
+                    elements: np.ndarray, guard: float = 0.5, max_mm: float = 1.0,
+                    fractions=(1.0, 0.5, 0.25), which: str = "both", radial=None,
+                    floor: float | None = None):
+    """Fit the columns of a horn's last stations to the target's thickness along themselves.
+
+    Parameters
+    ----------
+    X : ndarray, shape (n, 3)
+        Nodes (mm).
+    G : ndarray, int, shape (nh + 1, nr + 1, nc + 1)
+        Node grid; station nc is the posterior end cap, 0 the anterior one.
+    end : {"posterior", "anterior"}
+    target : closed target surface (``v`` / ``f`` or ``vertices`` / ``faces``).
+    n_stations : int
+        The last ``n_stations`` stations of the end, the end cap included (1 <= value <= nc).
+    elements : ndarray, int, shape (nh * nr * nc, 8)
+        The block's elements (for the guard).
+    guard : float or None
+        A station's move is undone (then tried at the next ``fractions``) if an element next
+        to it ends below min(its scaled Jacobian before the step, ``guard``); None = no guard.
+    max_mm : float
+        See :func:`column_moves`.
+    fractions : sequence of float
+        Parts of the move tried in turn per station.
+    which : {"both", "bottom", "top"}
+        Which column ends go onto the target (the other stays).
+    radial : sequence of int, optional
+        See :func:`column_moves`.
+    floor : float, optional
+        With ``guard``: an element may also end anywhere at or above ``floor`` (the later
+        untangling, optimisation and quality search work on it).
+
+    Returns
+    -------
+    X : ndarray, shape (n, 3)
+    info : dict
+        ``stations_moved``, ``columns_moved``, ``stations_guarded`` (no fraction passed),
+        ``max_move_mm``.
+    """
+    from kneeprep.geometry.meniscus_rim import station_of_elements
+    from kneeprep.geometry.morph import _scaled_jacobian
+    nh, nr, nc = G.shape[0] - 1, G.shape[1] - 1, G.shape[2] - 1
+    if end not in ("posterior", "anterior"):
+        raise ValueError(f"fit_tip_columns: end={end!r} (expected 'posterior' or 'anterior')")
+    if not 1 <= n_stations <= nc:
+        raise ValueError(f"fit_tip_columns: n_stations={n_stations} (expected 1..{nc})")
+    if which not in ("both", "bottom", "top"):
+        raise ValueError(f"fit_tip_columns: which={which!r} (expected 'both', 'bottom', 'top')")
+    X = np.array(X, float)
+    stations = (list(range(nc - n_stations + 1, nc + 1)) if end == "posterior"
+                else list(range(n_stations - 1, -1, -1)))
+    st = station_of_elements(G, len(elements))
+    sj0 = _scaled_jacobian(X, elements)
+    w = (np.arange(nh + 1) / nh)[:, None]
+    n_st = n_col = n_guard = 0
+    big = 0.0
+    for i in stations:  # from the kept side out to the cap
+        mv = column_moves(X, G, [i], target, max_mm, radial)
+        if not mv:
+            continue
+        near = np.flatnonzero((st == i) | (st == i - 1))
+        for fr in fractions:
+            Y = X.copy()
+            for (_, j), (db, dt) in mv.items():
+                db = db if which != "top" else 0 * db
+                dt = dt if which != "bottom" else 0 * dt
+                Y[G[:, j, i]] += fr * ((1 - w) * db + w * dt)
+            s1 = _scaled_jacobian(Y, elements[near])
+            ok = bool(s1.min() > 0)
+            if guard is not None:
+                lim = np.minimum(sj0[near], guard) - 1e-12
+                if floor is not None:
+                    lim = np.minimum(lim, floor)
+                ok = ok and bool((s1 >= lim).all())
+            if ok:
+                X = Y; n_st += 1; n_col += len(mv)
+                big = max(big, fr * max(max(np.linalg.norm(a), np.linalg.norm(b))
+                                        for a, b in mv.values()))
+                break
+        else:
+            n_guard += 1
+    return X, dict(end=end, stations_moved=n_st, columns_moved=n_col, stations_guarded=n_guard,
+                   max_move_mm=float(big))
+
+
+#: keyword options of :func:`fit_tip_columns` used by :func:`fit_tip_columns_of` (morph hook)
+TIP_OPTS: dict = {}
+#: :func:`fit_tip_columns_of`: also the ends the horn step left as they were
+TIP_UNMOVED_ENDS = False
+
+
+def fit_tip_columns_of(X, G, horn_info: dict, target, elements, n_stations: int,
+                       cut_ends: bool = False):
+    """:func:`fit_tip_columns` at the ends the horn step re-placed in "keep" mode (the cut
+    ends too with ``cut_ends``; every other end too with ``TIP_UNMOVED_ENDS``), each end's
+    figures stored as ``horn_info[end]["tip_columns"]``.
+
+    Returns
+    -------
+    X : ndarray, shape (n, 3)
+    moved : bool
+        Whether any column moved.
+    """
+    moved = False
+    for e in ("anterior", "posterior"):
+        inf = horn_info.get(e)
+        if inf is None:
+            continue
+        if e in horn_info.get("ends_moved", []):
+            if inf.get("cap_mode") != "keep" and not cut_ends:
+                continue
+        elif not TIP_UNMOVED_ENDS:
+            continue
+        X, inf["tip_columns"] = fit_tip_columns(X, G, e, target, int(n_stations), elements,
+                                                **TIP_OPTS)
+        moved = moved or inf["tip_columns"]["columns_moved"] > 0
+    return X, moved
