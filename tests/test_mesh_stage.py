@@ -75,8 +75,11 @@ KNOWN_FAILING: dict = {
     # sloping top face); session 7: max 0.84 -> 0.52 mm with the re-spaced posterior horn
     # graded toward its cap, its columns half upright and its last 8 stations carried 0.3 of
     # the way on to the target's tip (meniscus_horn.HORN_GRADE_KEEP / UPRIGHT_KEEP_SCALE,
-    # morph.MENISCUS_HORN_EXTEND; the cap's lower edge is left 0.5 mm off the tapering tip)
-    ("lenhart2015", "lateral_meniscus"): {"max_distance": "max 0.52 mm"},
+    # morph.MENISCUS_HORN_EXTEND; the cap's lower edge is left 0.5 mm off the tapering tip);
+    # session 8: meets every target (max 0.52 -> 0.485 mm) with the columns of the last 8
+    # stations fitted to the target's thickness along themselves (morph.MENISCUS_TIP_COLUMNS,
+    # kneeprep.geometry.meniscus_tip: the cap's bottom edge, held below the rising underside
+    # by the guarded projection, goes up with its whole column)
     # lenhart2015 lateral tibial cartilage meets every target since the articular face of open
     # plates is laid out again on the sheet (plate_relax, session 5; min SJ 0.19, AR 15.8 before)
     # positive Jacobians since the disk-map placement + deep-face extension (121 inverted before);

@@ -185,8 +185,14 @@ def fit_tip_columns(X: np.ndarray, G: np.ndarray, end: str, target, n_stations: 
                    max_move_mm=float(big))
 
 
-#: keyword options of :func:`fit_tip_columns` used by :func:`fit_tip_columns_of` (morph hook)
-TIP_OPTS: dict = {}
+#: :func:`fit_tip_columns_of` (morph hook): ``guard`` / ``floor`` / ``max_mm`` of
+#: :func:`fit_tip_columns` (lenhart2015 lateral, 8 stations: floor 0.25 / 0.3 meet the max
+#: distance on the exact target, 0.2 / 0.35 do not; docs/meshing.md, S8-H1)
+TIP_GUARD = 0.5
+TIP_FLOOR = 0.25
+TIP_MAX_MM = 1.0
+#: :func:`fit_tip_columns_of`: the column ends moved ("both", "bottom", "top")
+TIP_WHICH = "both"
 #: :func:`fit_tip_columns_of`: also the ends the horn step left as they were
 TIP_UNMOVED_ENDS = False
 
@@ -214,6 +220,41 @@ def fit_tip_columns_of(X, G, horn_info: dict, target, elements, n_stations: int,
         elif not TIP_UNMOVED_ENDS:
             continue
         X, inf["tip_columns"] = fit_tip_columns(X, G, e, target, int(n_stations), elements,
-                                                **TIP_OPTS)
+                                                guard=TIP_GUARD, max_mm=TIP_MAX_MM,
+                                                which=TIP_WHICH, floor=TIP_FLOOR)
         moved = moved or inf["tip_columns"]["columns_moved"] > 0
     return X, moved
+
+
+def closest_forward(tgt, Y: np.ndarray, Yn: np.ndarray, fwd: np.ndarray, ok: np.ndarray,
+                    cos_min: float = 0.3):
+    """Forward correspondences of the registration on the closest target point.
+
+    The registration (:func:`kneeprep.geometry.morph.nonrigid`) pulls each template boundary
+    node toward its nearest target *vertex* with a compatible normal: a discrete choice, so a
+    1e-3 mm perturbation of the target flips some of them (lenhart2015 lateral meniscus: 16 of
+    1218 after the first iteration, 407 after the tenth) and the registered mesh moves by a
+    median 0.36 mm (max 1.75 mm).  Here a node whose closest target point lies on a triangle
+    facing its own way (normals within acos(``cos_min``)) takes that point instead; the
+    others keep ``fwd``.
+
+    Parameters
+    ----------
+    tgt : kneeprep.geometry.morph.Surface
+    Y, Yn : ndarray, shape (k, 3)
+        Boundary nodes and their unit normals.
+    fwd : ndarray, shape (k, 3)
+        Vertex correspondences (displacements).
+    ok : ndarray, bool, shape (k,)
+        Which of them are usable.
+    cos_min : float
+
+    Returns
+    -------
+    fwd : ndarray, shape (k, 3)
+    ok : ndarray, bool, shape (k,)
+    """
+    from kneeprep.geometry.morph import face_normals
+    q, _, fi = tgt.closest(Y)
+    good = (face_normals(tgt.v, tgt.f)[fi] * Yn).sum(1) > cos_min
+    return np.where(good[:, None], q - Y, fwd), ok | good

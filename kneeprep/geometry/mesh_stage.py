@@ -58,7 +58,7 @@ def write_hex_vtu(result, path: Path) -> None:
 SWITCH_MODULES = ("kneeprep.geometry.morph", "kneeprep.geometry.plate_relax",
                   "kneeprep.geometry.meniscus_horn", "kneeprep.geometry.rimline",
                   "kneeprep.geometry.repair", "kneeprep.geometry.face_fit_max",
-                  "kneeprep.geometry.closed_femoral")
+                  "kneeprep.geometry.closed_femoral", "kneeprep.geometry.meniscus_tip")
 
 
 def developer_switches() -> dict[str, bool | int | float]:

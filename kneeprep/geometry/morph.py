@@ -618,12 +618,13 @@ def _subsample(pts, h):
 
 
 def nonrigid(X, topo: _Topo, tgt: Surface, tgt_label, node_label_ok, params: MeshParams,
-             h: float, src_mask=None):
+             h: float, src_mask=None, forward_closest: bool = False):
     """Iterated Gaussian-RBF registration of the template boundary to the target.
 
     X (n, 3) nodes (already aligned); tgt_label (nv,) int part index per target vertex (-1 =
     any); node_label_ok (n, P) bool; src_mask: boundary nodes that take part (default all).
-    Returns the moved nodes.
+    forward_closest: forward correspondences on the closest target point, not vertex
+    (kneeprep.geometry.meniscus_tip.closest_forward; S8-H1).  Returns the moved nodes.
     """
     X = X.copy()
     bnd = np.flatnonzero(topo.is_boundary if src_mask is None else src_mask)
@@ -646,6 +647,9 @@ def nonrigid(X, topo: _Topo, tgt: Surface, tgt_label, node_label_ok, params: Mes
             lab = tgt_label[j]
             okf &= (lab < 0) | node_label_ok[bnd, np.maximum(lab, 0)]
         fwd = tv[j] - Y
+        if forward_closest:
+            from kneeprep.geometry.meniscus_tip import closest_forward
+            fwd, okf = closest_forward(tgt, Y, Yn, fwd, okf)
         # reverse: each target vertex pulls its compatible nearest template boundary node
         btree = cKDTree(Y)
         i, _, okr = _compatible_nearest(btree, Yn, tv, tn)
@@ -995,10 +999,13 @@ MENISCUS_HORN_EXTEND_RAMP = 8
 MENISCUS_HORN_EXTEND_CUT = False
 MENISCUS_HORN_EXTEND_PROJECT = False
 #: Meniscus horns: the columns of the last this many stations of a re-placed end fitted to the
-#: target's thickness along themselves (meniscus_tip.fit_tip_columns, options in
-#: meniscus_tip.TIP_OPTS; S8-H1); 0 = off.  _CUT: the cut ends too
-MENISCUS_TIP_COLUMNS = 0
+#: target's thickness along themselves (meniscus_tip.fit_tip_columns, options
+#: meniscus_tip.TIP_*; S8-H1); 0 = off.  _CUT: the cut ends too
+MENISCUS_TIP_COLUMNS = 8
 MENISCUS_TIP_COLUMNS_CUT = False
+#: Menisci: the registration's forward correspondences on the closest target point instead of
+#: the nearest compatible target vertex (meniscus_tip.closest_forward; S8-H1)
+MENISCUS_NONRIGID_CLOSEST = False
 
 
 def _fit_gate(kind: str):
@@ -1605,7 +1612,8 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         tgt_vlabel = np.zeros(len(tgt.v), int)
         tgt_vlabel[tgt.f[:, 0]] = fl; tgt_vlabel[tgt.f[:, 1]] = fl; tgt_vlabel[tgt.f[:, 2]] = fl
     X = nonrigid(X, topo, tgt, tgt_vlabel, topo.member, p, h,
-                 src_mask=src_mask if open_sheet else None)
+                 src_mask=src_mask if open_sheet else None,
+                 forward_closest=MENISCUS_NONRIGID_CLOSEST and t.kind == "meniscus")
     times["nonrigid_s"] = time.perf_counter() - t2
     # ---- parts, projection, harmonic interior
     t3 = time.perf_counter()
