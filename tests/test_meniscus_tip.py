@@ -143,3 +143,27 @@ def test_fit_tip_columns_of_ends_and_bad_input():
         fit_tip_columns(X, G, "posterior", tgt, 0, el)
     with pytest.raises(ValueError):
         fit_tip_columns(X, G, "posterior", tgt, 4, el, which="sides")
+
+
+def test_closest_forward_takes_the_foot_point_where_normals_agree():
+    """Nodes near a flat square target (z = 0, normal +z, 1 mm triangles): a node whose normal
+    agrees with the target's gets its foot point exactly (not the nearest vertex), also one
+    below the plane; a node whose normal is opposite keeps its vertex correspondence."""
+    from kneeprep.geometry.meniscus_tip import closest_forward
+    from kneeprep.geometry.morph import Surface
+    n = 5
+    xs = np.arange(n + 1, dtype=float)
+    V = np.array([[x, y, 0.0] for y in xs for x in xs])
+    F = []
+    for b in range(n):
+        for a in range(n):
+            p = b * (n + 1) + a
+            F += [[p, p + 1, p + n + 2], [p, p + n + 2, p + n + 1]]
+    tgt = Surface(V, np.array(F))
+    Y = np.array([[1.3, 2.4, 0.7], [3.6, 1.2, -0.4], [2.2, 2.2, 0.3]])
+    Yn = np.array([[0, 0, 1.0], [0, 0, 1.0], [0, 0, -1.0]])
+    fwd0 = np.full((3, 3), 9.0); ok0 = np.array([False, True, False])
+    fwd, ok = closest_forward(tgt, Y, Yn, fwd0, ok0)
+    assert np.allclose(fwd[0], [0, 0, -0.7]) and np.allclose(fwd[1], [0, 0, 0.4])
+    assert np.allclose(fwd[2], 9.0)  # normal against the target's: unchanged
+    assert ok.tolist() == [True, True, False]
