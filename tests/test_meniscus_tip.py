@@ -137,6 +137,19 @@ def test_fit_tip_columns_of_ends_and_bad_input():
     assert not mc and np.array_equal(Yc, X)
     Yc2, mc2 = fit_tip_columns_of(X, G, hc, tgt, el, 4, cut_ends=True)
     assert mc2
+    # an end the horn step left alone: only with TIP_UNMOVED_ENDS, over its own station count
+    import kneeprep.geometry.meniscus_tip as MT
+    hu = dict(ends_moved=[], posterior=dict(cap_mode="keep", kept=False))
+    Yu, mu = fit_tip_columns_of(X, G, hu, tgt, el, 4)
+    assert not mu and np.array_equal(Yu, X)
+    old = MT.TIP_UNMOVED_ENDS, MT.TIP_UNMOVED_STATIONS
+    try:
+        MT.TIP_UNMOVED_ENDS, MT.TIP_UNMOVED_STATIONS = True, 2
+        Yu, mu = fit_tip_columns_of(X, G, hu, tgt, el, 4)
+        assert mu and hu["posterior"]["tip_columns"]["stations_moved"] == 2
+        assert np.array_equal(Yu[G[:, :, :11].ravel()], X[G[:, :, :11].ravel()])
+    finally:
+        MT.TIP_UNMOVED_ENDS, MT.TIP_UNMOVED_STATIONS = old
     with pytest.raises(ValueError):
         fit_tip_columns(X, G, "middle", tgt, 4, el)
     with pytest.raises(ValueError):

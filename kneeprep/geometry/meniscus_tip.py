@@ -193,8 +193,11 @@ TIP_FLOOR = 0.25
 TIP_MAX_MM = 1.0
 #: :func:`fit_tip_columns_of`: the column ends moved ("both", "bottom", "top")
 TIP_WHICH = "both"
-#: :func:`fit_tip_columns_of`: also the ends the horn step left as they were
+#: :func:`fit_tip_columns_of`: also the ends the horn step left as they were, their last
+#: TIP_UNMOVED_STATIONS stations (0 = the hook's count), with TIP_UNMOVED_FLOOR as ``floor``
 TIP_UNMOVED_ENDS = False
+TIP_UNMOVED_STATIONS = 0
+TIP_UNMOVED_FLOOR = 0.25
 
 
 def fit_tip_columns_of(X, G, horn_info: dict, target, elements, n_stations: int,
@@ -218,6 +221,12 @@ def fit_tip_columns_of(X, G, horn_info: dict, target, elements, n_stations: int,
             if inf.get("cap_mode") != "keep" and not cut_ends:
                 continue
         elif not TIP_UNMOVED_ENDS:
+            continue
+        else:
+            X, inf["tip_columns"] = fit_tip_columns(
+                X, G, e, target, int(TIP_UNMOVED_STATIONS or n_stations), elements,
+                guard=TIP_GUARD, max_mm=TIP_MAX_MM, which=TIP_WHICH, floor=TIP_UNMOVED_FLOOR)
+            moved = moved or inf["tip_columns"]["columns_moved"] > 0
             continue
         X, inf["tip_columns"] = fit_tip_columns(X, G, e, target, int(n_stations), elements,
                                                 guard=TIP_GUARD, max_mm=TIP_MAX_MM,
@@ -258,3 +267,4 @@ def closest_forward(tgt, Y: np.ndarray, Yn: np.ndarray, fwd: np.ndarray, ok: np.
     q, _, fi = tgt.closest(Y)
     good = (face_normals(tgt.v, tgt.f)[fi] * Yn).sum(1) > cos_min
     return np.where(good[:, None], q - Y, fwd), ok | good
+
