@@ -99,8 +99,21 @@ KNOWN_FAILING: dict = {
 def built(request, tmp_path_factory):
     ds = request.param
     out = tmp_path_factory.mktemp(ds) / "mesh"
-    with pytest.warns(UserWarning, match="not met"):  # every unmet target is also warned
+    import warnings
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         res = run_mesh(DATA / ds, STRUCTS_OF[ds], MeshParams(frame=FRAMES[ds]), out)
+    # every unmet target is also warned, and only those (since session 8 every lenhart2015
+    # mesh of STRUCTS_OF meets every target, so "some warning" could no longer be asked for)
+    msgs = [str(w.message) for w in caught if issubclass(w.category, UserWarning)]
+    rep = json.loads(Path(res["quality"]).read_text())["structures"]
+    for s, r in rep.items():
+        for k, ok in r["checks"].items():
+            if k == "positive_jacobian":
+                hit = any(m.startswith(f"{s}: ") and "INVERTED" in m for m in msgs)
+            else:
+                hit = f"{s}: quality/fit target '{k}' not met" in msgs
+            assert hit == (not ok), (s, k, ok)
     return ds, out, res
 
 

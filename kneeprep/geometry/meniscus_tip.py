@@ -17,7 +17,16 @@ the first crossings below / above the mid node and the nodes in between follow l
 (node k moves by (1 - k / nh) x the bottom's move + k / nh x the top's), so the column is
 stretched or shortened along itself and its elements keep their shape along the arc.  A
 station is kept only if no element next to it falls below min(its scaled Jacobian before,
-``guard``); otherwise half and a quarter of the move are tried.
+``guard``); otherwise half and a quarter of the move are tried.  On by default
+(``morph.MENISCUS_TIP_COLUMNS`` 8 stations, ``TIP_FLOOR`` 0.25): lenhart2015 lateral max 0.52
+-> 0.485 mm (every target met), 1e-3 mm noise seeds 0-2: 6 -> 5 unmet; the other meniscus
+meshes have no "keep" end and are unchanged.
+
+:func:`closest_forward` (``morph.MENISCUS_NONRIGID_CLOSEST``, off): the registration's forward
+correspondences on the closest target point instead of the nearest target vertex.  Measured:
+1e-3 mm noise moves the registered lenhart2015 lateral mesh by 0.11 / 0.70 mm (median / max)
+instead of 0.36 / 1.75 mm; over the 6 meniscus targets 18 noisy meshes 23 -> 14 unmet, but the
+6 exact ones 0 -> 5, so it stays off (docs/meshing.md, S8-H1).
 """
 from __future__ import annotations
 
