@@ -180,3 +180,23 @@ def test_closest_forward_takes_the_foot_point_where_normals_agree():
     assert np.allclose(fwd[0], [0, 0, -0.7]) and np.allclose(fwd[1], [0, 0, 0.4])
     assert np.allclose(fwd[2], 9.0)  # normal against the target's: unchanged
     assert ok.tolist() == [True, True, False]
+
+
+def test_column_moves_from_ends_when_the_middle_is_outside():
+    """``from_ends``: on the rising underside the same moves as from the mid node; a station
+    lowered 0.8 mm (its middle below the target) is skipped from the mid node, and from its
+    ends goes up onto the underside (bottom) and the top face (top)."""
+    X, G = _box(nh=2, dy=0.5)
+    tgt, yb = _wedge_target()
+    a = column_moves(X, G, [8, 10, 12], tgt)
+    b = column_moves(X, G, [8, 10, 12], tgt, from_ends=True)
+    assert set(a) == set(b)
+    for key in a:
+        assert np.allclose(a[key][0], b[key][0], atol=1e-9)
+        assert np.allclose(a[key][1], b[key][1], atol=1e-9)
+    Xl = X.copy(); Xl[G[:, :, 12].ravel(), 1] -= 0.8
+    assert column_moves(Xl, G, [12], tgt, max_mm=2.0) == {}
+    c = column_moves(Xl, G, [12], tgt, max_mm=2.0, from_ends=True)
+    assert set(c) == {(12, 1), (12, 2), (12, 3)}
+    for db, dt in c.values():
+        assert np.allclose(db, [0.0, 0.3 + 0.8, 0.0]) and np.allclose(dt, [0.0, 0.8, 0.0])

@@ -47,8 +47,25 @@ def _column_hits(tm, P: np.ndarray, D: np.ndarray):
     return up, dn
 
 
+def _nearest_facing_hit(tm, P: np.ndarray, D: np.ndarray, facing: float):
+    """Signed distance t along D (either way) from P to the nearest crossing with tm whose
+    triangle normal n has sign(n . D) = ``facing`` (inf = none)."""
+    n = len(P)
+    best = np.full(n, np.inf)
+    fn = np.asarray(tm.face_normals)
+    for sign in (1.0, -1.0):
+        loc, ri, ti = tm.ray.intersects_location(P, sign * D, multiple_hits=True)
+        if len(ri):
+            t = ((loc - P[ri]) * D[ri]).sum(1)
+            ok = (fn[ti] * D[ri]).sum(1) * facing > 0
+            for r, tt, o in zip(ri, t, ok):
+                if o and abs(tt) < abs(best[r]):
+                    best[r] = tt
+    return best
+
+
 def column_moves(X: np.ndarray, G: np.ndarray, stations, target, max_mm: float = 1.0,
-                 radial=None):
+                 radial=None, from_ends: bool = False):
     """Bottom / top moves that put columns' end nodes onto the target along the column.
 
     Parameters
@@ -68,6 +85,11 @@ def column_moves(X: np.ndarray, G: np.ndarray, stations, target, max_mm: float =
         Radial columns j considered (default 1 .. nr - 1: the inner-rim column has its own
         step, :mod:`kneeprep.geometry.meniscus_rim`, and the peripheral wall runs along the
         column).
+    from_ends : bool
+        Instead of the crossings next to the mid node (which must be inside the target): each
+        end node goes to the crossing of the column line nearest to it (either way) with a
+        face turned its way (bottom: normal against the column, top: along it), so a column
+        whose middle is outside (a cap over a tapering tip) moves too.
 
     Returns
     -------
@@ -95,6 +117,15 @@ def column_moves(X: np.ndarray, G: np.ndarray, stations, target, max_mm: float =
     if not keys:
         return out
     P = np.array(P); D = np.array(D); B = np.array(B); T = np.array(T)
+    if from_ends:  # each end to the nearest crossing of the target's face on its side
+        mb = _nearest_facing_hit(tm, B, D, -1.0)
+        mt = _nearest_facing_hit(tm, T, D, 1.0)
+        for n, key in enumerate(keys):
+            if not (np.isfinite(mb[n]) and np.isfinite(mt[n])) \
+                    or max(abs(mb[n]), abs(mt[n])) > max_mm:
+                continue
+            out[key] = (mb[n] * D[n], mt[n] * D[n])
+        return out
     inside = tm.contains(P)
     up, dn = _column_hits(tm, P, D)
     for n, key in enumerate(keys):
@@ -111,7 +142,7 @@ def column_moves(X: np.ndarray, G: np.ndarray, stations, target, max_mm: float =
 def fit_tip_columns(X: np.ndarray, G: np.ndarray, end: str, target, n_stations: int,
                     elements: np.ndarray, guard: float = 0.5, max_mm: float = 1.0,
                     fractions=(1.0, 0.5, 0.25), which: str = "both", radial=None,
-                    floor: float | None = None):
+                    floor: float | None = None, from_ends: bool = False):
     """Fit the columns of a horn's last stations to the target's thickness along themselves.
 
     Parameters
@@ -140,6 +171,8 @@ def fit_tip_columns(X: np.ndarray, G: np.ndarray, end: str, target, n_stations: 
     floor : float, optional
         With ``guard``: an element may also end anywhere at or above ``floor`` (the later
         untangling, optimisation and quality search work on it).
+    from_ends : bool
+        See :func:`column_moves`.
 
     Returns
     -------
@@ -166,7 +199,7 @@ def fit_tip_columns(X: np.ndarray, G: np.ndarray, end: str, target, n_stations: 
     n_st = n_col = n_guard = 0
     big = 0.0
     for i in stations:  # from the kept side out to the cap
-        mv = column_moves(X, G, [i], target, max_mm, radial)
+        mv = column_moves(X, G, [i], target, max_mm, radial, from_ends)
         if not mv:
             continue
         near = np.flatnonzero((st == i) | (st == i - 1))
@@ -207,6 +240,9 @@ TIP_WHICH = "both"
 TIP_UNMOVED_ENDS = False
 TIP_UNMOVED_STATIONS = 0
 TIP_UNMOVED_FLOOR = 0.25
+#: ... and with ``from_ends`` / these radial columns (None = 1 .. nr - 1)
+TIP_UNMOVED_FROM_ENDS = False
+TIP_UNMOVED_RADIAL = None
 
 
 def fit_tip_columns_of(X, G, horn_info: dict, target, elements, n_stations: int,
@@ -234,7 +270,8 @@ def fit_tip_columns_of(X, G, horn_info: dict, target, elements, n_stations: int,
         else:
             X, inf["tip_columns"] = fit_tip_columns(
                 X, G, e, target, int(TIP_UNMOVED_STATIONS or n_stations), elements,
-                guard=TIP_GUARD, max_mm=TIP_MAX_MM, which=TIP_WHICH, floor=TIP_UNMOVED_FLOOR)
+                guard=TIP_GUARD, max_mm=TIP_MAX_MM, which=TIP_WHICH, floor=TIP_UNMOVED_FLOOR,
+                from_ends=TIP_UNMOVED_FROM_ENDS, radial=TIP_UNMOVED_RADIAL)
             moved = moved or inf["tip_columns"]["columns_moved"] > 0
             continue
         X, inf["tip_columns"] = fit_tip_columns(X, G, e, target, int(n_stations), elements,
