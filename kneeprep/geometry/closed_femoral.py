@@ -68,6 +68,25 @@ CLOSED_OPT_AR_SCALE = 6.0
 #: area 2 / 4 mm^2 (radius 2.5, sample): min SJ 0.067 / 0.076.
 CLOSED_PENINSULA_RADIUS = 2.5
 CLOSED_PENINSULA_MIN_AREA = 8.0
+#: Sweeps of :func:`relax_face_in_disk` applied to both faces' disk layouts (0 = off): each
+#: face node pulled CLOSED_FACE_RELAX_OMEGA of the way to its neighbours' mean on the sheet in
+#: 3D, moving in the sheet's disk map, guarded by the quads' 3D corners (CLOSED_FACE_RELAX_GUARD).
+CLOSED_FACE_RELAX_SWEEPS = 0
+CLOSED_FACE_RELAX_OMEGA = 0.5
+CLOSED_FACE_RELAX_GUARD = 0.5
+CLOSED_FACE_RELAX_STEP = 0.2
+#: Weight beta in (0, 1] of the deep face's pull to the deep points closest to its top nodes
+#: in CLOSED_DEEP_PULL_SWEEPS sweeps of :func:`relax_face_in_disk` on the deep part's own disk
+#: layout (goal (1 - beta) x neighbours' mean + beta x that point; rim held; 0 = off).
+CLOSED_DEEP_PULL = 0.0
+#: Rim gap cap and rim band (rows, weight) of both faces' disk maps (param2d.map_face_onto_sheet
+#: ``gap_cap`` / ``rim_band``; the open sheet's morph.SHEET_RIM_GAP_CAP 1.3 and
+#: SHEET_METRIC_RIM_ROWS / _WEIGHT 2 / 2.0).  0 = off.
+CLOSED_GAP_CAP = 0.0
+CLOSED_RIM_BAND_ROWS = 0
+CLOSED_RIM_BAND_WEIGHT = 2.0
+CLOSED_DEEP_PULL_SWEEPS = 30
+CLOSED_DEEP_PULL_ROWS = (0, 0)
 
 
 def _outer_rim(s):
@@ -132,9 +151,10 @@ def articular_sheet(top_surf):
 
 
 def map_face_uv(sheet_v, sheet_f, X, quads, density_sigma: float, metric_iterations: int,
-                X_ref=None):
+                X_ref=None, gap_cap: float = 0.0, rim_band=None):
     """:func:`kneeprep.geometry.param2d.map_face_onto_sheet` (same steps, same result) that
-    also returns the layout: (positions (n, 3), info, layout) with layout = dict(v, f: the sheet
+    also returns the layout (``gap_cap``, ``rim_band`` as there): (positions (n, 3), info,
+    layout) with layout = dict(v, f: the sheet
     with its holes closed by fans; uv_t (nv, 2): its disk map; uv_q (n, 2): the face nodes'
     disk positions (rows of nodes not in ``quads`` unused))."""
     from kneeprep.geometry import param2d as P2
@@ -142,7 +162,8 @@ def map_face_uv(sheet_v, sheet_f, X, quads, density_sigma: float, metric_iterati
     loop_t = P2.boundary_loop(sheet_f, sheet_v)
     rim = P2.boundary_loop(quads, X)
     s_rim, info = P2.rim_correspondence(X[rim], sheet_v[loop_t], density_sigma=density_sigma,
-                                        rim_ref=None if X_ref is None else X_ref[rim])
+                                        rim_ref=None if X_ref is None else X_ref[rim],
+                                        gap_cap=gap_cap)
     uv_t = P2.disk_map(sheet_v, sheet_f, loop_t, P2._cum_length(sheet_v[loop_t]))
     tri = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
     uv_q = P2.disk_map(X, tri, rim, s_rim)
@@ -151,7 +172,13 @@ def map_face_uv(sheet_v, sheet_f, X, quads, density_sigma: float, metric_iterati
         e = np.concatenate([quads[:, [k, (k + 1) % 4]] for k in range(4)])
         e = np.unique(np.sort(e, axis=1), axis=0)
         fixed = np.ones(len(X), bool); fixed[nodes] = False; fixed[rim] = True
-        uv_q = P2.metric_relax(uv_t, sheet_v, sheet_f, uv_q, e, fixed, metric_iterations)
+        edge_w = None
+        if rim_band is not None and rim_band[0] > 0 and rim_band[1] != 1.0:
+            depth = P2.graph_depth(e, len(X), rim)
+            near = np.minimum(depth[e[:, 0]], depth[e[:, 1]]) < int(rim_band[0])
+            edge_w = np.where(near, float(rim_band[1]), 1.0)
+        uv_q = P2.metric_relax(uv_t, sheet_v, sheet_f, uv_q, e, fixed, metric_iterations,
+                               edge_w=edge_w)
     fi, bary, score = P2.locate(uv_t, sheet_f, uv_q[nodes])
     out = X.copy()
     out[nodes] = np.einsum("pk,pkd->pd", bary, sheet_v[sheet_f[fi]])
@@ -180,7 +207,7 @@ def deep_in_top_disk(layout: dict, deep, uv_nodes: np.ndarray):
 
 
 def place_face_on_part(X: np.ndarray, quads: np.ndarray, top_surf, X_ref: np.ndarray | None,
-                      density_sigma: float, metric_iterations: int, sheet=None):
+                      density_sigma: float, metric_iterations: int, sheet=None, pull=None):
     """Positions (n, 3) of the nodes of the face ``quads`` (q, 4) into X (n, 3) [mm] laid out
     on a part ``top_surf`` (articular or deep) of a closed target by the disk map
     (:func:`kneeprep.geometry.param2d.map_face_onto_sheet`, rim correspondence spaced by
@@ -191,12 +218,40 @@ def place_face_on_part(X: np.ndarray, quads: np.ndarray, top_surf, X_ref: np.nda
     s = articular_sheet(top_surf) if sheet is None else sheet
     if s is None:
         return None, dict(skipped="the articular part has no clean sheet piece")
-    Y, info = map_face_onto_sheet(s.v, s.f, X, quads, density_sigma=density_sigma,
-                                  metric_iterations=metric_iterations, X_ref=X_ref)
+    band = (CLOSED_RIM_BAND_ROWS, CLOSED_RIM_BAND_WEIGHT) if CLOSED_RIM_BAND_ROWS > 0 else None
+    if CLOSED_FACE_RELAX_SWEEPS > 0 or pull is not None:
+        Y, info, lay = map_face_uv(s.v, s.f, X, quads, density_sigma, metric_iterations, X_ref,
+                                   CLOSED_GAP_CAP, band)
+        n_sw = CLOSED_FACE_RELAX_SWEEPS if pull is None else CLOSED_DEEP_PULL_SWEEPS
+        Y, info["relax"] = relaxed_positions(lay, X, quads, n_sw, pull=pull)
+    else:
+        Y, info = map_face_onto_sheet(s.v, s.f, X, quads, density_sigma=density_sigma,
+                                      metric_iterations=metric_iterations, X_ref=X_ref,
+                                      gap_cap=CLOSED_GAP_CAP, rim_band=band)
     if not np.isfinite(Y).all():  # a degenerate part (singular map): keep the sliding
         return None, dict(skipped="the disk map of the part is not finite")
     info.update(sheet_faces=int(len(s.f)), part_faces=int(len(top_surf.f)))
     return Y, info
+
+
+def relaxed_positions(layout: dict, X: np.ndarray, quads: np.ndarray, n_sweeps: int,
+                      omega: float | None = None, guard: float | None = None, pull=None):
+    """Positions (n, 3) (rows of nodes not in ``quads`` from X) of the face ``quads`` whose
+    disk layout ``layout`` (:func:`map_face_uv`) is relaxed by :func:`relax_face_in_disk`
+    (``n_sweeps``; the face's rim held), and the relaxation's info."""
+    from kneeprep.geometry import param2d as P2
+    rim = P2.boundary_loop(quads, X)
+    fixed = np.zeros(len(X), bool); fixed[rim] = True
+    uv, info = relax_face_in_disk(layout, layout["uv_q"], quads, fixed, n_sweeps,
+                                  CLOSED_FACE_RELAX_OMEGA if omega is None else omega,
+                                  CLOSED_FACE_RELAX_GUARD if guard is None else guard, pull,
+                                  CLOSED_FACE_RELAX_STEP)
+    nodes = np.unique(quads)
+    fi, bary, _ = P2.locate(layout["uv_t"], layout["f"], uv[nodes])
+    out = X.copy()
+    out[nodes] = np.einsum("pk,pkd->pd", bary, layout["v"][layout["f"][fi]])
+    layout["uv_q"] = uv
+    return out, info
 
 
 def _part_sheet(cf, key: str):
@@ -221,6 +276,21 @@ def _part_sheet(cf, key: str):
         else:
             cf.bot_surf, cf.bot_rim = s2, rim
     return s2, cut
+
+
+def deep_pull_weights(quads: np.ndarray, X: np.ndarray, beta: float, rows) -> np.ndarray:
+    """(n,) pull weights of the nodes of the face ``quads`` (q, 4) (rows of X (n, 3)): 0 up to
+    ``rows[0]`` edges from the face's rim, ``beta`` from ``rows[1]`` edges on, linear between
+    (``rows`` (0, 0): beta everywhere, the rim itself held anyway)."""
+    from kneeprep.geometry import param2d as P2
+    rim = P2.boundary_loop(quads, X)
+    e = np.concatenate([quads[:, [k, (k + 1) % 4]] for k in range(4)])
+    e = np.unique(np.sort(e, axis=1), axis=0)
+    depth = P2.graph_depth(e, len(X), rim)
+    r0, r1 = float(rows[0]), float(rows[1])
+    if r1 <= r0:
+        return np.where(depth > r0, beta, 0.0) if r0 > 0 else np.full(len(X), float(beta))
+    return beta * np.clip((depth - r0) / (r1 - r0), 0.0, 1.0)
 
 
 def fit_top_closed(cf, X: np.ndarray):
@@ -267,8 +337,11 @@ def fit_bottom_closed(cf, X: np.ndarray, P: np.ndarray):
     T = cf.cols[:, -1]; B = cf.cols[:, 0]
     lay = getattr(cf, "closed_layout", None)
     if CLOSED_DEEP_SHARED and lay is not None:
-        deep = articular_sheet(cf.bot_surf) or cf.bot_surf
+        sheet, cut = _part_sheet(cf, "bottom")  # the deep hook cut too (and its rim line)
+        deep = sheet if sheet is not None else (articular_sheet(cf.bot_surf) or cf.bot_surf)
         D, info = deep_in_top_disk(lay, deep, lay["uv_q"][T])
+        if cut is not None:
+            info["peninsulas"] = cut
         rim = cf.rim_col
         if CLOSED_DEEP_RIM_SNAP and rim.any():
             D[rim] = cf.bot_rim.closest(D[rim])[0]
@@ -280,10 +353,131 @@ def fit_bottom_closed(cf, X: np.ndarray, P: np.ndarray):
     Xd = X.copy(); Xd[T] = P
     Xd[B] = cf.bot_surf.closest(P)[0]
     sheet, cut = _part_sheet(cf, "bottom")
+    pull = None
+    if CLOSED_DEEP_PULL > 0:  # deep nodes drawn to the deep points closest to their top nodes
+        U = X.copy(); U[B] = (cf.bot_surf if sheet is None else sheet).closest(P)[0]
+        pull = (U, deep_pull_weights(cf.topo.faces[bot], X, CLOSED_DEEP_PULL,
+                                     CLOSED_DEEP_PULL_ROWS))
     Y, info = place_face_on_part(Xd, cf.topo.faces[bot], cf.bot_surf,
                                 cf.topo.X0 if M.SHEET_RIM_TEMPLATE_SPACING else None,
-                                CLOSED_DENSITY_SIGMA, CLOSED_METRIC_ITERATIONS, sheet=sheet)
+                                CLOSED_DENSITY_SIGMA, CLOSED_METRIC_ITERATIONS, sheet=sheet,
+                                pull=pull)
     if cut is not None:
         info["peninsulas"] = cut
     cf.closed_relayout["deep"] = info
     return None if Y is None else Y[B]
+
+
+def _tri_jacobians(uv_t: np.ndarray, v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(m, 3, 2) derivative d(3D point) / d(disk position) of the affine map of each sheet
+    triangle (``uv_t`` (nv, 2) disk positions of the vertices ``v`` (nv, 3), faces ``f``)."""
+    a2 = uv_t[f]; a3 = v[f]
+    E2 = np.stack([a2[:, 1] - a2[:, 0], a2[:, 2] - a2[:, 0]], -1)      # (m, 2, 2) columns
+    E3 = np.stack([a3[:, 1] - a3[:, 0], a3[:, 2] - a3[:, 0]], -1)      # (m, 3, 2)
+    det = E2[:, 0, 0] * E2[:, 1, 1] - E2[:, 0, 1] * E2[:, 1, 0]
+    det = np.where(np.abs(det) > 1e-300, det, 1e-300)
+    inv = np.stack([np.stack([E2[:, 1, 1], -E2[:, 0, 1]], -1),
+                    np.stack([-E2[:, 1, 0], E2[:, 0, 0]], -1)], -2) / det[:, None, None]
+    return np.einsum("mij,mjk->mik", E3, inv)
+
+
+def quad_corner_sj(P: np.ndarray, quads: np.ndarray, normal=None) -> np.ndarray:
+    """(q, 4) scaled Jacobian of the corners of the quads ``quads`` (q, 4) of points P (n, 3)
+    (or (n, 2), then in the plane z = 0): sin of the corner angle, signed by the quad's normal
+    (``normal`` (3,) or (q, 3); default the cross product of its diagonals), so a convex quad
+    has all four in (0, 1] and a square 1; with a given normal a quad turned over has all four
+    negative."""
+    Q = P[quads]
+    if Q.shape[-1] == 2:
+        Q = np.concatenate([Q, np.zeros(Q.shape[:-1] + (1,))], -1)
+    if normal is None:
+        nrm = np.cross(Q[:, 2] - Q[:, 0], Q[:, 3] - Q[:, 1])
+    else:
+        nrm = np.broadcast_to(np.asarray(normal, float), (len(Q), 3))
+    nrm = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
+    e1 = np.roll(Q, -1, axis=1) - Q          # corner k: edge to k + 1
+    e2 = np.roll(Q, 1, axis=1) - Q           # and to k - 1
+    c = np.einsum("qkd,qd->qk", np.cross(e1, e2), nrm)
+    return c / np.maximum(np.linalg.norm(e1, axis=2) * np.linalg.norm(e2, axis=2), 1e-300)
+
+
+def relax_face_in_disk(layout: dict, uv_q: np.ndarray, quads: np.ndarray, fixed: np.ndarray,
+                       n_sweeps: int, omega: float = 0.5, guard: float = 0.5, pull=None,
+                       max_step: float = 0.0):
+    """``n_sweeps`` sweeps of a Laplacian relaxation of the face ``quads`` (q, 4) measured on the
+    sheet in 3D, the nodes moving in the sheet's disk map (``layout`` of :func:`map_face_uv`):
+    each free node (not ``fixed`` (n,) bool) is pulled ``omega`` of the way to the mean 3D
+    position of its edge neighbours, the move brought back into the disk by the least-squares
+    inverse of the sheet map's derivative at the node (so the node stays on the sheet).  A
+    move is undone (repeatedly, as in morph.smooth) when a quad of the node flips in the
+    disk, leaves the sheet's disk, or its worst 3D corner (:func:`quad_corner_sj`) drops below
+    min(before, ``guard``).  ``pull`` = (points (n, 3), beta (scalar or (n,))): the goal is
+    (1 - beta) x the neighbours' mean + beta x the node's point (e.g. the deep face's nodes
+    drawn under their top nodes).  ``max_step`` > 0: every node's 3D move per sweep limited
+    to that many mm.  Returns (uv (n, 2), info)."""
+    from kneeprep.geometry import param2d as P2
+    v, f, uv_t = layout["v"], layout["f"], layout["uv_t"]
+    J = _tri_jacobians(uv_t, v, f)
+    nodes = np.unique(quads)
+    n = len(uv_q)
+    e = np.concatenate([quads[:, [k, (k + 1) % 4]] for k in range(4)])
+    e = np.unique(np.sort(e, axis=1), axis=0)
+    deg = np.bincount(e.ravel(), minlength=n).astype(float)
+    free = np.zeros(n, bool); free[nodes] = True; free &= ~np.asarray(fixed, bool)
+    uv = uv_q.copy()
+
+    def place(u):
+        fi, bary, score = P2.locate(uv_t, f, u[nodes])
+        Y = np.zeros((n, 3)); Y[nodes] = np.einsum("pk,pkd->pd", bary, v[f[fi]])
+        F = np.zeros(n, np.int64); F[nodes] = fi
+        S = np.zeros(n); S[nodes] = score
+        return Y, F, S
+
+    Y, F, S = place(uv)
+    sj3 = quad_corner_sj(Y, quads).min(1)
+    # orientation of each quad in the disk (+z or -z), kept by every accepted move
+    q0 = quad_corner_sj(uv, quads, normal=(0.0, 0.0, 1.0))
+    nz = np.where(q0.sum(1) >= 0, 1.0, -1.0)[:, None] * np.array([0.0, 0.0, 1.0])
+    q2 = quad_corner_sj(uv, quads, normal=nz).min(1)
+    n_moved = 0
+    for _ in range(int(n_sweeps)):
+        avg = np.zeros((n, 3))
+        np.add.at(avg, e[:, 0], Y[e[:, 1]]); np.add.at(avg, e[:, 1], Y[e[:, 0]])
+        avg /= np.maximum(deg, 1)[:, None]
+        if pull is not None:
+            b = np.broadcast_to(np.asarray(pull[1], float), (n,))[:, None]
+            avg = (1.0 - b) * avg + b * pull[0]
+        d3 = omega * (avg - Y)
+        if max_step > 0:  # small steps: a large uniform shift next to held nodes would flip
+            ln = np.linalg.norm(d3, axis=1, keepdims=True)
+            d3 *= np.minimum(1.0, max_step / np.maximum(ln, 1e-300))
+        Ji = J[F]                                              # (n, 3, 2)
+        JtJ = np.einsum("nik,nil->nkl", Ji, Ji)
+        rhs = np.einsum("nik,ni->nk", Ji, d3)
+        det = JtJ[:, 0, 0] * JtJ[:, 1, 1] - JtJ[:, 0, 1] * JtJ[:, 1, 0]
+        ok = free & (np.abs(det) > 1e-300)
+        duv = np.zeros((n, 2))
+        dd = np.where(ok, det, 1.0)
+        duv[:, 0] = (JtJ[:, 1, 1] * rhs[:, 0] - JtJ[:, 0, 1] * rhs[:, 1]) / dd
+        duv[:, 1] = (JtJ[:, 0, 0] * rhs[:, 1] - JtJ[:, 1, 0] * rhs[:, 0]) / dd
+        duv[~ok] = 0
+        un = uv + duv
+        moved = ok.copy()
+        while True:
+            Yn, Fn, Sn = place(un)
+            q2n = quad_corner_sj(un, quads, normal=nz).min(1)
+            flip = (q2n <= 0) & (q2n < q2)
+            sjn = quad_corner_sj(Yn, quads).min(1)
+            bad = flip | ((sjn < np.minimum(sj3, guard)) & (sjn < sj3 - 1e-9))
+            out = moved & (Sn < -1e-9)
+            bn = np.unique(quads[bad]) if bad.any() else np.zeros(0, np.int64)
+            bn = bn[moved[bn]]
+            undo = np.zeros(n, bool); undo[bn] = True; undo |= out
+            if not undo.any():
+                break
+            un[undo] = uv[undo]; moved &= ~undo
+        if not moved.any():
+            break
+        n_moved += int(moved.sum())
+        uv, Y, F, S, sj3, q2 = un, Yn, Fn, Sn, sjn, q2n
+    return uv, dict(sweeps=int(n_sweeps), node_moves=n_moved)
