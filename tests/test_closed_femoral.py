@@ -3,8 +3,10 @@ target's part by the disk map instead of closest-point sliding."""
 import numpy as np
 import pytest
 
-from kneeprep.geometry.closed_femoral import (articular_sheet, cut_peninsulas, deep_in_top_disk,
-                                              map_face_uv, place_face_on_part)
+from kneeprep.geometry.closed_femoral import (_tri_jacobians, articular_sheet, cut_peninsulas,
+                                              deep_in_top_disk, deep_pull_weights, map_face_uv,
+                                              place_face_on_part, quad_corner_sj,
+                                              relax_face_in_disk)
 from kneeprep.geometry.param2d import map_face_onto_sheet
 from kneeprep.geometry.morph import Polyline, Surface
 
@@ -196,6 +198,76 @@ def test_map_face_uv_is_map_face_onto_sheet_and_deep_shares_its_layout():
     D2, _ = deep_in_top_disk(lay, Surface(vd2, fd2), lay["uv_q"])
     assert np.allclose(D2[:, 2], 0.0)
     assert np.abs(D2[:, :2] - Y[:, :2]).max() < 0.05
+
+
+def _quad_grid(n, h, z=0.0):
+    """An n x n cell quad grid of spacing h mm at height z: (nodes (k, 3), quads (n^2, 4))."""
+    S, T = np.meshgrid(np.arange(n + 1) * h, np.arange(n + 1) * h, indexing="ij")
+    X = np.column_stack([S.ravel(), T.ravel(), np.full(S.size, z)])
+    q = np.array([[i * (n + 1) + j, (i + 1) * (n + 1) + j, (i + 1) * (n + 1) + j + 1,
+                   i * (n + 1) + j + 1] for i in range(n) for j in range(n)], np.int64)
+    return X, q
+
+
+def test_quad_corner_sj_and_tri_jacobians():
+    # a unit square: every corner 1; a 60 deg rhombus: sin 60 deg; turned over against a given
+    # normal: -1; a dart (one reflex corner) has that corner negative
+    sq = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    assert np.allclose(quad_corner_sj(sq, np.array([[0, 1, 2, 3]])), 1.0)
+    c, s_ = np.cos(np.pi / 3), np.sin(np.pi / 3)
+    rh = np.array([[0, 0], [1, 0], [1 + c, s_], [c, s_]], float)
+    assert np.allclose(quad_corner_sj(rh, np.array([[0, 1, 2, 3]])), s_)
+    assert np.allclose(quad_corner_sj(sq, np.array([[0, 1, 2, 3]]), normal=(0, 0, -1)), -1.0)
+    dart = np.array([[0, 0], [2, 0], [0.5, 0.5], [0, 2]], float)
+    assert (quad_corner_sj(dart, np.array([[0, 1, 2, 3]]))[0, 2] < 0)
+    # the derivative of an affine sheet map is its matrix, on every triangle
+    v, f = _plane_grid(0.0, 4.0, 0.0, 3.0, 0.5)
+    A = np.array([[2.0, 0.5], [-1.0, 3.0], [0.3, 0.2]])
+    uv = v[:, :2] / 10.0
+    J = _tri_jacobians(uv, uv @ A.T * 10.0, f)
+    assert np.allclose(J, 10.0 * A[None])
+
+
+def test_relax_face_in_disk_evens_a_grid_and_pulls_it():
+    # flat sheet z = 0, [0, 10]^2, its "disk map" the scaled plane (any one-to-one 2D map);
+    # a 10 x 10 face of 1 mm cells whose interior nodes are jittered by up to 0.3 mm
+    v, f = _plane_grid(-0.5, 10.5, -0.5, 10.5, 0.25)
+    lay = dict(v=v, f=f, uv_t=v[:, :2] / 20.0)
+    X, q = _quad_grid(10, 1.0)
+    rim = np.zeros(len(X), bool)
+    rim[(X[:, 0] == 0) | (X[:, 0] == 10) | (X[:, 1] == 0) | (X[:, 1] == 10)] = True
+    rng = np.random.default_rng(0)
+    X1 = X.copy(); X1[~rim, :2] += rng.uniform(-0.3, 0.3, ((~rim).sum(), 2))
+    uv0 = X1[:, :2] / 20.0
+    assert quad_corner_sj(X1, q).min() < 0.8
+    # the Laplacian's fixed point on a uniform grid with its rim held is the regular grid
+    uv, info = relax_face_in_disk(lay, uv0, q, rim, 300, omega=0.5, guard=0.0)
+    assert np.abs(uv * 20.0 - X[:, :2]).max() < 1e-3
+    assert info["node_moves"] > 0
+    # pulled (beta 1) to the regular grid shifted 0.5 mm in x: the interior ends there, in
+    # steps of at most 0.1 mm (more than 5 sweeps needed)
+    goal = X.copy(); goal[~rim, 0] += 0.5
+    uvp, _ = relax_face_in_disk(lay, X[:, :2] / 20.0, q, rim, 4, omega=1.0, guard=-1.0,
+                                pull=(goal, 1.0), max_step=0.1)
+    assert np.abs(uvp * 20.0 - X[:, :2])[~rim, 0].max() < 0.4 + 1e-9
+    uvp, _ = relax_face_in_disk(lay, X[:, :2] / 20.0, q, rim, 40, omega=1.0, guard=-1.0,
+                                pull=(goal, 1.0), max_step=0.1)
+    assert np.abs(uvp * 20.0 - goal[:, :2])[~rim].max() < 1e-6
+    assert np.array_equal(uvp[rim], X[rim, :2] / 20.0)
+    # a pull that would fold the face over its held rim (interior 1.5 mm past the right edge)
+    # is refused where a quad would flip: no quad turns over in the disk
+    far = X.copy(); far[~rim, 0] += 12.0
+    uvf, _ = relax_face_in_disk(lay, X[:, :2] / 20.0, q, rim, 60, omega=1.0, guard=-1.0,
+                                pull=(far, 1.0), max_step=0.3)
+    assert quad_corner_sj(uvf, q, normal=(0, 0, 1)).min() > 0
+
+
+def test_deep_pull_weights_ramp_with_the_rim_distance():
+    X, q = _quad_grid(10, 1.0)
+    depth = np.minimum.reduce([X[:, 0], 10 - X[:, 0], X[:, 1], 10 - X[:, 1]])
+    w = deep_pull_weights(q, X, 0.8, (1, 4))
+    assert np.allclose(w, 0.8 * np.clip((depth - 1) / 3, 0, 1))
+    assert np.allclose(deep_pull_weights(q, X, 0.8, (0, 0)), 0.8)
 
 
 if __name__ == "__main__":
