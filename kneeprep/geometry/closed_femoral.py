@@ -87,6 +87,8 @@ CLOSED_RIM_BAND_ROWS = 0
 CLOSED_RIM_BAND_WEIGHT = 2.0
 CLOSED_DEEP_PULL_SWEEPS = 30
 CLOSED_DEEP_PULL_ROWS = (0, 0)
+CLOSED_DEEP_PULL_GUARD = 0.0
+CLOSED_DEEP_RIM_FROM_TOP = False
 
 
 def _outer_rim(s):
@@ -222,8 +224,11 @@ def place_face_on_part(X: np.ndarray, quads: np.ndarray, top_surf, X_ref: np.nda
     if CLOSED_FACE_RELAX_SWEEPS > 0 or pull is not None:
         Y, info, lay = map_face_uv(s.v, s.f, X, quads, density_sigma, metric_iterations, X_ref,
                                    CLOSED_GAP_CAP, band)
-        n_sw = CLOSED_FACE_RELAX_SWEEPS if pull is None else CLOSED_DEEP_PULL_SWEEPS
-        Y, info["relax"] = relaxed_positions(lay, X, quads, n_sw, pull=pull)
+        if pull is None:
+            Y, info["relax"] = relaxed_positions(lay, X, quads, CLOSED_FACE_RELAX_SWEEPS)
+        else:
+            Y, info["relax"] = relaxed_positions(lay, X, quads, CLOSED_DEEP_PULL_SWEEPS,
+                                                 guard=CLOSED_DEEP_PULL_GUARD, pull=pull)
     else:
         Y, info = map_face_onto_sheet(s.v, s.f, X, quads, density_sigma=density_sigma,
                                       metric_iterations=metric_iterations, X_ref=X_ref,
@@ -358,8 +363,10 @@ def fit_bottom_closed(cf, X: np.ndarray, P: np.ndarray):
         U = X.copy(); U[B] = (cf.bot_surf if sheet is None else sheet).closest(P)[0]
         pull = (U, deep_pull_weights(cf.topo.faces[bot], X, CLOSED_DEEP_PULL,
                                      CLOSED_DEEP_PULL_ROWS))
-    Y, info = place_face_on_part(Xd, cf.topo.faces[bot], cf.bot_surf,
-                                cf.topo.X0 if M.SHEET_RIM_TEMPLATE_SPACING else None,
+    # rim spaced by the undeformed template's rim, or (CLOSED_DEEP_RIM_FROM_TOP) by the deep
+    # points closest to the placed top rim nodes (Xd's rim)
+    ref = cf.topo.X0 if M.SHEET_RIM_TEMPLATE_SPACING and not CLOSED_DEEP_RIM_FROM_TOP else None
+    Y, info = place_face_on_part(Xd, cf.topo.faces[bot], cf.bot_surf, ref,
                                 CLOSED_DENSITY_SIGMA, CLOSED_METRIC_ITERATIONS, sheet=sheet,
                                 pull=pull)
     if cut is not None:
