@@ -16,6 +16,10 @@ the harmonic map squeezes into a fan of poor elements) are cut off at their neck
 (:func:`cut_peninsulas`, ``CLOSED_PENINSULA_RADIUS``): the mesh leaves them out.
 Switched by ``MeshParams.closed_sheet_relayout``; the hooks are in
 :meth:`kneeprep.geometry.morph._ColumnFit.fit`.
+Developer options (off, session 8): a face's disk layout relaxed on the sheet in 3D
+(:func:`relax_face_in_disk`, ``CLOSED_FACE_RELAX_SWEEPS``), and the deep face's layout pulled
+under the top nodes away from the rim (``CLOSED_DEEP_PULL``: the two disk maps put deep nodes
+up to 2-3 mm beside their top nodes, the columns lean).
 """
 from __future__ import annotations
 
@@ -35,7 +39,9 @@ CLOSED_DEEP_MAP = True
 #: drops from a median 25 / 33 deg to 4 / 6 deg (sample / pyMSKT), but the elements are no
 #: better (SJ < 0.3: 78 -> 78 / 32 -> 56; min SJ 0.110 -> 0.065 / 0.179 -> 0.043, volume
 #: -1.7 -> -2.0 % / -0.7 -> -1.4 %), and with the peninsula cut it is worse (the deep part's
-#: rim line keeps its hook: max 2.8 / 3.3 mm); docs/meshing.md, session 7 (S7-H3).
+#: rim line keeps its hook: max 2.8 / 3.3 mm); docs/meshing.md, session 7 (S7-H3).  Since
+#: session 8 the deep part's peninsulas are cut here too: pyMSKT min SJ 0.251, p1 0.369, AR 18.0,
+#: max 1.06 mm (S8-H2).
 CLOSED_DEEP_SHARED = False
 #: With CLOSED_DEEP_SHARED: the deep rim nodes moved onto the deep part's rim line (closest
 #: point of their located deep point).
@@ -70,25 +76,44 @@ CLOSED_PENINSULA_RADIUS = 2.5
 CLOSED_PENINSULA_MIN_AREA = 8.0
 #: Sweeps of :func:`relax_face_in_disk` applied to both faces' disk layouts (0 = off): each
 #: face node pulled CLOSED_FACE_RELAX_OMEGA of the way to its neighbours' mean on the sheet in
-#: 3D, moving in the sheet's disk map, guarded by the quads' 3D corners (CLOSED_FACE_RELAX_GUARD).
+#: 3D (moves of at most CLOSED_FACE_RELAX_STEP mm a sweep), moving in the sheet's disk map,
+#: guarded by the quads' 3D corners (CLOSED_FACE_RELAX_GUARD).  Off: pyMSKT 10 / 40 sweeps min SJ
+#: 0.275 -> 0.287 / 0.255, p1 0.403 -> 0.427 / 0.382, AR 19.1 -> 20.3 / 14.4 (the medial lower
+#: trochlea keeps 61 / 80 elements below SJ 0.5: its elements lean, their faces are fine;
+#: docs/meshing.md, session 8, S8-H2).
 CLOSED_FACE_RELAX_SWEEPS = 0
 CLOSED_FACE_RELAX_OMEGA = 0.5
 CLOSED_FACE_RELAX_GUARD = 0.5
 CLOSED_FACE_RELAX_STEP = 0.2
 #: Weight beta in (0, 1] of the deep face's pull to the deep points closest to its top nodes
-#: in CLOSED_DEEP_PULL_SWEEPS sweeps of :func:`relax_face_in_disk` on the deep part's own disk
-#: layout (goal (1 - beta) x neighbours' mean + beta x that point; rim held; 0 = off).
+#: (0 = off): CLOSED_DEEP_PULL_SWEEPS sweeps of :func:`relax_face_in_disk` on the deep part's
+#: own disk layout, goal (1 - w) x the neighbours' mean + w x that point, w ramping from 0 at
+#: CLOSED_DEEP_PULL_ROWS[0] edges from the rim to beta at CLOSED_DEEP_PULL_ROWS[1]
+#: (:func:`deep_pull_weights`; the rim itself held on the deep rim line), corner guard
+#: CLOSED_DEEP_PULL_GUARD (0: only quads turning over are refused; 0.5 undid the pull where it
+#: was needed).  The two disk maps put a deep node up to 3 cells (2-3 mm) beside its top node
+#: (pyMSKT medial lower trochlea: 75 elements below SJ 0.5 with good faces, leaning 45-60 deg);
+#: the pull takes the median tangential offset 1.08 -> 0.47 mm (pyMSKT), 0.83 -> 0.41 mm
+#: (sample).  beta 1, rows (1, 4): pyMSKT 4 -> 3 unmet exact (min SJ 0.323 met, p1 0.469,
+#: AR 18.3, max 0.66 mm), sample 2 -> 4 (min SJ 0.249, p1 0.457: shear of the ramp at the
+#: medial rim and the trochlear end), noise seeds 0-2 pyMSKT 4 4 3 -> 4 4 4, sample 4 4 4 ->
+#: 2 4 2; not adopted (docs/meshing.md, session 8, S8-H2, with the other ramps tried).
 CLOSED_DEEP_PULL = 0.0
+CLOSED_DEEP_PULL_SWEEPS = 30
+CLOSED_DEEP_PULL_ROWS = (1, 4)
+CLOSED_DEEP_PULL_GUARD = 0.0
+#: The deep face's rim correspondence spaced by the deep points closest to the placed top rim
+#: nodes instead of the undeformed template's rim (with the pull: noise rows worse, pyMSKT
+#: 4 4 3 / sample 4 4 3 unmet against 4 4 4 / 2 4 2; session 8).  Off.
+CLOSED_DEEP_RIM_FROM_TOP = False
 #: Rim gap cap and rim band (rows, weight) of both faces' disk maps (param2d.map_face_onto_sheet
 #: ``gap_cap`` / ``rim_band``; the open sheet's morph.SHEET_RIM_GAP_CAP 1.3 and
-#: SHEET_METRIC_RIM_ROWS / _WEIGHT 2 / 2.0).  0 = off.
+#: SHEET_METRIC_RIM_ROWS / _WEIGHT 2 / 2.0).  0 = off: with the band (2 rows, weight 2 / 4)
+#: the pyMSKT fit has 69 / 84 inverted elements instead of 42 (the ring's deep rows squeezed
+#: to 0.3-0.7 mm); the gap cap 1.3 alone 39 (session 8, fit only, not run further).
 CLOSED_GAP_CAP = 0.0
 CLOSED_RIM_BAND_ROWS = 0
 CLOSED_RIM_BAND_WEIGHT = 2.0
-CLOSED_DEEP_PULL_SWEEPS = 30
-CLOSED_DEEP_PULL_ROWS = (0, 0)
-CLOSED_DEEP_PULL_GUARD = 0.0
-CLOSED_DEEP_RIM_FROM_TOP = False
 
 
 def _outer_rim(s):
