@@ -88,19 +88,20 @@ CLOSED_FACE_RELAX_STEP = 0.2
 #: Weight beta in (0, 1] of the deep face's pull to the deep points closest to its top nodes
 #: (0 = off): CLOSED_DEEP_PULL_SWEEPS sweeps of :func:`relax_face_in_disk` on the deep part's
 #: own disk layout, goal (1 - w) x the neighbours' mean + w x that point, w ramping from 0 at
-#: CLOSED_DEEP_PULL_ROWS[0] edges from the rim to beta at CLOSED_DEEP_PULL_ROWS[1]
+#: CLOSED_DEEP_PULL_FROM edges from the rim to beta at CLOSED_DEEP_PULL_TO edges
 #: (:func:`deep_pull_weights`; the rim itself held on the deep rim line), corner guard
 #: CLOSED_DEEP_PULL_GUARD (0: only quads turning over are refused; 0.5 undid the pull where it
 #: was needed).  The two disk maps put a deep node up to 3 cells (2-3 mm) beside its top node
 #: (pyMSKT medial lower trochlea: 75 elements below SJ 0.5 with good faces, leaning 45-60 deg);
 #: the pull takes the median tangential offset 1.08 -> 0.47 mm (pyMSKT), 0.83 -> 0.41 mm
-#: (sample).  beta 1, rows (1, 4): pyMSKT 4 -> 3 unmet exact (min SJ 0.323 met, p1 0.469,
+#: (sample).  beta 1, ramp rows 1 to 4: pyMSKT 4 -> 3 unmet exact (min SJ 0.323 met, p1 0.469,
 #: AR 18.3, max 0.66 mm), sample 2 -> 4 (min SJ 0.249, p1 0.457: shear of the ramp at the
 #: medial rim and the trochlear end), noise seeds 0-2 pyMSKT 4 4 3 -> 4 4 4, sample 4 4 4 ->
 #: 2 4 2; not adopted (docs/meshing.md, session 8, S8-H2, with the other ramps tried).
 CLOSED_DEEP_PULL = 0.0
 CLOSED_DEEP_PULL_SWEEPS = 30
-CLOSED_DEEP_PULL_ROWS = (1, 4)
+CLOSED_DEEP_PULL_FROM = 1
+CLOSED_DEEP_PULL_TO = 4
 CLOSED_DEEP_PULL_GUARD = 0.0
 #: The deep face's rim correspondence spaced by the deep points closest to the placed top rim
 #: nodes instead of the undeformed template's rim (with the pull: noise rows worse, pyMSKT
@@ -387,7 +388,7 @@ def fit_bottom_closed(cf, X: np.ndarray, P: np.ndarray):
     if CLOSED_DEEP_PULL > 0:  # deep nodes drawn to the deep points closest to their top nodes
         U = X.copy(); U[B] = (cf.bot_surf if sheet is None else sheet).closest(P)[0]
         pull = (U, deep_pull_weights(cf.topo.faces[bot], X, CLOSED_DEEP_PULL,
-                                     CLOSED_DEEP_PULL_ROWS))
+                                     (CLOSED_DEEP_PULL_FROM, CLOSED_DEEP_PULL_TO)))
     # rim spaced by the undeformed template's rim, or (CLOSED_DEEP_RIM_FROM_TOP) by the deep
     # points closest to the placed top rim nodes (Xd's rim)
     ref = cf.topo.X0 if M.SHEET_RIM_TEMPLATE_SPACING and not CLOSED_DEEP_RIM_FROM_TOP else None
