@@ -387,3 +387,25 @@ def test_meniscus_gate_lets_both_steps_act_on_a_mesh_up_to_1_5_mm_off():
         ffm.refine_quality_of(Xf, el, [(top, plane)], p, upto=-1.0)
     assert _fit_gate("meniscus") == ffm.MAX_FIT_UPTO_MENISCUS == 3.0
     assert _fit_gate("plate") is None and _fit_gate("sheet") is None
+
+
+def test_ball_candidates_equal_the_full_scan():
+    """The tree search gives exactly the triangles a test of every triangle gives (mixed sizes:
+    a fine grid plus a few long slivers, so the largest radius is far above the median)."""
+    from kneeprep.geometry.face_fit_max import ball_candidates
+    from kneeprep.geometry.morph import Surface
+    rng = np.random.default_rng(3)
+    g = np.stack(np.meshgrid(np.arange(30.0), np.arange(30.0), indexing="ij"), -1).reshape(-1, 2)
+    v = np.c_[g, 0.2 * np.sin(g[:, 0] / 4)]
+    idx = np.arange(900).reshape(30, 30)
+    f = np.concatenate([np.c_[idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()],
+                        np.c_[idx[:-1, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()]])
+    f = np.concatenate([f, [[0, 899, 29], [870, 29, 450]]])  # two slivers across the grid
+    s = Surface(v + rng.normal(0, 0.01, v.shape), f)
+    for _ in range(50):
+        c = rng.uniform(-5, 35, 3); reach = rng.uniform(0.0, 6.0)
+        gap = np.linalg.norm(s.centroid - c, axis=1) - s.radius
+        full = np.flatnonzero(gap <= reach * (1 + 1e-9) + 1e-9)
+        cand, g2 = ball_candidates(s, c, reach)
+        assert np.array_equal(cand, full) and np.array_equal(g2, gap[full])
+    assert 1682 in ball_candidates(s, np.array([15.0, 15.0, 0.0]), 0.5)[0]  # a sliver reaches it

@@ -77,9 +77,24 @@ def local_candidates(surf, pts):
     R = 0.5 * float(np.linalg.norm(hi - lo))  # the ball holds the whole bounding box
     d_c = float(surf.closest(c[None], exact=True)[1][0])
     reach = d_c + 2.0 * R
-    gap = np.linalg.norm(surf.centroid - c, axis=1) - surf.radius
-    cand = np.flatnonzero(gap <= reach * (1 + 1e-9) + 1e-9).astype(np.int64)
+    cand, _ = ball_candidates(surf, c, reach)
     return cand, c, R
+
+
+def ball_candidates(surf, c, reach: float):
+    """Triangles of ``surf`` (morph.Surface) whose bounding sphere comes within ``reach`` (mm)
+    of the point ``c`` (gap = |centroid - c| - radius <= reach, to a relative 1e-9): indices
+    ascending (int64) and their gaps.  The same set as testing every triangle, found through
+    the surface's centroid tree (a ball of ``reach`` + the largest triangle radius holds every
+    such centroid), so the cost follows the triangles near ``c``, not the whole surface."""
+    thr = reach * (1 + 1e-9) + 1e-9
+    rall = getattr(surf, "_rall", None)
+    if rall is None:
+        rall = surf._rall = float(surf.radius.max()) if len(surf.radius) else 0.0
+    idx = np.sort(np.asarray(surf.tree.query_ball_point(c, thr + rall + 1e-6), dtype=np.int64))
+    gap = np.linalg.norm(surf.centroid[idx] - c, axis=1) - surf.radius[idx]
+    keep = gap <= thr
+    return idx[keep], gap[keep]
 
 
 def closest_among(surf, cand, P):
@@ -406,10 +421,8 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
                     lo, hi = bx.min(0), bx.max(0)
                     c = 0.5 * (lo + hi); R = 0.5 * float(np.linalg.norm(hi - lo))
                     sf = surfs[qset[q]]
-                    gap = np.linalg.norm(sf.centroid - c, axis=1) - sf.radius
-                    reach = R + dq0[j] + st.max()
-                    cand = np.flatnonzero(gap <= reach * (1 + 1e-9) + 1e-9)
-                    fx.append((sf, cand[np.argsort(gap[cand], kind="stable")]))
+                    cand, gap = ball_candidates(sf, c, R + dq0[j] + st.max())
+                    fx.append((sf, cand[np.argsort(gap, kind="stable")]))
             d, P, cp = qdist(X, qi, fx)
             f0 = d.max()
             if f0 <= d_from:
