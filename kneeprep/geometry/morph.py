@@ -618,13 +618,15 @@ def _subsample(pts, h):
 
 
 def nonrigid(X, topo: _Topo, tgt: Surface, tgt_label, node_label_ok, params: MeshParams,
-             h: float, src_mask=None, forward_closest: bool = False):
+             h: float, src_mask=None, forward_closest: bool = False, stable_ref=None):
     """Iterated Gaussian-RBF registration of the template boundary to the target.
 
     X (n, 3) nodes (already aligned); tgt_label (nv,) int part index per target vertex (-1 =
     any); node_label_ok (n, P) bool; src_mask: boundary nodes that take part (default all).
     forward_closest: forward correspondences on the closest target point, not vertex
-    (kneeprep.geometry.meniscus_tip.closest_forward; S8-H1).  Returns the moved nodes.
+    (kneeprep.geometry.meniscus_tip.closest_forward; S8-H1).  stable_ref (n, 3): control
+    points chosen on these (template) positions (kneeprep.geometry.meniscus_reg; S8-H4).
+    Returns the moved nodes.
     """
     X = X.copy()
     bnd = np.flatnonzero(topo.is_boundary if src_mask is None else src_mask)
@@ -638,7 +640,12 @@ def nonrigid(X, topo: _Topo, tgt: Surface, tgt_label, node_label_ok, params: Mes
     s0 = params.sigma_start * diag; s1 = max(params.sigma_end * h, 1e-3)
     s1 = min(s1, s0)
     sigmas = s0 * (s1 / s0) ** (np.arange(n_it) / max(n_it - 1, 1))
-    for sigma in sigmas:
+    sc = None
+    if stable_ref is not None:  # S8-H4
+        from kneeprep.geometry.meniscus_reg import StableControls, diag_of
+        sc = StableControls(stable_ref, bnd, topo.edges, n_it, params.sigma_start,
+                            params.sigma_end, scale=diag / diag_of(stable_ref))
+    for it, sigma in enumerate(sigmas):
         nn = _node_normals(X, topo.bquads, topo.n)
         Y = X[bnd]; Yn = nn[bnd]
         # forward: template boundary node -> compatible target vertex, then exact closest point
@@ -664,6 +671,10 @@ def nonrigid(X, topo: _Topo, tgt: Surface, tgt_label, node_label_ok, params: Mes
         wsum[has] += 1
         use = wsum > 0
         disp[use] /= wsum[use, None]
+        if sc is not None:  # S8-H4
+            ctrl, cd = sc.controls(it, Y, Yn, disp, use, max(sigma / 2.5, h))
+            X = X + _rbf_step(X, ctrl, cd, sigma, params.rbf_regularization)
+            continue
         ci = _subsample(Y[use], max(sigma / 2.5, h))
         if len(ci) > 400:
             ci = ci[np.linspace(0, len(ci) - 1, 400).astype(int)]
@@ -1006,6 +1017,9 @@ MENISCUS_TIP_COLUMNS_CUT = False
 #: Menisci: the registration's forward correspondences on the closest target point instead of
 #: the nearest compatible target vertex (meniscus_tip.closest_forward; S8-H1)
 MENISCUS_NONRIGID_CLOSEST = False
+#: meniscus registration: control points chosen on the template's own nodes, the same nodes
+#: on every run (kneeprep.geometry.meniscus_reg; S8-H4)
+MENISCUS_NONRIGID_STABLE = False
 
 
 def _fit_gate(kind: str):
@@ -1613,7 +1627,9 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         tgt_vlabel[tgt.f[:, 0]] = fl; tgt_vlabel[tgt.f[:, 1]] = fl; tgt_vlabel[tgt.f[:, 2]] = fl
     X = nonrigid(X, topo, tgt, tgt_vlabel, topo.member, p, h,
                  src_mask=src_mask if open_sheet else None,
-                 forward_closest=MENISCUS_NONRIGID_CLOSEST and t.kind == "meniscus")
+                 forward_closest=MENISCUS_NONRIGID_CLOSEST and t.kind == "meniscus",
+                 stable_ref=t.nodes if MENISCUS_NONRIGID_STABLE and t.kind == "meniscus"
+                 else None)
     times["nonrigid_s"] = time.perf_counter() - t2
     # ---- parts, projection, harmonic interior
     t3 = time.perf_counter()
