@@ -27,6 +27,9 @@ from scipy.spatial import cKDTree
 STABLE_SUBSETS = True
 #: width of the displacement average at a control point, in cube sides (0 = the node's own)
 STABLE_AVERAGE = 0.0
+#: the average applies in the first this many iterations only (None: all); the later ones give
+#: each control point its own displacement
+STABLE_AVERAGE_ITERS: int | None = None
 #: normals of averaged nodes must be within acos(STABLE_AVERAGE_COS) of the control point's
 STABLE_AVERAGE_COS = 0.5
 #: at most this many control points per iteration (as the registration)
@@ -91,7 +94,8 @@ class StableControls:
             cw = side
         if len(ci) > MAX_CONTROLS:
             ci = ci[np.linspace(0, len(ci) - 1, MAX_CONTROLS).astype(int)]
-        if self.average <= 0:
+        if self.average <= 0 or (STABLE_AVERAGE_ITERS is not None
+                                 and it >= STABLE_AVERAGE_ITERS):
             return Y[ci], disp[ci]
         return Y[ci], averaged(Y, Yn, disp, use, ci, self.average * cw)
 
