@@ -100,3 +100,17 @@ def test_average_keeps_the_two_faces_apart():
 
 def test_diag_of():
     assert np.isclose(diag_of(np.array([[0, 0, 0], [3, 4, 12.0]])), 13.0)
+
+
+def test_current_frame_subsets_are_the_registration_rule():
+    # subsets=False, average 0: the controls are morph._subsample's (on the used nodes)
+    from kneeprep.geometry.morph import _subsample
+    rng = np.random.default_rng(3)
+    ref = _grid(12, 8); E = _edges(12, 8)
+    Y = ref + rng.normal(0, 0.2, ref.shape)
+    Yn = np.tile([0.0, 0.0, 1.0], (len(ref), 1))
+    disp = rng.normal(0, 1, ref.shape); use = rng.random(len(ref)) > 0.2
+    a = StableControls(ref, np.arange(len(ref)), E, 5, 0.25, 2.5, subsets=False, average=0.0)
+    c, d = a.controls(2, Y, Yn, disp, use, 1.7)
+    ci = _subsample(Y[use], 1.7)
+    assert np.allclose(c, Y[use][ci]) and np.allclose(d, disp[use][ci])
