@@ -24,9 +24,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 #: choose the control subsets on the template's own node positions (else: on the current ones)
-STABLE_SUBSETS = True
+STABLE_SUBSETS = False
 #: width of the displacement average at a control point, in cube sides (0 = the node's own)
-STABLE_AVERAGE = 0.0
+STABLE_AVERAGE = 0.5
 #: the average applies in the first this many iterations only (None: all); the later ones give
 #: each control point its own displacement
 STABLE_AVERAGE_ITERS: int | None = None
