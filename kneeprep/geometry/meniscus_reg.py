@@ -25,6 +25,9 @@ from scipy.spatial import cKDTree
 
 #: choose the control subsets on the template's own node positions (else: on the current ones)
 STABLE_SUBSETS = False
+#: with STABLE_SUBSETS off: choose each iteration's subset on the boundary nodes' positions
+#: at the start of the registration (the aligned template) instead of the current ones
+STABLE_SUBSETS_ALIGNED = False
 #: width of the displacement average at a control point, in cube sides (0 = the node's own)
 STABLE_AVERAGE = 0.5
 #: the average applies in the first this many iterations only (None: all); the later ones give
@@ -76,6 +79,7 @@ class StableControls:
         self.scale = float(scale)
         R = ref[bnd]
         self.sets = [cube_subsample(R, s) for s in self.side_ref]
+        self.Y0 = None
 
     def controls(self, it: int, Y: np.ndarray, Yn: np.ndarray, disp: np.ndarray,
                  use: np.ndarray, side: float):
@@ -89,6 +93,12 @@ class StableControls:
             ci = self.sets[it]
             ci = ci[use[ci]]
             cw = self.side_ref[it] * self.scale
+        elif STABLE_SUBSETS_ALIGNED:
+            if self.Y0 is None:
+                self.Y0 = np.array(Y, float)
+            ci = cube_subsample(self.Y0, side)
+            ci = ci[use[ci]]
+            cw = side
         else:
             ci = np.flatnonzero(use)[cube_subsample(Y[use], side)]
             cw = side
