@@ -6,17 +6,21 @@ node positions' minimum corner.  A 1e-3 mm change of the target moves the aligne
 ~0.02 mm, enough to move a node across a cube face, so the subset (and through it the fitted
 displacement field) differs from seed to seed from the first iteration on (S8-H1).
 
-:class:`StableControls` (``morph.MENISCUS_NONRIGID_STABLE``, off) makes two changes:
+:class:`StableControls` (``morph.MENISCUS_NONRIGID_STABLE``, off) offers two changes:
 
-* the subsets are chosen once, on the template's *own* node positions (template frame, the
-  same on every run), with the cube sides and kernel widths computed in that frame by the
-  same formulas as the registration's (so a control point is the same template node on every
-  seed; ``STABLE_SUBSETS``);
-* optionally (``STABLE_AVERAGE`` > 0) the displacement given to a control point is a Gaussian
+* ``STABLE_SUBSETS`` (off): the subsets are chosen once, on the template's *own* node
+  positions (template frame, the same on every run), with the cube sides and kernel widths
+  computed in that frame by the same formulas as the registration's (so a control point is the
+  same template node on every seed); ``STABLE_SUBSETS_ALIGNED`` (off): on the aligned template;
+  neither: the registration's own per-iteration subsets;
+* ``STABLE_AVERAGE`` > 0 (0.5): the displacement given to a control point is a Gaussian
   weighted mean of the displacements of the used boundary nodes around it (width
   ``STABLE_AVERAGE`` x the cube side, only nodes whose normal is within 60 deg of the control
   point's, so the upper and lower faces of the thin meniscus are not mixed): one flipped
   nearest-vertex correspondence then moves the field by a fraction instead of all of it.
+
+The module values are the best measured setting of the option (docs/meshing.md, S8-H4): it cuts
+the registration's seed-to-seed swing but makes lenhart2015's exact meshes worse, so it is off.
 """
 from __future__ import annotations
 
