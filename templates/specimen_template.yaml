@@ -251,6 +251,12 @@ mesh:
   # Folder of template .vtu/.json files (default: the project's templates/).
   templates_dir: null
 
+  # Processes that mesh the structures in parallel (each structure is meshed independently; the
+  # meshes are the same for any value).  0 = automatic: the CPUs this process may use, at most one
+  # per structure, or the environment variable KNEEPREP_MESH_WORKERS when set (the Snakemake rule
+  # passes its threads); 1 = one after the other.
+  workers: 0
+
   # Rigid + affine ICP iterations.
   icp_iterations: 30
 

@@ -32,6 +32,11 @@ class MeshParams(BaseModel):
                                            "frame; overrides 'frame'.")
     templates_dir: str | None = Field(None, description="Folder of template .vtu/.json files "
                                       "(default: the project's templates/).")
+    workers: int = Field(0, ge=0, description="Processes that mesh the structures in parallel "
+                         "(each structure is meshed independently; the meshes are the same for "
+                         "any value).  0 = automatic: the CPUs this process may use, at most one "
+                         "per structure, or the environment variable KNEEPREP_MESH_WORKERS when "
+                         "set (the Snakemake rule passes its threads); 1 = one after the other.")
     icp_iterations: int = Field(30, ge=1, description="Rigid + affine ICP iterations.")
     nonrigid_iterations: int = Field(10, ge=0, description="Iterated Gaussian-RBF registration "
                                      "steps (kernel width shrinks geometrically).")

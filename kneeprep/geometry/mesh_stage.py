@@ -76,6 +76,59 @@ def developer_switches() -> dict[str, bool | int | float]:
     return out
 
 
+#: Relative morph times of the structures (sample build, session 8), to start the longest first
+_COST = {"femoral_cartilage": 6.0, "patellar_cartilage": 1.5}
+
+
+def mesh_workers(p: MeshParams, n_structures: int) -> int:
+    """Worker processes for ``n_structures`` structures: ``p.workers`` when set, else the
+    environment variable KNEEPREP_MESH_WORKERS (a positive int), else the CPUs this process may
+    use; at most one per structure, and 1 where the platform cannot fork (the workers inherit
+    the parent's module state, so a developer switch set in the caller holds in them)."""
+    import multiprocessing as mp
+    import os
+    n = p.workers
+    if n == 0:
+        env = os.environ.get("KNEEPREP_MESH_WORKERS", "").strip()
+        if env:
+            try:
+                n = int(env)
+            except ValueError:
+                n = 0
+            if n < 1:
+                raise MeshError(f"KNEEPREP_MESH_WORKERS={env!r}: expected a positive integer")
+        else:
+            n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+                os.cpu_count() or 1)
+    if "fork" not in mp.get_all_start_methods():
+        return 1
+    return max(1, min(n, n_structures))
+
+
+def _one_thread():
+    """Worker initializer: one numba thread per worker (the workers share the cores)."""
+    try:
+        import numba
+        numba.set_num_threads(1)
+    except Exception:  # noqa: BLE001 - no numba threading layer: nothing to limit
+        pass
+
+
+def _mesh_one(s: str, surfaces_dir: Path, bones: dict, p: MeshParams, tmp: Path) -> dict:
+    """Morph structure ``s``, write ``tmp/<s>.vtu`` and return its report (run in a worker or
+    in the caller)."""
+    from kneeprep.geometry.morph import morph_template
+    from kneeprep.geometry.templates import load_open_template, load_template
+    target = _read_stl(surfaces_dir / f"{s}.stl")
+    bone = bones.get(UNDERLYING_BONE[s]) if s in CARTILAGES else None
+    tpl = load_template(s, p.templates_dir)
+    otpl = (load_open_template(s, p.templates_dir)
+            if p.open_plate_template and s in CARTILAGES else None)
+    res = morph_template(tpl, target, bone, p, name=s, open_template=otpl)
+    write_hex_vtu(res, tmp / f"{s}.vtu")
+    return res.report
+
+
 def run_mesh(surfaces_dir, structures, params: MeshParams | None, out_dir) -> dict:
     """Mesh the given structures.
 
@@ -100,8 +153,6 @@ def run_mesh(surfaces_dir, structures, params: MeshParams | None, out_dir) -> di
     MeshError
         Missing surface, unusable surface, template that does not fit.
     """
-    from kneeprep.geometry.morph import morph_template
-    from kneeprep.geometry.templates import load_open_template, load_template
     p = params or MeshParams()
     surfaces_dir = Path(surfaces_dir); out_dir = Path(out_dir)
     structures = list(structures) if structures is not None else list(p.structures)
@@ -123,17 +174,21 @@ def run_mesh(surfaces_dir, structures, params: MeshParams | None, out_dir) -> di
     report, outputs, all_warn = {}, {}, []
     t0 = time.perf_counter()
     try:
-        for s in structures:
-            target = _read_stl(surfaces_dir / f"{s}.stl")
-            bone = bones.get(UNDERLYING_BONE[s]) if s in CARTILAGES else None
-            tpl = load_template(s, p.templates_dir)
-            otpl = (load_open_template(s, p.templates_dir)
-                    if p.open_plate_template and s in CARTILAGES else None)
-            res = morph_template(tpl, target, bone, p, name=s, open_template=otpl)
-            write_hex_vtu(res, tmp / f"{s}.vtu")
-            report[s] = res.report
+        n_work = mesh_workers(p, len(structures))
+        if n_work <= 1:
+            reports = {s: _mesh_one(s, surfaces_dir, bones, p, tmp) for s in structures}
+        else:  # longest first (the femoral sheet), so the workers finish together
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+            order = sorted(structures, key=lambda s: -_COST.get(s, 1.0))
+            with ProcessPoolExecutor(max_workers=n_work, mp_context=mp.get_context("fork"),
+                                     initializer=_one_thread) as ex:
+                futs = {s: ex.submit(_mesh_one, s, surfaces_dir, bones, p, tmp) for s in order}
+                reports = {s: futs[s].result() for s in structures}
+        for s in structures:  # in the caller's order, whatever order they were made in
+            report[s] = reports[s]
             outputs[s] = str(out_dir / f"{s}.vtu")
-            for w in res.report["warnings"]:
+            for w in report[s]["warnings"]:
                 _warnings.warn(w, stacklevel=2)
                 all_warn.append(w)
         summary = {s: dict(all_checks_pass=r["all_checks_pass"], **r["quality"],

@@ -24,7 +24,8 @@ rule mesh:
     input: spec = lambda w: SPECS[w.specimen], prev = OUT + "/{specimen}/.stamps/surfaces.json"
     output: OUT + "/{specimen}/.stamps/mesh.json"
     log: OUT + "/{specimen}/logs/mesh.log"
-    shell: "{KP} mesh {input.spec} --out {OUT}/{wildcards.specimen} --quiet --stamp {output} > {log} 2>&1"
+    threads: 2  # the structures are meshed in parallel (MeshParams.workers = 0: this many)
+    shell: "KNEEPREP_MESH_WORKERS={threads} {KP} mesh {input.spec} --out {OUT}/{wildcards.specimen} --quiet --stamp {output} > {log} 2>&1"
 
 rule assemble:
     input: spec = lambda w: SPECS[w.specimen], prev = OUT + "/{specimen}/.stamps/mesh.json"
