@@ -1193,6 +1193,29 @@ def _relaxed_rim(proj, X, elements):
     return pr, n
 
 
+#: Elements still inverted after the last untangling rounds: their nodes are freed from their
+#: target parts for one more untangling, then projected back by a guarded projection
+#: (_freed_nodes; session 8).  Reached by no exact test mesh; pyMSKT patellar with 1e-3 mm
+#: noise (seed 1): 2 inverted -> see docs/meshing.md, session 8.
+FREE_LAST_RESORT = True
+
+
+def _freed_nodes(proj, X, elements):
+    """A copy of a projector in which the nodes of the inverted elements belong to no group
+    and are not fixed (they move as interior nodes in the untangling).  Returns (projector,
+    number of nodes freed)."""
+    import copy
+    from kneeprep.geometry.untangle import _corner_dets
+    det = _corner_dets(np.ascontiguousarray(X, float), np.ascontiguousarray(elements, np.int64))
+    bad = np.zeros(len(X), bool); bad[elements[det.min(1) <= 0].ravel()] = True
+    pr = copy.copy(proj)
+    pr.groups = {k: ((idx[~bad[idx]], fn) if fn is not None else (idx, fn))
+                 for k, (idx, fn) in proj.groups.items()}
+    if getattr(proj, "fixed", None) is not None:
+        pr.fixed = np.asarray(proj.fixed, bool) & ~bad
+    return pr, int(bad.sum())
+
+
 def _element_score(X, elements, ar_scale: float = 5.0):
     """min(scaled Jacobian, ar_scale / aspect ratio) per element: one number that punishes
     inverted, skewed and (beyond aspect ratio 2 x ar_scale ...) stretched elements."""
@@ -1769,6 +1792,18 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                 # their rim line for the face they bound (they stay on the target)
                 pr, n_rel = _relaxed_rim(proj, X, t.elements)
                 unt["rim_nodes_relaxed"] = n_rel
+        if FREE_LAST_RESORT and _n_inverted(X, t.elements):
+            # last resort: the nodes of the elements still inverted leave their target parts
+            # (free, as interior nodes), then a guarded projection takes them back as far as
+            # the elements allow; the distances report how far off they stay
+            pr, n_free = _freed_nodes(proj, X, t.elements)
+            X, unt3 = _untangle(X, t.elements, pr, p)
+            X = project_guarded(X, t.elements, topo, proj)
+            unt["nodes_freed"] = n_free
+            if unt3["n_inverted_after"] < n_before:
+                warnings.append(f"{name}: {n_free} boundary node(s) of inverted elements were "
+                                f"let off the target surface to untangle them (last resort); "
+                                f"see the distance figures")
         unt["n_inverted_final_pass_before"] = n_before
         unt["n_inverted_final_pass_after"] = _n_inverted(X, t.elements)
     def measured_faces(X):
