@@ -198,38 +198,14 @@ def articular_sheet(top_surf):
 
 def map_face_uv(sheet_v, sheet_f, X, quads, density_sigma: float, metric_iterations: int,
                 X_ref=None, gap_cap: float = 0.0, rim_band=None):
-    """:func:`kneeprep.geometry.param2d.map_face_onto_sheet` (same steps, same result) that
-    also returns the layout (``gap_cap``, ``rim_band`` as there): (positions (n, 3), info,
-    layout) with layout = dict(v, f: the sheet
-    with its holes closed by fans; uv_t (nv, 2): its disk map; uv_q (n, 2): the face nodes'
-    disk positions (rows of nodes not in ``quads`` unused))."""
-    from kneeprep.geometry import param2d as P2
-    sheet_v, sheet_f, n_holes = P2.fill_holes_fan(sheet_v, sheet_f)
-    loop_t = P2.boundary_loop(sheet_f, sheet_v)
-    rim = P2.boundary_loop(quads, X)
-    s_rim, info = P2.rim_correspondence(X[rim], sheet_v[loop_t], density_sigma=density_sigma,
-                                        rim_ref=None if X_ref is None else X_ref[rim],
-                                        gap_cap=gap_cap)
-    uv_t = P2.disk_map(sheet_v, sheet_f, loop_t, P2._cum_length(sheet_v[loop_t]))
-    tri = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
-    uv_q = P2.disk_map(X, tri, rim, s_rim)
-    nodes = np.unique(quads)
-    if metric_iterations > 0:
-        e = np.concatenate([quads[:, [k, (k + 1) % 4]] for k in range(4)])
-        e = np.unique(np.sort(e, axis=1), axis=0)
-        fixed = np.ones(len(X), bool); fixed[nodes] = False; fixed[rim] = True
-        edge_w = None
-        if rim_band is not None and rim_band[0] > 0 and rim_band[1] != 1.0:
-            depth = P2.graph_depth(e, len(X), rim)
-            near = np.minimum(depth[e[:, 0]], depth[e[:, 1]]) < int(rim_band[0])
-            edge_w = np.where(near, float(rim_band[1]), 1.0)
-        uv_q = P2.metric_relax(uv_t, sheet_v, sheet_f, uv_q, e, fixed, metric_iterations,
-                               edge_w=edge_w)
-    fi, bary, score = P2.locate(uv_t, sheet_f, uv_q[nodes])
-    out = X.copy()
-    out[nodes] = np.einsum("pk,pkd->pd", bary, sheet_v[sheet_f[fi]])
-    info.update(n_outside=int((score < -1e-9).sum()), n_holes_filled=n_holes)
-    return out, info, dict(v=sheet_v, f=sheet_f, uv_t=uv_t, uv_q=uv_q)
+    """:func:`kneeprep.geometry.param2d.map_face_onto_sheet` that also returns the layout
+    (``gap_cap``, ``rim_band`` as there): (positions (n, 3), info, layout) with layout =
+    dict(v, f: the sheet with its holes closed by fans; uv_t (nv, 2): its disk map; uv_q (n, 2):
+    the face nodes' disk positions (rows of nodes not in ``quads`` unused))."""
+    from kneeprep.geometry.param2d import map_face_onto_sheet
+    return map_face_onto_sheet(sheet_v, sheet_f, X, quads, density_sigma=density_sigma,
+                               metric_iterations=metric_iterations, X_ref=X_ref,
+                               gap_cap=gap_cap, rim_band=rim_band, return_layout=True)
 
 
 def deep_in_top_disk(layout: dict, deep, uv_nodes: np.ndarray):
@@ -311,12 +287,19 @@ def _part_sheet(cf, key: str):
     bot_rim), so nodes at the cut are not drawn back into the peninsula."""
     if CLOSED_PENINSULA_RADIUS <= 0:
         return None, None
-    from kneeprep.geometry.morph import Polyline
-    part = cf.top_surf if key == "top" else cf.bot_surf
-    s = articular_sheet(part)
+    s = articular_sheet(cf.top_surf if key == "top" else cf.bot_surf)
     if s is None:
         return None, None
-    s2, cut = cut_peninsulas(s, CLOSED_PENINSULA_RADIUS, CLOSED_PENINSULA_MIN_AREA)
+    return cut_part_peninsulas(cf, key, s, CLOSED_PENINSULA_RADIUS, CLOSED_PENINSULA_MIN_AREA)
+
+
+def cut_part_peninsulas(cf, key: str, s, radius: float, min_area: float):
+    """(sheet, cut info) of :func:`cut_peninsulas` on the clean sheet ``s`` of the column fit's
+    articular (``key`` "top") or deep ("bottom") part; when something was cut, the cut sheet
+    and its rim line replace the part for the sliding after the fit (cf.top_surf / top_rim,
+    bot_surf / bot_rim), so nodes at the cut are not drawn back into the peninsula."""
+    from kneeprep.geometry.morph import Polyline
+    s2, cut = cut_peninsulas(s, radius, min_area)
     if cut["pieces_cut"]:
         be = s2.boundary_edges()
         rim = Polyline(s2.v[be[:, 0]], s2.v[be[:, 1]])

@@ -105,23 +105,15 @@ def _sheet(cf, key: str):
     largest clean piece (closed_femoral.articular_sheet), peninsulas cut with PENINSULA_RADIUS
     (the part and its rim line for the sliding after the fit then replaced by the cut sheet);
     (None, info) when the part gives no sheet."""
-    from kneeprep.geometry.closed_femoral import articular_sheet, cut_peninsulas
-    from kneeprep.geometry.morph import Polyline
+    from kneeprep.geometry.closed_femoral import articular_sheet, cut_part_peninsulas
     part = cf.top_surf if key == "top" else cf.bot_surf
     s = articular_sheet(part)
     if s is None:
         return None, dict(skipped="the part has no clean sheet piece")
     info = dict(sheet_faces=int(len(s.f)), part_faces=int(len(part.f)))
     if PENINSULA_RADIUS > 0:
-        s, cut = cut_peninsulas(s, PENINSULA_RADIUS, PENINSULA_MIN_AREA)
-        info["peninsulas"] = cut
-        if cut["pieces_cut"]:
-            be = s.boundary_edges()
-            rim = Polyline(s.v[be[:, 0]], s.v[be[:, 1]])
-            if key == "top":
-                cf.top_surf, cf.top_rim = s, rim
-            else:
-                cf.bot_surf, cf.bot_rim = s, rim
+        s, info["peninsulas"] = cut_part_peninsulas(cf, key, s, PENINSULA_RADIUS,
+                                                    PENINSULA_MIN_AREA)
     return s, info
 
 

@@ -352,7 +352,8 @@ def map_face_onto_sheet(sheet_v: np.ndarray, sheet_f: np.ndarray, X: np.ndarray,
                         corner_anchors: bool = False, density_sigma: float = 0.0,
                         metric_iterations: int = 0, X_ref: np.ndarray | None = None,
                         gap_cap: float = 0.0,
-                        rim_band: tuple[int, float] | None = None) -> tuple[np.ndarray, dict]:
+                        rim_band: tuple[int, float] | None = None,
+                        return_layout: bool = False):
     """New positions (n, 3) of the nodes of a quad face (``quads`` (q, 4) into X (n, 3), a disk)
     on the open sheet (``sheet_v`` (nv, 3) mm, ``sheet_f`` (m, 3)); rows of nodes not in
     ``quads`` are returned unchanged; ``rim_blend``: see :func:`rim_correspondence`;
@@ -365,7 +366,10 @@ def map_face_onto_sheet(sheet_v: np.ndarray, sheet_f: np.ndarray, X: np.ndarray,
     :func:`rim_correspondence`; ``rim_band`` = (rows, weight): in the metric re-solve the edges with a node less than
     ``rows`` edges from the rim get ``weight`` x their weight (``edge_w`` of
     :func:`metric_relax`; the band of cells along the rim is kept narrow where the sheet map
-    would stretch it across; None = off).  Returns (positions, info)."""
+    would stretch it across; None = off).  Returns (positions, info); with ``return_layout``
+    (positions, info, layout), layout = dict(v, f: the sheet with its holes closed by fans;
+    uv_t (nv, 2): its disk map; uv_q (n, 2): the face nodes' disk positions, rows of nodes
+    not in ``quads`` unused)."""
     sheet_v, sheet_f, n_holes = fill_holes_fan(sheet_v, sheet_f)
     loop_t = boundary_loop(sheet_f, sheet_v)
     rim = boundary_loop(quads, X)
@@ -396,4 +400,6 @@ def map_face_onto_sheet(sheet_v: np.ndarray, sheet_f: np.ndarray, X: np.ndarray,
     out = X.copy()
     out[nodes] = np.einsum("pk,pkd->pd", bary, sheet_v[sheet_f[fi]])
     info.update(n_outside=int((score < -1e-9).sum()), n_holes_filled=n_holes)
+    if return_layout:
+        return out, info, dict(v=sheet_v, f=sheet_f, uv_t=uv_t, uv_q=uv_q)
     return out, info

@@ -278,38 +278,10 @@ def cut_necks_smoothed(pts: np.ndarray, neck: float, sigma: float,
     cut : list of float
         Arc length [mm] of the raw curve dropped at each cut.
     """
-    from scipy.spatial import cKDTree
-
-    from kneeprep.geometry.rimline import NECK_ARC, _arc, smooth_closed
+    from kneeprep.geometry.rimline import NECK_ARC, cut_necks
     if neck <= 0 or sigma <= 0:
         raise ValueError(f"cut_necks_smoothed: neck={neck}, sigma={sigma}; expected > 0")
-    pts = np.asarray(pts, float)
-    cuts = []
-    for _ in range(max_cuts):
-        s, L = _arc(pts)
-        pairs = cKDTree(pts).query_pairs(neck, output_type="ndarray")
-        if len(pairs) == 0:
-            break
-        i, j = np.minimum(pairs[:, 0], pairs[:, 1]), np.maximum(pairs[:, 0], pairs[:, 1])
-        d = s[j] - s[i]
-        short = np.minimum(d, L - d)
-        m = short > NECK_ARC * neck
-        if not m.any():
-            break
-        ss, Ls = _arc(smooth_closed(pts, sigma))
-        ds_ = ss[j] - ss[i]
-        short_s = np.minimum(ds_, Ls - ds_)
-        k = int(np.argmax(np.where(m, short_s, -1.0)))
-        a, b = int(i[k]), int(j[k])
-        if d[k] <= L - d[k]:  # drop a+1 .. b-1
-            keep = np.r_[np.arange(0, a + 1), np.arange(b, len(pts))]
-        else:  # drop b+1 .. end and 0 .. a-1
-            keep = np.arange(a, b + 1)
-        cuts.append(float(short[k]))
-        pts = pts[keep]
-        if len(pts) < 8:
-            raise ValueError(f"rim curve collapsed while cutting necks of {neck} mm")
-    return pts, cuts
+    return cut_necks(pts, neck, NECK_ARC, max_cuts, rank_sigma=sigma)
 
 
 def _resample(pts: np.ndarray, ds: float) -> np.ndarray:

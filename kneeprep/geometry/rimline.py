@@ -81,7 +81,7 @@ def _arc(pts: np.ndarray) -> np.ndarray:
 
 
 def cut_necks(pts: np.ndarray, neck: float, arc_factor: float = NECK_ARC,
-              max_cuts: int = 200) -> tuple[np.ndarray, list[float]]:
+              max_cuts: int = 200, rank_sigma: float = 0.0) -> tuple[np.ndarray, list[float]]:
     """Drop the detours of a closed curve through its necks.
 
     Parameters
@@ -95,13 +95,19 @@ def cut_necks(pts: np.ndarray, neck: float, arc_factor: float = NECK_ARC,
         See ``neck``.
     max_cuts : int
         At most this many cuts (each removes at least ``arc_factor * neck`` of arc).
+    rank_sigma : float
+        0: each cut drops the longest detour of the curve.  > 0: the necks are the same, but
+        the detour dropped is the longest as measured on the curve smoothed by a Gaussian of
+        ``rank_sigma`` mm (the same samples; :func:`smooth_closed`), so a zigzag tooth of a
+        noisy curve does not decide between two near-equal cuts.
 
     Returns
     -------
     pts : (j, 3) float
-        The curve without the detours.
+        The curve without the detours (its own points).
     cut : list of float
-        Arc length [mm] dropped at each cut (largest first).
+        Arc length [mm] of the curve dropped at each cut (largest first when ``rank_sigma`` is
+        0).
     """
     pts = np.asarray(pts, float)
     cuts = []
@@ -116,7 +122,12 @@ def cut_necks(pts: np.ndarray, neck: float, arc_factor: float = NECK_ARC,
         m = short > arc_factor * neck
         if not m.any():
             break
-        k = int(np.argmax(np.where(m, short, -1.0)))
+        rank = short
+        if rank_sigma > 0:
+            ss, Ls = _arc(smooth_closed(pts, rank_sigma))
+            ds_ = np.abs(ss[j] - ss[i])
+            rank = np.minimum(ds_, Ls - ds_)
+        k = int(np.argmax(np.where(m, rank, -1.0)))
         a, b = (int(i[k]), int(j[k])) if i[k] < j[k] else (int(j[k]), int(i[k]))
         if d[k] <= L - d[k]:  # drop a+1 .. b-1
             keep = np.r_[np.arange(0, a + 1), np.arange(b, len(pts))]
