@@ -5,27 +5,7 @@ import pytest
 from kneeprep.geometry.meniscus_horn import (cap_retarget, reparam_horn, reparam_horns,
                                              sample_layer, tutte_grid)
 
-
-def _box(nc=12, nr=4, nh=2, dx=1.0, dz=0.5, dy=0.25):
-    """Straight structured block: station i at x = i dx, radial j at z = j dz, height k at y."""
-    G = np.arange((nh + 1) * (nr + 1) * (nc + 1)).reshape(nh + 1, nr + 1, nc + 1)
-    k, j, i = np.meshgrid(np.arange(nh + 1), np.arange(nr + 1), np.arange(nc + 1), indexing="ij")
-    X = np.zeros((G.size, 3))
-    X[G.ravel(), 0] = (i * dx).ravel(); X[G.ravel(), 1] = (k * dy).ravel()
-    X[G.ravel(), 2] = (j * dz).ravel()
-    return X, G
-
-
-def _hex(G):
-    nh, nr, nc = G.shape[0] - 1, G.shape[1] - 1, G.shape[2] - 1
-    el = []
-    for k in range(nh):
-        for j in range(nr):
-            for i in range(nc):
-                el.append([G[k, j, i], G[k, j + 1, i], G[k, j + 1, i + 1], G[k, j, i + 1],
-                           G[k + 1, j, i], G[k + 1, j + 1, i], G[k + 1, j + 1, i + 1],
-                           G[k + 1, j, i + 1]])
-    return np.array(el)
+from hexgrid import block, hexes
 
 
 def test_tutte_grid_reproduces_affine_grid():
@@ -38,7 +18,7 @@ def test_tutte_grid_reproduces_affine_grid():
 
 
 def test_sample_layer_bilinear_exact():
-    X, G = _box()
+    X, G = block()
     Xl = X[G[1]]  # (nr + 1, nc + 1, 3)
     uv = np.array([[0.0, 0.0], [3.25, 1.5], [12.0, 4.0], [7.9, 0.1]])
     P = sample_layer(Xl, uv)
@@ -47,7 +27,7 @@ def test_sample_layer_bilinear_exact():
 
 
 def test_reparam_horn_straight_block_even_lines_and_cut_cap():
-    X, G = _box()
+    X, G = block()
     nh, nr, nc = 2, 4, 12
     K, f = 6, 0.5
     Y, info = reparam_horn(X, G, K, cap_fraction=f, end="posterior", cut=True)
@@ -80,12 +60,12 @@ def test_reparam_horn_straight_block_even_lines_and_cut_cap():
     # every node stays inside the old block, elements stay right-handed
     assert (Y[:, 0] <= 12 + 1e-12).all() and (Y[:, 2] >= -1e-12).all() and (Y[:, 2] <= 2 + 1e-12).all()
     from kneeprep.geometry.morph import _scaled_jacobian
-    assert _scaled_jacobian(X, _hex(G)).min() == pytest.approx(1.0)
-    assert _scaled_jacobian(Y, _hex(G)).min() > 0
+    assert _scaled_jacobian(X, hexes(G)).min() == pytest.approx(1.0)
+    assert _scaled_jacobian(Y, hexes(G)).min() > 0
 
 
 def test_reparam_horn_anterior_is_mirror_of_posterior():
-    X, G = _box()
+    X, G = block()
     Y, _ = reparam_horn(X, G, 5, 0.4, end="posterior", cut=True)
     Xm = X.copy(); Xm[:, 0] = 12.0 - Xm[:, 0]
     Gm = G[:, :, ::-1]  # station order reversed: the same block seen from the other end
@@ -95,7 +75,7 @@ def test_reparam_horn_anterior_is_mirror_of_posterior():
 
 
 def test_reparam_horn_uncut_cap_follows_path():
-    X, G = _box()
+    X, G = block()
     Y, info = reparam_horn(X, G, 6, cap_fraction=0.5, end="posterior", cut=False)
     cap = Y[G[1, :, 12]]
     # cap from s 5.5 (inner line, x 11.5) to 6.5 (old cap, z 0.5): through the corner (12, 0)
@@ -116,7 +96,7 @@ def test_reparam_horns_guard_and_bad_input():
     assert info["posterior"]["sj_after"] > 0
     with pytest.raises(ValueError):
         reparam_horns(X, t, (0, 8), 0.4, min_gain=1.5)
-    Xb, G = _box()
+    Xb, G = block()
     for kw in (dict(n_stations=0), dict(n_stations=12), dict(n_stations=4, cap_fraction=0.0),
                dict(n_stations=4, end="middle")):
         with pytest.raises(ValueError):
@@ -124,7 +104,7 @@ def test_reparam_horns_guard_and_bad_input():
 
 
 def test_cap_retarget_slides_on_own_cap():
-    X, G = _box()
+    X, G = block()
     Y, _ = reparam_horn(X, G, 6, 0.5, "posterior", cut=True)
 
     class P:
@@ -142,7 +122,7 @@ def test_cap_retarget_slides_on_own_cap():
 
 
 def test_reparam_horn_axis_cap_runs_across_the_horn():
-    X, G = _box()
+    X, G = block()
     # kept station 6 (centroid x 6, z 1); the tip = the first farthest point of B, the inner
     # cap corner (12, 0): axis ~ (6, 0, -1) / |.|.  Cut depth cap_fraction x width / 2 = 0.5 mm
     Y, info = reparam_horn(X, G, 6, cap_fraction=0.5, end="posterior", cut=True, cap_mode="axis")
@@ -158,7 +138,7 @@ def test_reparam_horn_axis_cap_runs_across_the_horn():
 
 
 def test_reparam_horn_upright_removes_lean_along_the_horn():
-    X, G = _box()
+    X, G = block()
     X[:, 0] += 2.0 * X[:, 1]  # every column leans along the block: 0.5 mm over its 0.25 mm
     K = 6
     Y, _ = reparam_horn(X, G, K, cap_fraction=0.5, end="posterior", cut=True, upright=2,
@@ -220,7 +200,7 @@ def test_morph_hook_on_lenhart2015_medial():
 def test_reparam_horn_keep_evens_stations_and_keeps_cap():
     """cap_mode 'keep' (S6-H4): stations crowded toward the kept one are spread evenly along
     the inner rim and periphery; the cap and the kept stations stay where they were."""
-    X, G = _box()
+    X, G = block()
     nc, K = 12, 6
     i0 = nc - K
     # move the stations beyond the kept one: x = 6 + 6 (u / 6)^2 (crowded at the kept end)
@@ -314,7 +294,7 @@ def test_onto_layer_along_hits_a_sloping_face():
 
 def test_reparam_horn_keep_upright_top_nodes_stay_on_a_sloping_top():
     from kneeprep.geometry import meniscus_horn as H
-    X, G = _box()
+    X, G = block()
     X[:, 1] += 0.2 * X[:, 2]  # top and bottom slope across the horn (z)
     X[:, 0] += 2.0 * (X[:, 1] - 0.2 * X[:, 2])  # columns lean along the horn
     X[:, 1] += 0.1 * X[:, 0]  # ... and the faces slope along it: y = 0.1 x + 0.2 z + k dy
@@ -338,7 +318,7 @@ def test_reparam_horn_keep_upright_scale_takes_out_that_fraction_of_the_lean():
     """UPRIGHT_KEEP_SCALE (S6-H7, developer switch, 1 = off): in cap mode "keep" the columns
     keep (1 - scale) of their lean past the ramp; cut caps ("axis") are not affected."""
     from kneeprep.geometry import meniscus_horn as H
-    X, G = _box()
+    X, G = block()
     X[:, 0] += 2.0 * X[:, 1]  # every column leans 0.5 mm along the block over its 0.5 mm height
     K = 6; nc = 12
     old = H.UPRIGHT_KEEP_SCALE
@@ -390,7 +370,7 @@ def test_reparam_horn_keep_graded_stations():
     """keep mode with grade 0.5 on a straight block: the inner rim and periphery stations at
     the fractions of station_fractions (1 mm apart on average), the cap where it was."""
     from kneeprep.geometry.meniscus_horn import station_fractions
-    X, G = _box()
+    X, G = block()
     nc, K = 12, 6
     i0 = nc - K
     Y, info = reparam_horn(X, G, K, cap_mode="keep", grade=0.5)
@@ -404,7 +384,7 @@ def test_reparam_horn_keep_graded_stations():
 
 
 def test_reparam_horn_last_gap_matches_cap_spacing():
-    X, G = _box()
+    X, G = block()
     nc, K, nr = 12, 6, 4
     Y, info = reparam_horn(X, G, K, cap_fraction=0.5, cut=True, last_gap=0.5)
     # cap 1 mm wide (test above) / 4 radial gaps -> 0.25 mm; last gap 0.5 x 0.25 mm, but the
@@ -421,7 +401,7 @@ def test_reparam_horn_bulge_moves_cap_middle_toward_the_path():
     """Straight block, cap centred on the corner (12, 0) (cap_mode path): the chord runs from
     (11.5, 0) to (12, 0.5), the path through the corner; bulge b puts the cap's middle node
     at (1 - b) x the chord's middle + b x the corner (the block is affine in (u, v))."""
-    X, G = _box()
+    X, G = block()
     for b in (0.0, 0.5):
         Y, _ = reparam_horn(X, G, 6, cap_fraction=0.5, cut=True, bulge=b)
         mid = Y[G[1, 2, 12]][[0, 2]]
@@ -439,7 +419,7 @@ def test_extend_to_tip_carries_cap_to_target_end():
     import types
     import trimesh
     from kneeprep.geometry.meniscus_horn import extend_to_tip
-    X, G = _box()  # x 0..12, y 0..0.5, z 0..2
+    X, G = block()  # x 0..12, y 0..0.5, z 0..2
     box = trimesh.creation.box(extents=[15.0, 1.5, 3.0])
     box.apply_translation([6.5, 0.25, 1.0])
     tgt = types.SimpleNamespace(v=box.vertices, f=box.faces)

@@ -4,29 +4,8 @@ import types
 import numpy as np
 import pytest
 
+from hexgrid import block, hexes
 from kneeprep.geometry.meniscus_tip import column_moves, fit_tip_columns, fit_tip_columns_of
-
-
-def _box(nc=12, nr=4, nh=2, dx=1.0, dz=0.5, dy=0.5):
-    """Straight structured block: station i at x = i dx, radial j at z = j dz, height k at y."""
-    G = np.arange((nh + 1) * (nr + 1) * (nc + 1)).reshape(nh + 1, nr + 1, nc + 1)
-    k, j, i = np.meshgrid(np.arange(nh + 1), np.arange(nr + 1), np.arange(nc + 1), indexing="ij")
-    X = np.zeros((G.size, 3))
-    X[G.ravel(), 0] = (i * dx).ravel(); X[G.ravel(), 1] = (k * dy).ravel()
-    X[G.ravel(), 2] = (j * dz).ravel()
-    return X, G
-
-
-def _hex(G):
-    nh, nr, nc = G.shape[0] - 1, G.shape[1] - 1, G.shape[2] - 1
-    el = []
-    for k in range(nh):
-        for j in range(nr):
-            for i in range(nc):
-                el.append([G[k, j, i], G[k, j + 1, i], G[k, j + 1, i + 1], G[k, j, i + 1],
-                           G[k + 1, j, i], G[k + 1, j + 1, i], G[k + 1, j + 1, i + 1],
-                           G[k + 1, j, i + 1]])
-    return np.array(el)
 
 
 def _wedge_target(y_bot_end=0.3, y_top=1.0, x_end=14.0):
@@ -66,7 +45,7 @@ def _wedge_target(y_bot_end=0.3, y_top=1.0, x_end=14.0):
 def test_column_moves_on_a_rising_underside():
     """Block y 0..1 inside a prism whose underside rises toward the tip: each interior column
     of a station at x goes down to y_b(x) at the bottom, the top stays (y = 1 on both)."""
-    X, G = _box(nh=2, dy=0.5)
+    X, G = block(nh=2, dy=0.5)
     tgt, yb = _wedge_target()
     mv = column_moves(X, G, [8, 10, 12], tgt)
     assert set(mv) == {(i, j) for i in (8, 10, 12) for j in (1, 2, 3)}
@@ -80,8 +59,8 @@ def test_column_moves_on_a_rising_underside():
 
 
 def test_fit_tip_columns_stretches_columns_evenly():
-    X, G = _box(nh=2, dy=0.5)
-    el = _hex(G)
+    X, G = block(nh=2, dy=0.5)
+    el = hexes(G)
     tgt, yb = _wedge_target()
     Y, info = fit_tip_columns(X, G, "posterior", tgt, 4, el, guard=None)
     assert info["stations_moved"] == 4 and info["columns_moved"] == 12
@@ -101,15 +80,15 @@ def test_fit_tip_columns_stretches_columns_evenly():
     # the same block numbered from the other end (stations and radial columns reversed:
     # station 0 is now the tip): its anterior end gets the same fit
     Ga = G[:, ::-1, ::-1]
-    Ya, ia = fit_tip_columns(X, Ga, "anterior", tgt, 4, _hex(Ga), guard=None)
+    Ya, ia = fit_tip_columns(X, Ga, "anterior", tgt, 4, hexes(Ga), guard=None)
     assert ia["columns_moved"] == 12 and np.allclose(Ya, Y)
 
 
 def test_fit_tip_columns_guard_and_floor():
     """A move that squashes an element below the guard is undone, then tried at half and a
     quarter; a floor lets it through down to that value; nothing ever inverts."""
-    X, G = _box(nh=2, dy=0.5)
-    el = _hex(G)
+    X, G = block(nh=2, dy=0.5)
+    el = hexes(G)
     tgt, yb = _wedge_target(y_bot_end=0.9)  # the underside rises 0.9 mm by x = 12
     from kneeprep.geometry.morph import _scaled_jacobian
     s0 = _scaled_jacobian(X, el)
@@ -125,8 +104,8 @@ def test_fit_tip_columns_guard_and_floor():
 
 
 def test_fit_tip_columns_of_ends_and_bad_input():
-    X, G = _box(nh=2, dy=0.5)
-    el = _hex(G)
+    X, G = block(nh=2, dy=0.5)
+    el = hexes(G)
     tgt, _ = _wedge_target()
     hi = dict(ends_moved=["posterior"], posterior=dict(cap_mode="keep"),
               anterior=dict(cap_mode="keep"))
@@ -186,7 +165,7 @@ def test_column_moves_from_ends_when_the_middle_is_outside():
     """``from_ends``: on the rising underside the same moves as from the mid node; a station
     lowered 0.8 mm (its middle below the target) is skipped from the mid node, and from its
     ends goes up onto the underside (bottom) and the top face (top)."""
-    X, G = _box(nh=2, dy=0.5)
+    X, G = block(nh=2, dy=0.5)
     tgt, yb = _wedge_target()
     a = column_moves(X, G, [8, 10, 12], tgt)
     b = column_moves(X, G, [8, 10, 12], tgt, from_ends=True)

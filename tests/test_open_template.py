@@ -51,19 +51,6 @@ def test_open_template_of_the_wrong_kind_is_refused(tmp_path):
         load_open_template("medial_tibial_cartilage", tmp_path)
 
 
-@pytest.fixture(scope="module")
-def plate_sheet():
-    """The medial plate template's articular face as an open sheet over its deep face as the
-    bone: a 2.5 mm plate, no rim sliver (nothing is trimmed)."""
-    t = load_template("medial_tibial_cartilage")
-    qa = face_nodes(t.elements, t.surfaces["articular"])
-    qd = face_nodes(t.elements, t.surfaces["deep"])
-    fa = np.concatenate([qa[:, [0, 1, 2]], qa[:, [0, 2, 3]]])
-    fd = np.concatenate([qd[:, [0, 1, 2]], qd[:, [0, 2, 3]]])
-    used, inv = np.unique(fd, return_inverse=True)
-    return t, TriSurface(t.nodes, fa), TriSurface(t.nodes[used], inv.reshape(-1, 3))
-
-
 def test_open_sheet_uses_the_open_template(plate_sheet):
     t, sheet, bone = plate_sheet
     ot = load_open_template("medial_tibial_cartilage")

@@ -9,8 +9,7 @@ from kneeprep.geometry import morph as M
 from kneeprep.geometry import plate_relax as R
 from kneeprep.geometry.mesh_params import MeshParams
 from kneeprep.geometry.rimline import RimLoop
-from kneeprep.geometry.templates import face_nodes, load_open_template, load_template
-from kneeprep.model.model import TriSurface
+from kneeprep.geometry.templates import load_open_template
 
 
 def _lenhart_medial_rim_loops(seeds):
@@ -93,18 +92,6 @@ def test_cut_necks_smoothed_drops_the_notch():
     assert none == [] and np.array_equal(same, P)
     with pytest.raises(ValueError, match="sigma"):
         R.cut_necks_smoothed(P, neck=1.0, sigma=0.0)
-
-
-@pytest.fixture(scope="module")
-def plate_sheet():
-    """The medial plate template's articular face as an open sheet over its deep face."""
-    t = load_template("medial_tibial_cartilage")
-    qa = face_nodes(t.elements, t.surfaces["articular"])
-    qd = face_nodes(t.elements, t.surfaces["deep"])
-    fa = np.concatenate([qa[:, [0, 1, 2]], qa[:, [0, 2, 3]]])
-    fd = np.concatenate([qd[:, [0, 1, 2]], qd[:, [0, 2, 3]]])
-    used, inv = np.unique(fd, return_inverse=True)
-    return t, TriSurface(t.nodes, fa), TriSurface(t.nodes[used], inv.reshape(-1, 3))
 
 
 def test_open_template_rim_nodes_are_evened(plate_sheet):
