@@ -733,3 +733,166 @@ def refine_quality_of(X, elements, measured, params, upto: float | None = None):
                              ar_guard=params.max_aspect_ratio)
     info["skipped"] = None
     return X, info
+
+
+# refine_aspect_of (morph hook for menisci, S9-H1): elements whose aspect ratio exceeds
+# MENISCUS_AR_FROM x max_aspect_ratio get their nodes moved to lower it (off by default;
+# docs/meshing.md, "Session 9: menisci under noise (S9-H1)").  The lenhart2015 menisci on the
+# noise-stable registration miss the AR target at the anterior cap's thin inner rim (height
+# edges 0.14-0.18 mm against 1.3-1.7 mm along the arc), which the optimiser and the quality
+# search leave at AR 10.2-12.0.
+MENISCUS_AR_FIT = False
+MENISCUS_AR_FROM = 0.95
+MENISCUS_AR_ITERATIONS = 8
+
+
+def refine_aspect(X, elements, measured, ar_from: float = 9.5, guard: float = 0.5,
+                  d_cap: float = 0.4, h_steps=(0.2, 0.1, 0.04), n_iter: int = 8,
+                  n_samples: int = 5, n_check: int = 3):
+    """Lower the aspect ratio (longest / shortest edge) of the elements above ``ar_from`` by
+    moving their nodes, the boundary ones allowed off the target while their faces stay within
+    ``d_cap`` of it.
+
+    Every node of an element above ``ar_from`` (worst elements first, Gauss-Seidel) tries the
+    26 directions of a cube's faces, edges and corners x ``h_steps`` (fractions of the median
+    edge length of its elements); the trial with the lowest largest aspect ratio over the
+    node's elements is kept if that value is lower than now, no element of the node drops
+    below min(its scaled Jacobian, ``guard``) and (boundary nodes) the largest sample distance
+    of each face of the node stays within max(``d_cap``, its value now) mm (n x n samples per
+    face, exact closest points).  A move changes only the node's elements, so the mesh's
+    largest aspect ratio never grows, its minimum scaled Jacobian never falls, no element
+    newly drops below ``guard`` and no face moves farther than ``d_cap`` from the target.
+
+    Parameters
+    ----------
+    X : ndarray, shape (n, 3)
+        Node positions (mm).
+    elements : ndarray, shape (m, 8)
+    measured : list of (quads (k, 4), Surface)
+        Boundary quads and the surface each is measured against.
+    ar_from : float
+        Elements above this aspect ratio are worked on.
+    guard, d_cap : float
+        See above (scaled Jacobian, mm).
+    h_steps : sequence of float
+        Trial lengths as fractions of the node's median edge length.
+    n_iter : int
+        Sweeps.
+    n_samples, n_check : int
+        Samples per face side; best trials checked against the distance cap per node.
+
+    Returns
+    -------
+    X : ndarray, shape (n, 3)
+    info : dict
+        ``above_before`` / ``above_after`` (elements above ``ar_from``), ``ar_max_before`` /
+        ``ar_max_after``, ``moves``.
+    """
+    from kneeprep.geometry.morph import HEX_EDGES, _scaled_jacobian
+    if n_iter < 0 or d_cap < 0 or not len(h_steps) or min(h_steps) <= 0 or not ar_from >= 1:
+        raise ValueError(f"refine_aspect: need n_iter >= 0, d_cap >= 0, positive h_steps and "
+                         f"ar_from >= 1 (got {n_iter}, {d_cap}, {h_steps}, {ar_from})")
+    X = np.asarray(X, float).copy()
+    elements = np.asarray(elements, np.int64)
+    n = len(X)
+    N = face_samples_weights(n_samples)
+    meas = [(np.asarray(q, np.int64), s) for q, s in measured if len(q)]
+    Q, qset, node_quads, node_el = _incidence(meas, elements, n)
+    dirs = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
+                     if abs(a) + abs(b) + abs(c) > 0], float)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    sj = _scaled_jacobian(X, elements)
+    ar = _aspect(X, elements)
+    above0 = int((ar > ar_from).sum())
+    max0 = float(ar.max()) if len(ar) else 0.0
+    moves = 0
+
+    def qmax_local(Y, qi, fx):
+        P = np.einsum("sc,qcd->qsd", N, Y[Q[qi]])
+        return np.array([closest_among(sf, cand, P[j])[1].max()
+                         for j, (sf, cand) in enumerate(fx)])
+
+    for _ in range(n_iter):
+        bad = np.flatnonzero(ar > ar_from)
+        if len(bad) == 0:
+            break
+        order = np.argsort(-ar[bad], kind="stable")
+        nodes = list(dict.fromkeys(int(c) for e in bad[order] for c in elements[e]))
+        n_acc = 0
+        for i in nodes:
+            ei = np.array(node_el[i])
+            a0 = float(ar[ei].max())
+            if a0 <= ar_from:
+                continue
+            L = np.linalg.norm(X[elements[ei][:, HEX_EDGES[:, 1]]]
+                               - X[elements[ei][:, HEX_EDGES[:, 0]]], axis=2)
+            h = float(np.median(L))
+            trials = X[i] + (np.asarray(h_steps, float)[:, None, None] * h * dirs[None]).reshape(
+                -1, 3)
+            T = len(trials)
+            un, loc = np.unique(elements[ei], return_inverse=True)
+            loc = loc.reshape(len(ei), 8)
+            XL = np.repeat(X[un][None], T, 0)
+            XL[:, np.searchsorted(un, i)] = trials
+            elT = (loc[None] + (np.arange(T) * len(un))[:, None, None]).reshape(-1, 8)
+            XL = XL.reshape(-1, 3)
+            sjT = _scaled_jacobian(XL, elT).reshape(T, -1)
+            arT = _aspect(XL, elT).reshape(T, -1)
+            okq = ~np.any((sjT < np.minimum(sj[ei], guard)) & (sjT < sj[ei] - 1e-9), axis=1)
+            vals = arT.max(1)
+            cand_t = [t for t in np.argsort(vals, kind="stable")[:n_check]
+                      if okq[t] and vals[t] < a0 - 1e-6]
+            if not cand_t:
+                continue
+            qi = np.array(node_quads[i], np.int64)
+            fx = None
+            if len(qi):
+                box = np.concatenate([X[Q[qi]].reshape(-1, 3), trials])
+                cands = {k: local_candidates(meas[k][1], box)[0] for k in np.unique(qset[qi])}
+                fx = [(meas[qset[q]][1], cands[qset[q]]) for q in qi]
+                cap = np.maximum(d_cap, qmax_local(X, qi, fx))
+            for t in cand_t:
+                if fx is not None:
+                    xi = X[i].copy(); X[i] = trials[t]
+                    far = np.any(qmax_local(X, qi, fx) > cap + 1e-12)
+                    X[i] = xi
+                    if far:
+                        continue
+                X[i] = trials[t]
+                sj[ei] = sjT[t]; ar[ei] = arT[t]
+                moves += 1; n_acc += 1
+                break
+        if n_acc == 0:
+            break
+    return X, dict(above_before=above0, above_after=int((ar > ar_from).sum()),
+                   ar_max_before=max0, ar_max_after=float(ar.max()) if len(ar) else 0.0,
+                   moves=moves)
+
+
+def refine_aspect_of(X, elements, measured, params, upto: float | None = None):
+    """``refine_aspect`` with the mesh stage's parameters (elements above ``MENISCUS_AR_FROM``
+    x ``max_aspect_ratio``, distance cap ``quality_fit_distance``, ``MENISCUS_AR_ITERATIONS``
+    sweeps), skipped like the quality search when the mesh is more than ``upto`` x
+    ``max_max_distance`` off the target somewhere.
+
+    Returns
+    -------
+    X, info : as ``refine_aspect``; ``info["skipped"]`` says why nothing was done.
+    """
+    upto = _upto(upto)
+    meas = [(np.asarray(q, np.int64), s) for q, s in measured if len(q)]
+    if not meas:
+        return X, dict(skipped="no measured faces")
+    ar_from = MENISCUS_AR_FROM * float(params.max_aspect_ratio)
+    if float(_aspect(X, np.asarray(elements, np.int64)).max()) <= ar_from:
+        return X, dict(skipped="no element above the threshold")
+    N3 = face_samples_weights(3)
+    worst = max(float(s.closest(np.einsum("sk,qkd->qsd", N3, X[q]).reshape(-1, 3),
+                                exact=True)[1].max()) for q, s in meas)
+    if worst > upto * float(params.max_max_distance):
+        return X, dict(skipped=f"largest distance {worst:.2f} mm > {upto} x "
+                               f"max_max_distance")
+    X, info = refine_aspect(X, elements, meas, ar_from=ar_from,
+                            d_cap=params.quality_fit_distance, n_iter=MENISCUS_AR_ITERATIONS)
+    info["skipped"] = None
+    return X, info

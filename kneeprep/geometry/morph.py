@@ -1833,6 +1833,11 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         from kneeprep.geometry import face_fit_max as ffm
         X, qfit_info = ffm.refine_quality_of(X, t.elements, measured_faces(X), p,
                                              upto=_fit_gate(t.kind))
+    ar_fit_info = None
+    from kneeprep.geometry import face_fit_max as ffm
+    if t.kind == "meniscus" and ffm.MENISCUS_AR_FIT:  # elements above the AR limit (S9-H1)
+        X, ar_fit_info = ffm.refine_aspect_of(X, t.elements, measured_faces(X), p,
+                                              upto=_fit_gate(t.kind))
     if p.max_fit_iterations:  # worst samples: features narrower than an element
         from kneeprep.geometry import face_fit_max as ffm
         X, ffm_info = ffm.refine_max_distance_of(X, t.elements, measured_faces(X), p,
@@ -1915,6 +1920,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                   if rim_cut is not None else None,
                   max_fit=ffm_info,
                   quality_fit=qfit_info,
+                  aspect_fit=ar_fit_info,
                   quality=quality,
                   distance_mm=dist, volume_mesh_mm3=vol_mesh, volume_target_mm3=vol_tgt,
                   volume_error=vol_mesh / vol_tgt - 1, checks=checks,
