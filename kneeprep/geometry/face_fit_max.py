@@ -744,24 +744,32 @@ def refine_quality_of(X, elements, measured, params, upto: float | None = None):
 MENISCUS_AR_FIT = False
 MENISCUS_AR_FROM = 0.95
 MENISCUS_AR_ITERATIONS = 8
+# ... elements may cross below SJ 0.5 within the 1st-percentile allowance less this many (left
+# to the worst-sample refinement that follows), down to MAX_FIT_SJ_FLOOR
+MENISCUS_AR_P1_BUDGET = False
+MENISCUS_AR_P1_SPARE = 5
 
 
 def refine_aspect(X, elements, measured, ar_from: float = 9.5, guard: float = 0.5,
-                  d_cap: float = 0.4, h_steps=(0.2, 0.1, 0.04), n_iter: int = 8,
-                  n_samples: int = 5, n_check: int = 3):
+                  d_cap: float = 0.4, h_steps=(0.2, 0.1, 0.04), short_steps=(0.3, 0.15),
+                  n_iter: int = 8, n_samples: int = 5, n_check: int = 3,
+                  below_max: int | None = None, sj_floor: float | None = None):
     """Lower the aspect ratio (longest / shortest edge) of the elements above ``ar_from`` by
     moving their nodes, the boundary ones allowed off the target while their faces stay within
     ``d_cap`` of it.
 
     Every node of an element above ``ar_from`` (worst elements first, Gauss-Seidel) tries the
     26 directions of a cube's faces, edges and corners x ``h_steps`` (fractions of the median
-    edge length of its elements); the trial with the lowest largest aspect ratio over the
+    edge length of its elements) and x ``short_steps`` (fractions of their shortest edge: an
+    element of the thin inner rim has height edges of 0.1-0.2 mm, which a step of a fraction
+    of the median overshoots); the trial with the lowest largest aspect ratio over the
     node's elements is kept if that value is lower than now, no element of the node drops
-    below min(its scaled Jacobian, ``guard``) and (boundary nodes) the largest sample distance
-    of each face of the node stays within max(``d_cap``, its value now) mm (n x n samples per
-    face, exact closest points).  A move changes only the node's elements, so the mesh's
-    largest aspect ratio never grows, its minimum scaled Jacobian never falls, no element
-    newly drops below ``guard`` and no face moves farther than ``d_cap`` from the target.
+    below min(its scaled Jacobian, ``guard``) (see ``below_max`` for the exception) and
+    (boundary nodes) the largest sample distance of each face of the node stays within
+    max(``d_cap``, its value now) mm (n x n samples per face, exact closest points).  A move
+    changes only the node's elements, so the mesh's largest aspect ratio never grows, no face
+    moves farther than ``d_cap`` from the target and, with ``below_max`` None, the minimum
+    scaled Jacobian never falls and no element newly drops below ``guard``.
 
     Parameters
     ----------
@@ -776,10 +784,19 @@ def refine_aspect(X, elements, measured, ar_from: float = 9.5, guard: float = 0.
         See above (scaled Jacobian, mm).
     h_steps : sequence of float
         Trial lengths as fractions of the node's median edge length.
+    short_steps : sequence of float
+        Trial lengths as fractions of the shortest edge of the node's elements.
     n_iter : int
         Sweeps.
     n_samples, n_check : int
         Samples per face side; best trials checked against the distance cap per node.
+    below_max : int or None
+        An int: elements may drop below ``guard`` (to ``sj_floor`` at the lowest) as long as at
+        most ``below_max`` elements of the mesh are below ``guard`` (the 1st-percentile
+        target's allowance, as in :func:`refine_max_distance`): an element of the thin inner
+        rim sitting at SJ 0.500 otherwise blocks every move of its nodes.
+    sj_floor : float or None
+        The lowest scaled Jacobian such a crossing may reach.
 
     Returns
     -------
@@ -789,9 +806,11 @@ def refine_aspect(X, elements, measured, ar_from: float = 9.5, guard: float = 0.
         ``ar_max_after``, ``moves``.
     """
     from kneeprep.geometry.morph import HEX_EDGES, _scaled_jacobian
-    if n_iter < 0 or d_cap < 0 or not len(h_steps) or min(h_steps) <= 0 or not ar_from >= 1:
-        raise ValueError(f"refine_aspect: need n_iter >= 0, d_cap >= 0, positive h_steps and "
-                         f"ar_from >= 1 (got {n_iter}, {d_cap}, {h_steps}, {ar_from})")
+    steps = tuple(h_steps) + tuple(short_steps)
+    if n_iter < 0 or d_cap < 0 or not len(steps) or min(steps) <= 0 or not ar_from >= 1:
+        raise ValueError(f"refine_aspect: need n_iter >= 0, d_cap >= 0, positive steps and "
+                         f"ar_from >= 1 (got {n_iter}, {d_cap}, {h_steps}, {short_steps}, "
+                         f"{ar_from})")
     X = np.asarray(X, float).copy()
     elements = np.asarray(elements, np.int64)
     n = len(X)
@@ -805,6 +824,8 @@ def refine_aspect(X, elements, measured, ar_from: float = 9.5, guard: float = 0.
     ar = _aspect(X, elements)
     above0 = int((ar > ar_from).sum())
     max0 = float(ar.max()) if len(ar) else 0.0
+    n_below = int((sj < guard).sum())
+    floor = -np.inf if sj_floor is None else float(sj_floor)
     moves = 0
 
     def qmax_local(Y, qi, fx):
@@ -826,9 +847,9 @@ def refine_aspect(X, elements, measured, ar_from: float = 9.5, guard: float = 0.
                 continue
             L = np.linalg.norm(X[elements[ei][:, HEX_EDGES[:, 1]]]
                                - X[elements[ei][:, HEX_EDGES[:, 0]]], axis=2)
-            h = float(np.median(L))
-            trials = X[i] + (np.asarray(h_steps, float)[:, None, None] * h * dirs[None]).reshape(
-                -1, 3)
+            lens = np.concatenate([np.asarray(h_steps, float) * float(np.median(L)),
+                                   np.asarray(short_steps, float) * float(L.min())])
+            trials = X[i] + (lens[:, None, None] * dirs[None]).reshape(-1, 3)
             T = len(trials)
             un, loc = np.unique(elements[ei], return_inverse=True)
             loc = loc.reshape(len(ei), 8)
@@ -838,10 +859,14 @@ def refine_aspect(X, elements, measured, ar_from: float = 9.5, guard: float = 0.
             XL = XL.reshape(-1, 3)
             sjT = _scaled_jacobian(XL, elT).reshape(T, -1)
             arT = _aspect(XL, elT).reshape(T, -1)
-            okq = ~np.any((sjT < np.minimum(sj[ei], guard)) & (sjT < sj[ei] - 1e-9), axis=1)
-            vals = arT.max(1)
+            viol = (sjT < np.minimum(sj[ei], guard)) & (sjT < sj[ei] - 1e-9)
+            okq = ~viol.any(1)
+            nbT = n_below + (sjT < guard).sum(1) - int((sj[ei] < guard).sum())
+            if below_max is not None:  # crossings below the guard within the p1 allowance
+                okq |= (nbT <= below_max) & ~np.any(viol & (sjT < floor), axis=1)
+            vals = np.where(okq, arT.max(1), np.inf)  # the best admissible trials
             cand_t = [t for t in np.argsort(vals, kind="stable")[:n_check]
-                      if okq[t] and vals[t] < a0 - 1e-6]
+                      if vals[t] < a0 - 1e-6]
             if not cand_t:
                 continue
             qi = np.array(node_quads[i], np.int64)
@@ -859,12 +884,12 @@ def refine_aspect(X, elements, measured, ar_from: float = 9.5, guard: float = 0.
                     if far:
                         continue
                 X[i] = trials[t]
-                sj[ei] = sjT[t]; ar[ei] = arT[t]
+                sj[ei] = sjT[t]; ar[ei] = arT[t]; n_below = int(nbT[t])
                 moves += 1; n_acc += 1
                 break
         if n_acc == 0:
             break
-    return X, dict(above_before=above0, above_after=int((ar > ar_from).sum()),
+    return X, dict(above_before=above0, above_after=int((ar > ar_from).sum()), n_below_guard=n_below,
                    ar_max_before=max0, ar_max_after=float(ar.max()) if len(ar) else 0.0,
                    moves=moves)
 
@@ -892,7 +917,16 @@ def refine_aspect_of(X, elements, measured, params, upto: float | None = None):
     if worst > upto * float(params.max_max_distance):
         return X, dict(skipped=f"largest distance {worst:.2f} mm > {upto} x "
                                f"max_max_distance")
+    below_max = sj_floor = None
+    if MENISCUS_AR_P1_BUDGET and params.scaled_jacobian_p1 <= 0.5:
+        from kneeprep.geometry.morph import _scaled_jacobian
+        sj = _scaled_jacobian(X, elements)
+        allow = p1_allowance(len(sj)) - MENISCUS_AR_P1_SPARE
+        if (sj < 0.5).sum() <= allow:  # the target holds now: it may be used, not lost
+            below_max = allow
+            sj_floor = max(float(params.min_scaled_jacobian), MAX_FIT_SJ_FLOOR)
     X, info = refine_aspect(X, elements, meas, ar_from=ar_from,
-                            d_cap=params.quality_fit_distance, n_iter=MENISCUS_AR_ITERATIONS)
+                            d_cap=params.quality_fit_distance, n_iter=MENISCUS_AR_ITERATIONS,
+                            below_max=below_max, sj_floor=sj_floor)
     info["skipped"] = None
     return X, info
