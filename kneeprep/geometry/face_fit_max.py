@@ -763,7 +763,8 @@ def refine_aspect(X, elements, measured, ar_from: float = 9.5, guard: float = 0.
     edge length of its elements) and x ``short_steps`` (fractions of their shortest edge: an
     element of the thin inner rim has height edges of 0.1-0.2 mm, which a step of a fraction
     of the median overshoots); the trial with the lowest largest aspect ratio over the
-    node's elements is kept if that value is lower than now, no element of the node drops
+    node's elements is kept if that value is lower than now (or, equal, the squared shortfall
+    of their edges below longest / ``ar_from`` is lower), no element of the node drops
     below min(its scaled Jacobian, ``guard``) (see ``below_max`` for the exception) and
     (boundary nodes) the largest sample distance of each face of the node stays within
     max(``d_cap``, its value now) mm (n x n samples per face, exact closest points).  A move
@@ -833,6 +834,11 @@ def refine_aspect(X, elements, measured, ar_from: float = 9.5, guard: float = 0.
         return np.array([closest_among(sf, cand, P[j])[1].max()
                          for j, (sf, cand) in enumerate(fx)])
 
+    def excess(L):
+        """Per element (rows of edge lengths L (k, 12)): the squared shortfall of its edges
+        below longest / ar_from, summed (0 for an element at or under ar_from)."""
+        return (np.maximum(L.max(1, keepdims=True) / ar_from - L, 0.0) ** 2).sum(1)
+
     for _ in range(n_iter):
         bad = np.flatnonzero(ar > ar_from)
         if len(bad) == 0:
@@ -858,15 +864,22 @@ def refine_aspect(X, elements, measured, ar_from: float = 9.5, guard: float = 0.
             elT = (loc[None] + (np.arange(T) * len(un))[:, None, None]).reshape(-1, 8)
             XL = XL.reshape(-1, 3)
             sjT = _scaled_jacobian(XL, elT).reshape(T, -1)
-            arT = _aspect(XL, elT).reshape(T, -1)
+            LT = np.linalg.norm(XL[elT[:, HEX_EDGES[:, 1]]] - XL[elT[:, HEX_EDGES[:, 0]]],
+                                axis=2)
+            arT = (LT.max(1) / np.maximum(LT.min(1), 1e-300)).reshape(T, -1)
+            eT = excess(LT).reshape(T, -1).sum(1)
+            e0 = float(excess(L).sum())
             viol = (sjT < np.minimum(sj[ei], guard)) & (sjT < sj[ei] - 1e-9)
             okq = ~viol.any(1)
             nbT = n_below + (sjT < guard).sum(1) - int((sj[ei] < guard).sum())
             if below_max is not None:  # crossings below the guard within the p1 allowance
                 okq |= (nbT <= below_max) & ~np.any(viol & (sjT < floor), axis=1)
-            vals = np.where(okq, arT.max(1), np.inf)  # the best admissible trials
-            cand_t = [t for t in np.argsort(vals, kind="stable")[:n_check]
-                      if vals[t] < a0 - 1e-6]
+            # lexicographic, as in refine_max_distance: the largest aspect ratio first, then
+            # the edges' shortfall (moves on a plateau: four equally short parallel edges
+            # are lengthened one node at a time)
+            vals = arT.max(1)
+            okq &= (vals <= a0 + 1e-12) & ((vals < a0 - 1e-6) | (eT < e0 * (1 - 1e-3)))
+            cand_t = [t for t in np.lexsort((eT, vals)) if okq[t]][:n_check]
             if not cand_t:
                 continue
             qi = np.array(node_quads[i], np.int64)
