@@ -32,6 +32,12 @@ MAX_FIT_UPTO = 2.0
 # off on the lenhart2015 lateral meniscus under 1e-3 mm noise; with the 1.0 mm gate both the
 # quality search and the refinement were skipped there on 2 of 3 seeds (p1 0.488 / 0.460)
 MAX_FIT_UPTO_MENISCUS = 3.0
+# refine_max_distance_of for menisci (meniscus=True, the morph hook): sweeps (0 = the mesh
+# parameter max_fit_iterations), best-ranked trials checked per node, samples per face side
+# (the generic search: 6 / 3 / 5).  Off = the generic values (docs/meshing.md, S9-H1)
+MAX_FIT_MENISCUS_ITERATIONS = 0
+MAX_FIT_MENISCUS_CHECK = 3
+MAX_FIT_MENISCUS_SAMPLES = 5
 # refine_max_distance_of: elements may cross below SJ 0.5 while the 1st-percentile target
 # still holds (at most p1_allowance(m) - MAX_FIT_P1_SPARE elements below 0.5, none below
 # max(min_scaled_jacobian, MAX_FIT_SJ_FLOOR)), only for moves that lower the mesh's largest
@@ -509,7 +515,8 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
                    nodes_moved=int(moved.sum()), n_below_guard=n_below)
 
 
-def refine_max_distance_of(X, elements, measured, params, upto: float | None = None):
+def refine_max_distance_of(X, elements, measured, params, upto: float | None = None,
+                           meniscus: bool = False):
     """``refine_max_distance`` on the faces as the report measures them.
 
     Parameters
@@ -525,6 +532,10 @@ def refine_max_distance_of(X, elements, measured, params, upto: float | None = N
     upto : float, optional
         Skipped when a sample is farther than ``upto`` x ``max_max_distance`` (default
         ``MAX_FIT_UPTO``; morph passes ``MAX_FIT_UPTO_MENISCUS`` for menisci).
+    meniscus : bool
+        A meniscus mesh: the search's sweeps, checked trials and face samples are
+        ``MAX_FIT_MENISCUS_ITERATIONS`` (0 = ``max_fit_iterations``),
+        ``MAX_FIT_MENISCUS_CHECK`` and ``MAX_FIT_MENISCUS_SAMPLES`` (S9-H1).
 
     Returns
     -------
@@ -555,10 +566,15 @@ def refine_max_distance_of(X, elements, measured, params, upto: float | None = N
         if (sj < 0.5).sum() <= allow:  # the target holds now: it may be used, not lost
             below_max = allow
             sj_floor = max(float(params.min_scaled_jacobian), MAX_FIT_SJ_FLOOR)
-    X, info = refine_max_distance(X, elements, meas, n_iter=params.max_fit_iterations,
-                                  d_from=MAX_FIT_FROM * d_max, ar_guard=params.max_aspect_ratio,
+    kw = dict(n_iter=params.max_fit_iterations)
+    if meniscus:
+        kw = dict(n_iter=MAX_FIT_MENISCUS_ITERATIONS or params.max_fit_iterations,
+                  n_check=MAX_FIT_MENISCUS_CHECK, n_samples=MAX_FIT_MENISCUS_SAMPLES)
+    X, info = refine_max_distance(X, elements, meas, d_from=MAX_FIT_FROM * d_max,
+                                  ar_guard=params.max_aspect_ratio,
                                   below_max=below_max, sj_floor=sj_floor,
-                                  _d0=np.concatenate(d5))
+                                  _d0=np.concatenate(d5) if kw.get("n_samples", 5) == 5
+                                  else None, **kw)
     info["skipped"] = None
     return X, info
 

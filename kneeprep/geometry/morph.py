@@ -1841,7 +1841,8 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     if p.max_fit_iterations:  # worst samples: features narrower than an element
         from kneeprep.geometry import face_fit_max as ffm
         X, ffm_info = ffm.refine_max_distance_of(X, t.elements, measured_faces(X), p,
-                                                 upto=_fit_gate(t.kind))
+                                                 upto=_fit_gate(t.kind),
+                                                 meniscus=t.kind == "meniscus")
     times["smooth_s"] = time.perf_counter() - t4b
     # ---- report
     t5 = time.perf_counter()
