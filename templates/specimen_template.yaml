@@ -379,7 +379,7 @@ mesh:
   # Menisci: depth of the horn tip left out, as a fraction of half the width of the last kept
   # station (cap_mode 'axis' and a fanned horn under 'auto'; 'path': the cap's length along the
   # horn's outline as a fraction of the width).
-  meniscus_horn_cap: 0.4
+  meniscus_horn_cap: 0.3
 
   # Menisci: 'auto': 'axis' for a horn fanned out by the registration (its old inner rim shorter
   # than kneeprep.geometry.meniscus_horn.FAN_RATIO x its old periphery over the re-placed

@@ -34,9 +34,9 @@ MAX_FIT_UPTO = 2.0
 MAX_FIT_UPTO_MENISCUS = 3.0
 # refine_max_distance_of for menisci (meniscus=True, the morph hook): sweeps (0 = the mesh
 # parameter max_fit_iterations), best-ranked trials checked per node, samples per face side
-# (the generic search: 6 / 3 / 5).  Off = the generic values (docs/meshing.md, S9-H1)
-MAX_FIT_MENISCUS_ITERATIONS = 0
-MAX_FIT_MENISCUS_CHECK = 3
+# (the generic search: 6 / 3 / 5; 0 / 3 / 5 = the generic values; docs/meshing.md, S9-H1)
+MAX_FIT_MENISCUS_ITERATIONS = 20
+MAX_FIT_MENISCUS_CHECK = 6
 MAX_FIT_MENISCUS_SAMPLES = 5
 # refine_max_distance_of: elements may cross below SJ 0.5 while the 1st-percentile target
 # still holds (at most p1_allowance(m) - MAX_FIT_P1_SPARE elements below 0.5, none below
@@ -752,12 +752,12 @@ def refine_quality_of(X, elements, measured, params, upto: float | None = None):
 
 
 # refine_aspect_of (morph hook for menisci, S9-H1): elements whose aspect ratio exceeds
-# MENISCUS_AR_FROM x max_aspect_ratio get their nodes moved to lower it (off by default;
+# MENISCUS_AR_FROM x max_aspect_ratio get their nodes moved to lower it (on;
 # docs/meshing.md, "Session 9: menisci under noise (S9-H1)").  The lenhart2015 menisci on the
 # noise-stable registration miss the AR target at the anterior cap's thin inner rim (height
 # edges 0.14-0.18 mm against 1.3-1.7 mm along the arc), which the optimiser and the quality
 # search leave at AR 10.2-12.0.
-MENISCUS_AR_FIT = False
+MENISCUS_AR_FIT = True
 MENISCUS_AR_FROM = 0.95
 MENISCUS_AR_ITERATIONS = 8
 # ... elements may cross below SJ 0.5 within the 1st-percentile allowance less this many (left

@@ -6,7 +6,7 @@ node positions' minimum corner.  A 1e-3 mm change of the target moves the aligne
 ~0.02 mm, enough to move a node across a cube face, so the subset (and through it the fitted
 displacement field) differs from seed to seed from the first iteration on (S8-H1).
 
-:class:`StableControls` (``morph.MENISCUS_NONRIGID_STABLE``, off) offers two changes:
+:class:`StableControls` (``morph.MENISCUS_NONRIGID_STABLE``, on since S9-H1) offers two changes:
 
 * ``STABLE_SUBSETS`` (off): the subsets are chosen once, on the template's *own* node
   positions (template frame, the same on every run), with the cube sides and kernel widths
@@ -20,7 +20,12 @@ displacement field) differs from seed to seed from the first iteration on (S8-H1
   nearest-vertex correspondence then moves the field by a fraction instead of all of it.
 
 The module values are the best measured setting of the option (docs/meshing.md, S8-H4): it cuts
-the registration's seed-to-seed swing but makes lenhart2015's exact meshes worse, so it is off.
+the registration's seed-to-seed swing; on its own it made lenhart2015's exact meshes worse (S8-H4).
+Since S9-H1 it is on by default, with ``morph.MENISCUS_NONRIGID_CLOSEST``, the aspect-ratio
+refinement (``face_fit_max.MENISCUS_AR_FIT``), the meniscus settings of the worst-sample
+refinement (``face_fit_max.MAX_FIT_MENISCUS_*``), ``meniscus_tip.TIP_MAX_MM`` 1.5 and
+``MeshParams.meniscus_horn_cap`` 0.3: the 6 exact meniscus meshes meet every target, the 18
+noisy ones (1e-3 mm, seeds 0-2) miss 3 targets instead of 23 (docs/meshing.md, S9-H1).
 """
 from __future__ import annotations
 

@@ -22,11 +22,12 @@ station is kept only if no element next to it falls below min(its scaled Jacobia
 -> 0.485 mm (every target met), 1e-3 mm noise seeds 0-2: 6 -> 5 unmet; the other meniscus
 meshes have no "keep" end and are unchanged.
 
-:func:`closest_forward` (``morph.MENISCUS_NONRIGID_CLOSEST``, off): the registration's forward
+:func:`closest_forward` (``morph.MENISCUS_NONRIGID_CLOSEST``, on since S9-H1): the registration's forward
 correspondences on the closest target point instead of the nearest target vertex.  Measured:
 1e-3 mm noise moves the registered lenhart2015 lateral mesh by 0.11 / 0.70 mm (median / max)
 instead of 0.36 / 1.75 mm; over the 6 meniscus targets 18 noisy meshes 23 -> 14 unmet, but the
-6 exact ones 0 -> 5, so it stays off (docs/meshing.md, S8-H1).
+6 exact ones 0 -> 5, so it stayed off (docs/meshing.md, S8-H1); with the noise-stable control
+points and the S9-H1 settings it is on (docs/meshing.md, S9-H1).
 """
 from __future__ import annotations
 
@@ -229,10 +230,12 @@ def fit_tip_columns(X: np.ndarray, G: np.ndarray, end: str, target, n_stations: 
 
 #: :func:`fit_tip_columns_of` (morph hook): ``guard`` / ``floor`` / ``max_mm`` of
 #: :func:`fit_tip_columns` (lenhart2015 lateral, 8 stations: floor 0.25 / 0.3 meet the max
-#: distance on the exact target, 0.2 / 0.35 do not; docs/meshing.md, S8-H1)
+#: distance on the exact target, 0.2 / 0.35 do not; docs/meshing.md, S8-H1).  ``max_mm`` 1.5
+#: since S9-H1: on the noise-stable registration the posterior cap's columns of lenhart2015
+#: lateral are 1.0-1.5 mm from their crossings along the column (max 0.61 -> 0.57 mm)
 TIP_GUARD = 0.5
 TIP_FLOOR = 0.25
-TIP_MAX_MM = 1.0
+TIP_MAX_MM = 1.5
 #: :func:`fit_tip_columns_of`: the column ends moved ("both", "bottom", "top")
 TIP_WHICH = "both"
 #: :func:`fit_tip_columns_of`: also the ends the horn step left as they were, their last

@@ -145,7 +145,7 @@ class MeshParams(BaseModel):
                                              "re-spaced at a horn that is not fanned (its cap "
                                              "kept; cap_mode 'auto'); 0 = as many as "
                                              "meniscus_horn_stations(_anterior).")
-    meniscus_horn_cap: float = Field(0.4, gt=0, le=2, description="Menisci: depth of the "
+    meniscus_horn_cap: float = Field(0.3, gt=0, le=2, description="Menisci: depth of the "
                                      "horn tip left out, as a fraction of half the width of "
                                      "the last kept station (cap_mode 'axis' and a fanned horn "
                                      "under 'auto'; 'path': the cap's length along the horn's "

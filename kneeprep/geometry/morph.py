@@ -1015,11 +1015,11 @@ MENISCUS_HORN_EXTEND_PROJECT = False
 MENISCUS_TIP_COLUMNS = 8
 MENISCUS_TIP_COLUMNS_CUT = False
 #: Menisci: the registration's forward correspondences on the closest target point instead of
-#: the nearest compatible target vertex (meniscus_tip.closest_forward; S8-H1)
-MENISCUS_NONRIGID_CLOSEST = False
-#: meniscus registration: control points chosen on the template's own nodes, the same nodes
-#: on every run (kneeprep.geometry.meniscus_reg; S8-H4)
-MENISCUS_NONRIGID_STABLE = False
+#: the nearest compatible target vertex (meniscus_tip.closest_forward; S8-H1; on since S9-H1)
+MENISCUS_NONRIGID_CLOSEST = True
+#: meniscus registration: noise-stable control points (kneeprep.geometry.meniscus_reg; S8-H4;
+#: on since S9-H1, with the AR refinement and the meniscus search settings of face_fit_max)
+MENISCUS_NONRIGID_STABLE = True
 
 
 def _fit_gate(kind: str):
