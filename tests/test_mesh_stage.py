@@ -79,7 +79,9 @@ KNOWN_FAILING: dict = {
     # session 8: meets every target (max 0.52 -> 0.485 mm) with the columns of the last 8
     # stations fitted to the target's thickness along themselves (morph.MENISCUS_TIP_COLUMNS,
     # kneeprep.geometry.meniscus_tip: the cap's bottom edge, held below the rising underside
-    # by the guarded projection, goes up with its whole column)
+    # by the guarded projection, goes up with its whole column); session 9 (S9-H1): on the
+    # noise-stable registration, with the caps carried 0.5 of the way to the tip and the
+    # meniscus worst-sample search: max 0.485 -> 0.48 mm, AR 9.97 (also under 1e-3 mm noise)
     # lenhart2015 lateral tibial cartilage meets every target since the articular face of open
     # plates is laid out again on the sheet (plate_relax, session 5; min SJ 0.19, AR 15.8 before)
     # positive Jacobians since the disk-map placement + deep-face extension (121 inverted before);

@@ -60,7 +60,8 @@ UPRIGHT_ON_FACES = False
 #: lower the max 0.84 -> 0.58-0.71 mm (still unmet), 0.1 / 0.25 lose p1 and AR; under 1e-3 mm
 #: noise 0.4 / 0.5: 2 / 2 / 3 and 2 / 3 / 2 unmet against 2 / 3 / 2: no target gained, so off.
 #: 0.5 since S7-H1, together with HORN_GRADE_KEEP 0.7 and morph.MENISCUS_HORN_EXTEND 0.3
-#: (lenhart2015 lateral max 0.84 -> 0.52 mm; 6 noisy seeds 14 -> 10 unmet; docs/meshing.md)
+#: (lenhart2015 lateral max 0.84 -> 0.52 mm; 6 noisy seeds 14 -> 10 unmet; docs/meshing.md);
+#: MENISCUS_HORN_EXTEND is 0.5 since S9-H1 (the noise-stable registration)
 UPRIGHT_KEEP_SCALE = 0.5
 
 #: reparam_horns: the re-placed stations' gaps along the inner rim and the periphery shrink

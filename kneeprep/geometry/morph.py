@@ -1003,9 +1003,9 @@ MENISCUS_HORN_CAP_OWN = True
 MENISCUS_HORN_RETRY_FLAT = True
 #: Meniscus horns: the re-spaced ("keep") ends are carried out along the horn by this fraction
 #: of the cap's reach to the target's tip, ramped over MENISCUS_HORN_EXTEND_RAMP stations
-#: (meniscus_horn.extend_to_tip; S7-H1); 0 = off.  _CUT: the cut ends too; _PROJECT: a
-#: guarded projection right after it
-MENISCUS_HORN_EXTEND = 0.3
+#: (meniscus_horn.extend_to_tip; S7-H1; 0.3 -> 0.5 in S9-H1 with the noise-stable
+#: registration); 0 = off.  _CUT: the cut ends too; _PROJECT: a guarded projection after it
+MENISCUS_HORN_EXTEND = 0.5
 MENISCUS_HORN_EXTEND_RAMP = 8
 MENISCUS_HORN_EXTEND_CUT = False
 MENISCUS_HORN_EXTEND_PROJECT = False
