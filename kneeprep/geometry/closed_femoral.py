@@ -113,6 +113,15 @@ CLOSED_DEEP_RIM_FROM_TOP = False
 #: the pyMSKT fit has 69 / 84 inverted elements instead of 42 (the ring's deep rows squeezed
 #: to 0.3-0.7 mm); the gap cap 1.3 alone 39 (session 8, fit only, not run further).
 CLOSED_GAP_CAP = 0.0
+#: Width [mean rim segments] of the circular Gaussian that low-passes both faces' anchored rim
+#: correspondences (param2d.rim_correspondence ``anchor_sigma``; 0 = off).  Session 9 (S9-H2):
+#: under 1e-3 mm vertex noise the rim nodes placed by the disk maps move a median 0.2-0.8 mm
+#: (max 1.4-4.8 mm) against the exact surface, the anchors kept changing by 1-5 of 220.
+CLOSED_ANCHOR_SIGMA = 0.0
+#: Width [mm] of the Gaussian (in arc length) that smooths the parts' boundary loops before the
+#: rim correspondence takes the rim nodes' closest loop points (param2d.rim_correspondence
+#: ``loop_sigma``; 0 = off).
+CLOSED_LOOP_SIGMA = 0.0
 CLOSED_RIM_BAND_ROWS = 0
 CLOSED_RIM_BAND_WEIGHT = 2.0
 
@@ -197,15 +206,18 @@ def articular_sheet(top_surf):
 
 
 def map_face_uv(sheet_v, sheet_f, X, quads, density_sigma: float, metric_iterations: int,
-                X_ref=None, gap_cap: float = 0.0, rim_band=None):
+                X_ref=None, gap_cap: float = 0.0, rim_band=None, anchor_sigma: float = 0.0,
+                loop_sigma: float = 0.0):
     """:func:`kneeprep.geometry.param2d.map_face_onto_sheet` that also returns the layout
-    (``gap_cap``, ``rim_band`` as there): (positions (n, 3), info, layout) with layout =
+    (``gap_cap``, ``rim_band``, ``anchor_sigma``, ``loop_sigma`` as there): (positions (n, 3),
+    info, layout) with layout =
     dict(v, f: the sheet with its holes closed by fans; uv_t (nv, 2): its disk map; uv_q (n, 2):
     the face nodes' disk positions (rows of nodes not in ``quads`` unused))."""
     from kneeprep.geometry.param2d import map_face_onto_sheet
     return map_face_onto_sheet(sheet_v, sheet_f, X, quads, density_sigma=density_sigma,
                                metric_iterations=metric_iterations, X_ref=X_ref,
-                               gap_cap=gap_cap, rim_band=rim_band, return_layout=True)
+                               gap_cap=gap_cap, rim_band=rim_band, return_layout=True,
+                               anchor_sigma=anchor_sigma, loop_sigma=loop_sigma)
 
 
 def deep_in_top_disk(layout: dict, deep, uv_nodes: np.ndarray):
@@ -243,7 +255,7 @@ def place_face_on_part(X: np.ndarray, quads: np.ndarray, top_surf, X_ref: np.nda
     band = (CLOSED_RIM_BAND_ROWS, CLOSED_RIM_BAND_WEIGHT) if CLOSED_RIM_BAND_ROWS > 0 else None
     if CLOSED_FACE_RELAX_SWEEPS > 0 or pull is not None:
         Y, info, lay = map_face_uv(s.v, s.f, X, quads, density_sigma, metric_iterations, X_ref,
-                                   CLOSED_GAP_CAP, band)
+                                   CLOSED_GAP_CAP, band, CLOSED_ANCHOR_SIGMA, CLOSED_LOOP_SIGMA)
         if pull is None:
             Y, info["relax"] = relaxed_positions(lay, X, quads, CLOSED_FACE_RELAX_SWEEPS)
         else:
@@ -252,7 +264,9 @@ def place_face_on_part(X: np.ndarray, quads: np.ndarray, top_surf, X_ref: np.nda
     else:
         Y, info = map_face_onto_sheet(s.v, s.f, X, quads, density_sigma=density_sigma,
                                       metric_iterations=metric_iterations, X_ref=X_ref,
-                                      gap_cap=CLOSED_GAP_CAP, rim_band=band)
+                                      gap_cap=CLOSED_GAP_CAP, rim_band=band,
+                                      anchor_sigma=CLOSED_ANCHOR_SIGMA,
+                                      loop_sigma=CLOSED_LOOP_SIGMA)
     if not np.isfinite(Y).all():  # a degenerate part (singular map): keep the sliding
         return None, dict(skipped="the disk map of the part is not finite")
     info.update(sheet_faces=int(len(s.f)), part_faces=int(len(top_surf.f)))
@@ -342,7 +356,9 @@ def fit_top_closed(cf, X: np.ndarray):
         else:
             Y, info, cf.closed_layout = map_face_uv(s.v, s.f, X, cf.topo.faces[top],
                                                     CLOSED_DENSITY_SIGMA,
-                                                    CLOSED_METRIC_ITERATIONS, X_ref)
+                                                    CLOSED_METRIC_ITERATIONS, X_ref,
+                                                    anchor_sigma=CLOSED_ANCHOR_SIGMA,
+                                      loop_sigma=CLOSED_LOOP_SIGMA)
             if not np.isfinite(Y).all():
                 Y, info = None, dict(skipped="the disk map of the part is not finite")
             else:

@@ -202,10 +202,58 @@ def cap_gaps(s: np.ndarray, cap: float, n_iter: int = 50) -> np.ndarray:
     return out % 1.0
 
 
+def smooth_correspondence(tr: np.ndarray, out: np.ndarray, sigma: float,
+                          n_grid: int = 4096) -> np.ndarray:
+    """The lifted cyclic correspondence ``out`` (k,) (increasing in ``tr`` (k,), the rim points'
+    own parameters in [0, 1) increasing from 0; out(tr + 1) = out(tr) + 1) convolved with a
+    circular Gaussian of ``sigma`` (in tr units) on a uniform grid of ``n_grid`` points and read
+    back at tr.  The convolution of an increasing function with a positive kernel is
+    increasing, so the cyclic order is kept; a linear ``out`` (constant spacing) is returned
+    unchanged (the kernel is symmetric).  How far one point's value moves the result is
+    spread over about +-2 sigma and scaled down by the kernel's width.  sigma <= 0: out."""
+    if sigma <= 0:
+        return out
+    tr = np.asarray(tr, float); out = np.asarray(out, float)
+    u = np.arange(n_grid) / n_grid
+    xp = np.r_[tr[-1] - 1.0, tr, tr[0] + 1.0]
+    fp = np.r_[out[-1] - 1.0, out, out[0] + 1.0]
+    r = np.interp(u, xp, fp) - u                       # periodic residual
+    k = np.fft.rfftfreq(n_grid, d=1.0 / n_grid)
+    g = np.exp(-0.5 * (2 * np.pi * k * sigma) ** 2)   # Fourier transform of the Gaussian
+    rs = np.fft.irfft(np.fft.rfft(r) * g, n_grid)
+    rs = np.r_[rs, rs[0]]
+    return tr + np.interp(tr, np.r_[u, 1.0], rs)
+
+
+def smooth_loop(pts: np.ndarray, sigma: float) -> np.ndarray:
+    """The closed polyline ``pts`` (l, 3) with every vertex replaced by the mean of the loop's
+    vertices weighted by a Gaussian of ``sigma`` [mm] in arc length (cyclic; each vertex also
+    weighted by the arc length it stands for, half its two edges), so vertex i of the result
+    is the smoothed position of vertex i (a stair-stepped label-map outline becomes a smooth
+    curve with the same vertex parameters).  sigma <= 0: pts."""
+    if sigma <= 0:
+        return pts
+    pts = np.asarray(pts, float)
+    seg = np.linalg.norm(np.roll(pts, -1, axis=0) - pts, axis=1)
+    L = seg.sum()
+    s = np.r_[0.0, np.cumsum(seg)[:-1]]
+    w_v = 0.5 * (seg + np.roll(seg, 1))
+    out = np.empty_like(pts)
+    h = 4.0 * sigma
+    for i in range(len(pts)):
+        d = (s - s[i] + 0.5 * L) % L - 0.5 * L
+        m = np.abs(d) <= h
+        w = w_v[m] * np.exp(-0.5 * (d[m] / sigma) ** 2)
+        out[i] = (w[:, None] * pts[m]).sum(0) / w.sum()
+    return out
+
+
 def rim_correspondence(rim_pts: np.ndarray, loop_pts: np.ndarray, blend: float = 0.0,
                        allowed: np.ndarray | None = None, density_sigma: float = 0.0,
                        rim_ref: np.ndarray | None = None,
-                       gap_cap: float = 0.0) -> tuple[np.ndarray, dict]:
+                       gap_cap: float = 0.0,
+                       anchor_sigma: float = 0.0,
+                       loop_sigma: float = 0.0) -> tuple[np.ndarray, dict]:
     """Loop parameter (k,) in [0, 1) of each template rim point (ordered loop (k, 3)) on the
     target boundary loop (ordered (l, 3)): anchors = rim points whose closest loop points keep
     the cyclic order (longest increasing run, either orientation), the rest by template arc
@@ -223,7 +271,7 @@ def rim_correspondence(rim_pts: np.ndarray, loop_pts: np.ndarray, blend: float =
     if not 0.0 <= blend <= 1.0:
         raise ValueError(f"rim_correspondence: blend={blend}, expected 0..1")
     s_loop = _cum_length(loop_pts)
-    tree = cKDTree(loop_pts)
+    tree = cKDTree(smooth_loop(loop_pts, loop_sigma) if loop_sigma > 0 else loop_pts)
     # closest loop vertex parameter (a dense loop: vertex spacing << rim spacing)
     _, j = tree.query(rim_pts)
     s = s_loop[j]
@@ -250,6 +298,8 @@ def rim_correspondence(rim_pts: np.ndarray, loop_pts: np.ndarray, blend: float =
     fp = np.r_[qa[-1] - 1.0, qa, qa[0] + 1.0]
     tr = (t_rim - t_rim[start]) % 1.0
     out = np.interp(tr, xp, fp)
+    if anchor_sigma > 0:  # the anchored map low-passed over anchor_sigma mean rim segments
+        out = smooth_correspondence(tr, out, anchor_sigma / n)
     if blend > 0:  # both increasing in tr (lifted), so is their mix
         out = (1.0 - blend) * out + blend * (tr + np.mean(out - tr))
     if density_sigma > 0:  # out is increasing in tr from the start point (lifted)
@@ -353,7 +403,8 @@ def map_face_onto_sheet(sheet_v: np.ndarray, sheet_f: np.ndarray, X: np.ndarray,
                         metric_iterations: int = 0, X_ref: np.ndarray | None = None,
                         gap_cap: float = 0.0,
                         rim_band: tuple[int, float] | None = None,
-                        return_layout: bool = False):
+                        return_layout: bool = False, anchor_sigma: float = 0.0,
+                        loop_sigma: float = 0.0):
     """New positions (n, 3) of the nodes of a quad face (``quads`` (q, 4) into X (n, 3), a disk)
     on the open sheet (``sheet_v`` (nv, 3) mm, ``sheet_f`` (m, 3)); rows of nodes not in
     ``quads`` are returned unchanged; ``rim_blend``: see :func:`rim_correspondence`;
@@ -369,7 +420,7 @@ def map_face_onto_sheet(sheet_v: np.ndarray, sheet_f: np.ndarray, X: np.ndarray,
     would stretch it across; None = off).  Returns (positions, info); with ``return_layout``
     (positions, info, layout), layout = dict(v, f: the sheet with its holes closed by fans;
     uv_t (nv, 2): its disk map; uv_q (n, 2): the face nodes' disk positions, rows of nodes
-    not in ``quads`` unused)."""
+    not in ``quads`` unused); ``anchor_sigma``, ``loop_sigma``: see :func:`rim_correspondence`."""
     sheet_v, sheet_f, n_holes = fill_holes_fan(sheet_v, sheet_f)
     loop_t = boundary_loop(sheet_f, sheet_v)
     rim = boundary_loop(quads, X)
@@ -380,7 +431,8 @@ def map_face_onto_sheet(sheet_v: np.ndarray, sheet_f: np.ndarray, X: np.ndarray,
     s_rim, info = rim_correspondence(X[rim], sheet_v[loop_t], blend=rim_blend, allowed=allowed,
                                      density_sigma=density_sigma,
                                      rim_ref=None if X_ref is None else X_ref[rim],
-                                     gap_cap=gap_cap)
+                                     gap_cap=gap_cap, anchor_sigma=anchor_sigma,
+                                     loop_sigma=loop_sigma)
     uv_t = disk_map(sheet_v, sheet_f, loop_t, _cum_length(sheet_v[loop_t]))
     tri = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
     uv_q = disk_map(X, tri, rim, s_rim)
