@@ -132,6 +132,70 @@ def test_smooth_density_keeps_the_cyclic_order_of_a_random_correspondence():
     assert np.all(d > 0) and np.isclose(d.sum(), 1.0)
 
 
+def test_smooth_correspondence_keeps_an_even_map_and_spreads_one_point():
+    k = 200
+    t = np.arange(k) / k
+    # a map with constant spacing (lifted, any offset) is its own convolution
+    out = t + 0.3
+    assert np.allclose(P.smooth_correspondence(t, out, 8.0 / k), out, atol=1e-12)
+    assert np.array_equal(P.smooth_correspondence(t, out, 0.0), out)
+    # one point moved by delta is a hat of height delta and area delta / k in the residual;
+    # a Gaussian of 8 segments spreads it: every point moves at most delta / (8 sqrt(2 pi))
+    delta = 0.2 / k
+    bumped = out.copy(); bumped[50] += delta
+    d = P.smooth_correspondence(t, bumped, 8.0 / k) - P.smooth_correspondence(t, out, 8.0 / k)
+    bound = delta / (8.0 * np.sqrt(2 * np.pi))
+    assert d.max() <= bound * 1.01 and d.max() > 0.95 * bound and d.min() >= -1e-12
+    assert abs(d.sum() - delta) < 1e-3 * delta  # the hat's area is kept
+
+
+def test_smooth_correspondence_keeps_the_cyclic_order_of_a_random_map():
+    rng = np.random.default_rng(5)
+    k = 120
+    t = np.cumsum(rng.uniform(0.2, 1.0, k)); t = (t - t[0]) / (t[-1] + 0.5)
+    # a monotone map with long flat stretches and jumps (anchors crowded, then a gap)
+    inc = np.where(rng.uniform(size=k) < 0.3, rng.uniform(0.5, 3.0, k), 1e-4)
+    out = 0.4 + np.r_[0.0, np.cumsum(inc)[:-1]] / inc.sum()
+    for sigma in (1.0 / k, 8.0 / k, 30.0 / k):
+        r = P.smooth_correspondence(t, out, sigma)
+        assert np.all(np.diff(r) > 0) and r[-1] < r[0] + 1.0
+
+
+def test_smooth_loop_shrinks_a_circle_by_the_gaussian_factor():
+    R, n, sigma = 10.0, 720, 1.0
+    a = 2 * np.pi * np.arange(n) / n
+    loop = np.column_stack([R * np.cos(a), R * np.sin(a), np.full(n, 3.0)])
+    sm = P.smooth_loop(loop, sigma)
+    # the Gaussian mean of a circle's points over arc length: radius R exp(-sigma^2 / 2 R^2),
+    # each vertex at its own angle and height
+    r = np.linalg.norm(sm[:, :2], axis=1)
+    assert np.allclose(r, R * np.exp(-0.5 * (sigma / R) ** 2), atol=1e-4)
+    da = np.angle(np.exp(1j * (np.arctan2(sm[:, 1], sm[:, 0]) - a)))
+    assert np.abs(da).max() < 1e-9
+    assert np.allclose(sm[:, 2], 3.0)
+    assert P.smooth_loop(loop, 0.0) is loop
+
+
+def test_loop_sigma_anchors_rim_points_through_a_stair_stepped_loop():
+    # a square loop of side 20 with 0.5 mm stair steps on one side (a label map's outline), the
+    # rim points 0.3 mm inside the smooth square: with the loop smoothed (2 mm) the rim points'
+    # closest points no longer jump between the teeth, so more of them keep the cyclic order
+    def side(p0, p1, m):
+        return p0 + np.outer(np.arange(m) / m, p1 - p0)
+    c = [np.array(x, float) for x in ((0, 0, 0), (20, 0, 0), (20, 20, 0), (0, 20, 0))]
+    loop = np.concatenate([side(c[i], c[(i + 1) % 4], 200) for i in range(4)])
+    steps = (np.arange(200) // 5) % 2 == 0
+    loop[:200][steps, 1] -= 0.5           # teeth on the first side
+    rim = np.concatenate([side(c[i], c[(i + 1) % 4], 40) for i in range(4)])
+    rim[:, :2] = 10 + 0.97 * (rim[:, :2] - 10)
+    _, i0 = P.rim_correspondence(rim, loop)
+    s2, i2 = P.rim_correspondence(rim, loop, loop_sigma=2.0)
+    assert i2["n_anchors"] == len(rim) and i2["n_anchors"] >= i0["n_anchors"]
+    lift = np.unwrap(2 * np.pi * s2) / (2 * np.pi)
+    g = np.diff(lift)
+    assert np.all(np.sign(g) == np.sign(g[0]))
+
+
 def test_metric_relax_evens_the_3d_lengths_of_a_chain_on_a_conformal_sheet():
     """The sheet is the conformal image w = exp(z) of a strip (scale factor e^x): a chain of
     points along y = 0 between fixed ends, evenly spaced in the map, has 3D spacings growing
