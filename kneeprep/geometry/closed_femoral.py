@@ -113,17 +113,25 @@ CLOSED_DEEP_RIM_FROM_TOP = False
 #: the pyMSKT fit has 69 / 84 inverted elements instead of 42 (the ring's deep rows squeezed
 #: to 0.3-0.7 mm); the gap cap 1.3 alone 39 (session 8, fit only, not run further).
 CLOSED_GAP_CAP = 0.0
+CLOSED_RIM_BAND_ROWS = 0
+CLOSED_RIM_BAND_WEIGHT = 2.0
 #: Width [mean rim segments] of the circular Gaussian that low-passes both faces' anchored rim
 #: correspondences (param2d.rim_correspondence ``anchor_sigma``; 0 = off).  Session 9 (S9-H2):
 #: under 1e-3 mm vertex noise the rim nodes placed by the disk maps move a median 0.2-0.8 mm
-#: (max 1.4-4.8 mm) against the exact surface, the anchors kept changing by 1-5 of 220.
+#: (max 1.4-4.8 mm) against the exact surface; the anchors kept change by only 0-5 of 220,
+#: the rim nodes follow the registered template rim (median 0.6-1.4 mm apart between seeds).
+#: 8 segments: rim moves max 0.6-3.0 mm, but sample min SJ / p1 exact 0.398 / 0.501 -> 0.160 /
+#: 0.351, seeds 0-2 0.012-0.107 / 0.30-0.36, pyMSKT exact 0.170 / 0.328 / AR 33.6 / 1.24 mm
+#: (16 + 16 unmet over exact + 3 seeds against 14 + 15).  Replaying the exact run's rim
+#: correspondence, fit input or whole fit output in the noisy runs leaves the spread as it is
+#: (the local optimisation amplifies 1e-3 mm; docs/meshing.md, S9-H2).  Off.
 CLOSED_ANCHOR_SIGMA = 0.0
 #: Width [mm] of the Gaussian (in arc length) that smooths the parts' boundary loops before the
 #: rim correspondence takes the rim nodes' closest loop points (param2d.rim_correspondence
-#: ``loop_sigma``; 0 = off).
+#: ``loop_sigma``; 0 = off).  4 mm: anchors 188 -> 211-213 of 220 (sample), 153 -> 188-193
+#: (pyMSKT); sample exact min SJ / p1 / AR 0.219 / 0.463 / 17.4 (4 unmet, 2 before), seeds 0-2
+#: 3 4 4 unmet (4 4 4), pyMSKT 4 4 4 4 (4 4 4 3); S9-H2.  Off.
 CLOSED_LOOP_SIGMA = 0.0
-CLOSED_RIM_BAND_ROWS = 0
-CLOSED_RIM_BAND_WEIGHT = 2.0
 
 
 def _outer_rim(s):
