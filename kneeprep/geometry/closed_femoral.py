@@ -118,7 +118,7 @@ CLOSED_RIM_BAND_WEIGHT = 2.0
 #: Width [mean rim segments] of the circular Gaussian that low-passes both faces' anchored rim
 #: correspondences (param2d.rim_correspondence ``anchor_sigma``; 0 = off).  Session 9 (S9-H2):
 #: under 1e-3 mm vertex noise the rim nodes placed by the disk maps move a median 0.2-0.8 mm
-#: (max 1.4-4.8 mm) against the exact surface; the anchors kept change by only 0-5 of 220,
+#: (max 1.4-4.8 mm) against the exact surface; the number of anchors kept by 0-5 of 220,
 #: the rim nodes follow the registered template rim (median 0.6-1.4 mm apart between seeds).
 #: 8 segments: rim moves max 0.6-3.0 mm, but sample min SJ / p1 exact 0.398 / 0.501 -> 0.160 /
 #: 0.351, seeds 0-2 0.012-0.107 / 0.30-0.36, pyMSKT exact 0.170 / 0.328 / AR 33.6 / 1.24 mm
