@@ -115,6 +115,23 @@ CLOSED_DEEP_RIM_FROM_TOP = False
 CLOSED_GAP_CAP = 0.0
 CLOSED_RIM_BAND_ROWS = 0
 CLOSED_RIM_BAND_WEIGHT = 2.0
+#: Width [mean rim segments] of the circular Gaussian that low-passes both faces' anchored rim
+#: correspondences (param2d.rim_correspondence ``anchor_sigma``; 0 = off).  Session 9 (S9-H2):
+#: under 1e-3 mm vertex noise the rim nodes placed by the disk maps move a median 0.2-0.8 mm
+#: (max 1.4-4.8 mm) against the exact surface; the number of anchors kept by 0-5 of 220,
+#: the rim nodes follow the registered template rim (median 0.6-1.4 mm apart between seeds).
+#: 8 segments: rim moves max 0.6-3.0 mm, but sample min SJ / p1 exact 0.398 / 0.501 -> 0.160 /
+#: 0.351, seeds 0-2 0.012-0.107 / 0.30-0.36, pyMSKT exact 0.170 / 0.328 / AR 33.6 / 1.24 mm
+#: (16 + 16 unmet over exact + 3 seeds against 14 + 15).  Replaying the exact run's rim
+#: correspondence, fit input or whole fit output in the noisy runs leaves the spread as it is
+#: (the local optimisation amplifies 1e-3 mm; docs/meshing.md, S9-H2).  Off.
+CLOSED_ANCHOR_SIGMA = 0.0
+#: Width [mm] of the Gaussian (in arc length) that smooths the parts' boundary loops before the
+#: rim correspondence takes the rim nodes' closest loop points (param2d.rim_correspondence
+#: ``loop_sigma``; 0 = off).  4 mm: anchors 188 -> 211-213 of 220 (sample), 153 -> 188-193
+#: (pyMSKT); sample exact min SJ / p1 / AR 0.219 / 0.463 / 17.4 (4 unmet, 2 before), seeds 0-2
+#: 3 4 4 unmet (4 4 4), pyMSKT 4 4 4 4 (4 4 4 3); S9-H2.  Off.
+CLOSED_LOOP_SIGMA = 0.0
 
 
 def _outer_rim(s):
@@ -197,15 +214,18 @@ def articular_sheet(top_surf):
 
 
 def map_face_uv(sheet_v, sheet_f, X, quads, density_sigma: float, metric_iterations: int,
-                X_ref=None, gap_cap: float = 0.0, rim_band=None):
+                X_ref=None, gap_cap: float = 0.0, rim_band=None, anchor_sigma: float = 0.0,
+                loop_sigma: float = 0.0):
     """:func:`kneeprep.geometry.param2d.map_face_onto_sheet` that also returns the layout
-    (``gap_cap``, ``rim_band`` as there): (positions (n, 3), info, layout) with layout =
+    (``gap_cap``, ``rim_band``, ``anchor_sigma``, ``loop_sigma`` as there): (positions (n, 3),
+    info, layout) with layout =
     dict(v, f: the sheet with its holes closed by fans; uv_t (nv, 2): its disk map; uv_q (n, 2):
     the face nodes' disk positions (rows of nodes not in ``quads`` unused))."""
     from kneeprep.geometry.param2d import map_face_onto_sheet
     return map_face_onto_sheet(sheet_v, sheet_f, X, quads, density_sigma=density_sigma,
                                metric_iterations=metric_iterations, X_ref=X_ref,
-                               gap_cap=gap_cap, rim_band=rim_band, return_layout=True)
+                               gap_cap=gap_cap, rim_band=rim_band, return_layout=True,
+                               anchor_sigma=anchor_sigma, loop_sigma=loop_sigma)
 
 
 def deep_in_top_disk(layout: dict, deep, uv_nodes: np.ndarray):
@@ -243,7 +263,7 @@ def place_face_on_part(X: np.ndarray, quads: np.ndarray, top_surf, X_ref: np.nda
     band = (CLOSED_RIM_BAND_ROWS, CLOSED_RIM_BAND_WEIGHT) if CLOSED_RIM_BAND_ROWS > 0 else None
     if CLOSED_FACE_RELAX_SWEEPS > 0 or pull is not None:
         Y, info, lay = map_face_uv(s.v, s.f, X, quads, density_sigma, metric_iterations, X_ref,
-                                   CLOSED_GAP_CAP, band)
+                                   CLOSED_GAP_CAP, band, CLOSED_ANCHOR_SIGMA, CLOSED_LOOP_SIGMA)
         if pull is None:
             Y, info["relax"] = relaxed_positions(lay, X, quads, CLOSED_FACE_RELAX_SWEEPS)
         else:
@@ -252,7 +272,9 @@ def place_face_on_part(X: np.ndarray, quads: np.ndarray, top_surf, X_ref: np.nda
     else:
         Y, info = map_face_onto_sheet(s.v, s.f, X, quads, density_sigma=density_sigma,
                                       metric_iterations=metric_iterations, X_ref=X_ref,
-                                      gap_cap=CLOSED_GAP_CAP, rim_band=band)
+                                      gap_cap=CLOSED_GAP_CAP, rim_band=band,
+                                      anchor_sigma=CLOSED_ANCHOR_SIGMA,
+                                      loop_sigma=CLOSED_LOOP_SIGMA)
     if not np.isfinite(Y).all():  # a degenerate part (singular map): keep the sliding
         return None, dict(skipped="the disk map of the part is not finite")
     info.update(sheet_faces=int(len(s.f)), part_faces=int(len(top_surf.f)))
@@ -342,7 +364,9 @@ def fit_top_closed(cf, X: np.ndarray):
         else:
             Y, info, cf.closed_layout = map_face_uv(s.v, s.f, X, cf.topo.faces[top],
                                                     CLOSED_DENSITY_SIGMA,
-                                                    CLOSED_METRIC_ITERATIONS, X_ref)
+                                                    CLOSED_METRIC_ITERATIONS, X_ref,
+                                                    anchor_sigma=CLOSED_ANCHOR_SIGMA,
+                                      loop_sigma=CLOSED_LOOP_SIGMA)
             if not np.isfinite(Y).all():
                 Y, info = None, dict(skipped="the disk map of the part is not finite")
             else:
