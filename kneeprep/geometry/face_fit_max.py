@@ -32,6 +32,12 @@ MAX_FIT_UPTO = 2.0
 # off on the lenhart2015 lateral meniscus under 1e-3 mm noise; with the 1.0 mm gate both the
 # quality search and the refinement were skipped there on 2 of 3 seeds (p1 0.488 / 0.460)
 MAX_FIT_UPTO_MENISCUS = 3.0
+# refine_max_distance_of for menisci (meniscus=True, the morph hook): sweeps (0 = the mesh
+# parameter max_fit_iterations), best-ranked trials checked per node, samples per face side
+# (the generic search: 6 / 3 / 5; 0 / 3 / 5 = the generic values; docs/meshing.md, S9-H1)
+MAX_FIT_MENISCUS_ITERATIONS = 20
+MAX_FIT_MENISCUS_CHECK = 6
+MAX_FIT_MENISCUS_SAMPLES = 5
 # refine_max_distance_of: elements may cross below SJ 0.5 while the 1st-percentile target
 # still holds (at most p1_allowance(m) - MAX_FIT_P1_SPARE elements below 0.5, none below
 # max(min_scaled_jacobian, MAX_FIT_SJ_FLOOR)), only for moves that lower the mesh's largest
@@ -509,7 +515,8 @@ def refine_max_distance(X, elements, face_sets, n_iter: int = 6, d_from: float =
                    nodes_moved=int(moved.sum()), n_below_guard=n_below)
 
 
-def refine_max_distance_of(X, elements, measured, params, upto: float | None = None):
+def refine_max_distance_of(X, elements, measured, params, upto: float | None = None,
+                           meniscus: bool = False):
     """``refine_max_distance`` on the faces as the report measures them.
 
     Parameters
@@ -525,6 +532,10 @@ def refine_max_distance_of(X, elements, measured, params, upto: float | None = N
     upto : float, optional
         Skipped when a sample is farther than ``upto`` x ``max_max_distance`` (default
         ``MAX_FIT_UPTO``; morph passes ``MAX_FIT_UPTO_MENISCUS`` for menisci).
+    meniscus : bool
+        A meniscus mesh: the search's sweeps, checked trials and face samples are
+        ``MAX_FIT_MENISCUS_ITERATIONS`` (0 = ``max_fit_iterations``),
+        ``MAX_FIT_MENISCUS_CHECK`` and ``MAX_FIT_MENISCUS_SAMPLES`` (S9-H1).
 
     Returns
     -------
@@ -555,10 +566,15 @@ def refine_max_distance_of(X, elements, measured, params, upto: float | None = N
         if (sj < 0.5).sum() <= allow:  # the target holds now: it may be used, not lost
             below_max = allow
             sj_floor = max(float(params.min_scaled_jacobian), MAX_FIT_SJ_FLOOR)
-    X, info = refine_max_distance(X, elements, meas, n_iter=params.max_fit_iterations,
-                                  d_from=MAX_FIT_FROM * d_max, ar_guard=params.max_aspect_ratio,
+    kw = dict(n_iter=params.max_fit_iterations)
+    if meniscus:
+        kw = dict(n_iter=MAX_FIT_MENISCUS_ITERATIONS or params.max_fit_iterations,
+                  n_check=MAX_FIT_MENISCUS_CHECK, n_samples=MAX_FIT_MENISCUS_SAMPLES)
+    X, info = refine_max_distance(X, elements, meas, d_from=MAX_FIT_FROM * d_max,
+                                  ar_guard=params.max_aspect_ratio,
                                   below_max=below_max, sj_floor=sj_floor,
-                                  _d0=np.concatenate(d5))
+                                  _d0=np.concatenate(d5) if kw.get("n_samples", 5) == 5
+                                  else None, **kw)
     info["skipped"] = None
     return X, info
 
@@ -731,5 +747,215 @@ def refine_quality_of(X, elements, measured, params, upto: float | None = None):
     X, info = refine_quality(X, elements, meas, d_cap=params.quality_fit_distance,
                              n_iter=params.quality_fit_iterations,
                              ar_guard=params.max_aspect_ratio)
+    info["skipped"] = None
+    return X, info
+
+
+# refine_aspect_of (morph hook for menisci, S9-H1): elements whose aspect ratio exceeds
+# MENISCUS_AR_FROM x max_aspect_ratio get their nodes moved to lower it (on;
+# docs/meshing.md, "Session 9: menisci under noise (S9-H1)").  The lenhart2015 menisci on the
+# noise-stable registration miss the AR target at the anterior cap's thin inner rim (height
+# edges 0.14-0.18 mm against 1.3-1.7 mm along the arc), which the optimiser and the quality
+# search leave at AR 10.2-12.0.
+MENISCUS_AR_FIT = True
+MENISCUS_AR_FROM = 0.95
+MENISCUS_AR_ITERATIONS = 8
+# ... elements may cross below SJ 0.5 within the 1st-percentile allowance less this many (left
+# to the worst-sample refinement that follows), down to MAX_FIT_SJ_FLOOR
+MENISCUS_AR_P1_BUDGET = False
+MENISCUS_AR_P1_SPARE = 5
+
+
+def refine_aspect(X, elements, measured, ar_from: float = 9.5, guard: float = 0.5,
+                  d_cap: float = 0.4, h_steps=(0.2, 0.1, 0.04), short_steps=(0.3, 0.15),
+                  n_iter: int = 8, n_samples: int = 5, n_check: int = 3,
+                  below_max: int | None = None, sj_floor: float | None = None):
+    """Lower the aspect ratio (longest / shortest edge) of the elements above ``ar_from`` by
+    moving their nodes, the boundary ones allowed off the target while their faces stay within
+    ``d_cap`` of it.
+
+    Every node of an element above ``ar_from`` (worst elements first, Gauss-Seidel) tries the
+    26 directions of a cube's faces, edges and corners x ``h_steps`` (fractions of the median
+    edge length of its elements) and x ``short_steps`` (fractions of their shortest edge: an
+    element of the thin inner rim has height edges of 0.1-0.2 mm, which a step of a fraction
+    of the median overshoots); the trial with the lowest largest aspect ratio over the
+    node's elements is kept if that value is lower than now (or, equal, the squared shortfall
+    of their edges below longest / ``ar_from`` is lower), no element of the node drops
+    below min(its scaled Jacobian, ``guard``) (see ``below_max`` for the exception) and
+    (boundary nodes) the largest sample distance of each face of the node stays within
+    max(``d_cap``, its value now) mm (n x n samples per face, exact closest points).  A move
+    changes only the node's elements, so the mesh's largest aspect ratio never grows, no face
+    moves farther than ``d_cap`` from the target and, with ``below_max`` None, the minimum
+    scaled Jacobian never falls and no element newly drops below ``guard``.
+
+    Parameters
+    ----------
+    X : ndarray, shape (n, 3)
+        Node positions (mm).
+    elements : ndarray, shape (m, 8)
+    measured : list of (quads (k, 4), Surface)
+        Boundary quads and the surface each is measured against.
+    ar_from : float
+        Elements above this aspect ratio are worked on.
+    guard, d_cap : float
+        See above (scaled Jacobian, mm).
+    h_steps : sequence of float
+        Trial lengths as fractions of the node's median edge length.
+    short_steps : sequence of float
+        Trial lengths as fractions of the shortest edge of the node's elements.
+    n_iter : int
+        Sweeps.
+    n_samples, n_check : int
+        Samples per face side; best trials checked against the distance cap per node.
+    below_max : int or None
+        An int: elements may drop below ``guard`` (to ``sj_floor`` at the lowest) as long as at
+        most ``below_max`` elements of the mesh are below ``guard`` (the 1st-percentile
+        target's allowance, as in :func:`refine_max_distance`): an element of the thin inner
+        rim sitting at SJ 0.500 otherwise blocks every move of its nodes.
+    sj_floor : float or None
+        The lowest scaled Jacobian such a crossing may reach.
+
+    Returns
+    -------
+    X : ndarray, shape (n, 3)
+    info : dict
+        ``above_before`` / ``above_after`` (elements above ``ar_from``), ``ar_max_before`` /
+        ``ar_max_after``, ``moves``.
+    """
+    from kneeprep.geometry.morph import HEX_EDGES, _scaled_jacobian
+    steps = tuple(h_steps) + tuple(short_steps)
+    if n_iter < 0 or d_cap < 0 or not len(steps) or min(steps) <= 0 or not ar_from >= 1:
+        raise ValueError(f"refine_aspect: need n_iter >= 0, d_cap >= 0, positive steps and "
+                         f"ar_from >= 1 (got {n_iter}, {d_cap}, {h_steps}, {short_steps}, "
+                         f"{ar_from})")
+    X = np.asarray(X, float).copy()
+    elements = np.asarray(elements, np.int64)
+    n = len(X)
+    N = face_samples_weights(n_samples)
+    meas = [(np.asarray(q, np.int64), s) for q, s in measured if len(q)]
+    Q, qset, node_quads, node_el = _incidence(meas, elements, n)
+    dirs = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
+                     if abs(a) + abs(b) + abs(c) > 0], float)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    sj = _scaled_jacobian(X, elements)
+    ar = _aspect(X, elements)
+    above0 = int((ar > ar_from).sum())
+    max0 = float(ar.max()) if len(ar) else 0.0
+    n_below = int((sj < guard).sum())
+    floor = -np.inf if sj_floor is None else float(sj_floor)
+    moves = 0
+
+    def qmax_local(Y, qi, fx):
+        P = np.einsum("sc,qcd->qsd", N, Y[Q[qi]])
+        return np.array([closest_among(sf, cand, P[j])[1].max()
+                         for j, (sf, cand) in enumerate(fx)])
+
+    def excess(L):
+        """Per element (rows of edge lengths L (k, 12)): the squared shortfall of its edges
+        below longest / ar_from, summed (0 for an element at or under ar_from)."""
+        return (np.maximum(L.max(1, keepdims=True) / ar_from - L, 0.0) ** 2).sum(1)
+
+    for _ in range(n_iter):
+        bad = np.flatnonzero(ar > ar_from)
+        if len(bad) == 0:
+            break
+        order = np.argsort(-ar[bad], kind="stable")
+        nodes = list(dict.fromkeys(int(c) for e in bad[order] for c in elements[e]))
+        n_acc = 0
+        for i in nodes:
+            ei = np.array(node_el[i])
+            a0 = float(ar[ei].max())
+            if a0 <= ar_from:
+                continue
+            L = np.linalg.norm(X[elements[ei][:, HEX_EDGES[:, 1]]]
+                               - X[elements[ei][:, HEX_EDGES[:, 0]]], axis=2)
+            lens = np.concatenate([np.asarray(h_steps, float) * float(np.median(L)),
+                                   np.asarray(short_steps, float) * float(L.min())])
+            trials = X[i] + (lens[:, None, None] * dirs[None]).reshape(-1, 3)
+            T = len(trials)
+            un, loc = np.unique(elements[ei], return_inverse=True)
+            loc = loc.reshape(len(ei), 8)
+            XL = np.repeat(X[un][None], T, 0)
+            XL[:, np.searchsorted(un, i)] = trials
+            elT = (loc[None] + (np.arange(T) * len(un))[:, None, None]).reshape(-1, 8)
+            XL = XL.reshape(-1, 3)
+            sjT = _scaled_jacobian(XL, elT).reshape(T, -1)
+            LT = np.linalg.norm(XL[elT[:, HEX_EDGES[:, 1]]] - XL[elT[:, HEX_EDGES[:, 0]]],
+                                axis=2)
+            arT = (LT.max(1) / np.maximum(LT.min(1), 1e-300)).reshape(T, -1)
+            eT = excess(LT).reshape(T, -1).sum(1)
+            e0 = float(excess(L).sum())
+            viol = (sjT < np.minimum(sj[ei], guard)) & (sjT < sj[ei] - 1e-9)
+            okq = ~viol.any(1)
+            nbT = n_below + (sjT < guard).sum(1) - int((sj[ei] < guard).sum())
+            if below_max is not None:  # crossings below the guard within the p1 allowance
+                okq |= (nbT <= below_max) & ~np.any(viol & (sjT < floor), axis=1)
+            # lexicographic, as in refine_max_distance: the largest aspect ratio first, then
+            # the edges' shortfall (moves on a plateau: four equally short parallel edges
+            # are lengthened one node at a time)
+            vals = arT.max(1)
+            okq &= (vals <= a0 + 1e-12) & ((vals < a0 - 1e-6) | (eT < e0 * (1 - 1e-3)))
+            cand_t = [t for t in np.lexsort((eT, vals)) if okq[t]][:n_check]
+            if not cand_t:
+                continue
+            qi = np.array(node_quads[i], np.int64)
+            fx = None
+            if len(qi):
+                box = np.concatenate([X[Q[qi]].reshape(-1, 3), trials])
+                cands = {k: local_candidates(meas[k][1], box)[0] for k in np.unique(qset[qi])}
+                fx = [(meas[qset[q]][1], cands[qset[q]]) for q in qi]
+                cap = np.maximum(d_cap, qmax_local(X, qi, fx))
+            for t in cand_t:
+                if fx is not None:
+                    xi = X[i].copy(); X[i] = trials[t]
+                    far = np.any(qmax_local(X, qi, fx) > cap + 1e-12)
+                    X[i] = xi
+                    if far:
+                        continue
+                X[i] = trials[t]
+                sj[ei] = sjT[t]; ar[ei] = arT[t]; n_below = int(nbT[t])
+                moves += 1; n_acc += 1
+                break
+        if n_acc == 0:
+            break
+    return X, dict(above_before=above0, above_after=int((ar > ar_from).sum()), n_below_guard=n_below,
+                   ar_max_before=max0, ar_max_after=float(ar.max()) if len(ar) else 0.0,
+                   moves=moves)
+
+
+def refine_aspect_of(X, elements, measured, params, upto: float | None = None):
+    """``refine_aspect`` with the mesh stage's parameters (elements above ``MENISCUS_AR_FROM``
+    x ``max_aspect_ratio``, distance cap ``quality_fit_distance``, ``MENISCUS_AR_ITERATIONS``
+    sweeps), skipped like the quality search when the mesh is more than ``upto`` x
+    ``max_max_distance`` off the target somewhere.
+
+    Returns
+    -------
+    X, info : as ``refine_aspect``; ``info["skipped"]`` says why nothing was done.
+    """
+    upto = _upto(upto)
+    meas = [(np.asarray(q, np.int64), s) for q, s in measured if len(q)]
+    if not meas:
+        return X, dict(skipped="no measured faces")
+    ar_from = MENISCUS_AR_FROM * float(params.max_aspect_ratio)
+    if float(_aspect(X, np.asarray(elements, np.int64)).max()) <= ar_from:
+        return X, dict(skipped="no element above the threshold")
+    N3 = face_samples_weights(3)
+    worst = max(float(s.closest(np.einsum("sk,qkd->qsd", N3, X[q]).reshape(-1, 3),
+                                exact=True)[1].max()) for q, s in meas)
+    if worst > upto * float(params.max_max_distance):
+        return X, dict(skipped=f"largest distance {worst:.2f} mm > {upto} x "
+                               f"max_max_distance")
+    below_max = sj_floor = None
+    if MENISCUS_AR_P1_BUDGET and params.scaled_jacobian_p1 <= 0.5:
+        from kneeprep.geometry.morph import _scaled_jacobian
+        sj = _scaled_jacobian(X, elements)
+        allow = p1_allowance(len(sj)) - MENISCUS_AR_P1_SPARE
+        if (sj < 0.5).sum() <= allow:  # the target holds now: it may be used, not lost
+            below_max = allow
+            sj_floor = max(float(params.min_scaled_jacobian), MAX_FIT_SJ_FLOOR)
+    X, info = refine_aspect(X, elements, meas, ar_from=ar_from,
+                            d_cap=params.quality_fit_distance, n_iter=MENISCUS_AR_ITERATIONS,
+                            below_max=below_max, sj_floor=sj_floor)
     info["skipped"] = None
     return X, info

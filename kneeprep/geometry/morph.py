@@ -1003,9 +1003,9 @@ MENISCUS_HORN_CAP_OWN = True
 MENISCUS_HORN_RETRY_FLAT = True
 #: Meniscus horns: the re-spaced ("keep") ends are carried out along the horn by this fraction
 #: of the cap's reach to the target's tip, ramped over MENISCUS_HORN_EXTEND_RAMP stations
-#: (meniscus_horn.extend_to_tip; S7-H1); 0 = off.  _CUT: the cut ends too; _PROJECT: a
-#: guarded projection right after it
-MENISCUS_HORN_EXTEND = 0.3
+#: (meniscus_horn.extend_to_tip; S7-H1; 0.3 -> 0.5 in S9-H1 with the noise-stable
+#: registration); 0 = off.  _CUT: the cut ends too; _PROJECT: a guarded projection after it
+MENISCUS_HORN_EXTEND = 0.5
 MENISCUS_HORN_EXTEND_RAMP = 8
 MENISCUS_HORN_EXTEND_CUT = False
 MENISCUS_HORN_EXTEND_PROJECT = False
@@ -1015,11 +1015,11 @@ MENISCUS_HORN_EXTEND_PROJECT = False
 MENISCUS_TIP_COLUMNS = 8
 MENISCUS_TIP_COLUMNS_CUT = False
 #: Menisci: the registration's forward correspondences on the closest target point instead of
-#: the nearest compatible target vertex (meniscus_tip.closest_forward; S8-H1)
-MENISCUS_NONRIGID_CLOSEST = False
-#: meniscus registration: control points chosen on the template's own nodes, the same nodes
-#: on every run (kneeprep.geometry.meniscus_reg; S8-H4)
-MENISCUS_NONRIGID_STABLE = False
+#: the nearest compatible target vertex (meniscus_tip.closest_forward; S8-H1; on since S9-H1)
+MENISCUS_NONRIGID_CLOSEST = True
+#: meniscus registration: noise-stable control points (kneeprep.geometry.meniscus_reg; S8-H4;
+#: on since S9-H1, with the AR refinement and the meniscus search settings of face_fit_max)
+MENISCUS_NONRIGID_STABLE = True
 
 
 def _fit_gate(kind: str):
@@ -1833,10 +1833,16 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         from kneeprep.geometry import face_fit_max as ffm
         X, qfit_info = ffm.refine_quality_of(X, t.elements, measured_faces(X), p,
                                              upto=_fit_gate(t.kind))
+    ar_fit_info = None
+    from kneeprep.geometry import face_fit_max as ffm
+    if t.kind == "meniscus" and ffm.MENISCUS_AR_FIT:  # elements above the AR limit (S9-H1)
+        X, ar_fit_info = ffm.refine_aspect_of(X, t.elements, measured_faces(X), p,
+                                              upto=_fit_gate(t.kind))
     if p.max_fit_iterations:  # worst samples: features narrower than an element
         from kneeprep.geometry import face_fit_max as ffm
         X, ffm_info = ffm.refine_max_distance_of(X, t.elements, measured_faces(X), p,
-                                                 upto=_fit_gate(t.kind))
+                                                 upto=_fit_gate(t.kind),
+                                                 meniscus=t.kind == "meniscus")
     times["smooth_s"] = time.perf_counter() - t4b
     # ---- report
     t5 = time.perf_counter()
@@ -1915,6 +1921,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                   if rim_cut is not None else None,
                   max_fit=ffm_info,
                   quality_fit=qfit_info,
+                  aspect_fit=ar_fit_info,
                   quality=quality,
                   distance_mm=dist, volume_mesh_mm3=vol_mesh, volume_target_mm3=vol_tgt,
                   volume_error=vol_mesh / vol_tgt - 1, checks=checks,
