@@ -1667,6 +1667,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     rim_cut = None  # meniscus inner rim moved inside the target (meniscus_rim_height)
     horn_info = None  # meniscus posterior horn laid out again (meniscus_horn_stations)
     closed_relay = False  # femoral sheet on a closed target laid out (closed_femoral)
+    laplace_info = None  # deep nodes along harmonic field lines (laplace_columns)
     if method == "columns":
         cf = _ColumnFit(t, topo, tgt, face_lab, bsurf, open_sheet, p.rim_thickness,
                         hole_perimeter=HOLE_PERIMETER_H * h, sheet_deep_all=closed_tgt is not None,
@@ -1693,6 +1694,11 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
             cf.closed_relayout = {}  # top face by a disk map of the articular part (closed_femoral)
             closed_relay = True
         patellar_info = closed_patellar.setup_fit(cf) if patellar_closed else None
+        from kneeprep.geometry import laplace_columns
+        if laplace_columns.applies(t.name, cf.bot_rim is not None and not open_sheet):
+            tb = TOP_BOTTOM[t.kind]
+            laplace_info = laplace_columns.setup(cf, tgt, cf.face_lab, topo.parts.index(tb[0]),
+                                                 topo.parts.index(tb[1]))
         X = cf.fit(X, n_smooth=p.smooth_iterations, sheet_map=p.sheet_placement == "disk_map" or (
             p.sheet_placement == "auto" and t.kind == "sheet"))
         proj = cf.projector()
@@ -1909,6 +1915,8 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                   closed_plate_relax=getattr(cf, "closed_relax_info", None)
                   if method == "columns" else None,
                   closed_patellar=patellar_info if method == "columns" else None,
+                  laplace_columns=None if laplace_info is None else dict(
+                      laplace_info, **cf.laplace.get("info", {})),
                   meniscus_horn=horn_info,
                   meniscus_rim={k: v for k, v in rim_cut.items() if k in (
                       "h_rim_mm", "stations_moved", "stations_guarded_back")}
@@ -2532,7 +2540,11 @@ class _ColumnFit:
         B0 = self.bot_surf.closest(P)[0]
         self.uncovered = np.zeros(len(T), bool)
         Bp = None
-        if self.bot_rim is not None and getattr(self, "closed_relayout", None) is not None:
+        if self.bot_rim is not None and getattr(self, "laplace", None) is not None:
+            from kneeprep.geometry.laplace_columns import fit_bottom as fit_bottom_laplace
+            Bp = fit_bottom_laplace(self, X, P)  # deep nodes at the ends of field lines
+        if Bp is None and self.bot_rim is not None \
+                and getattr(self, "closed_relayout", None) is not None:
             from kneeprep.geometry.closed_femoral import fit_bottom_closed
             Bp = getattr(self, "fit_bottom_hook", fit_bottom_closed)(self, X, P)
         if Bp is None and self.bot_rim is not None:
@@ -2559,6 +2571,9 @@ class _ColumnFit:
         nl = self.cols.shape[1] - 1
         for k in range(1, nl):
             X[self.cols[:, k]] = Bp + (k / nl) * (P - Bp)
+        if getattr(self, "laplace", None) is not None:
+            from kneeprep.geometry.laplace_columns import inner_layers
+            inner_layers(self, X, P, Bp)
         if self.side_surf is not None and nl > 1 and self.project_side:
             mid = self.cols[rim, 1:-1].ravel()
             X[mid] = self.side_surf.closest(X[mid])[0]
