@@ -128,6 +128,29 @@ def inside_mask(v: np.ndarray, f: np.ndarray, origin: np.ndarray, h: float,
     return (np.cumsum(inside, axis=1)[:, :nz] > 0).reshape(nx, ny, nz)
 
 
+def _exit_face(tgt, p: np.ndarray, direction: np.ndarray, k: int = 16) -> np.ndarray:
+    """(m,) index of the face a link leaves the target through: of the ``k`` faces with the
+    closest centroids to the link midpoints p (m, 3), the closest (exact point-triangle
+    distance) whose outward normal points along the link ``direction`` (3,); the plain closest
+    face where none does.  (At an edge between the articular face and the side wall the
+    closest face alone can be the wrong one.)"""
+    from kneeprep.geometry.morph import closest_on_triangles
+    k = min(k, len(tgt.f))
+    _, cand = tgt.tree.query(p, k=k)
+    cand = cand.reshape(len(p), k)
+    tri = tgt.v[tgt.f[cand.ravel()]]
+    q = closest_on_triangles(np.repeat(p, k, axis=0), tri[:, 0], tri[:, 1], tri[:, 2])
+    d = np.linalg.norm(q - np.repeat(p, k, axis=0), axis=1).reshape(len(p), k)
+    along = tgt.normals[cand] @ direction > 0.1
+    d_al = np.where(along, d, np.inf)
+    j = np.where(along.any(1), d_al.argmin(1), d.argmin(1))
+    fi = cand[np.arange(len(p)), j]
+    none = ~along.any(1)
+    if none.any():
+        fi[none] = tgt.closest(p[none])[2]
+    return fi
+
+
 def solve_field(tgt, face_lab: np.ndarray, top_label: int, deep_label: int, h: float | None = None,
                 tol: float = 1e-7) -> HarmonicField:
     """The harmonic field u of the closed target ``tgt`` (a morph.Surface) with u = 1 on the
@@ -160,7 +183,7 @@ def solve_field(tgt, face_lab: np.ndarray, top_label: int, deep_label: int, h: f
             out = np.flatnonzero(~a)
             if len(out):
                 mid = origin + h * (pts[out] + 0.5 * s * np.eye(3)[ax])
-                fi = tgt.closest(mid)[2]
+                fi = _exit_face(tgt, mid, s * np.eye(3)[ax])
                 lab = face_lab[fi]
                 top = lab == top_label; deep = lab == deep_label
                 diag[out[top | deep]] += 1.0
@@ -184,12 +207,16 @@ def solve_field(tgt, face_lab: np.ndarray, top_label: int, deep_label: int, h: f
         u_in, code = cg(A, b, x0=x0, tol=tol, maxiter=5000, M=M)
     U = np.zeros(shape)
     U[ins] = u_in
-    # ghost extension: outside voxels take the value of the closest inside voxel, those across
-    # a Dirichlet link the boundary value (so the gradient at the faces points through them)
-    ii = ndimage.distance_transform_edt(~ins, return_distances=False, return_indices=True)
-    U = U[tuple(ii)]
+    # ghost extension: the outside voxels across a Dirichlet link take the boundary value, the
+    # other outside voxels the value of the closest inside-or-Dirichlet voxel (across the side
+    # wall: the mirror of no flux; past an articular-side edge: the boundary value), so the
+    # gradient near the faces and edges points along the field
+    known = ins.copy()
     for q, val in ghosts:
         U[q[:, 0], q[:, 1], q[:, 2]] = val
+        known[q[:, 0], q[:, 1], q[:, 2]] = True
+    ii = ndimage.distance_transform_edt(~known, return_distances=False, return_indices=True)
+    U = U[tuple(ii)]
     grad = np.stack(np.gradient(U, h))
     info = dict(grid_h=float(h), shape=list(shape), inside_voxels=int(n),
                 inside_volume_mm3=float(n * h ** 3), cg_status=int(code), links=links)
