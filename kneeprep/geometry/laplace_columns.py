@@ -65,13 +65,12 @@ CURVED_LAYERS = False
 @dataclass
 class HarmonicField:
     """u on a regular grid: ``origin`` (3,) mm of voxel (0, 0, 0)'s centre, spacing ``h`` mm,
-    ``inside`` (nx, ny, nz) bool, ``u`` (nx, ny, nz) float (ghost-extended outside),
-    ``grad`` (3, nx, ny, nz) its central-difference gradient (1/mm); ``info`` a report dict."""
+    ``inside`` (nx, ny, nz) bool, ``u`` (nx, ny, nz) float32 (extended a few voxels outside,
+    0 beyond); ``info`` a report dict."""
     origin: np.ndarray
     h: float
     inside: np.ndarray
     u: np.ndarray
-    grad: np.ndarray
     info: dict
 
     def _ijk(self, p: np.ndarray) -> np.ndarray:
@@ -81,9 +80,15 @@ class HarmonicField:
         return ndimage.map_coordinates(self.u, self._ijk(p), order=1, mode="nearest")
 
     def gradient(self, p: np.ndarray) -> np.ndarray:
+        """(k, 3) the trilinear interpolation of the grid's central-difference gradient (the
+        same as central differences of the trilinear field over one grid step), 1/mm."""
         c = self._ijk(p)
-        return np.stack([ndimage.map_coordinates(g, c, order=1, mode="nearest")
-                         for g in self.grad], axis=1)
+        g = np.empty((c.shape[1], 3))
+        for a in range(3):
+            e = np.zeros((3, 1)); e[a] = 1.0
+            g[:, a] = (ndimage.map_coordinates(self.u, c + e, order=1, mode="nearest")
+                       - ndimage.map_coordinates(self.u, c - e, order=1, mode="nearest"))
+        return g / (2.0 * self.h)
 
 
 def inside_mask(v: np.ndarray, f: np.ndarray, origin: np.ndarray, h: float,
@@ -128,16 +133,64 @@ def inside_mask(v: np.ndarray, f: np.ndarray, origin: np.ndarray, h: float,
     return (np.cumsum(inside, axis=1)[:, :nz] > 0).reshape(nx, ny, nz)
 
 
-def _exit_face(tgt, p: np.ndarray, direction: np.ndarray, k: int = 16) -> np.ndarray:
+#: Layers of outside voxels the field is extended over (the gradient's stencil and the
+#: trilinear cells of points on the surface need two).
+EXTEND_LAYERS = 3
+
+
+def _extend(U: np.ndarray, known: np.ndarray, layers: int) -> np.ndarray:
+    """U with the unknown voxels within ``layers`` steps (26-neighbourhood) of the known ones
+    set to the value of a known neighbour (face neighbours first, then edge, then corner ones:
+    the closest voxel, as a distance transform would pick, within a layer).  Works on the
+    voxel lists of the layers (linear indices; the known voxels must lie more than ``layers``
+    voxels inside the grid's border)."""
+    U = U.copy().ravel(); known = known.copy()
+    ny, nz = known.shape[1], known.shape[2]
+    offs = sorted(((i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
+                   if (i, j, k) != (0, 0, 0)), key=lambda o: abs(o[0]) + abs(o[1]) + abs(o[2]))
+    lin_offs = [o[0] * ny * nz + o[1] * nz + o[2] for o in offs]
+    # the known voxels with an unknown neighbour start the front
+    front = np.flatnonzero(known & ~ndimage.binary_erosion(known, np.ones((3, 3, 3), bool),
+                                                           border_value=1))
+    kn = known.ravel()
+    for _ in range(layers):
+        mark = np.zeros(U.size, bool)
+        for o in lin_offs:
+            mark[front + o] = True
+        mark &= ~kn
+        cand = np.flatnonzero(mark)
+        val = np.zeros(len(cand), U.dtype); got = np.zeros(len(cand), bool)
+        for o in lin_offs:  # the closest known neighbour first
+            q = cand - o
+            take = ~got & kn[q]
+            val[take] = U[q[take]]
+            got |= take
+        U[cand[got]] = val[got]
+        kn[cand[got]] = True
+        front = cand[got]
+    return U.reshape(known.shape)
+
+
+def _exit_face(tgt, p: np.ndarray, direction: np.ndarray, k: int = 16,
+               labels: np.ndarray | None = None) -> np.ndarray:
     """(m,) index of the face a link leaves the target through: of the ``k`` faces with the
     closest centroids to the link midpoints p (m, 3), the closest (exact point-triangle
     distance) whose outward normal points along the link ``direction`` (3,); the plain closest
     face where none does.  (At an edge between the articular face and the side wall the
-    closest face alone can be the wrong one.)"""
+    closest face alone can be the wrong one.)  With ``labels`` (per face), links whose ``k``
+    candidates all carry one label take the closest-centroid face without the exact test."""
     from kneeprep.geometry.morph import closest_on_triangles
     k = min(k, len(tgt.f))
     _, cand = tgt.tree.query(p, k=k)
     cand = cand.reshape(len(p), k)
+    if labels is not None:  # links among faces of one part only: that part, no exact test
+        lc = labels[cand]
+        same = (lc == lc[:, :1]).all(1)
+        fi = cand[:, 0].copy()
+        rest = np.flatnonzero(~same)
+        if len(rest):
+            fi[rest] = _exit_face(tgt, p[rest], direction, k)
+        return fi
     tri = tgt.v[tgt.f[cand.ravel()]]
     q = closest_on_triangles(np.repeat(p, k, axis=0), tri[:, 0], tri[:, 1], tri[:, 2])
     d = np.linalg.norm(q - np.repeat(p, k, axis=0), axis=1).reshape(len(p), k)
@@ -152,12 +205,13 @@ def _exit_face(tgt, p: np.ndarray, direction: np.ndarray, k: int = 16) -> np.nda
 
 
 def solve_field(tgt, face_lab: np.ndarray, top_label: int, deep_label: int, h: float | None = None,
-                tol: float = 1e-7) -> HarmonicField:
+                tol: float = 1e-5) -> HarmonicField:
     """The harmonic field u of the closed target ``tgt`` (a morph.Surface) with u = 1 on the
     faces labelled ``top_label``, 0 on ``deep_label``, no flux through the others."""
     h = GRID_H if h is None else h
     v = tgt.v
-    lo = v.min(0) - 2.0 * h; hi = v.max(0) + 2.0 * h
+    pad = (EXTEND_LAYERS + 2) * h  # the extension stays off the grid's border
+    lo = v.min(0) - pad; hi = v.max(0) + pad
     # an offset of the grid that no vertex coordinate is likely to meet exactly
     origin = lo + h * np.array([0.1234567, 0.2718281, 0.3141592])
     shape = tuple(int(s) for s in np.ceil((hi - origin) / h).astype(int) + 1)
@@ -183,7 +237,7 @@ def solve_field(tgt, face_lab: np.ndarray, top_label: int, deep_label: int, h: f
             out = np.flatnonzero(~a)
             if len(out):
                 mid = origin + h * (pts[out] + 0.5 * s * np.eye(3)[ax])
-                fi = _exit_face(tgt, mid, s * np.eye(3)[ax])
+                fi = _exit_face(tgt, mid, s * np.eye(3)[ax], labels=face_lab)
                 lab = face_lab[fi]
                 top = lab == top_label; deep = lab == deep_label
                 diag[out[top | deep]] += 1.0
@@ -205,7 +259,7 @@ def solve_field(tgt, face_lab: np.ndarray, top_label: int, deep_label: int, h: f
         u_in, code = cg(A, b, x0=x0, rtol=tol, maxiter=5000, M=M)
     except TypeError:  # scipy < 1.12
         u_in, code = cg(A, b, x0=x0, tol=tol, maxiter=5000, M=M)
-    U = np.zeros(shape)
+    U = np.zeros(shape, np.float32)
     U[ins] = u_in
     # ghost extension: the outside voxels across a Dirichlet link take the boundary value, the
     # other outside voxels the value of the closest inside-or-Dirichlet voxel (across the side
@@ -215,12 +269,10 @@ def solve_field(tgt, face_lab: np.ndarray, top_label: int, deep_label: int, h: f
     for q, val in ghosts:
         U[q[:, 0], q[:, 1], q[:, 2]] = val
         known[q[:, 0], q[:, 1], q[:, 2]] = True
-    ii = ndimage.distance_transform_edt(~known, return_distances=False, return_indices=True)
-    U = U[tuple(ii)]
-    grad = np.stack(np.gradient(U, h))
+    U = _extend(U, known, EXTEND_LAYERS)
     info = dict(grid_h=float(h), shape=list(shape), inside_voxels=int(n),
                 inside_volume_mm3=float(n * h ** 3), cg_status=int(code), links=links)
-    return HarmonicField(origin, h, ins, U, grad, info)
+    return HarmonicField(origin, h, ins, U, info)
 
 
 def trace_down(field: HarmonicField, P: np.ndarray, stop: float | None = None,
