@@ -129,3 +129,31 @@ def test_along_path_interpolates_by_arc_length():
     assert np.allclose(L.along_path(p, 1.0), p[2])
     assert np.allclose(L.along_path(p, 0.5), [1.0, 1.0, 0.0])
     assert np.allclose(L.along_path(p[:1], 0.3), p[0])
+
+
+def test_fit_bottom_puts_each_deep_node_at_its_field_line_end():
+    """The column-fit hook on the shell: articular nodes on the outer face get deep nodes on
+    the inner face along the radius (ends on the deep part: closest points of the line ends);
+    the rim columns' ends go onto the deep rim line."""
+    from types import SimpleNamespace
+    from kneeprep.geometry.morph import Polyline
+    a, b = 3.0, 6.0
+    s, lab = _shell(a, b)
+    F = L.solve_field(s, lab, TOP, DEEP, h=0.15)
+    deep = s.subset(lab == DEEP)
+    th = np.linspace(0.0, 2 * np.pi, 12, endpoint=False)
+    P = np.c_[b * np.cos(th), b * np.sin(th), np.r_[np.linspace(-3.0, 3.0, 11), 3.9]]
+    # a deep "rim line": the inner circle at z = 4 (the column at z = 3.9 is the rim column)
+    ang = np.linspace(0, 2 * np.pi, 200, endpoint=False)
+    c = np.c_[a * np.cos(ang), a * np.sin(ang), np.full(200, 4.0)]
+    rim = Polyline(c, np.roll(c, -1, axis=0))
+    rim_col = np.zeros(12, bool); rim_col[-1] = True
+    cf = SimpleNamespace(laplace=dict(field=F), bot_surf=deep, bot_rim=rim, rim_col=rim_col)
+    D = L.fit_bottom(cf, None, P)
+    assert cf.laplace["reached"].all()
+    r = np.linalg.norm(D[:, :2], axis=1)
+    assert np.abs(r[:-1] - a).max() < 0.02  # on the inner face (a polygon of the cylinder)
+    dang = np.angle(np.exp(1j * (np.arctan2(D[:, 1], D[:, 0]) - th)))
+    assert np.abs(dang).max() * a < 2 * 0.15
+    assert np.abs(D[:-1, 2] - P[:-1, 2]).max() < 0.1
+    assert D[-1, 2] == pytest.approx(4.0) and r[-1] == pytest.approx(a, abs=0.01)

@@ -37,8 +37,10 @@ from scipy.sparse.linalg import cg
 
 #: Developer switch: closed plates (patellar, closed femoral) place deep nodes by field lines.
 ENABLED = False
-#: The structures it applies to (template names).
-STRUCTURES = ("patellar_cartilage", "femoral_cartilage")
+#: The structures it applies to (template names).  The patellar cartilage is left out: its
+#: lateral lobe is a flap of the deep part with no articular face over it (u stays ~0.1 in
+#: it), which no field line from the articular face enters (sample volume -5 to -7 %).
+STRUCTURES = ("femoral_cartilage",)
 #: Grid spacing (mm).
 GRID_H = 0.2
 #: Field-line step as a fraction of the grid spacing.

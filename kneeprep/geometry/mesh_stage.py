@@ -59,7 +59,8 @@ SWITCH_MODULES = ("kneeprep.geometry.morph", "kneeprep.geometry.plate_relax",
                   "kneeprep.geometry.meniscus_horn", "kneeprep.geometry.rimline",
                   "kneeprep.geometry.repair", "kneeprep.geometry.face_fit_max",
                   "kneeprep.geometry.closed_femoral", "kneeprep.geometry.closed_patellar",
-                  "kneeprep.geometry.meniscus_tip", "kneeprep.geometry.meniscus_reg")
+                  "kneeprep.geometry.meniscus_tip", "kneeprep.geometry.meniscus_reg",
+                  "kneeprep.geometry.laplace_columns")
 
 
 def developer_switches() -> dict[str, bool | int | float]:
