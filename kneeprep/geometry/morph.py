@@ -1249,13 +1249,32 @@ def _max_edge(X, el):
     return _max_edge_nb(X, el, _HEX_EDGES_NB)
 
 
+def _opt_score(X, el, ar_scale: float = 5.0, len_cap: float | None = None):
+    """The local optimisation's per-element score: ``_element_score``, capped (when ``len_cap``
+    is given) by len_cap / longest edge where it is positive."""
+    v = _element_score(X, el, ar_scale)
+    if len_cap is None:
+        return v
+    emax = _max_edge(np.ascontiguousarray(X, dtype=float), np.ascontiguousarray(el, dtype=np.int64))
+    # a positive score stays positive (the inverted-element logic reads score <= 0)
+    return np.where(v > 0, np.minimum(v, len_cap / np.maximum(emax, 1e-300)), v)
+
+
 def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_iter: int = 12,
-                     ar_scale: float = 5.0, len_cap: float | None = None):
+                     ar_scale: float = 5.0, len_cap: float | None = None,
+                     restarts: int | None = None):
     """Local quality optimisation (untangling included): nodes of elements whose scaled Jacobian
     is below ``target`` try trial moves (14 directions x 2 step sizes, plus the Laplacian
     position); a boundary node's trial is re-projected onto its target part first.  Each node
     keeps the trial that maximises the minimum scaled Jacobian of its elements.  Nodes are moved
-    in independent sets (no two in one element), so the evaluation is exact."""
+    in independent sets (no two in one element), so the evaluation is exact.  ``restarts``
+    (None: ``opt_restarts.RESTARTS``, off) > 0: the best of this and that many runs from jittered
+    copies of X (kneeprep.geometry.opt_restarts)."""
+    from kneeprep.geometry import opt_restarts
+    k = opt_restarts.RESTARTS if restarts is None else restarts
+    if k > 0:
+        return opt_restarts.restarted(optimize_quality, X, elements, topo, proj, k, target=target,
+                                      n_iter=n_iter, ar_scale=ar_scale, len_cap=len_cap)[0]
     n = len(X)
     gid = -np.ones(n, int)
     fns = []
@@ -1272,13 +1291,7 @@ def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_ite
     deg = np.maximum(np.asarray(topo.adj.sum(1)).ravel(), 1)
 
     def _score(Xs, el):
-        v = _element_score(Xs, el, ar_scale)
-        if len_cap is None:
-            return v
-        emax = _max_edge(np.ascontiguousarray(Xs, dtype=float),
-                         np.ascontiguousarray(el, dtype=np.int64))
-        # a positive score stays positive (the inverted-element logic reads score <= 0)
-        return np.where(v > 0, np.minimum(v, len_cap / np.maximum(emax, 1e-300)), v)
+        return _opt_score(Xs, el, ar_scale, len_cap)
     for _ in range(n_iter):
         sj = _score(X, elements)
         bad = np.flatnonzero(sj < target)
