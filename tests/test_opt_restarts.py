@@ -53,11 +53,12 @@ def test_centre_node_returns_to_the_centre():
 def test_opt_key_order():
     t = 0.5
     k_inv = opt_restarts.opt_key(np.array([0.9, 0.9]), np.array([-0.1, 0.9]), t)
-    k_low = opt_restarts.opt_key(np.array([0.1, 0.4]), np.array([0.1, 0.4]), t)
+    k_low = opt_restarts.opt_key(np.array([0.1, 0.9]), np.array([0.1, 0.9]), t)
+    k_two = opt_restarts.opt_key(np.array([0.2, 0.4]), np.array([0.2, 0.4]), t)
     k_one = opt_restarts.opt_key(np.array([0.2, 0.9]), np.array([0.2, 0.9]), t)
-    k_one_b = opt_restarts.opt_key(np.array([0.3, 0.9]), np.array([0.3, 0.9]), t)
-    assert k_inv[:2] == (1, 0) and k_low[:2] == (0, 2) and k_one[:2] == (0, 1)
-    assert sorted([k_inv, k_low, k_one, k_one_b]) == [k_one_b, k_one, k_low, k_inv]
+    assert k_inv[0] == 1 and k_low[0] == 0 and k_two[3] == 2 and k_one[3] == 1
+    assert k_low[1] == -0.1 and np.isclose(k_two[2], -(0.2 + 0.01 * 0.2))
+    assert sorted([k_inv, k_low, k_two, k_one]) == [k_one, k_two, k_low, k_inv]
 
 
 def test_jittered_is_seeded_and_keeps_group_nodes_on_their_part():
