@@ -52,13 +52,15 @@ def test_centre_node_returns_to_the_centre():
 
 def test_opt_key_order():
     t = 0.5
-    k_inv = opt_restarts.opt_key(np.array([0.9, 0.9]), np.array([-0.1, 0.9]), t)
-    k_low = opt_restarts.opt_key(np.array([0.1, 0.9]), np.array([0.1, 0.9]), t)
-    k_two = opt_restarts.opt_key(np.array([0.2, 0.4]), np.array([0.2, 0.4]), t)
-    k_one = opt_restarts.opt_key(np.array([0.2, 0.9]), np.array([0.2, 0.9]), t)
-    assert k_inv[0] == 1 and k_low[0] == 0 and k_two[3] == 2 and k_one[3] == 1
-    assert k_low[1] == -0.1 and np.isclose(k_two[2], -(0.2 + 0.01 * 0.2))
-    assert sorted([k_inv, k_low, k_two, k_one]) == [k_one, k_two, k_low, k_inv]
+    sc = np.array([0.1, 0.1])  # the score ranks only after the scaled Jacobian
+    k_inv = opt_restarts.opt_key(sc, np.array([-0.1, 0.9]), t)
+    k_low = opt_restarts.opt_key(sc, np.array([0.1, 0.9]), t)
+    k_p1 = opt_restarts.opt_key(sc, np.array([0.2, 0.4]), t)
+    k_best = opt_restarts.opt_key(sc, np.array([0.2, 0.9]), t)
+    k_sc = opt_restarts.opt_key(np.array([0.05, 0.9]), np.array([0.2, 0.9]), t)
+    assert k_inv[0] == 1 and k_low[0] == 0 and k_low[1] == -0.1
+    assert np.isclose(k_p1[2], -(0.2 + 0.01 * 0.2)) and k_best[4] == 2 and k_sc[4] == 1
+    assert sorted([k_inv, k_sc, k_low, k_p1, k_best]) == [k_best, k_sc, k_p1, k_low, k_inv]
 
 
 def test_jittered_is_seeded_and_keeps_group_nodes_on_their_part():

@@ -6,8 +6,8 @@ moves, so a 1e-3 mm change of the input can make another trial win at one node a
 down another path (docs/meshing.md, session 9, S9-H2: the closed femoral's whole noise spread
 starts there).  ``restarted`` runs the optimisation on the input itself and on ``k`` copies
 jittered by ``sigma`` mm (seeded: the same input gives the same output), and keeps the result
-with the best key ``(inverted elements, -worst score, -1st percentile score, elements scored
-below target)`` (``opt_key``; score: the optimisation's own, min(scaled Jacobian, AR term)).  The unjittered run is one of the candidates, so by that key
+with the best key ``(inverted elements, -worst scaled Jacobian, -its 1st percentile, -worst
+score, elements scored below target)`` (``opt_key``; score: the optimisation's own).  The unjittered run is one of the candidates, so by that key
 the result is never worse than the plain optimisation's.
 
 Off by default (``RESTARTS = 0``); see docs/meshing.md, session 9 (S9-H3) for the measurement.
@@ -26,13 +26,15 @@ JITTER_SEED = 9001
 
 def opt_key(score: np.ndarray, sj_min_corner: np.ndarray, target: float) -> tuple:
     """Ranking key of an optimisation result, smaller is better: (number of inverted elements
-    (corner scaled Jacobian <= 0), minus the worst score, minus the 1st percentile score, number
-    of elements with score below ``target``).  The worst element comes before the count below
-    ``target``: the issue's targets are a minimum and a percentile, and on the sample femoral the
-    count (155 vs 156 of 3160) picked a run whose worst element was 0.27 instead of 0.33."""
-    score = np.asarray(score, float)
-    return (int((np.asarray(sj_min_corner) <= 0).sum()), -float(score.min()),
-            -float(np.quantile(score, 0.01)), int((score < target).sum()))
+    (corner scaled Jacobian <= 0), minus the worst scaled Jacobian, minus the 1st percentile
+    scaled Jacobian, minus the worst score, number of elements with score below ``target``).
+    The scaled Jacobian (the issue's targets) comes before the optimisation's score: on the
+    closed femoral the worst score is an aspect-ratio / length term that every restart leaves the
+    same (sample, 1e-3 mm noise seed 0: 0.139-0.147 in all 7 runs), and ranking by it, or by the
+    count below target, picks a run at random as far as the scaled Jacobian goes."""
+    score = np.asarray(score, float); sj = np.asarray(sj_min_corner, float)
+    return (int((sj <= 0).sum()), -float(sj.min()), -float(np.quantile(sj, 0.01)),
+            -float(score.min()), int((score < target).sum()))
 
 
 def jittered(X, proj, sigma: float, seed: int):
