@@ -1283,7 +1283,7 @@ def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_ite
             gid[idx] = len(fns); fns.append(fn)
     post = getattr(proj, "post", None)
     dirs = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
-                     if abs(a) + abs(b) + abs(c) in (1, 3)], float)
+                     if abs(a) + abs(b) + abs(c) in opt_restarts.DIR_NORMS], float)
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     # elements each node's move changes (a rim column end moves its column's inner nodes too)
     from kneeprep.geometry.untangle import footprints
@@ -1322,7 +1322,7 @@ def optimize_quality(X, elements, topo: _Topo, proj, target: float = 0.55, n_ite
             best_inv = n_inv(X)
             best_pos = X[nodes].copy()
             trials = [lap - X[nodes]] + [np.broadcast_to(d * st, (len(nodes), 3))
-                                         for st in (0.3 * h, 0.1 * h) for d in dirs]
+                                         for st in opt_restarts.STEPS * h for d in dirs]
             g = gid[nodes]
             # all trial positions at once; each group's projector is called once per set
             Ys = X[nodes][None] + np.stack([np.broadcast_to(tr, (len(nodes), 3))

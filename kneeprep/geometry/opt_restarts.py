@@ -22,6 +22,11 @@ RESTARTS = 0
 JITTER_MM = 1e-3
 #: Seed of the first restart's jitter (restart i uses JITTER_SEED + i).
 JITTER_SEED = 9001
+#: Trial step sizes of ``optimize_quality`` in units of the median edge length (default: today's
+#: 0.3 and 0.1), and the trial directions: the (a, b, c) in {-1, 0, 1}^3 with |a| + |b| + |c| in
+#: DIR_NORMS (default (1, 3): the 6 axes and 8 diagonals; (1, 2, 3): all 26).
+STEPS = np.array([0.3, 0.1])
+DIR_NORMS = (1, 3)
 
 
 def opt_key(score: np.ndarray, sj_min_corner: np.ndarray, target: float) -> tuple:
