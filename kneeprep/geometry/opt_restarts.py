@@ -33,10 +33,9 @@ def opt_key(score: np.ndarray, sj_min_corner: np.ndarray, target: float) -> tupl
     """Ranking key of an optimisation result, smaller is better: (number of inverted elements
     (corner scaled Jacobian <= 0), minus the worst scaled Jacobian, minus the 1st percentile
     scaled Jacobian, minus the worst score, number of elements with score below ``target``).
-    The scaled Jacobian (the issue's targets) comes before the optimisation's score: on the
-    closed femoral the worst score is an aspect-ratio / length term that every restart leaves the
-    same (sample, 1e-3 mm noise seed 0: 0.139-0.147 in all 7 runs), and ranking by it, or by the
-    count below target, picks a run at random as far as the scaled Jacobian goes."""
+    The scaled Jacobian (the issue's targets) comes before the optimisation's score; the count
+    below target comes last (first, it picked a sample femoral run whose worst element was 0.27
+    instead of 0.33: docs/meshing.md, session 9, S9-H3)."""
     score = np.asarray(score, float); sj = np.asarray(sj_min_corner, float)
     return (int((sj <= 0).sum()), -float(sj.min()), -float(np.quantile(sj, 0.01)),
             -float(score.min()), int((score < target).sum()))
