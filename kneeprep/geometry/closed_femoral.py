@@ -537,5 +537,5 @@ def relax_face_in_disk(layout: dict, uv_q: np.ndarray, quads: np.ndarray, fixed:
         if not moved.any():
             break
         n_moved += int(moved.sum())
-        uv, Y, F, S, sj3, q2 = un, Yn, Fn, Sn, sjn, q2n
+        uv, Y, F, sj3, q2 = un, Yn, Fn, sjn, q2n
     return uv, dict(sweeps=int(n_sweeps), node_moves=n_moved)
