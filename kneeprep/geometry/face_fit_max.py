@@ -579,6 +579,56 @@ def refine_max_distance_of(X, elements, measured, params, upto: float | None = N
     return X, info
 
 
+def _trial_copies(X, elements, ei, i, trials):
+    """Node ``i``'s elements ``elements[ei]`` on one local copy of their nodes per trial
+    position of node ``i`` (``trials`` (T, 3)): (nodes (T * u, 3), elements (T * len(ei), 8)),
+    the copies in trial order, so per-element values reshape to (T, len(ei))."""
+    T = len(trials)
+    un, loc = np.unique(elements[ei], return_inverse=True)
+    loc = loc.reshape(len(ei), 8)
+    XL = np.repeat(X[un][None], T, 0)
+    XL[:, np.searchsorted(un, i)] = trials
+    elT = (loc[None] + (np.arange(T) * len(un))[:, None, None]).reshape(-1, 8)
+    return XL.reshape(-1, 3), elT
+
+
+class _DistanceCap:
+    """The face-distance cap of the node searches (:func:`refine_quality`,
+    :func:`refine_aspect`): the incidence of the measured faces (``meas``: list of (quads,
+    Surface)) and the n x n face samples."""
+
+    def __init__(self, meas, elements, n: int, n_samples: int):
+        self.meas = meas
+        self.N = face_samples_weights(n_samples)
+        self.Q, self.qset, self.node_quads, self.node_el = _incidence(meas, elements, n)
+
+    def _qmax(self, Y, qi, fx):
+        P = np.einsum("sc,qcd->qsd", self.N, Y[self.Q[qi]])
+        return np.array([closest_among(sf, cand, P[j])[1].max()
+                         for j, (sf, cand) in enumerate(fx)])
+
+    def first_within(self, X, i: int, trials, cand_t, d_cap: float):
+        """The first trial index of ``cand_t`` whose move of node ``i`` keeps the largest sample
+        distance of each of the node's faces within max(``d_cap``, its value now) mm (exact
+        closest points among the faces' local candidates), or None; a node on no measured face
+        takes the first."""
+        qi = np.array(self.node_quads[i], np.int64)
+        if not len(qi):
+            return cand_t[0] if len(cand_t) else None
+        # every sample of these faces, at any trial, lies in this box
+        box = np.concatenate([X[self.Q[qi]].reshape(-1, 3), trials])
+        cands = {k: local_candidates(self.meas[k][1], box)[0] for k in np.unique(self.qset[qi])}
+        fx = [(self.meas[self.qset[q]][1], cands[self.qset[q]]) for q in qi]
+        cap = np.maximum(d_cap, self._qmax(X, qi, fx))
+        for t in cand_t:
+            xi = X[i].copy(); X[i] = trials[t]
+            far = np.any(self._qmax(X, qi, fx) > cap + 1e-12)
+            X[i] = xi
+            if not far:
+                return t
+        return None
+
+
 def refine_quality(X, elements, measured, guard: float = 0.5, d_cap: float = 0.4,
                    h_steps=(0.1, 0.03), n_iter: int = 4, ar_guard: float = 10.0,
                    n_samples: int = 5, n_check: int = 3):
@@ -626,10 +676,9 @@ def refine_quality(X, elements, measured, guard: float = 0.5, d_cap: float = 0.4
                          f"(got {n_iter}, {d_cap}, {h_steps})")
     X = np.asarray(X, float).copy()
     elements = np.asarray(elements, np.int64)
-    n = len(X)
-    N = face_samples_weights(n_samples)
     meas = [(np.asarray(q, np.int64), s) for q, s in measured if len(q)]
-    Q, qset, node_quads, node_el = _incidence(meas, elements, n)
+    dc = _DistanceCap(meas, elements, len(X), n_samples)
+    node_el = dc.node_el
     dirs = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
                      if abs(a) + abs(b) + abs(c) in (1, 3)], float)
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
@@ -637,11 +686,6 @@ def refine_quality(X, elements, measured, guard: float = 0.5, d_cap: float = 0.4
     ar = _aspect(X, elements)
     below0, min0 = int((sj < guard).sum()), float(sj.min()) if len(sj) else 0.0
     moves = 0
-
-    def qmax_local(Y, qi, fx):
-        P = np.einsum("sc,qcd->qsd", N, Y[Q[qi]])
-        return np.array([closest_among(sf, cand, P[j])[1].max()
-                         for j, (sf, cand) in enumerate(fx)])
 
     for _ in range(n_iter):
         bad = np.flatnonzero(sj < guard)
@@ -662,12 +706,7 @@ def refine_quality(X, elements, measured, guard: float = 0.5, d_cap: float = 0.4
                 -1, 3)
             # all trials at once: the node's elements on local copies of their nodes
             T = len(trials)
-            un, loc = np.unique(elements[ei], return_inverse=True)
-            loc = loc.reshape(len(ei), 8)
-            XL = np.repeat(X[un][None], T, 0)
-            XL[:, np.searchsorted(un, i)] = trials
-            elT = (loc[None] + (np.arange(T) * len(un))[:, None, None]).reshape(-1, 8)
-            XL = XL.reshape(-1, 3)
+            XL, elT = _trial_copies(X, elements, ei, i, trials)
             sjT = _scaled_jacobian(XL, elT).reshape(T, -1)
             arT = _aspect(XL, elT).reshape(T, -1)
             okq = ~(np.any((sjT < np.minimum(s0, guard)) & (sjT < s0 - 1e-9), axis=1) |
@@ -675,27 +714,12 @@ def refine_quality(X, elements, measured, guard: float = 0.5, d_cap: float = 0.4
             vals = sjT.min(1)
             cand_t = [t for t in np.argsort(-vals, kind="stable")[:n_check]
                       if okq[t] and vals[t] > s0.min() + 1e-6]
-            if not cand_t:
+            t = dc.first_within(X, i, trials, cand_t, d_cap) if cand_t else None
+            if t is None:
                 continue
-            qi = np.array(node_quads[i], np.int64)
-            fx = None
-            if len(qi):
-                # every sample of these faces, at any trial, lies in this box
-                box = np.concatenate([X[Q[qi]].reshape(-1, 3), trials])
-                cands = {k: local_candidates(meas[k][1], box)[0] for k in np.unique(qset[qi])}
-                fx = [(meas[qset[q]][1], cands[qset[q]]) for q in qi]
-                cap = np.maximum(d_cap, qmax_local(X, qi, fx))
-            for t in cand_t:
-                if fx is not None:
-                    xi = X[i].copy(); X[i] = trials[t]
-                    far = np.any(qmax_local(X, qi, fx) > cap + 1e-12)
-                    X[i] = xi
-                    if far:
-                        continue
-                X[i] = trials[t]
-                sj[ei] = sjT[t]; ar[ei] = arT[t]
-                moves += 1; n_acc += 1
-                break
+            X[i] = trials[t]
+            sj[ei] = sjT[t]; ar[ei] = arT[t]
+            moves += 1; n_acc += 1
         if n_acc == 0:
             break
     return X, dict(below_before=below0, below_after=int((sj < guard).sum()),
@@ -710,6 +734,17 @@ def _upto(upto):
         raise ValueError(f"face_fit_max: upto={upto} (expected a positive factor of "
                          f"max_max_distance)")
     return upto
+
+
+def _far_off(meas, params, upto: float) -> str | None:
+    """Why the fine-tuning searches are skipped (the mesh more than ``upto`` x
+    ``max_max_distance`` off the target somewhere, 3 x 3 samples per face), or None."""
+    N3 = face_samples_weights(3)
+    worst = max(float(s.closest(np.einsum("sk,qkd->qsd", N3, X_q).reshape(-1, 3),
+                                exact=True)[1].max()) for X_q, s in meas)
+    if worst > upto * float(params.max_max_distance):
+        return f"largest distance {worst:.2f} mm > {upto} x max_max_distance"
+    return None
 
 
 def refine_quality_of(X, elements, measured, params, upto: float | None = None):
@@ -737,13 +772,9 @@ def refine_quality_of(X, elements, measured, params, upto: float | None = None):
     meas = [(np.asarray(q, np.int64), s) for q, s in measured if len(q)]
     if not meas:
         return X, dict(skipped="no measured faces")
-    N3 = face_samples_weights(3)
-    worst = max(float(s.closest(np.einsum("sk,qkd->qsd", N3, X[q]).reshape(-1, 3),
-                                exact=True)[1].max()) for q, s in meas)
-    d_max = float(params.max_max_distance)
-    if worst > upto * d_max:
-        return X, dict(skipped=f"largest distance {worst:.2f} mm > {upto} x "
-                               f"max_max_distance")
+    far = _far_off([(X[q], s) for q, s in meas], params, upto)
+    if far:
+        return X, dict(skipped=far)
     X, info = refine_quality(X, elements, meas, d_cap=params.quality_fit_distance,
                              n_iter=params.quality_fit_iterations,
                              ar_guard=params.max_aspect_ratio)
@@ -830,10 +861,9 @@ def refine_aspect(X, elements, measured, ar_from: float = 9.5, guard: float = 0.
                          f"{ar_from})")
     X = np.asarray(X, float).copy()
     elements = np.asarray(elements, np.int64)
-    n = len(X)
-    N = face_samples_weights(n_samples)
     meas = [(np.asarray(q, np.int64), s) for q, s in measured if len(q)]
-    Q, qset, node_quads, node_el = _incidence(meas, elements, n)
+    dc = _DistanceCap(meas, elements, len(X), n_samples)
+    node_el = dc.node_el
     dirs = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
                      if abs(a) + abs(b) + abs(c) > 0], float)
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
@@ -844,11 +874,6 @@ def refine_aspect(X, elements, measured, ar_from: float = 9.5, guard: float = 0.
     n_below = int((sj < guard).sum())
     floor = -np.inf if sj_floor is None else float(sj_floor)
     moves = 0
-
-    def qmax_local(Y, qi, fx):
-        P = np.einsum("sc,qcd->qsd", N, Y[Q[qi]])
-        return np.array([closest_among(sf, cand, P[j])[1].max()
-                         for j, (sf, cand) in enumerate(fx)])
 
     def excess(L):
         """Per element (rows of edge lengths L (k, 12)): the squared shortfall of its edges
@@ -873,12 +898,7 @@ def refine_aspect(X, elements, measured, ar_from: float = 9.5, guard: float = 0.
                                    np.asarray(short_steps, float) * float(L.min())])
             trials = X[i] + (lens[:, None, None] * dirs[None]).reshape(-1, 3)
             T = len(trials)
-            un, loc = np.unique(elements[ei], return_inverse=True)
-            loc = loc.reshape(len(ei), 8)
-            XL = np.repeat(X[un][None], T, 0)
-            XL[:, np.searchsorted(un, i)] = trials
-            elT = (loc[None] + (np.arange(T) * len(un))[:, None, None]).reshape(-1, 8)
-            XL = XL.reshape(-1, 3)
+            XL, elT = _trial_copies(X, elements, ei, i, trials)
             sjT = _scaled_jacobian(XL, elT).reshape(T, -1)
             LT = np.linalg.norm(XL[elT[:, HEX_EDGES[:, 1]]] - XL[elT[:, HEX_EDGES[:, 0]]],
                                 axis=2)
@@ -896,26 +916,12 @@ def refine_aspect(X, elements, measured, ar_from: float = 9.5, guard: float = 0.
             vals = arT.max(1)
             okq &= (vals <= a0 + 1e-12) & ((vals < a0 - 1e-6) | (eT < e0 * (1 - 1e-3)))
             cand_t = [t for t in np.lexsort((eT, vals)) if okq[t]][:n_check]
-            if not cand_t:
+            t = dc.first_within(X, i, trials, cand_t, d_cap) if cand_t else None
+            if t is None:
                 continue
-            qi = np.array(node_quads[i], np.int64)
-            fx = None
-            if len(qi):
-                box = np.concatenate([X[Q[qi]].reshape(-1, 3), trials])
-                cands = {k: local_candidates(meas[k][1], box)[0] for k in np.unique(qset[qi])}
-                fx = [(meas[qset[q]][1], cands[qset[q]]) for q in qi]
-                cap = np.maximum(d_cap, qmax_local(X, qi, fx))
-            for t in cand_t:
-                if fx is not None:
-                    xi = X[i].copy(); X[i] = trials[t]
-                    far = np.any(qmax_local(X, qi, fx) > cap + 1e-12)
-                    X[i] = xi
-                    if far:
-                        continue
-                X[i] = trials[t]
-                sj[ei] = sjT[t]; ar[ei] = arT[t]; n_below = int(nbT[t])
-                moves += 1; n_acc += 1
-                break
+            X[i] = trials[t]
+            sj[ei] = sjT[t]; ar[ei] = arT[t]; n_below = int(nbT[t])
+            moves += 1; n_acc += 1
         if n_acc == 0:
             break
     return X, dict(above_before=above0, above_after=int((ar > ar_from).sum()), n_below_guard=n_below,
@@ -940,12 +946,9 @@ def refine_aspect_of(X, elements, measured, params, upto: float | None = None):
     ar_from = MENISCUS_AR_FROM * float(params.max_aspect_ratio)
     if float(_aspect(X, np.asarray(elements, np.int64)).max()) <= ar_from:
         return X, dict(skipped="no element above the threshold")
-    N3 = face_samples_weights(3)
-    worst = max(float(s.closest(np.einsum("sk,qkd->qsd", N3, X[q]).reshape(-1, 3),
-                                exact=True)[1].max()) for q, s in meas)
-    if worst > upto * float(params.max_max_distance):
-        return X, dict(skipped=f"largest distance {worst:.2f} mm > {upto} x "
-                               f"max_max_distance")
+    far = _far_off([(X[q], s) for q, s in meas], params, upto)
+    if far:
+        return X, dict(skipped=far)
     below_max = sj_floor = None
     if MENISCUS_AR_P1_BUDGET and params.scaled_jacobian_p1 <= 0.5:
         from kneeprep.geometry.morph import _scaled_jacobian
