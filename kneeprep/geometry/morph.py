@@ -1788,9 +1788,12 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         X = smooth(X, t.elements, topo, proj, p.smooth_iterations // 2)
     if method == "project":  # a last guarded pass brings held-back nodes onto the target
         X = project_guarded(X, t.elements, topo, proj, n_steps=2)
+    from kneeprep.geometry import global_opt
+    gopt_here = global_opt.ON_CLOSED and not open_sheet and name in global_opt.STRUCTURES
     X = optimize_quality(X, t.elements, topo, proj, target=p.optimize_target,
-                         n_iter=p.optimize_iterations * (SHEET_OPT_SWEEPS_FACTOR
-                                                         if t.kind == "sheet" else 1),
+                         n_iter=0 if gopt_here and global_opt.REPLACE_GREEDY else
+                         p.optimize_iterations * (SHEET_OPT_SWEEPS_FACTOR
+                                                  if t.kind == "sheet" else 1),
                          ar_scale=(_closed_opt_ar_scale() if closed_relay
                                    else SHEET_OPT_AR_SCALE)
                          if t.kind == "sheet" else 5.0,
@@ -1837,6 +1840,13 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
             return [(topo.faces["articular"], tgt), (dq, bsurf)]
         # the whole target (also where the meniscus rim slides on its own face)
         return [(topo.bquads, tgt)]
+    from kneeprep.geometry.face_fit_max import _upto as ffm_gate_factor
+    gopt_info = None
+    if gopt_here:  # S10-G: gradient-based, all nodes at once
+        X, gopt_info = global_opt.optimize(
+            X, t.elements, proj, ar_max=p.max_aspect_ratio, sj_min=p.min_scaled_jacobian,
+            sj_p1=p.scaled_jacobian_p1, faces=measured_faces(X), dist_max=p.max_max_distance,
+            far_gate=ffm_gate_factor(_fit_gate(t.kind)))
     ffm_info = None
     if p.face_fit_iterations:
         if closed_tgt is None and not open_sheet and rim_cut is not None \
@@ -1943,6 +1953,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                   max_fit=ffm_info,
                   quality_fit=qfit_info,
                   aspect_fit=ar_fit_info,
+                  global_opt=gopt_info,
                   quality=quality,
                   distance_mm=dist, volume_mesh_mm3=vol_mesh, volume_target_mm3=vol_tgt,
                   volume_error=vol_mesh / vol_tgt - 1, checks=checks,
