@@ -1,5 +1,5 @@
-"""Global, gradient-based optimisation of hex8 element quality (session 10, S10-G; off by
-default).
+"""Global, gradient-based optimisation of hex8 element quality (session 10, S10-G; on by default
+for the closed label-map femoral and patellar cartilage).
 
 ``morph.optimize_quality`` is a greedy local search: every node of a poor element keeps the best
 of a few trial moves.  On the closed label-map femoral and patellar cartilage its result swings
@@ -40,9 +40,10 @@ from numba import njit
 
 from kneeprep.geometry.untangle import HEX_CORNERS
 
-#: Off by default: ``morph_template`` runs ``optimize`` on closed plates (cut label-map femoral
-#: and patellar cartilage) after the greedy local optimisation when this is True.
-ON_CLOSED = False
+#: ``morph_template`` runs ``optimize`` after the greedy local optimisation on the structures in
+#: STRUCTURES when their target is closed (label-map cartilage; not an open articular sheet).
+#: On since session 10 (docs/meshing.md, S10-G: pyMSKT femoral 4 -> 1 unmet, sample 2 -> 1).
+ON_CLOSED = True
 #: True: it replaces the greedy local optimisation there instead of following it.
 REPLACE_GREEDY = False
 #: The structures it runs on (when their target is closed, i.e. not an open articular sheet).
