@@ -60,7 +60,8 @@ SWITCH_MODULES = ("kneeprep.geometry.morph", "kneeprep.geometry.plate_relax",
                   "kneeprep.geometry.repair", "kneeprep.geometry.face_fit_max",
                   "kneeprep.geometry.closed_femoral", "kneeprep.geometry.closed_patellar",
                   "kneeprep.geometry.meniscus_tip", "kneeprep.geometry.meniscus_reg",
-                  "kneeprep.geometry.laplace_columns", "kneeprep.geometry.opt_restarts")
+                  "kneeprep.geometry.laplace_columns", "kneeprep.geometry.opt_restarts",
+                  "kneeprep.geometry.global_opt")
 
 
 def developer_switches() -> dict[str, bool | int | float]:
