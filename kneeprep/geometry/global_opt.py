@@ -58,6 +58,9 @@ DELTA_FRAC = 1e-3
 ROUNDS = 4
 MAXITER = 200
 TRUST = 0.3
+#: True: after a round that is not better (by ``result_key``) the next one starts from the best
+#: mesh so far with half the step bound; False: it goes on from the round's mesh.
+RETREAT = False
 #: "tangent": boundary nodes move in their targets' tangent spaces and are projected back after
 #: each round; "projected": the same steps, projected onto the targets in every evaluation
 #: (measured on the sample femoral: as good, 3 x slower).
@@ -338,9 +341,14 @@ def optimize(X, elements, proj, p: float | None = None, w_ar: float | None = Non
                                    key_unprojected=list(key_free),
                                    max_distance_mm=None if faces is None else
                                    max_face_distance(Y, faces)))
-        X = Y
         if key < best_key:
             best_key, best_X = key, Y.copy()
             info["kept"] = r + 1
+            X = Y
+        elif RETREAT:  # the next round from the best mesh so far, with half the step bound
+            X = best_X.copy()
+            trust = 0.5 * trust
+        else:
+            X = Y
     info["key_after"] = list(best_key)
     return best_X, info
