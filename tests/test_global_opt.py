@@ -166,3 +166,15 @@ def test_face_distance_and_the_distance_gate_of_the_key():
     k_up = G.result_key(Xl, el, faces=faces, dist_cap=0.2)
     assert k_flat[1] == 0 and k_up[1] == 1 and k_flat < k_up
     assert G.result_key(Xl, el, faces=faces, dist_cap=0.5)[1] == 0
+
+
+def test_better_takes_no_trade_between_the_element_figures():
+    # key: (inverted, far, unmet, -min SJ, AR excess, -p1)
+    base = (0, 0, 3, -0.010, 49.7, -0.055)
+    assert G.better((0, 0, 2, -0.005, 400.0, -0.01), base)       # fewer targets unmet
+    assert not G.better((0, 0, 3, -0.016, 414.7, -0.094), base)  # SJ up, AR far worse
+    assert G.better((0, 0, 3, -0.016, 40.0, -0.094), base)       # all three better
+    assert G.better((0, 0, 3, -0.010, 49.7, -0.060), base)       # one better, none worse
+    assert not G.better(base, base)
+    assert not G.better((1, 0, 0, -0.9, 0.0, -0.9), base)        # more inverted
+    assert not G.better((0, 1, 0, -0.9, 0.0, -0.9), base)        # beyond the distance gate

@@ -50,18 +50,18 @@ KNOWN_FAILING: dict = {
     # trochlear hook cut at its neck before the maps since session 7 (CLOSED_PENINSULA_RADIUS
     # 2.5 mm, optimiser AR scale 6; min SJ 0.18, p1 0.30, AR 27, max 1.35 mm before); min SJ,
     # p1 and AR met since the gradient-based optimisation follows the greedy one (session 10,
-    # global_opt: min SJ 0.275 -> 0.397, p1 0.403 -> 0.508, AR 19.1 -> 9.9, max 0.74 -> 0.88 mm)
-    ("pymskt", "femoral_cartilage"): {"max_distance": "max 0.88 mm"},
+    # global_opt: min SJ 0.275 -> 0.374, p1 0.403 -> 0.509, AR 19.1 -> 10.0, max 0.74 -> 0.87 mm)
+    ("pymskt", "femoral_cartilage"): {"max_distance": "max 0.87 mm"},
     # the target has 4 tunnels (genus 4); the small holes are capped since session 3 (min SJ
     # 0.013, 1st percentile 0.038, AR 74, max 2.60 mm, volume -3.6 % before); 2-layer patellar
     # template since session 5 (3 layers: min SJ 0.026, p1 0.08, AR 77, max 2.85, -2.9 %);
     # session 6: with close_tunnels the same 5 unmet (the max at the inferior notch, 5 % of the
     # volume missed at the lateral lobe; docs/meshing.md, S6-H3); session 10 (global_opt):
-    # min SJ 0.007 -> 0.039, p1 0.145 -> 0.217, AR 32 -> 26, volume -4.0 -> -2.4 %
+    # min SJ 0.007 -> 0.034, p1 0.145 -> 0.231, AR 32 -> 24, volume -4.0 -> -2.7 %
     ("pymskt", "patellar_cartilage"): {
-        "min_scaled_jacobian": "min SJ 0.039", "scaled_jacobian_99pct": "1st percentile SJ 0.22",
-        "aspect_ratio": "max AR 26", "max_distance": "max 2.88 mm",
-        "volume": "volume error -2.4 %"},
+        "min_scaled_jacobian": "min SJ 0.034", "scaled_jacobian_99pct": "1st percentile SJ 0.23",
+        "aspect_ratio": "max AR 24", "max_distance": "max 2.87 mm",
+        "volume": "volume error -2.7 %"},
     # lenhart2015 patellar cartilage meets every target since the patellar template has 2
     # layers (session 5: rim columns 0.6 mm over 2 layers next to 2.0 mm rim cells; AR 11.3
     # with 3 layers; 17.1 before plate_relax)

@@ -28,10 +28,10 @@ a rim line), its step bounded by ``trust`` x its shortest edge; nodes set by the
 ``post`` hook (the inner nodes of coupled rim columns, on the straight line between the column's
 ends) follow their ends exactly (chain rule on the linear interpolation).  After each L-BFGS-B
 solve (scipy) the boundary nodes are projected back onto their targets and ``post`` is applied;
-the best of the input and the rounds by ``result_key`` is returned: fewer inverted elements,
-then the boundary within the distance gate of the later face refinements, then fewer element
-targets unmet (min SJ, its 1st percentile, AR), then a higher worst scaled Jacobian, a lower
-aspect-ratio excess and a higher 1st percentile.
+the best of the input and the rounds is returned (``better``): fewer inverted elements, then
+the boundary within the distance gate of the later face refinements, then fewer element targets
+unmet (min SJ, its 1st percentile, AR), then, with all three equal, none of the worst scaled
+Jacobian, the aspect-ratio excess and the 1st percentile worse and one of them better.
 """
 from __future__ import annotations
 
@@ -58,7 +58,7 @@ DELTA_FRAC = 1e-3
 ROUNDS = 4
 MAXITER = 200
 TRUST = 0.3
-#: True: after a round that is not better (by ``result_key``) the next one starts from the best
+#: True: after a round that is not ``better`` the next one starts from the best
 #: mesh so far with half the step bound; False: it goes on from the round's mesh.
 RETREAT = False
 #: "tangent": boundary nodes move in their targets' tangent spaces and are projected back after
@@ -99,8 +99,13 @@ def energy_grad(X, el, p, w_ar, ar_knee, delta, G):
             s = np.sqrt(det * det + 4.0 * delta * delta)
             h = 0.5 * (det + s)
             q = N / h
-            E += q ** p
-            fq = p * q ** (p - 1.0)
+            if p == 8.0:  # the default: powers by multiplication
+                q2 = q * q; q4 = q2 * q2
+                E += q4 * q4
+                fq = 8.0 * q4 * q2 * q
+            else:
+                E += q ** p
+                fq = p * q ** (p - 1.0)
             dh = 0.5 * (1.0 + det / s)  # dh / d det
             k = fq * q  # dE/dq * q
             kd = k * dh / h
@@ -166,6 +171,18 @@ def _corner_dets(X, el):
     return np.einsum("mki,mki->mk", a, np.cross(b, d))
 
 
+def better(key, than) -> bool:
+    """Whether a mesh with ``result_key`` key is better than one with key ``than``: fewer
+    inverted elements, else (equal) not beyond the distance gate where the other is, else fewer
+    element targets unmet, else (all three equal) none of worst SJ, aspect-ratio excess and 1st
+    percentile worse and one of them better (a trade between them is not taken: a round that
+    raised the worst SJ of the sample patellar by 0.006 took its AR from 60 to 425)."""
+    if tuple(key[:3]) != tuple(than[:3]):
+        return tuple(key[:3]) < tuple(than[:3])
+    rest, orest = key[3:], than[3:]
+    return all(a <= b for a, b in zip(rest, orest)) and tuple(rest) != tuple(orest)
+
+
 def max_face_distance(X, faces) -> float:
     """Largest distance [mm] of the 3 x 3 bilinear samples of the quads to their surfaces;
     faces: [(quads (k, 4), Surface)]."""
@@ -182,13 +199,19 @@ def result_key(X, elements, ar_max: float = 10.0, sj_min: float = 0.3, sj_p1: fl
     """Ranking key of a mesh, smaller is better: (inverted elements, 1 if the boundary is
     farther than dist_cap from its surfaces (``max_face_distance``) else 0, element targets unmet
     (worst scaled Jacobian >= sj_min, its 1st percentile >= sj_p1, aspect ratio <= ar_max),
-    -worst corner scaled Jacobian, worst aspect ratio above ar_max (0 if none), -1st percentile scaled Jacobian)."""
+    -worst corner scaled Jacobian, worst aspect ratio above ar_max (0 if none), -1st percentile
+    scaled Jacobian).  faces: [(quads, Surface)] as for ``max_face_distance``, or that distance
+    itself (float), or None (no distance term: always 0)."""
     from kneeprep.geometry.quality import hex_quality
     q = hex_quality(X, elements)
     sj = q["scaled_jacobian"]
     p1 = float(np.quantile(sj, 0.01))
     unmet = int(sj.min() < sj_min) + int(p1 < sj_p1) + int(q["aspect_ratio"].max() > ar_max)
-    far = 0 if faces is None else int(max_face_distance(X, faces) > dist_cap)
+    if faces is not None:
+        d = faces if isinstance(faces, float) else max_face_distance(X, faces)
+        far = int(d > dist_cap)
+    else:
+        far = 0
     return (int((q["jacobian"] <= 0).sum()), far, unmet, -round(float(sj.min()), 6),
             round(max(float(q["aspect_ratio"].max()) - ar_max, 0.0), 6),
             -round(p1, 6))
@@ -254,11 +277,11 @@ def optimize(X, elements, proj, p: float | None = None, w_ar: float | None = Non
 
     Returns
     -------
-    X : (n, 3) the best of the input and the rounds by ``result_key`` (never worse than the
-        input by it).
+    X : (n, 3) the best of the input and the rounds (``better`` on their ``result_key``; never
+        worse than the input by it).
     info : dict with ``key_before``, ``key_after``, ``kept`` (the round taken, 0 = the input),
-        ``distance_cap_mm`` and per round the energies, iterations, key (after and before the
-        projection) and largest boundary distance.
+        ``distance_cap_mm`` and per round the energies, iterations, key and largest boundary
+        distance.
     """
     from scipy.optimize import minimize
     p = POWER if p is None else p
@@ -329,19 +352,17 @@ def optimize(X, elements, proj, p: float | None = None, w_ar: float | None = Non
         res = minimize(fun, u0, jac=True, method="L-BFGS-B",
                        bounds=list(zip(-bnds, bnds)), options=dict(maxiter=maxiter))
         Y = assemble(res.x)
-        key_free = result_key(Y, el, ar_max, sj_min, sj_p1, faces, cap)
         for k, fn in enumerate(fns):
             sel = np.flatnonzero(gid == k)
             Y[sel] = fn(Y[sel])[0] + off[k]
         if post is not None:
             Y = post(Y)
-        key = result_key(Y, el, ar_max, sj_min, sj_p1, faces, cap)
+        dY = None if faces is None else max_face_distance(Y, faces)
+        key = result_key(Y, el, ar_max, sj_min, sj_p1, None if faces is None else dY, cap)
         info["rounds"].append(dict(energy_start=float(fun(u0)[0]), energy_end=float(res.fun),
                                    iterations=int(res.nit), key=list(key),
-                                   key_unprojected=list(key_free),
-                                   max_distance_mm=None if faces is None else
-                                   max_face_distance(Y, faces)))
-        if key < best_key:
+                                   max_distance_mm=dY))
+        if better(key, best_key):
             best_key, best_X = key, Y.copy()
             info["kept"] = r + 1
             X = Y
