@@ -56,7 +56,7 @@ def test_closed_patellar_path_on_the_template_plate(monkeypatch):
 
     The path's own placement is tested, without the gradient-based optimisation that follows
     it by default (global_opt, session 10): that optimisation keeps the side nodes on the wall
-    (5e-15 mm), but the least-squares face fit after it then leaves them up to 0.052 mm off
+    (5e-15 mm), but the least-squares face fit after it then leaves them up to 0.054 mm off
     (0.029 mm without it); test_global_opt_after_the_closed_patellar_path covers it."""
     from kneeprep.geometry import global_opt
     monkeypatch.setattr(global_opt, "ON_CLOSED", False)
@@ -91,7 +91,7 @@ def test_closed_patellar_path_on_the_template_plate(monkeypatch):
 def test_global_opt_after_the_closed_patellar_path(monkeypatch):
     """The gradient-based optimisation (global_opt) after the closed patellar path, on the
     template's own shape: every issue-3 target still met, and the elements better than without
-    it (measured: min SJ 0.618 -> 0.864, AR 8.3 -> 6.0)."""
+    it (measured: min SJ 0.618 -> 0.865, AR 8.3 -> 5.9)."""
     from kneeprep.geometry import global_opt
     from kneeprep.geometry.mesh_params import MeshParams
     from kneeprep.geometry.morph import morph_template
