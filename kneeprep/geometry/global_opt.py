@@ -283,6 +283,16 @@ def optimize(X, elements, proj, p: float | None = None, w_ar: float | None = Non
         ``distance_cap_mm`` and per round the energies, iterations, key and largest boundary
         distance.
     """
+    from threadpoolctl import threadpool_limits
+    # one BLAS thread (L-BFGS-B's vector operations): the same result in a mesh worker (limited
+    # to one thread) and in the caller, and no two workers' threads fighting over the cores
+    with threadpool_limits(limits=1):
+        return _optimize(X, elements, proj, p, w_ar, ar_knee, rounds, maxiter, trust, ar_max,
+                         sj_min, sj_p1, faces, dist_max, far_gate)
+
+
+def _optimize(X, elements, proj, p, w_ar, ar_knee, rounds, maxiter, trust, ar_max, sj_min,
+              sj_p1, faces, dist_max, far_gate):
     from scipy.optimize import minimize
     p = POWER if p is None else p
     w_ar = AR_WEIGHT if w_ar is None else w_ar

@@ -108,12 +108,17 @@ def mesh_workers(p: MeshParams, n_structures: int) -> int:
 
 
 def _one_thread():
-    """Worker initializer: one numba thread per worker (the workers share the cores)."""
+    """Worker initializer: one numba thread and one BLAS thread per worker (the workers share
+    the cores).  Two workers whose BLAS (numpy's and scipy's OpenBLAS, 2 threads each on this
+    box) each spread over both cores made the sample femoral mesh 30 s instead of 22 s in
+    bench/bench_mesh.py (session 10: its L-BFGS-B optimisation calls BLAS in every step)."""
     try:
         import numba
         numba.set_num_threads(1)
     except Exception:  # noqa: BLE001 - no numba threading layer: nothing to limit
         pass
+    from threadpoolctl import threadpool_limits
+    threadpool_limits(limits=1)
 
 
 def _mesh_one(s: str, surfaces_dir: Path, bones: dict, p: MeshParams, tmp: Path) -> dict:
