@@ -50,8 +50,8 @@ KNOWN_FAILING: dict = {
     # trochlear hook cut at its neck before the maps since session 7 (CLOSED_PENINSULA_RADIUS
     # 2.5 mm, optimiser AR scale 6; min SJ 0.18, p1 0.30, AR 27, max 1.35 mm before); min SJ,
     # p1 and AR met since the gradient-based optimisation follows the greedy one (session 10,
-    # global_opt: min SJ 0.275 -> 0.374, p1 0.403 -> 0.509, AR 19.1 -> 10.0, max 0.74 -> 0.87 mm)
-    ("pymskt", "femoral_cartilage"): {"max_distance": "max 0.87 mm"},
+    # global_opt: min SJ 0.275 -> 0.435, p1 0.403 -> 0.508, AR 19.1 -> 10.0, max 0.74 -> 0.89 mm)
+    ("pymskt", "femoral_cartilage"): {"max_distance": "max 0.89 mm"},
     # the target has 4 tunnels (genus 4); the small holes are capped since session 3 (min SJ
     # 0.013, 1st percentile 0.038, AR 74, max 2.60 mm, volume -3.6 % before); 2-layer patellar
     # template since session 5 (3 layers: min SJ 0.026, p1 0.08, AR 77, max 2.85, -2.9 %);
