@@ -218,9 +218,11 @@ def result_key(X, elements, ar_max: float = 10.0, sj_min: float = 0.3, sj_p1: fl
 
 
 def _tangent_bases(X, proj, eps: float = 1e-3):
-    """(n, 3, 3) per-node bases: identity columns for free nodes, an orthonormal basis of the
-    projector's tangent space for boundary nodes (others zero), zeros for fixed nodes; and the
-    (n,) group id of each projected node (-1 free, -2 fixed)."""
+    """(T, gid, fns): (n, 3, 3) per-node bases T (the identity for free nodes, an orthonormal
+    basis of the projector's tangent space in the first columns for boundary nodes, zeros for
+    fixed nodes and for the inner nodes of coupled columns); (n,) gid, the index in fns of each
+    projected node's closest-point function (-1 free or fixed, -2 a group without a function,
+    -3 an inner node of a coupled column); fns, the groups' closest-point functions."""
     n = len(X)
     T = np.zeros((n, 3, 3))
     gid = -np.ones(n, np.int64)
