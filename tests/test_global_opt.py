@@ -178,3 +178,12 @@ def test_better_takes_no_trade_between_the_element_figures():
     assert not G.better(base, base)
     assert not G.better((1, 0, 0, -0.9, 0.0, -0.9), base)        # more inverted
     assert not G.better((0, 1, 0, -0.9, 0.0, -0.9), base)        # beyond the distance gate
+
+
+def test_volume_gate_of_the_key():
+    # a unit cube against a target of 1.015 mm^3 (error -1.5 %): within a 2 % gate; against
+    # 1.05 mm^3 (-4.8 %) beyond it, ranked behind the same mesh without the gate
+    el = np.arange(8)[None]
+    assert G.result_key(CUBE, el, volume=(1.015, 0.02))[1] == 0
+    k = G.result_key(CUBE, el, volume=(1.05, 0.02))
+    assert k[1] == 1 and G.better(G.result_key(CUBE, el), k)

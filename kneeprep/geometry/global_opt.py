@@ -44,6 +44,15 @@ from kneeprep.geometry.untangle import HEX_CORNERS
 #: STRUCTURES when their target is closed (label-map cartilage; not an open articular sheet).
 #: On since session 10 (docs/meshing.md, S10-G: pyMSKT femoral 4 -> 1 unmet, sample 2 -> 1).
 ON_CLOSED = True
+#: True: it runs a second time after the face fit and the refinements; a round is kept only if
+#: the boundary stays within the gate below and the volume error within max(max_volume_error,
+#: the error before the pass) (on since session 10: pyMSKT femoral seed 0 3 -> 1 unmet, no other
+#: of 20 femoral / patellar rows changed; docs/meshing.md, S10-G).
+FINAL_PASS = True
+#: The final pass's distance gate: max(FINAL_GATE x max_max_distance, the largest distance before
+#: it + FINAL_SLACK mm).
+FINAL_GATE = 1.0
+FINAL_SLACK = 0.02
 #: True: it replaces the greedy local optimisation there instead of following it.
 REPLACE_GREEDY = False
 #: The structures it runs on (when their target is closed, i.e. not an open articular sheet).
@@ -195,13 +204,14 @@ def max_face_distance(X, faces) -> float:
 
 
 def result_key(X, elements, ar_max: float = 10.0, sj_min: float = 0.3, sj_p1: float = 0.5,
-               faces=None, dist_cap: float = np.inf) -> tuple:
+               faces=None, dist_cap: float = np.inf, volume=None) -> tuple:
     """Ranking key of a mesh, smaller is better: (inverted elements, 1 if the boundary is
     farther than dist_cap from its surfaces (``max_face_distance``) else 0, element targets unmet
     (worst scaled Jacobian >= sj_min, its 1st percentile >= sj_p1, aspect ratio <= ar_max),
     -worst corner scaled Jacobian, worst aspect ratio above ar_max (0 if none), -1st percentile
     scaled Jacobian).  faces: [(quads, Surface)] as for ``max_face_distance``, or that distance
-    itself (float), or None (no distance term: always 0)."""
+    itself (float), or None (no distance term: always 0).  volume: None or (target volume mm^3,
+    largest relative volume error): a mesh beyond it counts as beyond the distance gate."""
     from kneeprep.geometry.quality import hex_quality
     q = hex_quality(X, elements)
     sj = q["scaled_jacobian"]
@@ -212,6 +222,8 @@ def result_key(X, elements, ar_max: float = 10.0, sj_min: float = 0.3, sj_p1: fl
         far = int(d > dist_cap)
     else:
         far = 0
+    if volume is not None:
+        far = max(far, int(abs(q["volume"].sum() / volume[0] - 1.0) > volume[1]))
     return (int((q["jacobian"] <= 0).sum()), far, unmet, -round(float(sj.min()), 6),
             round(max(float(q["aspect_ratio"].max()) - ar_max, 0.0), 6),
             -round(p1, 6))
@@ -259,7 +271,8 @@ def optimize(X, elements, proj, p: float | None = None, w_ar: float | None = Non
              ar_knee: float | None = None, rounds: int | None = None,
              maxiter: int | None = None, trust: float | None = None, ar_max: float = 10.0,
              sj_min: float = 0.3, sj_p1: float = 0.5, faces=None, dist_max: float = 0.5,
-             far_gate: float = 2.0):
+             far_gate: float = 2.0, dist_slack: float = 0.0, volume_target=None,
+             volume_error: float = 0.02, only_if_unmet: bool = False):
     """Minimise the energy over the nodes (module docstring).
 
     Parameters
@@ -274,8 +287,12 @@ def optimize(X, elements, proj, p: float | None = None, w_ar: float | None = Non
     ar_max, sj_min, sj_p1 : the element targets ``result_key`` counts.
     faces : [(quads, Surface)] the boundary faces and the surfaces they are measured against,
         or None (no distance check).
-    dist_max, far_gate : a round is not kept if its boundary lies farther than max(far_gate x
-        dist_max, the input's largest distance) from its surfaces.
+    dist_max, far_gate, dist_slack : a round is not kept if its boundary lies farther than
+        max(far_gate x dist_max, the input's largest distance + dist_slack) from its surfaces.
+    volume_target, volume_error : None, or the target's volume [mm^3]: a round is not kept if
+        its volume error exceeds max(volume_error, the input's).
+    only_if_unmet : nothing is done when the input has no inverted element and meets the three
+        element targets (info ``skipped``).
 
     Returns
     -------
@@ -290,11 +307,13 @@ def optimize(X, elements, proj, p: float | None = None, w_ar: float | None = Non
     # to one thread) and in the caller, and no two workers' threads fighting over the cores
     with threadpool_limits(limits=1):
         return _optimize(X, elements, proj, p, w_ar, ar_knee, rounds, maxiter, trust, ar_max,
-                         sj_min, sj_p1, faces, dist_max, far_gate)
+                         sj_min, sj_p1, faces, dist_max, far_gate, dist_slack, volume_target,
+                         volume_error, only_if_unmet)
 
 
 def _optimize(X, elements, proj, p, w_ar, ar_knee, rounds, maxiter, trust, ar_max, sj_min,
-              sj_p1, faces, dist_max, far_gate):
+              sj_p1, faces, dist_max, far_gate, dist_slack, volume_target, volume_error,
+              only_if_unmet):
     from scipy.optimize import minimize
     p = POWER if p is None else p
     w_ar = AR_WEIGHT if w_ar is None else w_ar
@@ -314,10 +333,18 @@ def _optimize(X, elements, proj, p, w_ar, ar_knee, rounds, maxiter, trust, ar_ma
     # a round may not take the boundary farther off than max(far_gate x dist_max, the input's
     # largest distance): the later refinements (face_fit_max) skip a mesh farther off than that
     cap = np.inf if faces is None else max(far_gate * dist_max,
-                                           max_face_distance(X, faces)) + 1e-9
-    key0 = result_key(X, el, ar_max, sj_min, sj_p1, faces, cap)
+                                           max_face_distance(X, faces) + dist_slack) + 1e-9
+    vol = None
+    if volume_target is not None:
+        from kneeprep.geometry.quality import hex_volumes
+        e0 = abs(float(hex_volumes(X, el).sum()) / volume_target - 1.0)
+        vol = (float(volume_target), max(volume_error, e0) + 1e-12)
+    key0 = result_key(X, el, ar_max, sj_min, sj_p1, faces, cap, vol)
     info = dict(key_before=list(key0), distance_cap_mm=float(cap), rounds=[], kept=0)
     best_key, best_X = key0, X.copy()
+    if only_if_unmet and key0[0] == 0 and key0[2] == 0:
+        info.update(skipped="no element target unmet", key_after=list(key0))
+        return best_X, info
     for r in range(rounds):
         T, gid, fns = _tangent_bases(X, proj)
         # each projected node keeps its present offset from its target (the steps before
@@ -370,7 +397,7 @@ def _optimize(X, elements, proj, p, w_ar, ar_knee, rounds, maxiter, trust, ar_ma
         if post is not None:
             Y = post(Y)
         dY = None if faces is None else max_face_distance(Y, faces)
-        key = result_key(Y, el, ar_max, sj_min, sj_p1, None if faces is None else dY, cap)
+        key = result_key(Y, el, ar_max, sj_min, sj_p1, None if faces is None else dY, cap, vol)
         info["rounds"].append(dict(energy_start=float(fun(u0)[0]), energy_end=float(res.fun),
                                    iterations=int(res.nit), key=list(key),
                                    max_distance_mm=dY))

@@ -1872,6 +1872,15 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         X, ffm_info = ffm.refine_max_distance_of(X, t.elements, measured_faces(X), p,
                                                  upto=_fit_gate(t.kind),
                                                  meniscus=t.kind == "meniscus")
+    gopt_final = None
+    if gopt_here and global_opt.FINAL_PASS:  # again at the end, the boundary no farther off
+        X, gopt_final = global_opt.optimize(
+            X, t.elements, proj, ar_max=p.max_aspect_ratio, sj_min=p.min_scaled_jacobian,
+            sj_p1=p.scaled_jacobian_p1, faces=measured_faces(X), dist_max=p.max_max_distance,
+            far_gate=global_opt.FINAL_GATE, dist_slack=global_opt.FINAL_SLACK,
+            volume_target=signed_volume(*((closed_tgt if closed_tgt is not None else tgt).v,
+                                          (closed_tgt if closed_tgt is not None else tgt).f)),
+            volume_error=p.max_volume_error, only_if_unmet=True)
     times["smooth_s"] = time.perf_counter() - t4b
     # ---- report
     t5 = time.perf_counter()
@@ -1953,7 +1962,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                   max_fit=ffm_info,
                   quality_fit=qfit_info,
                   aspect_fit=ar_fit_info,
-                  global_opt=gopt_info,
+                  global_opt=gopt_info, global_opt_final=gopt_final,
                   quality=quality,
                   distance_mm=dist, volume_mesh_mm3=vol_mesh, volume_target_mm3=vol_tgt,
                   volume_error=vol_mesh / vol_tgt - 1, checks=checks,
