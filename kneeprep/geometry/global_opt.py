@@ -331,7 +331,8 @@ def _optimize(X, elements, proj, p, w_ar, ar_knee, rounds, maxiter, trust, ar_ma
         nl = coupled.shape[1] - 1
         lin = (coupled, (np.arange(1, nl) / nl))
     # a round may not take the boundary farther off than max(far_gate x dist_max, the input's
-    # largest distance): the later refinements (face_fit_max) skip a mesh farther off than that
+    # largest distance + dist_slack): with far_gate 2 (the first pass) that is the gate beyond
+    # which the later refinements (face_fit_max) skip a mesh
     cap = np.inf if faces is None else max(far_gate * dist_max,
                                            max_face_distance(X, faces) + dist_slack) + 1e-9
     vol = None
