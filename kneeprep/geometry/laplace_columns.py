@@ -96,43 +96,12 @@ class HarmonicField:
 def inside_mask(v: np.ndarray, f: np.ndarray, origin: np.ndarray, h: float,
                 shape: tuple) -> np.ndarray:
     """(nx, ny, nz) bool: voxel centres ``origin + h * (i, j, k)`` inside the closed triangle
-    surface (v, f), by the parity of the crossings of a ray along +z through each (i, j) column.
-    Columns with an odd number of crossings (a surface not closed there) are left outside."""
-    nx, ny, nz = shape
-    tri = v[f]
-    x0, y0 = origin[0], origin[1]
-    lo = np.ceil((tri[:, :, :2].min(1) - origin[:2]) / h).astype(np.int64)
-    hi = np.floor((tri[:, :, :2].max(1) - origin[:2]) / h).astype(np.int64)
-    lo = np.maximum(lo, 0); hi = np.minimum(hi, [nx - 1, ny - 1])
-    cnt = np.maximum(hi - lo + 1, 0)
-    n = cnt[:, 0] * cnt[:, 1]
-    t = np.repeat(np.arange(len(f)), n)
-    off = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
-    ci = lo[t, 0] + off % np.maximum(cnt[t, 0], 1)
-    cj = lo[t, 1] + off // np.maximum(cnt[t, 0], 1)
-    px = x0 + h * ci; py = y0 + h * cj
-    a, b, c = tri[t, 0], tri[t, 1], tri[t, 2]
-    d = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
-    ok = np.abs(d) > 1e-14
-    dd = np.where(ok, d, 1.0)
-    l1 = ((px - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (py - a[:, 1])) / dd
-    l2 = ((b[:, 0] - a[:, 0]) * (py - a[:, 1]) - (px - a[:, 0]) * (b[:, 1] - a[:, 1])) / dd
-    l0 = 1.0 - l1 - l2
-    hit = ok & (l0 >= 0) & (l1 >= 0) & (l2 >= 0)
-    z = (l0 * a[:, 2] + l1 * b[:, 2] + l2 * c[:, 2])[hit]
-    col = (ci * ny + cj)[hit]
-    o = np.lexsort((z, col))
-    col, z = col[o], z[o]
-    inside = np.zeros((nx * ny, nz + 1), np.int32)
-    if len(col):
-        starts = np.r_[0, np.flatnonzero(np.diff(col)) + 1]
-        counts = np.diff(np.r_[starts, len(col)])
-        rank = np.arange(len(col)) - np.repeat(starts, counts)
-        even = np.repeat(counts % 2 == 0, counts)
-        k = np.clip(np.ceil((z - origin[2]) / h), 0, nz).astype(np.int64)
-        sgn = np.where(rank % 2 == 0, 1, -1)
-        np.add.at(inside, (col[even], k[even]), sgn[even])
-    return (np.cumsum(inside, axis=1)[:, :nz] > 0).reshape(nx, ny, nz)
+    surface (v, f), by the parity of the crossings of a ray along +z through each (i, j) column
+    (``repair._inside_grid``).  Columns with an odd number of crossings (a surface not closed
+    there) are left outside."""
+    from kneeprep.geometry.repair import _inside_grid
+    return _inside_grid(v, f, np.asarray(origin, float), float(h), tuple(int(k) for k in shape),
+                        even_columns_only=True)
 
 
 #: Layers of outside voxels the field is extended over (the gradient's stencil and the

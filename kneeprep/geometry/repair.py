@@ -609,15 +609,19 @@ def against_original(X, bquads, rep: TunnelRepair, repaired, vol_mesh: float, pa
     return out
 
 
-def _inside_grid(Y, f, o, h, n):
+def _inside_grid(Y, f, o, h, n, even_columns_only: bool = False):
     """(n0, n1, n2) bool: grid points o + h (i, j, k) inside the closed surface (Y, f) (frame of
-    the grid), by the parity of exact column hits below each point."""
+    the grid), by the parity of exact column hits below each point.  even_columns_only: a column
+    with an odd number of hits (the surface not closed there) is left outside."""
     flips = np.zeros(n, np.uint8)
     count = np.zeros(n[:2], np.int64)
     zlo = np.full(n[:2], np.inf); zhi = np.full(n[:2], -np.inf)
     _column_hits(np.ascontiguousarray(Y, float), np.ascontiguousarray(f, np.int64), o[0], o[1],
                  o[2], h, int(n[0]), int(n[1]), int(n[2]), flips, count, zlo, zhi)
-    return np.bitwise_xor.accumulate(flips, axis=2).astype(bool)
+    inside = np.bitwise_xor.accumulate(flips, axis=2).astype(bool)
+    if even_columns_only:
+        inside[count % 2 == 1] = False
+    return inside
 
 
 def volume_split(mesh_v: np.ndarray, mesh_f: np.ndarray, rep: TunnelRepair, voxel: float = 0.2,
