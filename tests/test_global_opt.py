@@ -162,10 +162,10 @@ def test_face_distance_and_the_distance_gate_of_the_key():
     assert G.max_face_distance(X, faces) == pytest.approx(0.0, abs=1e-12)
     Xl = X.copy(); Xl[4, 2] = 0.3
     assert G.max_face_distance(Xl, faces) == pytest.approx(0.3, abs=1e-12)
-    k_flat = G.result_key(X, el, faces=faces, dist_cap=0.2)
-    k_up = G.result_key(Xl, el, faces=faces, dist_cap=0.2)
+    k_flat = G.result_key(X, el, distance=G.max_face_distance(X, faces), dist_cap=0.2)
+    k_up = G.result_key(Xl, el, distance=G.max_face_distance(Xl, faces), dist_cap=0.2)
     assert k_flat[1] == 0 and k_up[1] == 1 and k_flat < k_up
-    assert G.result_key(Xl, el, faces=faces, dist_cap=0.5)[1] == 0
+    assert G.result_key(Xl, el, distance=G.max_face_distance(Xl, faces), dist_cap=0.5)[1] == 0
 
 
 def test_better_takes_no_trade_between_the_element_figures():

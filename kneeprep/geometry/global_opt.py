@@ -38,7 +38,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from kneeprep.geometry.untangle import HEX_CORNERS
+from kneeprep.geometry.quality import HEX_EDGES
+from kneeprep.geometry.untangle import HEX_CORNERS, projector_jacobian
 
 #: ``morph_template`` runs ``optimize`` after the greedy local optimisation on the structures in
 #: STRUCTURES when their target is closed (label-map cartilage; not an open articular sheet).
@@ -75,8 +76,7 @@ RETREAT = False
 #: (measured on the sample femoral: as good, 3 x slower).
 MODE = "tangent"
 
-_HEX_EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4],
-                       [0, 4], [1, 5], [2, 6], [3, 7]], np.int64)
+_HEX_EDGES = np.ascontiguousarray(HEX_EDGES, dtype=np.int64)  # numba wants int64, contiguous
 
 
 @njit(cache=True)
@@ -204,24 +204,20 @@ def max_face_distance(X, faces) -> float:
 
 
 def result_key(X, elements, ar_max: float = 10.0, sj_min: float = 0.3, sj_p1: float = 0.5,
-               faces=None, dist_cap: float = np.inf, volume=None) -> tuple:
+               distance: float | None = None, dist_cap: float = np.inf, volume=None) -> tuple:
     """Ranking key of a mesh, smaller is better: (inverted elements, 1 if the boundary is
     farther than dist_cap from its surfaces (``max_face_distance``) else 0, element targets unmet
     (worst scaled Jacobian >= sj_min, its 1st percentile >= sj_p1, aspect ratio <= ar_max),
     -worst corner scaled Jacobian, worst aspect ratio above ar_max (0 if none), -1st percentile
-    scaled Jacobian).  faces: [(quads, Surface)] as for ``max_face_distance``, or that distance
-    itself (float), or None (no distance term: always 0).  volume: None or (target volume mm^3,
+    scaled Jacobian).  distance: the mesh's largest boundary distance (``max_face_distance``),
+    or None (no distance term: always 0).  volume: None or (target volume mm^3,
     largest relative volume error): a mesh beyond it counts as beyond the distance gate."""
     from kneeprep.geometry.quality import hex_quality
     q = hex_quality(X, elements)
     sj = q["scaled_jacobian"]
     p1 = float(np.quantile(sj, 0.01))
     unmet = int(sj.min() < sj_min) + int(p1 < sj_p1) + int(q["aspect_ratio"].max() > ar_max)
-    if faces is not None:
-        d = faces if isinstance(faces, float) else max_face_distance(X, faces)
-        far = int(d > dist_cap)
-    else:
-        far = 0
+    far = 0 if distance is None else int(distance > dist_cap)
     if volume is not None:
         far = max(far, int(abs(q["volume"].sum() / volume[0] - 1.0) > volume[1]))
     return (int((q["jacobian"] <= 0).sum()), far, unmet, -round(float(sj.min()), 6),
@@ -248,12 +244,7 @@ def _tangent_bases(X, proj, eps: float = 1e-3):
             gid[idx] = -2
             continue
         gid[idx] = len(fns); fns.append(fn)
-        p0 = X[idx]
-        base = fn(p0)[0]
-        J = np.empty((len(idx), 3, 3))
-        for d in range(3):
-            J[:, :, d] = (fn(p0 + eps * eye[d])[0] - base) / eps
-        Uu, S, _ = np.linalg.svd(J)
+        Uu, S, _ = np.linalg.svd(projector_jacobian(fn, X[idx], eps))
         keep = S > 0.5
         T[idx] = Uu * keep[:, None, :]
     coupled = getattr(proj, "coupled", None)
@@ -333,30 +324,31 @@ def _optimize(X, elements, proj, p, w_ar, ar_knee, rounds, maxiter, trust, ar_ma
     # a round may not take the boundary farther off than max(far_gate x dist_max, the input's
     # largest distance + dist_slack): with far_gate 2 (the first pass) that is the gate beyond
     # which the later refinements (face_fit_max) skip a mesh
-    cap = np.inf if faces is None else max(far_gate * dist_max,
-                                           max_face_distance(X, faces) + dist_slack) + 1e-9
+    d0 = None if faces is None else max_face_distance(X, faces)
+    cap = np.inf if faces is None else max(far_gate * dist_max, d0 + dist_slack) + 1e-9
     vol = None
     if volume_target is not None:
         from kneeprep.geometry.quality import hex_volumes
         e0 = abs(float(hex_volumes(X, el).sum()) / volume_target - 1.0)
         vol = (float(volume_target), max(volume_error, e0) + 1e-12)
-    key0 = result_key(X, el, ar_max, sj_min, sj_p1, faces, cap, vol)
+    key0 = result_key(X, el, ar_max, sj_min, sj_p1, d0, cap, vol)
     info = dict(key_before=list(key0), distance_cap_mm=float(cap), rounds=[], kept=0)
     best_key, best_X = key0, X.copy()
     if only_if_unmet and key0[0] == 0 and key0[2] == 0:
         info.update(skipped="no element target unmet", key_after=list(key0))
         return best_X, info
+    # the mesh's edges (node pairs), for the per-node step bound
+    e = np.concatenate([el[:, _HEX_EDGES[:, 0]].ravel()[:, None],
+                        el[:, _HEX_EDGES[:, 1]].ravel()[:, None]], axis=1)
     for r in range(rounds):
         T, gid, fns = _tangent_bases(X, proj)
+        sel_of = {k: np.flatnonzero(gid == k) for k in range(len(fns))}
         # each projected node keeps its present offset from its target (the steps before
         # leave some nodes off it on purpose, e.g. the deep face past the bone's end)
-        off = {k: X[gid == k] - fn(X[gid == k])[0] for k, fn in enumerate(fns)}
-        sel_of = {k: np.flatnonzero(gid == k) for k in range(len(fns))}
+        off = {k: X[sel_of[k]] - fn(X[sel_of[k]])[0] for k, fn in enumerate(fns)}
         act = np.flatnonzero(np.abs(T).sum(axis=(1, 2)) > 0)
         Ta = T[act]
         # per-node step bound: trust x shortest incident edge
-        e = np.concatenate([el[:, _HEX_EDGES[:, 0]].ravel()[:, None],
-                            el[:, _HEX_EDGES[:, 1]].ravel()[:, None]], axis=1)
         le = np.linalg.norm(X[e[:, 0]] - X[e[:, 1]], axis=1)
         short = np.full(n, np.inf)
         np.minimum.at(short, e[:, 0], le); np.minimum.at(short, e[:, 1], le)
@@ -393,12 +385,11 @@ def _optimize(X, elements, proj, p, w_ar, ar_knee, rounds, maxiter, trust, ar_ma
                        bounds=list(zip(-bnds, bnds)), options=dict(maxiter=maxiter))
         Y = assemble(res.x)
         for k, fn in enumerate(fns):
-            sel = np.flatnonzero(gid == k)
-            Y[sel] = fn(Y[sel])[0] + off[k]
+            Y[sel_of[k]] = fn(Y[sel_of[k]])[0] + off[k]
         if post is not None:
             Y = post(Y)
         dY = None if faces is None else max_face_distance(Y, faces)
-        key = result_key(Y, el, ar_max, sj_min, sj_p1, None if faces is None else dY, cap, vol)
+        key = result_key(Y, el, ar_max, sj_min, sj_p1, dY, cap, vol)
         info["rounds"].append(dict(energy_start=float(fun(u0)[0]), energy_end=float(res.fun),
                                    iterations=int(res.nit), key=list(key),
                                    max_distance_mm=dY))

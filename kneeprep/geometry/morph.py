@@ -1874,12 +1874,12 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                                                  meniscus=t.kind == "meniscus")
     gopt_final = None
     if gopt_here and global_opt.FINAL_PASS:  # again at the end, the boundary no farther off
+        whole = closed_tgt if closed_tgt is not None else tgt  # what the volume is measured on
         X, gopt_final = global_opt.optimize(
             X, t.elements, proj, ar_max=p.max_aspect_ratio, sj_min=p.min_scaled_jacobian,
             sj_p1=p.scaled_jacobian_p1, faces=measured_faces(X), dist_max=p.max_max_distance,
             far_gate=global_opt.FINAL_GATE, dist_slack=global_opt.FINAL_SLACK,
-            volume_target=signed_volume(*((closed_tgt if closed_tgt is not None else tgt).v,
-                                          (closed_tgt if closed_tgt is not None else tgt).f)),
+            volume_target=signed_volume(whole.v, whole.f),
             volume_error=p.max_volume_error, only_if_unmet=True)
     times["smooth_s"] = time.perf_counter() - t4b
     # ---- report

@@ -215,6 +215,18 @@ def footprints(el, n, coupled=None):
     return _padded_lists(key // m, key % m, n)
 
 
+def projector_jacobian(fn, p0: np.ndarray, eps: float = 1e-3) -> np.ndarray:
+    """(k, 3, 3) forward-difference Jacobians of the closest-point function ``fn`` (p (k, 3) ->
+    (closest points (k, 3), ...)) at the points p0, step ``eps`` mm: the projector onto the
+    tangent space of the target where it is smooth."""
+    eye = np.eye(3)
+    base = fn(p0)[0]
+    J = np.empty((len(p0), 3, 3))
+    for d in range(3):
+        J[:, :, d] = (fn(p0 + eps * eye[d])[0] - base) / eps
+    return J
+
+
 def untangle(X, elements, groups, fixed=None, coupled=None, post=None, n_sweeps: int = 40,
              beta_frac: float = 0.05, step_frac: float = 0.3, eps: float = 1e-3):
     """Remove negative corner Jacobians by moving nodes (see the module docstring).
@@ -301,10 +313,7 @@ def untangle(X, elements, groups, fixed=None, coupled=None, post=None, n_sweeps:
             P = np.broadcast_to(eye, (len(nodes), 3, 3)).copy()
             for k in np.unique(g[g >= 0]):
                 sel = np.flatnonzero(g == k)
-                p0 = X[nodes[sel]]
-                base = fns[k](p0)[0]
-                for d in range(3):
-                    P[sel, :, d] = (fns[k](p0 + eps * eye[d])[0] - base) / eps
+                P[sel] = projector_jacobian(fns[k], X[nodes[sel]], eps)
             e_in = nel[nodes]
             x0 = X[nodes]
             # shortest incident edge of each node
