@@ -187,3 +187,55 @@ def test_volume_gate_of_the_key():
     assert G.result_key(CUBE, el, volume=(1.015, 0.02))[1] == 0
     k = G.result_key(CUBE, el, volume=(1.05, 0.02))
     assert k[1] == 1 and G.better(G.result_key(CUBE, el), k)
+
+
+def _lifted_block():
+    """A 2 x 2 x 1 block whose bottom middle node sits 0.3 mm above its plane z = 0 and off
+    the middle (the offset an earlier face fit could have left), every other node fixed; the
+    bottom faces measured against the plane."""
+    from kneeprep.geometry.morph import Surface
+    X, el = grid(2, 2, 1)
+    b = 4
+    plane = Surface(np.array([[-5, -5, 0], [5, -5, 0], [5, 5, 0], [-5, 5, 0]], float),
+                    np.array([[0, 1, 2], [0, 2, 3]]))
+
+    def onto_plane(p):
+        q = np.array(p, float); d = np.abs(q[:, 2]); q[:, 2] = 0.0
+        return q, d, np.zeros(len(q), int)
+    Xd = X.copy(); Xd[b] = [1.35, 0.8, 0.3]
+    others = np.setdiff1d(np.arange(len(X)), [b])
+    proj = _Proj(len(X), {"bottom": (np.array([b]), onto_plane)}, fixed=others)
+    return Xd, el, proj, [(el[:, [0, 3, 2, 1]], plane)], b
+
+
+def test_polish_takes_the_round_back_onto_the_target():
+    # the rounds keep the node's 0.3 mm offset (distance 0.3 mm); a polish that puts the node
+    # back onto its plane gives the perfect block (SJ 1, distance 0), which the rank prefers
+    Xd, el, proj, faces, b = _lifted_block()
+
+    def onto(Y):
+        Y = Y.copy(); Y[b, 2] = 0.0
+        return Y
+    Y0, i0 = G.optimize(Xd, el, proj, rounds=2, faces=faces, dist_max=0.5)
+    assert abs(Y0[b, 2] - 0.3) < 1e-9 and G.max_face_distance(Y0, faces) == pytest.approx(0.3)
+    Y, info = G.optimize(Xd, el, proj, rounds=2, faces=faces, dist_max=0.5, polish=onto)
+    assert info["rounds"][0].get("polished") is True
+    assert info["rounds"][0]["max_distance_polished_mm"] == pytest.approx(0.0, abs=1e-12)
+    assert np.abs(Y[b] - [1, 1, 0]).max() < 1e-3
+    assert hex_quality(Y, el)["scaled_jacobian"].min() == pytest.approx(1.0, abs=1e-5)
+
+
+def test_a_worse_polish_is_not_taken():
+    # a polish that lifts the node further (0.6 mm, past the 0.5 mm gate) is ranked behind the
+    # round it came from: the result is the unpolished optimisation's
+    Xd, el, proj, faces, b = _lifted_block()
+
+    def lift(Y):
+        Y = Y.copy(); Y[b, 2] = 0.6
+        return Y
+    Y0, _ = G.optimize(Xd, el, proj, rounds=2, faces=faces, dist_max=0.5, far_gate=1.0)
+    Y, info = G.optimize(Xd, el, proj, rounds=2, faces=faces, dist_max=0.5, far_gate=1.0,
+                         polish=lift)
+    assert not any(r.get("polished") for r in info["rounds"])
+    assert info["rounds"][0]["key_polished"][1] == 1  # beyond the gate
+    assert np.array_equal(Y, Y0)

@@ -35,6 +35,8 @@ Jacobian, the aspect-ratio excess and the 1st percentile worse and one of them b
 """
 from __future__ import annotations
 
+import time
+
 import numpy as np
 from numba import njit
 
@@ -54,6 +56,13 @@ FINAL_PASS = True
 #: it + FINAL_SLACK mm).
 FINAL_GATE = 1.0
 FINAL_SLACK = 0.02
+#: True: each round of the final pass is followed by the morph's face fit and worst-sample
+#: refinement (the ``polish`` of ``optimize``), and the better of the round and its polished
+#: mesh stands for it.  The tangent moves keep each boundary node's old offset, fitted to the
+#: old layout, so a round that met every element target could lie 0.08 mm past the gate (sample
+#: femoral seed 1).  On since session 11: closed femoral rows 15 -> 9 unmet over pyMSKT and the
+#: sample (exact and seeds 0-2), no row worse, patellar rows unchanged (docs/meshing.md, S11-P).
+FINAL_POLISH = True
 #: True: it replaces the greedy local optimisation there instead of following it.
 REPLACE_GREEDY = False
 #: The structures it runs on (when their target is closed, i.e. not an open articular sheet).
@@ -263,7 +272,7 @@ def optimize(X, elements, proj, p: float | None = None, w_ar: float | None = Non
              maxiter: int | None = None, trust: float | None = None, ar_max: float = 10.0,
              sj_min: float = 0.3, sj_p1: float = 0.5, faces=None, dist_max: float = 0.5,
              far_gate: float = 2.0, dist_slack: float = 0.0, volume_target=None,
-             volume_error: float = 0.02, only_if_unmet: bool = False):
+             volume_error: float = 0.02, only_if_unmet: bool = False, polish=None):
     """Minimise the energy over the nodes (module docstring).
 
     Parameters
@@ -284,6 +293,11 @@ def optimize(X, elements, proj, p: float | None = None, w_ar: float | None = Non
         its volume error exceeds max(volume_error, the input's).
     only_if_unmet : nothing is done when the input has no inverted element and meets the three
         element targets (info ``skipped``).
+    polish : None, or a function X -> X run on each round's mesh after its projection (the
+        morph passes its face fit and worst-sample refinement: the tangent moves leave the
+        boundary nodes with the offsets the face fit had chosen for the old layout); the
+        polished mesh is ranked too and the better of the two (``better``) stands for the
+        round (info ``polished``: which rounds took it).
 
     Returns
     -------
@@ -299,12 +313,12 @@ def optimize(X, elements, proj, p: float | None = None, w_ar: float | None = Non
     with threadpool_limits(limits=1):
         return _optimize(X, elements, proj, p, w_ar, ar_knee, rounds, maxiter, trust, ar_max,
                          sj_min, sj_p1, faces, dist_max, far_gate, dist_slack, volume_target,
-                         volume_error, only_if_unmet)
+                         volume_error, only_if_unmet, polish)
 
 
 def _optimize(X, elements, proj, p, w_ar, ar_knee, rounds, maxiter, trust, ar_max, sj_min,
               sj_p1, faces, dist_max, far_gate, dist_slack, volume_target, volume_error,
-              only_if_unmet):
+              only_if_unmet, polish=None):
     from scipy.optimize import minimize
     p = POWER if p is None else p
     w_ar = AR_WEIGHT if w_ar is None else w_ar
@@ -390,9 +404,19 @@ def _optimize(X, elements, proj, p, w_ar, ar_knee, rounds, maxiter, trust, ar_ma
             Y = post(Y)
         dY = None if faces is None else max_face_distance(Y, faces)
         key = result_key(Y, el, ar_max, sj_min, sj_p1, dY, cap, vol)
-        info["rounds"].append(dict(energy_start=float(fun(u0)[0]), energy_end=float(res.fun),
-                                   iterations=int(res.nit), key=list(key),
-                                   max_distance_mm=dY))
+        rinfo = dict(energy_start=float(fun(u0)[0]), energy_end=float(res.fun),
+                     iterations=int(res.nit), key=list(key), max_distance_mm=dY)
+        if polish is not None:
+            tp = time.perf_counter()
+            Yp = polish(Y)
+            rinfo["polish_s"] = time.perf_counter() - tp
+            dP = None if faces is None else max_face_distance(Yp, faces)
+            keyp = result_key(Yp, el, ar_max, sj_min, sj_p1, dP, cap, vol)
+            rinfo.update(key_polished=list(keyp), max_distance_polished_mm=dP)
+            if better(keyp, key):
+                Y, key = Yp, keyp
+                rinfo["polished"] = True
+        info["rounds"].append(rinfo)
         if better(key, best_key):
             best_key, best_X = key, Y.copy()
             info["kept"] = r + 1

@@ -1875,12 +1875,21 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     gopt_final = None
     if gopt_here and global_opt.FINAL_PASS:  # again at the end, the boundary no farther off
         whole = closed_tgt if closed_tgt is not None else tgt  # what the volume is measured on
+        def polish(Y):  # the face fit and the worst-sample refinement again on a round
+            if p.face_fit_iterations:
+                Y = fit_faces(Y, t.elements, [(q, srf.closest) for q, srf in measured_faces(Y)],
+                              n_iter=p.face_fit_iterations)
+            if p.max_fit_iterations:
+                Y, _ = ffm.refine_max_distance_of(Y, t.elements, measured_faces(Y), p,
+                                                  upto=_fit_gate(t.kind))
+            return Y
         X, gopt_final = global_opt.optimize(
             X, t.elements, proj, ar_max=p.max_aspect_ratio, sj_min=p.min_scaled_jacobian,
             sj_p1=p.scaled_jacobian_p1, faces=measured_faces(X), dist_max=p.max_max_distance,
             far_gate=global_opt.FINAL_GATE, dist_slack=global_opt.FINAL_SLACK,
             volume_target=signed_volume(whole.v, whole.f),
-            volume_error=p.max_volume_error, only_if_unmet=True)
+            volume_error=p.max_volume_error, only_if_unmet=True,
+            polish=polish if global_opt.FINAL_POLISH else None)
     times["smooth_s"] = time.perf_counter() - t4b
     # ---- report
     t5 = time.perf_counter()
