@@ -63,6 +63,12 @@ FINAL_SLACK = 0.02
 #: femoral seed 1).  On since session 11: closed femoral rows 15 -> 9 unmet over pyMSKT and the
 #: sample (exact and seeds 0-2), no row worse, patellar rows unchanged (docs/meshing.md, S11-P).
 FINAL_POLISH = True
+#: True: the final pass also runs when only the maximum distance target is unmet, and its rank
+#: counts that target with the element targets and adds the distance's excess over
+#: max_max_distance to the figures no round may trade (S11-P: sample femoral exact 1 -> 0
+#: unmet, no other closed femoral or patellar row changed its count).  The pass stops once
+#: every target is met.
+FINAL_ON_DISTANCE = True
 #: True: it replaces the greedy local optimisation there instead of following it.
 REPLACE_GREEDY = False
 #: The structures it runs on (when their target is closed, i.e. not an open articular sheet).
@@ -291,8 +297,10 @@ def optimize(X, elements, proj, p: float | None = None, w_ar: float | None = Non
         max(far_gate x dist_max, the input's largest distance + dist_slack) from its surfaces.
     volume_target, volume_error : None, or the target's volume [mm^3]: a round is not kept if
         its volume error exceeds max(volume_error, the input's).
-    only_if_unmet : nothing is done when the input has no inverted element and meets the three
-        element targets (info ``skipped``).
+    only_if_unmet : the final pass: nothing is done when the input has no inverted element and
+        meets the three element targets (with ``FINAL_ON_DISTANCE`` also the largest distance
+        within dist_max, which the rank then counts as a target; info ``skipped``), and the
+        rounds stop once every target is met (info ``stopped``).
     polish : None, or a function X -> X run on each round's mesh after its projection (the
         morph passes its face fit and worst-sample refinement: the tangent moves leave the
         boundary nodes with the offsets the face fit had chosen for the old layout); the
@@ -345,11 +353,16 @@ def _optimize(X, elements, proj, p, w_ar, ar_knee, rounds, maxiter, trust, ar_ma
         from kneeprep.geometry.quality import hex_volumes
         e0 = abs(float(hex_volumes(X, el).sum()) / volume_target - 1.0)
         vol = (float(volume_target), max(volume_error, e0) + 1e-12)
-    key0 = result_key(X, el, ar_max, sj_min, sj_p1, d0, cap, vol)
+    def rk(Y, d):
+        k = result_key(Y, el, ar_max, sj_min, sj_p1, d, cap, vol)
+        if FINAL_ON_DISTANCE and only_if_unmet and d is not None:  # the distance as a target
+            k = k[:2] + (k[2] + int(d > dist_max),) + k[3:] + (round(max(d - dist_max, 0.0), 6),)
+        return k
+    key0 = rk(X, d0)
     info = dict(key_before=list(key0), distance_cap_mm=float(cap), rounds=[], kept=0)
     best_key, best_X = key0, X.copy()
     if only_if_unmet and key0[0] == 0 and key0[2] == 0:
-        info.update(skipped="no element target unmet", key_after=list(key0))
+        info.update(skipped="no target unmet", key_after=list(key0))
         return best_X, info
     # the mesh's edges (node pairs), for the per-node step bound
     e = np.concatenate([el[:, _HEX_EDGES[:, 0]].ravel()[:, None],
@@ -403,7 +416,7 @@ def _optimize(X, elements, proj, p, w_ar, ar_knee, rounds, maxiter, trust, ar_ma
         if post is not None:
             Y = post(Y)
         dY = None if faces is None else max_face_distance(Y, faces)
-        key = result_key(Y, el, ar_max, sj_min, sj_p1, dY, cap, vol)
+        key = rk(Y, dY)
         rinfo = dict(energy_start=float(fun(u0)[0]), energy_end=float(res.fun),
                      iterations=int(res.nit), key=list(key), max_distance_mm=dY)
         if polish is not None:
@@ -411,7 +424,7 @@ def _optimize(X, elements, proj, p, w_ar, ar_knee, rounds, maxiter, trust, ar_ma
             Yp = polish(Y)
             rinfo["polish_s"] = time.perf_counter() - tp
             dP = None if faces is None else max_face_distance(Yp, faces)
-            keyp = result_key(Yp, el, ar_max, sj_min, sj_p1, dP, cap, vol)
+            keyp = rk(Yp, dP)
             rinfo.update(key_polished=list(keyp), max_distance_polished_mm=dP)
             if better(keyp, key):
                 Y, key = Yp, keyp
@@ -426,5 +439,8 @@ def _optimize(X, elements, proj, p, w_ar, ar_knee, rounds, maxiter, trust, ar_ma
             trust = 0.5 * trust
         else:
             X = Y
+        if only_if_unmet and best_key[0] == 0 and best_key[1] == 0 and best_key[2] == 0:
+            info["stopped"] = "every target met"  # what the pass is for; no further rounds
+            break
     info["key_after"] = list(best_key)
     return best_X, info
