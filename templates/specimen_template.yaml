@@ -525,9 +525,10 @@ mesh:
   # Patellar cartilage on a CLOSED target (kneeprep.geometry.closed_patellar): tunnels and bays
   # narrower than closed_patellar_bay_width plugged (as close_tunnels), the rim sliver at
   # closed_patellar_rim_thickness, both faces laid out on the cut-out parts by the closed femoral
-  # disk map, rim columns' inner nodes on the side wall.  False = the sliding fit
-  # (docs/meshing.md, session 7).
-  closed_patellar_relayout: false
+  # disk map, rim columns' inner nodes on the side wall; distances and volume then against the
+  # plugged target (the report's target_repair has the original's).  On since session 11; False =
+  # the sliding fit (docs/meshing.md, sessions 7 and 11).
+  closed_patellar_relayout: true
 
   # closed_patellar_relayout: tunnel_bay_width [mm] used on that path.
   closed_patellar_bay_width: 5.0

@@ -83,8 +83,12 @@ def test_closed_patellar_path_on_the_template_plate(monkeypatch):
     assert len(mid) == n_rim
     d = Surface(v, f).closest(res.nodes[mid], exact=True)[1]
     assert d.max() < 0.05, d.max()
-    off = morph_template(t, TriSurface(v, f), None, MeshParams(frame="opensim"))
+    off = morph_template(t, TriSurface(v, f), None,
+                         MeshParams(frame="opensim", closed_patellar_relayout=False))
     assert off.report.get("closed_patellar") is None
+    # the default since session 11: the same path
+    dflt = morph_template(t, TriSurface(v, f), None, MeshParams(frame="opensim"))
+    assert dflt.report["closed_patellar"] == r["closed_patellar"]
 
 
 @pytest.mark.slow

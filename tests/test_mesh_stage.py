@@ -57,11 +57,13 @@ KNOWN_FAILING: dict = {
     # template since session 5 (3 layers: min SJ 0.026, p1 0.08, AR 77, max 2.85, -2.9 %);
     # session 6: with close_tunnels the same 5 unmet (the max at the inferior notch, 5 % of the
     # volume missed at the lateral lobe; docs/meshing.md, S6-H3); session 10 (global_opt):
-    # min SJ 0.007 -> 0.034, p1 0.145 -> 0.231, AR 32 -> 24, volume -4.0 -> -2.7 %
+    # min SJ 0.007 -> 0.034, p1 0.145 -> 0.231, AR 32 -> 24, volume -4.0 -> -2.7 %; volume met
+    # since the closed patellar path is the default (session 11, closed_patellar_relayout: the
+    # tunnels plugged, both faces disk-mapped; min SJ 0.034 -> 0.270, p1 0.231 -> 0.390, AR 24
+    # -> 10.7, max 2.87 -> 0.60 mm, volume -2.7 -> -0.6 % of the plugged target)
     ("pymskt", "patellar_cartilage"): {
-        "min_scaled_jacobian": "min SJ 0.034", "scaled_jacobian_99pct": "1st percentile SJ 0.23",
-        "aspect_ratio": "max AR 24", "max_distance": "max 2.87 mm",
-        "volume": "volume error -2.7 %"},
+        "min_scaled_jacobian": "min SJ 0.270", "scaled_jacobian_99pct": "1st percentile SJ 0.39",
+        "aspect_ratio": "max AR 10.7", "max_distance": "max 0.60 mm"},
     # lenhart2015 patellar cartilage meets every target since the patellar template has 2
     # layers (session 5: rim columns 0.6 mm over 2 layers next to 2.0 mm rim cells; AR 11.3
     # with 3 layers; 17.1 before plate_relax)
@@ -253,8 +255,11 @@ def test_sample_knee_patellar_cartilage_has_no_inverted_element(tmp_path):
     for tpl_dir in (tdir, None):
         out = tmp_path / ("mesh3" if tpl_dir else "mesh")
         with pytest.warns(UserWarning, match="hole"):
+            # the sliding fit (closed_patellar_relayout off) is the path whose last untangling
+            # round this tests; the shipped template runs the default closed patellar path
             res = run_mesh(DATA / "sample_knee", ["patellar_cartilage"],
-                           MeshParams(frame="LPS", templates_dir=tpl_dir and str(tpl_dir)), out)
+                           MeshParams(frame="LPS", templates_dir=tpl_dir and str(tpl_dir),
+                                      closed_patellar_relayout=not tpl_dir), out)
         rep = json.loads(Path(res["quality"]).read_text())["structures"]["patellar_cartilage"]
         q = rep["quality"]
         assert q["n_inverted"] == 0 and rep["checks"]["positive_jacobian"]

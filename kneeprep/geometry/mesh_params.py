@@ -280,14 +280,17 @@ class MeshParams(BaseModel):
                                         "articular part cut out as a sheet, by the disk map of the "
                                         "open femoral sheet (kneeprep.geometry.closed_femoral), "
                                         "instead of closest-point sliding.  False = sliding.")
-    closed_patellar_relayout: bool = Field(False, description="Patellar cartilage on a CLOSED "
+    closed_patellar_relayout: bool = Field(True, description="Patellar cartilage on a CLOSED "
                                            "target (kneeprep.geometry.closed_patellar): tunnels "
                                            "and bays narrower than closed_patellar_bay_width "
                                            "plugged (as close_tunnels), the rim sliver at "
                                            "closed_patellar_rim_thickness, both faces laid out "
                                            "on the cut-out parts by the closed femoral disk map, "
-                                           "rim columns' inner nodes on the side wall.  False = "
-                                           "the sliding fit (docs/meshing.md, session 7).")
+                                           "rim columns' inner nodes on the side wall; distances "
+                                           "and volume then against the plugged target (the "
+                                           "report's target_repair has the original's).  On "
+                                           "since session 11; False = the sliding fit "
+                                           "(docs/meshing.md, sessions 7 and 11).")
     closed_patellar_bay_width: float = Field(5.0, ge=0, description="closed_patellar_relayout: "
                                              "tunnel_bay_width [mm] used on that path.")
     closed_patellar_rim_thickness: float = Field(0.5, ge=0, description="closed_patellar_"
