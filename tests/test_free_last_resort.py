@@ -41,13 +41,16 @@ def test_freed_nodes_leave_groups_and_fixed():
 @pytest.mark.slow
 def test_noisy_pymskt_patella_has_no_inverted_element(tmp_path):
     """pyMSKT patellar cartilage with 1e-3 mm vertex noise (bench/mesh_table.py's noise, seed
-    1) kept 2 inverted elements after the untangling rounds; the last resort untangles them."""
+    1) kept 2 inverted elements after the untangling rounds on the sliding fit; the last
+    resort untangles them.  The closed patellar path (the default since session 11) leaves none
+    there, so the sliding fit is asked for."""
     spec = importlib.util.spec_from_file_location("mesh_table", ROOT / "bench" / "mesh_table.py")
     mt = importlib.util.module_from_spec(spec); spec.loader.exec_module(mt)
     src = mt.noisy_copy(DATA, "patellar_cartilage", 1e-3, 1, tmp_path / "noisy")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        r = run_mesh(src, ["patellar_cartilage"], MeshParams(frame="LPS", workers=1),
+        r = run_mesh(src, ["patellar_cartilage"],
+                     MeshParams(frame="LPS", workers=1, closed_patellar_relayout=False),
                      tmp_path / "mesh")
     rep = json.loads(Path(r["quality"]).read_text())["structures"]["patellar_cartilage"]
     unt = rep["quality"]["untangle"]

@@ -81,6 +81,9 @@ RIM_GAP_CAP = 0.0
 #: 5 (-2.5 %, max 0.54 mm); docs/meshing.md, session 8 (S8-H3), with the other ramps.
 DEEP_UNDER_RAMP = 0.0
 DEEP_UNDER_FROM = 2.0
+#: True: the rim columns' inner nodes slide on the target's side part (S7-H4); False: they stay
+#: on the straight line between the column's ends, as on the sliding path.
+SIDE_NODES_ON_WALL = True
 
 
 def under_weights(depth: np.ndarray, start: float, ramp: float) -> np.ndarray:
@@ -184,7 +187,7 @@ def setup_fit(cf) -> dict:
     cf.closed_relayout = {}
     cf.fit_top_hook = fit_top
     cf.fit_bottom_hook = fit_bottom
-    side = cf.side_surf is not None and cf.cols.shape[1] > 2
+    side = SIDE_NODES_ON_WALL and cf.side_surf is not None and cf.cols.shape[1] > 2
     cf.project_side = side
     return dict(faces_mapped=True, rim_columns_on_side=bool(side))
 
