@@ -239,3 +239,26 @@ def test_a_worse_polish_is_not_taken():
     assert not any(r.get("polished") for r in info["rounds"])
     assert info["rounds"][0]["key_polished"][1] == 1  # beyond the gate
     assert np.array_equal(Y, Y0)
+
+
+def test_distance_as_a_target_and_the_stop_once_met():
+    # the final pass's rank with the distance as a target: the lifted block with its node over
+    # the middle (every element target met, distance 0.3 mm against a 0.1 mm limit) counts 1
+    # target unmet; the polish puts the node back on its plane, every target is then met and
+    # the pass stops after the first round
+    Xd, el, proj, faces, b = _lifted_block()
+    Xd[b] = [1.0, 1.0, 0.3]
+    assert G.result_key(Xd, el)[2] == 0
+
+    def onto(Y):
+        Y = Y.copy(); Y[b, 2] = 0.0
+        return Y
+    Y, info = G.optimize(Xd, el, proj, rounds=3, faces=faces, dist_max=0.1, far_gate=10.0,
+                         only_if_unmet=True, polish=onto, distance_as_target=True)
+    assert info["key_before"][2] == 1 and info["key_before"][-1] == pytest.approx(0.2)
+    assert len(info["rounds"]) == 1 and info["stopped"] == "every target met"
+    assert info["key_after"][2] == 0 and info["key_after"][-1] == 0.0
+    # without the distance as a target the input meets every target the rank counts: skipped
+    _, info0 = G.optimize(Xd, el, proj, rounds=3, faces=faces, dist_max=0.1, far_gate=10.0,
+                          only_if_unmet=True, polish=onto)
+    assert "skipped" in info0 and info0["rounds"] == []

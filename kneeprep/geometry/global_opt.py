@@ -278,7 +278,8 @@ def optimize(X, elements, proj, p: float | None = None, w_ar: float | None = Non
              maxiter: int | None = None, trust: float | None = None, ar_max: float = 10.0,
              sj_min: float = 0.3, sj_p1: float = 0.5, faces=None, dist_max: float = 0.5,
              far_gate: float = 2.0, dist_slack: float = 0.0, volume_target=None,
-             volume_error: float = 0.02, only_if_unmet: bool = False, polish=None):
+             volume_error: float = 0.02, only_if_unmet: bool = False, polish=None,
+             distance_as_target: bool = False):
     """Minimise the energy over the nodes (module docstring).
 
     Parameters
@@ -298,9 +299,12 @@ def optimize(X, elements, proj, p: float | None = None, w_ar: float | None = Non
     volume_target, volume_error : None, or the target's volume [mm^3]: a round is not kept if
         its volume error exceeds max(volume_error, the input's).
     only_if_unmet : the final pass: nothing is done when the input has no inverted element and
-        meets the three element targets (with ``FINAL_ON_DISTANCE`` also the largest distance
-        within dist_max, which the rank then counts as a target; info ``skipped``), and the
-        rounds stop once every target is met (info ``stopped``).
+        meets the targets the rank counts (info ``skipped``), and the rounds stop once every
+        one of them is met (info ``stopped``).
+    distance_as_target : the rank (``result_key``) also counts the largest boundary distance
+        within dist_max as a target and appends its excess over dist_max to the figures no
+        round may trade (the morph passes ``FINAL_ON_DISTANCE`` for the final pass; needs
+        ``faces``).
     polish : None, or a function X -> X run on each round's mesh after its projection (the
         morph passes its face fit and worst-sample refinement: the tangent moves leave the
         boundary nodes with the offsets the face fit had chosen for the old layout); the
@@ -321,12 +325,12 @@ def optimize(X, elements, proj, p: float | None = None, w_ar: float | None = Non
     with threadpool_limits(limits=1):
         return _optimize(X, elements, proj, p, w_ar, ar_knee, rounds, maxiter, trust, ar_max,
                          sj_min, sj_p1, faces, dist_max, far_gate, dist_slack, volume_target,
-                         volume_error, only_if_unmet, polish)
+                         volume_error, only_if_unmet, polish, distance_as_target)
 
 
 def _optimize(X, elements, proj, p, w_ar, ar_knee, rounds, maxiter, trust, ar_max, sj_min,
               sj_p1, faces, dist_max, far_gate, dist_slack, volume_target, volume_error,
-              only_if_unmet, polish=None):
+              only_if_unmet, polish=None, distance_as_target=False):
     from scipy.optimize import minimize
     p = POWER if p is None else p
     w_ar = AR_WEIGHT if w_ar is None else w_ar
@@ -355,7 +359,7 @@ def _optimize(X, elements, proj, p, w_ar, ar_knee, rounds, maxiter, trust, ar_ma
         vol = (float(volume_target), max(volume_error, e0) + 1e-12)
     def rk(Y, d):
         k = result_key(Y, el, ar_max, sj_min, sj_p1, d, cap, vol)
-        if FINAL_ON_DISTANCE and only_if_unmet and d is not None:  # the distance as a target
+        if distance_as_target and d is not None:  # the distance as a target
             k = k[:2] + (k[2] + int(d > dist_max),) + k[3:] + (round(max(d - dist_max, 0.0), 6),)
         return k
     key0 = rk(X, d0)

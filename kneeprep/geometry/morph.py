@@ -1889,7 +1889,8 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
             far_gate=global_opt.FINAL_GATE, dist_slack=global_opt.FINAL_SLACK,
             volume_target=signed_volume(whole.v, whole.f),
             volume_error=p.max_volume_error, only_if_unmet=True,
-            polish=polish if global_opt.FINAL_POLISH else None)
+            polish=polish if global_opt.FINAL_POLISH else None,
+            distance_as_target=global_opt.FINAL_ON_DISTANCE)
     times["smooth_s"] = time.perf_counter() - t4b
     # ---- report
     t5 = time.perf_counter()
