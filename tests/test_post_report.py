@@ -278,3 +278,46 @@ def test_measured_trial_overlaid_on_its_case(tmp_path):
     rep = write_report(root, tmp_path / "r", measured={"passive_flexion": meas, "other trial": meas})
     assert "fig_measured_passive_flexion.png" not in rep["figures"]      # overlaid on the case's figure
     assert "fig_measured_other_trial.png" in rep["figures"]
+
+
+def test_mesh_quality_table_of_the_mesh_stage(tmp_path):
+    """The report's mesh table from a real mesh_quality.json (the mesh stage on the lenhart2015
+    medial meniscus) carries the figures the issue-3 targets are judged on, as in the JSON; and
+    from a hand-made entry, the targets not met and a repaired (plugged) target."""
+    from kneeprep.geometry.mesh_params import MeshParams
+    from kneeprep.geometry.mesh_stage import run_mesh
+    from kneeprep.post.report import MESH_TABLE_HEADER, _mesh_quality_table
+    root = Path(__file__).resolve().parents[1]
+    res = run_mesh(root / "tests" / "data" / "meshing" / "lenhart2015", ["medial_meniscus"],
+                   MeshParams(frame="opensim", workers=1), tmp_path / "mesh")
+    doc = json.loads(Path(res["quality"]).read_text())
+    hdr, rows = _mesh_quality_table(doc)
+    assert hdr == MESH_TABLE_HEADER and len(rows) == 1
+    r = dict(zip(hdr, rows[0]))
+    st = doc["structures"]["medial_meniscus"]
+    q = st["quality"]
+    assert r["structure"] == "medial_meniscus" and int(r["elements"]) == q["n_elements"]
+    assert int(r["inverted"]) == q["n_inverted"] == 0
+    assert float(r["sj_min"]) == pytest.approx(q["scaled_jacobian_min"], abs=5e-4)
+    assert float(r["sj_p1"]) == pytest.approx(q["scaled_jacobian_p1"], abs=5e-4)
+    assert float(r["ar_max"]) == pytest.approx(q["aspect_ratio_max"], abs=0.05)
+    d = st["distance_mm"]["mesh_to_target"]
+    assert float(r["distance_max_mm"]) == pytest.approx(d["max"], abs=5e-4)
+    assert float(r["distance_mean_mm"]) == pytest.approx(d["mean"], abs=5e-4)
+    assert float(r["volume_error_pct"]) == pytest.approx(100 * st["volume_error"], abs=5e-3)
+    failed = [k for k, ok in st["checks"].items() if not ok]
+    assert r["targets_not_met"] == (" ".join(failed) if failed else "-")
+    assert r["target_repaired"] == "no"
+    # a hand-made entry: two targets missed, tunnels plugged (+9 % of the original volume)
+    fake = {"structures": {"patellar_cartilage": {
+        "quality": {"n_elements": 10, "n_inverted": 0, "scaled_jacobian_min": 0.1234,
+                    "scaled_jacobian_p1": 0.4, "aspect_ratio_max": 24.18},
+        "distance_mm": {"mesh_to_target": {"mean": 0.05, "max": 0.4982}},
+        "volume_error": -0.0199, "target_repair": {"volume_added_fraction": 0.0899},
+        "checks": {"positive_jacobian": True, "min_scaled_jacobian": False,
+                   "aspect_ratio": False, "volume": True}}}}
+    _, (row,) = _mesh_quality_table(fake)
+    assert row == ["patellar_cartilage", "10", "0", "0.123", "0.400", "24.2", "0.050", "0.498",
+                   "-1.99", "min_scaled_jacobian aspect_ratio", "+9.0 % plugged"]
+    # not the mesh stage's format (the summaries of the report fixture): None, generic table
+    assert _mesh_quality_table({"structures": {"a": {"scaled_jacobian": {"min": 1.0}}}}) is None

@@ -432,6 +432,46 @@ def _structures_table(doc, max_cols=12):
     return ["structure"] + cols, rows
 
 
+MESH_TABLE_HEADER = ["structure", "elements", "inverted", "sj_min", "sj_p1", "ar_max",
+                     "distance_mean_mm", "distance_max_mm", "volume_error_pct", "targets_not_met",
+                     "target_repaired"]
+
+
+def _mesh_quality_table(doc):
+    """Rows per structure of the mesh stage's mesh_quality.json (``structures.<name>`` with
+    ``quality``, ``distance_mm``, ``volume_error`` and ``checks``): the figures the issue-3
+    targets are judged on, the targets not met, and whether the target surface was repaired
+    (tunnels plugged: its figures are then against the repaired surface, ``+x % plugged`` the
+    volume the plugs added).  None when the document is not in that format."""
+    structs = (doc or {}).get("structures") if isinstance(doc, dict) else None
+    if not isinstance(structs, dict) or not structs or not all(
+            isinstance(v, dict) and isinstance(v.get("quality"), dict) and "checks" in v
+            for v in structs.values()):
+        return None
+
+    def f3(v):
+        try:
+            return f"{float(v):.3f}"
+        except (TypeError, ValueError):
+            return ""
+    rows = []
+    for name, st in structs.items():
+        q = st["quality"]
+        d = ((st.get("distance_mm") or {}).get("mesh_to_target") or {})
+        ve = st.get("volume_error")
+        miss = [k for k, ok in (st.get("checks") or {}).items() if not ok]
+        tr = st.get("target_repair")
+        rep = (f"+{100.0 * float(tr['volume_added_fraction']):.1f} % plugged"
+               if isinstance(tr, dict) and tr.get("volume_added_fraction") else "no")
+        rows.append([name, str(q.get("n_elements", "")), str(q.get("n_inverted", "")),
+                     f3(q.get("scaled_jacobian_min")), f3(q.get("scaled_jacobian_p1")),
+                     f"{float(q['aspect_ratio_max']):.1f}" if q.get("aspect_ratio_max") is not None
+                     else "", f3(d.get("mean")), f3(d.get("max")),
+                     f"{100.0 * float(ve):+.2f}" if ve is not None else "",
+                     " ".join(miss) if miss else "-", rep])
+    return MESH_TABLE_HEADER, rows
+
+
 def _provenance_rows(manifest, files) -> list[list[str]]:
     import matplotlib
     from kneeprep import __version__
@@ -589,12 +629,22 @@ def write_report(source, out_dir, *, measured: dict | None = None, title: str | 
     # earlier stages
     for key, heading, fname in (("mesh_quality", "Mesh quality", "mesh_quality.csv"),
                                 ("surface_report", "Surfaces", "surfaces.csv")):
-        t = _structures_table(inp.get(key))
+        t = _mesh_quality_table(inp.get(key)) if key == "mesh_quality" else None
+        note = ""
+        if t:
+            note = (" Targets (issue 3, the specimen's mesh section): min scaled Jacobian, its 1st "
+                    "percentile, max aspect ratio, mean / max boundary distance in mm, volume "
+                    "error in %; a repaired target (tunnels plugged) is what the figures are "
+                    "measured against, the mesh report's target_repair has them against the "
+                    "original surface.")
+        else:
+            t = _structures_table(inp.get(key))
         if t:
             _write_rows_csv(out / fname, t[0], t[1])
             tables.append(fname)
             sections.append(f"<h2>{heading}</h2><p>From the {key}.json of the build "
-                            f"(<a href=\"{fname}\">{fname}</a>).</p>" + _html_table(t[0], t[1], table_id=key))
+                            f"(<a href=\"{fname}\">{fname}</a>).{html.escape(note)}</p>"
+                            + _html_table(t[0], t[1], table_id=key))
     files = [p for e in cases.values() for p in e.get("files", [])]
     prow = _provenance_rows(inp.get("manifest"), files)
     _write_rows_csv(out / "provenance.csv", ["item", "value"], prow)
