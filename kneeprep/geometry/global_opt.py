@@ -411,6 +411,7 @@ def _optimize(X, elements, proj, p, w_ar, ar_knee, rounds, maxiter, trust, ar_ma
             gu = np.einsum("kij,ki->kj", Ta, G[act])
             return E, gu.ravel()
         u0 = np.zeros(3 * len(act))
+        e_start = float(fun(u0)[0])
         bnds = np.repeat(bound, 3)
         res = minimize(fun, u0, jac=True, method="L-BFGS-B",
                        bounds=list(zip(-bnds, bnds)), options=dict(maxiter=maxiter))
@@ -421,7 +422,7 @@ def _optimize(X, elements, proj, p, w_ar, ar_knee, rounds, maxiter, trust, ar_ma
             Y = post(Y)
         dY = None if faces is None else max_face_distance(Y, faces)
         key = rk(Y, dY)
-        rinfo = dict(energy_start=float(fun(u0)[0]), energy_end=float(res.fun),
+        rinfo = dict(energy_start=e_start, energy_end=float(res.fun),
                      iterations=int(res.nit), key=list(key), max_distance_mm=dY)
         if polish is not None:
             tp = time.perf_counter()

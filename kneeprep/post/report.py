@@ -627,18 +627,17 @@ def write_report(source, out_dir, *, measured: dict | None = None, title: str | 
                     "devices: plausibility only (<a href=\"literature.csv\">literature.csv</a>; sources in "
                     "kneeprep/data/literature/SOURCE.md).</p>" + _html_table(lit_hdr, lit_rows, table_id="literature"))
     # earlier stages
-    for key, heading, fname in (("mesh_quality", "Mesh quality", "mesh_quality.csv"),
-                                ("surface_report", "Surfaces", "surfaces.csv")):
-        t = _mesh_quality_table(inp.get(key)) if key == "mesh_quality" else None
-        note = ""
-        if t:
-            note = (" Targets (issue 3, the specimen's mesh section): min scaled Jacobian, its 1st "
-                    "percentile, max aspect ratio, mean / max boundary distance in mm, volume "
-                    "error in %; a repaired target (tunnels plugged) is what the figures are "
-                    "measured against, the mesh report's target_repair has them against the "
-                    "original surface.")
-        else:
-            t = _structures_table(inp.get(key))
+    mesh_note = (" Targets (issue 3, the specimen's mesh section): min scaled Jacobian, its 1st "
+                 "percentile, max aspect ratio, mean / max boundary distance in mm, volume error "
+                 "in %; a repaired target (tunnels plugged) is what the figures are measured "
+                 "against, the mesh report's target_repair has them against the original "
+                 "surface.")
+    for key, heading, fname, table, note in (
+            ("mesh_quality", "Mesh quality", "mesh_quality.csv", _mesh_quality_table, mesh_note),
+            ("surface_report", "Surfaces", "surfaces.csv", None, "")):
+        t = table(inp.get(key)) if table else None
+        if not t:  # any other document: its scalar fields
+            t, note = _structures_table(inp.get(key)), ""
         if t:
             _write_rows_csv(out / fname, t[0], t[1])
             tables.append(fname)
