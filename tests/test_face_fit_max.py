@@ -389,6 +389,29 @@ def test_meniscus_gate_lets_both_steps_act_on_a_mesh_up_to_1_5_mm_off():
     assert _fit_gate("plate") is None and _fit_gate("sheet") is None
 
 
+def test_closed_patellar_path_widens_the_gate_of_the_searches(monkeypatch):
+    """On the closed patellar path the searches get closed_patellar.FIT_UPTO (3 x 0.5 mm;
+    S12-G): the node 1.2 mm off, skipped by the generic gate, is refined; 0 gives the generic
+    gate back; the flag is ignored for menisci (their own gate)."""
+    from kneeprep.geometry import closed_patellar
+    from kneeprep.geometry.mesh_params import MeshParams
+    from kneeprep.geometry.morph import _fit_gate
+    X, el, top, idx = _block()
+    plane = _grid_surface(lambda x, y: np.ones_like(x))
+    Xf = X.copy(); Xf[idx[1, 1, 1], 2] += 1.2
+    gate = _fit_gate("plate", patellar_closed=True)
+    assert gate == closed_patellar.FIT_UPTO == 3.0
+    Y, info = refine_max_distance_of(Xf, el, [(top, plane)], MeshParams(), upto=gate)
+    assert info["skipped"] is None and info["max_after"] < 1.2 - 0.5
+    monkeypatch.setattr(closed_patellar, "FIT_UPTO", 0.0)
+    assert _fit_gate("plate", patellar_closed=True) is None
+    Y, info = refine_max_distance_of(Xf, el, [(top, plane)], MeshParams(),
+                                     upto=_fit_gate("plate", patellar_closed=True))
+    assert "2.0 x max_max_distance" in info["skipped"]
+    monkeypatch.setattr(closed_patellar, "FIT_UPTO", 4.0)
+    assert _fit_gate("meniscus", patellar_closed=True) == 3.0
+
+
 def test_ball_candidates_equal_the_full_scan():
     """The tree search gives exactly the triangles a test of every triangle gives (mixed sizes:
     a fine grid plus a few long slivers, so the largest radius is far above the median)."""

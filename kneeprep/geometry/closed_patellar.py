@@ -84,6 +84,15 @@ DEEP_UNDER_FROM = 2.0
 #: True: the rim columns' inner nodes slide on the target's side part (S7-H4); False: they stay
 #: on the straight line between the column's ends, as on the sliding path.
 SIDE_NODES_ON_WALL = True
+#: Distance gate of the fine-tuning searches after the face fit on this path (the quality
+#: search, the worst-sample refinement and the final pass's polish; a factor of
+#: max_max_distance, as face_fit_max.MAX_FIT_UPTO_MENISCUS for the menisci; 0 = the generic
+#: face_fit_max.MAX_FIT_UPTO, 2).  With the generic gate, one spot 1.33 mm off the target
+#: (pyMSKT, seed 0 of 1e-3 mm noise) skipped both searches and the mesh kept it; with 3 the
+#: searches run: max 1.33 -> 0.88 mm, volume -1.89 -> -0.02 %, min SJ 0.087 -> 0.105, p1 0.113
+#: -> 0.134 (unmet targets 4 -> 4).  The 11 other patellar rows (exact and seeds 0-4 of
+#: pyMSKT and the sample) print the same figures (docs/meshing.md, S12-G).
+FIT_UPTO = 3.0
 
 
 def under_weights(depth: np.ndarray, start: float, ramp: float) -> np.ndarray:

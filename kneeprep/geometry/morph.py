@@ -1022,11 +1022,18 @@ MENISCUS_NONRIGID_CLOSEST = True
 MENISCUS_NONRIGID_STABLE = True
 
 
-def _fit_gate(kind: str):
+def _fit_gate(kind: str, patellar_closed: bool = False):
     """Distance gate of the quality search and the worst-sample refinement (a factor of
-    max_max_distance): wider for menisci (face_fit_max.MAX_FIT_UPTO_MENISCUS; S6-H7)."""
+    max_max_distance; None = face_fit_max.MAX_FIT_UPTO): wider for menisci
+    (face_fit_max.MAX_FIT_UPTO_MENISCUS; S6-H7) and, with ``patellar_closed``, on the closed
+    patellar path (closed_patellar.FIT_UPTO; S12-G)."""
+    from kneeprep.geometry import closed_patellar
     from kneeprep.geometry import face_fit_max as ffm
-    return ffm.MAX_FIT_UPTO_MENISCUS if kind == "meniscus" else None
+    if kind == "meniscus":
+        return ffm.MAX_FIT_UPTO_MENISCUS
+    if patellar_closed and closed_patellar.FIT_UPTO > 0:
+        return closed_patellar.FIT_UPTO
+    return None
 
 
 def smooth(X, elements, topo: _Topo, proj: _Projector, n_iter: int, guard: float = 0.5,
@@ -1841,6 +1848,9 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         # the whole target (also where the meniscus rim slides on its own face)
         return [(topo.bquads, tgt)]
     from kneeprep.geometry.face_fit_max import _upto as ffm_gate_factor
+    # the fine-tuning searches' distance gate (the first optimisation pass keeps the generic
+    # one: its cap decides which rounds are kept)
+    fine_gate = _fit_gate(t.kind, patellar_closed)
     gopt_info = None
     if gopt_here:  # S10-G: gradient-based, all nodes at once
         X, gopt_info = global_opt.optimize(
@@ -1861,16 +1871,16 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     if p.quality_fit_iterations:  # elements below SJ 0.5 (boundary nodes within a distance cap)
         from kneeprep.geometry import face_fit_max as ffm
         X, qfit_info = ffm.refine_quality_of(X, t.elements, measured_faces(X), p,
-                                             upto=_fit_gate(t.kind))
+                                             upto=fine_gate)
     ar_fit_info = None
     from kneeprep.geometry import face_fit_max as ffm
     if t.kind == "meniscus" and ffm.MENISCUS_AR_FIT:  # elements above the AR limit (S9-H1)
         X, ar_fit_info = ffm.refine_aspect_of(X, t.elements, measured_faces(X), p,
-                                              upto=_fit_gate(t.kind))
+                                              upto=fine_gate)
     if p.max_fit_iterations:  # worst samples: features narrower than an element
         from kneeprep.geometry import face_fit_max as ffm
         X, ffm_info = ffm.refine_max_distance_of(X, t.elements, measured_faces(X), p,
-                                                 upto=_fit_gate(t.kind),
+                                                 upto=fine_gate,
                                                  meniscus=t.kind == "meniscus")
     gopt_final = None
     if gopt_here and global_opt.FINAL_PASS:  # again at the end, the boundary no farther off
@@ -1881,7 +1891,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                               n_iter=p.face_fit_iterations)
             if p.max_fit_iterations:
                 Y, _ = ffm.refine_max_distance_of(Y, t.elements, measured_faces(Y), p,
-                                                  upto=_fit_gate(t.kind))
+                                                  upto=fine_gate)
             return Y
         X, gopt_final = global_opt.optimize(
             X, t.elements, proj, ar_max=p.max_aspect_ratio, sj_min=p.min_scaled_jacobian,
