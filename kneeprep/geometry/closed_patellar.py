@@ -93,6 +93,18 @@ SIDE_NODES_ON_WALL = True
 #: -> 0.134 (unmet targets 4 -> 4).  The 11 other patellar rows (exact and seeds 0-4 of
 #: pyMSKT and the sample) print the same figures (docs/meshing.md, S12-G).
 FIT_UPTO = 3.0
+#: The target's faces are labelled articular where the cosine between their normal and the
+#: patella's normal exceeds this (morph.label_target_parts; the other plates: 0.5).  And the
+#: boundary is offset along its normals to the target's volume at the end, at most
+#: VOLUME_OFFSET_CAP mm either way (kneeprep.geometry.volume_offset; 0 = off).  At 0.5 the
+#: label map's rounded lateral edge is labelled side in patches inside the articular face and
+#: in a broad band; the sample's mesh held 1.7-2.5 % less than the plugged target (the whole
+#: deficit within 3 mm of the rim), at the 2 % target.  Unmet targets over the 12 rows
+#: (pyMSKT / sample, exact and seeds 0-4 of 1e-3 mm noise; docs/meshing.md, S12-V): 0.5 and
+#: no offset 23 / 21; 0.5 with the offset 23 / 19; 0.45 with it 23 / 11; 0.4 with it 22 / 10,
+#: no row worse than 0.5 with the offset (0.4 without it: 22 / 14, one row worse).
+ARTICULAR_COS = 0.4
+VOLUME_OFFSET_CAP = 0.05
 
 
 def under_weights(depth: np.ndarray, start: float, ramp: float) -> np.ndarray:

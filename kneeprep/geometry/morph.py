@@ -684,9 +684,18 @@ def nonrigid(X, topo: _Topo, tgt: Surface, tgt_label, node_label_ok, params: Mes
 
 
 # =========================================================================== parts of the target
+#: With a bone, a face is articular where the cosine between its normal and the bone's normal at
+#: its closest bone point exceeds this (unless a caller passes its own ``articular_cos``).
+ARTICULAR_COS = 0.5
+
+
 def label_target_parts(tgt: Surface, X, topo: _Topo, bone: Surface | None, kind: str,
-                       bone_distance: float) -> np.ndarray:
-    """Part index (into topo.parts) of every target face."""
+                       bone_distance: float, articular_cos: float | None = None) -> np.ndarray:
+    """Part index (into topo.parts) of every target face.  With a bone (plates and sheets):
+    articular where cos(face normal, bone normal) > ``articular_cos`` (default
+    ARTICULAR_COS), deep where the face is within ``bone_distance`` of the bone and the cosine
+    is below -0.3, side elsewhere; then a majority vote with the edge neighbours."""
+    art_cos = ARTICULAR_COS if articular_cos is None else float(articular_cos)
     c = tgt.centroid; n = tgt.normals
     parts = topo.parts
     if bone is not None and kind in ("plate", "sheet"):
@@ -697,7 +706,7 @@ def label_target_parts(tgt: Surface, X, topo: _Topo, bone: Surface | None, kind:
             nb = -nb
         cosb = (n * nb).sum(1)
         lab = np.full(len(c), parts.index("side"))
-        lab[(cosb > 0.5)] = parts.index("articular")
+        lab[(cosb > art_cos)] = parts.index("articular")
         lab[(d < bone_distance) & (cosb < -0.3)] = parts.index("deep")
         return smooth_labels(tgt.f, lab)
     # transfer from the registered template: nearest boundary quad centre, compatible normal
@@ -1597,6 +1606,8 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     patellar_closed = closed_patellar.applies(t, open_sheet, p)
     if patellar_closed:  # closed patellar target: its own path (tunnels plugged, faces mapped)
         p = closed_patellar.effective_params(p)
+    # the part labels' articular threshold (its own on the closed patellar path, S12-V)
+    art_cos = closed_patellar.ARTICULAR_COS if patellar_closed else None
     if t.kind == "plate" and not open_sheet and p.close_tunnels:  # tunnels -> plugged (genus 0)
         from kneeprep.geometry.repair import repair_plate_target
         tgt, repair = repair_plate_target(tgt, name, p, warnings)
@@ -1665,7 +1676,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     t2 = time.perf_counter()
     tgt_vlabel = None
     if not open_sheet and bsurf is not None and is_cart:
-        fl = label_target_parts(tgt, X, topo, bsurf, t.kind, p.bone_distance)
+        fl = label_target_parts(tgt, X, topo, bsurf, t.kind, p.bone_distance, art_cos)
         tgt_vlabel = np.zeros(len(tgt.v), int)
         tgt_vlabel[tgt.f[:, 0]] = fl; tgt_vlabel[tgt.f[:, 1]] = fl; tgt_vlabel[tgt.f[:, 2]] = fl
     X = nonrigid(X, topo, tgt, tgt_vlabel, topo.member, p, h,
@@ -1680,7 +1691,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         face_lab = np.full(len(tgt.f), topo.parts.index("articular"))
     else:
         face_lab = label_target_parts(tgt, X, topo, bsurf if is_cart else None, t.kind,
-                                      p.bone_distance)
+                                      p.bone_distance, art_cos)
     part_area = {topo.parts[k]: float(tgt.subset(face_lab == k).area) if (face_lab == k).any()
                  else 0.0 for k in range(len(topo.parts))}
     method = p.method if p.method != "auto" else ("project" if t.kind == "meniscus" else "columns")
@@ -1901,6 +1912,13 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
             volume_error=p.max_volume_error, only_if_unmet=True,
             polish=polish if global_opt.FINAL_POLISH else None,
             distance_as_target=global_opt.FINAL_ON_DISTANCE)
+    vol_offset_info = None
+    if patellar_closed and closed_patellar.VOLUME_OFFSET_CAP > 0:  # S12-V
+        from kneeprep.geometry.volume_offset import offset_to_volume
+        whole = closed_tgt if closed_tgt is not None else tgt
+        X, vol_offset_info = offset_to_volume(X, t.elements, measured_faces(X),
+                                              signed_volume(whole.v, whole.f), p,
+                                              closed_patellar.VOLUME_OFFSET_CAP)
     times["smooth_s"] = time.perf_counter() - t4b
     # ---- report
     t5 = time.perf_counter()
@@ -1983,6 +2001,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                   quality_fit=qfit_info,
                   aspect_fit=ar_fit_info,
                   global_opt=gopt_info, global_opt_final=gopt_final,
+                  volume_offset=vol_offset_info,
                   quality=quality,
                   distance_mm=dist, volume_mesh_mm3=vol_mesh, volume_target_mm3=vol_tgt,
                   volume_error=vol_mesh / vol_tgt - 1, checks=checks,
