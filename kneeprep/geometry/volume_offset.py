@@ -9,10 +9,10 @@ the volume, at the 2 % target, while the boundary is a mean 0.05 mm from the tar
 :func:`offset_to_volume` moves every boundary node along the mesh's outward node normal by one
 common distance ``delta`` [mm], chosen so the mesh volume equals the target's (the volume is
 linear in ``delta`` to first order; its slope is measured), at most ``cap`` in either direction.
-The offset is kept only when no target the mesh met before is lost and the targets' count does
-not grow; otherwise half of it is tried, three times.  Interior nodes do not move, so the
-boundary layer of elements takes the offset (0.01-0.03 mm against element edges of 0.2 mm and
-more).
+The offset is kept only when no target the mesh met before is lost and either fewer targets
+are unmet or the volume error is smaller; otherwise half of it is tried, three times.  Interior
+nodes do not move, so the boundary layer of elements takes the offset (0.015 mm on the sample's
+exact patellar mesh, whose shortest edge is 0.18 mm).
 """
 from __future__ import annotations
 
