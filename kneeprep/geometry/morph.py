@@ -1426,6 +1426,20 @@ def boundary_distances(X, topo: _Topo, tgt: Surface, bone: Surface | None, open_
     return dict(mesh_to_target=st(d1), target_to_mesh=st(d2))
 
 
+def target_checks(n_inverted: int, sj_min: float, sj_p1: float, ar_max: float, d_mean: float,
+                  d_max: float, volume_error: float, p: MeshParams) -> dict:
+    """Pass/fail of each mesh-stage target (the report's ``checks``): no inverted element, the
+    element figures, the mesh -> target distances [mm] and the volume error (fraction)."""
+    return dict(
+        positive_jacobian=n_inverted == 0,
+        min_scaled_jacobian=sj_min >= p.min_scaled_jacobian,
+        scaled_jacobian_99pct=sj_p1 >= p.scaled_jacobian_p1,
+        aspect_ratio=ar_max <= p.max_aspect_ratio,
+        mean_distance=d_mean <= p.max_mean_distance,
+        max_distance=d_max <= p.max_max_distance,
+        volume=abs(volume_error) <= p.max_volume_error)
+
+
 def sheet_coverage(sheet: Surface, bone: Surface, pts=None):
     """Which points (default: the sheet's vertices) have the bone under them: the closest bone
     point is a foot point (the offset is within 26 deg of the bone normal there), not a point on
@@ -1894,8 +1908,8 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                                                  upto=fine_gate,
                                                  meniscus=t.kind == "meniscus")
     gopt_final = None
+    whole = closed_tgt if closed_tgt is not None else tgt  # what the volume is measured on
     if gopt_here and global_opt.FINAL_PASS:  # again at the end, the boundary no farther off
-        whole = closed_tgt if closed_tgt is not None else tgt  # what the volume is measured on
         def polish(Y):  # the face fit and the worst-sample refinement again on a round
             if p.face_fit_iterations:
                 Y = fit_faces(Y, t.elements, [(q, srf.closest) for q, srf in measured_faces(Y)],
@@ -1915,7 +1929,6 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     vol_offset_info = None
     if patellar_closed and closed_patellar.VOLUME_OFFSET_CAP > 0:  # S12-V
         from kneeprep.geometry.volume_offset import offset_to_volume
-        whole = closed_tgt if closed_tgt is not None else tgt
         X, vol_offset_info = offset_to_volume(X, t.elements, measured_faces(X),
                                               signed_volume(whole.v, whole.f), p,
                                               closed_patellar.VOLUME_OFFSET_CAP)
@@ -1955,14 +1968,9 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         fraction_scaled_jacobian_ge_0_5=float((sjv >= 0.5).mean()),
         aspect_ratio_max=float(q["aspect_ratio"].max()),
         aspect_ratio_p99=float(np.quantile(q["aspect_ratio"], 0.99)))
-    checks = dict(
-        positive_jacobian=n_inv == 0,
-        min_scaled_jacobian=quality["scaled_jacobian_min"] >= p.min_scaled_jacobian,
-        scaled_jacobian_99pct=quality["scaled_jacobian_p1"] >= p.scaled_jacobian_p1,
-        aspect_ratio=quality["aspect_ratio_max"] <= p.max_aspect_ratio,
-        mean_distance=dist["mesh_to_target"]["mean"] <= p.max_mean_distance,
-        max_distance=dist["mesh_to_target"]["max"] <= p.max_max_distance,
-        volume=abs(vol_mesh / vol_tgt - 1) <= p.max_volume_error)
+    checks = target_checks(n_inv, quality["scaled_jacobian_min"], quality["scaled_jacobian_p1"],
+                           quality["aspect_ratio_max"], dist["mesh_to_target"]["mean"],
+                           dist["mesh_to_target"]["max"], vol_mesh / vol_tgt - 1, p)
     if n_inv:
         warnings.append(f"{name}: {n_inv} INVERTED element(s) (non-positive corner Jacobian), "
                         f"e.g. element {int(np.flatnonzero(q['jacobian'] <= 0)[0])}")

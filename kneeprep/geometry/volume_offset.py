@@ -40,28 +40,16 @@ def targets_unmet(X, elements, faces, params, volume_target) -> tuple[set, float
     """(names of the mesh-stage targets not met, volume error) of nodes X; ``faces``
     [(quads, Surface)] the boundary quads and the surfaces they are measured against (3 x 3
     samples per quad, exact closest points)."""
-    from kneeprep.geometry.morph import _quad_samples, hex_metrics
+    from kneeprep.geometry.morph import _quad_samples, hex_metrics, target_checks
     q = hex_metrics(X, elements)
     sj = q["scaled_jacobian"]
     d = np.concatenate([s.closest(_quad_samples(X, qq), exact=True)[1] for qq, s in faces
                         if len(qq)])
     verr = float(q["volume"].sum() / volume_target - 1.0)
-    unmet = set()
-    if (q["jacobian"] <= 0).any():
-        unmet.add("positive_jacobian")
-    if sj.min() < params.min_scaled_jacobian:
-        unmet.add("min_scaled_jacobian")
-    if np.quantile(sj, 0.01) < params.scaled_jacobian_p1:
-        unmet.add("scaled_jacobian_99pct")
-    if q["aspect_ratio"].max() > params.max_aspect_ratio:
-        unmet.add("aspect_ratio")
-    if d.mean() > params.max_mean_distance:
-        unmet.add("mean_distance")
-    if d.max() > params.max_max_distance:
-        unmet.add("max_distance")
-    if abs(verr) > params.max_volume_error:
-        unmet.add("volume")
-    return unmet, verr
+    checks = target_checks(int((q["jacobian"] <= 0).sum()), float(sj.min()),
+                           float(np.quantile(sj, 0.01)), float(q["aspect_ratio"].max()),
+                           float(d.mean()), float(d.max()), verr, params)
+    return {k for k, ok in checks.items() if not ok}, verr
 
 
 def offset_to_volume(X, elements, faces, volume_target: float, params, cap: float,
