@@ -432,3 +432,45 @@ def test_ball_candidates_equal_the_full_scan():
         cand, g2 = ball_candidates(s, c, reach)
         assert np.array_equal(cand, full) and np.array_equal(g2, gap[full])
     assert 1682 in ball_candidates(s, np.array([15.0, 15.0, 0.0]), 0.5)[0]  # a sliver reaches it
+
+
+def test_aspect_fit_outside_the_closed_patellar_path_is_for_menisci(monkeypatch):
+    """Outside the closed patellar path (its own finishes, closed_patellar.FINISH_AR_FIT) the
+    aspect-ratio search runs for menisci only, and not with face_fit_max.MENISCUS_AR_FIT off."""
+    from kneeprep.geometry import face_fit_max as ffm
+    from kneeprep.geometry.morph import _aspect_fit_applies
+    assert _aspect_fit_applies("meniscus")
+    assert not _aspect_fit_applies("plate") and not _aspect_fit_applies("sheet")
+    monkeypatch.setattr(ffm, "MENISCUS_AR_FIT", False)
+    assert not _aspect_fit_applies("meniscus")
+
+
+def test_best_finish_keeps_the_fewest_unmet_and_stops_when_all_are_met():
+    """closed_patellar.best_finish (S13-A) on a toy finish whose result is its variant: the
+    second finish runs only while the first leaves targets unmet, replaces it only with fewer
+    unmet (ties keep the first), and the report lists what ran."""
+    from kneeprep.geometry.closed_patellar import FINISH_AR_FIT, best_finish
+    assert FINISH_AR_FIT == (True, False)
+    calls = []
+
+    def finish(X, v):
+        calls.append(v)
+        return X + (1 if v else 2), dict(v=v)
+
+    def unmet_by(table):
+        return lambda Y: table[int(Y[0])]
+    X = np.zeros(1)
+    # the first meets everything: the second never runs
+    Y, info, rep = best_finish(finish, X, (True, False), unmet_by({1: set(), 2: set()}))
+    assert calls == [True] and Y[0] == 1 and rep == dict(variants=[dict(ar_fit=True, unmet=[])],
+                                                         kept=0)
+    # the second leaves fewer unmet: it is kept
+    calls.clear()
+    Y, info, rep = best_finish(finish, X, (True, False),
+                               unmet_by({1: {"aspect_ratio", "volume"}, 2: {"volume"}}))
+    assert calls == [True, False] and Y[0] == 2 and info == dict(v=False) and rep["kept"] == 1
+    assert rep["variants"][0]["unmet"] == ["aspect_ratio", "volume"]
+    # as many unmet: the first is kept
+    Y, info, rep = best_finish(finish, X, (True, False),
+                               unmet_by({1: {"aspect_ratio"}, 2: {"volume"}}))
+    assert Y[0] == 1 and rep["kept"] == 0 and len(rep["variants"]) == 2

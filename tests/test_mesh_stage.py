@@ -63,10 +63,13 @@ KNOWN_FAILING: dict = {
     # -> 10.7, max 2.87 -> 0.60 mm, volume -2.7 -> -0.6 % of the plugged target); session 12
     # (S12-V: articular threshold 0.4 on this path, boundary offset to the volume): min SJ 0.270
     # -> 0.108, p1 0.390 -> 0.296, AR 10.7 -> 21.0, max 0.60 -> 0.59 mm, volume -0.6 -> 0.0 %
-    # (the same four unmet; over 12 noisy and exact rows 22 unmet instead of 23)
+    # (the same four unmet; over 12 noisy and exact rows 22 unmet instead of 23); session 13
+    # (S13-A: the finish with the aspect-ratio search first, the one without it only while
+    # targets are unmet): min SJ 0.108 -> 0.084, p1 0.296 -> 0.295, AR 21.0 -> 14.7, max 0.59
+    # -> 0.53 mm (the same four unmet by both finishes, the first kept)
     ("pymskt", "patellar_cartilage"): {
-        "min_scaled_jacobian": "min SJ 0.108", "scaled_jacobian_99pct": "1st percentile SJ 0.30",
-        "aspect_ratio": "max AR 21.0", "max_distance": "max 0.59 mm"},
+        "min_scaled_jacobian": "min SJ 0.084", "scaled_jacobian_99pct": "1st percentile SJ 0.30",
+        "aspect_ratio": "max AR 14.7", "max_distance": "max 0.53 mm"},
     # lenhart2015 patellar cartilage meets every target since the patellar template has 2
     # layers (session 5: rim columns 0.6 mm over 2 layers next to 2.0 mm rim cells; AR 11.3
     # with 3 layers; 17.1 before plate_relax)

@@ -105,6 +105,34 @@ FIT_UPTO = 3.0
 #: no row worse than 0.5 with the offset (0.4 without it: 22 / 14, one row worse).
 ARTICULAR_COS = 0.4
 VOLUME_OFFSET_CAP = 0.05
+#: The finishes tried on this path, in order (S13-A): True = with the aspect-ratio search the
+#: menisci have (face_fit_max.refine_aspect_of: the nodes of the elements above
+#: MENISCUS_AR_FROM x max_aspect_ratio moved one at a time, a move kept only if it lowers the
+#: largest aspect ratio of the node's elements, drops none of them below min(its scaled
+#: Jacobian, 0.5) and keeps the node's faces within quality_fit_distance of the target), False
+#: = without it; each then the worst-sample refinement, the final optimisation pass and the
+#: volume offset (:func:`best_finish`: the next is tried only while targets are unmet, and kept
+#: only with fewer unmet; () = the one finish without the search, as before session 13).
+#: The rows are in docs/meshing.md, S13-A.
+FINISH_AR_FIT = (True, False)
+
+
+def best_finish(finish, X, variants, unmet_of):
+    """The finish of the fewest unmet targets: ``finish(X, v)`` -> (X, info) for each v of
+    ``variants`` in order, stopping at the first that meets every target; a later one replaces
+    the kept one only when it leaves fewer targets unmet (``unmet_of(X)`` -> set of names;
+    ties keep the earlier).  Returns (X, info of the kept finish, report entry: ``variants``
+    [{ar_fit, unmet}] of the finishes run and ``kept``, the index of the kept one)."""
+    best = None; runs = []
+    for i, v in enumerate(variants):
+        Y, info = finish(X, v)
+        unmet = unmet_of(Y)
+        runs.append(dict(ar_fit=bool(v), unmet=sorted(unmet)))
+        if best is None or len(unmet) < len(best[2]):
+            best = (Y, info, unmet, i)
+        if not best[2]:
+            break
+    return best[0], best[1], dict(variants=runs, kept=best[3])
 
 
 def under_weights(depth: np.ndarray, start: float, ramp: float) -> np.ndarray:

@@ -1045,6 +1045,14 @@ def _fit_gate(kind: str, patellar_closed: bool = False):
     return None
 
 
+def _aspect_fit_applies(kind: str) -> bool:
+    """True when the aspect-ratio search (face_fit_max.refine_aspect_of) runs after the quality
+    search outside the closed patellar path (which has its own, closed_patellar.FINISH_AR_FIT):
+    for menisci, with face_fit_max.MENISCUS_AR_FIT (S9-H1)."""
+    from kneeprep.geometry import face_fit_max as ffm
+    return kind == "meniscus" and bool(ffm.MENISCUS_AR_FIT)
+
+
 def smooth(X, elements, topo: _Topo, proj: _Projector, n_iter: int, guard: float = 0.5,
            omega: float = 0.5, operators=None):
     """Quality-guarded Laplacian smoothing with boundary nodes sliding on the target
@@ -1897,41 +1905,57 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         from kneeprep.geometry import face_fit_max as ffm
         X, qfit_info = ffm.refine_quality_of(X, t.elements, measured_faces(X), p,
                                              upto=fine_gate)
-    ar_fit_info = None
     from kneeprep.geometry import face_fit_max as ffm
-    if t.kind == "meniscus" and ffm.MENISCUS_AR_FIT:  # elements above the AR limit (S9-H1)
-        X, ar_fit_info = ffm.refine_aspect_of(X, t.elements, measured_faces(X), p,
-                                              upto=fine_gate)
-    if p.max_fit_iterations:  # worst samples: features narrower than an element
-        from kneeprep.geometry import face_fit_max as ffm
-        X, ffm_info = ffm.refine_max_distance_of(X, t.elements, measured_faces(X), p,
-                                                 upto=fine_gate,
-                                                 meniscus=t.kind == "meniscus")
-    gopt_final = None
     whole = closed_tgt if closed_tgt is not None else tgt  # what the volume is measured on
-    if gopt_here and global_opt.FINAL_PASS:  # again at the end, the boundary no farther off
-        def polish(Y):  # the face fit and the worst-sample refinement again on a round
-            if p.face_fit_iterations:
-                Y = fit_faces(Y, t.elements, [(q, srf.closest) for q, srf in measured_faces(Y)],
-                              n_iter=p.face_fit_iterations)
-            if p.max_fit_iterations:
-                Y, _ = ffm.refine_max_distance_of(Y, t.elements, measured_faces(Y), p,
-                                                  upto=fine_gate)
-            return Y
-        X, gopt_final = global_opt.optimize(
-            X, t.elements, proj, ar_max=p.max_aspect_ratio, sj_min=p.min_scaled_jacobian,
-            sj_p1=p.scaled_jacobian_p1, faces=measured_faces(X), dist_max=p.max_max_distance,
-            far_gate=global_opt.FINAL_GATE, dist_slack=global_opt.FINAL_SLACK,
-            volume_target=signed_volume(whole.v, whole.f),
-            volume_error=p.max_volume_error, only_if_unmet=True,
-            polish=polish if global_opt.FINAL_POLISH else None,
-            distance_as_target=global_opt.FINAL_ON_DISTANCE)
-    vol_offset_info = None
-    if patellar_closed and closed_patellar.VOLUME_OFFSET_CAP > 0:  # S12-V
-        from kneeprep.geometry.volume_offset import offset_to_volume
-        X, vol_offset_info = offset_to_volume(X, t.elements, measured_faces(X),
-                                              signed_volume(whole.v, whole.f), p,
-                                              closed_patellar.VOLUME_OFFSET_CAP)
+    vol_whole = signed_volume(whole.v, whole.f)
+
+    def finish(X, ar_fit: bool):
+        """The fine-tuning after the quality search: the aspect-ratio search (``ar_fit``), the
+        worst-sample refinement, the final optimisation pass and, on the closed patellar path,
+        the volume offset.  Returns (X, {report key: info})."""
+        out = dict(aspect_fit=None, max_fit=None, global_opt_final=None, volume_offset=None)
+        if ar_fit:  # elements above the AR limit (S9-H1)
+            X, out["aspect_fit"] = ffm.refine_aspect_of(X, t.elements, measured_faces(X), p,
+                                                        upto=fine_gate)
+        if p.max_fit_iterations:  # worst samples: features narrower than an element
+            X, out["max_fit"] = ffm.refine_max_distance_of(X, t.elements, measured_faces(X), p,
+                                                           upto=fine_gate,
+                                                           meniscus=t.kind == "meniscus")
+        if gopt_here and global_opt.FINAL_PASS:  # again at the end, the boundary no farther off
+            def polish(Y):  # the face fit and the worst-sample refinement again on a round
+                if p.face_fit_iterations:
+                    Y = fit_faces(Y, t.elements,
+                                  [(q, srf.closest) for q, srf in measured_faces(Y)],
+                                  n_iter=p.face_fit_iterations)
+                if p.max_fit_iterations:
+                    Y, _ = ffm.refine_max_distance_of(Y, t.elements, measured_faces(Y), p,
+                                                      upto=fine_gate)
+                return Y
+            X, out["global_opt_final"] = global_opt.optimize(
+                X, t.elements, proj, ar_max=p.max_aspect_ratio, sj_min=p.min_scaled_jacobian,
+                sj_p1=p.scaled_jacobian_p1, faces=measured_faces(X),
+                dist_max=p.max_max_distance, far_gate=global_opt.FINAL_GATE,
+                dist_slack=global_opt.FINAL_SLACK, volume_target=vol_whole,
+                volume_error=p.max_volume_error, only_if_unmet=True,
+                polish=polish if global_opt.FINAL_POLISH else None,
+                distance_as_target=global_opt.FINAL_ON_DISTANCE)
+        if patellar_closed and closed_patellar.VOLUME_OFFSET_CAP > 0:  # S12-V
+            from kneeprep.geometry.volume_offset import offset_to_volume
+            X, out["volume_offset"] = offset_to_volume(X, t.elements, measured_faces(X),
+                                                       vol_whole, p,
+                                                       closed_patellar.VOLUME_OFFSET_CAP)
+        return X, out
+
+    finish_variants = None
+    if patellar_closed and closed_patellar.FINISH_AR_FIT:  # S13-A: the better of two finishes
+        from kneeprep.geometry.volume_offset import targets_unmet
+        X, fin, finish_variants = closed_patellar.best_finish(
+            finish, X, closed_patellar.FINISH_AR_FIT,
+            lambda Y: targets_unmet(Y, t.elements, measured_faces(Y), p, vol_whole)[0])
+    else:
+        X, fin = finish(X, _aspect_fit_applies(t.kind))
+    ar_fit_info, ffm_info = fin["aspect_fit"], fin["max_fit"]
+    gopt_final, vol_offset_info = fin["global_opt_final"], fin["volume_offset"]
     times["smooth_s"] = time.perf_counter() - t4b
     # ---- report
     t5 = time.perf_counter()
@@ -2010,6 +2034,7 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
                   aspect_fit=ar_fit_info,
                   global_opt=gopt_info, global_opt_final=gopt_final,
                   volume_offset=vol_offset_info,
+                  finish_variants=finish_variants,
                   quality=quality,
                   distance_mm=dist, volume_mesh_mm3=vol_mesh, volume_target_mm3=vol_tgt,
                   volume_error=vol_mesh / vol_tgt - 1, checks=checks,
