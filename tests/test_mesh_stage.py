@@ -66,10 +66,13 @@ KNOWN_FAILING: dict = {
     # (the same four unmet; over 12 noisy and exact rows 22 unmet instead of 23); session 13
     # (S13-A: the finish with the aspect-ratio search first, the one without it only while
     # targets are unmet): min SJ 0.108 -> 0.084, p1 0.296 -> 0.295, AR 21.0 -> 14.7, max 0.59
-    # -> 0.53 mm (the same four unmet by both finishes, the first kept)
+    # -> 0.53 mm (the same four unmet by both finishes, the first kept); AR met since the
+    # morph restarts from the jittered template while targets are unmet (S13-R, restarts 2:
+    # restart 2 kept, min SJ 0.084 -> 0.280, p1 0.295 -> 0.404, AR 14.7 -> 9.6, max 0.53 ->
+    # 0.51 mm)
     ("pymskt", "patellar_cartilage"): {
-        "min_scaled_jacobian": "min SJ 0.084", "scaled_jacobian_99pct": "1st percentile SJ 0.30",
-        "aspect_ratio": "max AR 14.7", "max_distance": "max 0.53 mm"},
+        "min_scaled_jacobian": "min SJ 0.280", "scaled_jacobian_99pct": "1st percentile SJ 0.40",
+        "max_distance": "max 0.51 mm"},
     # lenhart2015 patellar cartilage meets every target since the patellar template has 2
     # layers (session 5: rim columns 0.6 mm over 2 layers next to 2.0 mm rim cells; AR 11.3
     # with 3 layers; 17.1 before plate_relax)
@@ -172,6 +175,32 @@ def test_issue_targets(built, structure, check, request):
         request.applymarker(pytest.mark.xfail(strict=True, reason=f"measured {failing[check]}"))
     rep = json.loads((out / "mesh_quality.json").read_text())["structures"][structure]
     assert rep["checks"][check], (rep["quality"], rep["distance_mm"], rep["volume_error"])
+
+
+@pytest.mark.slow
+def test_restarts_run_only_while_targets_are_unmet(built):
+    """A mesh that meets every target ran once (report restarts None); one that does not was
+    run again from the jittered template (params.restarts = 2, S13-R) and the kept run misses
+    no more targets than the first.  pyMSKT's patellar cartilage: the first run misses 4
+    targets, a restart fewer, and that restart is kept."""
+    ds, out, res = built
+    rep = json.loads((out / "mesh_quality.json").read_text())["structures"]
+    for s, r in rep.items():
+        rs = r["restarts"]
+        if rs is None:
+            assert r["all_checks_pass"], s
+            continue
+        runs = rs["runs"]
+        assert runs[0]["unmet"] and [x["seed"] for x in runs] == list(
+            [None] + list(range(1, len(runs)))), s
+        assert len(runs) == 3 or not runs[-1]["unmet"], s
+        kept = runs[rs["kept"]]["unmet"]
+        assert kept == [k for k, ok in r["checks"].items() if not ok], s
+        assert all(len(kept) <= len(x["unmet"]) for x in runs), s
+    if ds == "pymskt":
+        rs = rep["patellar_cartilage"]["restarts"]
+        assert rs["kept"] > 0 and len(rs["runs"][rs["kept"]]["unmet"]) < len(
+            rs["runs"][0]["unmet"]) == 4
 
 
 def test_missing_surface(tmp_path):

@@ -91,6 +91,14 @@ class MeshParams(BaseModel):
                                         "distance (5 x 5 samples per face) the quality search may "
                                         "leave a face at (a face already farther may not get "
                                         "farther).")
+    restarts: int = Field(2, ge=0, description="When a structure's mesh misses a target, the "
+                          "morph is run again from the template with every node jittered by "
+                          "restart_jitter (seeds 1, 2, ...), at most this many times, stopping "
+                          "at the first mesh that meets every target; the mesh with the fewest "
+                          "unmet targets is kept (ties: the earlier) and the report's "
+                          "'restarts' lists every run.  0 = off.")
+    restart_jitter: float = Field(1e-3, gt=0, description="mm; standard deviation of the "
+                                  "Gaussian jitter of the template's nodes in a restart.")
     optimize_target: float = Field(0.55, description="Elements below this scaled Jacobian get "
                                    "their nodes optimised.")
     max_rotation_deg: float = Field(45.0, gt=0, description="Largest rotation [deg] the alignment "

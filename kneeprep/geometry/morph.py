@@ -1570,10 +1570,70 @@ def hex_volume(X, elements) -> float:
 
 
 # =========================================================================== main entry
+def jittered_template(t: HexTemplate, sigma: float, seed: int) -> HexTemplate:
+    """A copy of template ``t`` with Gaussian noise of ``sigma`` mm (numpy default_rng(seed))
+    on every node: the same topology, sets and axes (the input of a morph restart)."""
+    import dataclasses
+    rng = np.random.default_rng(seed)
+    return dataclasses.replace(t, nodes=np.asarray(t.nodes, float)
+                               + rng.normal(0.0, sigma, np.shape(t.nodes)))
+
+
+def _unmet(report: dict) -> list[str]:
+    """Names of the targets a morph report's ``checks`` says are not met."""
+    return [k for k, ok in report["checks"].items() if not ok]
+
+
 def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface | None = None,
                    params: MeshParams | None = None, name: str | None = None,
                    open_template: HexTemplate | None = None) -> MorphResult:
-    """Morph a hex template onto a target surface.
+    """Morph a hex template onto a target surface; while targets are unmet, again from the
+    template jittered (``params.restarts``, ``params.restart_jitter``), keeping the mesh with the
+    fewest unmet targets.
+
+    The morph after the alignment is a chain of greedy and gradient-based searches whose result
+    swings with 1e-3 mm changes of its input (docs/meshing.md: the noise rows; S13-R).  When the
+    mesh of the template as it is misses a target, the morph is run again from copies of the
+    template (and of ``open_template``) with Gaussian noise of ``params.restart_jitter`` mm on
+    every node, seeds 1, 2, ... (the same input gives the same mesh), at most
+    ``params.restarts`` times, stopping at the first mesh that meets every target.  A restart
+    replaces the kept mesh only when it leaves fewer targets unmet (ties keep the earlier one).
+    Every run is measured against the same target with the same checks; the report of the kept
+    run is returned, with ``restarts``: the unmet targets and time of each run and which one
+    was kept (None when the first run met every target or restarts are off).
+    Parameters, return value and errors: :func:`morph_once`.
+    """
+    p = params or MeshParams()
+    t0 = time.perf_counter()
+    best = morph_once(template, target, bone, p, name, open_template)
+    runs = [dict(seed=None, unmet=_unmet(best.report), time_s=time.perf_counter() - t0)]
+    kept = 0
+    for i in range(1, p.restarts + 1):
+        if not runs[kept]["unmet"]:
+            break
+        t1 = time.perf_counter()
+        res = morph_once(jittered_template(template, p.restart_jitter, i), target, bone, p, name,
+                         None if open_template is None
+                         else jittered_template(open_template, p.restart_jitter, i))
+        runs.append(dict(seed=i, unmet=_unmet(res.report), time_s=time.perf_counter() - t1))
+        if len(runs[-1]["unmet"]) < len(runs[kept]["unmet"]):
+            best, kept = res, len(runs) - 1
+    best.report["restarts"] = None if len(runs) == 1 else dict(
+        runs=runs, kept=kept, jitter_mm=float(p.restart_jitter),
+        total_s=time.perf_counter() - t0)
+    if kept:
+        best.report["warnings"].append(
+            f"{best.report['structure']}: the mesh is restart {kept} (template jittered by "
+            f"{p.restart_jitter:g} mm, seed {kept}): {len(runs[kept]['unmet'])} target(s) unmet "
+            f"instead of {len(runs[0]['unmet'])}")
+    return best
+
+
+def morph_once(template: HexTemplate, target: TriSurface, bone: TriSurface | None = None,
+               params: MeshParams | None = None, name: str | None = None,
+               open_template: HexTemplate | None = None) -> MorphResult:
+    """Morph a hex template onto a target surface (one run; :func:`morph_template` adds the
+    restarts).
 
     Parameters
     ----------
