@@ -322,6 +322,15 @@ mesh:
   # a face at (a face already farther may not get farther).
   quality_fit_distance: 0.4
 
+  # When a structure's mesh misses a target, the morph is run again from the template with every
+  # node jittered by restart_jitter (seeds 1, 2, ...), at most this many times, stopping at the
+  # first mesh that meets every target; the mesh with the fewest unmet targets is kept (ties: the
+  # earlier) and the report's 'restarts' lists every run.  0 = off.
+  restarts: 2
+
+  # mm; standard deviation of the Gaussian jitter of the template's nodes in a restart.
+  restart_jitter: 0.001
+
   # Elements below this scaled Jacobian get their nodes optimised.
   optimize_target: 0.55
 
