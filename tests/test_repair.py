@@ -208,7 +208,9 @@ def test_label_map_patellar_cartilage_with_tunnels(ds, tmp_path):
     from kneeprep.geometry.mesh_stage import _read_stl, run_mesh
     s = "patellar_cartilage"
     with pytest.warns(UserWarning, match="tunnel"):
-        res = run_mesh(DATA / ds, [s], MeshParams(frame="LPS", close_tunnels=True), tmp_path / "m")
+        # one morph: the restarts (S13-R) are not what this test is about
+        res = run_mesh(DATA / ds, [s], MeshParams(frame="LPS", close_tunnels=True, restarts=0),
+                       tmp_path / "m")
     rep = json.loads((tmp_path / "m" / "mesh_quality.json").read_text())["structures"][s]
     tr = rep["target_repair"]
     tgt = _read_stl(DATA / ds / f"{s}.stl")
