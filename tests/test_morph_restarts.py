@@ -21,7 +21,7 @@ def test_jittered_template_moves_every_node_by_the_given_noise_only():
     assert np.array_equal(t.nodes, n0)  # the template itself is untouched
     assert np.array_equal(a.elements, t.elements) and a.node_sets.keys() == t.node_sets.keys()
     assert np.array_equal(a.element_axes, t.element_axes) and a.side == t.side
-    # 3 x 1089 draws of N(0, 1e-3): the sample deviation is within 5 % of 1e-3, the mean ~ 0
+    # 3 x 1827 draws of N(0, 1e-3): the sample deviation is within 5 % of 1e-3, the mean ~ 0
     assert d.std() == pytest.approx(1e-3, rel=0.05) and abs(d.mean()) < 1e-4
     assert np.array_equal(M.jittered_template(t, 1e-3, 1).nodes, a.nodes)  # seeded
     assert not np.allclose(M.jittered_template(t, 1e-3, 2).nodes, a.nodes, atol=1e-6)
