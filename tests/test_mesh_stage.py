@@ -196,7 +196,7 @@ def test_restarts_run_only_while_targets_are_unmet(built):
         assert len(runs) == 3 or not runs[-1]["unmet"], s
         kept = runs[rs["kept"]]["unmet"]
         assert kept == [k for k, ok in r["checks"].items() if not ok], s
-        assert all(len(kept) <= len(x["unmet"]) for x in runs), s
+        assert all(len(kept) <= len(x["unmet"]) for x in runs if "unmet" in x), s
     if ds == "pymskt":
         rs = rep["patellar_cartilage"]["restarts"]
         assert rs["kept"] > 0 and len(rs["runs"][rs["kept"]]["unmet"]) < len(

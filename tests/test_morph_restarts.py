@@ -5,6 +5,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from kneeprep.errors import MeshError
 from kneeprep.geometry import morph as M
 from kneeprep.geometry.mesh_params import MeshParams
 from kneeprep.geometry.templates import load_template
@@ -27,13 +28,16 @@ def test_jittered_template_moves_every_node_by_the_given_noise_only():
     assert not np.allclose(M.jittered_template(t, 1e-3, 2).nodes, a.nodes, atol=1e-6)
 
 
-def _fake_runs(monkeypatch, unmet_per_run):
+def _fake_runs(monkeypatch, unmet_per_run, fail=()):
     """morph_once replaced by a stub whose k-th call reports the targets unmet_per_run[k] as
     failed; returns the list of (template jittered?, open template jittered?) of the calls."""
     calls = []
 
     def once(template, target, bone=None, params=None, name=None, open_template=None):
         k = len(calls)
+        if k in fail:
+            calls.append("failed")
+            raise MeshError(f"restart {k}: cannot align")
         calls.append((not np.array_equal(template.nodes, TPL.nodes),
                       open_template is not None and not np.array_equal(open_template.nodes,
                                                                        TPL.nodes)))
@@ -83,3 +87,16 @@ def test_restarts_off(monkeypatch):
         MeshParams(restarts=-1)
     with pytest.raises(ValueError):
         MeshParams(restart_jitter=0.0)
+
+
+def test_a_restart_that_raises_is_skipped(monkeypatch):
+    """A restart whose morph raises MeshError is recorded with its error and skipped; the next
+    one still runs, and the error of the first run itself is not caught."""
+    calls = _fake_runs(monkeypatch, [{"volume"}, None, set()], fail=(1,))
+    res = M.morph_template(TPL, None, params=MeshParams(restarts=2))
+    r = res.report["restarts"]
+    assert calls == [(False, False), "failed", (True, False)] and res.k == 2 and r["kept"] == 2
+    assert r["runs"][1]["seed"] == 1 and "cannot align" in r["runs"][1]["error"]
+    _fake_runs(monkeypatch, [None], fail=(0,))
+    with pytest.raises(MeshError, match="restart 0"):
+        M.morph_template(TPL, None, params=MeshParams(restarts=2))

@@ -1599,8 +1599,9 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
     ``params.restarts`` times, stopping at the first mesh that meets every target.  A restart
     replaces the kept mesh only when it leaves fewer targets unmet (ties keep the earlier one).
     Every run is measured against the same target with the same checks; the report of the kept
-    run is returned, with ``restarts``: the unmet targets and time of each run and which one
-    was kept (None when the first run met every target or restarts are off).
+    run is returned, with ``restarts``: the unmet targets (or the error of a restart that
+    raised :class:`MeshError`, which is then skipped) and time of each run and which one was
+    kept (None when the first run met every target or restarts are off).
     Parameters, return value and errors: :func:`morph_once`.
     """
     p = params or MeshParams()
@@ -1612,9 +1613,13 @@ def morph_template(template: HexTemplate, target: TriSurface, bone: TriSurface |
         if not runs[kept]["unmet"]:
             break
         t1 = time.perf_counter()
-        res = morph_once(jittered_template(template, p.restart_jitter, i), target, bone, p, name,
-                         None if open_template is None
-                         else jittered_template(open_template, p.restart_jitter, i))
+        try:
+            res = morph_once(jittered_template(template, p.restart_jitter, i), target, bone, p,
+                             name, None if open_template is None
+                             else jittered_template(open_template, p.restart_jitter, i))
+        except MeshError as e:  # a failed restart leaves the mesh kept so far as it is
+            runs.append(dict(seed=i, error=str(e), time_s=time.perf_counter() - t1))
+            continue
         runs.append(dict(seed=i, unmet=_unmet(res.report), time_s=time.perf_counter() - t1))
         if len(runs[-1]["unmet"]) < len(runs[kept]["unmet"]):
             best, kept = res, len(runs) - 1
