@@ -191,8 +191,7 @@ def test_restarts_run_only_while_targets_are_unmet(built):
             assert r["all_checks_pass"], s
             continue
         runs = rs["runs"]
-        assert runs[0]["unmet"] and [x["seed"] for x in runs] == list(
-            [None] + list(range(1, len(runs)))), s
+        assert runs[0]["unmet"] and [x["seed"] for x in runs] == [None, *range(1, len(runs))], s
         assert len(runs) == 3 or not runs[-1]["unmet"], s
         kept = runs[rs["kept"]]["unmet"]
         assert kept == [k for k, ok in r["checks"].items() if not ok], s

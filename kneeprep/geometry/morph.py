@@ -2044,11 +2044,10 @@ def morph_once(template: HexTemplate, target: TriSurface, bone: TriSurface | Non
                         f"elements there follows the thickness extended from where the bone "
                         f"is (not measured against the bone)")
     vol_mesh = float(q["volume"].sum())
-    if closed_tgt is not None:
-        vol_tgt = signed_volume(closed_tgt.v, closed_tgt.f)
-    else:
-        vol_tgt = (sheet_volume(tgt, bsurf, snap_covered=SHEET_DEEP_SNAP and t.kind == "sheet")
-                   if open_sheet else signed_volume(tgt.v, tgt.f))
+    if closed_tgt is None and open_sheet:
+        vol_tgt = sheet_volume(tgt, bsurf, snap_covered=SHEET_DEEP_SNAP and t.kind == "sheet")
+    else:  # a closed surface: the cut target's whole surface, or the target itself
+        vol_tgt = vol_whole
     n_inv = int((q["jacobian"] <= 0).sum())
     quality = dict(
         n_elements=int(len(t.elements)), n_nodes=int(len(X)),
